@@ -317,30 +317,31 @@ class NetFtServer:
         self._send()
 
     def _send(self) -> None:
+        """One record to every streaming client. Numbering and sending are one step under the
+        lock: update() (the emulator's thread) and the repeat in _run() both send, and a record
+        numbered first but sent second would arrive out of order."""
         if time.monotonic() < self._silent_until:
             return
         with self._lock:
-            clients = list(self.clients.items())
-            if not clients:
+            if not self.clients:
                 return
             self.rdt_sequence += 1
             data = encode_record(self.rdt_sequence, self.ft_sequence, self.status, self._counts)
-        for address, remaining in clients:
-            try:
-                if self._garbage > 0:
-                    self._garbage -= 1
-                    self.sock.sendto(data[:-5], address)
+            for address, remaining in list(self.clients.items()):
+                try:
+                    if self._garbage > 0:
+                        self._garbage -= 1
+                        self.sock.sendto(data[:-5], address)
+                        continue
+                    self.sock.sendto(data, address)
+                except OSError:
                     continue
-                self.sock.sendto(data, address)
-            except OSError:
-                continue
-            if remaining:
-                with self._lock:
+                if remaining:
                     if remaining <= 1:
                         self.clients.pop(address, None)
                     else:
                         self.clients[address] = remaining - 1
-        self._last_sent = time.monotonic()
+            self._last_sent = time.monotonic()
 
     def _run(self) -> None:
         while not self._stop.is_set():

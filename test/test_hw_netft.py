@@ -55,7 +55,54 @@ def test_stream_gives_the_wrench(sensor):
         sensor.update([0, 0, 20.0, 0, 0, 0])
         assert wait(lambda: abs(client.latest().wrench[2] - 20.0) < 1e-6)
         assert client.stats["records"] > 1 and client.fault is None
-        assert client.stats["lost"] == 0
+        assert client.stats["invalid"] == 0                 # in order: see the test below
+
+
+def test_records_leave_the_emulator_in_their_numbered_order(sensor):
+    """update() (the emulator's thread) and the periodic repeat both send: a record numbered
+    first and sent second used to reach the client out of order (~1 run in 20 of 0.3 s).
+    Loopback delivers one socket's datagrams in send order, so the numbers must rise by one."""
+    import socket
+    import threading
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.connect(("127.0.0.1", sensor.port))
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    rx.settimeout(0.2)
+    rx.send(rdt.encode_request(rdt.CMD_START_REALTIME, 0))
+    stop = threading.Event()
+
+    def hammer():
+        while not stop.is_set():
+            sensor.update([0, 0, 1.0, 0, 0, 0])
+
+    threads = [threading.Thread(target=hammer) for _ in range(2)]
+    for t in threads:
+        t.start()
+    sequences = []
+    deadline = time.monotonic() + 1.0
+    try:
+        while time.monotonic() < deadline:
+            sequences.append(rdt.decode_record(rx.recv(64)).rdt_sequence)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+        rx.close()
+    assert len(sequences) > 1000
+    assert all(b - a == 1 for a, b in zip(sequences, sequences[1:])), "a record arrived out of order"
+
+
+def test_gaps_duplicates_and_reordering_are_counted():
+    """The client's accounting on a stream a real network can give it (no socket involved)."""
+    client = rdt.NetFtClient("127.0.0.1", 9, dropout_timeout_s=0.02)
+    try:
+        for seq in (1, 2, 5, 4, 5, 6):
+            client.on_datagram(rdt.encode_record(seq, seq, 0, [seq, 0, 0, 0, 0, 0]))
+        assert (client.stats["records"], client.stats["lost"], client.stats["invalid"]) == (6, 2, 2)
+        assert client.latest().record.rdt_sequence == 6
+    finally:
+        client.sock.close()
 
 
 def test_dropout_backoff_and_recovery(sensor):
