@@ -60,14 +60,21 @@ class RosProcess:
             self.popen.send_signal(signum)
 
     def stop(self, timeout_s: float = 5.0) -> int:
-        """SIGTERM, wait up to `timeout_s`, then SIGKILL. Returns the exit code."""
+        """SIGTERM, wait up to `timeout_s`, then `kill()`. Returns the exit code."""
         if self.running():
             self.popen.send_signal(signal.SIGTERM)
             try:
                 return self.popen.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                self.popen.kill()
+                self.kill()
         return self.popen.wait(timeout=timeout_s)
+
+    def kill(self) -> None:
+        """SIGUSR1 first (an avic node prints every thread's stack on stderr: where it hung), then SIGKILL."""
+        if self.running():
+            self.popen.send_signal(signal.SIGUSR1)
+            time.sleep(0.5)
+            self.popen.kill()
 
     def wait_for_output(self, pattern: str, timeout_s: float, stream: str = "stdout") -> re.Match:
         """Wait until `pattern` (a regex) appears in stdout (or stderr); raise AssertionError
@@ -128,7 +135,7 @@ class RosProcessGroup:
         return self.start(name, [sys.executable, str(script), *args], **kw)
 
     def stop_all(self, timeout_s: float = 5.0) -> dict[str, int]:
-        """SIGTERM every still-running process this group started, then SIGKILL stragglers."""
+        """SIGTERM every still-running process this group started, then `kill()` stragglers."""
         for process in self.processes:
             process.signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
@@ -137,7 +144,7 @@ class RosProcessGroup:
             try:
                 codes[process.name] = process.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                process.popen.kill()
+                process.kill()
                 codes[process.name] = process.popen.wait(timeout=timeout_s)
         return codes
 

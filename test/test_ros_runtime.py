@@ -145,6 +145,19 @@ def test_signal_stops_timer_free_node(ros_processes, signum):
     assert f"stopping on {signal.Signals(signum).name}" in listener.stderr()
 
 
+def test_sigusr1_prints_every_threads_stack_and_the_node_goes_on(ros_processes):
+    listener = _start(ros_processes, "listener")
+    listener.wait_for_output(r"^READY listener", START_TIMEOUT_S)
+    time.sleep(0.3)
+    listener.signal(signal.SIGUSR1)
+    stack = listener.wait_for_output(r"^Current thread 0x[0-9a-f]+ \(most recent call first\):\n(.*\n)+", 2.0,
+                                     stream="stderr").group(0)
+    assert "in run" in stack and "runtime.py" in stack, stack     # the main thread, inside the spin loop
+    assert listener.running()
+    listener.signal(signal.SIGTERM)
+    assert listener.wait(2.0) == 0, listener.stderr()
+
+
 @pytest.mark.parametrize("override, name, value", [
     ("rate_hz:=-1.0", "rate_hz", "-1.0"),
     ("rate_hz:=5", "rate_hz", "5"),

@@ -27,6 +27,10 @@ A node stops:
 If the node cannot be built, `run` prints one line `<prog>: error: <reason>` on stderr and
 returns 2 for an invalid parameter (`ParameterError`), 1 for any other error.
 
+SIGUSR1 prints the Python stack of every thread on stderr (faulthandler) and the node goes on:
+what a supervisor sends before SIGKILL to a node that did not stop, so its log says where it
+was stuck (scripts/graph.sh and the tests' RosProcessGroup do).
+
 Parameters: `declare_parameters(node, specs, on_change=...)` declares typed parameters whose
 descriptor carries the description and, for numbers, the FloatingPointRange/IntegerRange
 (so `ros2 param describe` shows them), validates every start value (raises ParameterError,
@@ -35,6 +39,7 @@ the reason in SetParametersResult.
 """
 from __future__ import annotations
 
+import faulthandler
 import math
 import signal
 import sys
@@ -338,6 +343,7 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
     """
     prog = prog or _program_name()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = _StopRequest()
     previous = {sig: signal.signal(sig, stop.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     context = rclpy.get_default_context()
