@@ -103,3 +103,29 @@ def test_single_bad_frames_are_rejected_counted_and_ridden_through(rig):
         # plausibility checks (state, position jump) and faults; truncated ones are counted
         assert diag["rx_invalid"] == 2, diag
         assert rig.bridge.state == "FAULT" and "drive 1" in rig.bridge.status()["faults"]
+
+
+def test_a_full_collection_during_the_loop_does_not_scan_the_heap_it_started_with():
+    """A full garbage collection holds the GIL while it scans every tracked object; one that came
+    due in the 1 kHz loop after a long test session took 142 ms and the watchdog quick-stopped the
+    myRIO drives. The loop starts on a collected, frozen heap: the same full collection, forced
+    while it runs, costs a fraction of what it costs before (ratio in one run, not a time)."""
+    import gc
+
+    heap = [{"k": [i]} for i in range(1_000_000)]            # what a long session has alive
+    t0 = time.perf_counter()
+    gc.collect()
+    before = time.perf_counter() - t0
+    with EmulatedRig("myrio") as rig:
+        assert rig.wait_state("RUNNING", 2.0), rig.bridge.status()
+        rig.follow(lambda t, q0: q0)
+        time.sleep(0.05)
+        t0 = time.perf_counter()
+        gc.collect()
+        during = time.perf_counter() - t0
+        time.sleep(0.05)
+        rig.stop_following()
+        assert rig.bridge.state == "RUNNING", rig.bridge.status()
+    assert gc.get_freeze_count() == 0                         # stop() gave the heap back to the collector
+    assert during < before / 5, (during, before)
+    del heap
