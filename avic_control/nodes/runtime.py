@@ -395,10 +395,12 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
         return code
     finally:
         if executor is not None:
-            try:
-                executor.remove_node(node)
-            except Exception:  # noqa: BLE001 - best effort on the way out
-                pass
+            # First, while the node and the context are alive: shutdown() detaches the executor's
+            # callbacks from every rcl entity (remove_node only queues that for a next spin). Left
+            # to the executor's destructor, it ran after context.try_shutdown(), when run() had
+            # returned, and about one node exit in 40 hung there for good: busy inside Fast DDS
+            # in EventHandler.__exit__ with the GIL held, deaf to SIGTERM (py-spy).
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         try:
