@@ -299,7 +299,11 @@ def cmd_analyze(args) -> int:
 def cmd_recover(args) -> int:
     from avic_sim.recording import recover
 
-    counts = recover(args.broken, args.fixed)
+    try:
+        counts = recover(args.broken, args.fixed, overwrite=args.force)
+    except FileExistsError as exc:
+        print(f"avic recover: error: {exc}; --force overwrites it", file=sys.stderr)
+        return 2
     if args.json:
         _print_json(counts)
         return 0
@@ -416,9 +420,15 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--compare", metavar="OTHER.mcap", help="a second run, side by side")
     a.set_defaults(func=cmd_analyze)
 
-    r = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after kill -9) as a complete MCAP")
+    r = sub.add_parser(
+        "recover", help="rewrite a truncated recording (e.g. after kill -9) as a complete MCAP",
+        description="Rewrite a recording into a complete, indexed MCAP, up to a truncation. FIXED.mcap\n"
+        "appears only once complete (written next to it, then renamed); an existing one is kept\n"
+        "unless --force. Exit codes: 0 written, 2 bad input (nothing written).",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("broken", metavar="BROKEN.mcap")
     r.add_argument("fixed", metavar="FIXED.mcap")
+    r.add_argument("--force", action="store_true", help="overwrite FIXED.mcap if it exists")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_recover)
 

@@ -290,8 +290,8 @@ class _DirectFile:
     killed process leaves all completed records on disk (mcap wraps a RawIOBase in a
     BufferedWriter, which would hold back up to 8 KiB)."""
 
-    def __init__(self, path: Path):
-        self._file = open(path, "wb", buffering=0)
+    def __init__(self, path: Path, exclusive: bool = False):
+        self._file = open(path, "xb" if exclusive else "wb", buffering=0)
         self._pos = 0
 
     def write(self, data) -> int:
@@ -811,6 +811,25 @@ class TruncatedRecordingWarning(UserWarning):
 _MAGIC = b"\x89MCAP0\r\n"
 
 
+def check_mcap_file(path) -> Path:
+    """`path` as a Path if it names a file that starts with the MCAP magic; else a ValueError
+    saying what it is (missing, a directory, unreadable, not MCAP)."""
+    path = Path(path)
+    if path.is_dir():
+        hint = f" (the run's recording is {path / 'run.mcap'})" if (path / "run.mcap").is_file() else ""
+        raise ValueError(f"{path} is a directory, not an MCAP file{hint}")
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(8)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read it ({exc.strerror})") from None
+    if magic != _MAGIC:
+        raise ValueError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
+    return path
+
+
 def is_complete(path) -> bool:
     """True if the file ends with a footer and the MCAP magic (it was closed)."""
     path = Path(path)
@@ -898,20 +917,40 @@ def read_metadata(path) -> dict[str, dict[str, str]]:
     return out
 
 
-def recover(broken, fixed) -> dict:
+def recover(broken, fixed, overwrite: bool = False) -> dict:
     """Rewrite a (truncated) recording into a complete, indexed MCAP with the same header
     profile, schemas, channels (metadata included), metadata records, attachments and every
     complete message (chunks are CRC-checked; reading stops cleanly at the truncation).
+
+    The output is written to a temporary file next to `fixed` and renamed onto it only once
+    complete (os.replace): a failure leaves no file behind and an existing `fixed` untouched.
+    An existing `fixed` is refused (FileExistsError) unless `overwrite`.
     Returns counts: messages, per-topic messages, schemas, channels, metadata, truncated."""
+    broken, fixed = check_mcap_file(broken), Path(fixed)
+    if fixed.exists() and broken.resolve() == fixed.resolve():
+        raise ValueError("recover writes a new file: give a different output path")
+    if fixed.exists() and not overwrite:
+        raise FileExistsError(f"{fixed} exists")
+    if fixed.is_dir() or not fixed.parent.is_dir():
+        raise ValueError(f"{fixed}: not a file in an existing directory")
+    tmp = fixed.with_name(f".{fixed.name}.{os.getpid()}-{time.monotonic_ns()}.tmp")
+    try:
+        counts = _recover_into(broken, tmp)
+        os.replace(tmp, fixed)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return counts
+
+
+def _recover_into(broken: Path, out_path: Path) -> dict:
+    """recover()'s copy into a new file `out_path` (created exclusively, fsync'ed)."""
     from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
-    broken, fixed = Path(broken), Path(fixed)
-    if broken.resolve() == fixed.resolve():
-        raise ValueError("recover writes a new file: give a different output path")
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    out = _DirectFile(fixed)
+    out = _DirectFile(out_path, exclusive=True)
     writer = None
     schema_ids, channel_ids, topics = {}, {}, {}
     counts = {"messages": 0, "topics": {}, "schemas": 0, "channels": 0, "metadata": 0, "attachments": 0,
@@ -963,6 +1002,7 @@ def recover(broken, fixed) -> dict:
         if writer is None:
             raise ValueError(f"{broken}: not an MCAP file (no header)")
         writer.finish()
+        out.fsync()
     finally:
         out.close()
     return counts
@@ -1301,9 +1341,8 @@ class _FastScan:
                 col.add_blobs([data[a + 31:a + 31 + n] for a, n in zip(o.tolist(), plen.tolist())], t)
 
     def scan(self, path) -> "_FastScan":
-        with open(path, "rb", buffering=1 << 20) as f:
-            if f.read(8) != _MAGIC:
-                raise ValueError(f"{path}: not an MCAP file")
+        with open(check_mcap_file(path), "rb", buffering=1 << 20) as f:
+            f.seek(8)
             pending: tuple[bytes, list] | None = None
             while True:
                 head = f.read(9)

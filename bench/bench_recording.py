@@ -147,7 +147,7 @@ def bench_analysis(out: Path, minutes: float) -> None:
     cut = out / "cut.mcap"
     with open(path, "rb") as src, open(cut, "wb") as dst:
         dst.write(src.read(size - 4096))  # the summary and the last chunk cut off
-    res, wall, cpu = timed(recover, cut, out / "recovered.mcap")
+    res, wall, cpu = timed(recover, cut, out / "recovered.mcap", True)  # overwrite: --dir may be reused
     print(f"  recover of the truncated file: {res['messages']} messages in {wall:.1f} s wall / {cpu:.1f} s CPU "
           f"({res['messages'] / wall:,.0f} messages/s)")
 

@@ -404,3 +404,54 @@ def test_avic_recover_cli(batch, tmp_path, capsys):
     counts = json.loads(capsys.readouterr().out)
     assert counts["truncated"] and 0 < counts["messages"] < len(TOPICS) * DURATION * 1000
     assert is_complete(tmp_path / "ok.mcap")
+
+
+# --- never lose a file: recover's output, analyze's input ------------------------------------
+
+def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_path, capsys, monkeypatch):
+    _, _, _, path = batch
+    precious = tmp_path / "precious.mcap"
+    precious.write_bytes(b"precious")
+
+    def files():
+        return sorted(p.name for p in tmp_path.iterdir())
+
+    assert cli.main(["recover", str(tmp_path / "nonexistent.mcap"), str(precious)]) == 2
+    assert capsys.readouterr().err == f"avic recover: error: {tmp_path / 'nonexistent.mcap'}: no such file\n"
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
+
+    assert cli.main(["recover", str(path), str(precious)]) == 2  # an existing output: refused
+    assert capsys.readouterr().err == f"avic recover: error: {precious} exists; --force overwrites it\n"
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
+
+    (tmp_path / "text.mcap").write_text("not a recording\n")
+    assert cli.main(["recover", str(tmp_path / "text.mcap"), str(tmp_path / "out.mcap")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err and files() == ["precious.mcap", "text.mcap"]
+
+    from mcap.writer import Writer
+
+    def full_disk(self):
+        raise OSError(28, "No space left on device")
+
+    with monkeypatch.context() as m:  # a failure after most of the file was written
+        m.setattr(Writer, "finish", full_disk)
+        with pytest.raises(OSError, match="No space left"):
+            recover(path, precious, overwrite=True)
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap", "text.mcap"]
+
+    assert cli.main(["recover", str(path), str(precious), "--force"]) == 0
+    capsys.readouterr()
+    assert is_complete(precious) and _raw_messages(precious, complete=True) == _raw_messages(path, complete=True)
+    assert files() == ["precious.mcap", "text.mcap"]
+
+
+def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, tmp_path, capsys):
+    _, _, out, _ = batch
+    (tmp_path / "text.mcap").write_text("not a recording\n")
+    for arg, reason in ((tmp_path / "missing.mcap", f"{tmp_path / 'missing.mcap'}: no such file"),
+                        (tmp_path, f"{tmp_path} is a directory, not an MCAP file"),
+                        (out, f"{out} is a directory, not an MCAP file (the run's recording is {out / 'run.mcap'})"),
+                        (tmp_path / "text.mcap", "not an MCAP file (it does not start with the MCAP magic)")):
+        assert cli.main(["analyze", str(arg)]) == 2, arg
+        err = capsys.readouterr().err
+        assert err.startswith("avic analyze: error: ") and err.endswith(reason + "\n") and err.count("\n") == 1
