@@ -225,7 +225,8 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
     lines = [f"# Run analysis: {' vs '.join(labels)}", ""]
     for (path, log), label in zip(runs, labels):
         run, extra = log.extra.get("run", {}), log.extra
-        state = "truncated (not closed; read up to its last complete chunk)" if extra.get("truncated") else "complete"
+        status = extra["recording"]
+        state = "complete" if status["complete"] else "**incomplete**: " + "; ".join(status["notes"])
         lines += [f"**{label}**: `{path}` ({state}, {sum(extra.get('counts', {}).values())} messages)", ""]
         lines += ["| | |", "|---|---|"]
         for key in ("source", "scenario", "controller", "ik", "start_time", "git_commit", "git_dirty",
@@ -264,10 +265,11 @@ def cmd_analyze(args) -> int:
     if len(set(names)) < len(names):  # e.g. two run.mcap: name them by their directories
         names = [f"{p.parent.name}/{p.stem}" for p in paths]
     labels = [f"{name} ({log.controller}+{log.ik})" for name, (_, log) in zip(names, runs)]
-    for (p, log) in runs:
-        if log.extra.get("truncated"):
-            print(f"avic analyze: {p} was not closed (truncated); analysed up to its last complete chunk; "
-                  f"`avic recover` makes it a complete file", file=sys.stderr)
+    statuses = [log.extra["recording"] for _, log in runs]
+    for (p, _), status in zip(runs, statuses):
+        for note in status["notes"]:
+            print(f"avic analyze: {p}: {note}", file=sys.stderr)
+    code = 0 if all(s["complete"] for s in statuses) else 3
     if args.plot:
         out = Path(args.plot)
         figures = []
@@ -286,14 +288,15 @@ def cmd_analyze(args) -> int:
             figures.append(("both", [path.relative_to(out)]))
         (out / "report.md").write_text(_report_md(runs, metrics, labels, figures))
     if args.json:
-        _print_json(metrics[0] if len(runs) == 1 else {"runs": dict(zip(labels, metrics))})
-        return 0
+        printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]
+        _print_json(printed[0] if len(runs) == 1 else {"runs": dict(zip(labels, printed))})
+        return code
     for label, m in zip(labels, metrics):
         print(label)
         print(_summary(m))
     if args.plot:
         print(f"wrote {args.plot}/report.md, metrics.json and figures")
-    return 0
+    return code
 
 
 def cmd_recover(args) -> int:
@@ -413,9 +416,18 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_opts(c, optional=True)
     c.set_defaults(func=cmd_compare)
 
-    a = sub.add_parser("analyze", help="metrics, figures and a report of a recorded run (MCAP)")
+    a = sub.add_parser(
+        "analyze", help="metrics, figures and a report of a recorded run (MCAP)",
+        description="Metrics (as `avic sim` computes them), figures and report.md of a recorded run.\n"
+        "A run the file does not hold whole (not closed, ended before its last step, steps missing)\n"
+        "is analysed up to where its data ends, and said so on stderr, in report.md and in --json\n"
+        "(\"recording\": {\"complete\": false, ...}).\n"
+        "Exit codes: 0 a complete run, 3 an incomplete one (the metrics cover only part of it),\n"
+        "2 bad input (no such file, a directory, not MCAP, no /wrench).",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     a.add_argument("run", metavar="RUN.mcap", help="recording: `avic sim --out`'s run.mcap or the ROS recorder's")
-    a.add_argument("--json", action="store_true", help="metrics on stdout, as metrics.json")
+    a.add_argument("--json", action="store_true",
+                   help="metrics on stdout, as metrics.json, and \"recording\": whether the file holds the whole run")
     a.add_argument("--plot", metavar="DIR", help="write figures, metrics.json and report.md to DIR")
     a.add_argument("--compare", metavar="OTHER.mcap", help="a second run, side by side")
     a.set_defaults(func=cmd_analyze)

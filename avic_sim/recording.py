@@ -251,7 +251,7 @@ def parse_run_metadata(metadata: dict[str, dict[str, str]]) -> dict:
     for key in ("nodes", "scenario_raw"):
         if key in run:
             run[key] = json.loads(run[key])
-    for key in ("wall_time_s", "control_period_s"):
+    for key in ("wall_time_s", "control_period_s", "stop_after_s"):
         if run.get(key) not in (None, ""):
             run[key] = float(run[key])
     return run
@@ -1471,6 +1471,52 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     return out
 
 
+def expected_end_s(run: dict, scenario) -> float | None:
+    """The stamp (s) of the last step the run was started for, as AvicNode resolves it: the
+    stop_after_s of the node that owned the steps (plant_sim, servo_bridge; in avic_run_end),
+    else the recorder's (avic_run), 0 meaning the scenario's duration and < 0 no end (None);
+    a batch run's duration."""
+    nodes = run.get("nodes") or {}
+    owner = next((nodes[n] for n in ("plant_sim", "servo_bridge") if "stop_after_s" in nodes.get(n, {})), None)
+    if owner is None and "duration_s" in nodes.get("avic_sim.simulator", {}):
+        return float(nodes["avic_sim.simulator"]["duration_s"])
+    stop = float((owner or run).get("stop_after_s") or 0.0)
+    return None if stop < 0 else stop or float(scenario.duration_s)
+
+
+def recording_status(t, run: dict, scenario, truncated: bool) -> dict:
+    """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
+
+    complete: the file was closed, its last /wrench step is the run's
+    last (expected_end_s), no step is missing from /wrench up to it, and the recorder
+    (avic_run_end steps_missing) missed no step on any topic."""
+    from avic_sim.loop import period_ns
+
+    period = period_ns(scenario)
+    end_ns = round(float(t[-1]) * 1e9)
+    steps, expected = len(t), expected_end_s(run, scenario)
+    expected_steps = None if expected is None else round(expected * 1e9) // period + 1
+    upto = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
+    gap = max(upto - steps, 0)
+    recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
+    early = expected_steps is not None and upto < expected_steps
+    of = "" if expected is None else f" of {expected:.3f} s"
+    notes = []
+    if truncated:
+        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_ns / 1e9:.3f} s{of}); "
+                     "`avic recover` makes it a complete file")
+    elif early:
+        notes.append(f"the run ended early: its last step is at {end_ns / 1e9:.3f} s{of} "
+                     f"({upto} of {expected_steps} steps)")
+    if gap:
+        notes.append(f"{gap} of the {upto} steps up to {end_ns / 1e9:.3f} s are missing from /wrench")
+    if recorder:
+        notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
+    return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
+            "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
+            "truncated": truncated, "notes": notes}
+
+
 def run_log_from_mcap(path):
     """A RunLog of a recorded run (batch or ROS), for run_metrics() and figure_series(): the
     same code that writes metrics.json and the figures of `avic sim --out`.
@@ -1492,7 +1538,7 @@ def run_log_from_mcap(path):
         "x_c": s["x_c"], "wrench": s["wrench"], "f_d": s["f_d"], "psi": s["psi"], "mode": s["mode"],
         "raw_wrench": s["raw_wrench"], "manipulability": w, "wall_time_s": float(run.get("wall_time_s") or 0.0),
         "extra": {"source": str(path), "metadata": s["metadata"], "run": run, "counts": s["counts"],
-                  "truncated": s["truncated"]},
+                  "recording": recording_status(s["t"], run, scenario, s["truncated"])},
     }
     kwargs = {}
     for f in dataclasses.fields(RunLog):
@@ -1505,7 +1551,8 @@ def run_log_from_mcap(path):
 
 __all__ = [
     "TOPICS", "OPTIONAL_TOPICS", "FRAMES", "McapRunWriter", "RecordedMessage", "TruncatedRecordingWarning",
-    "cdr_decoder", "cdr_encoder", "is_complete", "iter_messages", "message_definition", "package_version",
-    "parse_run_metadata", "qos_yaml", "read_metadata", "recover", "run_log_from_mcap", "run_metadata",
-    "scenario_from_metadata", "series_from_mcap", "stamp_ns", "stamps_ns", "tool_kinematics", "write_run_mcap",
+    "cdr_decoder", "cdr_encoder", "check_mcap_file", "expected_end_s", "is_complete", "iter_messages",
+    "message_definition", "package_version", "parse_run_metadata", "qos_yaml", "read_metadata", "recording_status",
+    "recover", "run_log_from_mcap", "run_metadata", "scenario_from_metadata", "series_from_mcap", "stamp_ns",
+    "stamps_ns", "tool_kinematics", "write_run_mcap",
 ]

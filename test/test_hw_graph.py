@@ -44,6 +44,7 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
 
     hw = run_log_from_mcap(out / "run.mcap")
     batch = run(load_scenario("flat"), "avic", "dls", duration=DURATION_S, progress=False)
+    assert hw_metrics.pop("recording")["complete"]  # avic analyze: every step of the run is in the file
     assert hw_metrics == json.loads(json.dumps(run_metrics(hw)))  # run_hw.sh prints avic analyze's metrics
     # the same steps, every step present
     assert np.array_equal(hw.t, batch.t)

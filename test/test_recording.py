@@ -24,7 +24,7 @@ from avic_sim.metrics import compute_metrics
 from avic_sim.recording import (FRAMES, TOPICS, McapRunWriter, TruncatedRecordingWarning, _dependencies,
                                 cdr_encoder, is_complete, iter_messages, message_definition, read_metadata,
                                 recover, run_log_from_mcap, run_metadata, scenario_from_metadata,
-                                series_from_mcap, tool_kinematics)
+                                series_from_mcap, tool_kinematics, write_run_mcap)
 from avic_sim.report import write_run
 from avic_sim.scenario import build_arm, load_scenario
 from avic_sim.simulator import metrics_context, run, run_metrics
@@ -383,7 +383,10 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
     _, _, out, path = batch
     assert cli.main(["analyze", str(path), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
+    recording = printed.pop("recording")
     assert _json_text(printed) == _json_text(json.loads((out / "metrics.json").read_text()))
+    assert recording["complete"] and recording["notes"] == [] and recording["steps"] == round(DURATION * 1000) + 1
+    assert recording["end_s"] == recording["expected_end_s"] == DURATION
 
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
@@ -393,6 +396,7 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
         assert (plots / name).is_file() and (plots / name).stat().st_size > 0, name
     report = (plots / "report.md").read_text()
     assert "| force.rms_error_N |" in report and "![" in report and "difference" in report
+    assert "(complete, " in report
 
 
 def test_avic_recover_cli(batch, tmp_path, capsys):
@@ -455,3 +459,51 @@ def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, t
         assert cli.main(["analyze", str(arg)]) == 2, arg
         err = capsys.readouterr().err
         assert err.startswith("avic analyze: error: ") and err.endswith(reason + "\n") and err.count("\n") == 1
+
+
+# --- runs that ended early -------------------------------------------------------------------
+
+def test_expected_end_is_the_step_owners_stop_time():
+    from avic_sim.recording import expected_end_s
+
+    sc = load_scenario("flat")
+    assert expected_end_s({"nodes": {"plant_sim": {"stop_after_s": 2.0}}, "stop_after_s": 3.0}, sc) == 2.0
+    assert expected_end_s({"nodes": {"servo_bridge": {"stop_after_s": 0.0}}}, sc) == sc.duration_s
+    assert expected_end_s({"nodes": {"plant_sim": {"stop_after_s": -1.0}}}, sc) is None
+    assert expected_end_s({"nodes": {}, "stop_after_s": 0.7}, sc) == 0.7  # the recorder's, truncated file
+    assert expected_end_s({"nodes": {"avic_sim.simulator": {"duration_s": 1.5}}}, sc) == 1.5
+    assert expected_end_s({}, sc) == sc.duration_s == 10.0
+
+
+def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capsys):
+    log, _, _, path = batch
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # the writer was killed
+    assert cli.main(["analyze", str(cut), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    end = recording["end_s"]
+    assert recording["truncated"] and not recording["complete"] and 0.1 < end < 0.5
+    assert err == (f"avic analyze: {cut}: not closed (truncated): analysed up to its last complete chunk "
+                   f"({end:.3f} s of 0.600 s); `avic recover` makes it a complete file\n")
+
+    short = tmp_path / "short.mcap"
+    recover(cut, short)  # a complete file of a run that stopped at `end`
+    plots = tmp_path / "plots"
+    assert cli.main(["analyze", str(short), "--plot", str(plots)]) == 3
+    note = (f"the run ended early: its last step is at {end:.3f} s of 0.600 s "
+            f"({round(end * 1000) + 1} of 601 steps)")
+    assert capsys.readouterr().err == f"avic analyze: {short}: {note}\n"
+    assert f"(**incomplete**: {note}, " in (plots / "report.md").read_text()
+
+
+def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capsys):
+    log = batch[0]
+    path = tmp_path / "missed.mcap"
+    write_run_mcap(log, path, metadata={"steps_missing": {"/clock": 2, "/wrench": 0}})
+    assert cli.main(["analyze", str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    assert not recording["complete"] and recording["recorder_steps_missing"] == {"/clock": 2}
+    assert err == f"avic analyze: {path}: the recorder missed steps: /clock 2\n"

@@ -74,7 +74,10 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
         decoded[m.topic] = decoded.get(m.topic, 0) + 1
     assert decoded == counts
 
-    ros = run_metrics(run_log_from_mcap(mcap))  # what `avic analyze` prints
+    log = run_log_from_mcap(mcap)
+    assert read_metadata(mcap)["avic_run"]["stop_after_s"] == repr(duration)  # the end, known if never closed
+    assert log.extra["recording"]["complete"] and log.extra["recording"]["expected_end_s"] == duration
+    ros = run_metrics(log)  # what `avic analyze` prints
     batch = run_metrics(run(load_scenario(scenario), controller, ik, duration=duration, progress=False))
     fr, fb = dict(flatten(ros)), dict(flatten(batch))
     fr.pop("real_time_factor"), fb.pop("real_time_factor")

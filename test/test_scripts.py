@@ -32,6 +32,7 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path):
     batch = json.loads(json.dumps(run_metrics(run(load_scenario("crack"), "classical", "dls", duration=0.5,
                                                   progress=False))))
     metrics.pop("real_time_factor"), batch.pop("real_time_factor")
+    assert metrics.pop("recording")["complete"]  # avic analyze: every step of the run is in the file
     assert metrics.keys() == batch.keys() and metrics["controller"] == "classical"
     assert math.isclose(metrics["force"]["rms_error_N"], batch["force"]["rms_error_N"], rel_tol=1e-9)
     assert math.isclose(metrics["manipulability"]["mean"], batch["manipulability"]["mean"], rel_tol=1e-9)

@@ -5,8 +5,9 @@ log_time = publish_time = its receive time (wall clock, ns): the EventsExecutor 
 cannot call back with the message info that would carry the source timestamp. Via
 avic_sim.recording.McapRunWriter (profile ros2, ros2msg schemas, cdr, offered_qos_profiles,
 small chunks flushed at least every 100 ms). The `avic_run` metadata record holds the
-scenario, package version, git commit and start time; at the end an `avic_run_end` record
-adds every node's parameters, the per-topic message counts and the steps each topic missed.
+scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
+that is never closed); at the end an `avic_run_end` record adds every node's parameters, the
+per-topic message counts and the steps each topic missed.
 SIGINT/SIGTERM close the file cleanly with its summary.
 
 Readiness: the recorder publishes true on /recorder/ready (transient local) once every topic
@@ -73,7 +74,8 @@ class Recorder(AvicNode):
         self.path = Path(out)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.writer = McapRunWriter(self.path, metadata=run_metadata(
-            self.scenario, self.params["controller"], self.params["ik"], source="ros"))
+            self.scenario, self.params["controller"], self.params["ik"], source="ros",
+            stop_after_s=self.params["stop_after_s"]))
         qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE,
                          durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
         self.last_stamp = {t: -1 for t in STEP_TOPICS}
