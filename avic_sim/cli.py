@@ -300,7 +300,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_recover(args) -> int:
-    from avic_sim.recording import recover
+    from avic_sim.recording import CorruptChunk, recover
 
     try:
         counts = recover(args.broken, args.fixed, overwrite=args.force)
@@ -311,10 +311,15 @@ def cmd_recover(args) -> int:
         _print_json(counts)
         return 0
     state = "was truncated" if counts["truncated"] else "was complete"
-    last = counts["last_log_time_ns"]
+    last, dropped = counts["last_log_time_ns"], counts["dropped"]
+    lost = "" if not dropped["chunks"] else (
+        f"; dropped {dropped['chunks']} corrupt chunk{'s' if dropped['chunks'] > 1 else ''} ("
+        f"{'an unknown number of' if dropped['messages'] is None else dropped['messages']} messages)")
     print(f"{args.broken} {state}: wrote {args.fixed} with {counts['messages']} messages on "
           f"{len(counts['topics'])} topics ({counts['schemas']} schemas, {counts['channels']} channels, "
-          f"{counts['metadata']} metadata records)" + (f"; last message logged at {last} ns" if last else ""))
+          f"{counts['metadata']} metadata records)" + (f"; last message logged at {last} ns" if last else "") + lost)
+    for chunk in dropped["corrupt_chunks"]:
+        print(f"  dropped: {CorruptChunk(**chunk)}")
     return 0
 
 
@@ -419,9 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser(
         "analyze", help="metrics, figures and a report of a recorded run (MCAP)",
         description="Metrics (as `avic sim` computes them), figures and report.md of a recorded run.\n"
-        "A run the file does not hold whole (not closed, ended before its last step, steps missing)\n"
-        "is analysed up to where its data ends, and said so on stderr, in report.md and in --json\n"
-        "(\"recording\": {\"complete\": false, ...}).\n"
+        "A run the file does not hold whole (not closed, a corrupt chunk, ended before its last step,\n"
+        "steps missing) is analysed up to where its data ends or stops being valid, and said so on\n"
+        "stderr, in report.md and in --json (\"recording\": {\"complete\": false, ...}).\n"
         "Exit codes: 0 a complete run, 3 an incomplete one (the metrics cover only part of it),\n"
         "2 bad input (no such file, a directory, not MCAP, no /wrench).",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -433,10 +438,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=cmd_analyze)
 
     r = sub.add_parser(
-        "recover", help="rewrite a truncated recording (e.g. after kill -9) as a complete MCAP",
-        description="Rewrite a recording into a complete, indexed MCAP, up to a truncation. FIXED.mcap\n"
-        "appears only once complete (written next to it, then renamed); an existing one is kept\n"
-        "unless --force. Exit codes: 0 written, 2 bad input (nothing written).",
+        "recover", help="rewrite a truncated (e.g. after kill -9) or damaged recording as a complete MCAP",
+        description="Rewrite a recording into a complete, indexed MCAP: up to a truncation, without the\n"
+        "chunks that fail their CRC (reported: chunks, messages, time range). FIXED.mcap appears only\n"
+        "once complete (written next to it, then renamed); an existing one is kept unless --force.\n"
+        "Exit codes: 0 written, 2 bad input (nothing written).",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("broken", metavar="BROKEN.mcap")
     r.add_argument("fixed", metavar="FIXED.mcap")

@@ -11,11 +11,14 @@ Crash safety (McapRunWriter): a chunk is closed and written to the OS as soon as
 bytes, and the file object is unbuffered, so a `kill -9` loses only the open chunk: at most
 ~100 ms of messages. `recover()` turns such a truncated file into a complete, indexed one.
 
-Reading: `iter_messages()` streams decoded messages with mcap's non-seeking reader (also
-through a truncated file); `series_from_mcap()` is the fast path for analysis: one streaming
-pass that takes each chunk's message index to gather the payloads of a topic with numpy and
-parses the CDR of these fixed-layout messages (constant frame_id and joint names) as numpy
-structured arrays, decoding with mcap_ros2 only the messages that do not fit the layout.
+Reading: `iter_messages()` streams decoded messages chunk by chunk (also through a truncated
+file); `series_from_mcap()` is the fast path for analysis: one streaming pass that takes each
+chunk's message index to gather the payloads of a topic with numpy and parses the CDR of these
+fixed-layout messages (constant frame_id and joint names) as numpy structured arrays, decoding
+with mcap_ros2 only the messages that do not fit the layout. Every reader checks each chunk's
+CRC (0: not computed, accepted): the readers stop at a corrupt chunk and name it (CorruptChunk),
+`recover()` drops it and keeps the valid chunks after it. `recording_status()` says whether a
+file holds its whole run (closed, no corrupt chunk, every step up to the run's last).
 """
 from __future__ import annotations
 
@@ -808,6 +811,35 @@ class TruncatedRecordingWarning(UserWarning):
     """The recording ends without a summary (e.g. its writer was killed)."""
 
 
+class CorruptChunk(NamedTuple):
+    """A chunk whose records do not match their CRC, or do not decompress or parse: none of
+    its records is used. A CRC of 0 means "not computed" (MCAP spec) and is accepted."""
+
+    offset: int             # of the chunk record, bytes from the start of the file
+    start_ns: int           # the chunk's message_start_time and message_end_time (log time)
+    end_ns: int
+    first_ns: int           # message_start_time of the file's first chunk: times are shown from it
+    messages: int | None    # in its message index (None: no index follows it)
+    reason: str
+
+    def __str__(self) -> str:
+        count = "" if self.messages is None else f", {self.messages} messages"
+        return (f"corrupt chunk at byte {self.offset} (log time {(self.start_ns - self.first_ns) / 1e9:.3f}-"
+                f"{(self.end_ns - self.first_ns) / 1e9:.3f} s from the first message{count}): {self.reason}")
+
+
+class CorruptChunkError(ValueError):
+    """A read stopped at a corrupt chunk (`chunk`: the CorruptChunk)."""
+
+    def __init__(self, path, chunk: CorruptChunk):
+        super().__init__(f"{path}: {chunk}")
+        self.chunk = chunk
+
+
+def _crc_mismatch(stored: int, computed: int) -> str:
+    return f"CRC mismatch (stored {stored:#010x}, computed {computed:#010x})"
+
+
 _MAGIC = b"\x89MCAP0\r\n"
 
 
@@ -861,55 +893,117 @@ def _stream_errors() -> tuple:
     return tuple(errors)
 
 
-def until_truncated(it: Iterator, path, complete: bool, what: str) -> Iterator:
-    """Yield from a non-seeking reader's iterator. A file without a summary (its writer was
-    killed) ends at its last complete chunk with a TruncatedRecordingWarning ('{what} up to
-    ...'); in a complete file the same error is raised."""
+def _chunked(f) -> Iterator:
+    """Every record of an open MCAP file in file order: mcap's StreamReader for the top-level
+    records, each chunk opened by mcap's breakup_chunk with its CRC checked. A chunk that
+    fails is yielded as one CorruptChunk in place of its records, after its message index
+    (which gives its message count). A truncated file ends in the reader's error, as with
+    mcap's own readers (a record cut short never reaches the CRC check)."""
+    from mcap.exceptions import UnsupportedCompressionError
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+
+    records = StreamReader(f, emit_chunks=True).records
+    first_ns, bad = None, None
     while True:
+        offset = f.tell()  # the reader reads no further than the record it yields
         try:
-            item = next(it)
-        except StopIteration:
+            record = next(records, None)
+        except Exception:
+            if bad is not None:
+                yield bad
+            raise
+        if bad is not None:
+            if isinstance(record, MessageIndex):
+                bad = bad._replace(messages=(bad.messages or 0) + len(record.records))
+                continue
+            yield bad
+            bad = None
+        if record is None:
             return
-        except _stream_errors() as exc:
-            if complete:
-                raise
-            warnings.warn(f"{path}: truncated recording, {what} up to the last complete chunk "
-                          f"({type(exc).__name__})", TruncatedRecordingWarning, stacklevel=3)
-            return
-        yield item
+        if not isinstance(record, Chunk):
+            yield record
+            continue
+        first_ns = record.message_start_time if first_ns is None else first_ns
+        try:
+            inner = breakup_chunk(record, validate_crc=True)
+        except UnsupportedCompressionError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever the codec or parser raises on bad bytes
+            reason = (_crc_mismatch(exc.expected, exc.actual) if isinstance(exc, CRCValidationError)
+                      else f"its records do not decompress or parse ({type(exc).__name__}: {exc})")
+            bad = CorruptChunk(offset, record.message_start_time, record.message_end_time, first_ns, None, reason)
+            continue
+        yield from inner
+
+
+def iter_raw_messages(path, topics: Iterable[str] | None = None, what: str = "read") -> Iterator[tuple]:
+    """(schema, channel, message) of the recorded messages of `topics` (None: all) in file
+    order, raw, as mcap's NonSeekingReader gives them but with every chunk CRC-checked
+    (_chunked): a corrupt chunk raises CorruptChunkError. Memory: one chunk. A file without a
+    summary (its writer was killed) ends at its last complete chunk with a
+    TruncatedRecordingWarning ('{what} up to ...'); in a complete file the error is raised."""
+    from mcap.records import Channel, Message, Schema
+
+    path = check_mcap_file(path)
+    wanted = None if topics is None else set(topics)
+    complete = is_complete(path)
+    schemas, channels = {}, {}
+    with open(path, "rb", buffering=1 << 20) as f:
+        records = _chunked(f)
+        while True:
+            try:
+                record = next(records, None)
+            except _stream_errors() as exc:
+                if complete:
+                    raise
+                warnings.warn(f"{path}: truncated recording, {what} up to the last complete chunk "
+                              f"({type(exc).__name__})", TruncatedRecordingWarning, stacklevel=3)
+                return
+            if record is None:
+                return
+            if isinstance(record, Message):
+                channel = channels[record.channel_id]
+                if wanted is None or channel.topic in wanted:
+                    yield schemas.get(channel.schema_id), channel, record
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, CorruptChunk):
+                raise CorruptChunkError(path, record)
 
 
 def iter_messages(path, topics: Iterable[str] | None = None) -> Iterator[RecordedMessage]:
-    """Stream the decoded messages of a recording in file order (mcap_ros2 decoder).
-
-    Reads sequentially with mcap's non-seeking reader, chunk by chunk (CRC-checked), so memory
-    stays at one chunk and a truncated file (no summary: its writer was killed) is read up to
-    its last complete chunk, with a TruncatedRecordingWarning. (mcap's SeekingReader, in file
-    order, decompresses every chunk before it yields the first message.) ~20-50k messages/s:
-    for analysis use series_from_mcap.
+    """Stream the decoded messages of a recording in file order (mcap_ros2 decoder), through
+    iter_raw_messages: chunk by chunk, CRC-checked (a corrupt chunk raises CorruptChunkError),
+    a truncated file up to its last complete chunk with a TruncatedRecordingWarning. (mcap's
+    SeekingReader, in file order, decompresses every chunk before it yields the first
+    message.) ~20-50k messages/s: for analysis use series_from_mcap.
     """
-    from mcap.reader import NonSeekingReader
     from mcap_ros2.decoder import DecoderFactory
 
-    topics = None if topics is None else list(topics)
-    complete = is_complete(path)
-    with open(path, "rb", buffering=1 << 20) as f:
-        reader = NonSeekingReader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
-        it = reader.iter_decoded_messages(topics, log_time_order=False)
-        for schema, channel, msg, decoded in until_truncated(it, path, complete, "read"):
-            yield RecordedMessage(channel.topic, schema.name if schema else "", msg.log_time,
-                                  msg.publish_time, msg.sequence, decoded)
+    factory, decoders = DecoderFactory(), {}
+    for schema, channel, msg in iter_raw_messages(path, topics):
+        decode = decoders.get(channel.id)
+        if decode is None:
+            decode = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+            if decode is None:
+                raise ValueError(f"{path}: no decoder for {channel.topic} ({channel.message_encoding})")
+        yield RecordedMessage(channel.topic, schema.name if schema else "", msg.log_time,
+                              msg.publish_time, msg.sequence, decode(msg.data))
 
 
 def read_metadata(path) -> dict[str, dict[str, str]]:
-    """{name: {key: value}} of every metadata record (also of a truncated file)."""
+    """{name: {key: value}} of every metadata record (also of a truncated file, and past a
+    corrupt chunk: metadata records are outside the chunks, which are not opened)."""
     from mcap.records import Metadata
     from mcap.stream_reader import StreamReader
 
     out = {}
     with open(path, "rb") as f:
         try:
-            for record in StreamReader(f).records:
+            for record in StreamReader(f, emit_chunks=True).records:
                 if isinstance(record, Metadata):
                     out[record.name] = dict(record.metadata)
         except _stream_errors():
@@ -918,14 +1012,19 @@ def read_metadata(path) -> dict[str, dict[str, str]]:
 
 
 def recover(broken, fixed, overwrite: bool = False) -> dict:
-    """Rewrite a (truncated) recording into a complete, indexed MCAP with the same header
-    profile, schemas, channels (metadata included), metadata records, attachments and every
-    complete message (chunks are CRC-checked; reading stops cleanly at the truncation).
+    """Rewrite a recording (truncated, or with corrupt chunks) into a complete, indexed MCAP
+    with the same header profile, schemas, channels (metadata included), metadata records,
+    attachments and every message of every valid chunk: a chunk that fails its CRC is dropped
+    and reading goes on after it; reading stops cleanly at a truncation.
 
     The output is written to a temporary file next to `fixed` and renamed onto it only once
     complete (os.replace): a failure leaves no file behind and an existing `fixed` untouched.
     An existing `fixed` is refused (FileExistsError) unless `overwrite`.
-    Returns counts: messages, per-topic messages, schemas, channels, metadata, truncated."""
+    Returns counts: messages, per-topic messages, schemas, channels, metadata, attachments,
+    truncated, last log time, and dropped: chunks, messages (None if a dropped chunk has
+    no message index; it includes messages whose channel was defined only in a dropped chunk),
+    log_time_ns [first start, last end] and corrupt_chunks (each CorruptChunk as a dict).
+    """
     broken, fixed = check_mcap_file(broken), Path(fixed)
     if fixed.exists() and broken.resolve() == fixed.resolve():
         raise ValueError("recover writes a new file: give a different output path")
@@ -946,42 +1045,69 @@ def recover(broken, fixed, overwrite: bool = False) -> dict:
 def _recover_into(broken: Path, out_path: Path) -> dict:
     """recover()'s copy into a new file `out_path` (created exclusively, fsync'ed)."""
     from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    out = _DirectFile(out_path, exclusive=True)
+    # Definitions from the summary (a complete file) for channels whose records were in a dropped chunk.
+    summary = None
+    if is_complete(broken):
+        from mcap.reader import SeekingReader
+
+        with open(broken, "rb") as f:
+            try:
+                summary = SeekingReader(f).get_summary()
+            except _stream_errors():
+                summary = None
     writer = None
     schema_ids, channel_ids, topics = {}, {}, {}
     counts = {"messages": 0, "topics": {}, "schemas": 0, "channels": 0, "metadata": 0, "attachments": 0,
               "truncated": True, "last_log_time_ns": None}
+    corrupt: list[CorruptChunk] = []
+    orphans = 0
+
+    def add_schema(record) -> None:
+        if record.id not in schema_ids:
+            schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            counts["schemas"] += 1
+
+    def add_channel(record) -> None:
+        if record.id not in channel_ids:
+            if record.schema_id not in schema_ids and summary is not None and record.schema_id in summary.schemas:
+                add_schema(summary.schemas[record.schema_id])
+            channel_ids[record.id] = writer.register_channel(
+                record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0), dict(record.metadata))
+            topics[record.id] = record.topic
+            counts["channels"] += 1
+
+    out = _DirectFile(out_path, exclusive=True)
     try:
-        with open(broken, "rb") as f:
-            records = StreamReader(f, validate_crcs=True).records
+        with open(broken, "rb", buffering=1 << 20) as f:
+            records = _chunked(f)
             while True:
                 try:
                     record = next(records)
                 except StopIteration:
                     break
                 except _stream_errors():
-                    break
+                    break  # the truncation
                 if isinstance(record, Header):
                     writer = Writer(out, compression=kinds[_default_compression()])
                     writer.start(profile=record.profile, library=record.library)
                 elif writer is None:
                     raise ValueError(f"{broken}: no MCAP header")
+                elif isinstance(record, CorruptChunk):
+                    corrupt.append(record)
                 elif isinstance(record, Schema):
-                    if record.id not in schema_ids:
-                        schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                        counts["schemas"] += 1
+                    add_schema(record)
                 elif isinstance(record, Channel):
-                    if record.id not in channel_ids:
-                        channel_ids[record.id] = writer.register_channel(
-                            record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
-                            dict(record.metadata))
-                        topics[record.id] = record.topic
-                        counts["channels"] += 1
+                    add_channel(record)
                 elif isinstance(record, Message):
+                    if record.channel_id not in channel_ids and summary is not None \
+                            and record.channel_id in summary.channels:
+                        add_channel(summary.channels[record.channel_id])
+                    if record.channel_id not in channel_ids:
+                        orphans += 1  # its channel was defined only in a dropped chunk
+                        continue
                     writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
                                        record.publish_time, record.sequence)
                     counts["messages"] += 1
@@ -1005,6 +1131,13 @@ def _recover_into(broken: Path, out_path: Path) -> dict:
         out.fsync()
     finally:
         out.close()
+    known = [c.messages for c in corrupt]
+    counts["dropped"] = {
+        "chunks": len(corrupt),
+        "messages": None if None in known else sum(known) + orphans,
+        "log_time_ns": [min(c.start_ns for c in corrupt), max(c.end_ns for c in corrupt)] if corrupt else None,
+        "corrupt_chunks": [c._asdict() for c in corrupt],
+    }
     return counts
 
 
@@ -1142,6 +1275,10 @@ class _TopicColumns:
         return out
 
 
+class _BadChunk(ValueError):
+    """A chunk whose records do not decompress or do not match their CRC (the reason)."""
+
+
 class _FastScan:
     """One streaming pass over an MCAP file collecting the payloads of some topics.
 
@@ -1150,7 +1287,10 @@ class _FastScan:
     fixed-layout topic) are gathered with one numpy row take per batch. The bytes an index
     does not cover (schema and channel records, unindexed messages of a truncated tail, a
     chunk without index) are walked record by record; the messages found there join the same
-    gather. A truncated last record ends the pass: a chunk cut short is lost."""
+    gather. A truncated last record ends the pass: a chunk cut short is lost. Each chunk's
+    CRC is checked (0: not computed, accepted); at the first corrupt chunk (`corrupt`) the
+    messages stop: that chunk and every later one are left unopened, the metadata records
+    after them are still read."""
 
     BATCH_BYTES = 8 << 20
 
@@ -1162,7 +1302,9 @@ class _FastScan:
         self.columns: dict[int, _TopicColumns] = {}
         self.counts: dict[str, int] = {}
         self.truncated = True
+        self.corrupt: CorruptChunk | None = None
         self.chunks = 0
+        self._first_ns: int | None = None
         self._batch: list[tuple[bytes, list[bytes]]] = []
         self._batch_bytes = 0
 
@@ -1209,26 +1351,44 @@ class _FastScan:
 
     @staticmethod
     def _decompress(body: bytes) -> bytes:
-        _start, _end, size, _crc = struct.unpack_from("<QQQI", body, 0)
+        """The chunk's records, CRC-checked; _BadChunk(reason) if they do not decompress to
+        their size and CRC."""
+        _start, _end, size, crc = struct.unpack_from("<QQQI", body, 0)
         compression, p = _str_at(body, 28)
+        if compression not in ("", "zstd", "lz4"):
+            raise ValueError(f"unsupported chunk compression {compression!r}")
         (n,) = _U64.unpack_from(body, p)
         data = memoryview(body)[p + 8:p + 8 + n]
         if len(data) < n:
-            raise ValueError("chunk cut short")
-        if compression == "zstd":
-            import zstandard
+            raise _BadChunk(f"its records are {n} bytes long, the chunk holds {len(data)}")
+        try:
+            if compression == "zstd":
+                import zstandard
 
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if compression == "lz4":
-            import lz4.frame
+                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+            elif compression == "lz4":
+                import lz4.frame
 
-            return lz4.frame.decompress(data)
-        if compression:
-            raise ValueError(f"unsupported chunk compression {compression!r}")
-        return bytes(data)
+                data = lz4.frame.decompress(data)
+            else:
+                data = bytes(data)
+        except Exception as exc:  # noqa: BLE001 - whatever the codec raises on bad bytes
+            raise _BadChunk(f"its records do not decompress ({type(exc).__name__}: {exc})") from None
+        if len(data) != size:
+            raise _BadChunk(f"its records decompress to {len(data)} bytes, not {size}")
+        if crc and zlib.crc32(data) != crc:
+            raise _BadChunk(_crc_mismatch(crc, zlib.crc32(data)))
+        return data
 
-    def _add_chunk(self, body: bytes, indexes: list[bytes]) -> None:
-        data = self._decompress(body)
+    def _add_chunk(self, body: bytes, indexes: list[bytes], offset: int) -> None:
+        start, end = struct.unpack_from("<QQ", body, 0)
+        self._first_ns = start if self._first_ns is None else self._first_ns
+        try:
+            data = self._decompress(body)
+        except _BadChunk as exc:
+            messages = sum(struct.unpack_from("<HI", rec, 0)[1] // 16 for rec in indexes) if indexes else None
+            self.corrupt = CorruptChunk(offset, start, end, self._first_ns, messages, str(exc))
+            return
         self.chunks += 1
         self._batch.append((data, indexes))
         self._batch_bytes += len(data)
@@ -1343,8 +1503,9 @@ class _FastScan:
     def scan(self, path) -> "_FastScan":
         with open(check_mcap_file(path), "rb", buffering=1 << 20) as f:
             f.seek(8)
-            pending: tuple[bytes, list] | None = None
+            pending: tuple[bytes, list, int] | None = None
             while True:
+                offset = f.tell()
                 head = f.read(9)
                 if len(head) < 9:
                     break
@@ -1360,10 +1521,13 @@ class _FastScan:
                     self._add_chunk(*pending)
                     pending = None
                 if op == _OP_CHUNK:
-                    pending = (body, [])
+                    if self.corrupt is None:
+                        pending = (body, [], offset)
                 elif op in (_OP_DATA_END, _OP_FOOTER):
                     self.truncated = False
                     break
+                elif op == _OP_MESSAGE and self.corrupt is not None:
+                    continue
                 elif op == _OP_MESSAGE:  # an unchunked file
                     self._process()
                     self._batch.append((head + body, []))
@@ -1371,12 +1535,7 @@ class _FastScan:
                 else:
                     self._record(op, body, 0, length)
             if pending is not None:  # the file ends after this chunk: its index may be cut short
-                self._process()
-                try:
-                    self._batch.append((self._decompress(pending[0]), []))
-                    self.chunks += 1
-                except _stream_errors():
-                    pass  # a chunk cut short: lost
+                self._add_chunk(pending[0], [], pending[2])
             self._process()
         return self
 
@@ -1426,7 +1585,8 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     its last message). mode (N,) str: /impedance_controller/mode carries no stamp, so each
     step takes the first mode logged at or after its /wrench message. Also stamp_ns,
     log_time_ns, metadata {name: {key: value}}, run (parse_run_metadata), counts (messages per
-    topic in the file) and truncated (no summary: the file was not closed).
+    topic in the file), truncated (no summary: the file was not closed) and corrupt (the first
+    chunk that failed its CRC, a CorruptChunk, or None): the series stop before it.
     """
     scan = _FastScan(topics).scan(path)
     by_topic = {}
@@ -1435,7 +1595,8 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
         by_topic[col.topic] = col.columns()
     wrench = by_topic.get("/wrench")
     if wrench is None or not len(wrench.get("stamp_ns", ())):
-        raise ValueError(f"{path}: no /wrench messages; cannot build the run's time series")
+        before = f" before its {scan.corrupt}" if scan.corrupt else ""
+        raise ValueError(f"{path}: no /wrench messages{before}; cannot build the run's time series")
     keep = _keep_last(wrench["stamp_ns"])
     ref = wrench["stamp_ns"][keep]
     n_joints = 0
@@ -1468,6 +1629,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     out["run"] = parse_run_metadata(scan.metadata)
     out["counts"] = dict(scan.counts)
     out["truncated"] = scan.truncated
+    out["corrupt"] = scan.corrupt
     return out
 
 
@@ -1484,10 +1646,10 @@ def expected_end_s(run: dict, scenario) -> float | None:
     return None if stop < 0 else stop or float(scenario.duration_s)
 
 
-def recording_status(t, run: dict, scenario, truncated: bool) -> dict:
+def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
-    complete: the file was closed, its last /wrench step is the run's
+    complete: the file was closed, no chunk is corrupt, its last /wrench step is the run's
     last (expected_end_s), no step is missing from /wrench up to it, and the recorder
     (avic_run_end steps_missing) missed no step on any topic."""
     from avic_sim.loop import period_ns
@@ -1502,7 +1664,10 @@ def recording_status(t, run: dict, scenario, truncated: bool) -> dict:
     early = expected_steps is not None and upto < expected_steps
     of = "" if expected is None else f" of {expected:.3f} s"
     notes = []
-    if truncated:
+    if corrupt is not None:
+        notes.append(f"{corrupt}; analysed up to it ({end_ns / 1e9:.3f} s{of}); `avic recover` rewrites the "
+                     "file without it, keeping the valid chunks after it")
+    elif truncated:
         notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_ns / 1e9:.3f} s{of}); "
                      "`avic recover` makes it a complete file")
     elif early:
@@ -1514,7 +1679,7 @@ def recording_status(t, run: dict, scenario, truncated: bool) -> dict:
         notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
     return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
             "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
-            "truncated": truncated, "notes": notes}
+            "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes}
 
 
 def run_log_from_mcap(path):
@@ -1538,7 +1703,7 @@ def run_log_from_mcap(path):
         "x_c": s["x_c"], "wrench": s["wrench"], "f_d": s["f_d"], "psi": s["psi"], "mode": s["mode"],
         "raw_wrench": s["raw_wrench"], "manipulability": w, "wall_time_s": float(run.get("wall_time_s") or 0.0),
         "extra": {"source": str(path), "metadata": s["metadata"], "run": run, "counts": s["counts"],
-                  "recording": recording_status(s["t"], run, scenario, s["truncated"])},
+                  "recording": recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"])},
     }
     kwargs = {}
     for f in dataclasses.fields(RunLog):
@@ -1550,9 +1715,9 @@ def run_log_from_mcap(path):
 
 
 __all__ = [
-    "TOPICS", "OPTIONAL_TOPICS", "FRAMES", "McapRunWriter", "RecordedMessage", "TruncatedRecordingWarning",
-    "cdr_decoder", "cdr_encoder", "check_mcap_file", "expected_end_s", "is_complete", "iter_messages",
-    "message_definition", "package_version", "parse_run_metadata", "qos_yaml", "read_metadata", "recording_status",
-    "recover", "run_log_from_mcap", "run_metadata", "scenario_from_metadata", "series_from_mcap", "stamp_ns",
-    "stamps_ns", "tool_kinematics", "write_run_mcap",
+    "TOPICS", "OPTIONAL_TOPICS", "FRAMES", "CorruptChunk", "CorruptChunkError", "McapRunWriter", "RecordedMessage",
+    "TruncatedRecordingWarning", "cdr_decoder", "cdr_encoder", "check_mcap_file", "expected_end_s", "is_complete",
+    "iter_messages", "iter_raw_messages", "message_definition", "package_version", "parse_run_metadata", "qos_yaml",
+    "read_metadata", "recording_status", "recover", "run_log_from_mcap", "run_metadata", "scenario_from_metadata",
+    "series_from_mcap", "stamp_ns", "stamps_ns", "tool_kinematics", "write_run_mcap",
 ]

@@ -28,9 +28,9 @@ With `out`, the replayer writes what it published and the `wait_for` answers it 
 (raw, log time = wall clock of receipt, as the recorder writes) to a new MCAP: the answers are
 flow-controlled by the lockstep, so none is lost to a slow reader.
 
-Reading streams the file with mcap's non-seeking reader (memory: one chunk); a truncated
-file (its writer was killed) is replayed up to its last complete chunk, with a
-TruncatedRecordingWarning.
+Reading streams the file chunk by chunk, each chunk CRC-checked (memory: one chunk); a
+truncated file (its writer was killed) is replayed up to its last complete chunk, with a
+TruncatedRecordingWarning; a corrupt chunk stops the replay (CorruptChunkError).
 """
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
-from avic_sim.recording import _STAMP, OPTIONAL_TOPICS, TOPICS, is_complete, message_definition, stamp_ns
+from avic_sim.recording import (_STAMP, OPTIONAL_TOPICS, TOPICS, is_complete, iter_raw_messages, message_definition,
+                                stamp_ns)
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -157,9 +158,8 @@ def read_channels(path) -> dict[str, ChannelInfo]:
         raise ReplayError(f"{path}: no such file")
     from mcap.exceptions import McapError
     from mcap.records import Channel, Schema
-    from mcap.stream_reader import StreamReader
 
-    from avic_sim.recording import _stream_errors
+    from avic_sim.recording import _chunked, _stream_errors
 
     schemas, channels, counts = {}, {}, None
     try:
@@ -180,7 +180,7 @@ def read_channels(path) -> dict[str, ChannelInfo]:
             else:
                 f.seek(0)
                 try:
-                    for record in StreamReader(f, validate_crcs=True).records:
+                    for record in _chunked(f):  # a corrupt chunk's definitions are not used
                         if isinstance(record, Schema):
                             schemas[record.id] = record
                         elif isinstance(record, Channel):
@@ -247,21 +247,14 @@ def wait_for_types(topics: Iterable[str], channels: dict[str, ChannelInfo]) -> d
 # --- reading ---------------------------------------------------------------------------------
 
 def iter_records(path, topics: Iterable[str], channels: dict[str, ChannelInfo]) -> Iterator[Record]:
-    """The recorded messages of `topics` in file order, raw (non-seeking reader, CRC-checked);
-    a truncated file up to its last complete chunk (TruncatedRecordingWarning)."""
-    from mcap.reader import NonSeekingReader
-
-    from avic_sim.recording import until_truncated
-
-    wanted = set(topics)
-    stamped = {t: channels[t].stamped for t in wanted if t in channels}
-    complete = is_complete(path)
-    with open(path, "rb", buffering=1 << 20) as f:
-        it = NonSeekingReader(f, validate_crcs=True).iter_messages(wanted, log_time_order=False)
-        for _schema, channel, msg in until_truncated(it, path, complete, "replayed"):
-            data = bytes(msg.data)
-            stamp = stamp_ns(data) if stamped.get(channel.topic) and len(data) >= 12 else None
-            yield Record(channel.topic, msg.log_time, stamp, data)
+    """The recorded messages of `topics` in file order, raw (recording.iter_raw_messages): a
+    corrupt chunk raises CorruptChunkError, a truncated file ends at its last complete chunk
+    (TruncatedRecordingWarning)."""
+    stamped = {t: channels[t].stamped for t in topics if t in channels}
+    for _schema, channel, msg in iter_raw_messages(path, topics, "replayed"):
+        data = bytes(msg.data)
+        stamp = stamp_ns(data) if stamped.get(channel.topic) and len(data) >= 12 else None
+        yield Record(channel.topic, msg.log_time, stamp, data)
 
 
 # --- the two schedules -----------------------------------------------------------------------

@@ -461,6 +461,114 @@ def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, t
         assert err.startswith("avic analyze: error: ") and err.endswith(reason + "\n") and err.count("\n") == 1
 
 
+# --- corrupt chunks --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module", params=["zstd", "none"])
+def damaged(request, batch, tmp_path_factory):
+    """The batch run written with `compression`, and a copy with 8 bytes inverted inside the
+    chunk of 0.3-0.4 s. Uncompressed, the bad bytes still parse: only the CRC shows them."""
+    from mcap_damage import chunk_indexes, corrupt_chunk
+
+    log = batch[0]
+    out = tmp_path_factory.mktemp(f"damaged-{request.param}")
+    good = out / "good.mcap"
+    write_run_mcap(log, good, compression=request.param)
+    k = next(i for i, c in enumerate(chunk_indexes(good)) if c.message_start_time == 300_000_000)
+    index = corrupt_chunk(good, out / "bad.mcap", k)
+    return log, good, out / "bad.mcap", index, k
+
+
+def test_the_damage_is_real_mcaps_reader_rejects_it(damaged):
+    from mcap.reader import make_reader
+    from mcap.stream_reader import CRCValidationError
+
+    _, good, bad, _, _ = damaged
+    with open(good, "rb") as f:
+        assert sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages()) == 601 * len(TOPICS)
+    with open(bad, "rb") as f, pytest.raises(CRCValidationError):
+        for _ in make_reader(f, validate_crcs=True).iter_messages():
+            pass
+
+
+def test_every_reader_stops_at_a_corrupt_chunk_and_names_it(damaged):
+    from avic_sim.recording import CorruptChunkError
+
+    log, good, bad, index, _ = damaged
+    with pytest.raises(CorruptChunkError) as caught:
+        for _ in iter_messages(bad):
+            pass
+    chunk = caught.value.chunk
+    assert (chunk.offset, chunk.start_ns, chunk.end_ns) == (index.chunk_start_offset, 300_000_000, 400_000_000)
+    assert f"corrupt chunk at byte {index.chunk_start_offset} (log time 0.300-0.400 s" in str(caught.value)
+
+    s = series_from_mcap(bad)  # the fast reader: the series stop before the chunk, exact up to it
+    assert s["corrupt"].offset == index.chunk_start_offset and "CRC mismatch" in s["corrupt"].reason
+    n = len(s["t"])
+    assert s["t"][-1] == 0.299 and n == 300
+    for key in ("wrench", "f_d", "q", "psi"):
+        assert np.array_equal(s[key], getattr(log, key)[:n]), key
+    assert read_metadata(bad) == read_metadata(good)
+
+
+def test_analyze_stops_at_a_corrupt_chunk_and_says_so(damaged, capsys):
+    _, _, bad, index, _ = damaged
+    assert cli.main(["analyze", str(bad), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    assert not recording["complete"] and recording["corrupt_chunk"]["offset"] == index.chunk_start_offset
+    assert recording["end_s"] == 0.299 and recording["expected_end_s"] == DURATION
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"avic analyze: {bad}: corrupt chunk at byte "
+                                                   f"{index.chunk_start_offset} (log time 0.300-0.400 s")
+    assert "analysed up to it (0.299 s of 0.600 s)" in lines[0]
+
+
+def test_recover_drops_a_corrupt_chunk_and_keeps_every_valid_one_after_it(damaged, tmp_path, capsys):
+    _, good, bad, index, _ = damaged
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(bad), str(fixed), "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    dropped = counts["dropped"]
+    assert not counts["truncated"] and dropped["chunks"] == 1
+    assert dropped["log_time_ns"] == [300_000_000, 400_000_000]
+    assert dropped["corrupt_chunks"][0]["offset"] == index.chunk_start_offset
+    before = _raw_messages(good, complete=True)
+    after = _raw_messages(fixed, complete=True)
+    kept = [m for m in before if m[4] < 300_000_000 or m[4] > 400_000_000]
+    assert dropped["messages"] == len(before) - len(after) and counts["messages"] == len(after)
+    assert [m for m in after if m[4] < 300_000_000 or m[4] > 400_000_000] == kept  # every valid chunk, intact
+    # of 0.3-0.4 s only the parts of the boundary steps in the neighbouring chunks are left
+    assert {m[4] for m in after if 300_000_000 <= m[4] <= 400_000_000} == {300_000_000, 400_000_000}
+
+    from mcap_damage import corrupt_chunk
+
+    corrupt_chunk(good, tmp_path / "first.mcap", 0)  # the chunk that holds every schema and channel record
+    counts = recover(tmp_path / "first.mcap", tmp_path / "first_fixed.mcap")
+    after = _raw_messages(tmp_path / "first_fixed.mcap", complete=True)
+    assert counts["dropped"]["chunks"] == 1 and counts["channels"] == len(TOPICS)  # from the summary
+    assert min(m[4] for m in after) == 100_000_000
+    assert [m for m in after if m[4] > 100_000_000] == [m for m in before if m[4] > 100_000_000]
+
+    assert cli.main(["recover", str(bad), str(tmp_path / "text.mcap")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith(f"; dropped 1 corrupt chunk ({dropped['messages']} messages)")
+    assert lines[1].startswith(f"  dropped: corrupt chunk at byte {index.chunk_start_offset} (log time 0.300-0.400 s")
+
+
+def test_a_chunk_crc_of_zero_is_not_computed_and_accepted(damaged, tmp_path):
+    from mcap_damage import set_chunk_crc
+
+    log, good, _, index, k = damaged
+    zero = tmp_path / "zero.mcap"
+    set_chunk_crc(good, zero, k, 0)
+    assert np.array_equal(series_from_mcap(zero)["wrench"], log.wrench)
+    assert sum(1 for _ in iter_messages(zero)) == len(log.t) * len(TOPICS)
+    assert recover(zero, tmp_path / "fixed.mcap")["dropped"]["chunks"] == 0
+    wrong = tmp_path / "wrong.mcap"
+    set_chunk_crc(good, wrong, k, 1)  # the same bytes under a wrong CRC: rejected
+    assert series_from_mcap(wrong)["corrupt"].offset == index.chunk_start_offset
+
+
 # --- runs that ended early -------------------------------------------------------------------
 
 def test_expected_end_is_the_step_owners_stop_time():

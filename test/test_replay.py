@@ -178,6 +178,26 @@ def test_a_truncated_recording_replays_up_to_its_last_complete_chunk(tmp_path):
     assert 50 <= len(stamps) < 400 and stamps == [k * MS for k in range(len(stamps))]
 
 
+def test_a_corrupt_chunk_stops_the_replay_naming_it(tmp_path):
+    """8 bytes inverted in the chunk of 102-152 ms (51 messages) of an uncompressed file: the messages still
+    parse, only the CRC shows the damage; the replay's reader stops there and names the chunk."""
+    from avic_sim.recording import CorruptChunkError
+    from mcap_damage import chunk_indexes, corrupt_chunk
+
+    path = _write(tmp_path / "good.mcap", [("/wrench", k * MS, _wrench(k * MS, float(k))) for k in range(400)],
+                  flush_period_ns=50 * MS, flush_wall_s=None, compression="none")
+    k = next(i for i, c in enumerate(chunk_indexes(path)) if c.message_start_time == 102 * MS)
+    index = corrupt_chunk(path, tmp_path / "bad.mcap", k)
+    channels = read_channels(tmp_path / "bad.mcap")
+    assert channels["/wrench"].count == 400
+    stamps = []
+    with pytest.raises(CorruptChunkError, match=f"corrupt chunk at byte {index.chunk_start_offset} "
+                                                r"\(log time 0.102-0.152 s from the first message, 51 messages\)"):
+        for record in iter_records(tmp_path / "bad.mcap", ["/wrench"], channels):
+            stamps.append(record.stamp_ns)
+    assert stamps == [k * MS for k in range(102)]
+
+
 # --- live: replay into a fresh impedance_controller --------------------------------------------
 
 DURATION = 0.5
