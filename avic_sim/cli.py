@@ -225,7 +225,8 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
     lines = [f"# Run analysis: {' vs '.join(labels)}", ""]
     for (path, log), label in zip(runs, labels):
         run, extra = log.extra.get("run", {}), log.extra
-        state = "truncated (not closed; read up to its last complete chunk)" if extra.get("truncated") else "complete"
+        status = extra["recording"]
+        state = "complete" if status["complete"] else "**incomplete**: " + "; ".join(status["notes"])
         lines += [f"**{label}**: `{path}` ({state}, {sum(extra.get('counts', {}).values())} messages)", ""]
         lines += ["| | |", "|---|---|"]
         for key in ("source", "scenario", "controller", "ik", "start_time", "git_commit", "git_dirty",
@@ -264,10 +265,11 @@ def cmd_analyze(args) -> int:
     if len(set(names)) < len(names):  # e.g. two run.mcap: name them by their directories
         names = [f"{p.parent.name}/{p.stem}" for p in paths]
     labels = [f"{name} ({log.controller}+{log.ik})" for name, (_, log) in zip(names, runs)]
-    for (p, log) in runs:
-        if log.extra.get("truncated"):
-            print(f"avic analyze: {p} was not closed (truncated); analysed up to its last complete chunk; "
-                  f"`avic recover` makes it a complete file", file=sys.stderr)
+    statuses = [log.extra["recording"] for _, log in runs]
+    for (p, _), status in zip(runs, statuses):
+        for note in status["notes"]:
+            print(f"avic analyze: {p}: {note}", file=sys.stderr)
+    code = 0 if all(s["complete"] for s in statuses) else 3
     if args.plot:
         out = Path(args.plot)
         figures = []
@@ -286,28 +288,38 @@ def cmd_analyze(args) -> int:
             figures.append(("both", [path.relative_to(out)]))
         (out / "report.md").write_text(_report_md(runs, metrics, labels, figures))
     if args.json:
-        _print_json(metrics[0] if len(runs) == 1 else {"runs": dict(zip(labels, metrics))})
-        return 0
+        printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]
+        _print_json(printed[0] if len(runs) == 1 else {"runs": dict(zip(labels, printed))})
+        return code
     for label, m in zip(labels, metrics):
         print(label)
         print(_summary(m))
     if args.plot:
         print(f"wrote {args.plot}/report.md, metrics.json and figures")
-    return 0
+    return code
 
 
 def cmd_recover(args) -> int:
-    from avic_sim.recording import recover
+    from avic_sim.recording import CorruptChunk, recover
 
-    counts = recover(args.broken, args.fixed)
+    try:
+        counts = recover(args.broken, args.fixed, overwrite=args.force)
+    except FileExistsError as exc:
+        print(f"avic recover: error: {exc}; --force overwrites it", file=sys.stderr)
+        return 2
     if args.json:
         _print_json(counts)
         return 0
     state = "was truncated" if counts["truncated"] else "was complete"
-    last = counts["last_log_time_ns"]
+    last, dropped = counts["last_log_time_ns"], counts["dropped"]
+    lost = "" if not dropped["chunks"] else (
+        f"; dropped {dropped['chunks']} corrupt chunk{'s' if dropped['chunks'] > 1 else ''} ("
+        f"{'an unknown number of' if dropped['messages'] is None else dropped['messages']} messages)")
     print(f"{args.broken} {state}: wrote {args.fixed} with {counts['messages']} messages on "
           f"{len(counts['topics'])} topics ({counts['schemas']} schemas, {counts['channels']} channels, "
-          f"{counts['metadata']} metadata records)" + (f"; last message logged at {last} ns" if last else ""))
+          f"{counts['metadata']} metadata records)" + (f"; last message logged at {last} ns" if last else "") + lost)
+    for chunk in dropped["corrupt_chunks"]:
+        print(f"  dropped: {CorruptChunk(**chunk)}")
     return 0
 
 
@@ -409,16 +421,32 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_opts(c, optional=True)
     c.set_defaults(func=cmd_compare)
 
-    a = sub.add_parser("analyze", help="metrics, figures and a report of a recorded run (MCAP)")
+    a = sub.add_parser(
+        "analyze", help="metrics, figures and a report of a recorded run (MCAP)",
+        description="Metrics (as `avic sim` computes them), figures and report.md of a recorded run.\n"
+        "A run the file does not hold whole (not closed, a corrupt chunk, ended before its last step,\n"
+        "steps missing) is analysed up to where its data ends or stops being valid, and said so on\n"
+        "stderr, in report.md and in --json (\"recording\": {\"complete\": false, ...}).\n"
+        "Exit codes: 0 a complete run, 3 an incomplete one (the metrics cover only part of it),\n"
+        "2 bad input (no such file, a directory, not MCAP, no /wrench).",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     a.add_argument("run", metavar="RUN.mcap", help="recording: `avic sim --out`'s run.mcap or the ROS recorder's")
-    a.add_argument("--json", action="store_true", help="metrics on stdout, as metrics.json")
+    a.add_argument("--json", action="store_true",
+                   help="metrics on stdout, as metrics.json, and \"recording\": whether the file holds the whole run")
     a.add_argument("--plot", metavar="DIR", help="write figures, metrics.json and report.md to DIR")
     a.add_argument("--compare", metavar="OTHER.mcap", help="a second run, side by side")
     a.set_defaults(func=cmd_analyze)
 
-    r = sub.add_parser("recover", help="rewrite a truncated recording (e.g. after kill -9) as a complete MCAP")
+    r = sub.add_parser(
+        "recover", help="rewrite a truncated (e.g. after kill -9) or damaged recording as a complete MCAP",
+        description="Rewrite a recording into a complete, indexed MCAP: up to a truncation, without the\n"
+        "chunks that fail their CRC (reported: chunks, messages, time range). FIXED.mcap appears only\n"
+        "once complete (written next to it, then renamed); an existing one is kept unless --force.\n"
+        "Exit codes: 0 written, 2 bad input (nothing written).",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("broken", metavar="BROKEN.mcap")
     r.add_argument("fixed", metavar="FIXED.mcap")
+    r.add_argument("--force", action="store_true", help="overwrite FIXED.mcap if it exists")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_recover)
 

@@ -24,7 +24,7 @@ from avic_sim.metrics import compute_metrics
 from avic_sim.recording import (FRAMES, TOPICS, McapRunWriter, TruncatedRecordingWarning, _dependencies,
                                 cdr_encoder, is_complete, iter_messages, message_definition, read_metadata,
                                 recover, run_log_from_mcap, run_metadata, scenario_from_metadata,
-                                series_from_mcap, tool_kinematics)
+                                series_from_mcap, tool_kinematics, write_run_mcap)
 from avic_sim.report import write_run
 from avic_sim.scenario import build_arm, load_scenario
 from avic_sim.simulator import metrics_context, run, run_metrics
@@ -383,7 +383,10 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
     _, _, out, path = batch
     assert cli.main(["analyze", str(path), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
+    recording = printed.pop("recording")
     assert _json_text(printed) == _json_text(json.loads((out / "metrics.json").read_text()))
+    assert recording["complete"] and recording["notes"] == [] and recording["steps"] == round(DURATION * 1000) + 1
+    assert recording["end_s"] == recording["expected_end_s"] == DURATION
 
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
@@ -393,6 +396,7 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
         assert (plots / name).is_file() and (plots / name).stat().st_size > 0, name
     report = (plots / "report.md").read_text()
     assert "| force.rms_error_N |" in report and "![" in report and "difference" in report
+    assert "(complete, " in report
 
 
 def test_avic_recover_cli(batch, tmp_path, capsys):
@@ -404,3 +408,210 @@ def test_avic_recover_cli(batch, tmp_path, capsys):
     counts = json.loads(capsys.readouterr().out)
     assert counts["truncated"] and 0 < counts["messages"] < len(TOPICS) * DURATION * 1000
     assert is_complete(tmp_path / "ok.mcap")
+
+
+# --- never lose a file: recover's output, analyze's input ------------------------------------
+
+def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_path, capsys, monkeypatch):
+    _, _, _, path = batch
+    precious = tmp_path / "precious.mcap"
+    precious.write_bytes(b"precious")
+
+    def files():
+        return sorted(p.name for p in tmp_path.iterdir())
+
+    assert cli.main(["recover", str(tmp_path / "nonexistent.mcap"), str(precious)]) == 2
+    assert capsys.readouterr().err == f"avic recover: error: {tmp_path / 'nonexistent.mcap'}: no such file\n"
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
+
+    assert cli.main(["recover", str(path), str(precious)]) == 2  # an existing output: refused
+    assert capsys.readouterr().err == f"avic recover: error: {precious} exists; --force overwrites it\n"
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
+
+    (tmp_path / "text.mcap").write_text("not a recording\n")
+    assert cli.main(["recover", str(tmp_path / "text.mcap"), str(tmp_path / "out.mcap")]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err and files() == ["precious.mcap", "text.mcap"]
+
+    from mcap.writer import Writer
+
+    def full_disk(self):
+        raise OSError(28, "No space left on device")
+
+    with monkeypatch.context() as m:  # a failure after most of the file was written
+        m.setattr(Writer, "finish", full_disk)
+        with pytest.raises(OSError, match="No space left"):
+            recover(path, precious, overwrite=True)
+    assert precious.read_bytes() == b"precious" and files() == ["precious.mcap", "text.mcap"]
+
+    assert cli.main(["recover", str(path), str(precious), "--force"]) == 0
+    capsys.readouterr()
+    assert is_complete(precious) and _raw_messages(precious, complete=True) == _raw_messages(path, complete=True)
+    assert files() == ["precious.mcap", "text.mcap"]
+
+
+def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, tmp_path, capsys):
+    _, _, out, _ = batch
+    (tmp_path / "text.mcap").write_text("not a recording\n")
+    for arg, reason in ((tmp_path / "missing.mcap", f"{tmp_path / 'missing.mcap'}: no such file"),
+                        (tmp_path, f"{tmp_path} is a directory, not an MCAP file"),
+                        (out, f"{out} is a directory, not an MCAP file (the run's recording is {out / 'run.mcap'})"),
+                        (tmp_path / "text.mcap", "not an MCAP file (it does not start with the MCAP magic)")):
+        assert cli.main(["analyze", str(arg)]) == 2, arg
+        err = capsys.readouterr().err
+        assert err.startswith("avic analyze: error: ") and err.endswith(reason + "\n") and err.count("\n") == 1
+
+
+# --- corrupt chunks --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module", params=["zstd", "none"])
+def damaged(request, batch, tmp_path_factory):
+    """The batch run written with `compression`, and a copy with 8 bytes inverted inside the
+    chunk of 0.3-0.4 s. Uncompressed, the bad bytes still parse: only the CRC shows them."""
+    from mcap_damage import chunk_indexes, corrupt_chunk
+
+    log = batch[0]
+    out = tmp_path_factory.mktemp(f"damaged-{request.param}")
+    good = out / "good.mcap"
+    write_run_mcap(log, good, compression=request.param)
+    k = next(i for i, c in enumerate(chunk_indexes(good)) if c.message_start_time == 300_000_000)
+    index = corrupt_chunk(good, out / "bad.mcap", k)
+    return log, good, out / "bad.mcap", index, k
+
+
+def test_the_damage_is_real_mcaps_reader_rejects_it(damaged):
+    from mcap.reader import make_reader
+    from mcap.stream_reader import CRCValidationError
+
+    _, good, bad, _, _ = damaged
+    with open(good, "rb") as f:
+        assert sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages()) == 601 * len(TOPICS)
+    with open(bad, "rb") as f, pytest.raises(CRCValidationError):
+        for _ in make_reader(f, validate_crcs=True).iter_messages():
+            pass
+
+
+def test_every_reader_stops_at_a_corrupt_chunk_and_names_it(damaged):
+    from avic_sim.recording import CorruptChunkError
+
+    log, good, bad, index, _ = damaged
+    with pytest.raises(CorruptChunkError) as caught:
+        for _ in iter_messages(bad):
+            pass
+    chunk = caught.value.chunk
+    assert (chunk.offset, chunk.start_ns, chunk.end_ns) == (index.chunk_start_offset, 300_000_000, 400_000_000)
+    assert f"corrupt chunk at byte {index.chunk_start_offset} (log time 0.300-0.400 s" in str(caught.value)
+
+    s = series_from_mcap(bad)  # the fast reader: the series stop before the chunk, exact up to it
+    assert s["corrupt"].offset == index.chunk_start_offset and "CRC mismatch" in s["corrupt"].reason
+    n = len(s["t"])
+    assert s["t"][-1] == 0.299 and n == 300
+    for key in ("wrench", "f_d", "q", "psi"):
+        assert np.array_equal(s[key], getattr(log, key)[:n]), key
+    assert read_metadata(bad) == read_metadata(good)
+
+
+def test_analyze_stops_at_a_corrupt_chunk_and_says_so(damaged, capsys):
+    _, _, bad, index, _ = damaged
+    assert cli.main(["analyze", str(bad), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    assert not recording["complete"] and recording["corrupt_chunk"]["offset"] == index.chunk_start_offset
+    assert recording["end_s"] == 0.299 and recording["expected_end_s"] == DURATION
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"avic analyze: {bad}: corrupt chunk at byte "
+                                                   f"{index.chunk_start_offset} (log time 0.300-0.400 s")
+    assert "analysed up to it (0.299 s of 0.600 s)" in lines[0]
+
+
+def test_recover_drops_a_corrupt_chunk_and_keeps_every_valid_one_after_it(damaged, tmp_path, capsys):
+    _, good, bad, index, _ = damaged
+    fixed = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(bad), str(fixed), "--json"]) == 0
+    counts = json.loads(capsys.readouterr().out)
+    dropped = counts["dropped"]
+    assert not counts["truncated"] and dropped["chunks"] == 1
+    assert dropped["log_time_ns"] == [300_000_000, 400_000_000]
+    assert dropped["corrupt_chunks"][0]["offset"] == index.chunk_start_offset
+    before = _raw_messages(good, complete=True)
+    after = _raw_messages(fixed, complete=True)
+    kept = [m for m in before if m[4] < 300_000_000 or m[4] > 400_000_000]
+    assert dropped["messages"] == len(before) - len(after) and counts["messages"] == len(after)
+    assert [m for m in after if m[4] < 300_000_000 or m[4] > 400_000_000] == kept  # every valid chunk, intact
+    # of 0.3-0.4 s only the parts of the boundary steps in the neighbouring chunks are left
+    assert {m[4] for m in after if 300_000_000 <= m[4] <= 400_000_000} == {300_000_000, 400_000_000}
+
+    from mcap_damage import corrupt_chunk
+
+    corrupt_chunk(good, tmp_path / "first.mcap", 0)  # the chunk that holds every schema and channel record
+    counts = recover(tmp_path / "first.mcap", tmp_path / "first_fixed.mcap")
+    after = _raw_messages(tmp_path / "first_fixed.mcap", complete=True)
+    assert counts["dropped"]["chunks"] == 1 and counts["channels"] == len(TOPICS)  # from the summary
+    assert min(m[4] for m in after) == 100_000_000
+    assert [m for m in after if m[4] > 100_000_000] == [m for m in before if m[4] > 100_000_000]
+
+    assert cli.main(["recover", str(bad), str(tmp_path / "text.mcap")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith(f"; dropped 1 corrupt chunk ({dropped['messages']} messages)")
+    assert lines[1].startswith(f"  dropped: corrupt chunk at byte {index.chunk_start_offset} (log time 0.300-0.400 s")
+
+
+def test_a_chunk_crc_of_zero_is_not_computed_and_accepted(damaged, tmp_path):
+    from mcap_damage import set_chunk_crc
+
+    log, good, _, index, k = damaged
+    zero = tmp_path / "zero.mcap"
+    set_chunk_crc(good, zero, k, 0)
+    assert np.array_equal(series_from_mcap(zero)["wrench"], log.wrench)
+    assert sum(1 for _ in iter_messages(zero)) == len(log.t) * len(TOPICS)
+    assert recover(zero, tmp_path / "fixed.mcap")["dropped"]["chunks"] == 0
+    wrong = tmp_path / "wrong.mcap"
+    set_chunk_crc(good, wrong, k, 1)  # the same bytes under a wrong CRC: rejected
+    assert series_from_mcap(wrong)["corrupt"].offset == index.chunk_start_offset
+
+
+# --- runs that ended early -------------------------------------------------------------------
+
+def test_expected_end_is_the_step_owners_stop_time():
+    from avic_sim.recording import expected_end_s
+
+    sc = load_scenario("flat")
+    assert expected_end_s({"nodes": {"plant_sim": {"stop_after_s": 2.0}}, "stop_after_s": 3.0}, sc) == 2.0
+    assert expected_end_s({"nodes": {"servo_bridge": {"stop_after_s": 0.0}}}, sc) == sc.duration_s
+    assert expected_end_s({"nodes": {"plant_sim": {"stop_after_s": -1.0}}}, sc) is None
+    assert expected_end_s({"nodes": {}, "stop_after_s": 0.7}, sc) == 0.7  # the recorder's, truncated file
+    assert expected_end_s({"nodes": {"avic_sim.simulator": {"duration_s": 1.5}}}, sc) == 1.5
+    assert expected_end_s({}, sc) == sc.duration_s == 10.0
+
+
+def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capsys):
+    log, _, _, path = batch
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # the writer was killed
+    assert cli.main(["analyze", str(cut), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    end = recording["end_s"]
+    assert recording["truncated"] and not recording["complete"] and 0.1 < end < 0.5
+    assert err == (f"avic analyze: {cut}: not closed (truncated): analysed up to its last complete chunk "
+                   f"({end:.3f} s of 0.600 s); `avic recover` makes it a complete file\n")
+
+    short = tmp_path / "short.mcap"
+    recover(cut, short)  # a complete file of a run that stopped at `end`
+    plots = tmp_path / "plots"
+    assert cli.main(["analyze", str(short), "--plot", str(plots)]) == 3
+    note = (f"the run ended early: its last step is at {end:.3f} s of 0.600 s "
+            f"({round(end * 1000) + 1} of 601 steps)")
+    assert capsys.readouterr().err == f"avic analyze: {short}: {note}\n"
+    assert f"(**incomplete**: {note}, " in (plots / "report.md").read_text()
+
+
+def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capsys):
+    log = batch[0]
+    path = tmp_path / "missed.mcap"
+    write_run_mcap(log, path, metadata={"steps_missing": {"/clock": 2, "/wrench": 0}})
+    assert cli.main(["analyze", str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    assert not recording["complete"] and recording["recorder_steps_missing"] == {"/clock": 2}
+    assert err == f"avic analyze: {path}: the recorder missed steps: /clock 2\n"
