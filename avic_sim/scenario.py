@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import os
 import sys
 from dataclasses import dataclass
@@ -82,7 +83,11 @@ def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
             raise ScenarioError(f"override {pair!r} is not KEY=VALUE")
-        out[key.strip()] = yaml.safe_load(value)
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ScenarioError(f"override {pair!r}: the value is not YAML: "
+                                f"{getattr(exc, 'problem', None) or exc}") from None
     return out
 
 
@@ -267,12 +272,9 @@ class _Section:
             strict: bool = True) -> float:
         """A finite number, > low (>= low if not strict) and <= high."""
         value = self.raw(key)
-        if isinstance(value, bool):
+        if not _is_number(value):
             raise self.error(key, f"expected a number, got {value!r}")
-        try:
-            x = float(value)
-        except (TypeError, ValueError):
-            raise self.error(key, f"expected a number, got {value!r}") from None
+        x = float(value)
         if not math.isfinite(x):
             raise self.error(key, f"must be finite, got {value!r}")
         if low is not None and (x <= low if strict else x < low):
@@ -285,10 +287,9 @@ class _Section:
             scalar_ok: bool = False) -> np.ndarray:
         """A finite (n,) vector (a scalar is broadcast if scalar_ok), read-only."""
         value = self.raw(key)
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise self.error(key, f"expected {n} numbers ({what}), got {value!r}") from None
+        if not _numbers(value):
+            raise self.error(key, f"expected {n} numbers ({what}), got {value!r}")
+        arr = np.asarray(value, dtype=float)
         if scalar_ok and arr.ndim == 0:
             arr = np.full(n, float(arr))
         if arr.shape != (n,):
@@ -304,6 +305,29 @@ class _Section:
 
 def _count(value) -> int:
     return len(value) if isinstance(value, (list, tuple)) else 1
+
+
+def _is_number(value) -> bool:
+    """An int or a float as YAML gives them; not a bool, not a string such as "20"."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _numbers(value) -> bool:
+    """A number or a (nested) list of numbers (_is_number)."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers(v) for v in value)
+    return _is_number(value)
+
+
+def _check_numeric(path: Path, section: dict, prefix: str) -> None:
+    """Every value of a robot section is numbers (robot.yaml has no other kind of value); None
+    only where OPTIONAL_ROBOT_KEYS allows it (com_m, inertia_kg_m2: the thin-rod default)."""
+    for key, value in section.items():
+        dotted = f"{prefix}.{key}"
+        if isinstance(value, dict):
+            _check_numeric(path, value, dotted)
+        elif not (_numbers(value) or (value is None and tuple(dotted.split(".")[1:]) in OPTIONAL_ROBOT_KEYS)):
+            raise ScenarioError(f"{path}: {dotted}: expected numbers, got {value!r}")
 
 
 def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
@@ -383,6 +407,7 @@ def _validate_robot(path: Path, data: dict) -> tuple[dict, int]:
     robot = data["robot"]
     if not isinstance(robot, dict):
         raise ScenarioError(f"{path}: robot: expected a mapping")
+    _check_numeric(path, robot, "robot")
     sec = _Section(path, robot.get("arm"), "robot.arm")
     lengths = sec.vec("lengths_m", _count(sec.raw("lengths_m")), "link lengths", low=0.0)
     n = lengths.size

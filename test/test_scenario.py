@@ -138,6 +138,14 @@ def _set(key, value):
     ("sensor.cutoff_hz", 600.0, "Nyquist"),
     ("sensor.seed", 1.5, "integer"),
     ("avic.dampin", 1.0, "unknown key"),
+    # A quoted number is a string: refused like "twenty", for scalars, vectors and broadcasts.
+    ("force.desired_N", "20", "expected a number, got '20'"),
+    ("duration_s", "10", "expected a number, got '10'"),
+    ("avic.B", ["260", "260"], "expected 2 numbers"),
+    ("avic.gamma", "0.05", "expected 2 numbers"),
+    ("stiffness.times_s", [0.0, "3.5", 7.0], "expected 3 numbers"),
+    ("sensor.bias", [0.0] * 5 + ["0"], "expected 6 numbers"),
+    ("ik.k1", True, "expected a number, got True"),
 ])
 def test_invalid_file_names_file_and_key(tmp_path, key, value, message):
     path = user_yaml(tmp_path, _set(key, value), name="bad.yaml")
@@ -192,11 +200,24 @@ def test_invalid_override_value_is_reported_with_the_key():
         load_scenario("flat", {"avic.B": [-1.0, 260.0]})
 
 
+@pytest.mark.parametrize("override, key", [
+    ('force.desired_N="20"', "force.desired_N"),
+    ('robot.motor.resistance_ohm="0.317"', "robot.motor.resistance_ohm"),
+    ('robot.servo.kp=[611.1, "593.7", 626.9]', "robot.servo.kp"),
+    ('robot.arm.joint_limits_rad=[[-2.8, 2.8], [-2.8, "2.8"], [-2.8, 2.8]]', "robot.arm.joint_limits_rad"),
+])
+def test_a_string_where_a_number_belongs_is_refused_naming_the_key(override, key):
+    with pytest.raises(ScenarioError, match=rf"flat\.yaml: {key}: expected .*numbers?, got .*'"):
+        load_scenario("flat", parse_overrides([override]))
+
+
 def test_parse_overrides_needs_key_equals_value():
     parsed = parse_overrides(["ik.k1=0.3", "surface.profile=crack"])
     assert parsed == {"ik.k1": 0.3, "surface.profile": "crack"}
     with pytest.raises(ScenarioError, match="KEY=VALUE"):
         parse_overrides(["avic.gamma"])
+    with pytest.raises(ScenarioError, match=r"override 'avic\.B=\[1,': the value is not YAML"):
+        parse_overrides(["avic.B=[1,"])
 
 
 def test_a_4r_user_scenario_loads(tmp_path):
