@@ -41,6 +41,9 @@ OPTIONAL = ("description", "robot")
 OPTIONAL_ROBOT_KEYS = (("arm", "com_m"), ("arm", "inertia_kg_m2"))
 # robot.yaml sections whose lists are per joint (checked against the arm's n at load).
 PER_JOINT_SECTIONS = ("friction", "servo")
+# The most control steps a run may have: a batch run keeps 324 bytes a step (RunLog, 3R arm),
+# so at most ~320 MB; at 1 ms, 1000 s, far beyond any shipped path (Scenario.max_duration_s).
+MAX_STEPS = 1_000_000
 
 
 class ScenarioError(ValueError):
@@ -130,6 +133,33 @@ class Scenario:
     @property
     def stiffness_values(self) -> tuple[float, ...]:
         return self.stiffness.k_e
+
+    @property
+    def max_duration_s(self) -> float:
+        """The longest meaningful run (s): until the contact point leaves the arm's reach
+        (_reach_end_s; flat, crack, burr ~14 s, slope ~34 s), at most MAX_STEPS steps. Past
+        it the stretched-out arm loses the surface (flat for 30 s: contact lost 50 %, 300 N
+        retracts, w down to 0.29 cm^2). The stiffness schedule bounds nothing: its last k_e
+        holds on."""
+        return min(_reach_end_s(self), (MAX_STEPS - 1) * self.control_period_s)
+
+    def run_duration(self, requested: float | None = None) -> float:
+        """The duration (s) of a run asked for `requested`: None or 0 mean duration_s; else
+        finite, > 0 and <= max_duration_s, or ValueError naming the limit."""
+        if requested is None or requested == 0:
+            return self.duration_s
+        if not math.isfinite(requested) or requested < 0:
+            raise ValueError(f"must be a finite number of seconds > 0 (0: the scenario's duration_s, "
+                             f"{self.duration_s:g} s), got {requested}")
+        limit = self.max_duration_s
+        if requested <= limit:
+            return float(requested)
+        if limit < _reach_end_s(self):
+            why = f"{MAX_STEPS:,} steps of {self.control_period_s:g} s, the most a run may have"
+        else:
+            why = f"where its path leaves the arm's reach, {_reach_m(self):.3f} m"
+        raise ValueError(f"{requested:g} s is past {self.name}'s longest meaningful run, "
+                         f"{math.floor(limit * 1e3) / 1e3:.3f} s ({why})")
 
 
 def load_scenario(name_or_path: str | os.PathLike,
@@ -307,6 +337,33 @@ def _count(value) -> int:
     return len(value) if isinstance(value, (list, tuple)) else 1
 
 
+def _reach_m(scenario: Scenario) -> float:
+    return float(np.sum(scenario.robot["arm"]["lengths_m"]))
+
+
+def _reach_end_s(scenario: Scenario) -> float:
+    """First t >= 0 at which the contact point leaves the arm's reach, |p(t)| = sum of the link
+    lengths (inf if never: a standing path). p(t) = start + velocity t, pushed along the inward
+    normal n by what the tool's depth ranges over: the penetration f_d / k_e (stiffest to
+    softest k_e) plus a crack's depth or minus a burr's height, taken all along the path
+    (conservative: the crack's end comes 0.2 s before the flat's). |p|^2 is convex in the
+    depth, so the two extreme depths bound every one between."""
+    reach = _reach_m(scenario)
+    start, velocity = scenario.trajectory["start_m"], scenario.trajectory["velocity_m_s"]
+    normal, surface = scenario.surface["normal"], scenario.surface
+    feature = surface.get("depth_m", 0.0) - surface.get("height_m", 0.0)
+    f_d, k_e = scenario.force["desired_N"], scenario.stiffness_values
+    end = math.inf
+    for depth in (min(feature, 0.0) + f_d / max(k_e), max(feature, 0.0) + f_d / min(k_e)):
+        p0 = start + depth * normal  # |p0 + v t|^2 = reach^2: a t^2 + 2 b t + c = 0, c < 0 inside
+        a, b, c = velocity @ velocity, p0 @ velocity, p0 @ p0 - reach ** 2
+        if c >= 0:
+            return 0.0
+        if a > 0:
+            end = min(end, (-b + math.sqrt(b * b - a * c)) / a)
+    return end
+
+
 def _is_number(value) -> bool:
     """An int or a float as YAML gives them; not a bool, not a string such as "20"."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
@@ -399,8 +456,17 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
               "bias": sec.vec("bias", 6, "Fx, Fy, Fz, Tx, Ty, Tz"), "seed": seed,
               "rated_force_N": sec.num("rated_force_N", low=0.0), "cutoff_hz": cutoff}
 
-    return Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
-                    force, classical, avic, ik, sensor, robot, path, raw)
+    scenario = Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
+                        force, classical, avic, ik, sensor, robot, path, raw)
+    try:
+        scenario.run_duration(duration)
+    except ValueError as exc:
+        raise top.error("duration_s", str(exc)) from None
+    late = [t for t in stiffness.switch_times if t >= scenario.max_duration_s]
+    if late:
+        raise ScenarioError(f"{path}: stiffness.times_s: switch(es) at {late} s come after the longest "
+                            f"meaningful run, {scenario.max_duration_s:.3f} s (Scenario.max_duration_s)")
+    return scenario
 
 
 def _validate_robot(path: Path, data: dict) -> tuple[dict, int]:

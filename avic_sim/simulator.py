@@ -7,9 +7,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from avic_control.force_loop import MODES
 from avic_sim.loop import ClosedLoop
 from avic_sim.metrics import MetricsContext, compute_metrics
 from avic_sim.scenario import Scenario, build_arm
+
+
+MODE_DTYPE = f"<U{max(map(len, MODES))}"
 
 
 @dataclass
@@ -52,41 +56,37 @@ def metrics_context(scenario: Scenario) -> MetricsContext:
 
 def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration: float | None = None,
         progress: bool | None = None, loop: ClosedLoop | None = None) -> RunLog:
-    """Run the closed loop for `duration` s (default: the scenario's); progress bar on stderr."""
+    """Run the closed loop for `duration` s (Scenario.run_duration: None or 0 the scenario's,
+    at most its max_duration_s); progress bar on stderr. The log's columns are allocated up
+    front, a fixed number of bytes a step (324 for a 3R arm)."""
     from tqdm import tqdm
 
     loop = ClosedLoop(scenario, controller, ik) if loop is None else loop
-    duration = scenario.duration_s if duration is None else duration
-    if duration <= 0:
-        raise ValueError(f"duration must be > 0 s, got {duration}")
-    steps = int(round(duration / scenario.control_period_s)) + 1
+    steps = int(round(scenario.run_duration(duration) / scenario.control_period_s)) + 1
     arm = build_arm(scenario)
     env = loop.plant.environment
-    rows = []
     start = time.perf_counter()
+    sample = loop.step()
+    cols = {name: np.empty((steps, *np.shape(value)), dtype=MODE_DTYPE if name == "mode" else float)
+            for name, value in vars(sample).items()}
     # The bar appears only if the run lasts longer than a second (mininterval/delay).
     bar = tqdm(total=steps, unit="step", file=sys.stderr, delay=1.0, mininterval=0.5, leave=False,
                disable=(progress is False) or (progress is None and not sys.stderr.isatty()),
                desc=f"{scenario.name}/{controller}/{ik}")
     with bar:
         for k in range(steps):
-            rows.append(loop.step())
+            if k:
+                sample = loop.step()
+            for name, col in cols.items():
+                col[k] = getattr(sample, name)
             if k % 250 == 0:
                 bar.update(250 if k else 1)
     wall = time.perf_counter() - start
-
-    def col(name):
-        return np.array([getattr(r, name) for r in rows])
-
-    q = col("q")
-    return RunLog(
-        scenario=scenario, controller=controller, ik=ik, t=col("t"), q=q, qd=col("qd"),
-        effort=col("effort"), q_cmd=col("q_cmd"), x=np.array([arm.fk(qi) for qi in q]),
-        x_c=col("x_c"), wrench=col("wrench"), f_tool_true=col("f_tool_true"), f_d=col("f_d"),
-        psi=col("psi"), mode=col("mode"), raw_wrench=col("raw_wrench"),
-        manipulability=np.array([arm.manipulability(qi) for qi in q]),
-        k_e=np.array([env.schedule(ti) for ti in col("t")]), wall_time_s=wall,
-    )
+    x, w, k_e = np.empty((steps, 2)), np.empty(steps), np.empty(steps)
+    for k, (qk, tk) in enumerate(zip(cols["q"], cols["t"])):
+        x[k], w[k], k_e[k] = arm.fk(qk), arm.manipulability(qk), env.schedule(tk)
+    return RunLog(scenario=scenario, controller=controller, ik=ik, x=x, manipulability=w, k_e=k_e,
+                  wall_time_s=wall, **cols)
 
 
 def run_metrics(log: RunLog) -> dict:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from avic_sim.scenario import (ScenarioError, build_arm, build_environment, config_dir,
-                               list_scenarios, load_scenario, parse_overrides)
+from avic_sim.scenario import (MAX_STEPS, ScenarioError, build_arm, build_environment,
+                               config_dir, list_scenarios, load_scenario, parse_overrides)
 
 # name: (switch times, k_e (N/m), initial AVIC B) from sec. 4.1-4.4
 PAPER = {
@@ -261,3 +261,56 @@ def test_config_dir_from_the_environment(tmp_path, monkeypatch):
 def test_config_dir_defaults_to_the_repo_config(monkeypatch):
     monkeypatch.delenv("AVIC_CONFIG_DIR", raising=False)
     assert (config_dir() / "scenarios" / "flat.yaml").is_file()
+
+
+def _reach_end(start, velocity, normal, depth, reach=0.221 + 0.156 + 0.197):
+    """Hand solution of |start + depth n + v t| = reach for t (the larger root)."""
+    p = np.asarray(start) + depth * np.asarray(normal) / np.linalg.norm(normal)
+    v = np.asarray(velocity)
+    a, b, c = v @ v, p @ v, p @ p - reach ** 2
+    return (-b + math.sqrt(b * b - a * c)) / a
+
+
+@pytest.mark.parametrize("name, depth", [
+    ("flat", 20 / 6000),              # f_d over the softest k_e
+    ("crack", 0.03 + 20 / 5000),      # plus the groove's depth, taken all along (conservative)
+    ("burr", 20 / 5000),              # the burr only makes the tool shallower
+    ("slope", 20 / 6000),
+])
+def test_max_duration_is_where_the_contact_point_leaves_the_reach(name, depth):
+    sc = load_scenario(name)
+    tr = sc.trajectory
+    assert sc.max_duration_s == pytest.approx(_reach_end(tr["start_m"], tr["velocity_m_s"],
+                                                         sc.surface["normal"], depth), rel=1e-12)
+    assert sc.max_duration_s > sc.duration_s
+
+
+def test_max_durations_of_the_shipped_scenarios():
+    ends = {name: round(load_scenario(name).max_duration_s, 3) for name in PAPER}
+    assert ends == {"flat": 14.375, "slope": 34.116, "crack": 14.168, "burr": 14.371}
+
+
+def test_run_duration_zero_is_the_scenario_duration_and_the_rest_is_bounded():
+    sc = load_scenario("flat")
+    assert sc.run_duration(None) == sc.run_duration(0) == 10.0 and sc.run_duration(12.5) == 12.5
+    for bad, message in ((math.inf, "finite"), (math.nan, "finite"), (-1.0, "> 0 \\(0: the scenario's "
+                         "duration_s, 10 s\\)"), (14.38, "past flat's longest meaningful run, 14.375 s")):
+        with pytest.raises(ValueError, match=message):
+            sc.run_duration(bad)
+
+
+def test_a_standing_path_is_bounded_by_the_step_cap():
+    sc = load_scenario("flat", {"trajectory.velocity_m_s": [0.0, 0.0]})
+    assert sc.max_duration_s == pytest.approx((MAX_STEPS - 1) * 0.001)
+    with pytest.raises(ValueError, match="1,000,000 steps of 0.001 s, the most a run may have"):
+        sc.run_duration(1e9)
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"duration_s": 30.0}, r"duration_s: 30 s is past flat's longest meaningful run, 14\.375 s"),
+    ({"stiffness.times_s": [0.0, 3.5, 20.0]}, r"stiffness\.times_s: switch\(es\) at \[20\.0\] s come after"),
+    ({"trajectory.start_m": [0.6, 0.17]}, r"duration_s: 10 s is past flat's longest meaningful run, 0\.000 s"),
+])
+def test_a_scenario_longer_than_its_path_is_refused(override, message):
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario("flat", override)
