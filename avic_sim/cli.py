@@ -2,27 +2,24 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from avic_sim import strict_json
+
 
 def _print_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=2, default=float)
-    sys.stdout.write("\n")
+    sys.stdout.write(strict_json.dumps(obj) + "\n")
 
 
 def _overrides(args) -> dict:
     """--set KEY=VALUE (YAML values) plus the shorthand flags."""
-    out = {}
-    for item in getattr(args, "set", None) or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"avic: --set expects KEY=VALUE, got {item!r}")
-        out[key] = yaml.safe_load(value)
+    from avic_sim.scenario import parse_overrides
+
+    out = parse_overrides(getattr(args, "set", None) or [])
     if getattr(args, "gamma", None) is not None:
         out["avic.gamma"] = [args.gamma, args.gamma]
     if getattr(args, "b", None) is not None:
@@ -48,7 +45,9 @@ def cmd_kinematics(args) -> int:
     arm = build_arm(load_scenario(args.scenario))
     q = np.array(args.q, dtype=float)
     if q.size != arm.n:
-        raise SystemExit(f"avic: the arm has {arm.n} joints, got {q.size} angles")
+        raise ValueError(f"the arm has {arm.n} joints, got {q.size} angles")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"joint angles must be finite numbers (rad), got {' '.join(map(str, args.q))}")
     x = arm.fk(q)
     w = arm.manipulability(q)
     out = {"q_rad": q.tolist(), "x_m": float(x[0]), "y_m": float(x[1]),
@@ -90,13 +89,16 @@ def cmd_sim(args) -> int:
             print(f"{name:10s} {desc}")
         return 0
     if args.scenario is None:
-        raise SystemExit("avic sim: give a scenario name or YAML file (avic sim --list)")
+        raise ValueError("give a scenario name or YAML file (avic sim --list)")
     from avic_sim.simulator import run, run_metrics
     from avic_sim.report import write_run
 
     sc = _load(args)
-    log = run(sc, args.controller, args.ik, duration=args.duration,
-              progress=False if args.json else None)
+    try:
+        duration = sc.run_duration(args.duration)
+    except ValueError as exc:
+        raise ValueError(f"--duration: {exc}") from None
+    log = run(sc, args.controller, args.ik, duration=duration, progress=False if args.json else None)
     metrics = run_metrics(log)
     if args.out:
         write_run(log, metrics, Path(args.out))
@@ -386,7 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--list", action="store_true", help="list the shipped scenarios")
     s.add_argument("--controller", choices=("avic", "classical"), default="avic")
     s.add_argument("--ik", choices=("dls", "dls-sa"), default="dls")
-    s.add_argument("--duration", type=float, help="simulated time, s (default: the scenario's)")
+    s.add_argument("--duration", type=float, help="simulated time, s (omitted or 0: the scenario's duration_s; "
+                   "at most its longest meaningful run, Scenario.max_duration_s)")
     s.add_argument("--out", help="directory for metrics.json, PNG figures and run.mcap (the topics)")
     s.add_argument("--gamma", type=float, help="AVIC update rate on both axes")
     s.add_argument("--b", type=float, help="AVIC initial damping B on both axes, N s/m")

@@ -1,11 +1,11 @@
 """What `avic sim --out DIR` writes: metrics.json and the figures of a run."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from avic_sim import strict_json
 from avic_sim.figures import write_figures
 from avic_sim.simulator import RunLog, metrics_context
 
@@ -32,7 +32,7 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     them (avic_sim.recording.write_run_mcap), which `avic analyze` reads back."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out_dir / "metrics.json").write_text(strict_json.dumps(metrics) + "\n")
     sc = log.scenario
     title = f"{sc.name}: {log.controller} + {log.ik}"
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,

@@ -85,11 +85,11 @@ def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise ScenarioError(f"override {pair!r} is not KEY=VALUE")
+            raise ScenarioError(f"--set {pair!r}: expected KEY=VALUE")
         try:
             out[key.strip()] = yaml.safe_load(value)
         except yaml.YAMLError as exc:
-            raise ScenarioError(f"override {pair!r}: the value is not YAML: "
+            raise ScenarioError(f"--set {pair!r}: the value is not YAML: "
                                 f"{getattr(exc, 'problem', None) or exc}") from None
     return out
 

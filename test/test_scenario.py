@@ -216,7 +216,7 @@ def test_parse_overrides_needs_key_equals_value():
     assert parsed == {"ik.k1": 0.3, "surface.profile": "crack"}
     with pytest.raises(ScenarioError, match="KEY=VALUE"):
         parse_overrides(["avic.gamma"])
-    with pytest.raises(ScenarioError, match=r"override 'avic\.B=\[1,': the value is not YAML"):
+    with pytest.raises(ScenarioError, match=r"--set 'avic\.B=\[1,': the value is not YAML"):
         parse_overrides(["avic.B=[1,"])
 
 

@@ -1,0 +1,77 @@
+"""avic_sim.cli: usage errors exit 2 with one line, durations are bounded, JSON is strict."""
+import json
+
+import pytest
+
+from avic_sim import cli
+
+
+def strict_loads(text):
+    """json.loads that refuses NaN, Infinity and -Infinity (RFC 8259)."""
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def usage_error(capsys, argv) -> str:
+    """Run `avic argv`, which must exit 2 with one line on stderr and nothing on stdout."""
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1, (out, err)
+    return err
+
+
+@pytest.mark.parametrize("duration, message", [
+    ("1e9", "--duration: 1e+09 s is past flat's longest meaningful run, 14.375 s (where its path leaves "
+            "the arm's reach, 0.574 m)"),
+    ("30", "--duration: 30 s is past flat's longest meaningful run, 14.375 s"),
+    ("inf", "--duration: must be a finite number of seconds > 0 (0: the scenario's duration_s, 10 s), got inf"),
+    ("nan", "--duration: must be a finite number of seconds > 0 (0: the scenario's duration_s, 10 s), got nan"),
+    ("-1", "got -1.0"),
+])
+def test_sim_refuses_a_duration_that_is_not_finite_or_past_the_path(capsys, duration, message):
+    err = usage_error(capsys, ["sim", "flat", "--duration", duration])
+    assert err.startswith("avic sim: error: ") and message in err, err
+
+
+def test_sim_duration_zero_is_the_scenario_duration(capsys):
+    assert cli.main(["sim", "flat", "--set", "duration_s=0.3", "--duration", "0", "--json"]) == 0
+    assert strict_loads(capsys.readouterr().out)["duration_s"] == pytest.approx(0.3)
+
+
+def test_sim_json_and_metrics_json_are_strict(capsys, tmp_path):
+    # 0.2 s is inside the 0.5 s transient the RMS and contact metrics skip: they have no samples.
+    assert cli.main(["sim", "flat", "--duration", "0.2", "--json", "--out", str(tmp_path)]) == 0
+    printed = strict_loads(capsys.readouterr().out)
+    written = strict_loads((tmp_path / "metrics.json").read_text())
+    for m in (printed, written):
+        assert m["force"]["rms_error_N"] is None and m["position"]["rms_error_m"] is None
+        assert m["contact_lost_fraction"] is None
+        assert m["force"]["max_N"] == pytest.approx(29.96, abs=0.01)
+    printed.pop("real_time_factor"), written.pop("real_time_factor")
+    assert printed == written
+
+
+@pytest.mark.parametrize("angles", [["nan", "0", "0"], ["inf", "0", "0"], ["--", "0", "-inf", "0"]])
+def test_kinematics_refuses_non_finite_angles(capsys, angles):
+    err = usage_error(capsys, ["kinematics", "fk", *angles])
+    assert err.startswith("avic kinematics: error: joint angles must be finite numbers (rad), got "), err
+
+
+def test_kinematics_of_table_1_row_1(capsys):
+    assert cli.main(["kinematics", "fk", "--json", "--", "-0.85", "2.16", "0.39"]) == 0
+    out = strict_loads(capsys.readouterr().out)
+    assert (out["x_m"], out["y_m"]) == pytest.approx((0.160699, 0.180050), abs=1e-6)
+    assert out["manipulability_cm2"] == pytest.approx(650.60, abs=0.01)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sim", "flat", "--set", "force.desired_N"], "avic sim: error: --set 'force.desired_N': expected KEY=VALUE"),
+    (["sim", "flat", "--set", "avic.B=[1,"], "avic sim: error: --set 'avic.B=[1,': the value is not YAML"),
+    (["sim", "flat", "--set", 'force.desired_N="20"'], "force.desired_N: expected a number, got '20'"),
+    (["sim"], "avic sim: error: give a scenario name or YAML file (avic sim --list)"),
+    (["kinematics", "fk", "0", "0"], "avic kinematics: error: the arm has 3 joints, got 2 angles"),
+    (["stability", "flat", "--set", "ik.k1"], "avic stability: error: --set 'ik.k1': expected KEY=VALUE"),
+])
+def test_usage_errors_exit_2_with_one_line(capsys, argv, message):
+    assert message in usage_error(capsys, argv)
