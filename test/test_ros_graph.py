@@ -147,6 +147,10 @@ def test_invalid_parameters_stop_the_node_at_start_with_a_clear_message(ros_proc
     assert "scenario" in unknown.stderr() and "no_such_scenario" in unknown.stderr()
     bad_ik = start(ros_processes, "ik_resolver", "ik:=newton")
     assert bad_ik.wait(60) == 2 and "ik" in bad_ik.stderr()
+    too_long = start(ros_processes, "plant_sim", "stop_after_s:=30.0")  # flat's path ends at 14.375 s
+    assert too_long.wait(60) == 2
+    assert "invalid parameter 'stop_after_s' = 30.0: 30 s is past flat's longest meaningful run, 14.375 s" \
+        in too_long.stderr(), too_long.stderr()
 
 
 def test_runtime_parameter_changes_are_validated(ros_processes, ros_client):

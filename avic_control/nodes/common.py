@@ -21,7 +21,8 @@ LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
 COMMON = [
     ParamSpec("scenario", str, "flat", "scenario name (config/scenarios) or YAML file", read_only=True),
     ParamSpec("stop_after_s", float, 0.0, "stop after the step stamped at this time (s); 0: the scenario's "
-              "duration, < 0: never", range=(-1.0, 1e6)),
+              "duration_s, < 0: never; at most the scenario's longest meaningful run (max_duration_s)",
+              range=(-1.0, 1e6)),
 ]
 
 WAIT_READY = ParamSpec(
@@ -47,7 +48,10 @@ class AvicNode(Node):
         from avic_sim.loop import period_ns
 
         stop = self.params["stop_after_s"]
-        self.stop_ns = None if stop < 0 else round((stop or self.scenario.duration_s) * 1e9)
+        try:
+            self.stop_ns = None if stop < 0 else round(self.scenario.run_duration(stop) * 1e9)
+        except ValueError as exc:
+            raise ParameterError("stop_after_s", stop, str(exc)) from None
         # Steps 0..steps-1 as `avic sim` runs them (the last one stamped stop_ns); None: no end.
         self.steps = None if self.stop_ns is None else self.stop_ns // period_ns(self.scenario) + 1
         self.finished = Future()
