@@ -73,11 +73,28 @@ avic_wait_pid() {  # avic_wait_pid PID TIMEOUT_S: its exit status, 124 on timeou
   avic_reap "$pid"
 }
 
-avic_seconds() {  # avic_seconds NAME VALUE: VALUE as a ROS double (1 -> 1.0); exit 2 if not a number
-  if [[ "$2" =~ ^[0-9]+$ ]]; then echo "$2.0"
-  elif [[ "$2" =~ ^[0-9]*\.[0-9]+$|^[0-9]+\.[0-9]*$ ]]; then echo "$2"
-  else echo "$(basename "$0"): $1 must be a number of seconds, got '$2'" >&2; exit 2
-  fi
+avic_duration() {  # avic_duration SCENARIO VALUE: the --duration of a run of SCENARIO in s, as a ROS
+  # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s); exit 2 if invalid
+  "$AVIC_VENV/bin/python" - "$(basename "$0")" "$@" <<'PY'
+import sys
+from avic_sim.scenario import load_scenario
+prog, name, value = sys.argv[1:]
+def refuse(message):
+    print(f"{prog}: {message}", file=sys.stderr)
+    sys.exit(2)
+try:
+    scenario = load_scenario(name)
+except ValueError as exc:
+    refuse(exc)
+try:
+    seconds = float(value)
+except ValueError:
+    refuse(f"--duration must be a number of seconds, got {value!r}")
+try:
+    print(f"{scenario.run_duration(seconds):.9f}")
+except ValueError as exc:
+    refuse(f"--duration: {exc}")
+PY
 }
 
 avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owner ended, each other node

@@ -41,7 +41,7 @@ while [ $# -gt 0 ]; do
 done
 case "$controller" in avic|classical) ;; *) echo "run_hw.sh: --controller avic|classical" >&2; exit 2 ;; esac
 case "$ik" in dls|dls-sa) ;; *) echo "run_hw.sh: --ik dls|dls-sa" >&2; exit 2 ;; esac
-[ -z "$duration" ] || duration="$(avic_seconds --duration "$duration")"
+[ -z "$duration" ] || duration="$(avic_duration "$scenario" "$duration")"
 case "$profile" in epos4|myrio) ;; *) echo "run_hw.sh: --profile epos4|myrio" >&2; exit 2 ;; esac
 [ -n "$timing" ] || { [ "$emulate" = 1 ] && timing=lockstep || timing=free-run; }
 case "$timing" in free-run|lockstep) ;; *) echo "run_hw.sh: --timing free-run|lockstep" >&2; exit 2 ;; esac

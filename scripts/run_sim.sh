@@ -25,7 +25,7 @@ while [ $# -gt 0 ]; do
 done
 case "$controller" in avic|classical) ;; *) echo "run_sim.sh: --controller avic|classical" >&2; exit 2 ;; esac
 case "$ik" in dls|dls-sa) ;; *) echo "run_sim.sh: --ik dls|dls-sa" >&2; exit 2 ;; esac
-[ -z "$duration" ] || duration="$(avic_seconds --duration "$duration")"
+[ -z "$duration" ] || duration="$(avic_duration "$scenario" "$duration")"
 
 export AVIC_RUN_DIR="${out:-$AVIC_ROOT/runs/sim-$scenario-$controller-$ik-$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$AVIC_RUN_DIR"

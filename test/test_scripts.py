@@ -6,9 +6,12 @@ import re
 import signal
 import time
 
+import pytest
+
 from ros_processes import REPO_ROOT
 
 SCRIPT = str(REPO_ROOT / "scripts" / "run_sim.sh")
+HW_SCRIPT = str(REPO_ROOT / "scripts" / "run_hw.sh")
 
 
 def _alive(pid: int) -> bool:
@@ -59,3 +62,32 @@ def test_bad_arguments_exit_2_with_the_reason():
                          (["--bogus"], "unknown option --bogus")):
         done = subprocess.run(["bash", SCRIPT, "flat", *args], capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and reason in done.stderr, (args, done.stderr)
+
+
+@pytest.mark.parametrize("script", [[SCRIPT], [HW_SCRIPT, "--emulate"]], ids=["run_sim", "run_hw"])
+@pytest.mark.parametrize("duration, reason", [
+    ("1e9", "--duration: 1e+09 s is past flat's longest meaningful run, 14.375 s (where its path leaves the "
+            "arm's reach, 0.574 m)"),
+    ("14.4", "--duration: 14.4 s is past flat's longest meaningful run, 14.375 s"),
+    ("inf", "--duration: must be a finite number of seconds > 0 (0: the scenario's duration_s, 10 s), got inf"),
+    ("nan", "got nan"),
+    ("-1", "got -1.0"),
+])
+def test_a_duration_past_the_path_or_not_finite_exits_2_before_starting_anything(script, duration, reason):
+    import subprocess
+
+    done = subprocess.run(["bash", script[0], "flat", "--duration", duration, *script[1:]], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and reason in done.stderr, done.stderr
+    assert "graph:" not in done.stderr  # refused before the ROS environment and any process
+
+
+def test_duration_zero_is_the_scenario_duration_in_the_scripts():
+    """run_sim.sh and run_hw.sh pass avic_duration's value as every node's stop_after_s."""
+    import subprocess
+
+    done = subprocess.run(["bash", "-c", f"source {REPO_ROOT}/scripts/graph.sh && avic_duration flat 0 "
+                           "&& avic_duration slope 0 && avic_duration flat 14.375 && avic_duration flat 1"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["10.000000000", "10.000000000", "14.375000000", "1.000000000"]
