@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import os
 import sys
 from dataclasses import dataclass
@@ -40,6 +41,9 @@ OPTIONAL = ("description", "robot")
 OPTIONAL_ROBOT_KEYS = (("arm", "com_m"), ("arm", "inertia_kg_m2"))
 # robot.yaml sections whose lists are per joint (checked against the arm's n at load).
 PER_JOINT_SECTIONS = ("friction", "servo")
+# The most control steps a run may have: a batch run keeps 324 bytes a step (RunLog, 3R arm),
+# so at most ~320 MB; at 1 ms, 1000 s, far beyond any shipped path (Scenario.max_duration_s).
+MAX_STEPS = 1_000_000
 
 
 class ScenarioError(ValueError):
@@ -81,8 +85,12 @@ def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise ScenarioError(f"override {pair!r} is not KEY=VALUE")
-        out[key.strip()] = yaml.safe_load(value)
+            raise ScenarioError(f"--set {pair!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ScenarioError(f"--set {pair!r}: the value is not YAML: "
+                                f"{getattr(exc, 'problem', None) or exc}") from None
     return out
 
 
@@ -125,6 +133,33 @@ class Scenario:
     @property
     def stiffness_values(self) -> tuple[float, ...]:
         return self.stiffness.k_e
+
+    @property
+    def max_duration_s(self) -> float:
+        """The longest meaningful run (s): until the contact point leaves the arm's reach
+        (_reach_end_s; flat, crack, burr ~14 s, slope ~34 s), at most MAX_STEPS steps. Past
+        it the stretched-out arm loses the surface (flat for 30 s: contact lost 50 %, 300 N
+        retracts, w down to 0.29 cm^2). The stiffness schedule bounds nothing: its last k_e
+        holds on."""
+        return min(_reach_end_s(self), (MAX_STEPS - 1) * self.control_period_s)
+
+    def run_duration(self, requested: float | None = None) -> float:
+        """The duration (s) of a run asked for `requested`: None or 0 mean duration_s; else
+        finite, > 0 and <= max_duration_s, or ValueError naming the limit."""
+        if requested is None or requested == 0:
+            return self.duration_s
+        if not math.isfinite(requested) or requested < 0:
+            raise ValueError(f"must be a finite number of seconds > 0 (0: the scenario's duration_s, "
+                             f"{self.duration_s:g} s), got {requested}")
+        limit = self.max_duration_s
+        if requested <= limit:
+            return float(requested)
+        if limit < _reach_end_s(self):
+            why = f"{MAX_STEPS:,} steps of {self.control_period_s:g} s, the most a run may have"
+        else:
+            why = f"where its path leaves the arm's reach, {_reach_m(self):.3f} m"
+        raise ValueError(f"{requested:g} s is past {self.name}'s longest meaningful run, "
+                         f"{math.floor(limit * 1e3) / 1e3:.3f} s ({why})")
 
 
 def load_scenario(name_or_path: str | os.PathLike,
@@ -267,12 +302,9 @@ class _Section:
             strict: bool = True) -> float:
         """A finite number, > low (>= low if not strict) and <= high."""
         value = self.raw(key)
-        if isinstance(value, bool):
+        if not _is_number(value):
             raise self.error(key, f"expected a number, got {value!r}")
-        try:
-            x = float(value)
-        except (TypeError, ValueError):
-            raise self.error(key, f"expected a number, got {value!r}") from None
+        x = float(value)
         if not math.isfinite(x):
             raise self.error(key, f"must be finite, got {value!r}")
         if low is not None and (x <= low if strict else x < low):
@@ -285,10 +317,9 @@ class _Section:
             scalar_ok: bool = False) -> np.ndarray:
         """A finite (n,) vector (a scalar is broadcast if scalar_ok), read-only."""
         value = self.raw(key)
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise self.error(key, f"expected {n} numbers ({what}), got {value!r}") from None
+        if not _numbers(value):
+            raise self.error(key, f"expected {n} numbers ({what}), got {value!r}")
+        arr = np.asarray(value, dtype=float)
         if scalar_ok and arr.ndim == 0:
             arr = np.full(n, float(arr))
         if arr.shape != (n,):
@@ -304,6 +335,56 @@ class _Section:
 
 def _count(value) -> int:
     return len(value) if isinstance(value, (list, tuple)) else 1
+
+
+def _reach_m(scenario: Scenario) -> float:
+    return float(np.sum(scenario.robot["arm"]["lengths_m"]))
+
+
+def _reach_end_s(scenario: Scenario) -> float:
+    """First t >= 0 at which the contact point leaves the arm's reach, |p(t)| = sum of the link
+    lengths (inf if never: a standing path). p(t) = start + velocity t, pushed along the inward
+    normal n by what the tool's depth ranges over: the penetration f_d / k_e (stiffest to
+    softest k_e) plus a crack's depth or minus a burr's height, taken all along the path
+    (conservative: the crack's end comes 0.2 s before the flat's). |p|^2 is convex in the
+    depth, so the two extreme depths bound every one between."""
+    reach = _reach_m(scenario)
+    start, velocity = scenario.trajectory["start_m"], scenario.trajectory["velocity_m_s"]
+    normal, surface = scenario.surface["normal"], scenario.surface
+    feature = surface.get("depth_m", 0.0) - surface.get("height_m", 0.0)
+    f_d, k_e = scenario.force["desired_N"], scenario.stiffness_values
+    end = math.inf
+    for depth in (min(feature, 0.0) + f_d / max(k_e), max(feature, 0.0) + f_d / min(k_e)):
+        p0 = start + depth * normal  # |p0 + v t|^2 = reach^2: a t^2 + 2 b t + c = 0, c < 0 inside
+        a, b, c = velocity @ velocity, p0 @ velocity, p0 @ p0 - reach ** 2
+        if c >= 0:
+            return 0.0
+        if a > 0:
+            end = min(end, (-b + math.sqrt(b * b - a * c)) / a)
+    return end
+
+
+def _is_number(value) -> bool:
+    """An int or a float as YAML gives them; not a bool, not a string such as "20"."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _numbers(value) -> bool:
+    """A number or a (nested) list of numbers (_is_number)."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers(v) for v in value)
+    return _is_number(value)
+
+
+def _check_numeric(path: Path, section: dict, prefix: str) -> None:
+    """Every value of a robot section is numbers (robot.yaml has no other kind of value); None
+    only where OPTIONAL_ROBOT_KEYS allows it (com_m, inertia_kg_m2: the thin-rod default)."""
+    for key, value in section.items():
+        dotted = f"{prefix}.{key}"
+        if isinstance(value, dict):
+            _check_numeric(path, value, dotted)
+        elif not (_numbers(value) or (value is None and tuple(dotted.split(".")[1:]) in OPTIONAL_ROBOT_KEYS)):
+            raise ScenarioError(f"{path}: {dotted}: expected numbers, got {value!r}")
 
 
 def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
@@ -375,14 +456,24 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
               "bias": sec.vec("bias", 6, "Fx, Fy, Fz, Tx, Ty, Tz"), "seed": seed,
               "rated_force_N": sec.num("rated_force_N", low=0.0), "cutoff_hz": cutoff}
 
-    return Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
-                    force, classical, avic, ik, sensor, robot, path, raw)
+    scenario = Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
+                        force, classical, avic, ik, sensor, robot, path, raw)
+    try:
+        scenario.run_duration(duration)
+    except ValueError as exc:
+        raise top.error("duration_s", str(exc)) from None
+    late = [t for t in stiffness.switch_times if t >= scenario.max_duration_s]
+    if late:
+        raise ScenarioError(f"{path}: stiffness.times_s: switch(es) at {late} s come after the longest "
+                            f"meaningful run, {scenario.max_duration_s:.3f} s (Scenario.max_duration_s)")
+    return scenario
 
 
 def _validate_robot(path: Path, data: dict) -> tuple[dict, int]:
     robot = data["robot"]
     if not isinstance(robot, dict):
         raise ScenarioError(f"{path}: robot: expected a mapping")
+    _check_numeric(path, robot, "robot")
     sec = _Section(path, robot.get("arm"), "robot.arm")
     lengths = sec.vec("lengths_m", _count(sec.raw("lengths_m")), "link lengths", low=0.0)
     n = lengths.size
