@@ -35,10 +35,6 @@ def flatten(d, prefix=""):
 
 @pytest.mark.parametrize("scenario,controller,ik", [("flat", "avic", "dls-sa"), ("crack", "classical", "dls")])
 def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, controller, ik):
-    from avic_sim.recording import run_log_from_mcap
-    from avic_sim.scenario import load_scenario
-    from avic_sim.simulator import run, run_metrics
-
     duration = 2.0
     mcap = tmp_path / "run.mcap"
     common = [f"scenario:={scenario}", f"stop_after_s:={duration}"]
@@ -74,7 +70,16 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
         decoded[m.topic] = decoded.get(m.topic, 0) + 1
     assert decoded == counts
 
-    ros = run_metrics(run_log_from_mcap(mcap))  # what `avic analyze` prints
+    assert_batch_metrics(mcap, scenario, controller, ik, duration)
+
+
+def assert_batch_metrics(mcap, scenario, controller, ik, duration):
+    """The metrics of the recorded run (what `avic analyze` prints) are the batch run's, to 1e-9."""
+    from avic_sim.recording import run_log_from_mcap
+    from avic_sim.scenario import load_scenario
+    from avic_sim.simulator import run, run_metrics
+
+    ros = run_metrics(run_log_from_mcap(mcap))
     batch = run_metrics(run(load_scenario(scenario), controller, ik, duration=duration, progress=False))
     fr, fb = dict(flatten(ros)), dict(flatten(batch))
     fr.pop("real_time_factor"), fb.pop("real_time_factor")
@@ -87,6 +92,54 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
             assert np.allclose(a, b, rtol=1e-9, atol=1e-12), (key, a, b)
         else:
             assert a == b, key
+
+
+def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_processes, ros_client, tmp_path):
+    """Observed on fresh clones: one finite /wrench (base_link) stamped one step ahead of /clock,
+    published while the graph ran, froze it for good (the controller stepped on it, then took
+    the real step as old; plant_sim resent forever). Now it is logged and dropped. Stamped 20
+    steps ahead here, the same case: this test sees /clock late when the host is loaded, and one
+    step ahead of a late clock can be the current step."""
+    from geometry_msgs.msg import WrenchStamped
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    from avic_control.nodes.messages import to_ns, wrench_stamped
+
+    duration, ahead_ns = 0.5, 20_000_000
+    mcap = tmp_path / "run.mcap"
+    common = ["scenario:=flat", f"stop_after_s:={duration}"]
+    intruder = ros_client.node.create_publisher(WrenchStamped, "/wrench", 10)
+    sent = []
+
+    def on_clock(msg):
+        ns = to_ns(msg.clock)
+        if not sent and ns >= 200_000_000:
+            intruder.publish(wrench_stamped(ns + ahead_ns, [0.0] * 6))
+            sent.append(ns)
+
+    ros_client.node.create_subscription(Clock, "/clock", on_clock, 1)  # the newest only
+    # plant_sim starts once it sees this subscriber too, i.e. once it has discovered this node
+    ros_client.node.create_subscription(String, "/impedance_controller/mode", lambda m: None, 10)
+    wait_for = '["/joint_states=3", "/ft_sensor/raw=2", "/wrench=2", "/commanded_pose=2", "/joint_command=2", ' \
+               '"/impedance_controller/mode=2"]'
+    procs = [start(ros_processes, "recorder", *common, f"output:={mcap}", "controller:=avic", "ik:=dls"),
+             start(ros_processes, "ft_sensor_driver", *common),
+             start(ros_processes, "impedance_controller", *common),
+             start(ros_processes, "ik_resolver", *common)]
+    deadline = time.monotonic() + 60
+    while intruder.get_subscription_count() < 2 and time.monotonic() < deadline:  # controller, recorder
+        _spin_for(ros_client, 0.1)
+    procs.append(start(ros_processes, "plant_sim", *common, f"wait_for:={wait_for}"))
+    deadline = time.monotonic() + 90
+    while procs[-1].running() and time.monotonic() < deadline:
+        ros_client.executor.spin_once(timeout_sec=0.05)
+    assert sent and sent[0] + ahead_ns < duration * 1e9, f"sent at {sent}: this test saw /clock too late"
+    for p in reversed(procs):
+        assert p.wait(60) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}"
+    assert f"dropped /wrench stamped {(sent[0] + ahead_ns) / 1e9:.6f} s: ahead of this node's clock" \
+        in procs[2].stderr(), procs[2].stderr()[-2000:]
+    assert_batch_metrics(mcap, "flat", "avic", "dls", duration)  # the real step was taken, the intruder's not
 
 
 def _client_pubsub(ros_client):
@@ -173,7 +226,9 @@ def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import JointState
 
-    from avic_control.nodes.messages import joint_state, pose_stamped
+    from rosgraph_msgs.msg import Clock
+
+    from avic_control.nodes.messages import joint_state, pose_stamped, to_time
 
     start(ros_processes, "ik_resolver", "stop_after_s:=-1.0")
     node = ros_client.node
@@ -182,6 +237,7 @@ def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.extend(s.message for s in m.status), 10)
     js = node.create_publisher(JointState, "/joint_states", 10)
     pose = node.create_publisher(PoseStamped, "/commanded_pose", 10)
+    clock = node.create_publisher(Clock, "/clock", 10)
     deadline = time.monotonic() + 30
     while pose.get_subscription_count() < 1 and time.monotonic() < deadline:
         _spin_for(ros_client, 0.1)
@@ -190,6 +246,8 @@ def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     _spin_for(ros_client, 0.1)
     pose.publish(pose_stamped(0, [0.165, 0.17]))
     _spin_for(ros_client, 0.3)
+    clock.publish(Clock(clock=to_time(200_000_000)))
+    _spin_for(ros_client, 0.05)
     pose.publish(pose_stamped(200_000_000, [0.166, 0.17]))  # the newest joint state is 0.2 s old
     _spin_for(ros_client, 0.5)
     assert len(cmds) == 2, cmds

@@ -8,6 +8,7 @@ from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import Bool
 
+from avic_control.nodes.lockstep import AHEAD, STALE, classify, drop_reason
 from avic_control.nodes.messages import PUBLISH_DEPTH, diagnostics
 from avic_control.nodes.runtime import ParameterError, ParamSpec, declare_parameters
 from diagnostic_msgs.msg import DiagnosticArray
@@ -53,6 +54,21 @@ class AvicNode(Node):
         self.finished = Future()
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.dropped = 0               # messages refused by stamp_verdict
+
+    def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
+        """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);
+        a stale one is logged (info), one ahead of the clock warned about, both throttled."""
+        clock_ns = self.get_clock().now().nanoseconds if clock_ns is None else clock_ns
+        verdict = classify(ns, answered_ns, clock_ns)
+        if verdict in (STALE, AHEAD):
+            self.dropped += 1
+            line = f"{drop_reason(topic, ns, verdict, answered_ns, clock_ns)} ({self.dropped} dropped so far)"
+            if verdict == AHEAD:  # two call sites: rclpy keeps one severity per site
+                self.get_logger().warn(line, throttle_duration_sec=1.0)
+            else:
+                self.get_logger().info(line, throttle_duration_sec=1.0)
+        return verdict
 
     def watch_ready(self, on_ready=None) -> dict:
         """{topic: False} for every `wait_ready` topic (WAIT_READY), updated with the Bool each

@@ -15,6 +15,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from avic_control.nodes.common import AvicNode
+from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import PUBLISH_DEPTH, joint_state, to_ns
 from avic_control.nodes.runtime import ParamSpec, run
 from avic_sim.loop import IK_METHODS, build_ik
@@ -63,10 +64,11 @@ class IkResolverNode(AvicNode):
 
     def on_pose(self, msg: PoseStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        if ns <= self.last_ns:
-            if ns == self.last_ns:
-                for pub, m in zip((self.pub, self.pub_w), self.last_msgs):
-                    pub.publish(m)
+        verdict = self.stamp_verdict("/commanded_pose", ns, self.last_ns)
+        if verdict == REPEAT:
+            for pub, m in zip((self.pub, self.pub_w), self.last_msgs):
+                pub.publish(m)
+        if verdict != NEW:
             return
         if not self.initialised:
             if ns not in self.js:

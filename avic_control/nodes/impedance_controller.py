@@ -17,6 +17,7 @@ from std_msgs.msg import String
 from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
 from avic_control.nodes.common import AvicNode
+from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import (PUBLISH_DEPTH, pose_stamped, to_ns, vector3_stamped, wrench_array,
                                          wrench_stamped)
 from avic_control.nodes.runtime import ParameterError, ParamSpec, run
@@ -81,14 +82,15 @@ class ImpedanceController(AvicNode):
 
     def on_wrench(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        if ns <= self.last_ns:
-            if ns == self.last_ns:
-                self.publish(self.outputs)  # a resent step: same answer, no new step
+        now = self.get_clock().now().nanoseconds
+        verdict = self.stamp_verdict("/wrench", ns, self.last_ns, now)
+        if verdict == REPEAT:
+            self.publish(self.outputs)  # a resent step: same answer, no new step
+        if verdict != NEW:
             return
         if self.ns0 is None:
             self.ns0 = ns
-        now = self.get_clock().now().nanoseconds
-        out = self.loop.step(seconds(ns - self.ns0), wrench_array(msg), seconds(max(now, ns) - self.ns0))
+        out = self.loop.step(seconds(ns - self.ns0), wrench_array(msg), seconds(now - self.ns0))
         if out.mode != self.mode and out.mode in ("hold", "retract"):
             self.get_logger().warn(f"{out.mode}: {out.reason}")
             self.report("warn" if out.mode == "hold" else "error", f"{out.mode}: {out.reason}",

@@ -26,6 +26,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avic_control.nodes.common import AvicNode
+from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import PUBLISH_DEPTH, to_ns, wrench_array, wrench_stamped
 from avic_control.nodes.runtime import ParamSpec, run
 from avic_sim.loop import build_processor, seconds
@@ -77,6 +78,9 @@ class FtSensorDriver(AvicNode):
 
     def on_joints(self, msg: JointState) -> None:
         ns = to_ns(msg.header.stamp)
+        # the netft backend steps on /joint_states (no raw topic): it answers a resent one
+        if self.answered(ns, "/joint_states", republish=self.netft is not None):
+            return
         self.angles[ns] = float(np.sum(msg.position))
         while len(self.angles) > PENDING:
             self.angles.popitem(last=False)
@@ -87,9 +91,7 @@ class FtSensorDriver(AvicNode):
 
     def on_raw(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        if ns <= self.last_ns:
-            if ns == self.last_ns and self.last_msg is not None:
-                self.pub.publish(self.last_msg)  # the plant resent this step
+        if self.answered(ns, "/ft_sensor/raw", republish=True):
             return
         raw = wrench_array(msg)
         if ns in self.angles:
@@ -99,9 +101,15 @@ class FtSensorDriver(AvicNode):
             while len(self.raws) > PENDING:
                 self.raws.popitem(last=False)
 
+    def answered(self, ns: int, topic: str, republish: bool) -> bool:
+        """True if the message stamped ns is not a new step (AvicNode.stamp_verdict): a resent
+        step is answered again from the cache if `republish`, any other is dropped."""
+        verdict = self.stamp_verdict(topic, ns, self.last_ns)
+        if verdict == REPEAT and republish and self.last_msg is not None:
+            self.pub.publish(self.last_msg)
+        return verdict != NEW
+
     def process(self, ns: int, raw: np.ndarray) -> None:
-        if ns <= self.last_ns:
-            return
         self.recent.append(raw)
         w = self.processor.process(seconds(ns), raw, self.angles[ns])
         st = self.processor.status
@@ -145,10 +153,6 @@ class FtSensorDriver(AvicNode):
         self.create_timer(1.0, self.report_netft)
 
     def on_netft_step(self, ns: int) -> None:
-        if ns <= self.last_ns:
-            if ns == self.last_ns and self.last_msg is not None:
-                self.pub.publish(self.last_msg)  # the bridge resent this step
-            return
         client = self.netft
         if client.fault is not None:
             self.netft_missing += 1
@@ -190,12 +194,6 @@ class FtSensorDriver(AvicNode):
 
 def main(args=None):
     return run(FtSensorDriver, args)
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
 from avic_control.nodes.common import WAIT_READY, AvicNode
+from avic_control.nodes.lockstep import NEW
 from avic_control.nodes.messages import PUBLISH_DEPTH, SENSOR_FRAME, joint_state, to_ns, to_time, wrench_stamped
 from avic_control.nodes.runtime import ParamSpec, run
 from rclpy.parameter import Parameter
@@ -153,15 +154,16 @@ class PlantSim(AvicNode):
         ns, now_ns = to_ns(msg.header.stamp), self.k * self.period_ns
         cmd = (np.array(msg.position), np.array(msg.velocity) if msg.velocity else None)
         if self.lockstep:
-            if ns != now_ns:
-                return  # a duplicate of an earlier step
+            # only step k's command: an earlier one is a duplicate, a later one no step of this run
+            if self.stamp_verdict("/joint_command", ns, now_ns - self.period_ns, now_ns) != NEW or ns != now_ns:
+                return
             if self.held:
                 self.command = cmd
             else:
                 self.advance(cmd)
             return
         # free-run: keep the newest command stamped at or before the current step
-        if ns > now_ns or ns <= self.command_ns:
+        if self.stamp_verdict("/joint_command", ns, self.command_ns, now_ns) != NEW:
             return
         if ns == now_ns:
             self.cycle_s.append(time.monotonic() - self.last_sent)  # publish of step k -> its command

@@ -1,0 +1,56 @@
+"""The lockstep protocol's bookkeeping, shared by the nodes (docs/topics.md); no ROS import.
+
+`classify` is every node's guard on an incoming stamp: a node answers each step once, so a
+message stamped for the step it answered last is a resend (answered again from the cache),
+and one stamped earlier, or ahead of the node's clock (/clock in lockstep), is dropped. A
+message that cannot be a step of the run (e.g. one step ahead, from another publisher) thus
+never takes the place of the step the plant waits for.
+
+`StepAnswers` keeps the newest stamp seen on each topic of the chain that answers a step, so
+the owner of the steps (plant_sim, servo_bridge) can name the node that went silent.
+"""
+from __future__ import annotations
+
+NEW, REPEAT, STALE, AHEAD = "new", "repeat", "stale", "ahead"
+
+CHAIN = (("/wrench", "ft_sensor_driver"), ("/commanded_pose", "impedance_controller"),
+         ("/joint_command", "ik_resolver"))
+"""The topics that answer step k, in order, each with the node that publishes it."""
+
+
+def classify(ns: int, answered_ns: int, clock_ns: int | None) -> str:
+    """REPEAT if ns is the step answered last, STALE if earlier, AHEAD if later than clock_ns
+    (None: no clock to compare with), else NEW."""
+    if ns == answered_ns:
+        return REPEAT
+    if ns < answered_ns:
+        return STALE
+    if clock_ns is not None and ns > clock_ns:
+        return AHEAD
+    return NEW
+
+
+def drop_reason(topic: str, ns: int, verdict: str, answered_ns: int, clock_ns: int | None) -> str:
+    """One line for a dropped message (verdict STALE or AHEAD)."""
+    if verdict == AHEAD:
+        return (f"dropped {topic} stamped {ns / 1e9:.6f} s: ahead of this node's clock "
+                f"({(clock_ns or 0) / 1e9:.6f} s; with use_sim_time the clock is /clock)")
+    return f"dropped {topic} stamped {ns / 1e9:.6f} s: the step of {answered_ns / 1e9:.6f} s is answered already"
+
+
+class StepAnswers:
+    """The newest stamp seen on each CHAIN topic."""
+
+    def __init__(self) -> None:
+        self.newest = {topic: -1 for topic, _ in CHAIN}
+
+    def saw(self, topic: str, ns: int) -> None:
+        if ns > self.newest[topic]:
+            self.newest[topic] = ns
+
+    def silent(self, ns: int) -> str:
+        """The first answer to the step stamped ns that never came, and whose it is."""
+        topic, node = next(((t, n) for t, n in CHAIN if self.newest[t] < ns), CHAIN[-1])
+        newest = self.newest[topic]
+        seen = f"newest {newest / 1e9:.6f} s" if newest >= 0 else "none yet"
+        return f"no {topic} stamped {ns / 1e9:.6f} s ({seen}): {node} went silent"

@@ -1,0 +1,28 @@
+"""avic_control.nodes.lockstep: the stamp guard of every node and who went silent."""
+from avic_control.nodes.lockstep import AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
+
+MS = 1_000_000
+
+
+def test_classify_a_stamp_against_the_step_answered_last_and_the_clock():
+    assert classify(5 * MS, 4 * MS, 5 * MS) == NEW
+    assert classify(4 * MS, 4 * MS, 5 * MS) == REPEAT      # a resent step: answered from the cache
+    assert classify(3 * MS, 4 * MS, 5 * MS) == STALE
+    assert classify(6 * MS, 4 * MS, 5 * MS) == AHEAD       # no step of this run yet
+    assert classify(0, -1, 0) == NEW                       # step 0, nothing answered, clock at 0
+    assert classify(9 * MS, 4 * MS, None) == NEW           # no clock to compare with
+    assert "ahead of this node's clock (0.005000 s" in drop_reason("/wrench", 6 * MS, AHEAD, 4 * MS, 5 * MS)
+    assert "0.004000 s is answered already" in drop_reason("/wrench", 3 * MS, STALE, 4 * MS, 5 * MS)
+
+
+def test_step_answers_name_the_first_silent_node_of_the_chain():
+    answers = StepAnswers()
+    assert answers.silent(0) == "no /wrench stamped 0.000000 s (none yet): ft_sensor_driver went silent"
+    for topic in ("/wrench", "/commanded_pose", "/joint_command"):
+        answers.saw(topic, 2 * MS)
+    answers.saw("/wrench", 3 * MS)
+    answers.saw("/wrench", 1 * MS)                          # older: the newest stays
+    assert answers.silent(3 * MS) == ("no /commanded_pose stamped 0.003000 s (newest 0.002000 s): "
+                                      "impedance_controller went silent")
+    answers.saw("/commanded_pose", 3 * MS)
+    assert answers.silent(3 * MS).endswith("ik_resolver went silent")
