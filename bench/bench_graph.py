@@ -64,7 +64,7 @@ MODULES = {"recorder": "avic_sim.nodes.recorder", "ft_sensor_driver": "avic_hw_b
            "ik_resolver": "avic_control.nodes.ik_resolver", "plant_sim": "avic_sim.nodes.plant_sim"}
 SHORT = {"plant_sim": "plant", "ft_sensor_driver": "ft", "impedance_controller": "imp", "ik_resolver": "ik",
          "recorder": "rec"}
-NO_RECORDER_WAIT = '["/joint_states=2", "/ft_sensor/raw=1", "/wrench=1", "/commanded_pose=1", "/joint_command=1"]'
+NO_RECORDER_WAIT = '["/joint_states=2", "/ft_sensor/raw=1", "/wrench=2", "/commanded_pose=2", "/joint_command=1"]'
 RUNS = ("lockstep", "lockstep-norec", "lockstep-idlerec", "freerun", "freerun-norec", "ring", "ring+rec", "ring-1cpu")
 RING_VARIANTS = {
     "ring": [("typed, 4 proc", {}), ("raw CDR, 4 proc", {"raw": True}),

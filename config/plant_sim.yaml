@@ -6,8 +6,10 @@ plant_sim:
     stop_after_s: 0.0          # 0: the scenario's duration
     lockstep: true             # false: free-run on the wall clock (deadline misses counted)
     resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time
-    # Start once the graph is complete: subscribers per topic, recorder included (TOPIC=COUNT).
-    wait_for: ["/joint_states=3", "/ft_sensor/raw=2", "/wrench=2", "/commanded_pose=2", "/joint_command=2",
+    max_resends: 25            # lockstep: a step unanswered after this many resends (5 s) fails the run
+    # Start once the graph is complete: subscribers per topic, recorder and plant_sim's own included
+    # (TOPIC=COUNT; plant_sim watches /wrench and /commanded_pose to name a node that goes silent).
+    wait_for: ["/joint_states=3", "/ft_sensor/raw=2", "/wrench=3", "/commanded_pose=3", "/joint_command=2",
                "/impedance_controller/mode=1"]
     wait_ready: ["/recorder/ready"]  # hold at step 0 until the recorder has it on every topic ([""]: none)
     settle_s: 0.5              # then this much wall time for the last endpoint matches

@@ -1,5 +1,5 @@
 """avic_control.nodes.lockstep: the stamp guard of every node and who went silent."""
-from avic_control.nodes.lockstep import AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
+from avic_control.nodes.lockstep import AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason, unanswered
 
 MS = 1_000_000
 
@@ -22,7 +22,9 @@ def test_step_answers_name_the_first_silent_node_of_the_chain():
         answers.saw(topic, 2 * MS)
     answers.saw("/wrench", 3 * MS)
     answers.saw("/wrench", 1 * MS)                          # older: the newest stays
-    assert answers.silent(3 * MS) == ("no /commanded_pose stamped 0.003000 s (newest 0.002000 s): "
+    assert answers.silent(3 * MS) == ("no /commanded_pose stamped 0.003000 s after the /wrench (newest 0.002000 s): "
                                       "impedance_controller went silent")
     answers.saw("/commanded_pose", 3 * MS)
-    assert answers.silent(3 * MS).endswith("ik_resolver went silent")
+    assert unanswered(3, 3 * MS, 25, 0.2, answers) == (
+        "step 3 (0.003000 s) unanswered after 25 resends (5 s): no /joint_command stamped 0.003000 s after the "
+        "/commanded_pose (newest 0.002000 s): ik_resolver went silent")

@@ -121,7 +121,7 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
     ros_client.node.create_subscription(Clock, "/clock", on_clock, 1)  # the newest only
     # plant_sim starts once it sees this subscriber too, i.e. once it has discovered this node
     ros_client.node.create_subscription(String, "/impedance_controller/mode", lambda m: None, 10)
-    wait_for = '["/joint_states=3", "/ft_sensor/raw=2", "/wrench=2", "/commanded_pose=2", "/joint_command=2", ' \
+    wait_for = '["/joint_states=3", "/ft_sensor/raw=2", "/wrench=3", "/commanded_pose=3", "/joint_command=2", ' \
                '"/impedance_controller/mode=2"]'
     procs = [start(ros_processes, "recorder", *common, f"output:={mcap}", "controller:=avic", "ik:=dls"),
              start(ros_processes, "ft_sensor_driver", *common),
@@ -140,6 +140,32 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
     assert f"dropped /wrench stamped {(sent[0] + ahead_ns) / 1e9:.6f} s: ahead of this node's clock" \
         in procs[2].stderr(), procs[2].stderr()[-2000:]
     assert_batch_metrics(mcap, "flat", "avic", "dls", duration)  # the real step was taken, the intruder's not
+
+
+def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
+    """Observed: an unanswered lockstep step made plant_sim resend every 0.2 s without limit. A
+    controller that is alive but silent (SIGSTOP) now fails the run after max_resends resends,
+    and the reason names it."""
+    import os
+    import re
+    import signal
+
+    common = ["scenario:=flat", "stop_after_s:=10.0"]
+    rec = start(ros_processes, "recorder", *common, f"output:={tmp_path / 'run.mcap'}")
+    start(ros_processes, "ft_sensor_driver", *common)
+    ctrl = start(ros_processes, "impedance_controller", *common)
+    start(ros_processes, "ik_resolver", *common)
+    plant = start(ros_processes, "plant_sim", *common, "max_resends:=5")
+    rec.wait_for_output(r"ready$", 60, stream="stderr")
+    time.sleep(0.5)
+    os.kill(ctrl.pid, signal.SIGSTOP)
+    try:
+        assert plant.wait(30) == 1, plant.stderr()[-2000:]
+    finally:
+        os.kill(ctrl.pid, signal.SIGCONT)
+    assert re.search(r"plant_sim: error: StepUnanswered: step \d+ \([\d.]+ s\) unanswered after 5 resends \(1 s\): "
+                     r"no /commanded_pose stamped [\d.]+ s after the /wrench \(newest [\d.]+ s\): "
+                     r"impedance_controller went silent$", plant.stderr(), re.M), plant.stderr()[-2000:]
 
 
 def _client_pubsub(ros_client):

@@ -7,7 +7,8 @@ message that cannot be a step of the run (e.g. one step ahead, from another publ
 never takes the place of the step the plant waits for.
 
 `StepAnswers` keeps the newest stamp seen on each topic of the chain that answers a step, so
-the owner of the steps (plant_sim, servo_bridge) can name the node that went silent.
+the owner of the steps (plant_sim, servo_bridge) can name the node that went silent when a
+step stays unanswered after `max_resends` resends (StepUnanswered: the run fails).
 """
 from __future__ import annotations
 
@@ -50,7 +51,19 @@ class StepAnswers:
 
     def silent(self, ns: int) -> str:
         """The first answer to the step stamped ns that never came, and whose it is."""
-        topic, node = next(((t, n) for t, n in CHAIN if self.newest[t] < ns), CHAIN[-1])
+        i = next((i for i, (t, _) in enumerate(CHAIN) if self.newest[t] < ns), len(CHAIN) - 1)
+        topic, node = CHAIN[i]
         newest = self.newest[topic]
         seen = f"newest {newest / 1e9:.6f} s" if newest >= 0 else "none yet"
-        return f"no {topic} stamped {ns / 1e9:.6f} s ({seen}): {node} went silent"
+        after = f" after the {CHAIN[i - 1][0]}" if i else ""
+        return f"no {topic} stamped {ns / 1e9:.6f} s{after} ({seen}): {node} went silent"
+
+
+class StepUnanswered(RuntimeError):
+    """A lockstep step still unanswered after max_resends resends: the run fails."""
+
+
+def unanswered(k: int, ns: int, resends: int, resend_s: float, answers: StepAnswers) -> str:
+    """The one-line reason of a StepUnanswered."""
+    return (f"step {k} ({ns / 1e9:.6f} s) unanswered after {resends} resends ({resends * resend_s:g} s): "
+            f"{answers.silent(ns)}")

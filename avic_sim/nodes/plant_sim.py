@@ -3,9 +3,11 @@
 Publishes /clock, /joint_states and /ft_sensor/raw for step k and integrates to k+1 with the
 /joint_command stamped t_k. Lockstep (default): it waits for that command, so the run is
 deterministic; it resends step k every `resend_timeout_s` of wall time while waiting (a lost
-message cannot deadlock the loop). Free-run: it steps on the wall clock every control period
-with the newest command and counts a deadline miss when the command for the step it
-published has not arrived in time.
+message cannot deadlock the loop), and fails (exit code 1) when step k is still unanswered
+after `max_resends` resends, naming the node that went silent: it watches the newest stamp on
+/wrench and /commanded_pose too (raw, the stamp only). Free-run: it steps on the wall clock
+every control period with the newest command and counts a deadline miss when the command for
+the step it published has not arrived in time.
 """
 from __future__ import annotations
 
@@ -15,15 +17,16 @@ import time
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
-from geometry_msgs.msg import WrenchStamped
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
 from avic_control.nodes.common import WAIT_READY, AvicNode
-from avic_control.nodes.lockstep import NEW
+from avic_control.nodes.lockstep import NEW, StepAnswers, StepUnanswered, unanswered
 from avic_control.nodes.messages import PUBLISH_DEPTH, SENSOR_FRAME, joint_state, to_ns, to_time, wrench_stamped
 from avic_control.nodes.runtime import ParamSpec, run
 from rclpy.parameter import Parameter
 from avic_sim.loop import build_plant, build_sensor, period_ns, seconds
+from avic_sim.recording import stamp_ns
 
 def _wait_for_ok(items):
     """TOPIC=COUNT items"""
@@ -38,7 +41,9 @@ SPECS = [
               "(deterministic); false: step on the wall clock (free-run)", read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0)),
-    ParamSpec("wait_for", Parameter.Type.STRING_ARRAY, ["/joint_states=2", "/wrench=1", "/commanded_pose=1"],
+    ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
+              "many resends (the error names the node that went silent)", range=(1, 1_000_000)),
+    ParamSpec("wait_for", Parameter.Type.STRING_ARRAY, ["/joint_states=2", "/wrench=2", "/commanded_pose=2"],
               "start once each topic has this many subscribers in the graph (TOPIC=COUNT), then "
               "settle_s more", validator=_wait_for_ok),
     WAIT_READY,
@@ -62,6 +67,10 @@ class PlantSim(AvicNode):
         self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
         self.pub_raw = self.create_publisher(WrenchStamped, "/ft_sensor/raw", PUBLISH_DEPTH)
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
+        self.answers = StepAnswers()
+        for topic, kind in (("/wrench", WrenchStamped), ("/commanded_pose", PoseStamped)):
+            self.create_subscription(kind, topic, lambda data, t=topic: self.answers.saw(t, stamp_ns(data)), 10,
+                                     raw=True)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.k = 0
         self.started = False
@@ -71,6 +80,7 @@ class PlantSim(AvicNode):
         self.deadline_misses = 0
         self.cycle_s = []
         self.resends = 0
+        self.step_resends = 0        # of step k
         self._t_start = time.monotonic()
         self._ready_at = None
         self._run_start = None
@@ -145,13 +155,21 @@ class PlantSim(AvicNode):
             return
         if self.started and not self.finished.done() and (self.lockstep or self.held) and \
                 time.monotonic() - self.last_sent > self.params["resend_timeout_s"]:
+            if self.lockstep and not self.held and self.step_resends >= self.params["max_resends"]:
+                reason = unanswered(self.k, self.k * self.period_ns, self.step_resends,
+                                    self.params["resend_timeout_s"], self.answers)
+                self.report("error", reason, self.summary(), self.k * self.period_ns)
+                self.finished.set_exception(StepUnanswered(reason))  # run() prints it, exit code 1
+                return
             self.resends += 1
+            self.step_resends += not self.held
             self.send()
 
     def on_command(self, msg: JointState) -> None:
         if not self.started:
             return
         ns, now_ns = to_ns(msg.header.stamp), self.k * self.period_ns
+        self.answers.saw("/joint_command", ns)
         cmd = (np.array(msg.position), np.array(msg.velocity) if msg.velocity else None)
         if self.lockstep:
             # only step k's command: an earlier one is a duplicate, a later one no step of this run
@@ -189,6 +207,7 @@ class PlantSim(AvicNode):
         self.plant.step(*cmd)
         self.last_command, self.command = cmd, None
         self.k += 1
+        self.step_resends = 0
         if self.complete:
             self._run_end = time.monotonic()
             self.report("ok", "run complete", self.summary(), (self.k - 1) * self.period_ns)
