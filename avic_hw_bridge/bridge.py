@@ -38,6 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from avic_control.nodes.lockstep import StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.epos4 import DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
@@ -306,8 +307,10 @@ class BridgeLoop:
 
     timing 'free-run': cycles on the monotonic clock, stamps are the wall clock (ns since the
     epoch) at the SYNC. 'lockstep' (emulated drives only): cycle k+1 starts when the command
-    stamped t_k has arrived (or after command_timeout_s, when the watchdog acts), stamps are
-    k x period from 0, and `on_clock` is called with each stamp (the node publishes /clock).
+    stamped like the newest joint state (t_k) has arrived, stamps are k x period from 0, and
+    `on_clock` is called with each stamp (the node publishes /clock). While it waits, step k is
+    resent every resend_s; after max_resends resends the loop ends with `failed` a
+    lockstep.StepUnanswered naming the silent node (from `answers`, a lockstep.StepAnswers).
     on_state(stamp_ns, q, qd, effort): a joint state sampled at that cycle's SYNC.
     on_event(level, message, values): bridge transitions and EMCYs (for /diagnostics).
     steps (lockstep): run steps 0..steps-1 as plant_sim does - the loop ends once the command
@@ -317,7 +320,8 @@ class BridgeLoop:
     """
 
     def __init__(self, bridge: Bridge, bus, *, timing: str = "free-run", feedback_timeout_s: float | None = None,
-                 on_state=None, on_event=None, on_clock=None, resend_s: float = 0.2, steps: int | None = None, gate=None):
+                 on_state=None, on_event=None, on_clock=None, resend_s: float = 0.2, max_resends: int = 25,
+                 answers: StepAnswers | None = None, steps: int | None = None, gate=None):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
         self.bridge = bridge
@@ -329,13 +333,12 @@ class BridgeLoop:
             # (0.5 s: a loaded 2-core machine stalls the emulator's process for 100s of ms)
             feedback_timeout_s = 0.8 * self.period if timing == "free-run" else max(0.8 * self.period, 0.5)
         self.feedback_timeout_s = feedback_timeout_s
-        # lockstep: the longest wall time one step waits for its command before going on (the
-        # watchdog then counts in steps, i.e. sim time: the plant does not move while waiting)
-        self.lockstep_wait_s = max(bridge.cfg.command_timeout_s, 5 * resend_s)
         self.on_state = on_state or (lambda *a: None)
         self.on_event = on_event or (lambda *a: None)
         self.on_clock = on_clock or (lambda ns: None)
         self.resend_s = resend_s
+        self.max_resends = max_resends
+        self.answers = answers or StepAnswers()
         self.steps = steps if timing == "lockstep" else None
         self.completed = threading.Event()
         self.gate = gate or (lambda: True)
@@ -367,6 +370,16 @@ class BridgeLoop:
     def now(self) -> float:
         """The bridge's time (s): monotonic in free-run, the step's sim time in lockstep."""
         return time.monotonic() if self.timing == "free-run" else self.stamp_ns * 1e-9
+
+    @property
+    def published_ns(self) -> int:
+        """The stamp of the newest joint state sent to on_state (-1: none yet)."""
+        return self._last_state[0] if self._last_state is not None else -1
+
+    @property
+    def command_ns(self) -> int:
+        """The stamp of the newest command (-1: none yet)."""
+        return self._cmd_stamp
 
     def set_command(self, stamp_ns: int, q, qd) -> None:
         with self._cmd:
@@ -406,6 +419,9 @@ class BridgeLoop:
                 if self._stop.is_set():
                     break
                 self.cycle()
+        except StepUnanswered as exc:  # the graph went silent: reported, the owner ends the run
+            self.failed = exc
+            self.on_event("error", str(exc), {})
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc
             try:
@@ -414,11 +430,13 @@ class BridgeLoop:
                 raise
 
     def _wait_lockstep(self) -> None:
-        if self.k == 0 or self._last_state is None:
+        """Wait for the command stamped like the newest joint state, resending that state; at
+        step 0 without a limit until gate(), else StepUnanswered after max_resends resends."""
+        if self._last_state is None:
             return
-        deadline = time.monotonic() + self.lockstep_wait_s
+        want = self._last_state[0]
         last_resend = time.monotonic()
-        want = (self.k - 1) * self.period_ns
+        resends = 0
         with self._cmd:
             # ENABLING too: the graph answers those steps as well, so every stamp gets its command
             while not self._stop.is_set() and self.bridge.state in LOCKSTEP_STATES and self._pending_reset is None:
@@ -426,13 +444,15 @@ class BridgeLoop:
                 if self._cmd_stamp >= want and not held:
                     break
                 now = time.monotonic()
-                if now >= deadline and not held:
-                    return
                 if now - last_resend > self.resend_s:
-                    self.on_clock(self._last_state[0])  # lost message: resend step k-1
+                    if resends >= self.max_resends and not held:
+                        raise StepUnanswered(unanswered(want // self.period_ns, want, resends, self.resend_s,
+                                                        self.answers))
+                    self.on_clock(want)  # lost message: resend the step
                     self.on_state(*self._last_state)
                     last_resend = now
-                self._cmd.wait(0.01 if held else min(deadline - now, 0.01))
+                    resends += not held
+                self._cmd.wait(0.01)
         if self.bridge.state not in LOCKSTEP_STATES:
             time.sleep(self.period)
 

@@ -2,8 +2,9 @@
 
 For tests and bench/bench_bridge.py (no ROS): `with EmulatedRig("epos4") as rig:` builds the
 scenario's emulated arm behind drives of the profile, the bridge side (Hardware, configured),
-and a BridgeLoop whose joint states are kept in `rig.states`. `rig.follow(fn)` feeds
-commands q(t) = fn(t, q0) at the control rate from a thread, as ik_resolver would.
+and a BridgeLoop (more arguments in `loop_kw`) whose joint states are kept in `rig.states`.
+`rig.follow(fn)` feeds commands q(t) = fn(t, q0) at the control rate from a thread, as
+ik_resolver would.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ _channels = itertools.count()
 
 class EmulatedRig:
     def __init__(self, profile: str = "epos4", scenario: str = "flat", *, timing: str = "free-run",
-                 start: bool = True, **drive_kw):
+                 start: bool = True, loop_kw: dict | None = None, **drive_kw):
         from avic_sim.scenario import load_scenario
 
         self.scenario = load_scenario(scenario)
@@ -38,7 +39,8 @@ class EmulatedRig:
         self._follower = None
         try:
             self.hw = Hardware(self.cfg, can.Bus(interface="virtual", channel=self.channel)).configure()
-            self.loop = self.hw.make_loop(timing=timing, on_state=self._on_state, on_event=self._on_event)
+            self.loop = self.hw.make_loop(timing=timing, on_state=self._on_state, on_event=self._on_event,
+                                          **(loop_kw or {}))
             if start:
                 self.loop.start()
         except BaseException:

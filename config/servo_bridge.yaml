@@ -21,5 +21,7 @@ servo_bridge:
     heartbeat_timeout_s: 0.25  # a silent drive quick-stops the others
     following_error_rad: 0.1
     timing: free-run           # lockstep only with emulated drives (scripts/run_hw.sh --emulate)
+    resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time
+    max_resends: 25            # lockstep: a step unanswered after this many resends (5 s) fails the run
     expected_subscribers: 2    # /joint_states subscribers before the first SYNC
     wait_ready: ["/recorder/ready"]  # the recorder has matched every publisher ([""]: no recorder)

@@ -103,3 +103,32 @@ def test_single_bad_frames_are_rejected_counted_and_ridden_through(rig):
         # plausibility checks (state, position jump) and faults; truncated ones are counted
         assert diag["rx_invalid"] == 2, diag
         assert rig.bridge.state == "FAULT" and "drive 1" in rig.bridge.status()["faults"]
+
+
+def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_silent_node():
+    """Observed: a lockstep step that is never answered did not end servo_bridge's loop (it went
+    on without the command after a few resends). Now the loop ends after max_resends resends
+    with the reason: here the controller answers no more from 50 ms on."""
+    from avic_control.nodes.lockstep import StepUnanswered
+
+    ms = 1_000_000
+    with EmulatedRig("epos4", timing="lockstep", start=False, loop_kw={"resend_s": 0.02, "max_resends": 5}) as rig:
+        loop, answers = rig.loop, rig.loop.answers
+
+        def upstream(ns, q, qd, effort):    # the graph: every step answered until 50 ms
+            rig.states.append((ns, q, qd, effort))
+            answers.saw("/wrench", ns)
+            if ns < 50 * ms and ns > loop.command_ns:
+                answers.saw("/commanded_pose", ns)
+                answers.saw("/joint_command", ns)
+                loop.set_command(ns, q, None)
+
+        loop.on_state = upstream
+        loop.start()
+        assert rig.wait_for(lambda: loop.failed is not None, 5.0), (loop.k, rig.bridge.status())
+        assert isinstance(loop.failed, StepUnanswered)
+        reason = ("step 50 (0.050000 s) unanswered after 5 resends (0.1 s): no /commanded_pose stamped 0.050000 s "
+                  "after the /wrench (newest 0.049000 s): impedance_controller went silent")
+        assert str(loop.failed) == reason and ("error", reason) in rig.events
+        assert [s[0] for s in rig.states].count(50 * ms) == 6      # sent once, resent 5 times
+        assert loop.k == 51 and not loop.completed.is_set()

@@ -6,11 +6,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from std_msgs.msg import Bool
 
-from avic_control.nodes.lockstep import AHEAD, STALE, classify, drop_reason
+from avic_control.nodes.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classify, drop_reason
 from avic_control.nodes.messages import PUBLISH_DEPTH, diagnostics
 from avic_control.nodes.runtime import ParameterError, ParamSpec, declare_parameters
+from avic_sim.recording import stamp_ns
 from diagnostic_msgs.msg import DiagnosticArray
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
@@ -83,6 +85,14 @@ class AvicNode(Node):
         for topic in ready:
             self.create_subscription(Bool, topic, lambda m, t=topic: update(m, t), LATCHED)
         return ready
+
+    def watch_answers(self) -> StepAnswers:
+        """A lockstep.StepAnswers kept up to date from raw subscriptions to the chain's /wrench and
+        /commanded_pose (their stamps only); the owner of the steps adds /joint_command itself."""
+        answers = StepAnswers()
+        for (topic, _), kind in zip(CHAIN, (WrenchStamped, PoseStamped)):
+            self.create_subscription(kind, topic, lambda data, t=topic: answers.saw(t, stamp_ns(data)), 10, raw=True)
+        return answers
 
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:
         ns = self.get_clock().now().nanoseconds if ns is None else ns

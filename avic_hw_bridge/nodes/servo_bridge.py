@@ -13,8 +13,12 @@ plant_sim publishes. Stamps:
   from the first step;
 - timing `lockstep` (emulated drives only: the emulator steps its plant per SYNC): t_k =
   k x period from 0 and /clock is published, so the graph runs on sim time as with plant_sim;
-  step k+1's SYNC waits for the /joint_command stamped t_k (at most command_timeout_s, then
-  the watchdog acts); step k is resent every `resend_timeout_s` while waiting.
+  step k+1's SYNC waits for the /joint_command stamped t_k; step k is resent every
+  `resend_timeout_s` while waiting, and after `max_resends` resends the run fails (exit code
+  1) naming the node that went silent (the bridge watches the stamps of /wrench and
+  /commanded_pose, as plant_sim does).
+A /joint_command stamped ahead of the newest joint state, or older than the newest command,
+is logged and dropped (avic_control.nodes.lockstep).
 The bridge itself never waits on ROS in free-run: it runs in its own thread at the control
 rate and uses the newest command.
 
@@ -32,6 +36,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avic_control.nodes.common import WAIT_READY, AvicNode
+from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import PUBLISH_DEPTH, joint_names, joint_state, to_ns, to_time
 from avic_control.nodes.runtime import ParameterError, ParamSpec, run
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
@@ -81,6 +86,8 @@ SPECS = [
               choices=("free-run", "lockstep"), read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
+    ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
+              "many resends (the error names the node that went silent)", range=(1, 1_000_000), read_only=True),
     ParamSpec("expected_subscribers", int, 2, "start once /joint_states has this many subscribers", range=(0, 100)),
     WAIT_READY,
     ParamSpec("discovery_timeout_s", float, 30.0, "give up if the graph is not complete by then", range=(0.1, 600.0)),
@@ -114,8 +121,10 @@ class ServoBridge(AvicNode):
         self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH) if self.lockstep else None
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
         self.create_service(Trigger, "~/reset", self.on_reset)
+        self.answers = self.watch_answers()
         self.hw = open_drive_bus(bus_cfg, drive)          # configures the drives (SDO, PDO, NMT)
-        self.loop = self.hw.make_loop(timing=p["timing"], resend_s=p["resend_timeout_s"], steps=self.steps,
+        self.loop = self.hw.make_loop(timing=p["timing"], resend_s=p["resend_timeout_s"],
+                                      max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event,
                                       on_clock=self.on_clock if self.lockstep else None)
@@ -172,6 +181,9 @@ class ServoBridge(AvicNode):
 
     # --- ROS side -------------------------------------------------------------------
     def check_end(self) -> None:
+        if self.loop.failed is not None and not self.finished.done():
+            self.finished.set_exception(self.loop.failed)   # the drives are quick-stopped by close()
+            return
         if self.ending:
             return
         if self.lockstep:   # the loop ran the steps plant_sim would and stopped
@@ -184,7 +196,10 @@ class ServoBridge(AvicNode):
         if msg.name and list(msg.name) != self.names:
             self.loop.bridge.counters.rejected += 1
             return
-        self.loop.set_command(to_ns(msg.header.stamp), msg.position, msg.velocity)
+        ns = to_ns(msg.header.stamp)
+        self.answers.saw("/joint_command", ns)
+        if self.stamp_verdict("/joint_command", ns, self.loop.command_ns, self.loop.published_ns) in (NEW, REPEAT):
+            self.loop.set_command(ns, msg.position, msg.velocity)
 
     def on_reset(self, request, response):
         response.success, response.message = self.loop.reset()
@@ -192,9 +207,6 @@ class ServoBridge(AvicNode):
         return response
 
     def report_status(self) -> None:
-        if self.loop.failed is not None and not self.finished.done():
-            self.finished.set_exception(self.loop.failed)   # the drives were quick-stopped by close()
-            return
         st = self.loop.bridge.status()
         level = {"FAULT": "error", "QUICK_STOP": "error"}.get(st["state"], "ok")
         self.report(level, st["state"], {**st, **self.hw.bus.diagnostics(), **self.hw.timing(self.loop),

@@ -17,16 +17,15 @@ import time
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
-from geometry_msgs.msg import PoseStamped, WrenchStamped
+from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
 from avic_control.nodes.common import WAIT_READY, AvicNode
-from avic_control.nodes.lockstep import NEW, StepAnswers, StepUnanswered, unanswered
+from avic_control.nodes.lockstep import NEW, StepUnanswered, unanswered
 from avic_control.nodes.messages import PUBLISH_DEPTH, SENSOR_FRAME, joint_state, to_ns, to_time, wrench_stamped
 from avic_control.nodes.runtime import ParamSpec, run
 from rclpy.parameter import Parameter
 from avic_sim.loop import build_plant, build_sensor, period_ns, seconds
-from avic_sim.recording import stamp_ns
 
 def _wait_for_ok(items):
     """TOPIC=COUNT items"""
@@ -67,10 +66,7 @@ class PlantSim(AvicNode):
         self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
         self.pub_raw = self.create_publisher(WrenchStamped, "/ft_sensor/raw", PUBLISH_DEPTH)
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
-        self.answers = StepAnswers()
-        for topic, kind in (("/wrench", WrenchStamped), ("/commanded_pose", PoseStamped)):
-            self.create_subscription(kind, topic, lambda data, t=topic: self.answers.saw(t, stamp_ns(data)), 10,
-                                     raw=True)
+        self.answers = self.watch_answers()
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.k = 0
         self.started = False
