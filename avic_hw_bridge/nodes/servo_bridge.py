@@ -129,6 +129,7 @@ class ServoBridge(AvicNode):
                                       on_state=self.on_state, on_event=self.on_event,
                                       on_clock=self.on_clock if self.lockstep else None)
         self.ns0 = None
+        self.started = False
         self.ending = False
         self.latest_ns = None
         self.published = 0
@@ -141,6 +142,8 @@ class ServoBridge(AvicNode):
         self.get_logger().info(f"{drive.profile} drives configured on {bus_cfg.interface}:{bus_cfg.channel}")
 
     def try_start(self) -> None:
+        if self.started:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
+            return
         ready = (self.pub_js.get_subscription_count() >= self.params["expected_subscribers"]
                  and (self.sub_cmd.get_publisher_count() >= 1 or self.params["expected_subscribers"] == 0)
                  and (self.lockstep or all(self.ready.values())))   # lockstep: the loop holds step 0
@@ -152,7 +155,8 @@ class ServoBridge(AvicNode):
                                         f"{[t for t, ok in self.ready.items() if not ok]}")
                 self.finished.set_result(1)
             return
-        self.destroy_timer(self.discovery)
+        self.started = True
+        self.discovery.cancel()
         self.loop.start()
         self.get_logger().info(f"running ({self.params['timing']})")
 

@@ -91,6 +91,8 @@ class PlantSim(AvicNode):
         publisher (then settle_s more). The plant stays at step 0, resending it, until every
         `wait_ready` topic said true: the recorder says so once it has received step 0 on every
         topic, i.e. once every pairwise match the plant cannot see is proven."""
+        if self.started:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
+            return
         counts = {item.partition("=")[0]: int(item.partition("=")[2]) for item in self.params["wait_for"]}
         short = {t: f"{self.count_subscribers(t)}/{c}" for t, c in counts.items() if self.count_subscribers(t) < c}
         if self.sub_cmd.get_publisher_count() < 1:
@@ -105,8 +107,8 @@ class PlantSim(AvicNode):
             self._ready_at = time.monotonic()
         if time.monotonic() - self._ready_at < self.params["settle_s"]:
             return
-        self.destroy_timer(self.discovery)
         self.started = True
+        self.discovery.cancel()
         self._run_start = time.monotonic()
         self.get_logger().info(f"graph complete; running {self.scenario.name} for {self.steps or 'unlimited'} steps "
                                f"({'lockstep' if self.lockstep else 'free-run'})")

@@ -92,6 +92,7 @@ class Recorder(AvicNode):
         self._started = time.monotonic()
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.05, self.writer.flush_if_due, clock=wall)
+        self.ready_sent = False
         self.ready_timer = self.create_timer(0.02, self.check_ready, clock=wall)
         self.last_rx = None            # monotonic time of the newest message, once ready
         self.create_timer(0.5, self.check_idle, clock=wall)
@@ -119,6 +120,8 @@ class Recorder(AvicNode):
         """Ready once every `require` topic is received (or matched) and the parameters of every
         node up by then have arrived (asked now, not during the run: new service clients open
         transport connections, which can stall this process for a third of a second)."""
+        if self.ready_sent:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
+            return
         require = self.params["require"]
         if self.params["ready_on"] == "received":
             ok = all(t in self.received for t in require)
@@ -134,7 +137,8 @@ class Recorder(AvicNode):
             return
         if waiting:
             self.get_logger().warn(f"no parameters from {waiting} within {PARAMETERS_TIMEOUT_S:g} s")
-        self.destroy_timer(self.ready_timer)
+        self.ready_sent = True
+        self.ready_timer.cancel()
         self.last_rx = time.monotonic()
         self.pub_ready.publish(Bool(data=True))
         self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}, parameters of "
