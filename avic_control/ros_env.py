@@ -135,6 +135,8 @@ def ros_environment(domain_id: int | None = None, base: Mapping[str, str] = os.e
     env = dict(base)
     if domain_id is None:
         inherited = env.get("ROS_DOMAIN_ID", "").strip()
+        if inherited and not inherited.isdigit():
+            raise ValueError(f"ROS_DOMAIN_ID {inherited!r} is not a domain id (an integer 0..{MAX_DOMAIN_ID})")
         domain_id = int(inherited) if inherited else free_domain_id()
     if isinstance(domain_id, bool) or not isinstance(domain_id, int):
         raise ValueError(f"ROS domain id must be an int, got {domain_id!r}")

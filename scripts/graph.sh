@@ -1,20 +1,66 @@
 # Shared by run_sim.sh and run_hw.sh (sourced): start avic nodes as processes, stop them by PID.
 # Each node runs `ros2 run avic <exe>` when a ros2 CLI exists (a Jazzy install after colcon
 # build), else the entry point installed in the venv. Logs go to $AVIC_RUN_DIR/<exe>.log.
+# A run ends when its owner (plant_sim or servo_bridge) ends, or as soon as any node fails: the
+# node that failed first is named once (pid, exit status or signal, the end of its log) and
+# the others, stopped by the script, are reported as stopped.
 
 AVIC_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 AVIC_VENV="${AVIC_VENV:-$AVIC_ROOT/.venv}"
 AVIC_PIDS=()
 AVIC_NAMES=()
+AVIC_FAILURE=""           # "NAME (pid PID): REASON" of the node that failed first
+declare -A AVIC_STATUS=()   # pid -> exit status, once reaped
+declare -A AVIC_STOPPED=()  # pid -> 1 if the script stopped it
 
-avic_ros_environment() {
-  # Loopback-only Fast DDS profile, LOCALHOST discovery, a fresh domain id (avic_control.ros_env).
-  eval "$("$AVIC_VENV/bin/python" -c '
-import shlex
-from avic_control.ros_env import ros_environment
-for k, v in ros_environment(None, {}).items():
-    print(f"export {k}={shlex.quote(v)}")')"
-  echo "graph: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery LOCALHOST, profile $FASTRTPS_DEFAULT_PROFILES_FILE" >&2
+# Slowest lockstep real-time factor measured on the 2-core development machine (bench_graph
+# 0.17-0.37, run_hw.sh --emulate ~0.22); a run's deadline allows AVIC_RATE_MARGIN times slower,
+# plus AVIC_STARTUP_S for start-up (discovery and the recorder's readiness, 30 s each at most).
+# Each can be set in the environment (e.g. a slower machine).
+AVIC_SLOWEST_RTF="${AVIC_SLOWEST_RTF:-0.17}"
+AVIC_RATE_MARGIN="${AVIC_RATE_MARGIN:-4}"
+AVIC_STARTUP_S="${AVIC_STARTUP_S:-90}"
+
+avic_ros_environment() {  # avic_ros_environment [--new]: loopback Fast DDS profile, LOCALHOST discovery
+  # (avic_control.ros_env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
+  # free one. --new (the scripts: a graph of their own) refuses a set domain that is in use.
+  local out
+  out="$("$AVIC_VENV/bin/python" - "$@" <<'EOF'
+import os, shlex, sys
+from avic_control.ros_env import domain_in_use, ros_environment
+given = os.environ.get("ROS_DOMAIN_ID", "").strip()
+try:
+    env = ros_environment(None, os.environ)
+except ValueError as exc:
+    sys.exit(f"graph: error: {exc}")
+domain = int(env["ROS_DOMAIN_ID"])
+if given and "--new" in sys.argv[1:] and domain_in_use(domain):
+    sys.exit(f"graph: error: ROS_DOMAIN_ID={domain} is in use on this host (another graph?); unset "
+             "ROS_DOMAIN_ID for a free one")
+for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE",
+          "FASTDDS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION"):
+    print(f"export {k}={shlex.quote(env[k])}")
+for k in set(os.environ) - set(env):
+    print(f"unset {k}")
+print(f"AVIC_DOMAIN_FROM={shlex.quote('from the environment' if given else 'a free one')}")
+EOF
+)" || return 2
+  eval "$out"
+  echo "graph: ROS_DOMAIN_ID=$ROS_DOMAIN_ID ($AVIC_DOMAIN_FROM), discovery LOCALHOST," \
+       "profile $FASTRTPS_DEFAULT_PROFILES_FILE" >&2
+}
+
+avic_deadline() {  # avic_deadline SCENARIO [DURATION_S]: wall seconds the run's owner gets to end
+  "$AVIC_VENV/bin/python" - "$1" "${2:-}" "$AVIC_SLOWEST_RTF" "$AVIC_RATE_MARGIN" "$AVIC_STARTUP_S" <<'EOF'
+import math, sys
+from avic_sim.scenario import load_scenario
+scenario, duration, rtf, margin, startup = sys.argv[1:]
+try:
+    duration = float(duration) if duration else load_scenario(scenario).duration_s
+except ValueError as exc:
+    sys.exit(f"graph: error: {exc}")
+print(math.ceil(float(startup) + duration * float(margin) / float(rtf)))
+EOF
 }
 
 avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the background
@@ -36,41 +82,91 @@ avic_start() {  # avic_start EXE [ros args...]: one node with config/EXE.yaml, t
   avic_spawn "$exe" --ros-args --params-file "$AVIC_ROOT/config/$exe.yaml" "$@"
 }
 
-avic_stop_all() {  # SIGTERM our own PIDs, then SIGKILL what is left after 5 s
-  local pid
-  for pid in "${AVIC_PIDS[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
-  for _ in $(seq 50); do
-    local alive=0
-    for pid in "${AVIC_PIDS[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
-    [ "$alive" = 0 ] && return 0
-    sleep 0.1
-  done
-  for pid in "${AVIC_PIDS[@]}"; do kill -KILL "$pid" 2>/dev/null || true; done
+avic_name() {  # avic_name PID: the executable started as PID
+  local i
+  for i in "${!AVIC_PIDS[@]}"; do [ "${AVIC_PIDS[$i]}" = "$1" ] && { echo "${AVIC_NAMES[$i]}"; return; }; done
 }
-
-declare -A AVIC_STATUS=()
 
 avic_reap() {  # avic_reap PID: wait for it once, remember its exit status
   if [ -z "${AVIC_STATUS[$1]+x}" ]; then
     local rc=0
-    wait "$1" || rc=$?
+    wait "$1" 2>/dev/null || rc=$?
     AVIC_STATUS[$1]=$rc
   fi
   return "${AVIC_STATUS[$1]}"
 }
 
-avic_wait_pid() {  # avic_wait_pid PID TIMEOUT_S: its exit status, 124 on timeout, 1 as soon as
-  local pid="$1" deadline=$((SECONDS + $2)) other   # another of our nodes has failed
-  while kill -0 "$pid" 2>/dev/null; do
+avic_status_text() {  # avic_status_text RC: "exit status RC" or "killed by SIGNAME"
+  if [ "$1" -gt 128 ] && kill -l "$(($1 - 128))" >/dev/null 2>&1; then
+    echo "killed by SIG$(kill -l "$(($1 - 128))")"
+  else
+    echo "exit status $1"
+  fi
+}
+
+avic_fail() {  # avic_fail PID REASON: name the first node that failed, with the end of its log
+  [ -z "$AVIC_FAILURE" ] || return 0
+  local name log
+  name="$(avic_name "$1")"
+  log="$AVIC_RUN_DIR/$name.log"
+  AVIC_FAILURE="$name (pid $1): $2"
+  if [ -s "$log" ]; then
+    echo "graph: $name (pid $1) failed first: $2; the end of $log:" >&2
+    tail -n 5 "$log" | sed 's/^/graph:   | /' >&2
+  else
+    echo "graph: $name (pid $1) failed first: $2; its log $log is empty" >&2
+  fi
+}
+
+avic_wait_pid() {  # avic_wait_pid PID TIMEOUT_S: wait for PID to end; its exit status, 124 on timeout,
+  # 1 as soon as another of our nodes has failed. A failed node is named (avic_fail).
+  local pid="$1" deadline=$((SECONDS + $2)) other rc
+  while kill -0 "$pid" 2>/dev/null && [ -z "${AVIC_STATUS[$pid]+x}" ]; do
     [ "$SECONDS" -ge "$deadline" ] && return 124
     for other in "${AVIC_PIDS[@]}"; do
-      if [ "$other" != "$pid" ] && ! kill -0 "$other" 2>/dev/null; then
-        avic_reap "$other" || { echo "graph: pid $other failed" >&2; return 1; }
+      if [ "$other" != "$pid" ] && [ -z "${AVIC_STOPPED[$other]+x}" ] && ! kill -0 "$other" 2>/dev/null; then
+        rc=0; avic_reap "$other" || rc=$?
+        [ "$rc" = 0 ] || { avic_fail "$other" "$(avic_status_text "$rc")"; return 1; }
       fi
     done
     sleep 0.1
   done
-  avic_reap "$pid"
+  rc=0; avic_reap "$pid" || rc=$?
+  [ "$rc" = 0 ] || avic_fail "$pid" "$(avic_status_text "$rc")"
+  return "$rc"
+}
+
+avic_wait_owner() {  # avic_wait_owner PID TIMEOUT_S: the run's owner; 0 if it ended well, else 1
+  # (the node that failed first named; an owner past its deadline is one)
+  local rc=0
+  avic_wait_pid "$1" "$2" || rc=$?
+  [ "$rc" = 124 ] && avic_fail "$1" "still running after its deadline of $2 s (scenario duration at a real-time \
+factor of $AVIC_SLOWEST_RTF / $AVIC_RATE_MARGIN, plus $AVIC_STARTUP_S s of start-up)"
+  [ "$rc" = 0 ]
+}
+
+avic_stop_all() {  # SIGTERM our own PIDs still running, then SIGKILL what is left after 5 s
+  local pid stopped=""
+  for pid in "${AVIC_PIDS[@]}"; do
+    if [ -z "${AVIC_STATUS[$pid]+x}" ] && kill -0 "$pid" 2>/dev/null; then
+      AVIC_STOPPED[$pid]=1
+      stopped+="${stopped:+, }$(avic_name "$pid") (pid $pid)"
+      kill -TERM "$pid" 2>/dev/null || true
+    fi
+  done
+  [ -n "$stopped" ] || return 0
+  echo "graph: stopped $stopped" >&2
+  for _ in $(seq 50); do
+    local alive=0
+    for pid in "${!AVIC_STOPPED[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
+    [ "$alive" = 0 ] && return 0
+    sleep 0.1
+  done
+  for pid in "${!AVIC_STOPPED[@]}"; do
+    kill -0 "$pid" 2>/dev/null && { echo "graph: $(avic_name "$pid") (pid $pid) ignored SIGTERM for 5 s: SIGKILL" >&2;
+                                    kill -KILL "$pid" 2>/dev/null || true; }
+  done
+  return 0
 }
 
 avic_seconds() {  # avic_seconds NAME VALUE: VALUE as a ROS double (1 -> 1.0); exit 2 if not a number
@@ -83,18 +179,18 @@ avic_seconds() {  # avic_seconds NAME VALUE: VALUE as a ROS double (1 -> 1.0); e
 avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owner ended, each other node
   # gets TIMEOUT_S to end on its own (it does when the last step reached it); one that has not
   # (a free-run node whose last step was lost) is stopped with SIGTERM, which ends it cleanly.
-  # Returns 1 if a node failed.
-  local timeout="$1" i pid rc failed=0; shift
+  # Returns 1 if a node failed (named by avic_fail).
+  local timeout="$1" i pid rc; shift
   for i in "${!AVIC_PIDS[@]}"; do
     pid="${AVIC_PIDS[$i]}"
     [[ " $* " == *" $pid "* ]] && continue
     rc=0; avic_wait_pid "$pid" "$timeout" || rc=$?
     if [ "$rc" = 124 ]; then
       echo "graph: ${AVIC_NAMES[$i]} had not ended ${timeout} s after the run; stopping it" >&2
+      AVIC_STOPPED[$pid]=1
       kill -TERM "$pid" 2>/dev/null || true
       rc=0; avic_wait_pid "$pid" 10 || rc=$?
     fi
-    [ "$rc" = 0 ] || { echo "graph: ${AVIC_NAMES[$i]} failed (status $rc)" >&2; failed=1; }
+    [ "$rc" = 0 ] || return 1
   done
-  return "$failed"
 }

@@ -5,13 +5,15 @@
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
 #                     [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
-#                     [--netft-host IP] [--params-file EXTRA.yaml]
+#                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
 # e.g. pcan PCAN_USBBUS1), --netft-host the sensor; timing free-run (wall clock).
 # --emulate also starts drive_emulator: emulated drives on a python-can udp_multicast bus in the
 # interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
-# timing lockstep by default (sim time, /clock from servo_bridge).
-# Stops every process it started (by PID) at the end or on Ctrl-C. Node parameters:
+# timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable) is passed
+# to it (a fault S seconds after the first SYNC, e.g. heartbeat_loss@3:joint=1).
+# Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g.
+# servo_bridge on a latched drive fault) ends the run at once, exit 1, naming it. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -19,7 +21,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
-interface="" channel="" netft_host="" extra_params=""
+interface="" channel="" netft_host="" extra_params="" inject=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --controller) controller="$2"; shift 2 ;;
@@ -33,8 +35,9 @@ while [ $# -gt 0 ]; do
     --interface) interface="$2"; shift 2 ;;
     --channel) channel="$2"; shift 2 ;;
     --netft-host) netft_host="$2"; shift 2 ;;
+    --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
-    -h|--help) sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -45,6 +48,9 @@ case "$ik" in dls|dls-sa) ;; *) echo "run_hw.sh: --ik dls|dls-sa" >&2; exit 2 ;;
 case "$profile" in epos4|myrio) ;; *) echo "run_hw.sh: --profile epos4|myrio" >&2; exit 2 ;; esac
 [ -n "$timing" ] || { [ "$emulate" = 1 ] && timing=lockstep || timing=free-run; }
 case "$timing" in free-run|lockstep) ;; *) echo "run_hw.sh: --timing free-run|lockstep" >&2; exit 2 ;; esac
+if [ "${#inject[@]}" -gt 0 ] && [ "$emulate" = 0 ]; then
+  echo "run_hw.sh: --inject needs emulated drives (--emulate)" >&2; exit 2
+fi
 if [ "$timing" = lockstep ] && [ "$emulate" = 0 ]; then
   echo "run_hw.sh: lockstep needs emulated drives (--emulate); real drives run free-run" >&2; exit 2
 fi
@@ -52,7 +58,8 @@ fi
 export AVIC_RUN_DIR="${out:-$AVIC_ROOT/runs/hw-$scenario-$controller-$ik-$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$AVIC_RUN_DIR"
 AVIC_RUN_DIR="$(cd "$AVIC_RUN_DIR" && pwd)"
-avic_ros_environment
+avic_ros_environment --new || exit 2
+deadline="$(avic_deadline "$scenario" "$duration")" || exit 2
 trap 'echo "run_hw.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
 trap avic_stop_all EXIT
 
@@ -123,7 +130,7 @@ echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on $
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
 if [ "$emulate" = 1 ]; then
   avic_spawn drive_emulator --scenario "$scenario" --profile "$profile" --interface "$interface" \
-    --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog"
+    --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" "${inject[@]}"
   for _ in $(seq 400); do grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break; sleep 0.05; done
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
@@ -136,13 +143,15 @@ avic_start servo_bridge "${ros_args[@]}"
 bridge_pid="${AVIC_PIDS[-1]}"
 
 status=0
-avic_wait_pid "$bridge_pid" 3600 || status=$?
 skip=("$bridge_pid"); [ "$emulate" = 1 ] && skip+=("${AVIC_PIDS[0]}")   # the emulator runs until stopped
-avic_wait_rest 15 "${skip[@]}" || { [ "$status" = 0 ] && status=1; }
+if avic_wait_owner "$bridge_pid" "$deadline"; then
+  avic_wait_rest 15 "${skip[@]}" || status=1
+else
+  status=1     # e.g. a latched drive fault: servo_bridge quick-stopped the drives and exited 1
+fi
 avic_stop_all
 if [ "$status" != 0 ]; then
-  echo "run_hw.sh: a node failed (status $status); logs in $AVIC_RUN_DIR" >&2
-  tail -n 5 "$AVIC_RUN_DIR"/*.log >&2 || true
+  echo "run_hw.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
 done_line="$(grep -h "done: " "$AVIC_RUN_DIR/servo_bridge.log" | tail -n 1 | sed 's/^.*done: //')"

@@ -4,6 +4,9 @@
 #                      [--out DIR] [--json]
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
 # its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C.
+# The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
+# from the duration (graph.sh avic_deadline); the line before the exit names the node that
+# failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.
 # The metrics come from the recording, computed by the same code as `avic sim`.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -18,7 +21,7 @@ while [ $# -gt 0 ]; do
     --duration) duration="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --json) json=1; shift ;;
-    -h|--help) sed -n '2,8p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
     -*) echo "run_sim.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -30,7 +33,8 @@ case "$ik" in dls|dls-sa) ;; *) echo "run_sim.sh: --ik dls|dls-sa" >&2; exit 2 ;
 export AVIC_RUN_DIR="${out:-$AVIC_ROOT/runs/sim-$scenario-$controller-$ik-$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$AVIC_RUN_DIR"
 AVIC_RUN_DIR="$(cd "$AVIC_RUN_DIR" && pwd)"
-avic_ros_environment
+avic_ros_environment --new || exit 2
+deadline="$(avic_deadline "$scenario" "$duration")" || exit 2
 trap 'echo "run_sim.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
 
 common=(-p "scenario:=$scenario")
@@ -44,12 +48,14 @@ avic_start plant_sim "${common[@]}"
 plant_pid="${AVIC_PIDS[-1]}"
 
 status=0
-avic_wait_pid "$plant_pid" 3600 || status=$?
-avic_wait_rest 15 "$plant_pid" || { [ "$status" = 0 ] && status=1; }
+if avic_wait_owner "$plant_pid" "$deadline"; then
+  avic_wait_rest 15 "$plant_pid" || status=1
+else
+  status=1
+fi
 avic_stop_all
 if [ "$status" != 0 ]; then
-  echo "run_sim.sh: a node failed (status $status); logs in $AVIC_RUN_DIR" >&2
-  tail -n 5 "$AVIC_RUN_DIR"/*.log >&2 || true
+  echo "run_sim.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
 if [ "$json" = 1 ]; then

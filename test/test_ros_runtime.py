@@ -40,6 +40,9 @@ def test_ros_environment_domain_choice():
     for bad in (-1, 233, 1.5):
         with pytest.raises(ValueError):
             ros_environment(bad, {})
+    for bad in ("abc", "-1", "233"):
+        with pytest.raises(ValueError, match="domain id"):
+            ros_environment(None, {"ROS_DOMAIN_ID": bad})
 
 
 def test_profile_is_loopback_only():

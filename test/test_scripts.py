@@ -4,6 +4,7 @@ import math
 import os
 import re
 import signal
+import sys
 import time
 
 from ros_processes import REPO_ROOT
@@ -59,3 +60,76 @@ def test_bad_arguments_exit_2_with_the_reason():
                          (["--bogus"], "unknown option --bogus")):
         done = subprocess.run(["bash", SCRIPT, "flat", *args], capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and reason in done.stderr, (args, done.stderr)
+
+
+def _started(script) -> dict:
+    return {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())}
+
+
+def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_processes, tmp_path):
+    """Observed: kill -9 of ik_resolver during run_sim.sh made the script print `recorder failed`,
+    `ft_sensor_driver failed` and `impedance_controller failed` for nodes that were alive until it
+    stopped them. It names the node that failed first; the others are reported as stopped."""
+    from avic_sim.recording import is_complete
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(out)])
+    script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
+    deadline = time.monotonic() + 60
+    while "ready" not in (out / "recorder.log").read_text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)  # running
+    pids = _started(script)
+    os.kill(pids["ik_resolver"], signal.SIGKILL)
+    assert script.wait(60) == 1, script.stderr()[-3000:]
+    err = script.stderr()
+    ik = f"ik_resolver (pid {pids['ik_resolver']})"
+    assert f"graph: {ik} failed first: killed by SIGKILL" in err, err[-3000:]
+    assert re.findall(r"^graph: (.*) failed", err, re.M) == [ik]
+    assert re.search(r"^graph: stopped (.*)$", err, re.M).group(1) == ", ".join(
+        f"{name} (pid {pids[name]})" for name in ("recorder", "ft_sensor_driver", "impedance_controller", "plant_sim"))
+    assert err.splitlines()[-1] == f"run_sim.sh: the run failed: {ik}: killed by SIGKILL; logs in {out}"
+    assert is_complete(out / "run.mcap")  # the recorder, stopped, closed its file
+    assert not any(map(_alive, pids.values()))
+
+
+def test_the_deadline_comes_from_the_duration(ros_processes, tmp_path):
+    """The run's deadline was a fixed 3600 s. It is the start-up allowance plus the duration at
+    the slowest measured lockstep rate with margin; a plant past it fails the run, named."""
+    import subprocess
+
+    def deadline(*args, **env):
+        return subprocess.run(["bash", "-c", f'source {REPO_ROOT}/scripts/graph.sh && avic_deadline "$@"', "-",
+                               *args], capture_output=True, text=True, env={**os.environ, **env}, timeout=60)
+
+    assert deadline("flat").stdout == f"{math.ceil(90 + 10.0 * 4 / 0.17)}\n"        # flat: 10 s
+    assert deadline("flat", "1.0").stdout == f"{math.ceil(90 + 1.0 * 4 / 0.17)}\n"
+    assert deadline("flat", "1.0", AVIC_STARTUP_S="0", AVIC_SLOWEST_RTF="100").stdout == "1\n"
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--duration", "1", "--out", str(out)],
+                                 extra_env={"AVIC_STARTUP_S": "0", "AVIC_SLOWEST_RTF": "100"})
+    assert script.wait(60) == 1, script.stderr()[-3000:]
+    plant = f"plant_sim (pid {_started(script)['plant_sim']})"
+    assert f"graph: {plant} failed first: still running after its deadline of 1 s" in script.stderr()
+
+
+def test_a_second_shell_joins_the_graph_by_its_domain_id(ros_processes, tmp_path):
+    """Sourcing graph.sh always drew a new domain, so a second shell could not join a running
+    graph. A ROS_DOMAIN_ID already set is honoured (the test's, here): a second shell with it
+    hears the run's /clock, and a second run_sim.sh refuses that domain while it is in use."""
+    domain = ros_processes.domain_id
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(tmp_path / "run")])
+    script.wait_for_output(rf"graph: ROS_DOMAIN_ID={domain} \(from the environment\)", 60.0, stream="stderr")
+    script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
+    listen = ("from rosgraph_msgs.msg import Clock\nimport rclpy\nrclpy.init()\nnode = rclpy.create_node('joiner')\n"
+              "got = []\nnode.create_subscription(Clock, '/clock', got.append, 10)\n"
+              "while len(got) < 10:\n    rclpy.spin_once(node, timeout_sec=1.0)\nprint('heard the clock')\n")
+    joiner = ros_processes.start("joiner", ["bash", "-c", f"source {REPO_ROOT}/scripts/graph.sh && "
+                                            f"avic_ros_environment && exec {sys.executable} -c \"$0\"", listen])
+    assert joiner.wait(60) == 0 and "heard the clock" in joiner.stdout(), joiner.stderr()[-2000:]
+    second = ros_processes.start("run_sim2", ["bash", SCRIPT, "flat", "--out", str(tmp_path / "run2")])
+    assert second.wait(60) == 2, second.stderr()[-2000:]
+    assert f"ROS_DOMAIN_ID={domain} is in use on this host" in second.stderr()
+    script.signal(signal.SIGINT)
+    assert script.wait(30) == 130
