@@ -59,6 +59,8 @@ TRANSITIONS = {
 ACTIONS = {"INIT": "disable", "ENABLING": "fault_reset", "RUNNING": "run", "QUICK_STOP": "quick_stop",
            "FAULT": "quick_stop", "STOPPED": "quick_stop"}
 SAFE_DRIVE_STATES = ("quick_stop", "fault", "disabled")
+LATCHED_STATES = ("FAULT", "QUICK_STOP")
+"""Left only by reset(); the servo_bridge node ends the run in either (end_on_fault)."""
 MAX_LATCHED = 16
 
 
@@ -261,6 +263,12 @@ class Bridge:
         self._entered = now
         self.events.append((level, message, nxt))
 
+    def latched(self) -> str | None:
+        """'STATE: causes' while latched (LATCHED_STATES), else None."""
+        if self.state not in LATCHED_STATES:
+            return None
+        return f"{self.state}: {'; '.join(self.faults) or 'command watchdog'}"
+
     def pop_events(self) -> list[tuple[str, str, str]]:
         out, self.events = self.events, []
         return out
@@ -276,8 +284,12 @@ class Bridge:
 def safe(bridge: Bridge, feedback: list[DriveFeedback]) -> bool:
     """The safe state after a fault: the bridge latched (FAULT or QUICK_STOP) and every drive
     that answers is quick-stopped, faulted or disabled (a silent drive is not answering)."""
-    return bridge.state in ("FAULT", "QUICK_STOP") and all(
+    return bridge.state in LATCHED_STATES and all(
         fb.state in SAFE_DRIVE_STATES for fb in feedback if fb.alive and fb.fresh)
+
+
+class HardwareFault(RuntimeError):
+    """A latched fault that ended the run (the drives are quick-stopped)."""
 
 
 @dataclass
@@ -482,7 +494,8 @@ class BridgeLoop:
         self.bus.send(out.targets, out.velocities, out.actions)
         t_sync = time.monotonic()
         self.on_clock(self.stamp_ns)
-        ok = self.bus.wait_feedback(self.feedback_timeout_s)
+        # latched: no step to wait for, and stop() must not wait for a silent drive's time-out
+        ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period)
         t_fb = time.monotonic()
         self._feedback = self.bus.feedback(t_fb)
         if ok:

@@ -19,6 +19,7 @@ servo_bridge:
     command_timeout_s: 0.05    # watchdog: quick stop after 50 ms without /joint_command
     heartbeat_ms: 50
     heartbeat_timeout_s: 0.25  # a silent drive quick-stops the others
+    end_on_fault: true         # a latched fault ends the run (exit 1); false: latched until ~/reset
     following_error_rad: 0.1
     timing: free-run           # lockstep only with emulated drives (scripts/run_hw.sh --emulate)
     resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time

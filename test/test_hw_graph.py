@@ -18,11 +18,14 @@ Once the transient has decayed (t >= 0.6 s of the 1 s run) the two force traces 
 manipulability mean to 0.1 %.
 """
 import json
+import re
 
 import numpy as np
 import pytest
 
 from ros_processes import REPO_ROOT
+
+RUN_HW = str(REPO_ROOT / "scripts" / "run_hw.sh")
 
 DURATION_S = 1.0
 
@@ -34,7 +37,7 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"
-    script = ros_processes.start("run_hw", ["bash", str(REPO_ROOT / "scripts" / "run_hw.sh"), "flat", "--emulate",
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate",
                                             "--profile", profile, "--duration", str(DURATION_S), "--json",
                                             "--out", str(out)])
     assert script.wait(180) == 0, script.stderr()[-3000:]
@@ -65,3 +68,37 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     assert m_hw["manipulability"]["mean"] == pytest.approx(m_b["manipulability"]["mean"], rel=1e-3)
     assert abs(m_hw["force"]["max_N"] - m_b["force"]["max_N"]) < 2.0
     assert m_hw["contact_lost_fraction"] == 0.0
+
+
+def _log_time(log: str, pattern: str) -> float:
+    """The wall time (s) of the first ROS log line matching pattern."""
+    return float(re.search(r"^\[\w+\] \[(\d+\.\d+)\] " + pattern, log, re.M).group(1))
+
+
+@pytest.mark.parametrize("joint", [1, 2])
+def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_path, joint):
+    """Observed: `drive_emulator --inject heartbeat_loss@3:joint=1` (or joint=2) under `run_hw.sh
+    --emulate flat --duration 5`: `drive 1 silent (heartbeat lost)` reached /diagnostics, then
+    nothing more happened and the script never exited. Now servo_bridge quick-stops the drives
+    and exits 1, the script stops the other nodes and the recorder closes its file, within 1 s."""
+    from avic_sim.recording import is_complete, iter_messages, read_metadata
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "5", "--inject",
+                                            f"heartbeat_loss@3:joint={joint}", "--out", str(out)])
+    assert script.wait(120) == 1, script.stderr()[-3000:]
+    err = script.stderr()
+    pids = dict(re.findall(r"started (\w+) \(pid (\d+)\)", err))
+    cause = f"FAULT: drive {joint} silent (heartbeat lost)"
+    assert err.splitlines()[-1] == f"run_hw.sh: the run failed: servo_bridge (pid {pids['servo_bridge']}): " \
+                                   f"exit status 1; logs in {out}", err[-3000:]
+    assert f"servo_bridge: error: HardwareFault: {cause}; drives quick-stopped" in err
+    stopped = re.search(r"^graph: stopped (.*)$", err, re.M).group(1)
+    assert stopped == ", ".join(f"{name} (pid {pids[name]})" for name in (
+        "drive_emulator", "recorder", "ft_sensor_driver", "impedance_controller", "ik_resolver"))
+    latched = _log_time((out / "servo_bridge.log").read_text(), rf"\[servo_bridge\]: drive {joint} silent")
+    closed = _log_time((out / "recorder.log").read_text(), r"\[recorder\]: wrote ")
+    assert 0 < closed - latched < 1.0, closed - latched
+    assert is_complete(out / "run.mcap") and "steps_missing" in read_metadata(out / "run.mcap")["avic_run_end"]
+    recorded = [s.message for m in iter_messages(out / "run.mcap", topics=["/diagnostics"]) for s in m.message.status]
+    assert f"drive {joint} silent (heartbeat lost)" in recorded, recorded[-10:]

@@ -22,8 +22,12 @@ is logged and dropped (avic_control.nodes.lockstep).
 The bridge itself never waits on ROS in free-run: it runs in its own thread at the control
 rate and uses the newest command.
 
-~/reset (std_srvs/Trigger) clears latched faults and re-enables; transitions, EMCYs (code,
-register, text) and faults go to /diagnostics at once, a status summary every second.
+A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives are
+quick-stopped, the fault goes to /diagnostics, and the node exits 1 FAULT_LINGER_S later with
+the cause (the scripts then stop the other nodes; the recorder closes its file). With
+`end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which clears latched
+faults and re-enables. Transitions, EMCYs (code, register, text) and faults go to
+/diagnostics at once, a status summary every second.
 """
 from __future__ import annotations
 
@@ -39,7 +43,12 @@ from avic_control.nodes.common import WAIT_READY, AvicNode
 from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import PUBLISH_DEPTH, joint_names, joint_state, to_ns, to_time
 from avic_control.nodes.runtime import ParameterError, ParamSpec, run
+from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
+
+FAULT_LINGER_S = 0.2
+"""Wall time between a latched fault and the node's end: its /diagnostics, published at the
+latch, reach the recorder (the run must end within 1 s of the fault)."""
 
 INT_ARRAY = Parameter.Type.INTEGER_ARRAY
 DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
@@ -88,6 +97,8 @@ SPECS = [
               range=(0.001, 10.0), read_only=True),
     ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
               "many resends (the error names the node that went silent)", range=(1, 1_000_000), read_only=True),
+    ParamSpec("end_on_fault", bool, True, "a latched fault ends the run (exit code 1); false: it stays latched "
+              "until ~/reset (commissioning)", read_only=True),
     ParamSpec("expected_subscribers", int, 2, "start once /joint_states has this many subscribers", range=(0, 100)),
     WAIT_READY,
     ParamSpec("discovery_timeout_s", float, 30.0, "give up if the graph is not complete by then", range=(0.1, 600.0)),
@@ -189,6 +200,13 @@ class ServoBridge(AvicNode):
             self.finished.set_exception(self.loop.failed)   # the drives are quick-stopped by close()
             return
         if self.ending:
+            return
+        fault = self.loop.bridge.latched()
+        if fault is not None and self.params["end_on_fault"]:
+            self.ending = True
+            self.get_logger().error(f"ending the run: {fault}")
+            self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(
+                HardwareFault(f"{fault}; drives quick-stopped")), clock=self.wall)
             return
         if self.lockstep:   # the loop ran the steps plant_sim would and stopped
             if self.loop.completed.is_set():
