@@ -6,10 +6,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from std_msgs.msg import Bool
 
+from avic_control.nodes.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classify, drop_reason
 from avic_control.nodes.messages import PUBLISH_DEPTH, diagnostics
 from avic_control.nodes.runtime import ParameterError, ParamSpec, declare_parameters
+from avic_sim.recording import stamp_ns
 from diagnostic_msgs.msg import DiagnosticArray
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
@@ -57,6 +60,21 @@ class AvicNode(Node):
         self.finished = Future()
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.dropped = 0               # messages refused by stamp_verdict
+
+    def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
+        """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);
+        a stale one is logged (info), one ahead of the clock warned about, both throttled."""
+        clock_ns = self.get_clock().now().nanoseconds if clock_ns is None else clock_ns
+        verdict = classify(ns, answered_ns, clock_ns)
+        if verdict in (STALE, AHEAD):
+            self.dropped += 1
+            line = f"{drop_reason(topic, ns, verdict, answered_ns, clock_ns)} ({self.dropped} dropped so far)"
+            if verdict == AHEAD:  # two call sites: rclpy keeps one severity per site
+                self.get_logger().warn(line, throttle_duration_sec=1.0)
+            else:
+                self.get_logger().info(line, throttle_duration_sec=1.0)
+        return verdict
 
     def watch_ready(self, on_ready=None) -> dict:
         """{topic: False} for every `wait_ready` topic (WAIT_READY), updated with the Bool each
@@ -71,6 +89,14 @@ class AvicNode(Node):
         for topic in ready:
             self.create_subscription(Bool, topic, lambda m, t=topic: update(m, t), LATCHED)
         return ready
+
+    def watch_answers(self) -> StepAnswers:
+        """A lockstep.StepAnswers kept up to date from raw subscriptions to the chain's /wrench and
+        /commanded_pose (their stamps only); the owner of the steps adds /joint_command itself."""
+        answers = StepAnswers()
+        for (topic, _), kind in zip(CHAIN, (WrenchStamped, PoseStamped)):
+            self.create_subscription(kind, topic, lambda data, t=topic: answers.saw(t, stamp_ns(data)), 10, raw=True)
+        return answers
 
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:
         ns = self.get_clock().now().nanoseconds if ns is None else ns

@@ -13,13 +13,21 @@ plant_sim publishes. Stamps:
   from the first step;
 - timing `lockstep` (emulated drives only: the emulator steps its plant per SYNC): t_k =
   k x period from 0 and /clock is published, so the graph runs on sim time as with plant_sim;
-  step k+1's SYNC waits for the /joint_command stamped t_k (at most command_timeout_s, then
-  the watchdog acts); step k is resent every `resend_timeout_s` while waiting.
+  step k+1's SYNC waits for the /joint_command stamped t_k; step k is resent every
+  `resend_timeout_s` while waiting, and after `max_resends` resends the run fails (exit code
+  1) naming the node that went silent (the bridge watches the stamps of /wrench and
+  /commanded_pose, as plant_sim does).
+A /joint_command stamped ahead of the newest joint state, or older than the newest command,
+is logged and dropped (avic_control.nodes.lockstep).
 The bridge itself never waits on ROS in free-run: it runs in its own thread at the control
 rate and uses the newest command.
 
-~/reset (std_srvs/Trigger) clears latched faults and re-enables; transitions, EMCYs (code,
-register, text) and faults go to /diagnostics at once, a status summary every second.
+A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives are
+quick-stopped, the fault goes to /diagnostics, and the node exits 1 FAULT_LINGER_S later with
+the cause (the scripts then stop the other nodes; the recorder closes its file). With
+`end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which clears latched
+faults and re-enables. Transitions, EMCYs (code, register, text) and faults go to
+/diagnostics at once, a status summary every second.
 """
 from __future__ import annotations
 
@@ -32,9 +40,15 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avic_control.nodes.common import WAIT_READY, AvicNode
+from avic_control.nodes.lockstep import NEW, REPEAT
 from avic_control.nodes.messages import PUBLISH_DEPTH, joint_names, joint_state, to_ns, to_time
 from avic_control.nodes.runtime import ParameterError, ParamSpec, run
+from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
+
+FAULT_LINGER_S = 0.2
+"""Wall time between a latched fault and the node's end: its /diagnostics, published at the
+latch, reach the recorder (the run must end within 1 s of the fault)."""
 
 INT_ARRAY = Parameter.Type.INTEGER_ARRAY
 DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
@@ -81,6 +95,10 @@ SPECS = [
               choices=("free-run", "lockstep"), read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
+    ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
+              "many resends (the error names the node that went silent)", range=(1, 1_000_000), read_only=True),
+    ParamSpec("end_on_fault", bool, True, "a latched fault ends the run (exit code 1); false: it stays latched "
+              "until ~/reset (commissioning)", read_only=True),
     ParamSpec("expected_subscribers", int, 2, "start once /joint_states has this many subscribers", range=(0, 100)),
     WAIT_READY,
     ParamSpec("discovery_timeout_s", float, 30.0, "give up if the graph is not complete by then", range=(0.1, 600.0)),
@@ -114,12 +132,15 @@ class ServoBridge(AvicNode):
         self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH) if self.lockstep else None
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
         self.create_service(Trigger, "~/reset", self.on_reset)
+        self.answers = self.watch_answers()
         self.hw = open_drive_bus(bus_cfg, drive)          # configures the drives (SDO, PDO, NMT)
-        self.loop = self.hw.make_loop(timing=p["timing"], resend_s=p["resend_timeout_s"], steps=self.steps,
+        self.loop = self.hw.make_loop(timing=p["timing"], resend_s=p["resend_timeout_s"],
+                                      max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event,
                                       on_clock=self.on_clock if self.lockstep else None)
         self.ns0 = None
+        self.started = False
         self.ending = False
         self.latest_ns = None
         self.published = 0
@@ -132,6 +153,8 @@ class ServoBridge(AvicNode):
         self.get_logger().info(f"{drive.profile} drives configured on {bus_cfg.interface}:{bus_cfg.channel}")
 
     def try_start(self) -> None:
+        if self.started:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
+            return
         ready = (self.pub_js.get_subscription_count() >= self.params["expected_subscribers"]
                  and (self.sub_cmd.get_publisher_count() >= 1 or self.params["expected_subscribers"] == 0)
                  and (self.lockstep or all(self.ready.values())))   # lockstep: the loop holds step 0
@@ -143,7 +166,8 @@ class ServoBridge(AvicNode):
                                         f"{[t for t, ok in self.ready.items() if not ok]}")
                 self.finished.set_result(1)
             return
-        self.destroy_timer(self.discovery)
+        self.started = True
+        self.discovery.cancel()
         self.loop.start()
         self.get_logger().info(f"running ({self.params['timing']})")
 
@@ -172,7 +196,17 @@ class ServoBridge(AvicNode):
 
     # --- ROS side -------------------------------------------------------------------
     def check_end(self) -> None:
+        if self.loop.failed is not None and not self.finished.done():
+            self.finished.set_exception(self.loop.failed)   # the drives are quick-stopped by close()
+            return
         if self.ending:
+            return
+        fault = self.loop.bridge.latched()
+        if fault is not None and self.params["end_on_fault"]:
+            self.ending = True
+            self.get_logger().error(f"ending the run: {fault}")
+            self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(
+                HardwareFault(f"{fault}; drives quick-stopped")), clock=self.wall)
             return
         if self.lockstep:   # the loop ran the steps plant_sim would and stopped
             if self.loop.completed.is_set():
@@ -184,7 +218,10 @@ class ServoBridge(AvicNode):
         if msg.name and list(msg.name) != self.names:
             self.loop.bridge.counters.rejected += 1
             return
-        self.loop.set_command(to_ns(msg.header.stamp), msg.position, msg.velocity)
+        ns = to_ns(msg.header.stamp)
+        self.answers.saw("/joint_command", ns)
+        if self.stamp_verdict("/joint_command", ns, self.loop.command_ns, self.loop.published_ns) in (NEW, REPEAT):
+            self.loop.set_command(ns, msg.position, msg.velocity)
 
     def on_reset(self, request, response):
         response.success, response.message = self.loop.reset()
@@ -192,9 +229,6 @@ class ServoBridge(AvicNode):
         return response
 
     def report_status(self) -> None:
-        if self.loop.failed is not None and not self.finished.done():
-            self.finished.set_exception(self.loop.failed)   # the drives were quick-stopped by close()
-            return
         st = self.loop.bridge.status()
         level = {"FAULT": "error", "QUICK_STOP": "error"}.get(st["state"], "ok")
         self.report(level, st["state"], {**st, **self.hw.bus.diagnostics(), **self.hw.timing(self.loop),
