@@ -59,7 +59,8 @@ TOPICS: dict[str, str] = {
 }
 """Every topic a run records, in the order of one control step, and its type."""
 OPTIONAL_TOPICS: dict[str, str] = {"/desired_wrench": "geometry_msgs/msg/WrenchStamped",
-                                   "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"}
+                                   "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                                   "/run_end": "diagnostic_msgs/msg/DiagnosticArray"}
 """Topics the recorder also records when they are published (the batch has none)."""
 FRAMES: dict[str, str] = {"/ft_sensor/raw": "ft_sensor"}
 """frame_id of each stamped topic; `base_link` where not listed."""
@@ -1649,9 +1650,10 @@ def expected_end_s(run: dict, scenario) -> float | None:
 def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
-    complete: the file was closed, no chunk is corrupt, its last /wrench step is the run's
-    last (expected_end_s), no step is missing from /wrench up to it, and the recorder
-    (avic_run_end steps_missing) missed no step on any topic."""
+    complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
+    the file was closed, no chunk is corrupt, its last /wrench step is the run's last
+    (expected_end_s), no step is missing from /wrench up to it, and the recorder (avic_run_end
+    steps_missing) missed no step on any topic."""
     from avic_sim.loop import period_ns
 
     period = period_ns(scenario)
@@ -1663,7 +1665,7 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
     early = expected_steps is not None and upto < expected_steps
     of = "" if expected is None else f" of {expected:.3f} s"
-    notes = []
+    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
     if corrupt is not None:
         notes.append(f"{corrupt}; analysed up to it ({end_ns / 1e9:.3f} s{of}); `avic recover` rewrites the "
                      "file without it, keeping the valid chunks after it")

@@ -94,12 +94,24 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     assert err.splitlines()[-1] == f"run_hw.sh: the run failed: servo_bridge (pid {pids['servo_bridge']}): " \
                                    f"exit status 1; logs in {out}", err[-3000:]
     assert f"servo_bridge: error: HardwareFault: {cause}; drives quick-stopped" in err
-    stopped = re.search(r"^graph: stopped (.*)$", err, re.M).group(1)
-    assert stopped == ", ".join(f"{name} (pid {pids[name]})" for name in (
-        "drive_emulator", "recorder", "ft_sensor_driver", "impedance_controller", "ik_resolver"))
+    # /run_end ends the other nodes on their own (exit 0); the script stops the emulator and any
+    # node still up: none is reported as failed
+    stopped = re.search(r"^graph: stopped (.*)$", err, re.M).group(1).split(", ")
+    peers = ("drive_emulator", "recorder", "ft_sensor_driver", "impedance_controller", "ik_resolver")
+    assert stopped[0] == f"drive_emulator (pid {pids['drive_emulator']})"
+    assert set(stopped) <= {f"{name} (pid {pids[name]})" for name in peers}, stopped
+    assert "failed first: exit status 1" in err and err.count("failed first") == 1, err[-3000:]
+    assert f"[recorder]: the run failed (servo_bridge: {cause}; drives quick-stopped): stopping" in \
+        (out / "recorder.log").read_text()
     latched = _log_time((out / "servo_bridge.log").read_text(), rf"\[servo_bridge\]: drive {joint} silent")
     closed = _log_time((out / "recorder.log").read_text(), r"\[recorder\]: wrote ")
     assert 0 < closed - latched < 1.0, closed - latched
-    assert is_complete(out / "run.mcap") and "steps_missing" in read_metadata(out / "run.mcap")["avic_run_end"]
+    end = read_metadata(out / "run.mcap")["avic_run_end"]
+    assert is_complete(out / "run.mcap") and "steps_missing" in end
+    assert end["run_failed"] == f"servo_bridge: {cause}; drives quick-stopped"
+    from avic_sim.recording import run_log_from_mcap
+
+    status = run_log_from_mcap(out / "run.mcap").extra["recording"]       # what `avic analyze` says
+    assert not status["complete"] and status["notes"][0] == f"the run failed: {end['run_failed']}", status
     recorded = [s.message for m in iter_messages(out / "run.mcap", topics=["/diagnostics"]) for s in m.message.status]
     assert f"drive {joint} silent (heartbeat lost)" in recorded, recorded[-10:]

@@ -149,7 +149,7 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
 def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
     """Observed: an unanswered lockstep step made plant_sim resend every 0.2 s without limit. A
     controller that is alive but silent (SIGSTOP) now fails the run after max_resends resends,
-    and the reason names it."""
+    and the reason names it; the other nodes stop on /run_end."""
     import os
     import re
     import signal
@@ -170,6 +170,15 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
     assert re.search(r"plant_sim: error: StepUnanswered: step \d+ \([\d.]+ s\) unanswered after 5 resends \(1 s\): "
                      r"no /commanded_pose stamped [\d.]+ s after the /wrench \(newest [\d.]+ s\): "
                      r"impedance_controller went silent$", plant.stderr(), re.M), plant.stderr()[-2000:]
+    # /run_end: the other nodes stop on their own (exit 0), the recorder with the reason in the file
+    # (not the stopped controller: it was not running when /run_end came, and plant_sim is gone)
+    from avic_sim.recording import read_metadata
+
+    for p in ros_processes.processes[:-1]:
+        if p is not ctrl:
+            assert p.wait(10) == 0, f"{p.name}:\n{p.stderr()[-2000:]}"
+    reason = read_metadata(tmp_path / "run.mcap")["avic_run_end"]["run_failed"]
+    assert reason.startswith("plant_sim: step ") and reason.endswith("impedance_controller went silent"), reason
 
 
 def _client_pubsub(ros_client):

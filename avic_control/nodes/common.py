@@ -13,9 +13,16 @@ from avic_control.nodes.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classi
 from avic_control.nodes.messages import PUBLISH_DEPTH, diagnostics
 from avic_control.nodes.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_sim.recording import stamp_ns
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
+FAILED_LINGER_S = 0.1  # after a failed run's /run_end: for the messages still in flight
+RUN_END = "/run_end"
+"""The run's owner (plant_sim, servo_bridge) says here, latched, that the run is over: one
+DiagnosticArray status, OK "run complete" or ERROR with why it failed (a latched hardware fault,
+a step left unanswered, a graph that did not come up). On a failed end every other node stops
+at once (exit 0: the owner is the one that failed) and the recorder closes its file with the
+reason, without waiting for a step that will not come."""
 LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
 """QoS of /recorder/ready: a subscriber that joins late still gets the last value."""
@@ -39,7 +46,7 @@ WAIT_READY = ParamSpec(
 class AvicNode(Node):
     """A node built from a scenario; `finished` completes when it has done its part of a run."""
 
-    def __init__(self, name: str, specs, on_change=None):
+    def __init__(self, name: str, specs, on_change=None, owns_run: bool = False):
         super().__init__(name)
         self.params = declare_parameters(self, COMMON + list(specs), on_change=on_change)
         from avic_sim.scenario import load_scenario
@@ -61,6 +68,10 @@ class AvicNode(Node):
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.dropped = 0               # messages refused by stamp_verdict
+        if owns_run:
+            self._pub_run_end = self.create_publisher(DiagnosticArray, RUN_END, LATCHED)
+        else:
+            self.create_subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
 
     def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
         """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);
@@ -101,6 +112,34 @@ class AvicNode(Node):
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:
         ns = self.get_clock().now().nanoseconds if ns is None else ns
         self._diag.publish(diagnostics(self.get_name(), level, message, values, ns))
+
+    def announce_end(self, message: str, failed: bool, ns: int | None = None) -> None:
+        """The run's owner: /run_end (RUN_END) says the run is over, and if it failed, why."""
+        ns = self.get_clock().now().nanoseconds if ns is None else ns
+        self._pub_run_end.publish(diagnostics(self.get_name(), "error" if failed else "ok", message, {}, ns))
+
+    def fail_run(self, reason: str, failure: BaseException | None = None) -> None:
+        """The run's owner ends a failed run: /run_end says why, then `finished` completes with
+        `failure` (run() prints it) or, if None, with exit code 1 and `reason` logged."""
+        if self.finished.done():
+            return
+        self.announce_end(reason, failed=True)
+        if failure is None:
+            self.get_logger().error(reason)
+            self.finished.set_result(1)
+        else:
+            self.finished.set_exception(failure)
+
+    def _on_run_end(self, msg: DiagnosticArray) -> None:
+        status = msg.status[0]
+        if status.level == DiagnosticStatus.OK or self.finished.done():
+            return  # a complete run: each node ends on its own last step (done_at)
+        self.get_logger().error(f"the run failed ({status.hardware_id}: {status.message}): stopping")
+        self.on_run_failed(f"{status.hardware_id}: {status.message}")
+        self.create_timer(FAILED_LINGER_S, self._finish, clock=self._wall)
+
+    def on_run_failed(self, reason: str) -> None:
+        """Hook: the run's owner said on /run_end that the run failed (the node stops next)."""
 
     def done_at(self, ns: int) -> bool:
         """True (and the node winds down) once the step stamped ns is the run's last."""

@@ -107,7 +107,7 @@ SPECS = [
 
 class ServoBridge(AvicNode):
     def __init__(self):
-        super().__init__("servo_bridge", SPECS)
+        super().__init__("servo_bridge", SPECS, owns_run=True)
         p = self.params
         sc = self.scenario
         n = len(sc.robot["arm"]["lengths_m"])
@@ -160,11 +160,9 @@ class ServoBridge(AvicNode):
                  and (self.lockstep or all(self.ready.values())))   # lockstep: the loop holds step 0
         if not ready:
             if time.monotonic() - self._t_start > self.params["discovery_timeout_s"]:
-                self.get_logger().error(f"the graph did not come up: {self.pub_js.get_subscription_count()} "
-                                        f"/joint_states subscribers, {self.sub_cmd.get_publisher_count()} "
-                                        f"/joint_command publishers, not ready: "
-                                        f"{[t for t, ok in self.ready.items() if not ok]}")
-                self.finished.set_result(1)
+                self.fail_run(f"the graph did not come up: {self.pub_js.get_subscription_count()} "
+                              f"/joint_states subscribers, {self.sub_cmd.get_publisher_count()} "
+                              f"/joint_command publishers, not ready: {[t for t, ok in self.ready.items() if not ok]}")
             return
         self.started = True
         self.discovery.cancel()
@@ -197,7 +195,7 @@ class ServoBridge(AvicNode):
     # --- ROS side -------------------------------------------------------------------
     def check_end(self) -> None:
         if self.loop.failed is not None and not self.finished.done():
-            self.finished.set_exception(self.loop.failed)   # the drives are quick-stopped by close()
+            self.fail_run(str(self.loop.failed), self.loop.failed)   # the drives are quick-stopped by close()
             return
         if self.ending:
             return
@@ -205,14 +203,17 @@ class ServoBridge(AvicNode):
         if fault is not None and self.params["end_on_fault"]:
             self.ending = True
             self.get_logger().error(f"ending the run: {fault}")
-            self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(
-                HardwareFault(f"{fault}; drives quick-stopped")), clock=self.wall)
+            failure = HardwareFault(f"{fault}; drives quick-stopped")
+            self.announce_end(str(failure), failed=True)   # the other nodes and the recorder end now
+            self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(failure),
+                              clock=self.wall)
             return
         if self.lockstep:   # the loop ran the steps plant_sim would and stopped
-            if self.loop.completed.is_set():
-                self.ending = self.done_at(self.stop_ns)
-        elif self.latest_ns is not None:
-            self.ending = self.done_at(self.latest_ns)
+            self.ending = self.loop.completed.is_set() and self.done_at(self.stop_ns)
+        else:
+            self.ending = self.latest_ns is not None and self.done_at(self.latest_ns)
+        if self.ending:
+            self.announce_end("run complete", failed=False)
 
     def on_command(self, msg: JointState) -> None:
         if msg.name and list(msg.name) != self.names:

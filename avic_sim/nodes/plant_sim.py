@@ -55,7 +55,7 @@ SPECS = [
 
 class PlantSim(AvicNode):
     def __init__(self):
-        super().__init__("plant_sim", SPECS)
+        super().__init__("plant_sim", SPECS, owns_run=True)
         sc = self.scenario
         self.plant = build_plant(sc)
         self.plant.warm_up()
@@ -100,8 +100,7 @@ class PlantSim(AvicNode):
         if short:
             self._ready_at = None
             if time.monotonic() - self._t_start > self.params["discovery_timeout_s"]:
-                self.get_logger().error(f"the graph did not come up: {short}")
-                self.finished.set_result(1)
+                self.fail_run(f"the graph did not come up: {short}")
             return
         if self._ready_at is None:
             self._ready_at = time.monotonic()
@@ -147,9 +146,8 @@ class PlantSim(AvicNode):
     def resend(self) -> None:
         if self.held and not self.finished.done() and \
                 time.monotonic() - self._run_start > self.params["discovery_timeout_s"]:
-            self.get_logger().error(f"held at step 0 for {self.params['discovery_timeout_s']:g} s: not ready: "
-                                    f"{[t for t, ok in self.ready.items() if not ok]}")
-            self.finished.set_result(1)
+            self.fail_run(f"held at step 0 for {self.params['discovery_timeout_s']:g} s: not ready: "
+                          f"{[t for t, ok in self.ready.items() if not ok]}")
             return
         if self.started and not self.finished.done() and (self.lockstep or self.held) and \
                 time.monotonic() - self.last_sent > self.params["resend_timeout_s"]:
@@ -157,7 +155,7 @@ class PlantSim(AvicNode):
                 reason = unanswered(self.k, self.k * self.period_ns, self.step_resends,
                                     self.params["resend_timeout_s"], self.answers)
                 self.report("error", reason, self.summary(), self.k * self.period_ns)
-                self.finished.set_exception(StepUnanswered(reason))  # run() prints it, exit code 1
+                self.fail_run(reason, StepUnanswered(reason))  # run() prints it, exit code 1
                 return
             self.resends += 1
             self.step_resends += not self.held
@@ -209,6 +207,7 @@ class PlantSim(AvicNode):
         if self.complete:
             self._run_end = time.monotonic()
             self.report("ok", "run complete", self.summary(), (self.k - 1) * self.period_ns)
+            self.announce_end("run complete", failed=False, ns=(self.k - 1) * self.period_ns)
             self.done_at(self.stop_ns)
             return
         self.publish_step()

@@ -88,6 +88,7 @@ class Recorder(AvicNode):
             self.subs[topic] = self.create_subscription(_import_type(type_name), topic, self._callback(topic), qos,
                                                         raw=True)
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
+        self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
         self.node_params: dict = {}    # {node: {parameter: value}}
         self._param_clients: dict = {}        # {node: (list_parameters, get_parameters) clients}
         self._asked: set = set()
@@ -182,10 +183,13 @@ class Recorder(AvicNode):
         expected = self.steps
         missing = {t: (expected - len(s)) if expected else None for t, s in self.stamps.items()}
         counts = self.writer.close(run_metadata_end(self.node_params, self.writer.counts(), missing,
-                                                    time.monotonic() - self._started))
+                                                    time.monotonic() - self._started, self.run_failed))
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
         self.missing, self.total = missing, sum(counts.values())
         self.writer = None
+
+    def on_run_failed(self, reason: str) -> None:
+        self.run_failed = reason  # into avic_run_end; the file is closed next (on_finish)
 
     def on_finish(self) -> None:
         self.close()
@@ -198,12 +202,13 @@ class Recorder(AvicNode):
         return super().destroy_node()
 
 
-def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float) -> dict:
+def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str) -> dict:
     import json
 
     return {"nodes": json.dumps(node_params, sort_keys=True, default=str),
             "message_counts": json.dumps(counts, sort_keys=True),
-            "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s)}
+            "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s),
+            "run_failed": run_failed}
 
 
 def main(args=None):
