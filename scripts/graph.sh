@@ -169,6 +169,10 @@ avic_stop_all() {  # SIGTERM our own PIDs still running, then SIGKILL what is le
   return 0
 }
 
+avic_needs_value() {  # avic_needs_value OPTION ARGS_LEFT: a usage error (exit 2) if OPTION is the last argument
+  [ "$2" -ge 2 ] || { echo "$(basename "$0"): $1 needs a value" >&2; exit 2; }
+}
+
 avic_duration() {  # avic_duration SCENARIO VALUE: the --duration of a run of SCENARIO in s, as a ROS
   # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s); exit 2 if invalid
   "$AVIC_VENV/bin/python" - "$(basename "$0")" "$@" <<'PY'

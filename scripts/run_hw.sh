@@ -23,6 +23,7 @@ source "$here/graph.sh"
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
 interface="" channel="" netft_host="" extra_params="" inject=()
 while [ $# -gt 0 ]; do
+  case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file) avic_needs_value "$1" $# ;; esac
   case "$1" in
     --controller) controller="$2"; shift 2 ;;
     --ik) ik="$2"; shift 2 ;;

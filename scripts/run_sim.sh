@@ -15,6 +15,7 @@ source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0
 while [ $# -gt 0 ]; do
+  case "$1" in --controller|--ik|--duration|--out) avic_needs_value "$1" $# ;; esac
   case "$1" in
     --controller) controller="$2"; shift 2 ;;
     --ik) ik="$2"; shift 2 ;;

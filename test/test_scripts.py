@@ -61,9 +61,13 @@ def test_bad_arguments_exit_2_with_the_reason():
 
     for args, reason in ((["--duration", "abc"], "--duration must be a number"),
                          (["--controller", "pid"], "--controller avic|classical"),
-                         (["--bogus"], "unknown option --bogus")):
+                         (["--bogus"], "unknown option --bogus"),
+                         (["--duration"], "run_sim.sh: --duration needs a value")):   # was `$2: unbound variable`, 1
         done = subprocess.run(["bash", SCRIPT, "flat", *args], capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and reason in done.stderr, (args, done.stderr)
+    done = subprocess.run(["bash", HW_SCRIPT, "flat", "--emulate", "--profile"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "run_hw.sh: --profile needs a value" in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("script", [[SCRIPT], [HW_SCRIPT, "--emulate"]], ids=["run_sim", "run_hw"])
