@@ -61,7 +61,8 @@ def test_stream_gives_the_wrench(sensor):
 def test_records_leave_the_emulator_in_their_numbered_order(sensor):
     """update() (the emulator's thread) and the periodic repeat both send: a record numbered
     first and sent second used to reach the client out of order (~1 run in 20 of 0.3 s).
-    Loopback delivers one socket's datagrams in send order, so the numbers must rise by one."""
+    Loopback delivers one socket's datagrams in send order, so the numbers must rise (UDP may drop
+    some when this receiver falls behind the two senders: gaps are allowed, going back is not)."""
     import socket
     import threading
 
@@ -90,7 +91,8 @@ def test_records_leave_the_emulator_in_their_numbered_order(sensor):
             t.join()
         rx.close()
     assert len(sequences) > 1000
-    assert all(b - a == 1 for a, b in zip(sequences, sequences[1:])), "a record arrived out of order"
+    back = [(a, b) for a, b in zip(sequences, sequences[1:]) if b <= a]
+    assert not back, f"records arrived out of order: {back[:5]}"
 
 
 def test_gaps_duplicates_and_reordering_are_counted():
