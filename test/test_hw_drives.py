@@ -99,10 +99,19 @@ def test_single_bad_frames_are_rejected_counted_and_ridden_through(rig):
         assert diag["rejected_length"] == 2 and diag["rejected_crc"] == 1, diag
         assert rig.bridge.state == "RUNNING", rig.bridge.status()
     else:
-        # CANopen has no CRC above CAN's own: a same-length corrupt TPDO is caught by the
-        # plausibility checks (state, position jump) and faults; truncated ones are counted
+        # CANopen has no CRC above CAN's own: a same-length corrupt TPDO that the bridge reads is
+        # caught by the plausibility checks (state, position jump) and faults; truncated ones are
+        # counted. A TPDO that comes in after the cycle's feedback deadline is a missed cycle and
+        # is overwritten by the next SYNC's before it is read (1 run in 40 under two busy loops):
+        # then the next corrupt one is injected.
         assert diag["rx_invalid"] == 2, diag
-        assert rig.bridge.state == "FAULT" and "drive 1" in rig.bridge.status()["faults"]
+        missed = [rig.bridge.status()["missed_feedback"]]
+        while rig.bridge.state != "FAULT" and len(missed) < 5:
+            rig.emulator.inject("corrupt", 0, count=1)
+            rig.wait_state("FAULT", 0.1)
+            missed.append(rig.bridge.status()["missed_feedback"])
+        assert rig.bridge.state == "FAULT" and "drive 1" in rig.bridge.status()["faults"], missed
+        assert len(missed) == 1 or missed[-2] > 0, f"a corrupt TPDO went unread with no missed cycle: {missed}"
 
 
 def test_a_full_collection_during_the_loop_does_not_scan_the_heap_it_started_with():
