@@ -1,1 +1,2 @@
-"""Hardware side of avic: F/T sensor processing and drive bridges (pure modules; ROS nodes in nodes/)."""
+"""Hardware side of avic: the F/T sensor and drive protocols, the bridge's supervision and the
+emulated devices (pure modules; ROS nodes in nodes/)."""

@@ -39,7 +39,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from avic_control.nodes.lockstep import StepAnswers, StepUnanswered, unanswered
+from avic_control.ros.lockstep import StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.epos4 import DriveFeedback
 from avic_hw_bridge.units import JointLimits
 

@@ -1,7 +1,7 @@
 """Emulated hardware: N drives (EPOS4 / CiA 402 or myRIO) on a python-can bus, backed by avic_sim.
 
 The drives move the same simulated robot the batch simulator and plant_sim use
-(`avic_sim.loop.build_plant(scenario)`: arm dynamics, DC motors, 60:1 gears, the PID servo,
+(`avic_control.loop.build_plant(scenario)`: arm dynamics, DC motors, 60:1 gears, the PID servo,
 the environment), one control period per SYNC (EPOS4) or per complete set of setpoints
 (myRIO). The contact wrench goes through the scenario's F/T sensor model
 (`build_sensor`) and out as an ATI Net F/T stream (`ati_netft.NetFtServer`, loopback only),
@@ -49,6 +49,7 @@ import can
 import canopen
 import numpy as np
 
+from avic_control.build import build_plant, build_sensor
 from avic_hw_bridge import myrio_protocol as mp
 from avic_hw_bridge.ati_netft import NetFtServer
 from avic_hw_bridge.epos4 import CW_FAULT_RESET, build_object_dictionary
@@ -150,8 +151,6 @@ class EmulatedArm:
     """The scenario's plant + F/T sensor model, stepped one control period at a time."""
 
     def __init__(self, scenario):
-        from avic_sim.loop import build_plant, build_sensor
-
         self.scenario = scenario
         self.plant = build_plant(scenario)
         self.plant.warm_up()   # no multi-second stall at the first SYNC (numba compilation)

@@ -15,6 +15,7 @@ import time
 
 import can
 
+from avic_control.scenario import load_scenario
 from avic_hw_bridge.drive_emulator import build_emulator
 from avic_hw_bridge.hardware import DriveConfig, Hardware
 
@@ -24,8 +25,6 @@ _channels = itertools.count()
 class EmulatedRig:
     def __init__(self, profile: str = "epos4", scenario: str = "flat", *, timing: str = "free-run",
                  start: bool = True, loop_kw: dict | None = None, **drive_kw):
-        from avic_sim.scenario import load_scenario
-
         self.scenario = load_scenario(scenario)
         self.channel = f"avic-rig-{os.getpid()}-{next(_channels)}"
         self.cfg = DriveConfig.from_scenario(self.scenario, profile=profile, **drive_kw)

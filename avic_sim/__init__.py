@@ -1,1 +1,2 @@
-"""Simulation side of avic: arm dynamics, DC motors, PID servo, environment, batch simulator (no ROS import)."""
+"""Runs of the model: the batch simulator, recording (MCAP), replay, metrics, figures and the
+`avic` command line (no ROS import outside nodes/: plant_sim, recorder, replayer)."""

@@ -2,13 +2,23 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from avic_control.ros.env import ros_environment
+from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides
+from avic_control.stability import analyse
 from avic_sim import strict_json
+from avic_sim.compare import compare, table1_check
+from avic_sim.figures import compare_figure
+from avic_sim.recording import CorruptChunk, recover, run_log_from_mcap
+from avic_sim.replay import make_plan
+from avic_sim.report import figure_series, write_run
+from avic_sim.simulator import metrics_context, run, run_metrics
 
 
 def _print_json(obj) -> None:
@@ -17,8 +27,6 @@ def _print_json(obj) -> None:
 
 def _overrides(args) -> dict:
     """--set KEY=VALUE (YAML values) plus the shorthand flags."""
-    from avic_sim.scenario import parse_overrides
-
     out = parse_overrides(getattr(args, "set", None) or [])
     if getattr(args, "gamma", None) is not None:
         out["avic.gamma"] = [args.gamma, args.gamma]
@@ -32,16 +40,12 @@ def _overrides(args) -> dict:
 
 
 def _load(args):
-    from avic_sim.scenario import load_scenario
-
     return load_scenario(args.scenario, _overrides(args))
 
 
 # --- kinematics ------------------------------------------------------------------------------
 
 def cmd_kinematics(args) -> int:
-    from avic_sim.scenario import build_arm, load_scenario
-
     arm = build_arm(load_scenario(args.scenario))
     q = np.array(args.q, dtype=float)
     if q.size != arm.n:
@@ -82,16 +86,12 @@ def _summary(m: dict) -> str:
 
 
 def cmd_sim(args) -> int:
-    from avic_sim.scenario import list_scenarios
-
     if args.list:
         for name, desc in list_scenarios():
             print(f"{name:10s} {desc}")
         return 0
     if args.scenario is None:
         raise ValueError("give a scenario name or YAML file (avic sim --list)")
-    from avic_sim.simulator import run, run_metrics
-    from avic_sim.report import write_run
 
     sc = _load(args)
     try:
@@ -114,8 +114,6 @@ def cmd_sim(args) -> int:
 # --- stability -------------------------------------------------------------------------------
 
 def cmd_stability(args) -> int:
-    from avic_sim.stability import analyse
-
     rep = analyse(_load(args)).to_dict()
     if args.json:
         _print_json(rep)
@@ -136,7 +134,6 @@ def cmd_stability(args) -> int:
 
 def cmd_tune_pid(args) -> int:
     from avic_sim.pid_tuning import tune_pid, tuning_summary, write_gains
-    from avic_sim.scenario import config_dir
 
     robot_path = Path(args.robot) if args.robot else config_dir() / "robot.yaml"
     robot_cfg = yaml.safe_load(robot_path.read_text())
@@ -154,9 +151,6 @@ def cmd_tune_pid(args) -> int:
 # --- compare ---------------------------------------------------------------------------------
 
 def cmd_compare(args) -> int:
-    from avic_sim.compare import compare, table1_check
-    from avic_sim.scenario import build_arm
-
     sc = _load(args)
     res = compare(sc, progress=False if args.json else None)
     res["table1"]["rows"] = table1_check(build_arm(sc))
@@ -255,11 +249,6 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
 
 
 def cmd_analyze(args) -> int:
-    from avic_sim.figures import compare_figure
-    from avic_sim.recording import run_log_from_mcap
-    from avic_sim.report import figure_series, write_run
-    from avic_sim.simulator import metrics_context, run_metrics
-
     paths = [Path(args.run)] + ([Path(args.compare)] if args.compare else [])
     runs = [(p, run_log_from_mcap(p)) for p in paths]
     metrics = [run_metrics(log) for _, log in runs]
@@ -302,8 +291,6 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_recover(args) -> int:
-    from avic_sim.recording import CorruptChunk, recover
-
     try:
         counts = recover(args.broken, args.fixed, overwrite=args.force)
     except FileExistsError as exc:
@@ -329,12 +316,8 @@ def cmd_recover(args) -> int:
 
 def _ros_environment(domain_id: int | None) -> int:
     """Set this process's ROS environment as every avic ROS process has it (loopback-only Fast
-    DDS, LOCALHOST discovery; avic_control.ros_env), before rclpy loads. The domain is the
+    DDS, LOCALHOST discovery; avic_control.ros.env), before rclpy loads. The domain is the
     live graph's: --domain-id, else ROS_DOMAIN_ID (scripts/run_sim.sh prints the one it drew)."""
-    import os
-
-    from avic_control.ros_env import ros_environment
-
     if domain_id is None:
         inherited = os.environ.get("ROS_DOMAIN_ID", "").strip()
         if not inherited.isdigit():
@@ -349,8 +332,6 @@ def _ros_environment(domain_id: int | None) -> int:
 
 
 def cmd_replay(args) -> int:
-    from avic_sim.replay import make_plan
-
     plan = make_plan(args.run, args.topics, args.rate, args.clock, args.wait_for or (), args.timing,
                      args.resend_timeout, args.max_resends, args.discovery_timeout, args.settle, args.out)
     domain = _ros_environment(args.domain_id)

@@ -6,8 +6,8 @@ import itertools
 import numpy as np
 
 from avic_control.robot_model import PlanarArm
+from avic_control.scenario import Scenario
 from avic_sim import paper
-from avic_sim.scenario import Scenario
 from avic_sim.simulator import run, run_metrics
 
 

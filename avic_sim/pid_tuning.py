@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
+from avic_control.plant.robot import Plant
 from avic_control.robot_model import PlanarArm
-from avic_sim.plant import Plant
 
 # Rows 1 and 17 of Table 1 (DLS + singularity avoidance): the ends of the flat-surface task.
 DEFAULT_POSES = ((-0.85, 2.16, 0.39), (-1.98, 0.85, 1.23))

@@ -37,46 +37,30 @@ import time
 import warnings
 import zlib
 from datetime import datetime, timedelta, timezone
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
+import lz4.frame
 import numpy as np
+import yaml
+import zstandard
+from mcap.exceptions import EndOfFile, McapError, UnsupportedCompressionError
+from mcap.reader import SeekingReader
+from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, MessageIndex,
+                          Metadata, Schema)
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
+from mcap_ros2.decoder import DecoderFactory
 
-# --- the topic contract (docs/topics.md) ----------------------------------------------------
+from avic_control.scenario import build_arm, load_scenario
+from avic_control.topics import BASE_FRAME, CDR_STAMP, FRAMES, OPTIONAL_TOPICS, TOPICS, stamp_ns
+from avic_sim.run_log import RunLog
 
-TOPICS: dict[str, str] = {
-    "/clock": "rosgraph_msgs/msg/Clock",
-    "/joint_states": "sensor_msgs/msg/JointState",
-    "/ft_sensor/raw": "geometry_msgs/msg/WrenchStamped",
-    "/wrench": "geometry_msgs/msg/WrenchStamped",
-    "/commanded_pose": "geometry_msgs/msg/PoseStamped",
-    "/impedance_controller/desired_wrench": "geometry_msgs/msg/WrenchStamped",
-    "/impedance_controller/force_error": "geometry_msgs/msg/Vector3Stamped",
-    "/impedance_controller/psi": "geometry_msgs/msg/Vector3Stamped",
-    "/impedance_controller/mode": "std_msgs/msg/String",
-    "/joint_command": "sensor_msgs/msg/JointState",
-    "/ik_resolver/manipulability": "std_msgs/msg/Float64",
-}
-"""Every topic a run records, in the order of one control step, and its type."""
-OPTIONAL_TOPICS: dict[str, str] = {"/desired_wrench": "geometry_msgs/msg/WrenchStamped",
-                                   "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                                   "/run_end": "diagnostic_msgs/msg/DiagnosticArray"}
-"""Topics the recorder also records when they are published (the batch has none)."""
-FRAMES: dict[str, str] = {"/ft_sensor/raw": "ft_sensor"}
-"""frame_id of each stamped topic; `base_link` where not listed."""
-BASE_FRAME = "base_link"
 RUN_METADATA = "avic_run"
 RUN_END_METADATA = "avic_run_end"
 METADATA_FORMAT = "avic_run/1"
-
-_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time right after the 4-byte CDR header
-
-
-def stamp_ns(data: bytes) -> int:
-    """The header stamp (or Clock value) of a little-endian CDR message of a stamped topic, ns."""
-    sec, nsec = _STAMP.unpack_from(data, 4)
-    return sec * 1_000_000_000 + nsec
-
 
 FLUSH_PERIOD_NS = 100_000_000
 FLUSH_WALL_S = 0.1
@@ -170,7 +154,7 @@ def qos_yaml(reliability: str = "reliable", durability: str = "volatile", histor
              depth: int = 1000, publishers: int = 1) -> str:
     """`offered_qos_profiles` as rosbag2 (metadata version 9, Jazzy) writes it: one entry per
     publisher, policy names as strings, infinite deadline/lifespan/lease. The default depth is
-    the nodes' (avic_control.nodes.messages.PUBLISH_DEPTH)."""
+    the nodes' (avic_control.ros.messages.PUBLISH_DEPTH)."""
     inf = "\n    sec: 9223372036\n    nsec: 854775807"
     entry = (f"- history: {history}\n  depth: {int(depth)}\n  reliability: {reliability}\n"
              f"  durability: {durability}\n  deadline:{inf}\n  lifespan:{inf}\n  liveliness: automatic\n"
@@ -194,8 +178,6 @@ def _git_info() -> tuple[str, str]:
 
 
 def package_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("avic")
     except PackageNotFoundError:
@@ -220,7 +202,7 @@ def run_metadata(scenario=None, controller: str | None = None, ik: str | None = 
                  **extra) -> dict[str, str]:
     """The `avic_run` metadata record (string -> string, as MCAP requires).
 
-    scenario: an avic_sim.scenario.Scenario (its merged raw dict is stored, so analysis
+    scenario: an avic_control.scenario.Scenario (its merged raw dict is stored, so analysis
     rebuilds the exact scenario, overrides included) or a scenario name. nodes: every node's
     parameters, {node name: {parameter: value}}, stored as JSON. extra: more keys (str()'d,
     dicts and lists as JSON), e.g. wall_time_s.
@@ -264,15 +246,12 @@ def parse_run_metadata(metadata: dict[str, dict[str, str]]) -> dict:
 def scenario_from_metadata(run: dict):
     """The Scenario a recording was made with: its stored raw dict through load_scenario
     (same validation and defaults), else the shipped scenario of that name."""
-    from avic_sim.scenario import load_scenario
-
     raw, name = run.get("scenario_raw"), run.get("scenario") or "recorded"
     if raw is None:
         if not run.get("scenario"):
             raise ValueError("the recording has no avic_run metadata naming its scenario")
         warnings.warn(f"recording has no scenario_raw; using the shipped scenario {name!r}", stacklevel=2)
         return load_scenario(name)
-    import yaml
 
     with tempfile.TemporaryDirectory(prefix="avic-scenario-") as tmp:
         path = Path(tmp) / f"{name}.yaml"
@@ -343,8 +322,6 @@ class McapRunWriter:
     def __init__(self, path, chunk_size: int = CHUNK_SIZE, compression: str | None = None,
                  flush_period_ns: int | None = FLUSH_PERIOD_NS, flush_wall_s: float | None = FLUSH_WALL_S,
                  metadata: dict[str, str] | None = None):
-        from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
-
         compression = _default_compression() if compression is None else compression
         kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
                  "": CompressionType.NONE}
@@ -480,16 +457,12 @@ class McapRunWriter:
 @functools.lru_cache(maxsize=None)
 def cdr_encoder(type_name: str):
     """mcap_ros2's CDR encoder for a type (from its ros2msg schema): message -> bytes."""
-    from mcap_ros2._dynamic import serialize_dynamic
-
     return serialize_dynamic(type_name, message_definition(type_name))[type_name]
 
 
 @functools.lru_cache(maxsize=None)
 def cdr_decoder(type_name: str, schema_text: str | None = None):
     """mcap_ros2's CDR decoder for a type: bytes -> message object."""
-    from mcap_ros2._dynamic import generate_dynamic
-
     return generate_dynamic(type_name, schema_text or message_definition(type_name))[type_name]
 
 
@@ -718,8 +691,6 @@ def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, *
     """Write a batch RunLog as the ROS graph would have published it: every topic of TOPICS,
     stamped t_k, log and publish time t_k, frames as FRAMES. metadata: extra avic_run keys.
     Returns the message count per topic."""
-    from avic_sim.scenario import build_arm
-
     sc = log.scenario
     ns = stamps_ns(log.t)
     n_steps = len(ns)
@@ -876,18 +847,12 @@ def is_complete(path) -> bool:
 
 
 def _stream_errors() -> tuple:
-    from mcap.exceptions import McapError
-
     errors = [McapError, EOFError, struct.error, ValueError, zlib.error, UnicodeDecodeError, KeyError]
     try:
-        import zstandard
-
         errors.append(zstandard.ZstdError)
     except ImportError:
         pass
     try:
-        from mcap.exceptions import EndOfFile
-
         errors.append(EndOfFile)
     except ImportError:
         pass
@@ -900,10 +865,6 @@ def _chunked(f) -> Iterator:
     fails is yielded as one CorruptChunk in place of its records, after its message index
     (which gives its message count). A truncated file ends in the reader's error, as with
     mcap's own readers (a record cut short never reaches the CRC check)."""
-    from mcap.exceptions import UnsupportedCompressionError
-    from mcap.records import Chunk, MessageIndex
-    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-
     records = StreamReader(f, emit_chunks=True).records
     first_ns, bad = None, None
     while True:
@@ -944,8 +905,6 @@ def iter_raw_messages(path, topics: Iterable[str] | None = None, what: str = "re
     (_chunked): a corrupt chunk raises CorruptChunkError. Memory: one chunk. A file without a
     summary (its writer was killed) ends at its last complete chunk with a
     TruncatedRecordingWarning ('{what} up to ...'); in a complete file the error is raised."""
-    from mcap.records import Channel, Message, Schema
-
     path = check_mcap_file(path)
     wanted = None if topics is None else set(topics)
     complete = is_complete(path)
@@ -982,8 +941,6 @@ def iter_messages(path, topics: Iterable[str] | None = None) -> Iterator[Recorde
     SeekingReader, in file order, decompresses every chunk before it yields the first
     message.) ~20-50k messages/s: for analysis use series_from_mcap.
     """
-    from mcap_ros2.decoder import DecoderFactory
-
     factory, decoders = DecoderFactory(), {}
     for schema, channel, msg in iter_raw_messages(path, topics):
         decode = decoders.get(channel.id)
@@ -998,9 +955,6 @@ def iter_messages(path, topics: Iterable[str] | None = None) -> Iterator[Recorde
 def read_metadata(path) -> dict[str, dict[str, str]]:
     """{name: {key: value}} of every metadata record (also of a truncated file, and past a
     corrupt chunk: metadata records are outside the chunks, which are not opened)."""
-    from mcap.records import Metadata
-    from mcap.stream_reader import StreamReader
-
     out = {}
     with open(path, "rb") as f:
         try:
@@ -1045,15 +999,10 @@ def recover(broken, fixed, overwrite: bool = False) -> dict:
 
 def _recover_into(broken: Path, out_path: Path) -> dict:
     """recover()'s copy into a new file `out_path` (created exclusively, fsync'ed)."""
-    from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-    from mcap.writer import CompressionType, Writer
-
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
     # Definitions from the summary (a complete file) for channels whose records were in a dropped chunk.
     summary = None
     if is_complete(broken):
-        from mcap.reader import SeekingReader
-
         with open(broken, "rb") as f:
             try:
                 summary = SeekingReader(f).get_summary()
@@ -1364,12 +1313,8 @@ class _FastScan:
             raise _BadChunk(f"its records are {n} bytes long, the chunk holds {len(data)}")
         try:
             if compression == "zstd":
-                import zstandard
-
                 data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
             elif compression == "lz4":
-                import lz4.frame
-
                 data = lz4.frame.decompress(data)
             else:
                 data = bytes(data)
@@ -1605,7 +1550,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     if "position" in js:
         n_joints = js["position"].reshape(len(js["log_ns"]), -1).shape[1]
     out = {
-        "t": ref / 1e9,  # avic_sim.loop.seconds()
+        "t": ref / 1e9,  # avic_control.loop.seconds()
         "stamp_ns": ref,
         "log_time_ns": wrench["log_ns"][keep],
         "wrench": np.asarray(wrench["w"], dtype=float)[keep],
@@ -1654,9 +1599,7 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     the file was closed, no chunk is corrupt, its last /wrench step is the run's last
     (expected_end_s), no step is missing from /wrench up to it, and the recorder (avic_run_end
     steps_missing) missed no step on any topic."""
-    from avic_sim.loop import period_ns
-
-    period = period_ns(scenario)
+    period = scenario.period_ns
     end_ns = round(float(t[-1]) * 1e9)
     steps, expected = len(t), expected_end_s(run, scenario)
     expected_steps = None if expected is None else round(expected * 1e9) // period + 1
@@ -1691,9 +1634,6 @@ def run_log_from_mcap(path):
     x and manipulability come from q through the scenario's arm (tool_kinematics, equal to the
     batch's row-by-row values); columns a recording does not carry (f_tool_true, k_e, and any
     RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown)."""
-    from avic_sim.scenario import build_arm
-    from avic_sim.simulator import RunLog
-
     s = series_from_mcap(path)
     run = s["run"]
     scenario = scenario_from_metadata(run)

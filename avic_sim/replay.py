@@ -35,13 +35,19 @@ TruncatedRecordingWarning; a corrupt chunk stops the replay (CorruptChunkError).
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
-from avic_sim.recording import (_STAMP, OPTIONAL_TOPICS, TOPICS, is_complete, iter_raw_messages, message_definition,
-                                stamp_ns)
+import yaml
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Schema
+
+from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
+from avic_sim.recording import _chunked, _stream_errors, is_complete, iter_raw_messages, message_definition
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -102,7 +108,7 @@ class Step(NamedTuple):
 
 def clock_cdr(ns: int) -> bytes:
     """rosgraph_msgs/msg/Clock(clock=ns) as CDR (what rclpy would serialise)."""
-    return _CDR_LE + _STAMP.pack(int(ns // 1_000_000_000), int(ns % 1_000_000_000))
+    return _CDR_LE + CDR_STAMP.pack(int(ns // 1_000_000_000), int(ns % 1_000_000_000))
 
 
 def is_stamped(schema_text: str) -> bool:
@@ -125,7 +131,6 @@ def parse_qos(metadata_yaml: str | None) -> Qos:
     volatile, keep_last 10: what the recorder writes) for what is missing or unreadable."""
     if not metadata_yaml:
         return Qos()
-    import yaml
 
     try:
         profiles = yaml.safe_load(metadata_yaml)
@@ -156,10 +161,6 @@ def read_channels(path) -> dict[str, ChannelInfo]:
     path = Path(path)
     if not path.is_file():
         raise ReplayError(f"{path}: no such file")
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Schema
-
-    from avic_sim.recording import _chunked, _stream_errors
 
     schemas, channels, counts = {}, {}, None
     try:
@@ -169,8 +170,6 @@ def read_channels(path) -> dict[str, ChannelInfo]:
             f.seek(0)
             summary = None
             if is_complete(path):
-                from mcap.reader import SeekingReader
-
                 summary = SeekingReader(f).get_summary()
             if summary is not None:
                 schemas = dict(summary.schemas)
@@ -311,8 +310,6 @@ def lockstep_steps(records: Iterable[Record], rate: float = 0.0, clock: bool = F
     record before it in file order (the first step if none came yet). rate > 0: step k's
     offset is (t_k - t_0) / rate, else 0. clock: each step starts with /clock(t_k).
     """
-    import heapq
-
     rate = _check_rate(rate)
     stats = {} if stats is None else stats
     stats.setdefault("duplicates", 0)

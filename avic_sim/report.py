@@ -7,7 +7,9 @@ import numpy as np
 
 from avic_sim import strict_json
 from avic_sim.figures import write_figures
-from avic_sim.simulator import RunLog, metrics_context
+from avic_sim.recording import write_run_mcap
+from avic_sim.run_log import RunLog
+from avic_sim.simulator import metrics_context
 
 
 def figure_series(log: RunLog) -> dict:
@@ -38,8 +40,6 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,
                                                          metrics_context(sc).switch_times)
     if mcap:
-        from avic_sim.recording import write_run_mcap
-
         write_run_mcap(log, out_dir / "run.mcap")
         written.append(out_dir / "run.mcap")
     return written

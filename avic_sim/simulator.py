@@ -3,43 +3,18 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from avic_control.force_loop import MODES
-from avic_sim.loop import ClosedLoop
+from avic_control.loop import ClosedLoop
+from avic_control.scenario import Scenario, build_arm
+from avic_control.stability import check_gamma
 from avic_sim.metrics import MetricsContext, compute_metrics
-from avic_sim.scenario import Scenario, build_arm
-
+from avic_sim.run_log import RunLog
 
 MODE_DTYPE = f"<U{max(map(len, MODES))}"
-
-
-@dataclass
-class RunLog:
-    """Time series of a run, one row per control step (SI units, base_link frame)."""
-
-    scenario: Scenario
-    controller: str
-    ik: str
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    effort: np.ndarray
-    q_cmd: np.ndarray
-    x: np.ndarray
-    x_c: np.ndarray
-    wrench: np.ndarray
-    f_tool_true: np.ndarray
-    f_d: np.ndarray
-    psi: np.ndarray
-    mode: np.ndarray
-    raw_wrench: np.ndarray
-    manipulability: np.ndarray
-    k_e: np.ndarray
-    wall_time_s: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 def metrics_context(scenario: Scenario) -> MetricsContext:
@@ -59,10 +34,10 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
     """Run the closed loop for `duration` s (Scenario.run_duration: None or 0 the scenario's,
     at most its max_duration_s); progress bar on stderr. The log's columns are allocated up
     front, a fixed number of bytes a step (324 for a 3R arm)."""
-    from tqdm import tqdm
-
+    steps = scenario.steps(duration)
     loop = ClosedLoop(scenario, controller, ik) if loop is None else loop
-    steps = int(round(scenario.run_duration(duration) / scenario.control_period_s)) + 1
+    if loop.controller_kind == "avic":
+        check_gamma(scenario, loop.controller.gamma)
     arm = build_arm(scenario)
     env = loop.plant.environment
     start = time.perf_counter()

@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from avic_control.ros_env import ros_environment  # noqa: E402
+from avic_control.ros.env import ros_environment  # noqa: E402
 from procstat import CpuSampler  # noqa: E402
 
 MODULES = {"recorder": "avic_sim.nodes.recorder", "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",

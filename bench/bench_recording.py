@@ -24,8 +24,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avic_sim.recording import (TOPICS, McapRunWriter, cdr_encoder, iter_messages, recover,  # noqa: E402
-                                run_log_from_mcap, series_from_mcap, write_run_mcap)
+from avic_control.topics import TOPICS  # noqa: E402
+from avic_sim.recording import (McapRunWriter, cdr_encoder, iter_messages, recover, run_log_from_mcap,  # noqa: E402
+                                series_from_mcap, write_run_mcap)
 
 
 def sample_payloads(ns: int) -> dict[str, bytes]:
@@ -84,8 +85,8 @@ def bench_writer(out: Path, seconds: float) -> None:
 
 
 def synthetic_log(minutes: float):
-    from avic_sim.scenario import load_scenario
-    from avic_sim.simulator import RunLog
+    from avic_control.scenario import load_scenario
+    from avic_sim.run_log import RunLog
 
     n = int(minutes * 60_000) + 1
     rng = np.random.default_rng(0)

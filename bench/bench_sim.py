@@ -2,17 +2,17 @@
 not a test: it prints the measured numbers on one line and exits 0 whatever they are.
 
 For each controller (AVIC and classical PBIC, side by side), with the scenario's IK method:
-- build: ClosedLoop construction (scenario -> plant, sensor, F/T filter, controller, IK), which
-  for AVIC includes the stability check of its gamma (stability.check_gamma);
+- build: ClosedLoop construction (scenario -> plant, sensor, F/T filter, controller, IK); run()
+  then checks AVIC's gamma (stability.check_gamma) before its timed loop;
 - rt: the scenario's full duration through avic_sim.simulator.run, timed by run() around its
   control-step loop only (RunLog.wall_time_s); the RunLog assembly after the loop is not in it.
-The compiled kernels (avic_sim/jit.py) are loaded (or, on a fresh machine, compiled) once
+The compiled kernels (avic_control/plant/jit.py) are loaded (or, on a fresh machine, compiled) once
 before anything is timed; that cost is printed as `jit`. Target (issue): rt >= 50x.
 
     .venv/bin/python bench/bench_sim.py [--scenario flat] [--ik dls] [--repeat 3]
 
 --repeat N runs each controller N times and keeps the fastest loop (the machine is shared); the
-build printed is the first one (stability.check_gamma caches its models for the process).
+build printed is the first one.
 """
 from __future__ import annotations
 
@@ -23,8 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avic_sim.loop import ClosedLoop  # noqa: E402
-from avic_sim.scenario import load_scenario  # noqa: E402
+from avic_control.loop import ClosedLoop  # noqa: E402
+from avic_control.scenario import load_scenario  # noqa: E402
 from avic_sim.simulator import run  # noqa: E402
 
 TARGET = 50.0

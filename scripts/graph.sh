@@ -22,12 +22,12 @@ AVIC_RATE_MARGIN="${AVIC_RATE_MARGIN:-4}"
 AVIC_STARTUP_S="${AVIC_STARTUP_S:-90}"
 
 avic_ros_environment() {  # avic_ros_environment [--new]: loopback Fast DDS profile, LOCALHOST discovery
-  # (avic_control.ros_env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
+  # (avic_control.ros.env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
   # free one. --new (the scripts: a graph of their own) refuses a set domain that is in use.
   local out
   out="$("$AVIC_VENV/bin/python" - "$@" <<'EOF'
 import os, shlex, sys
-from avic_control.ros_env import domain_in_use, ros_environment
+from avic_control.ros.env import domain_in_use, ros_environment
 given = os.environ.get("ROS_DOMAIN_ID", "").strip()
 try:
     env = ros_environment(None, os.environ)
@@ -53,7 +53,7 @@ EOF
 avic_deadline() {  # avic_deadline SCENARIO [DURATION_S]: wall seconds the run's owner gets to end
   "$AVIC_VENV/bin/python" - "$1" "${2:-}" "$AVIC_SLOWEST_RTF" "$AVIC_RATE_MARGIN" "$AVIC_STARTUP_S" <<'EOF'
 import math, sys
-from avic_sim.scenario import load_scenario
+from avic_control.scenario import load_scenario
 scenario, duration, rtf, margin, startup = sys.argv[1:]
 try:
     duration = float(duration) if duration else load_scenario(scenario).duration_s
@@ -177,7 +177,7 @@ avic_duration() {  # avic_duration SCENARIO VALUE: the --duration of a run of SC
   # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s); exit 2 if invalid
   "$AVIC_VENV/bin/python" - "$(basename "$0")" "$@" <<'PY'
 import sys
-from avic_sim.scenario import load_scenario
+from avic_control.scenario import load_scenario
 prog, name, value = sys.argv[1:]
 def refuse(message):
     print(f"{prog}: {message}", file=sys.stderr)

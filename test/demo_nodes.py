@@ -17,7 +17,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from avic_control.nodes.runtime import ParamSpec, declare_parameters, run, wait_for_subscribers
+from avic_control.ros.runtime import ParamSpec, declare_parameters, run, wait_for_subscribers
 
 TALKER_PARAMS = (
     ParamSpec("rate_hz", float, 20.0, "publish rate (Hz)", range=(0.1, 1000.0)),

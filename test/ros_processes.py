@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from avic_control.ros_env import ros_environment
+from avic_control.ros.env import ros_environment
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from avic_control.plant.dynamics import ArmDynamics
 from avic_control.robot_model import PlanarArm
-from avic_sim.dynamics import ArmDynamics
 
 G = 9.81
 

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from avic_sim.environment import Environment, StiffnessSchedule, Surface
+from avic_control.plant.environment import Environment, StiffnessSchedule, Surface
 
 FLAT_SCHEDULE = StiffnessSchedule([0.0, 3.5, 7.0], [10000.0, 8000.0, 6000.0])  # sec. 4.1
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.signal import sosfreqz
 
-from avic_hw_bridge.ft_processing import WrenchProcessor
-from avic_sim.sensor import FtSensorModel
+from avic_control.ft_processing import WrenchProcessor
+from avic_control.plant.sensor import FtSensorModel
 
 FS = 1000.0  # 1 ms control period
 DT = 1.0 / FS

@@ -27,7 +27,7 @@ def test_enable_sequence_reaches_operation_enabled(rig):
         assert {d.dev.state for d in rig.emulator.drives} == {"OPERATION ENABLED"}
         assert all(n.nmt.state == "OPERATIONAL" for n in rig.hw.bus.nodes)
     # the arm did not move while being enabled (targets = measured position)
-    from avic_sim.loop import initial_configuration
+    from avic_control.build import initial_configuration
 
     q_start = initial_configuration(rig.scenario)
     assert max(abs(a - b) for a, b in zip(rig.states[-1][1], q_start)) < 1e-3
@@ -144,7 +144,7 @@ def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_sil
     """Observed: a lockstep step that is never answered did not end servo_bridge's loop (it went
     on without the command after a few resends). Now the loop ends after max_resends resends
     with the reason: here the controller answers no more from 50 ms on."""
-    from avic_control.nodes.lockstep import StepUnanswered
+    from avic_control.ros.lockstep import StepUnanswered
 
     ms = 1_000_000
     with EmulatedRig("epos4", timing="lockstep", start=False, loop_kw={"resend_s": 0.02, "max_resends": 5}) as rig:

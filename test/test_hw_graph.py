@@ -22,7 +22,6 @@ import re
 
 import numpy as np
 import pytest
-
 from ros_processes import REPO_ROOT
 
 RUN_HW = str(REPO_ROOT / "scripts" / "run_hw.sh")
@@ -32,8 +31,8 @@ DURATION_S = 1.0
 
 @pytest.mark.parametrize("profile", ["epos4", "myrio"])
 def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_path, profile):
+    from avic_control.scenario import load_scenario
     from avic_sim.recording import iter_messages, run_log_from_mcap
-    from avic_sim.scenario import load_scenario
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"

@@ -1,5 +1,6 @@
-"""avic_control.nodes.lockstep: the stamp guard of every node and who went silent."""
-from avic_control.nodes.lockstep import AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason, unanswered
+"""avic_control.ros.lockstep: the stamp guard of every node and who went silent."""
+from avic_control.ros.lockstep import (AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason,
+                                       unanswered)
 
 MS = 1_000_000
 

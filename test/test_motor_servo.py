@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from avic_sim.motor import DcMotor
-from avic_sim.servo import PidServo
+from avic_control.plant.motor import DcMotor
+from avic_control.plant.servo import PidServo
 
 
 def test_catalogue_values_and_derived_constants():

@@ -16,7 +16,7 @@ CASES = {
         from avic_hw_bridge.drive_emulator import build_emulator
         from avic_hw_bridge.hardware import DriveConfig
         from avic_hw_bridge.nodes.servo_bridge import ServoBridge
-        from avic_sim.scenario import load_scenario
+        from avic_control.scenario import load_scenario
 
         sc = load_scenario("flat")
         emulator = build_emulator("epos4", can.Bus(interface="virtual", channel="start-twice"), sc,

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import yaml
 
+from avic_control.plant.robot import Plant
 from avic_control.robot_model import PlanarArm
 from avic_sim.pid_tuning import DEFAULT_POSES, STEP_RAD, arm_from_config, write_gains
-from avic_sim.plant import Plant
 
 ROBOT_YAML = Path(__file__).resolve().parents[1] / "config" / "robot.yaml"
 ROW1, ROW17 = (np.array(p) for p in DEFAULT_POSES)  # Table 1, the ends of the task

@@ -19,14 +19,15 @@ import numpy as np
 import pytest
 import yaml
 
+from avic_control.scenario import build_arm, load_scenario
+from avic_control.topics import FRAMES, TOPICS
 from avic_sim import cli
 from avic_sim.metrics import compute_metrics
-from avic_sim.recording import (FRAMES, TOPICS, McapRunWriter, TruncatedRecordingWarning, _dependencies,
-                                cdr_encoder, is_complete, iter_messages, message_definition, read_metadata,
-                                recover, run_log_from_mcap, run_metadata, scenario_from_metadata,
-                                series_from_mcap, tool_kinematics, write_run_mcap)
+from avic_sim.recording import (McapRunWriter, TruncatedRecordingWarning, _dependencies, cdr_encoder,
+                                is_complete, iter_messages, message_definition, read_metadata, recover,
+                                run_log_from_mcap, run_metadata, scenario_from_metadata, series_from_mcap,
+                                tool_kinematics, write_run_mcap)
 from avic_sim.report import write_run
-from avic_sim.scenario import build_arm, load_scenario
 from avic_sim.simulator import metrics_context, run, run_metrics
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,12 +12,12 @@ import time
 import warnings
 
 import pytest
+from ros_processes import REPO_ROOT
 
 from avic_sim import cli
 from avic_sim.recording import McapRunWriter, TruncatedRecordingWarning, message_definition
 from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, is_stamped, iter_records, lockstep_steps,
                              make_plan, parse_qos, read_channels, select_topics, stamp_ns, timed_events)
-from ros_processes import REPO_ROOT
 
 S = 1_000_000_000
 MS = 1_000_000
@@ -146,7 +146,7 @@ def test_bad_input_is_refused_with_what_the_file_has(small, tmp_path, capsys):
 
 
 def test_stamp_detection_and_recorded_qos():
-    from avic_sim.recording import OPTIONAL_TOPICS, TOPICS
+    from avic_control.topics import OPTIONAL_TOPICS, TOPICS
 
     stamped = {t: is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
     unstamped = {t for t, s in stamped.items() if not s}
@@ -181,8 +181,9 @@ def test_a_truncated_recording_replays_up_to_its_last_complete_chunk(tmp_path):
 def test_a_corrupt_chunk_stops_the_replay_naming_it(tmp_path):
     """8 bytes inverted in the chunk of 102-152 ms (51 messages) of an uncompressed file: the messages still
     parse, only the CRC shows the damage; the replay's reader stops there and names the chunk."""
-    from avic_sim.recording import CorruptChunkError
     from mcap_damage import chunk_indexes, corrupt_chunk
+
+    from avic_sim.recording import CorruptChunkError
 
     path = _write(tmp_path / "good.mcap", [("/wrench", k * MS, _wrench(k * MS, float(k))) for k in range(400)],
                   flush_period_ns=50 * MS, flush_wall_s=None, compression="none")
@@ -220,8 +221,9 @@ def start(group, exe, *params):
 def recorded(tmp_path_factory):
     """A lockstep 0.5 s run of the whole graph (flat, avic + dls-sa), as test_ros_graph runs it:
     its MCAP, and the controller's recorded answers {topic: {stamp: CDR bytes}}."""
-    from avic_control.ros_env import free_domain_id
     from ros_processes import RosProcessGroup
+
+    from avic_control.ros.env import free_domain_id
 
     tmp = tmp_path_factory.mktemp("recorded")
     mcap = tmp / "run.mcap"
@@ -252,8 +254,8 @@ def _collect(ros_client, topics):
     """Raw subscriptions of the test node: {topic: [(receive time, CDR bytes)]}."""
     from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 
+    from avic_control.topics import TOPICS
     from avic_sim.nodes.replayer import import_type
-    from avic_sim.recording import TOPICS
 
     got = {t: [] for t in topics}
     qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE)
@@ -352,7 +354,7 @@ def test_timed_replay_keeps_the_recorded_order_and_its_rate(recorded, ros_proces
 def test_an_unanswered_step_is_resent_then_the_replay_fails(recorded, ros_processes, ros_client):
     from geometry_msgs.msg import PoseStamped
 
-    from avic_control.ros_env import free_domain_id
+    from avic_control.ros.env import free_domain_id
 
     mcap, _ = recorded
     args = ["replay", str(mcap), "--topics", "/wrench", "--wait-for", "/commanded_pose"]

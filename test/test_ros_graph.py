@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-
 from ros_processes import REPO_ROOT
 
 NODES = {
@@ -47,6 +46,7 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
         assert p.wait(120) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}\n{p.stdout()[-2000:]}"
 
     import json
+
     from avic_sim.recording import read_metadata
     missing = json.loads(read_metadata(mcap)["avic_run_end"]["steps_missing"])
     assert len(missing) == 9 and not any(missing.values()), missing  # every stamped topic, every step
@@ -76,8 +76,8 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
 def assert_batch_metrics(mcap, scenario, controller, ik, duration):
     """The recording holds the whole run, and its metrics (what `avic analyze` prints) are the
     batch run's, to 1e-9."""
+    from avic_control.scenario import load_scenario
     from avic_sim.recording import read_metadata, run_log_from_mcap
-    from avic_sim.scenario import load_scenario
     from avic_sim.simulator import run, run_metrics
 
     log = run_log_from_mcap(mcap)
@@ -108,7 +108,7 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import String
 
-    from avic_control.nodes.messages import to_ns, wrench_stamped
+    from avic_control.ros.messages import to_ns, wrench_stamped
 
     duration, ahead_ns = 0.5, 20_000_000
     mcap = tmp_path / "run.mcap"
@@ -182,10 +182,10 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
 
 
 def _client_pubsub(ros_client):
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import WrenchStamped
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import String
-    from diagnostic_msgs.msg import DiagnosticArray
 
     node = ros_client.node
     got = {"mode": [], "diag": []}
@@ -202,8 +202,9 @@ def _spin_for(ros_client, seconds):
 
 
 def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros_client):
-    from avic_control.nodes.messages import to_time, wrench_stamped
     from rosgraph_msgs.msg import Clock
+
+    from avic_control.ros.messages import to_time, wrench_stamped
 
     ctrl = start(ros_processes, "impedance_controller", "stop_after_s:=-1.0")
     pub, clock, got = _client_pubsub(ros_client)
@@ -267,11 +268,10 @@ def test_runtime_parameter_changes_are_validated(ros_processes, ros_client):
 def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from rosgraph_msgs.msg import Clock
-
-    from avic_control.nodes.messages import joint_state, pose_stamped, to_time
+    from avic_control.ros.messages import joint_state, pose_stamped, to_time
 
     start(ros_processes, "ik_resolver", "stop_after_s:=-1.0")
     node = ros_client.node

@@ -1,4 +1,4 @@
-"""avic_control.nodes.runtime and avic_control.ros_env, with real node processes.
+"""avic_control.ros.runtime and avic_control.ros.env, with real node processes.
 
 The nodes are test/demo_nodes.py (a timer-driven talker, a timer-free listener), each run as
 its own OS process on the loopback Fast DDS profile and a domain of its own per test.
@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from avic_control import ros_env
-from avic_control.ros_env import (free_domain_id, is_safe_domain_id,
-                                  metatraffic_unicast_port, profile_path, ros_environment)
+from avic_control.ros import env as ros_env
+from avic_control.ros.env import (free_domain_id, is_safe_domain_id, metatraffic_unicast_port, profile_path,
+                                  ros_environment)
 
 DEMO = Path(__file__).with_name("demo_nodes.py")
 START_TIMEOUT_S = 20.0  # process start (rclpy import, bootstrap) plus 1-3 s discovery
@@ -74,7 +74,7 @@ def test_free_domain_id_skips_a_domain_in_use():
 def test_param_spec_checks():
     from rclpy.parameter import Parameter
 
-    from avic_control.nodes.runtime import ParamSpec
+    from avic_control.ros.runtime import ParamSpec
 
     rate = ParamSpec("rate_hz", float, 1000.0, "rate", range=(1.0, 1000.0))
     assert rate.check(1000.0) is None and rate.check(1.0) is None

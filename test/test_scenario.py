@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from avic_sim.scenario import (MAX_STEPS, ScenarioError, build_arm, build_environment,
-                               config_dir, list_scenarios, load_scenario, parse_overrides)
+from avic_control.scenario import (MAX_STEPS, ScenarioError, build_arm, build_environment, config_dir,
+                                   list_scenarios, load_scenario, parse_overrides)
 
 # name: (switch times, k_e (N/m), initial AVIC B) from sec. 4.1-4.4
 PAPER = {

@@ -8,7 +8,6 @@ import sys
 import time
 
 import pytest
-
 from ros_processes import REPO_ROOT
 
 SCRIPT = str(REPO_ROOT / "scripts" / "run_sim.sh")
@@ -25,7 +24,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path):
-    from avic_sim.scenario import load_scenario
+    from avic_control.scenario import load_scenario
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from avic_sim.sensor import FtSensorModel
+from avic_control.plant.sensor import FtSensorModel
 
 
 def noiseless(bias=np.zeros(6), rated=660.0):

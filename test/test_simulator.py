@@ -1,12 +1,14 @@
 """avic_sim.simulator: a run's duration (Scenario.run_duration) and its memory per step."""
 import math
+import sys
+import textwrap
 import tracemalloc
 
 import numpy as np
 import pytest
 
-from avic_sim.loop import ClosedLoop
-from avic_sim.scenario import load_scenario
+from avic_control.loop import ClosedLoop
+from avic_control.scenario import load_scenario
 from avic_sim.simulator import run, run_metrics
 
 
@@ -58,3 +60,30 @@ def test_memory_per_step_is_the_logs_columns():
     log_per_step = sum(v.nbytes for v in vars(log).values() if isinstance(v, np.ndarray)) / log.t.size
     assert log_per_step == 324
     assert per_step < 1.25 * log_per_step, per_step
+
+
+@pytest.mark.parametrize("duration, steps", [(0.0015, 2), (0.002, 3), (0.0029999, 3), (0.003, 4)])
+def test_a_duration_between_two_steps_ends_on_the_step_before_it(duration, steps):
+    """One step count (Scenario.steps): the steps stamped k * period at or before the duration.
+    The batch had round(d / period) + 1 (3 steps for 1.5 ms at 1 ms) and the nodes floor (2)."""
+    sc = load_scenario("flat")
+    assert sc.steps(duration) == steps
+    log = run(sc, duration=duration, progress=False)
+    assert len(log.t) == steps and log.t[-1] == pytest.approx((steps - 1) * sc.control_period_s)
+
+
+def test_a_node_stops_on_the_batch_runs_last_step(ros_processes):
+    """AvicNode counts the steps as the batch does, and ends on the last one's stamp (stop_ns):
+    with stop_ns at the duration, 1.5 ms, a node waited for a stamp past the last step's (1 ms)."""
+    code = textwrap.dedent("""
+        import rclpy
+        from avic_control.nodes.impedance_controller import ImpedanceController
+
+        rclpy.init(args=["--ros-args", "-p", "stop_after_s:=0.0015"])
+        node = ImpedanceController()
+        print(node.steps, node.stop_ns)
+        node.destroy_node()
+    """)
+    proc = ros_processes.start("impedance_controller", [sys.executable, "-c", code])
+    assert proc.wait(60) == 0, proc.stderr()[-3000:]
+    assert proc.stdout().split() == ["2", "1000000"]

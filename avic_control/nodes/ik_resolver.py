@@ -9,16 +9,19 @@ relative to the pose.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from avic_control.nodes.common import AvicNode
-from avic_control.nodes.lockstep import NEW, REPEAT
-from avic_control.nodes.messages import PUBLISH_DEPTH, joint_state, to_ns
-from avic_control.nodes.runtime import ParamSpec, run
-from avic_sim.loop import IK_METHODS, build_ik
+from avic_control.build import IK_METHODS, build_ik
+from avic_control.ros.lockstep import NEW, REPEAT
+from avic_control.ros.messages import joint_state, to_ns
+from avic_control.ros.node import AvicNode
+from avic_control.ros.runtime import ParamSpec, run
+from avic_control.topics import PUBLISH_DEPTH
 
 SPECS = [
     ParamSpec("ik", str, "dls", "dls, or dls-sa (with singularity avoidance, eq. 11)", choices=IK_METHODS,
@@ -110,6 +113,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

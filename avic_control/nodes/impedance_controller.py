@@ -9,19 +9,24 @@ reason, an accepted one is applied without a jump in x_c.
 """
 from __future__ import annotations
 
+import dataclasses
+import sys
+
 import numpy as np
 from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
+from avic_control.build import CONTROLLERS, build_controller
 from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
-from avic_control.nodes.common import AvicNode
-from avic_control.nodes.lockstep import NEW, REPEAT
-from avic_control.nodes.messages import (PUBLISH_DEPTH, pose_stamped, to_ns, vector3_stamped, wrench_array,
-                                         wrench_stamped)
-from avic_control.nodes.runtime import ParameterError, ParamSpec, run
-from avic_sim.loop import CONTROLLERS, build_controller, seconds
+from avic_control.ros.lockstep import NEW, REPEAT
+from avic_control.ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
+from avic_control.ros.node import AvicNode
+from avic_control.ros.runtime import ParameterError, ParamSpec, run
+from avic_control.scenario import load_scenario
+from avic_control.stability import check_gamma
+from avic_control.topics import PUBLISH_DEPTH, seconds
 
 ARRAY = Parameter.Type.DOUBLE_ARRAY
 
@@ -55,13 +60,13 @@ class ImpedanceController(AvicNode):
         self.kind = p["controller"]
         overrides = {key: [float(v) for v in p[name]] for name, key in GAIN_KEYS[self.kind].items() if p[name]}
         if overrides:
-            from avic_sim.scenario import load_scenario
-
             try:
                 self.scenario = load_scenario(p["scenario"], overrides)
             except ValueError as exc:
                 raise ParameterError(", ".join(overrides), list(overrides.values()), str(exc)) from None
         try:
+            if self.kind == "avic":
+                check_gamma(self.scenario, self.scenario.avic["gamma"])
             controller = build_controller(self.scenario, self.kind)
         except ValueError as exc:  # e.g. an unstable gamma: the message gives both numbers
             raise ParameterError("gamma", p["gamma"] or self.scenario.avic["gamma"].tolist(), str(exc)) from None
@@ -119,10 +124,6 @@ class ImpedanceController(AvicNode):
         ctrl = self.loop.controller
         gains = {k: np.asarray(v, float) for k, v in changed.items() if k in ("M", "B", "gamma", "K") and v}
         if isinstance(ctrl, AdaptiveImpedance) and gains.keys() & {"M", "B", "gamma"}:
-            import dataclasses
-
-            from avic_sim.stability import check_gamma
-
             avic = {**self.scenario.avic, **{k: v for k, v in gains.items() if k in ("M", "B")}}
             scenario = dataclasses.replace(self.scenario, avic=avic)
             check_gamma(scenario, gains.get("gamma", ctrl.gamma))  # ValueError -> refused, both numbers
@@ -147,6 +148,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 
+from avic_control.scenario import load_scenario
 from avic_hw_bridge.ati_netft import DEFAULT_PORT, NetFtServer
 from avic_hw_bridge.drive_emulator import FAULT_KINDS, build_emulator, scalings_from_scenario
 from avic_hw_bridge.hardware import BusConfig
@@ -65,7 +66,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from avic_sim.scenario import load_scenario
 
     try:
         scenario = load_scenario(args.scenario)

@@ -2,7 +2,7 @@
 
 Backend `sim` reads /ft_sensor/raw (frame ft_sensor) from plant_sim. The sensor frame turns
 with the last link, so each raw sample is paired with the /joint_states of the same stamp
-for the tool angle. The processing is avic_hw_bridge.ft_processing.WrenchProcessor, the
+for the tool angle. The processing is avic_control.ft_processing.WrenchProcessor, the
 object the batch simulator runs. ~/tare (std_srvs/Trigger) takes the mean of the last
 `tare_samples` raw samples as the bias; ~/reset_tare clears it. Saturation and dropouts go
 to /diagnostics.
@@ -18,6 +18,7 @@ healthy again. Dropouts re-request the stream with exponential back-off.
 """
 from __future__ import annotations
 
+import sys
 from collections import OrderedDict, deque
 
 import numpy as np
@@ -25,11 +26,13 @@ from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from avic_control.nodes.common import AvicNode
-from avic_control.nodes.lockstep import NEW, REPEAT
-from avic_control.nodes.messages import PUBLISH_DEPTH, to_ns, wrench_array, wrench_stamped
-from avic_control.nodes.runtime import ParamSpec, run
-from avic_sim.loop import build_processor, seconds
+from avic_control.build import build_processor
+from avic_control.ros.lockstep import NEW, REPEAT
+from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
+from avic_control.ros.node import AvicNode
+from avic_control.ros.runtime import ParamSpec, run
+from avic_control.topics import PUBLISH_DEPTH, seconds
+from avic_hw_bridge.ati_netft import NetFtClient
 
 BACKENDS = ("sim", "netft")
 
@@ -140,8 +143,6 @@ class FtSensorDriver(AvicNode):
 
     # --- netft backend ------------------------------------------------------------------
     def start_netft(self) -> None:
-        from avic_hw_bridge.ati_netft import NetFtClient
-
         p = self.params
         self.netft = NetFtClient(p["netft_host"], p["netft_port"], counts_per_force=p["counts_per_force"],
                                  counts_per_torque=p["counts_per_torque"], dropout_timeout_s=p["dropout_timeout_s"],
@@ -197,6 +198,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

@@ -18,7 +18,7 @@ plant_sim publishes. Stamps:
   1) naming the node that went silent (the bridge watches the stamps of /wrench and
   /commanded_pose, as plant_sim does).
 A /joint_command stamped ahead of the newest joint state, or older than the newest command,
-is logged and dropped (avic_control.nodes.lockstep).
+is logged and dropped (avic_control.ros.lockstep).
 The bridge itself never waits on ROS in free-run: it runs in its own thread at the control
 rate and uses the newest command.
 
@@ -31,6 +31,7 @@ faults and re-enables. Transitions, EMCYs (code, register, text) and faults go t
 """
 from __future__ import annotations
 
+import sys
 import time
 
 from rclpy.clock import Clock, ClockType
@@ -39,10 +40,11 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from avic_control.nodes.common import WAIT_READY, AvicNode
-from avic_control.nodes.lockstep import NEW, REPEAT
-from avic_control.nodes.messages import PUBLISH_DEPTH, joint_names, joint_state, to_ns, to_time
-from avic_control.nodes.runtime import ParameterError, ParamSpec, run
+from avic_control.ros.lockstep import NEW, REPEAT
+from avic_control.ros.messages import joint_names, joint_state, to_ns, to_time
+from avic_control.ros.node import WAIT_READY, AvicNode
+from avic_control.ros.runtime import ParameterError, ParamSpec, run
+from avic_control.topics import PUBLISH_DEPTH
 from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
 
@@ -253,6 +255,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

@@ -1,4 +1,4 @@
-"""plant_sim: arm + motors + PID servo + environment + F/T sensor model (avic_sim.loop).
+"""plant_sim: arm + motors + PID servo + environment + F/T sensor model (avic_control.loop).
 
 Publishes /clock, /joint_states and /ft_sensor/raw for step k and integrates to k+1 with the
 /joint_command stamped t_k. Lockstep (default): it waits for that command, so the run is
@@ -12,20 +12,23 @@ the step it published has not arrived in time.
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import numpy as np
-from rclpy.clock import Clock, ClockType
-from rosgraph_msgs.msg import Clock as ClockMsg
 from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock, ClockType
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
-from avic_control.nodes.common import WAIT_READY, AvicNode
-from avic_control.nodes.lockstep import NEW, StepUnanswered, unanswered
-from avic_control.nodes.messages import PUBLISH_DEPTH, SENSOR_FRAME, joint_state, to_ns, to_time, wrench_stamped
-from avic_control.nodes.runtime import ParamSpec, run
-from rclpy.parameter import Parameter
-from avic_sim.loop import build_plant, build_sensor, period_ns, seconds
+from avic_control.build import build_plant, build_sensor
+from avic_control.ros.lockstep import NEW, StepUnanswered, unanswered
+from avic_control.ros.messages import joint_state, to_ns, to_time, wrench_stamped
+from avic_control.ros.node import WAIT_READY, AvicNode
+from avic_control.ros.runtime import ParamSpec, run
+from avic_control.topics import PUBLISH_DEPTH, SENSOR_FRAME, seconds
+
 
 def _wait_for_ok(items):
     """TOPIC=COUNT items"""
@@ -60,7 +63,7 @@ class PlantSim(AvicNode):
         self.plant = build_plant(sc)
         self.plant.warm_up()
         self.sensor = build_sensor(sc)
-        self.period_ns = period_ns(sc)
+        self.period_ns = sc.period_ns
         self.lockstep = self.params["lockstep"]
         self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH)
         self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
@@ -237,6 +240,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

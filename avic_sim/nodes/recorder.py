@@ -18,22 +18,22 @@ side of a match can lag, so a few first steps may be lost - and are counted).
 """
 from __future__ import annotations
 
+import json
+import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.clock import Clock, ClockType
-from rclpy.parameter import parameter_value_to_python
-from rclpy.parameter import Parameter
+from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
-
 from std_msgs.msg import Bool
 
-from avic_control.nodes.common import LATCHED, AvicNode
-from avic_control.nodes.messages import PUBLISH_DEPTH
-from avic_control.nodes.runtime import ParamSpec, run
-from avic_sim.recording import OPTIONAL_TOPICS, TOPICS, McapRunWriter, qos_yaml, run_metadata, stamp_ns
+from avic_control.ros.node import LATCHED, AvicNode
+from avic_control.ros.runtime import ParamSpec, run
+from avic_control.topics import OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
+from avic_sim.recording import McapRunWriter, qos_yaml, run_metadata
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
 # Topics carrying one message per control step: the run is complete when the last step's arrived.
@@ -203,8 +203,6 @@ class Recorder(AvicNode):
 
 
 def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str) -> dict:
-    import json
-
     return {"nodes": json.dumps(node_params, sort_keys=True, default=str),
             "message_counts": json.dumps(counts, sort_keys=True),
             "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s),
@@ -216,6 +214,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

@@ -5,7 +5,7 @@ type and the reliability and durability it was recorded with (volatile keep-last
 depth 1000, so a burst at --rate 0 stays available for retransmission). The schedule runs in
 a worker thread: it sleeps to each message's wall time (timed) or waits on a condition that
 the raw subscriptions of the --wait-for topics notify from the executor (lockstep); the main
-thread spins the node with avic_control.nodes.runtime.run (SIGINT/SIGTERM stop it cleanly:
+thread spins the node with avic_control.ros.runtime.run (SIGINT/SIGTERM stop it cleanly:
 the worker sees the stop at once, wherever it waits). --out: an MCAP of what was published
 and of the --wait-for answers as received (McapRunWriter, the recorder's layout).
 
@@ -24,12 +24,16 @@ import sys
 import threading
 import time
 import traceback
+from datetime import datetime, timezone
 
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
+from tqdm import tqdm
 
+from avic_control.ros.runtime import run
+from avic_sim.recording import McapRunWriter, qos_yaml
 from avic_sim.replay import Qos, ReplayPlan, stamp_ns
 
 PROG = "avic replay"
@@ -85,10 +89,6 @@ class Replayer(Node):
 
     def _open_out(self):
         """--out: an MCAP (the recorder's layout) of the published topics and the answers."""
-        from datetime import datetime, timezone
-
-        from avic_sim.recording import McapRunWriter, qos_yaml
-
         plan = self.plan
         writer = McapRunWriter(plan.out)
         for topic, (type_name, qos) in plan.publishers().items():
@@ -199,8 +199,6 @@ class Replayer(Node):
         self.stats["messages"] += 1
 
     def _bar(self, unit: str):
-        from tqdm import tqdm
-
         return tqdm(total=self.plan.total(), unit=unit, file=sys.stderr, desc="replay", mininterval=0.5,
                     disable=None if self.progress else True, leave=False)  # None: a terminal only
 
@@ -286,9 +284,7 @@ class Replayer(Node):
 def replay(plan: ReplayPlan, progress: bool = True, args=None) -> tuple[int, dict]:
     """Run a replay in this process (rclpy initialised and shut down here): (exit code, stats).
 
-    The ROS environment (domain id, loopback profile) must be set before: avic_control.ros_env."""
-    from avic_control.nodes.runtime import run
-
+    The ROS environment (domain id, loopback profile) must be set before: avic_control.ros.env."""
     made: list[Replayer] = []
 
     def factory() -> Replayer:

@@ -1,28 +1,23 @@
 """What every avic node shares: the scenario parameter, stopping on its own, diagnostics."""
 from __future__ import annotations
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
-from geometry_msgs.msg import PoseStamped, WrenchStamped
 from std_msgs.msg import Bool
 
-from avic_control.nodes.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classify, drop_reason
-from avic_control.nodes.messages import PUBLISH_DEPTH, diagnostics
-from avic_control.nodes.runtime import ParameterError, ParamSpec, declare_parameters
-from avic_sim.recording import stamp_ns
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from avic_control.ros.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classify, drop_reason
+from avic_control.ros.messages import diagnostics
+from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
+from avic_control.scenario import load_scenario
+from avic_control.topics import PUBLISH_DEPTH, RUN_END, stamp_ns
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
 FAILED_LINGER_S = 0.1  # after a failed run's /run_end: for the messages still in flight
-RUN_END = "/run_end"
-"""The run's owner (plant_sim, servo_bridge) says here, latched, that the run is over: one
-DiagnosticArray status, OK "run complete" or ERROR with why it failed (a latched hardware fault,
-a step left unanswered, a graph that did not come up). On a failed end every other node stops
-at once (exit 0: the owner is the one that failed) and the recorder closes its file with the
-reason, without waiting for a step that will not come."""
 LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
 """QoS of /recorder/ready: a subscriber that joins late still gets the last value."""
@@ -49,21 +44,18 @@ class AvicNode(Node):
     def __init__(self, name: str, specs, on_change=None, owns_run: bool = False):
         super().__init__(name)
         self.params = declare_parameters(self, COMMON + list(specs), on_change=on_change)
-        from avic_sim.scenario import load_scenario
-
         try:
             self.scenario = load_scenario(self.params["scenario"])
         except ValueError as exc:
             raise ParameterError("scenario", self.params["scenario"], str(exc)) from None
-        from avic_sim.loop import period_ns
-
         stop = self.params["stop_after_s"]
+        # Steps 0..steps-1 as `avic sim` runs them (Scenario.steps), the last one stamped stop_ns;
+        # None: no end.
         try:
-            self.stop_ns = None if stop < 0 else round(self.scenario.run_duration(stop) * 1e9)
+            self.steps = None if stop < 0 else self.scenario.steps(stop)
         except ValueError as exc:
             raise ParameterError("stop_after_s", stop, str(exc)) from None
-        # Steps 0..steps-1 as `avic sim` runs them (the last one stamped stop_ns); None: no end.
-        self.steps = None if self.stop_ns is None else self.stop_ns // period_ns(self.scenario) + 1
+        self.stop_ns = None if self.steps is None else (self.steps - 1) * self.scenario.period_ns
         self.finished = Future()
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)

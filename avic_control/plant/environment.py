@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from avic_sim.jit import kernel
+from avic_control.plant.jit import kernel
 
 # Feature parameters each profile takes (Surface keyword arguments besides origin_m, normal).
 FEATURE_KEYS = {

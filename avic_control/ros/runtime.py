@@ -52,10 +52,10 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -366,8 +366,6 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
         except Exception as exc:
             _print_error(prog, f"{type(exc).__name__}: {exc}")
             return EXIT_FAILURE
-
-        from rclpy.experimental import EventsExecutor  # noqa: PLC0415 - heavy, only when spinning
 
         executor = EventsExecutor(context=context)
         executor.add_node(node)

@@ -18,8 +18,8 @@ from typing import Any, Iterable
 import numpy as np
 import yaml
 
+from avic_control.plant.environment import FEATURE_KEYS, PROFILES, Environment, StiffnessSchedule, Surface
 from avic_control.robot_model import PlanarArm
-from avic_sim.environment import FEATURE_KEYS, PROFILES, Environment, StiffnessSchedule, Surface
 
 # Keys of every section; None marks a top-level scalar. `robot` is checked against robot.yaml.
 SCHEMA: dict[str, tuple[str, ...] | None] = {
@@ -60,7 +60,7 @@ def config_dir() -> Path:
         return Path(env)
     package = Path(__file__).resolve().parent
     candidates = [package.parent / "config"]
-    if len(package.parents) > 3:  # <prefix>/lib/pythonX.Y/site-packages/avic_sim
+    if len(package.parents) > 3:  # <prefix>/lib/pythonX.Y/site-packages/avic_control
         candidates.append(package.parents[3] / "share" / "avic" / "config")
     candidates.append(Path(sys.prefix) / "share" / "avic" / "config")
     for path in candidates:
@@ -142,6 +142,18 @@ class Scenario:
         retracts, w down to 0.29 cm^2). The stiffness schedule bounds nothing: its last k_e
         holds on."""
         return min(_reach_end_s(self), (MAX_STEPS - 1) * self.control_period_s)
+
+    @property
+    def period_ns(self) -> int:
+        """The control period in integer ns, the time base of every stamp (a whole number of ns,
+        checked at load)."""
+        return round(self.control_period_s * 1e9)
+
+    def steps(self, requested: float | None = None) -> int:
+        """The number of steps of a run asked for `requested` (run_duration): steps 0..n-1 are
+        stamped k * period_ns, the last at or before the duration (1.5 ms at 1 ms: steps 0, 1).
+        The one formula of the batch run, the nodes and the recording check."""
+        return round(self.run_duration(requested) * 1e9) // self.period_ns + 1
 
     def run_duration(self, requested: float | None = None) -> float:
         """The duration (s) of a run asked for `requested`: None or 0 mean duration_s; else
@@ -395,6 +407,8 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
     top = _Section(path, data, "")
     duration = top.num("duration_s", low=0.0)
     period = top.num("control_period_s", low=0.0, high=duration)
+    if abs(round(period * 1e9) - period * 1e9) > 1e-3:
+        raise ScenarioError(f"{path}: control_period_s: must be a whole number of ns, got {period!r}")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise ScenarioError(f"{path}: description: expected a string")

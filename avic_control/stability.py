@@ -27,9 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avic_control.build import build_task
 from avic_control.impedance import AdaptiveImpedance
-from avic_sim.environment import Environment, StiffnessSchedule
-from avic_sim.scenario import Scenario, build_environment
+from avic_control.loop import ClosedLoop
+from avic_control.plant.environment import Environment, StiffnessSchedule
+from avic_control.scenario import Scenario, build_environment
 
 MARGIN = 1e-6  # |lambda| above 1 + MARGIN counts as unstable (finite-difference noise is ~1e-9)
 
@@ -95,7 +97,6 @@ def _affine(step_of_gamma, z0: np.ndarray, k_e: float) -> AxisModel:
 
 def ideal_servo_model(scenario: Scenario, k_e: float, M=None, B=None) -> AxisModel:
     """Outer loop alone: f_e,k = k_e ((x_c,k-1 - x_e) . n) n, x_c from AdaptiveImpedance."""
-    from avic_sim.loop import build_task
 
     a = scenario.avic
     task = dataclasses.replace(build_task(scenario), velocity=np.zeros(2))
@@ -151,8 +152,6 @@ def full_loop_model(scenario: Scenario, k_e: float, settle_s: float = 1.0) -> Ax
     k_e_nominal = k_e gives f_e = f_d exactly at rest; AVIC then takes over the same plant,
     filter and IK state with psi = 0 and e = x_e' - x_c, which is AVIC's equilibrium too.
     """
-    from avic_sim.loop import ClosedLoop
-
     sc = _analysis_scenario(scenario)
     sc_cl = dataclasses.replace(sc, classical={**sc.classical, "k_e_nominal": k_e})
     surface = build_environment(sc).surface
@@ -160,7 +159,7 @@ def full_loop_model(scenario: Scenario, k_e: float, settle_s: float = 1.0) -> Ax
     settle = ClosedLoop(sc_cl, "classical", "dls", environment=env)
     for _ in range(int(settle_s / sc.control_period_s)):
         sample = settle.step()
-    loop = ClosedLoop(sc, "avic", "dls", check_stability=False, environment=env)
+    loop = ClosedLoop(sc, "avic", "dls", environment=env)
     loop.plant.state = settle.plant.state
     loop.plant.step_index = k0 = settle.plant.step_index
     loop.processor = settle.processor

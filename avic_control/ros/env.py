@@ -63,7 +63,7 @@ def profile_path() -> Path:
     `install/avic/lib/pythonX.Y/site-packages/avic_control/` -> `install/avic/share/...`),
     then `sys.prefix/share/avic/config/`. The ament index is not used: it is unset in a venv.
     """
-    here = Path(__file__).resolve().parent  # .../avic_control
+    here = Path(__file__).resolve().parents[1]  # .../avic_control
     candidates = [here.parent / "config" / PROFILE_FILE]
     parents = here.parents  # site-packages, pythonX.Y, lib, <prefix>, ...
     if len(parents) > 3:

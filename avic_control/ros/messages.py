@@ -1,7 +1,7 @@
 """Message conversions shared by every avic node (docs/topics.md): numpy <-> ROS messages.
 
-Stamps are integer nanoseconds end to end; `avic_sim.loop.seconds` turns them into the
-float time the pure modules take, so a node and the batch simulator compute the same t.
+Stamps are integer nanoseconds end to end; `avic_control.topics.seconds` turns them into the
+float time the pure modules take.
 """
 from __future__ import annotations
 
@@ -11,12 +11,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
-BASE_FRAME = "base_link"
-SENSOR_FRAME = "ft_sensor"
-PUBLISH_DEPTH = 1000
-"""History depth of every publisher of the graph (reliable, keep last). A reliable keep-last
-writer overwrites samples a slow reader has not acknowledged yet, so this is how far the
-recorder may lag behind the loop without a drop: 1000 messages, 1 s at 1 kHz."""
+from avic_control.topics import BASE_FRAME
+
 LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR,
           "stale": DiagnosticStatus.STALE}
 

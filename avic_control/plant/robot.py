@@ -15,12 +15,12 @@ anyway. At h = 0.1 ms the fastest mechanical mode (servo or contact, a few hundr
 has h omega ~ 0.03.
 
 Cost: the substeps of one control period run in one compiled call, `integrate` (see
-avic_sim/jit.py), built from the models' own kernels (servo.pid_update, dynamics.link_angles
+avic_control/plant/jit.py), built from the models' own kernels (servo.pid_update, dynamics.link_angles
 and .accelerations, environment.contact_force): for a 3R arm at 10 substeps, ~3 us of
 arithmetic per control period plus ~2 us for numba to type-check the call's arguments, against
 ~25 us per substep as numpy calls on 3-vectors (their per-call overhead, not the arithmetic,
 was the limit) and ~12 us per substep as plain-Python floats. An environment other than
-avic_sim.environment's (any object with force_on_tool) is called from Python once per
+avic_control.plant.environment's (any object with force_on_tool) is called from Python once per
 substep, between one-substep calls of the same kernel.
 """
 from __future__ import annotations
@@ -29,12 +29,12 @@ import copy
 
 import numpy as np
 
+from avic_control.plant.dynamics import ArmDynamics, accelerations, link_angles
+from avic_control.plant.environment import contact_force
+from avic_control.plant.jit import kernel
+from avic_control.plant.motor import DcMotor
+from avic_control.plant.servo import PidServo, pid_update
 from avic_control.robot_model import PlanarArm
-from avic_sim.dynamics import ArmDynamics, accelerations, link_angles
-from avic_sim.environment import contact_force
-from avic_sim.jit import kernel
-from avic_sim.motor import DcMotor
-from avic_sim.servo import PidServo, pid_update
 
 SERVO_KEYS = ("kp", "ki", "kd", "derivative_filter_s", "anti_windup")
 

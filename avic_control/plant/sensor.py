@@ -3,7 +3,7 @@
 The frame is attached to the last link, rotated by the tool angle phi = sum(q) about z from
 `base_link`. The planar contact gives an in-plane force only: raw = [R(phi)^T f_tool, 0, 0, 0, 0]
 + bias + noise, force channels saturated at +-rated_force_N. The paper names no sensor; this
-model feeds `avic_hw_bridge.ft_processing.WrenchProcessor` exactly like a real one would.
+model feeds `avic_control.ft_processing.WrenchProcessor` exactly like a real one would.
 """
 from __future__ import annotations
 

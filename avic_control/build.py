@@ -1,0 +1,70 @@
+"""From a scenario to the objects each node runs: one builder per piece of the loop.
+
+A node calls the builder of its piece at start, and ClosedLoop (loop.py) calls them all, so a
+lockstep ROS run and `avic sim` compute the same numbers. Stability of gamma is not checked
+here: whoever runs a loop calls stability.check_gamma (the simulator, impedance_controller).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from avic_control.ft_processing import WrenchProcessor
+from avic_control.impedance import AdaptiveImpedance, ClassicalImpedance
+from avic_control.plant.robot import Plant
+from avic_control.plant.sensor import FtSensorModel
+from avic_control.redundancy import IkResolver
+from avic_control.scenario import Scenario, build_arm, build_environment
+from avic_control.trajectory import SurfaceTask
+
+CONTROLLERS = ("avic", "classical")
+IK_METHODS = ("dls", "dls-sa")
+
+
+def build_task(scenario: Scenario) -> SurfaceTask:
+    tr = scenario.trajectory
+    return SurfaceTask.create(tr["start_m"], tr["velocity_m_s"], scenario.surface["normal"],
+                              scenario.force["desired_N"])
+
+
+def build_ik(scenario: Scenario, method: str) -> IkResolver:
+    ik = scenario.ik
+    return IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
+                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], dt=scenario.control_period_s)
+
+
+def initial_configuration(scenario: Scenario) -> np.ndarray:
+    """Joint angles that put the tool on the start point, found by DLS from q_seed."""
+    tr = scenario.trajectory
+    return build_ik(scenario, "dls").solve(tr["start_m"], tr["q_seed_rad"])
+
+
+def build_plant(scenario: Scenario, environment=None) -> Plant:
+    env = build_environment(scenario) if environment is None else environment
+    return Plant.from_config(scenario.robot, build_arm(scenario), env, initial_configuration(scenario),
+                             control_period=scenario.control_period_s)
+
+
+def build_sensor(scenario: Scenario) -> FtSensorModel:
+    s = scenario.sensor
+    return FtSensorModel(noise_std_N=s["noise_std_N"], bias=s["bias"], seed=s["seed"],
+                         rated_force_N=s["rated_force_N"])
+
+
+def build_processor(scenario: Scenario) -> WrenchProcessor:
+    s = scenario.sensor
+    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], sample_rate_hz=1.0 / scenario.control_period_s,
+                           rated_force_N=s["rated_force_N"])
+
+
+def build_controller(scenario: Scenario, kind: str):
+    """The outer loop (impedance.py); gamma unchecked (stability.check_gamma)."""
+    task = build_task(scenario)
+    dt = scenario.control_period_s
+    if kind == "classical":
+        c = scenario.classical
+        return ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], dt=dt)
+    if kind == "avic":
+        a = scenario.avic
+        return AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], a["gamma"], a["delta_x_e_m"],
+                                 contact_threshold=scenario.force["contact_threshold_N"], dt=dt)
+    raise ValueError(f"unknown controller {kind!r}: use one of {', '.join(CONTROLLERS)}")

@@ -1,0 +1,58 @@
+"""The topic contract of the graph (docs/topics.md), imported by the nodes, the recorder, replay
+and the batch writer alike: topic names and types, frames, publisher depth, and the time base.
+No ROS import: the batch simulator writes the same contract without rclpy.
+
+Stamps are integer nanoseconds end to end (docs/conventions.md); `seconds` is the one
+conversion to the float time the pure modules take, so a node and the batch compute the same t.
+"""
+from __future__ import annotations
+
+import struct
+
+TOPICS: dict[str, str] = {
+    "/clock": "rosgraph_msgs/msg/Clock",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/ft_sensor/raw": "geometry_msgs/msg/WrenchStamped",
+    "/wrench": "geometry_msgs/msg/WrenchStamped",
+    "/commanded_pose": "geometry_msgs/msg/PoseStamped",
+    "/impedance_controller/desired_wrench": "geometry_msgs/msg/WrenchStamped",
+    "/impedance_controller/force_error": "geometry_msgs/msg/Vector3Stamped",
+    "/impedance_controller/psi": "geometry_msgs/msg/Vector3Stamped",
+    "/impedance_controller/mode": "std_msgs/msg/String",
+    "/joint_command": "sensor_msgs/msg/JointState",
+    "/ik_resolver/manipulability": "std_msgs/msg/Float64",
+}
+"""Every topic a run records, in the order of one control step, and its type."""
+OPTIONAL_TOPICS: dict[str, str] = {"/desired_wrench": "geometry_msgs/msg/WrenchStamped",
+                                   "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                                   "/run_end": "diagnostic_msgs/msg/DiagnosticArray"}
+"""Topics the recorder also records when they are published (the batch has none)."""
+RUN_END = "/run_end"
+"""The run's owner (plant_sim, servo_bridge) says here, latched, that the run is over: one
+DiagnosticArray status, OK "run complete" or ERROR with why it failed (a latched hardware fault,
+a step left unanswered, a graph that did not come up). On a failed end every other node stops
+at once (exit 0: the owner is the one that failed) and the recorder closes its file with the
+reason, without waiting for a step that will not come."""
+
+BASE_FRAME = "base_link"
+SENSOR_FRAME = "ft_sensor"
+FRAMES: dict[str, str] = {"/ft_sensor/raw": SENSOR_FRAME}
+"""frame_id of each stamped topic; BASE_FRAME where not listed."""
+
+PUBLISH_DEPTH = 1000
+"""History depth of every publisher of the graph (reliable, keep last). A reliable keep-last
+writer overwrites samples a slow reader has not acknowledged yet, so this is how far the
+recorder may lag behind the loop without a drop: 1000 messages, 1 s at 1 kHz."""
+
+CDR_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time right after the 4-byte CDR header
+
+
+def seconds(stamp_ns: int) -> float:
+    """Time in s from integer nanoseconds; the one conversion every node and the batch use."""
+    return stamp_ns / 1e9
+
+
+def stamp_ns(data: bytes) -> int:
+    """The header stamp (or Clock value) of a little-endian CDR message of a stamped topic, ns."""
+    sec, nsec = CDR_STAMP.unpack_from(data, 4)
+    return sec * 1_000_000_000 + nsec

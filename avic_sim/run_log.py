@@ -1,0 +1,35 @@
+"""RunLog: the time series of one run, whether simulated (simulator.run) or recorded
+(recording.run_log_from_mcap), the input of metrics and figures."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avic_control.scenario import Scenario
+
+
+@dataclass
+class RunLog:
+    """Time series of a run, one row per control step (SI units, base_link frame)."""
+
+    scenario: Scenario
+    controller: str
+    ik: str
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    effort: np.ndarray
+    q_cmd: np.ndarray
+    x: np.ndarray
+    x_c: np.ndarray
+    wrench: np.ndarray
+    f_tool_true: np.ndarray
+    f_d: np.ndarray
+    psi: np.ndarray
+    mode: np.ndarray
+    raw_wrench: np.ndarray
+    manipulability: np.ndarray
+    k_e: np.ndarray
+    wall_time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
