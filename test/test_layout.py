@@ -1,0 +1,45 @@
+"""The layout rules of docs/architecture.md that import-linter (.importlinter) does not state:
+no import hides inside a function except the documented ones, and every pure module is under
+the no-ROS contract."""
+import ast
+import configparser
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("avic_control", "avic_sim", "avic_hw_bridge")
+NODE_KIT = {"avic_control.ros.node", "avic_control.ros.runtime", "avic_control.ros.messages"}
+
+LOCAL_IMPORTS = {
+    ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",
+    ("avic_sim.cli", "avic_sim.nodes.replayer"): "rclpy, once `avic replay` has set the ROS environment",
+    ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
+    ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
+}
+"""The function-local imports allowed, each with its reason (docs/architecture.md)."""
+
+
+def modules():
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+            yield name.removesuffix(".__init__"), path
+
+
+def test_no_import_hides_in_a_function_except_the_documented_ones():
+    found = set()
+    for name, path in modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.Import, ast.ImportFrom)) and node.col_offset > 0:
+                targets = [node.module] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
+                found |= {(name, t) for t in targets}
+    assert found - LOCAL_IMPORTS.keys() == set(), "import at module level, or document it in LOCAL_IMPORTS"
+    assert LOCAL_IMPORTS.keys() - found == set(), "documented but gone: drop it from LOCAL_IMPORTS"
+
+
+def test_every_pure_module_is_under_the_no_ros_contract():
+    config = configparser.ConfigParser(inline_comment_prefixes=(";",))
+    config.read(ROOT / ".importlinter")
+    pure = set(config["importlinter:contract:pure"]["source_modules"].split())
+    expected = {name for name, path in modules()
+                if path.name != "__init__.py" and ".nodes." not in name and name not in NODE_KIT}
+    assert pure == expected
