@@ -1,4 +1,4 @@
-"""avic_sim.stability: eq. 51's bound, eq. 48's Routh-Hurwitz root crossing, and the discrete
+"""avic_control.stability: eq. 51's bound, eq. 48's Routh-Hurwitz root crossing, and the discrete
 loop limits checked by stepping the actual loop (not the module's linearisation)."""
 import math
 import re
@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from avic_control.impedance import AdaptiveImpedance
+from avic_control.loop import ClosedLoop
+from avic_control.plant.environment import Environment, StiffnessSchedule, Surface
+from avic_control.scenario import load_scenario
+from avic_control.stability import (UnstableGammaError, analyse, check_gamma, full_loop_model,
+                                    ideal_servo_model, paper_bound)
 from avic_control.trajectory import SurfaceTask
-from avic_sim.environment import Environment, StiffnessSchedule, Surface
-from avic_sim.loop import ClosedLoop
-from avic_sim.scenario import load_scenario
-from avic_sim.stability import (UnstableGammaError, analyse, check_gamma, full_loop_model,
-                                ideal_servo_model, paper_bound)
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SCENARIOS = ("flat", "slope", "crack", "burr")
@@ -168,7 +168,7 @@ def full_loop_run(k_e, gamma, steps, settle_steps=3000, kick_m_s=1e-4):
         "trajectory.velocity_m_s": [0.0, 0.0], "sensor.noise_std_N": 0.0,
         "robot.friction.coulomb_Nm": [0.0, 0.0, 0.0],
         "stiffness.times_s": [0.0], "stiffness.k_e_N_m": [k_e], "avic.gamma": [0.05, 0.05]})
-    loop = ClosedLoop(sc, "avic", "dls", check_stability=False)
+    loop = ClosedLoop(sc, "avic", "dls")
     f_d = sc.force["desired_N"]
     for _ in range(settle_steps):
         sample = loop.step()
