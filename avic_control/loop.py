@@ -18,6 +18,8 @@ import numpy as np
 from avic_control.build import (IK_METHODS, build_controller, build_ik, build_plant, build_processor,
                                 build_sensor)
 from avic_control.force_loop import ForceLoop
+from avic_control.redundancy import joint_rate
+from avic_control.robot_model import tool_angle
 from avic_control.scenario import Scenario
 from avic_control.topics import seconds
 
@@ -72,14 +74,14 @@ class ClosedLoop:
         plant = self.plant
         t = seconds(self.stamp_ns)
         q = plant.q.copy()
-        phi = sum(q.tolist())  # the tool angle, summed in joint order as np.sum does
+        phi = tool_angle(q)
         f_true = plant.tool_force
         raw = self.sensor.measure(f_true, phi)
         wrench = self.processor.process(t, raw, phi)
         out = self.force_loop.step(t, wrench)
         q_prev = self.ik.q
         q_cmd = self.ik.step(out.x_c)
-        qd_cmd = (q_cmd - q_prev) / self.scenario.control_period_s
+        qd_cmd = joint_rate(q_cmd, q_prev, self.scenario.control_period_s)
         sample = Sample(t, q, plant.qd.copy(), plant.effort, f_true, raw, wrench,
                         out.f_d, out.x_c, q_cmd, out.psi, out.mode)
         plant.step(q_cmd, qd_cmd)

@@ -90,6 +90,12 @@ def yoshikawa_step(J: np.ndarray, z: np.ndarray, k1: float) -> np.ndarray:
     return Pz * (k1 / (2.0 * norm))
 
 
+def joint_rate(q_cmd, q_prev, period_s: float):
+    """The joint rate sent with q_cmd (JointState.velocity of /joint_command): the backward
+    difference (q_cmd - q_prev) / period over one control step; arrays of steps work too."""
+    return (q_cmd - q_prev) / period_s
+
+
 @dataclass
 class IkResolver:
     """Discrete CLIK with DLS (method 'dls') and Yoshikawa singularity avoidance ('dls-sa').

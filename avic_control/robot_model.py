@@ -21,6 +21,12 @@ from itertools import accumulate
 import numpy as np
 
 
+def tool_angle(q) -> float:
+    """Orientation of the last link (and the wrist F/T sensor frame) in the plane, rad: the sum
+    of the joint angles, in joint order (the batch and every node take this one)."""
+    return float(np.sum(q))
+
+
 def floats(v) -> list[float]:
     """A short vector as a list of Python floats (numpy array, list or tuple)."""
     return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
@@ -105,10 +111,6 @@ class PlanarArm:
         """End-effector position x = f(q) (eq. 1), m."""
         C, S = self.chain_sums(q)
         return np.array([C[0], S[0]])
-
-    def tool_angle(self, q) -> float:
-        """Orientation of the last link (and the wrist F/T sensor frame) in the plane, rad."""
-        return float(np.sum(q))
 
     def jacobian(self, q) -> np.ndarray:
         """Analytic 2 x n position Jacobian J = dx/dq (eq. 2): column i is (-S_i, C_i)."""

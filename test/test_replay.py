@@ -14,10 +14,11 @@ import warnings
 import pytest
 from ros_processes import REPO_ROOT
 
+from avic_control.topics import stamp_ns
 from avic_sim import cli
 from avic_sim.recording import McapRunWriter, TruncatedRecordingWarning, message_definition
 from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, is_stamped, iter_records, lockstep_steps,
-                             make_plan, parse_qos, read_channels, select_topics, stamp_ns, timed_events)
+                             make_plan, parse_qos, read_channels, select_topics, timed_events)
 
 S = 1_000_000_000
 MS = 1_000_000
@@ -254,12 +255,12 @@ def _collect(ros_client, topics):
     """Raw subscriptions of the test node: {topic: [(receive time, CDR bytes)]}."""
     from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 
+    from avic_control.ros.messages import message_class
     from avic_control.topics import TOPICS
-    from avic_sim.nodes.replayer import import_type
 
     got = {t: [] for t in topics}
     qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE)
-    subs = [ros_client.node.create_subscription(import_type(TOPICS[t]), t,
+    subs = [ros_client.node.create_subscription(message_class(TOPICS[t]), t,
                                                 lambda d, t=t: got[t].append((time.monotonic(), d)), qos, raw=True)
             for t in topics]
     return got, subs

@@ -2,7 +2,7 @@
 
 The resolver (avic_control.redundancy.IkResolver) is initialised from the /joint_states of
 the first step and then integrates its own command (CLIK). It answers each pose with the
-command stamped like that pose; q_cmd and qd_cmd = (q_cmd - q_prev) / dt go out as position
+command stamped like that pose; q_cmd and its joint_rate (q_cmd - q_prev) / period go out as position
 and velocity. It holds the last command - and reports on /diagnostics - on a non-finite
 pose, on non-finite joint states, or when the newest joint state is older than `max_age_s`
 relative to the pose.
@@ -17,6 +17,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from avic_control.build import IK_METHODS, build_ik
+from avic_control.redundancy import joint_rate
 from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import joint_state, to_ns
 from avic_control.ros.node import AvicNode
@@ -37,7 +38,7 @@ class IkResolverNode(AvicNode):
         self.ik = build_ik(self.scenario, self.params["ik"])
         if self.params["k1"] >= 0:
             self.ik.k1 = self.params["k1"]
-        self.dt = self.scenario.control_period_s
+        self.period_s = self.scenario.control_period_s
         self.pub = self.create_publisher(JointState, "/joint_command", PUBLISH_DEPTH)
         self.pub_w = self.create_publisher(Float64, "~/manipulability", PUBLISH_DEPTH)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
@@ -100,7 +101,7 @@ class IkResolverNode(AvicNode):
                 self.get_logger().warn(f"holding: {problem}")
                 self.report("warn", f"hold: {problem}", {"stamp_ns": ns}, ns)
             self.holding = True
-        cmd = joint_state(ns, q_cmd, (q_cmd - q_prev) / self.dt)
+        cmd = joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s))
         w = Float64(data=self.ik.arm.manipulability(q_cmd))
         self.last_ns, self.last_msgs = ns, (cmd, w)
         self.pub.publish(cmd)

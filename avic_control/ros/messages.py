@@ -5,6 +5,8 @@ float time the pure modules take.
 """
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -23,6 +25,12 @@ def to_time(ns: int) -> Time:
 
 def to_ns(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def message_class(type_name: str):
+    """'pkg/msg/Type' -> the rclpy message class (as rosidl_runtime_py.utilities.get_message)."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
 def joint_names(n: int) -> list:

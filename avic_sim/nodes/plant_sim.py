@@ -23,6 +23,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
 from avic_control.build import build_plant, build_sensor
+from avic_control.robot_model import tool_angle
 from avic_control.ros.lockstep import NEW, StepUnanswered, unanswered
 from avic_control.ros.messages import joint_state, to_ns, to_time, wrench_stamped
 from avic_control.ros.node import WAIT_READY, AvicNode
@@ -133,7 +134,7 @@ class PlantSim(AvicNode):
         """Measure and publish step k (the sensor is sampled exactly once per step)."""
         ns = self.k * self.period_ns
         q = self.plant.q
-        raw = self.sensor.measure(self.plant.tool_force, float(np.sum(q)))
+        raw = self.sensor.measure(self.plant.tool_force, tool_angle(q))
         stamp = to_time(ns)
         self._msgs = (ClockMsg(clock=stamp), joint_state(ns, q, self.plant.qd, self.plant.effort),
                       wrench_stamped(ns, raw, SENSOR_FRAME))

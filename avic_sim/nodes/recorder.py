@@ -30,6 +30,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from std_msgs.msg import Bool
 
+from avic_control.ros.messages import message_class
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
@@ -61,12 +62,6 @@ SPECS = [
 ]
 
 
-def _import_type(type_name: str):
-    pkg, _, name = type_name.split("/")
-    module = __import__(f"{pkg}.msg", fromlist=[name])
-    return getattr(module, name)
-
-
 class Recorder(AvicNode):
     def __init__(self):
         super().__init__("recorder", SPECS)
@@ -76,7 +71,7 @@ class Recorder(AvicNode):
         self.writer = McapRunWriter(self.path, metadata=run_metadata(
             self.scenario, self.params["controller"], self.params["ik"], source="ros",
             stop_after_s=self.params["stop_after_s"]))
-        qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE,
+        qos = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.RELIABLE,
                          durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
         self.last_stamp = {t: -1 for t in STEP_TOPICS}
         self.stamps = {t: set() for t in STAMPED_TOPICS if t in self.params["require"]}
@@ -85,7 +80,7 @@ class Recorder(AvicNode):
         self._topics_ok_at = None
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
-            self.subs[topic] = self.create_subscription(_import_type(type_name), topic, self._callback(topic), qos,
+            self.subs[topic] = self.create_subscription(message_class(type_name), topic, self._callback(topic), qos,
                                                         raw=True)
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed

@@ -32,9 +32,11 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.task import Future
 from tqdm import tqdm
 
+from avic_control.ros.messages import message_class
 from avic_control.ros.runtime import run
+from avic_control.topics import PUBLISH_DEPTH, stamp_ns
 from avic_sim.recording import McapRunWriter, qos_yaml
-from avic_sim.replay import Qos, ReplayPlan, stamp_ns
+from avic_sim.replay import Qos, ReplayPlan
 
 PROG = "avic replay"
 
@@ -47,19 +49,12 @@ class ReplayFailure(Exception):
     """The replay cannot go on (no consumer, an unanswered step): exit code 1."""
 
 
-def import_type(type_name: str):
-    """'pkg/msg/Type' -> the rclpy message class."""
-    pkg, kind, name = type_name.split("/")
-    module = __import__(f"{pkg}.{kind}", fromlist=[name])
-    return getattr(module, name)
-
-
 def qos_profile(qos: Qos) -> QoSProfile:
     keep_all = qos.history == "keep_all"
     volatile = qos.durability != "transient_local"
     return QoSProfile(
         history=QoSHistoryPolicy.KEEP_ALL if keep_all else QoSHistoryPolicy.KEEP_LAST,
-        depth=max(qos.depth, 1000) if volatile else qos.depth,
+        depth=max(qos.depth, PUBLISH_DEPTH) if volatile else qos.depth,
         reliability=QoSReliabilityPolicy.BEST_EFFORT if qos.reliability == "best_effort"
         else QoSReliabilityPolicy.RELIABLE,
         durability=QoSDurabilityPolicy.VOLATILE if volatile else QoSDurabilityPolicy.TRANSIENT_LOCAL)
@@ -71,13 +66,13 @@ class Replayer(Node):
         self.plan = plan
         self.progress = progress
         self.finished = Future()
-        self.pubs = {topic: self.create_publisher(import_type(type_name), topic, qos_profile(qos))
+        self.pubs = {topic: self.create_publisher(message_class(type_name), topic, qos_profile(qos))
                      for topic, (type_name, qos) in plan.publishers().items()}
-        answer_qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE,
+        answer_qos = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.RELIABLE,
                                 durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
         self.answers = {topic: [0, -1] for topic in plan.wait_for}  # topic: [count, newest stamp]
         self.cond = threading.Condition()
-        self.subs = {topic: self.create_subscription(import_type(type_name), topic,
+        self.subs = {topic: self.create_subscription(message_class(type_name), topic,
                                                      self._on_answer(topic, stamped), answer_qos, raw=True)
                      for topic, (type_name, stamped) in plan.wait_for.items()}
         self.stats = {"complete": False, "stopped": False, "messages": 0, "steps": 0, "resends": 0,
