@@ -29,7 +29,7 @@ def build_task(scenario: Scenario) -> SurfaceTask:
 def build_ik(scenario: Scenario, method: str) -> IkResolver:
     ik = scenario.ik
     return IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
-                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], dt=scenario.control_period_s)
+                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.control_period_s)
 
 
 def initial_configuration(scenario: Scenario) -> np.ndarray:
@@ -41,7 +41,7 @@ def initial_configuration(scenario: Scenario) -> np.ndarray:
 def build_plant(scenario: Scenario, environment=None) -> Plant:
     env = build_environment(scenario) if environment is None else environment
     return Plant.from_config(scenario.robot, build_arm(scenario), env, initial_configuration(scenario),
-                             control_period=scenario.control_period_s)
+                             period_s=scenario.control_period_s)
 
 
 def build_sensor(scenario: Scenario) -> FtSensorModel:
@@ -59,12 +59,12 @@ def build_processor(scenario: Scenario) -> WrenchProcessor:
 def build_controller(scenario: Scenario, kind: str):
     """The outer loop (impedance.py); gamma unchecked (stability.check_gamma)."""
     task = build_task(scenario)
-    dt = scenario.control_period_s
+    period_s = scenario.control_period_s
     if kind == "classical":
         c = scenario.classical
-        return ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], dt=dt)
+        return ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_s=period_s)
     if kind == "avic":
         a = scenario.avic
         return AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], a["gamma"], a["delta_x_e_m"],
-                                 contact_threshold=scenario.force["contact_threshold_N"], dt=dt)
+                                 contact_threshold=scenario.force["contact_threshold_N"], period_s=period_s)
     raise ValueError(f"unknown controller {kind!r}: use one of {', '.join(CONTROLLERS)}")

@@ -2,7 +2,7 @@
 
 Both work per task axis (x, y) with diagonal M, B, K, on the force the tool exerts,
 f_e = -f_tool, and the desired force f_d (docs/conventions.md). Both are discretised with
-semi-implicit Euler at the control period dt (velocity first, then position), which is the
+semi-implicit Euler at the control period xi = period_s (velocity first, then position), which is the
 update the batch simulator, the ROS node and the stability analysis all use.
 
 Sign convention: eq. 37's f_e = k_e (x - x_e) along the inward normal, so the consistent
@@ -46,8 +46,8 @@ class ClassicalImpedance:
 
     x_r = x_e + f_d / k_e_nominal; M E'' + B E' + K E = f_e - f_d (eq. 20); x_c = x_r - E
     (eq. 21 in this sign convention). Discrete update at step k:
-        E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M,  E'_k = E'_{k-1} + dt E''_k,
-        E_k = E_{k-1} + dt E'_k.
+        E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M,  E'_k = E'_{k-1} + xi E''_k,
+        E_k = E_{k-1} + xi E'_k.
     With k_e != k_e_nominal the steady-state force error is eq. 25's
     K/(K + k_e) [k_e (x_r - x_e) - f_d].  `state` = [E (2), E' (2)].
     """
@@ -57,7 +57,7 @@ class ClassicalImpedance:
     B: np.ndarray
     K: np.ndarray
     k_e_nominal: float
-    dt: float = 1e-3
+    period_s: float = 1e-3
 
     def __post_init__(self):
         self.M = _axes(self.M, "M", positive=True)
@@ -77,10 +77,10 @@ class ClassicalImpedance:
         fd0, fd1 = float(f_d[0]), float(f_d[1])
         df0, df1 = float(f_e[0]) - fd0, float(f_e[1]) - fd1
         (m0, m1), (b0, b1), (k0, k1) = _two(self.M), _two(self.B), _two(self.K)
-        dt = self.dt
-        Ed0 = Ed0 + dt * ((df0 - b0 * Ed0 - k0 * E0) / m0)
-        Ed1 = Ed1 + dt * ((df1 - b1 * Ed1 - k1 * E1) / m1)
-        E0, E1 = E0 + dt * Ed0, E1 + dt * Ed1
+        period_s = self.period_s
+        Ed0 = Ed0 + period_s * ((df0 - b0 * Ed0 - k0 * E0) / m0)
+        Ed1 = Ed1 + period_s * ((df1 - b1 * Ed1 - k1 * E1) / m1)
+        E0, E1 = E0 + period_s * Ed0, E1 + period_s * Ed1
         self.force_error = np.array([df0, df1])
         self.state = np.array([E0, E1, Ed0, Ed1])
         x0, x1 = self.task.surface_point_xy(t)  # x_r = x_e + f_d / k_e_nominal (eq. 26)
@@ -108,13 +108,13 @@ class AdaptiveImpedance:
     """AVIC (eq. 34-35): m e'' + b (e' + psi) = f_e - f_d in contact, psi adapted online.
 
     x_e' = x_e + delta_x_e n over-estimates the environment position (into the material,
-    delta_x_e > 0, sec. 3.2) and x_c = x_e' - e. Discrete update at step k (xi = dt):
+    delta_x_e > 0, sec. 3.2) and x_c = x_e' - e. Discrete update at step k (xi = period_s):
       contact (|f_e| >= contact_threshold, K = 0):
         psi_k = psi_{k-1} + gamma (f_d - f_e)_{k-1} / b            (eq. 35)
         e''_k = (df_k - b (e'_{k-1} + psi_k)) / m                  (eq. 34)
       free space (|f_e| < contact_threshold, eq. 32 with K = K_free, psi held):
         e''_k = (df_k - b e'_{k-1} - K_free e_{k-1}) / m
-      then e'_k = e'_{k-1} + dt e''_k, e_k = e_{k-1} + dt e'_k.
+      then e'_k = e'_{k-1} + xi e''_k, e_k = e_{k-1} + xi e'_k.
     `state` = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)].
     """
 
@@ -125,7 +125,7 @@ class AdaptiveImpedance:
     gamma: np.ndarray
     delta_x_e: float
     contact_threshold: float = 1.0
-    dt: float = 1e-3
+    period_s: float = 1e-3
 
     def __post_init__(self):
         self.M = _axes(self.M, "M", positive=True)
@@ -159,8 +159,8 @@ class AdaptiveImpedance:
         else:
             k0, k1 = _two(self.K_free)
             edd0, edd1 = (df0 - b0 * ed0 - k0 * e0) / m0, (df1 - b1 * ed1 - k1 * e1) / m1
-        ed0, ed1 = ed0 + self.dt * edd0, ed1 + self.dt * edd1
-        e0, e1 = e0 + self.dt * ed0, e1 + self.dt * ed1
+        ed0, ed1 = ed0 + self.period_s * edd0, ed1 + self.period_s * edd1
+        e0, e1 = e0 + self.period_s * ed0, e1 + self.period_s * ed1
         self.force_error = np.array([df0, df1])
         self.state = np.array([e0, e1, ed0, ed1, psi0, psi1, fd0 - fe0, fd1 - fe1])
         x0, x1 = self.task.surface_point_xy(t, self.delta_x_e)  # x_e' (eq. 31)

@@ -3,7 +3,7 @@
 Eq. 4-11 of the paper. The IK here is closed-loop and discrete (CLIK): each control period
 it moves its own joint command q so that fk(q) follows the commanded position x_c,
 
-    q_k = q_{k-1} + J#(q_{k-1}) (x_c,k - fk(q_{k-1})) + dt * k (I - J+ J) z,
+    q_k = q_{k-1} + J#(q_{k-1}) (x_c,k - fk(q_{k-1})) + xi k (I - J+ J) z,
 
 with J# the DLS inverse (eq. 6-7), z = grad w (eq. 11) and the normalised Yoshikawa gain k.
 
@@ -110,7 +110,7 @@ class IkResolver:
     kappa: float = 0.05
     lambda_max: float = 0.03
     k1: float = 0.5
-    dt: float = 1e-3
+    period_s: float = 1e-3
 
     def __post_init__(self):
         if self.method not in ("dls", "dls-sa"):
@@ -163,7 +163,7 @@ class IkResolver:
     def step(self, x_c) -> np.ndarray:
         """One CLIK step towards the commanded position x_c (m); returns the new q command.
 
-        q_k = clip(q + J# (x_c - fk(q)) [+ dt (I - J+ J) z k]), every 2 x 2 in closed form.
+        q_k = clip(q + J# (x_c - fk(q)) [+ xi (I - J+ J) z k]), every 2 x 2 in closed form.
         """
         q = floats(self.state)
         x_c = floats(x_c)
@@ -171,8 +171,8 @@ class IkResolver:
         G = self.arm.gram(C, S)
         dq = self._dls(C, S, G, x_c[0] - C[0], x_c[1] - S[0])
         if self.method == "dls-sa" and self.k1 > 0:
-            dt = self.dt
-            dq = [v + dt * y for v, y in zip(dq, self._yoshikawa(C, S, G))]
+            period_s = self.period_s
+            dq = [v + period_s * y for v, y in zip(dq, self._yoshikawa(C, S, G))]
         self.state = np.array(self.arm.clip_floats([qi + v for qi, v in zip(q, dq)]))
         return self.state
 

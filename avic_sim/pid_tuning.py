@@ -64,12 +64,12 @@ def _quintic(t: float) -> tuple[float, float]:
             MOVE_RAD / MOVE_S * 30 * s**2 * (1 - s) ** 2)
 
 
-def _run(robot_cfg, arm, gains, q0, environment, duration, reference, control_period) -> dict:
+def _run(robot_cfg, arm, gains, q0, environment, duration, reference, period_s) -> dict:
     """Sampled t (k,), q_ref, q, voltage (k, n) of one experiment; reference(t) -> (offset, rate)."""
     cfg = dict(robot_cfg, servo=dict(robot_cfg.get("servo", {}), **gains))
-    plant = Plant.from_config(cfg, arm, environment, q0, control_period)
-    steps = int(round(duration / control_period))
-    t = np.arange(steps) * control_period
+    plant = Plant.from_config(cfg, arm, environment, q0, period_s)
+    steps = int(round(duration / period_s))
+    t = np.arange(steps) * period_s
     q_ref = np.empty((steps, arm.n))
     q = np.empty((steps, arm.n))
     voltage = np.empty((steps, arm.n))
@@ -84,7 +84,7 @@ def _run(robot_cfg, arm, gains, q0, environment, duration, reference, control_pe
     return {"t": t, "q_ref": q_ref, "q": q, "voltage": voltage, "step_gain": plant.servo.step_gain}
 
 
-def joint_test(robot_cfg: dict, gains: dict, poses=None, control_period: float = 1e-3) -> dict:
+def joint_test(robot_cfg: dict, gains: dict, poses=None, period_s: float = 1e-3) -> dict:
     """Run the experiments: {"poses", "move": [per pose], "step": [per pose], "load"}."""
     arm = arm_from_config(robot_cfg["arm"])
     poses = np.atleast_2d(np.asarray(DEFAULT_POSES if poses is None else poses, dtype=float))
@@ -93,12 +93,12 @@ def joint_test(robot_cfg: dict, gains: dict, poses=None, control_period: float =
     free = _Load(np.zeros(2), 0.0)
     return {
         "poses": poses,
-        "move": [_run(robot_cfg, arm, gains, q0, free, MOVE_RUN_S, _quintic, control_period)
+        "move": [_run(robot_cfg, arm, gains, q0, free, MOVE_RUN_S, _quintic, period_s)
                  for q0 in poses],
         "step": [_run(robot_cfg, arm, gains, q0, free, STEP_RUN_S, lambda t: (STEP_RAD, 0.0),
-                      control_period) for q0 in poses],
+                      period_s) for q0 in poses],
         "load": _run(robot_cfg, arm, gains, poses[0], _Load(LOAD_N, LOAD_AT_S), LOAD_RUN_S,
-                     lambda t: (0.0, 0.0), control_period),
+                     lambda t: (0.0, 0.0), period_s),
     }
 
 

@@ -1,7 +1,7 @@
 """The simulated robot: arm dynamics (eq. 13) + DC motors + PID joint servos + contact.
 
 One control step (docs/conventions.md) holds the command over [t_k, t_k+1) and integrates
-`substeps` fixed physics steps h = control_period / substeps. Each substep: the PID reads q
+`substeps` fixed physics steps h = period_s / substeps. Each substep: the PID reads q
 and outputs the motor voltage; the armature current is advanced exactly with qd held
 (DcMotor.current_step) and its mean over the step drives the joint; the environment
 gives the force on the tool at the current tool position; then semi-implicit (symplectic)
@@ -104,13 +104,13 @@ class Plant:
     """
 
     def __init__(self, arm: PlanarArm, dynamics: ArmDynamics, motor: DcMotor, gains: dict,
-                 environment, control_period: float = 1e-3, substeps: int = 10, q0=None):
+                 environment, period_s: float = 1e-3, substeps: int = 10, q0=None):
         n = arm.n
         if dynamics.n != n:
             raise ValueError("dynamics was built for a different arm")
-        if not control_period > 0 or int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"need control_period > 0 and an integer substeps >= 1, got "
-                             f"{control_period}, {substeps}")
+        if not period_s > 0 or int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"need period_s > 0 and an integer substeps >= 1, got "
+                             f"{period_s}, {substeps}")
         missing = [k for k in SERVO_KEYS if k not in gains]
         if missing:
             raise ValueError(f"servo gains are missing {missing}")
@@ -119,9 +119,9 @@ class Plant:
         self.motor = motor
         self.environment = environment
         self.n = n
-        self.control_period = float(control_period)
+        self.period_s = float(period_s)
         self.substeps = int(substeps)
-        self.h = self.control_period / self.substeps
+        self.h = self.period_s / self.substeps
         self.step_index = 0
 
         self._state = np.zeros(5 * n)
@@ -157,7 +157,7 @@ class Plant:
 
     @classmethod
     def from_config(cls, robot_cfg: dict, arm: PlanarArm, environment, q0,
-                    control_period: float = 1e-3) -> "Plant":
+                    period_s: float = 1e-3) -> "Plant":
         """From the `robot` dict (config/robot.yaml); ValueError on a missing key or wrong shape."""
         n = arm.n
         for section in ("friction", "motor", "servo"):
@@ -178,7 +178,7 @@ class Plant:
                 raise ValueError(f"robot.servo.{key} must be a scalar")
             gains[key] = float(sv[key])
         substeps = robot_cfg.get("physics", {}).get("substeps", 10)
-        return cls(arm, dynamics, motor, gains, environment, control_period, substeps, q0)
+        return cls(arm, dynamics, motor, gains, environment, period_s, substeps, q0)
 
     # --- state --------------------------------------------------------------------------
     @property
@@ -204,8 +204,8 @@ class Plant:
 
     @property
     def t(self) -> float:
-        """step_index * control_period (s), not an accumulated sum."""
-        return self.step_index * self.control_period
+        """step_index * period_s (s), not an accumulated sum."""
+        return self.step_index * self.period_s
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels now, by stepping a copy once: a
