@@ -11,9 +11,78 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import butter, sosfilt_zi
 
 SATURATION_FRACTION = 0.98  # |raw force| at or above this fraction of the rated range is flagged
+
+
+def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:
+    """Digital Butterworth low-pass as second-order sections, (ceil(order / 2), 6).
+
+    The same matrix as scipy's `butter(order, cutoff_hz, fs=sample_rate_hz, output='sos')`
+    (to rounding; test_ft_processing checks it against scipy), in closed form, so that a node
+    does not pay scipy.signal's ~1 s import for it. Bilinear transform with prewarping: with
+    K = tan(pi fc / fs), the analog prototype pole q_m = -exp(j pi m / (2N)) (m = -N+1, -N+3,
+    ..., N-1), scaled to the prewarped cutoff, maps to z = (1 + K q) / (1 - K q). A conjugate
+    pair at angle phi = pi m / (2N) gives the denominator 1 + a1 z^-1 + a2 z^-2 with
+    D = 1 + 2 K cos(phi) + K^2, a1 = -2 (1 - K^2) / D, a2 = (1 - 2 K cos(phi) + K^2) / D; the
+    real pole of an odd order (phi = 0) gives a1 = -(1 - K) / (1 + K). Every zero is at z = -1.
+
+    Arrangement (scipy's zpk2sos, pairing 'nearest'): sections are filled from the last to the
+    first in order of their poles' distance to the unit circle, nearest first. An odd order's
+    real pole (the farthest) takes the first section, with an extra pole at 0; the extra zero
+    at 0 that comes with it goes to the first section filled whose pole is nearer to 0 than to
+    -1 (Re p > -1/2), else to the real pole's. Numerators are [1, 2, 1] (zeros -1, -1) or
+    [1, 1, 0] (zeros -1, 0); the whole gain, K^N / (prod D * (1 + K if N is odd)) (DC gain 1),
+    multiplies the first section's.
+    """
+    if isinstance(order, bool) or int(order) != order or order < 1:
+        raise ValueError(f"order must be an integer >= 1, got {order!r}")
+    order = int(order)
+    if not 0 < cutoff_hz < sample_rate_hz / 2:
+        raise ValueError(f"cutoff_hz must lie in (0, {sample_rate_hz / 2}) (Nyquist), got {cutoff_hz}")
+    k_w = math.tan(math.pi * cutoff_hz / sample_rate_hz)
+    # Conjugate pairs (m = N-1, N-3, ... > 0): from the pole closest to the unit circle (the
+    # last section) to the farthest (the first complex one).
+    pairs = []  # (a1, a2, Re p) in the order the sections are filled, last section first
+    gain = k_w ** order
+    for m in range(order - 1, 0, -2):
+        cos_phi = math.cos(math.pi * m / (2 * order))
+        d = 1.0 + 2.0 * k_w * cos_phi + k_w * k_w
+        a1 = -2.0 * (1.0 - k_w * k_w) / d
+        pairs.append((a1, (1.0 - 2.0 * k_w * cos_phi + k_w * k_w) / d, -a1 / 2.0))
+        gain /= d
+    rows = []  # last section first
+    zero_at_origin = order % 2 == 1  # the extra zero at 0 still to place
+    for a1, a2, re_p in pairs:
+        if zero_at_origin and re_p > -0.5:  # |p|^2 = a2 < |p + 1|^2 = a2 + 2 Re p + 1
+            rows.append([1.0, 1.0, 0.0, 1.0, a1, a2])
+            zero_at_origin = False
+        else:
+            rows.append([1.0, 2.0, 1.0, 1.0, a1, a2])
+    if order % 2 == 1:
+        gain /= 1.0 + k_w
+        a1 = -(1.0 - k_w) / (1.0 + k_w)
+        rows.append([1.0, 1.0, 0.0, 1.0, a1, 0.0] if zero_at_origin else [1.0, 2.0, 1.0, 1.0, a1, 0.0])
+    sos = np.array(rows[::-1])
+    sos[0, :3] *= gain
+    return sos
+
+
+def sos_steady_state(sos: np.ndarray) -> np.ndarray:
+    """Transposed direct form II state (n_sections, 2) of each section for a unit step input
+    held forever: scipy's `sosfilt_zi(sos)`. A section with input u and DC gain
+    g = sum(b) / sum(a) (a0 = 1) rests at z1 = (b1 + b2 - (a1 + a2) g) u, z2 = (b2 - a2 g) u;
+    the input of section i is the product of the DC gains before it.
+    """
+    sos = np.asarray(sos, dtype=float)
+    zi = np.empty((sos.shape[0], 2))
+    scale = 1.0
+    for i, (b0, b1, b2, a0, a1, a2) in enumerate(sos):
+        b0, b1, b2, a1, a2 = b0 / a0, b1 / a0, b2 / a0, a1 / a0, a2 / a0
+        g = (b0 + b1 + b2) / (1.0 + a1 + a2)
+        zi[i] = scale * (b1 + b2 - (a1 + a2) * g), scale * (b2 - a2 * g)
+        scale *= g
+    return zi
 
 
 @dataclass
@@ -28,12 +97,13 @@ class WrenchStatus:
 class WrenchProcessor:
     """Bias removal, saturation/dropout detection, frame rotation and Butterworth low-pass.
 
-    The filter is scipy's `butter(order, cutoff_hz, fs=sample_rate_hz, output='sos')`, designed
-    once and stepped here per sample in transposed direct form II on all six channels. Its whole
-    state is the vector `state` (n_sections x 2 x 6, flattened), so a simulator can copy it for
-    a snapshot or perturb it for a linearisation. The first sample (and the first after a tare
-    or a time gap) sets the state to the steady state of that input, so a constant wrench
-    passes with no transient.
+    The filter is scipy's `butter(order, cutoff_hz, fs=sample_rate_hz, output='sos')` (the same
+    matrix from `butter_lowpass_sos`, without scipy), designed once and stepped here per sample
+    in transposed direct form II on all six channels. Its whole state is the vector `state`
+    (n_sections x 2 x 6, flattened), so a simulator can copy it for a snapshot or perturb it for
+    a linearisation. The first sample (and the first after a tare or a time gap) sets the state
+    to the steady state of that input (`sos_steady_state`, scipy's `sosfilt_zi`), so a constant
+    wrench passes with no transient.
 
     Dropout: a gap between sample times above dropout_timeout_s (default: five sample periods)
     flags the sample and restarts the filter on it; a non-finite sample is flagged and skipped,
@@ -52,8 +122,8 @@ class WrenchProcessor:
         self.rated_force_N = float(rated_force_N)
         self.dropout_timeout_s = (5.0 / sample_rate_hz if dropout_timeout_s is None
                                   else float(dropout_timeout_s))
-        self.sos = butter(int(order), self.cutoff_hz, fs=self.sample_rate_hz, output="sos")
-        self._zi = sosfilt_zi(self.sos)  # (n_sections, 2) steady state for a unit input
+        self.sos = butter_lowpass_sos(order, self.cutoff_hz, self.sample_rate_hz)
+        self._zi = sos_steady_state(self.sos)  # (n_sections, 2) steady state for a unit input
         self._coef = [tuple(float(c) for c in sec) for sec in self.sos]
         self._zi_floats = self._zi.tolist()
         self.state = np.zeros(self._zi.size * 6)

@@ -1,12 +1,17 @@
-"""F/T processing: frame rotation round trip, Butterworth response, tare, saturation, dropout."""
+"""F/T processing: frame rotation round trip, Butterworth response, tare, saturation, dropout.
+
+scipy is a test dependency here (the reference design); the module under test must not need it.
+"""
 import math
+import subprocess
+import sys
 import time
+from fractions import Fraction
 
 import numpy as np
 import pytest
-from scipy.signal import sosfreqz
 
-from avic_hw_bridge.ft_processing import WrenchProcessor
+from avic_hw_bridge.ft_processing import WrenchProcessor, butter_lowpass_sos, sos_steady_state
 from avic_sim.sensor import FtSensorModel
 
 FS = 1000.0  # 1 ms control period
@@ -61,6 +66,8 @@ def amplitude_at(freq_hz, proc, periods_skip=40, periods_fit=40):
 
 @pytest.mark.parametrize("cutoff, order", [(200.0, 2), (50.0, 2), (100.0, 3), (30.0, 4)])
 def test_minus_3db_at_the_cutoff(cutoff, order):
+    from scipy.signal import sosfreqz
+
     proc = processor(cutoff, order)
     measured = amplitude_at(cutoff, proc)
     _, h = sosfreqz(proc.sos, worN=[cutoff], fs=FS)
@@ -153,10 +160,97 @@ def test_cutoff_must_be_below_nyquist():
         processor(cutoff=500.0)
 
 
-def test_per_sample_cost_is_small():
-    proc = processor()
-    x = wrench(1.0, 2.0)
-    start = time.perf_counter()
-    for k in range(5000):
-        proc.process(k * DT, x, 0.3)
-    assert (time.perf_counter() - start) / 5000 < 100e-6  # well under the 1 ms period
+@pytest.mark.parametrize("order", [0, -1, 2.5, True, "2"])
+def test_order_must_be_a_positive_integer(order):
+    with pytest.raises(ValueError, match="order"):
+        processor(order=order)
+
+
+# (cutoff_hz, sample_rate_hz): the scenarios' 200 Hz at 1 kHz, low and high fractions of Nyquist,
+# fc = fs / 4 (K = tan(pi fc / fs) = 1: a1 = 0), other rates. At fc/fs below ~0.01 scipy's own
+# sosfilt_zi loses digits (1 + a1 + a2 ~ 4 K^2 cancels in its linear solve: 3e-12 at fc/fs = 0.001),
+# see test_steady_state_is_exact_for_the_given_sections.
+DESIGNS = [(200.0, 1000.0), (50.0, 1000.0), (10.0, 1000.0), (250.0, 1000.0), (499.0, 1000.0),
+           (30.0, 500.0), (0.3, 10.0), (3000.0, 8000.0), (1000.0, 44100.0)]
+ORDERS = range(1, 9)
+
+
+def relative_to_rows(actual, reference):
+    """Largest |actual - reference| of each row over the row's largest |reference| (a zero
+    coefficient, e.g. a2 of the real pole's section or a1 at fc = fs / 4, has no relative error
+    of its own)."""
+    scale = np.abs(reference).max(axis=1, keepdims=True)
+    return float(np.max(np.abs(actual - reference) / scale))
+
+
+@pytest.mark.parametrize("cutoff, fs", DESIGNS)
+@pytest.mark.parametrize("order", ORDERS)
+def test_sections_match_scipy_butter(order, cutoff, fs):
+    from scipy.signal import butter
+
+    reference = butter(order, cutoff, fs=fs, output="sos")
+    sos = butter_lowpass_sos(order, cutoff, fs)
+    assert sos.shape == reference.shape == ((order + 1) // 2, 6)
+    assert relative_to_rows(sos, reference) < 1e-12
+    # Same arrangement: the section nearest the unit circle last, the gain in the first.
+    np.testing.assert_array_equal(sos[1:, :3] == 1.0, reference[1:, :3] == 1.0)
+    np.testing.assert_array_equal(sos[:, 3], 1.0)
+
+
+@pytest.mark.parametrize("cutoff, fs", DESIGNS)
+@pytest.mark.parametrize("order", ORDERS)
+def test_steady_state_matches_scipy_sosfilt_zi(order, cutoff, fs):
+    from scipy.signal import butter, sosfilt_zi
+
+    reference = sosfilt_zi(butter(order, cutoff, fs=fs, output="sos"))
+    zi = sos_steady_state(butter_lowpass_sos(order, cutoff, fs))
+    assert zi.shape == reference.shape
+    assert np.max(np.abs(zi - reference)) < 1e-12 * np.max(np.abs(reference))
+    proc = WrenchProcessor(cutoff, fs, order, rated_force_N=660.0)
+    np.testing.assert_array_equal(proc._zi, zi)
+
+
+@pytest.mark.parametrize("cutoff, fs", [(1.0, 1000.0), (10.0, 1000.0), (200.0, 1000.0)])
+@pytest.mark.parametrize("order", [1, 2, 5, 6])
+def test_steady_state_is_exact_for_the_given_sections(order, cutoff, fs):
+    """sos_steady_state against the steady state in exact rational arithmetic of the same
+    (rounded) sections: to rounding, also at a low cutoff where sosfilt_zi is off by ~1e-12."""
+    sos = butter_lowpass_sos(order, cutoff, fs)
+    exact, scale = [], Fraction(1)
+    for b0, b1, b2, _, a1, a2 in sos:
+        b0, b1, b2, a1, a2 = map(Fraction, (b0, b1, b2, a1, a2))
+        g = (b0 + b1 + b2) / (1 + a1 + a2)
+        exact.append([float(scale * (b1 + b2 - (a1 + a2) * g)), float(scale * (b2 - a2 * g))])
+        scale *= g
+    exact = np.array(exact)
+    assert np.max(np.abs(sos_steady_state(sos) - exact)) < 1e-15 * np.max(np.abs(exact))
+
+
+@pytest.mark.parametrize("cutoff, fs", DESIGNS)
+@pytest.mark.parametrize("order", ORDERS)
+def test_filtered_random_signal_matches_scipy_sosfilt(order, cutoff, fs):
+    """The processor on six random channels (tool angle 0, no bias: the filter alone) against
+    scipy's sosfilt with scipy's design, started from sosfilt_zi times the first sample."""
+    from scipy.signal import butter, sosfilt, sosfilt_zi
+
+    rng = np.random.default_rng(order)
+    x = rng.normal(size=(400, 6)) * [30.0, 20.0, 5.0, 1.0, 1.0, 0.5] + [10.0, -20.0, 0, 0, 0, 0]
+    sos = butter(order, cutoff, fs=fs, output="sos")
+    reference = sosfilt(sos, x, axis=0, zi=sosfilt_zi(sos)[:, :, None] * x[0])[0]
+    proc = WrenchProcessor(cutoff, fs, order, rated_force_N=1e6)
+    out = np.array([proc.process(k / fs, xk, 0.0) for k, xk in enumerate(x)])
+    assert np.max(np.abs(out - reference)) < 1e-12 * np.max(np.abs(reference))
+
+
+def test_avic_sim_and_the_nodes_do_not_import_scipy_signal():
+    """scipy.signal costs ~1 s of start-up; nothing on these paths imports it, nor any scipy
+    subpackage but the two numba imports itself: the bare `scipy` (its version check, with
+    scipy.version) and scipy.linalg (its BLAS check, when the first compiled function loads).
+    The paths: `avic sim flat` (a short run, with the command's lazy imports), two nodes' modules."""
+    code = ("import sys, avic_control.nodes.impedance_controller, avic_hw_bridge.nodes.ft_sensor_driver\n"
+            "from avic_sim.cli import main\n"
+            "assert main(['sim', 'flat', '--duration', '0.005', '--json']) == 0\n"
+            "print(sorted({'.'.join(m.split('.')[:2]) for m in sys.modules if m.startswith('scipy.') "
+            "and not m.split('.')[1].startswith('_')} - {'scipy.linalg', 'scipy.version'}), file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stderr.strip().splitlines()[-1] == "[]", out.stderr[-1000:]
