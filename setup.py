@@ -5,6 +5,26 @@ from setuptools import find_packages, setup
 
 PACKAGE = "avic"
 
+# Every runtime dependency, with loose lower bounds (requirements.txt pins the ROS wheels for the
+# scripts and says why each is there; test/test_packaging.py checks the two name the same set).
+# scipy: `avic tune-pid` (SLSQP) only, a shipped command; the rest of avic runs without it.
+INSTALL_REQUIRES = [
+    "setuptools",  # ament_python's convention (colcon build); not imported at run time
+    "numpy>=1.26",
+    "scipy>=1.11",
+    "numba>=0.68",
+    "PyYAML>=6.0",
+    "matplotlib>=3.8",
+    "tqdm>=4.66",
+    "ros-jazzy-rclpy[fastrtps]>=7.1.6",
+    "ros-jazzy-common-interfaces>=5.3.6",
+    "python-can>=4.6",
+    "canopen>=2.4",
+    "msgpack>=1.0",
+    "mcap>=1.2",
+    "mcap-ros2-support>=0.5",
+]
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -15,7 +35,7 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
         (f"share/{PACKAGE}/config/scenarios", glob("config/scenarios/*.yaml")),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "PyYAML", "matplotlib"],
+    install_requires=INSTALL_REQUIRES,
     zip_safe=True,
     maintainer="avic developers",
     maintainer_email="avic@example.com",
