@@ -20,10 +20,10 @@ def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> n
 
     The same matrix as scipy's `butter(order, cutoff_hz, fs=sample_rate_hz, output='sos')`
     (to rounding; test_ft_processing checks it against scipy), in closed form, so that a node
-    does not pay scipy.signal's ~1 s import for it. Bilinear transform with prewarping: with
-    K = tan(pi fc / fs), the analog prototype pole q_m = -exp(j pi m / (2N)) (m = -N+1, -N+3,
-    ..., N-1), scaled to the prewarped cutoff, maps to z = (1 + K q) / (1 - K q). A conjugate
-    pair at angle phi = pi m / (2N) gives the denominator 1 + a1 z^-1 + a2 z^-2 with
+    does not pay scipy.signal's import (0.65-0.8 s here) for it. Bilinear transform with
+    prewarping: with K = tan(pi fc / fs), the analog prototype pole q_m = -exp(j pi m / (2N))
+    (m = -N+1, -N+3, ..., N-1), scaled to the prewarped cutoff, maps to z = (1 + K q) / (1 - K q).
+    A conjugate pair at angle phi = pi m / (2N) gives the denominator 1 + a1 z^-1 + a2 z^-2 with
     D = 1 + 2 K cos(phi) + K^2, a1 = -2 (1 - K^2) / D, a2 = (1 - 2 K cos(phi) + K^2) / D; the
     real pole of an odd order (phi = 0) gives a1 = -(1 - K) / (1 + K). Every zero is at z = -1.
 

@@ -243,7 +243,7 @@ def test_filtered_random_signal_matches_scipy_sosfilt(order, cutoff, fs):
 
 
 def test_avic_sim_and_the_nodes_do_not_import_scipy_signal():
-    """scipy.signal costs ~1 s of start-up; nothing on these paths imports it, nor any scipy
+    """scipy.signal costs 0.65-0.8 s of start-up; nothing on these paths imports it, nor any scipy
     subpackage but the two numba imports itself: the bare `scipy` (its version check, with
     scipy.version) and scipy.linalg (its BLAS check, when the first compiled function loads).
     The paths: `avic sim flat` (a short run, with the command's lazy imports), two nodes' modules."""
