@@ -52,7 +52,7 @@ def build_sensor(scenario: Scenario) -> FtSensorModel:
 
 def build_processor(scenario: Scenario) -> WrenchProcessor:
     s = scenario.sensor
-    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], sample_rate_hz=1.0 / scenario.control_period_s,
+    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.control_period_s,
                            rated_force_N=s["rated_force_N"])
 
 

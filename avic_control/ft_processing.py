@@ -97,7 +97,7 @@ class WrenchStatus:
 class WrenchProcessor:
     """Bias removal, saturation/dropout detection, frame rotation and Butterworth low-pass.
 
-    The filter is scipy's `butter(order, cutoff_hz, fs=sample_rate_hz, output='sos')` (the same
+    The filter is scipy's `butter(order, cutoff_hz, fs=1 / period_s, output='sos')` (the same
     matrix from `butter_lowpass_sos`, without scipy), designed once and stepped here per sample
     in transposed direct form II on all six channels. Its whole state is the vector `state`
     (n_sections x 2 x 6, flattened), so a simulator can copy it for a snapshot or perturb it for
@@ -110,19 +110,18 @@ class WrenchProcessor:
     the previous output is held.
     """
 
-    def __init__(self, cutoff_hz: float, sample_rate_hz: float, order: int = 2, *,
+    def __init__(self, cutoff_hz: float, period_s: float, order: int = 2, *,
                  rated_force_N: float, dropout_timeout_s: float | None = None):
-        if not 0 < cutoff_hz < sample_rate_hz / 2:
-            raise ValueError(f"cutoff_hz must lie in (0, {sample_rate_hz / 2}) (Nyquist), "
-                             f"got {cutoff_hz}")
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
         if not rated_force_N > 0:
             raise ValueError(f"rated_force_N must be > 0, got {rated_force_N}")
         self.cutoff_hz = float(cutoff_hz)
-        self.sample_rate_hz = float(sample_rate_hz)
+        self.period_s = float(period_s)
         self.rated_force_N = float(rated_force_N)
-        self.dropout_timeout_s = (5.0 / sample_rate_hz if dropout_timeout_s is None
+        self.dropout_timeout_s = (5.0 * period_s if dropout_timeout_s is None
                                   else float(dropout_timeout_s))
-        self.sos = butter_lowpass_sos(order, self.cutoff_hz, self.sample_rate_hz)
+        self.sos = butter_lowpass_sos(order, self.cutoff_hz, 1.0 / self.period_s)
         self._zi = sos_steady_state(self.sos)  # (n_sections, 2) steady state for a unit input
         self._coef = [tuple(float(c) for c in sec) for sec in self.sos]
         self._zi_floats = self._zi.tolist()

@@ -19,7 +19,7 @@ DT = 1.0 / FS
 
 
 def processor(cutoff=200.0, order=2, **kw):
-    return WrenchProcessor(cutoff, FS, order, rated_force_N=kw.pop("rated_force_N", 660.0), **kw)
+    return WrenchProcessor(cutoff, DT, order, rated_force_N=kw.pop("rated_force_N", 660.0), **kw)
 
 
 def wrench(fx=0.0, fy=0.0):
@@ -206,7 +206,7 @@ def test_steady_state_matches_scipy_sosfilt_zi(order, cutoff, fs):
     zi = sos_steady_state(butter_lowpass_sos(order, cutoff, fs))
     assert zi.shape == reference.shape
     assert np.max(np.abs(zi - reference)) < 1e-12 * np.max(np.abs(reference))
-    proc = WrenchProcessor(cutoff, fs, order, rated_force_N=660.0)
+    proc = WrenchProcessor(cutoff, 1 / fs, order, rated_force_N=660.0)
     np.testing.assert_array_equal(proc._zi, zi)
 
 
@@ -237,7 +237,7 @@ def test_filtered_random_signal_matches_scipy_sosfilt(order, cutoff, fs):
     x = rng.normal(size=(400, 6)) * [30.0, 20.0, 5.0, 1.0, 1.0, 0.5] + [10.0, -20.0, 0, 0, 0, 0]
     sos = butter(order, cutoff, fs=fs, output="sos")
     reference = sosfilt(sos, x, axis=0, zi=sosfilt_zi(sos)[:, :, None] * x[0])[0]
-    proc = WrenchProcessor(cutoff, fs, order, rated_force_N=1e6)
+    proc = WrenchProcessor(cutoff, 1 / fs, order, rated_force_N=1e6)
     out = np.array([proc.process(k / fs, xk, 0.0) for k, xk in enumerate(x)])
     assert np.max(np.abs(out - reference)) < 1e-12 * np.max(np.abs(reference))
 
