@@ -846,7 +846,9 @@ def is_complete(path) -> bool:
     return tail[-8:] == _MAGIC and tail[0] == 0x02
 
 
-def _stream_errors() -> tuple:
+def stream_errors() -> tuple:
+    """The exceptions mcap's readers (and the codecs under them) raise on a truncated or
+    damaged file: what a reader catches to stop at the last complete record."""
     errors = [McapError, EOFError, struct.error, ValueError, zlib.error, UnicodeDecodeError, KeyError]
     try:
         errors.append(zstandard.ZstdError)
@@ -859,7 +861,7 @@ def _stream_errors() -> tuple:
     return tuple(errors)
 
 
-def _chunked(f) -> Iterator:
+def checked_records(f) -> Iterator:
     """Every record of an open MCAP file in file order: mcap's StreamReader for the top-level
     records, each chunk opened by mcap's breakup_chunk with its CRC checked. A chunk that
     fails is yielded as one CorruptChunk in place of its records, after its message index
@@ -902,19 +904,19 @@ def _chunked(f) -> Iterator:
 def iter_raw_messages(path, topics: Iterable[str] | None = None, what: str = "read") -> Iterator[tuple]:
     """(schema, channel, message) of the recorded messages of `topics` (None: all) in file
     order, raw, as mcap's NonSeekingReader gives them but with every chunk CRC-checked
-    (_chunked): a corrupt chunk raises CorruptChunkError. Memory: one chunk. A file without a
-    summary (its writer was killed) ends at its last complete chunk with a
+    (checked_records): a corrupt chunk raises CorruptChunkError. Memory: one chunk. A file
+    without a summary (its writer was killed) ends at its last complete chunk with a
     TruncatedRecordingWarning ('{what} up to ...'); in a complete file the error is raised."""
     path = check_mcap_file(path)
     wanted = None if topics is None else set(topics)
     complete = is_complete(path)
     schemas, channels = {}, {}
     with open(path, "rb", buffering=1 << 20) as f:
-        records = _chunked(f)
+        records = checked_records(f)
         while True:
             try:
                 record = next(records, None)
-            except _stream_errors() as exc:
+            except stream_errors() as exc:
                 if complete:
                     raise
                 warnings.warn(f"{path}: truncated recording, {what} up to the last complete chunk "
@@ -961,7 +963,7 @@ def read_metadata(path) -> dict[str, dict[str, str]]:
             for record in StreamReader(f, emit_chunks=True).records:
                 if isinstance(record, Metadata):
                     out[record.name] = dict(record.metadata)
-        except _stream_errors():
+        except stream_errors():
             pass
     return out
 
@@ -1006,7 +1008,7 @@ def _recover_into(broken: Path, out_path: Path) -> dict:
         with open(broken, "rb") as f:
             try:
                 summary = SeekingReader(f).get_summary()
-            except _stream_errors():
+            except stream_errors():
                 summary = None
     writer = None
     schema_ids, channel_ids, topics = {}, {}, {}
@@ -1032,13 +1034,13 @@ def _recover_into(broken: Path, out_path: Path) -> dict:
     out = _DirectFile(out_path, exclusive=True)
     try:
         with open(broken, "rb", buffering=1 << 20) as f:
-            records = _chunked(f)
+            records = checked_records(f)
             while True:
                 try:
                     record = next(records)
                 except StopIteration:
                     break
-                except _stream_errors():
+                except stream_errors():
                     break  # the truncation
                 if isinstance(record, Header):
                     writer = Writer(out, compression=kinds[_default_compression()])

@@ -47,7 +47,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 
 from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
-from avic_sim.recording import _chunked, _stream_errors, is_complete, iter_raw_messages, message_definition
+from avic_sim.recording import checked_records, is_complete, iter_raw_messages, message_definition, stream_errors
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -179,12 +179,12 @@ def read_channels(path) -> dict[str, ChannelInfo]:
             else:
                 f.seek(0)
                 try:
-                    for record in _chunked(f):  # a corrupt chunk's definitions are not used
+                    for record in checked_records(f):  # a corrupt chunk's definitions are not used
                         if isinstance(record, Schema):
                             schemas[record.id] = record
                         elif isinstance(record, Channel):
                             channels[record.id] = record
-                except _stream_errors():  # a truncated tail ends the listing
+                except stream_errors():  # a truncated tail ends the listing
                     pass
     except McapError as exc:
         raise ReplayError(f"{path}: unreadable MCAP file ({exc})") from None
