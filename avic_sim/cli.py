@@ -15,7 +15,9 @@ from avic_control.stability import analyse
 from avic_sim import strict_json
 from avic_sim.compare import compare, table1_check
 from avic_sim.figures import compare_figure
-from avic_sim.recording import CorruptChunk, recover, run_log_from_mcap
+from avic_sim.recording.reader import CorruptChunk
+from avic_sim.recording.recover import recover
+from avic_sim.recording.series import run_log_from_mcap
 from avic_sim.replay import make_plan
 from avic_sim.report import figure_series, write_run
 from avic_sim.simulator import metrics_context, run, run_metrics

@@ -47,7 +47,8 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 
 from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
-from avic_sim.recording import checked_records, is_complete, iter_raw_messages, message_definition, stream_errors
+from avic_sim.recording.reader import checked_records, is_complete, iter_raw_messages, stream_errors
+from avic_sim.recording.schemas import message_definition
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
@@ -68,7 +69,7 @@ class Qos:
     reliability: str = "reliable"
     durability: str = "volatile"
     history: str = "keep_last"
-    depth: int = 1000  # the nodes' PUBLISH_DEPTH (and recording.qos_yaml's default)
+    depth: int = 1000  # the nodes' PUBLISH_DEPTH (and recording.schemas.qos_yaml's default)
 
 
 class ChannelInfo(NamedTuple):
@@ -246,7 +247,7 @@ def wait_for_types(topics: Iterable[str], channels: dict[str, ChannelInfo]) -> d
 # --- reading ---------------------------------------------------------------------------------
 
 def iter_records(path, topics: Iterable[str], channels: dict[str, ChannelInfo]) -> Iterator[Record]:
-    """The recorded messages of `topics` in file order, raw (recording.iter_raw_messages): a
+    """The recorded messages of `topics` in file order, raw (recording.reader.iter_raw_messages): a
     corrupt chunk raises CorruptChunkError, a truncated file ends at its last complete chunk
     (TruncatedRecordingWarning)."""
     stamped = {t: channels[t].stamped for t in topics if t in channels}

@@ -7,7 +7,7 @@ import numpy as np
 
 from avic_sim import strict_json
 from avic_sim.figures import write_figures
-from avic_sim.recording import write_run_mcap
+from avic_sim.recording.batch import write_run_mcap
 from avic_sim.run_log import RunLog
 from avic_sim.simulator import metrics_context
 
@@ -31,7 +31,7 @@ def figure_series(log: RunLog) -> dict:
 
 def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> list:
     """metrics.json, the figures and (mcap) run.mcap: the run's topics as the ROS graph carries
-    them (avic_sim.recording.write_run_mcap), which `avic analyze` reads back."""
+    them (avic_sim.recording.batch.write_run_mcap), which `avic analyze` reads back."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(strict_json.dumps(metrics) + "\n")

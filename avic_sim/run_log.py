@@ -1,5 +1,5 @@
 """RunLog: the time series of one run, whether simulated (simulator.run) or recorded
-(recording.run_log_from_mcap), the input of metrics and figures."""
+(recording.series.run_log_from_mcap), the input of metrics and figures."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -1,4 +1,4 @@
-"""MCAP recording throughput and analysis speed (avic_sim/recording.py). Prints measured numbers only.
+"""MCAP recording throughput and analysis speed (avic_sim/recording/). Prints measured numbers only.
 
 1. Writer: the stack's message mix at 1 kHz (the 11 topics of docs/topics.md, one message each
    per control step), pre-encoded CDR through McapRunWriter.write_serialized as the ROS recorder
@@ -25,8 +25,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from avic_control.topics import TOPICS  # noqa: E402
-from avic_sim.recording import (McapRunWriter, cdr_encoder, iter_messages, recover, run_log_from_mcap,  # noqa: E402
-                                series_from_mcap, write_run_mcap)
+from avic_sim.recording.batch import write_run_mcap  # noqa: E402
+from avic_sim.recording.reader import iter_messages  # noqa: E402
+from avic_sim.recording.recover import recover  # noqa: E402
+from avic_sim.recording.schemas import cdr_encoder  # noqa: E402
+from avic_sim.recording.series import run_log_from_mcap, series_from_mcap  # noqa: E402
+from avic_sim.recording.writer import McapRunWriter  # noqa: E402
 
 
 def sample_payloads(ns: int) -> dict[str, bytes]:

@@ -32,7 +32,8 @@ DURATION_S = 1.0
 @pytest.mark.parametrize("profile", ["epos4", "myrio"])
 def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_path, profile):
     from avic_control.scenario import load_scenario
-    from avic_sim.recording import iter_messages, run_log_from_mcap
+    from avic_sim.recording.reader import iter_messages
+    from avic_sim.recording.series import run_log_from_mcap
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"
@@ -81,7 +82,7 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     --emulate flat --duration 5`: `drive 1 silent (heartbeat lost)` reached /diagnostics, then
     nothing more happened and the script never exited. Now servo_bridge quick-stops the drives
     and exits 1, the script stops the other nodes and the recorder closes its file, within 1 s."""
-    from avic_sim.recording import is_complete, iter_messages, read_metadata
+    from avic_sim.recording.reader import is_complete, iter_messages, read_metadata
 
     out = tmp_path / "run"
     script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "5", "--inject",
@@ -108,7 +109,7 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     end = read_metadata(out / "run.mcap")["avic_run_end"]
     assert is_complete(out / "run.mcap") and "steps_missing" in end
     assert end["run_failed"] == f"servo_bridge: {cause}; drives quick-stopped"
-    from avic_sim.recording import run_log_from_mcap
+    from avic_sim.recording.series import run_log_from_mcap
 
     status = run_log_from_mcap(out / "run.mcap").extra["recording"]       # what `avic analyze` says
     assert not status["complete"] and status["notes"][0] == f"the run failed: {end['run_failed']}", status

@@ -1,4 +1,4 @@
-"""MCAP recordings (avic_sim/recording.py): schemas, batch runs as the ROS graph's topics, exact
+"""MCAP recordings (avic_sim/recording/): schemas, batch runs as the ROS graph's topics, exact
 replay of the metrics, the fast analysis reader, kill -9 crash safety and recovery. No ROS
 processes: the batch simulator writes the files, a plain subprocess plays the killed recorder.
 """
@@ -23,10 +23,13 @@ from avic_control.scenario import build_arm, load_scenario
 from avic_control.topics import FRAMES, TOPICS
 from avic_sim import cli
 from avic_sim.metrics import compute_metrics
-from avic_sim.recording import (McapRunWriter, TruncatedRecordingWarning, _dependencies, cdr_encoder,
-                                is_complete, iter_messages, message_definition, read_metadata, recover,
-                                run_log_from_mcap, run_metadata, scenario_from_metadata, series_from_mcap,
-                                tool_kinematics, write_run_mcap)
+from avic_sim.recording.batch import tool_kinematics, write_run_mcap
+from avic_sim.recording.metadata import run_metadata, scenario_from_metadata
+from avic_sim.recording.reader import TruncatedRecordingWarning, is_complete, iter_messages, read_metadata
+from avic_sim.recording.recover import recover
+from avic_sim.recording.schemas import _dependencies, cdr_encoder, message_definition
+from avic_sim.recording.series import run_log_from_mcap, series_from_mcap
+from avic_sim.recording.writer import McapRunWriter
 from avic_sim.report import write_run
 from avic_sim.simulator import metrics_context, run, run_metrics
 
@@ -236,7 +239,10 @@ def test_fast_reader_without_message_index_other_frames_and_republished_steps(tm
 
 WRITER_CHILD = textwrap.dedent("""
     import mmap, struct, sys, time
-    from avic_sim.recording import TOPICS, McapRunWriter, cdr_encoder, run_metadata
+    from avic_control.topics import TOPICS
+    from avic_sim.recording.metadata import run_metadata
+    from avic_sim.recording.schemas import cdr_encoder
+    from avic_sim.recording.writer import McapRunWriter
 
     path, progress = sys.argv[1], sys.argv[2]
     enc = {t: cdr_encoder(ty) for t, ty in TOPICS.items()}
@@ -492,7 +498,7 @@ def test_the_damage_is_real_mcaps_reader_rejects_it(damaged):
 
 
 def test_every_reader_stops_at_a_corrupt_chunk_and_names_it(damaged):
-    from avic_sim.recording import CorruptChunkError
+    from avic_sim.recording.reader import CorruptChunkError
 
     log, good, bad, index, _ = damaged
     with pytest.raises(CorruptChunkError) as caught:
@@ -573,7 +579,7 @@ def test_a_chunk_crc_of_zero_is_not_computed_and_accepted(damaged, tmp_path):
 # --- runs that ended early -------------------------------------------------------------------
 
 def test_expected_end_is_the_step_owners_stop_time():
-    from avic_sim.recording import expected_end_s
+    from avic_sim.recording.series import expected_end_s
 
     sc = load_scenario("flat")
     assert expected_end_s({"nodes": {"plant_sim": {"stop_after_s": 2.0}}, "stop_after_s": 3.0}, sc) == 2.0

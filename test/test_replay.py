@@ -15,7 +15,9 @@ import pytest
 from ros_processes import REPO_ROOT
 
 from avic_sim import cli
-from avic_sim.recording import McapRunWriter, TruncatedRecordingWarning, message_definition
+from avic_sim.recording.reader import TruncatedRecordingWarning
+from avic_sim.recording.schemas import message_definition
+from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, is_stamped, iter_records, lockstep_steps,
                              make_plan, parse_qos, read_channels, select_topics, stamp_ns, timed_events)
 
@@ -72,7 +74,7 @@ def test_timed_offsets_are_the_log_times_divided_by_the_rate(small):
 
 
 def test_topic_filter_keeps_file_order_and_the_recorded_bytes(small):
-    from avic_sim.recording import cdr_encoder
+    from avic_sim.recording.schemas import cdr_encoder
 
     plan = make_plan(small, ["/wrench", "/impedance_controller/mode"])
     events = list(plan.schedule())
@@ -152,7 +154,7 @@ def test_stamp_detection_and_recorded_qos():
     unstamped = {t for t, s in stamped.items() if not s}
     assert unstamped == {"/impedance_controller/mode", "/ik_resolver/manipulability"}
     assert is_stamped("# comment\nuint8 OK=0\nstd_msgs/Header header\n") and not is_stamped("float64 data\n")
-    from avic_sim.recording import qos_yaml
+    from avic_sim.recording.schemas import qos_yaml
 
     assert parse_qos(qos_yaml()) == Qos()
     assert parse_qos(qos_yaml("best_effort", "transient_local", depth=1)) == Qos("best_effort", "transient_local",
@@ -183,7 +185,7 @@ def test_a_corrupt_chunk_stops_the_replay_naming_it(tmp_path):
     parse, only the CRC shows the damage; the replay's reader stops there and names the chunk."""
     from mcap_damage import chunk_indexes, corrupt_chunk
 
-    from avic_sim.recording import CorruptChunkError
+    from avic_sim.recording.reader import CorruptChunkError
 
     path = _write(tmp_path / "good.mcap", [("/wrench", k * MS, _wrench(k * MS, float(k))) for k in range(400)],
                   flush_period_ns=50 * MS, flush_wall_s=None, compression="none")
@@ -320,7 +322,7 @@ def test_replay_into_a_fresh_controller_reproduces_its_recorded_output(recorded,
 def test_replay_into_a_controller_with_another_gamma_differs(recorded, ros_processes, tmp_path):
     import numpy as np
 
-    from avic_sim.recording import cdr_decoder
+    from avic_sim.recording.schemas import cdr_decoder
 
     answers, _, stats = _replay_into_controller(recorded, ros_processes, tmp_path, "gamma:=[0.01, 0.01]")
     assert stats["exit_code"] == 0 and stats["complete"], stats

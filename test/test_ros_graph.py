@@ -47,7 +47,7 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
 
     import json
 
-    from avic_sim.recording import read_metadata
+    from avic_sim.recording.reader import read_metadata
     missing = json.loads(read_metadata(mcap)["avic_run_end"]["steps_missing"])
     assert len(missing) == 9 and not any(missing.values()), missing  # every stamped topic, every step
     params = json.loads(read_metadata(mcap)["avic_run_end"]["nodes"])  # every node's parameters
@@ -57,7 +57,7 @@ def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, co
     # independent readers: every message decodes, the counts are the recorder's
     from rosbags.highlevel import AnyReader
 
-    from avic_sim.recording import iter_messages
+    from avic_sim.recording.reader import iter_messages
     counts = {t: c for t, c in json.loads(read_metadata(mcap)["avic_run_end"]["message_counts"]).items() if c}
     with AnyReader([mcap]) as reader:
         seen = {}
@@ -77,7 +77,8 @@ def assert_batch_metrics(mcap, scenario, controller, ik, duration):
     """The recording holds the whole run, and its metrics (what `avic analyze` prints) are the
     batch run's, to 1e-9."""
     from avic_control.scenario import load_scenario
-    from avic_sim.recording import read_metadata, run_log_from_mcap
+    from avic_sim.recording.reader import read_metadata
+    from avic_sim.recording.series import run_log_from_mcap
     from avic_sim.simulator import run, run_metrics
 
     log = run_log_from_mcap(mcap)
@@ -172,7 +173,7 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
                      r"impedance_controller went silent$", plant.stderr(), re.M), plant.stderr()[-2000:]
     # /run_end: the other nodes stop on their own (exit 0), the recorder with the reason in the file
     # (not the stopped controller: it was not running when /run_end came, and plant_sim is gone)
-    from avic_sim.recording import read_metadata
+    from avic_sim.recording.reader import read_metadata
 
     for p in ros_processes.processes[:-1]:
         if p is not ctrl:
@@ -315,7 +316,7 @@ def test_free_run_steps_on_the_wall_clock_and_counts_deadline_misses(ros_process
 def test_recorder_closes_the_file_with_its_summary_on_sigterm(ros_processes, tmp_path):
     import signal
 
-    from avic_sim.recording import is_complete, read_metadata
+    from avic_sim.recording.reader import is_complete, read_metadata
 
     mcap = tmp_path / "run.mcap"
     rec = start(ros_processes, "recorder", "stop_after_s:=-1.0", f"output:={mcap}")

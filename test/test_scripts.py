@@ -106,7 +106,7 @@ def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_proce
     """Observed: kill -9 of ik_resolver during run_sim.sh made the script print `recorder failed`,
     `ft_sensor_driver failed` and `impedance_controller failed` for nodes that were alive until it
     stopped them. It names the node that failed first; the others are reported as stopped."""
-    from avic_sim.recording import is_complete
+    from avic_sim.recording.reader import is_complete
 
     out = tmp_path / "run"
     script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(out)])

@@ -3,7 +3,7 @@
 Subscriptions are raw (no deserialisation, no re-encoding); each message is written with
 log_time = publish_time = its receive time (wall clock, ns): the EventsExecutor of this rclpy
 cannot call back with the message info that would carry the source timestamp. Via
-avic_sim.recording.McapRunWriter (profile ros2, ros2msg schemas, cdr, offered_qos_profiles,
+avic_sim.recording.writer.McapRunWriter (profile ros2, ros2msg schemas, cdr, offered_qos_profiles,
 small chunks flushed at least every 100 ms). The `avic_run` metadata record holds the
 scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
 that is never closed); at the end an `avic_run_end` record adds every node's parameters, the
@@ -33,7 +33,9 @@ from std_msgs.msg import Bool
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
-from avic_sim.recording import McapRunWriter, qos_yaml, run_metadata
+from avic_sim.recording.metadata import run_metadata
+from avic_sim.recording.schemas import qos_yaml
+from avic_sim.recording.writer import McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
 # Topics carrying one message per control step: the run is complete when the last step's arrived.

@@ -33,7 +33,8 @@ from rclpy.task import Future
 from tqdm import tqdm
 
 from avic_control.ros.runtime import run
-from avic_sim.recording import McapRunWriter, qos_yaml
+from avic_sim.recording.schemas import qos_yaml
+from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan, stamp_ns
 
 PROG = "avic replay"

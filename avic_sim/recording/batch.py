@@ -1,0 +1,158 @@
+"""A batch RunLog into an MCAP recording, as the ROS graph would have published it
+(write_run_mcap: every topic of the contract, each step's messages encoded as whole columns
+through the fixed CDR layouts), and the run-time helpers it shares with the reader side:
+stamps_ns (times to exact ns stamps), tool_kinematics (tool position and manipulability of
+joint rows, as the batch computes them)."""
+from __future__ import annotations
+
+import struct
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+
+from avic_control.scenario import build_arm
+from avic_control.topics import BASE_FRAME, FRAMES, TOPICS
+from avic_sim.recording.cdr_layout import layout_clock, layout_float64, layout_joint_state, layout_stamped
+from avic_sim.recording.metadata import metadata_json, run_metadata
+from avic_sim.recording.writer import McapRunWriter
+
+
+def stamps_ns(t) -> np.ndarray:
+    """Integer ns stamps of a run's times t = seconds(stamp_ns); checked to round-trip exactly."""
+    t = np.asarray(t, dtype=float)
+    ns = np.rint(t * 1e9).astype(np.int64)
+    if not np.array_equal(ns / 1e9, t):
+        raise ValueError("run times are not whole nanoseconds (t = stamp_ns / 1e9)")
+    return ns
+
+
+def _string_payload(value: str) -> bytes:
+    data = value.encode() + b"\x00"
+    return b"\x00\x01\x00\x00" + struct.pack("<I", len(data)) + data
+
+
+def _sec_nsec(ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return (ns // 1_000_000_000).astype(np.int32), (ns % 1_000_000_000).astype(np.uint32)
+
+
+def tool_kinematics(arm, q) -> tuple[np.ndarray, np.ndarray]:
+    """Tool position x (N, 2) and manipulability w (N,) of joint rows q, vectorised.
+
+    Float for float what `arm.fk(qi)` and `arm.manipulability(qi)` give row by row (the batch
+    simulator's RunLog.x and .manipulability), as it repeats PlanarArm's arithmetic in the
+    same order: phi = cumsum(q); chain sums C_i, S_i accumulated from the tip down;
+    G = [[a, b], [b, d]] summed over the links; w = sqrt(max(a d - b^2, 0)). A sample of rows
+    is checked against the per-row functions; if PlanarArm's arithmetic has changed and any
+    differs, every row is done row by row (exact, ~2.5 us per call and row).
+    """
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if q.shape[0] == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    lengths = np.asarray(arm.lengths, dtype=float).tolist()
+    phi = np.cumsum(q, axis=1)
+    n = q.shape[1]
+    C, S = np.empty_like(phi), np.empty_like(phi)
+    c = s = np.zeros(len(q))
+    for i in range(n - 1, -1, -1):
+        c = c + lengths[i] * np.cos(phi[:, i])
+        s = s + lengths[i] * np.sin(phi[:, i])
+        C[:, i], S[:, i] = c, s
+    a = b = d = np.zeros(len(q))
+    for i in range(n):
+        a = a + S[:, i] * S[:, i]
+        b = b - S[:, i] * C[:, i]
+        d = d + C[:, i] * C[:, i]
+    det = a * d - b * b
+    x = np.stack([C[:, 0], S[:, 0]], axis=1)
+    w = np.sqrt(np.where(det < 0.0, 0.0, det))  # max(det, 0.0) of the per-row code, NaN kept
+    rows = np.unique(np.r_[0, len(q) - 1, np.linspace(0, len(q) - 1, 64).astype(int)])
+
+    def same(i):
+        wi = arm.manipulability(q[i])
+        return np.array_equal(arm.fk(q[i]), x[i], equal_nan=True) and (wi == w[i] or (wi != wi and w[i] != w[i]))
+
+    if not all(same(i) for i in rows):
+        x = np.array([arm.fk(qi) for qi in q])
+        w = np.array([arm.manipulability(qi) for qi in q])
+    return x, w
+
+
+def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, **writer_options) -> dict[str, int]:
+    """Write a batch RunLog as the ROS graph would have published it: every topic of TOPICS,
+    stamped t_k, log and publish time t_k, frames as FRAMES. metadata: extra avic_run keys.
+    Returns the message count per topic."""
+    sc = log.scenario
+    ns = stamps_ns(log.t)
+    n_steps = len(ns)
+    n_joints = log.q.shape[1]
+    names = [f"joint{i + 1}" for i in range(n_joints)]
+    dt = sc.control_period_s
+    # The IK resolver's qd_cmd: (q_cmd(t_k) - q_cmd(t_k-1)) / dt, starting from the plant's q.
+    q_prev = np.vstack([log.q[:1], log.q_cmd[:-1]])
+    qd_cmd = (log.q_cmd - q_prev) / dt
+    _, w_cmd = tool_kinematics(build_arm(sc), log.q_cmd)
+    started = datetime.now(timezone.utc) - timedelta(seconds=float(log.wall_time_s or 0.0))
+    meta = run_metadata(sc, log.controller, log.ik, nodes={"avic_sim.simulator": {
+        "scenario": sc.name, "controller": log.controller, "ik": log.ik,
+        "duration_s": float(log.t[-1] - log.t[0]), "use_sim_time": True}},
+        source="batch", start_time=started, wall_time_s=float(log.wall_time_s))
+    meta.update({k: v if isinstance(v, str) else metadata_json(v) for k, v in (metadata or {}).items()})
+
+    frame = {topic: FRAMES.get(topic, BASE_FRAME) for topic in TOPICS}
+    lay_js = layout_joint_state(frame["/joint_states"], names, n_joints, n_joints, n_joints)
+    lay_cmd = layout_joint_state(frame["/joint_command"], names, n_joints, n_joints, 0)
+    lay_w = {t: layout_stamped("wrench", frame[t]) for t in
+             ("/ft_sensor/raw", "/wrench", "/impedance_controller/desired_wrench")}
+    lay_v = {t: layout_stamped("vector3", frame[t]) for t in
+             ("/impedance_controller/force_error", "/impedance_controller/psi")}
+    lay_pose = layout_stamped("pose", frame["/commanded_pose"])
+    lay_clock, lay_f64 = layout_clock(), layout_float64()
+    mode_bytes = {m: _string_payload(str(m)) for m in np.unique(np.asarray(log.mode, dtype=str))}
+
+    def pad6(a2):
+        out = np.zeros((len(a2), 6))
+        out[:, :2] = a2
+        return out
+
+    def pad3(a2):
+        out = np.zeros((len(a2), 3))
+        out[:, :2] = a2
+        return out
+
+    options = {"flush_wall_s": None} | writer_options  # a batch file's layout is deterministic
+    with McapRunWriter(path, metadata=meta, **options) as writer:
+        for topic, type_name in TOPICS.items():
+            writer.add_channel(topic, type_name)
+        for a in range(0, n_steps, block):
+            b = min(a + block, n_steps)
+            n = b - a
+            sec, nsec = _sec_nsec(ns[a:b])
+            st = {"sec": sec, "nanosec": nsec}
+            pose = np.zeros((n, 7))
+            pose[:, :2] = log.x_c[a:b]
+            pose[:, 6] = 1.0
+            wrench = np.asarray(log.wrench[a:b], dtype=float)
+            payloads = {
+                "/clock": lay_clock.encode(n, **st),
+                "/joint_states": lay_js.encode(n, **st, position=log.q[a:b], velocity=log.qd[a:b],
+                                               effort=log.effort[a:b]),
+                "/ft_sensor/raw": lay_w["/ft_sensor/raw"].encode(n, **st, w=log.raw_wrench[a:b]),
+                "/wrench": lay_w["/wrench"].encode(n, **st, w=wrench),
+                "/commanded_pose": lay_pose.encode(n, **st, p=pose),
+                "/impedance_controller/desired_wrench":
+                    lay_w["/impedance_controller/desired_wrench"].encode(n, **st, w=pad6(log.f_d[a:b])),
+                "/impedance_controller/force_error":
+                    lay_v["/impedance_controller/force_error"].encode(n, **st, v=pad3(-wrench[:, :2] - log.f_d[a:b])),
+                "/impedance_controller/psi": lay_v["/impedance_controller/psi"].encode(n, **st, v=pad3(log.psi[a:b])),
+                "/impedance_controller/mode": [mode_bytes[str(m)] for m in log.mode[a:b]],
+                "/joint_command": lay_cmd.encode(n, **st, position=log.q_cmd[a:b], velocity=qd_cmd[a:b]),
+                "/ik_resolver/manipulability": lay_f64.encode(n, data=w_cmd[a:b]),
+            }
+            columns = [payloads[topic] for topic in TOPICS]
+            topics = list(TOPICS)
+            write = writer.write_serialized
+            for i in range(n):
+                stamp = int(ns[a + i])
+                for topic, col in zip(topics, columns):
+                    write(topic, col[i], stamp, stamp)
+        return writer.counts()

@@ -1,0 +1,188 @@
+"""A recorded run for analysis: its time series (series_from_mcap, one streaming pass of the
+fast scanner, avic_sim.recording.scan), its RunLog (run_log_from_mcap: the input of
+run_metrics() and the figures, as for a batch run), and whether the file holds the whole run
+(recording_status: closed, no corrupt chunk, every step up to the run's last, expected_end_s)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Iterable
+
+import numpy as np
+
+from avic_control.scenario import build_arm
+from avic_sim.recording.batch import tool_kinematics
+from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
+from avic_sim.recording.reader import CorruptChunk
+from avic_sim.recording.scan import FastScan
+from avic_sim.run_log import RunLog
+
+
+SERIES_TOPICS = ("/wrench", "/impedance_controller/desired_wrench", "/joint_states", "/impedance_controller/psi",
+                 "/impedance_controller/mode", "/commanded_pose", "/joint_command", "/ft_sensor/raw")
+
+
+def _keep_last(stamps: np.ndarray) -> np.ndarray:
+    """Indices that sort by stamp and keep the last message of each stamp (republished steps)."""
+    if len(stamps) < 2 or np.all(stamps[1:] > stamps[:-1]):
+        return np.arange(len(stamps))
+    order = np.argsort(stamps, kind="stable")
+    s = stamps[order]
+    last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, dtype=bool)
+    return order[last]
+
+
+def _align_stamped(ref_ns: np.ndarray, cols: dict, key: str, width: int) -> np.ndarray:
+    """Rows of cols[key] whose stamp equals each reference stamp (NaN where missing)."""
+    out = np.full((len(ref_ns), width), np.nan)
+    if key not in cols or not len(cols.get("stamp_ns", ())):
+        return out
+    values = np.asarray(cols[key], dtype=float)
+    values = values[:, None] if values.ndim == 1 else values
+    cols_n = min(width, values.shape[1])
+    if cols_n == 0:
+        return out
+    if len(cols["stamp_ns"]) == len(ref_ns) and np.array_equal(cols["stamp_ns"], ref_ns):
+        out[:, :cols_n] = values[:, :cols_n]  # one message per step, as the batch writes
+        return out
+    keep = _keep_last(cols["stamp_ns"])
+    stamps, values = cols["stamp_ns"][keep], values[keep]
+    i = np.minimum(np.searchsorted(stamps, ref_ns), len(stamps) - 1)
+    hit = stamps[i] == ref_ns
+    out[hit, :cols_n] = values[i[hit], :cols_n]
+    return out
+
+
+def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
+    """The time series of a recorded run, one row per /wrench stamp (one streaming pass).
+
+    t (N,) s from the /wrench stamps (t = seconds(stamp)); wrench (N, 6) /wrench; raw_wrench
+    (N, 6) /ft_sensor/raw; f_d (N, 2) /impedance_controller/desired_wrench; q, qd, effort
+    (N, n) /joint_states; q_cmd (N, n) /joint_command; x_c (N, 2) /commanded_pose; psi (N, 2);
+    all matched to the /wrench stamp (NaN where a step is missing; a republished stamp keeps
+    its last message). mode (N,) str: /impedance_controller/mode carries no stamp, so each
+    step takes the first mode logged at or after its /wrench message. Also stamp_ns,
+    log_time_ns, metadata {name: {key: value}}, run (parse_run_metadata), counts (messages per
+    topic in the file), truncated (no summary: the file was not closed) and corrupt (the first
+    chunk that failed its CRC, a CorruptChunk, or None): the series stop before it.
+    """
+    scan = FastScan(topics).scan(path)
+    by_topic = {}
+    for cid in list(scan.columns):
+        col = scan.columns.pop(cid)
+        by_topic[col.topic] = col.columns()
+    wrench = by_topic.get("/wrench")
+    if wrench is None or not len(wrench.get("stamp_ns", ())):
+        before = f" before its {scan.corrupt}" if scan.corrupt else ""
+        raise ValueError(f"{path}: no /wrench messages{before}; cannot build the run's time series")
+    keep = _keep_last(wrench["stamp_ns"])
+    ref = wrench["stamp_ns"][keep]
+    n_joints = 0
+    js = by_topic.get("/joint_states", {})
+    if "position" in js:
+        n_joints = js["position"].reshape(len(js["log_ns"]), -1).shape[1]
+    out = {
+        "t": ref / 1e9,  # avic_control.loop.seconds()
+        "stamp_ns": ref,
+        "log_time_ns": wrench["log_ns"][keep],
+        "wrench": np.asarray(wrench["w"], dtype=float)[keep],
+    }
+    empty = {}
+    out["raw_wrench"] = _align_stamped(ref, by_topic.pop("/ft_sensor/raw", empty), "w", 6)
+    out["f_d"] = _align_stamped(ref, by_topic.pop("/impedance_controller/desired_wrench", empty), "w", 2)
+    out["psi"] = _align_stamped(ref, by_topic.pop("/impedance_controller/psi", empty), "v", 2)
+    out["x_c"] = _align_stamped(ref, by_topic.pop("/commanded_pose", empty), "p", 2)
+    for key, name in (("position", "q"), ("velocity", "qd"), ("effort", "effort")):
+        out[name] = _align_stamped(ref, js, key, n_joints)
+    out["q_cmd"] = _align_stamped(ref, by_topic.pop("/joint_command", empty), "position", n_joints)
+    mode = by_topic.get("/impedance_controller/mode", empty)
+    if len(mode.get("log_ns", ())):
+        order = np.argsort(mode["log_ns"], kind="stable")
+        m_log, m_val = mode["log_ns"][order], mode["data"][order]
+        i = np.minimum(np.searchsorted(m_log, out["log_time_ns"], side="left"), len(m_log) - 1)
+        out["mode"] = np.asarray(m_val[i], dtype=str)
+    else:
+        out["mode"] = np.full(len(ref), "", dtype=str)
+    out["metadata"] = scan.metadata
+    out["run"] = parse_run_metadata(scan.metadata)
+    out["counts"] = dict(scan.counts)
+    out["truncated"] = scan.truncated
+    out["corrupt"] = scan.corrupt
+    return out
+
+
+def expected_end_s(run: dict, scenario) -> float | None:
+    """The stamp (s) of the last step the run was started for, as AvicNode resolves it: the
+    stop_after_s of the node that owned the steps (plant_sim, servo_bridge; in avic_run_end),
+    else the recorder's (avic_run), 0 meaning the scenario's duration and < 0 no end (None);
+    a batch run's duration."""
+    nodes = run.get("nodes") or {}
+    owner = next((nodes[n] for n in ("plant_sim", "servo_bridge") if "stop_after_s" in nodes.get(n, {})), None)
+    if owner is None and "duration_s" in nodes.get("avic_sim.simulator", {}):
+        return float(nodes["avic_sim.simulator"]["duration_s"])
+    stop = float((owner or run).get("stop_after_s") or 0.0)
+    return None if stop < 0 else stop or float(scenario.duration_s)
+
+
+def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None) -> dict:
+    """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
+
+    complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
+    the file was closed, no chunk is corrupt, its last /wrench step is the run's last
+    (expected_end_s), no step is missing from /wrench up to it, and the recorder (avic_run_end
+    steps_missing) missed no step on any topic."""
+    period = scenario.period_ns
+    end_ns = round(float(t[-1]) * 1e9)
+    steps, expected = len(t), expected_end_s(run, scenario)
+    expected_steps = None if expected is None else round(expected * 1e9) // period + 1
+    upto = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
+    gap = max(upto - steps, 0)
+    recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
+    early = expected_steps is not None and upto < expected_steps
+    of = "" if expected is None else f" of {expected:.3f} s"
+    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
+    if corrupt is not None:
+        notes.append(f"{corrupt}; analysed up to it ({end_ns / 1e9:.3f} s{of}); `avic recover` rewrites the "
+                     "file without it, keeping the valid chunks after it")
+    elif truncated:
+        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_ns / 1e9:.3f} s{of}); "
+                     "`avic recover` makes it a complete file")
+    elif early:
+        notes.append(f"the run ended early: its last step is at {end_ns / 1e9:.3f} s{of} "
+                     f"({upto} of {expected_steps} steps)")
+    if gap:
+        notes.append(f"{gap} of the {upto} steps up to {end_ns / 1e9:.3f} s are missing from /wrench")
+    if recorder:
+        notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
+    return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
+            "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
+            "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes}
+
+
+def run_log_from_mcap(path):
+    """A RunLog of a recorded run (batch or ROS), for run_metrics() and figure_series(): the
+    same code that writes metrics.json and the figures of `avic sim --out`.
+
+    x and manipulability come from q through the scenario's arm (tool_kinematics, equal to the
+    batch's row-by-row values); columns a recording does not carry (f_tool_true, k_e, and any
+    RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown)."""
+    s = series_from_mcap(path)
+    run = s["run"]
+    scenario = scenario_from_metadata(run)
+    x, w = tool_kinematics(build_arm(scenario), s["q"])
+    n = len(s["t"])
+    given = {
+        "scenario": scenario, "controller": run.get("controller") or "unknown", "ik": run.get("ik") or "unknown",
+        "t": s["t"], "q": s["q"], "qd": s["qd"], "effort": s["effort"], "q_cmd": s["q_cmd"], "x": x,
+        "x_c": s["x_c"], "wrench": s["wrench"], "f_d": s["f_d"], "psi": s["psi"], "mode": s["mode"],
+        "raw_wrench": s["raw_wrench"], "manipulability": w, "wall_time_s": float(run.get("wall_time_s") or 0.0),
+        "extra": {"source": str(path), "metadata": s["metadata"], "run": run, "counts": s["counts"],
+                  "recording": recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"])},
+    }
+    kwargs = {}
+    for f in dataclasses.fields(RunLog):
+        if f.name in given:
+            kwargs[f.name] = given[f.name]
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            kwargs[f.name] = np.full(n, np.nan)
+    return RunLog(**kwargs)
