@@ -35,7 +35,8 @@ from tqdm import tqdm
 from avic_control.ros.messages import message_class
 from avic_control.ros.runtime import run
 from avic_control.topics import PUBLISH_DEPTH, stamp_ns
-from avic_sim.recording import McapRunWriter, qos_yaml
+from avic_sim.recording.schemas import qos_yaml
+from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
 
 PROG = "avic replay"
