@@ -39,6 +39,11 @@ SENSOR_FRAME = "ft_sensor"
 FRAMES: dict[str, str] = {"/ft_sensor/raw": SENSOR_FRAME}
 """frame_id of each stamped topic; BASE_FRAME where not listed."""
 
+def joint_names(n: int) -> list[str]:
+    """JointState.name of an n-joint arm: joint1..jointn."""
+    return [f"joint{i + 1}" for i in range(n)]
+
+
 PUBLISH_DEPTH = 1000
 """History depth of every publisher of the graph (reliable, keep last). A reliable keep-last
 writer overwrites samples a slow reader has not acknowledged yet, so this is how far the

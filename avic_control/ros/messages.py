@@ -13,7 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
-from avic_control.topics import BASE_FRAME
+from avic_control.topics import BASE_FRAME, joint_names
 
 LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR,
           "stale": DiagnosticStatus.STALE}
@@ -31,10 +31,6 @@ def message_class(type_name: str):
     """'pkg/msg/Type' -> the rclpy message class (as rosidl_runtime_py.utilities.get_message)."""
     pkg, kind, name = type_name.split("/")
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-
-
-def joint_names(n: int) -> list:
-    return [f"joint{i + 1}" for i in range(n)]
 
 
 def joint_state(ns: int, q, qd=None, effort=None) -> JointState:

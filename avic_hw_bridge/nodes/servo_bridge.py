@@ -41,10 +41,10 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avic_control.ros.lockstep import NEW, REPEAT
-from avic_control.ros.messages import joint_names, joint_state, to_ns, to_time
+from avic_control.ros.messages import joint_state, to_ns, to_time
 from avic_control.ros.node import WAIT_READY, AvicNode
 from avic_control.ros.runtime import ParameterError, ParamSpec, run
-from avic_control.topics import PUBLISH_DEPTH
+from avic_control.topics import PUBLISH_DEPTH, joint_names
 from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
 

@@ -10,8 +10,9 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
+from avic_control.redundancy import joint_rate
 from avic_control.scenario import build_arm
-from avic_control.topics import BASE_FRAME, FRAMES, TOPICS
+from avic_control.topics import BASE_FRAME, FRAMES, TOPICS, joint_names
 from avic_sim.recording.cdr_layout import layout_clock, layout_float64, layout_joint_state, layout_stamped
 from avic_sim.recording.metadata import metadata_json, run_metadata
 from avic_sim.recording.writer import McapRunWriter
@@ -85,11 +86,10 @@ def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, *
     ns = stamps_ns(log.t)
     n_steps = len(ns)
     n_joints = log.q.shape[1]
-    names = [f"joint{i + 1}" for i in range(n_joints)]
-    dt = sc.control_period_s
-    # The IK resolver's qd_cmd: (q_cmd(t_k) - q_cmd(t_k-1)) / dt, starting from the plant's q.
+    names = joint_names(n_joints)
+    # The IK resolver's joint rate command, starting from the plant's q.
     q_prev = np.vstack([log.q[:1], log.q_cmd[:-1]])
-    qd_cmd = (log.q_cmd - q_prev) / dt
+    qd_cmd = joint_rate(log.q_cmd, q_prev, sc.control_period_s)
     _, w_cmd = tool_kinematics(build_arm(sc), log.q_cmd)
     started = datetime.now(timezone.utc) - timedelta(seconds=float(log.wall_time_s or 0.0))
     meta = run_metadata(sc, log.controller, log.ik, nodes={"avic_sim.simulator": {
