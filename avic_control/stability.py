@@ -225,6 +225,16 @@ def analyse(scenario: Scenario) -> StabilityReport:
 _MODELS: dict = {}
 
 
+def model_key(scenario: Scenario) -> str:
+    """What the full-loop models depend on: the scenario but gamma, every float to full precision
+    (an array's str() kept 8 decimals, so two B values closer than that shared a model)."""
+    def exact(value):
+        return value.tolist() if isinstance(value, np.ndarray) else str(value)
+
+    return json.dumps([{k: v for k, v in scenario.raw.items() if k != "avic"},
+                       {k: v for k, v in scenario.avic.items() if k != "gamma"}], sort_keys=True, default=exact)
+
+
 def _models_cached(key: str, scenario: Scenario) -> tuple:
     """Full-loop models per stiffness; gamma does not change them, so they are kept per scenario."""
     if key not in _MODELS:
@@ -241,9 +251,7 @@ def check_gamma(scenario: Scenario, gamma) -> None:
     g = np.broadcast_to(np.asarray(gamma, float), (2,))
     if np.any(g < 0) or not np.all(np.isfinite(g)):
         raise UnstableGammaError(f"gamma must be finite and >= 0, got {g.tolist()}")
-    key = json.dumps({k: v for k, v in scenario.raw.items() if k != "avic"}, sort_keys=True, default=str) \
-        + json.dumps({k: v for k, v in scenario.avic.items() if k != "gamma"}, sort_keys=True, default=str)
-    models = _models_cached(key, scenario)
+    models = _models_cached(model_key(scenario), scenario)
     worst = max(models, key=lambda mdl: mdl.radius(g))
     rho = worst.radius(g)
     if rho > 1 + MARGIN:

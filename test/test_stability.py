@@ -11,7 +11,7 @@ from avic_control.impedance import AdaptiveImpedance
 from avic_control.loop import ClosedLoop
 from avic_control.plant.environment import Environment, StiffnessSchedule, Surface
 from avic_control.scenario import load_scenario
-from avic_control.stability import (UnstableGammaError, analyse, check_gamma, full_loop_model,
+from avic_control.stability import (UnstableGammaError, analyse, check_gamma, full_loop_model, model_key,
                                     ideal_servo_model, paper_bound)
 from avic_control.trajectory import SurfaceTask
 
@@ -256,3 +256,12 @@ def test_readme_gamma_table_is_what_analyse_computes(reports):
         at = re.search(r"at k_e = (\d+) N/m", full)
         if at:
             assert min(rep.full_loop_limit, key=rep.full_loop_limit.get) == float(at.group(1)), name
+
+
+def test_the_model_cache_tells_apart_gains_that_differ_past_eight_digits():
+    """check_gamma caches the full-loop models per model_key: B = 260 and 260 + 1e-9 are two
+    loops (an array's str() in the key, 8 decimals, made them one)."""
+    a = load_scenario("flat")
+    b = load_scenario("flat", {"avic.B": [260.0 + 1e-9, 260.0 + 1e-9]})
+    assert model_key(a) != model_key(b)
+    assert model_key(a) == model_key(load_scenario("flat", {"avic.gamma": [0.01, 0.01]}))
