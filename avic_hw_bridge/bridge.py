@@ -1,9 +1,9 @@
 """The servo bridge without ROS: command checks, watchdog, fault latching, the cyclic loop.
 
 `Bridge` is the logic (no I/O, time passed in, so tests are deterministic); `BridgeLoop`
-runs it against a drive bus (`epos4.Epos4Bus` or `myrio_protocol.MyRioBus`) in a thread of
-its own, one cycle per control period; the servo_bridge node and bench/bench_bridge.py
-wrap `BridgeLoop`.
+runs it against a drive bus (a `drives.base.DriveBus`: `drives.epos4.Epos4Bus`,
+`drives.myrio.MyRioBus`) in a thread of its own, one cycle per control period; the
+servo_bridge node and bench/bench_bridge.py wrap `BridgeLoop`.
 
 Bridge states and events are data (`TRANSITIONS`, in the style of canopen's
 State402.TRANSITIONTABLE); what the drives are told in each state is `ACTIONS`:
@@ -40,7 +40,7 @@ import time
 from dataclasses import dataclass, field
 
 from avic_control.ros.lockstep import StepAnswers, StepUnanswered, unanswered
-from avic_hw_bridge.epos4 import DriveFeedback
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
 STATES = ("INIT", "ENABLING", "RUNNING", "QUICK_STOP", "FAULT", "STOPPED")
@@ -332,7 +332,7 @@ class BridgeLoop:
     has received step 0 on every topic, as plant_sim's wait_ready).
     """
 
-    def __init__(self, bridge: Bridge, bus, *, timing: str = "free-run", feedback_timeout_s: float | None = None,
+    def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run", feedback_timeout_s: float | None = None,
                  on_state=None, on_event=None, on_clock=None, resend_s: float = 0.2, max_resends: int = 25,
                  answers: StepAnswers | None = None, steps: int | None = None, gate=None):
         if timing not in ("free-run", "lockstep"):
@@ -491,8 +491,7 @@ class BridgeLoop:
                 pending[0].set()
             feedback = self._feedback or self._blank()
             drive_faults = []
-            for text in self.bus.pop_events():
-                level = "ok" if "EMCY 0x00" in text else "error"
+            for level, text in self.bus.pop_events():
                 self.on_event(level, text, {})
             # EMCYs: a drive fault shows in the statusword too; the EMCY adds the cause text.
             if self.bus.bus_off():

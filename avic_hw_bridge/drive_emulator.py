@@ -50,9 +50,9 @@ import canopen
 import numpy as np
 
 from avic_control.build import build_plant, build_sensor
-from avic_hw_bridge import myrio_protocol as mp
 from avic_hw_bridge.ati_netft import NetFtServer
-from avic_hw_bridge.epos4 import CW_FAULT_RESET, build_object_dictionary
+from avic_hw_bridge.drives import myrio as mp
+from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.units import JointScaling
 
 log = logging.getLogger(__name__)

@@ -2,7 +2,8 @@
 
 What the servo_bridge node, the bench and the tests share: `BusConfig` (which python-can
 interface), `DriveConfig` (profile, ids, units, limits, supervision; defaults from the
-scenario's robot), `open_drive_bus` -> `Hardware` (bus opened, drives configured).
+scenario's robot), `open_drive_bus` -> `Hardware` (bus opened, drives configured). The
+profile picks the drives.base.DriveBus from drives.profiles.DRIVES.
 """
 from __future__ import annotations
 
@@ -10,12 +11,11 @@ import ipaddress
 from dataclasses import dataclass, field
 
 import can
-import canopen
 import numpy as np
 
 from avic_hw_bridge.bridge import Bridge, BridgeConfig, BridgeLoop
-from avic_hw_bridge.epos4 import Epos4Bus
-from avic_hw_bridge.myrio_protocol import DEFAULT_BASE, MyRioBus
+from avic_hw_bridge.drives.myrio import DEFAULT_BASE
+from avic_hw_bridge.drives.profiles import drive_bus_class
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 INTERFACE_LOCAL = ipaddress.ip_network("ff11::/16")
@@ -86,20 +86,7 @@ class Hardware:
 
     def __init__(self, cfg: DriveConfig, can_bus: can.BusABC):
         self.cfg = cfg
-        self.can_bus = can_bus
-        self.network = None
-        if cfg.profile == "epos4":
-            self.network = canopen.Network(can_bus)
-            self.bus = Epos4Bus(self.network, cfg.node_ids, cfg.scalings, cfg.limits, cfg.period_s,
-                                master_node_id=cfg.master_node_id, heartbeat_ms=cfg.heartbeat_ms,
-                                heartbeat_timeout_s=cfg.heartbeat_timeout_s,
-                                following_error_window_rad=cfg.following_error_rad, tpdo2_every=cfg.tpdo2_every)
-            self.network.connect()
-        elif cfg.profile == "myrio":
-            self.bus = MyRioBus(can_bus, cfg.scalings, cfg.limits, cfg.period_s, base=cfg.myrio_base_id,
-                                alive_timeout_s=cfg.heartbeat_timeout_s, torque_constant_nm_a=cfg.torque_constant_nm_a)
-        else:
-            raise ValueError(f"unknown drive profile {cfg.profile!r}: epos4 or myrio")
+        self.bus = drive_bus_class(cfg.profile).open(cfg, can_bus)
 
     def configure(self) -> "Hardware":
         try:
@@ -130,10 +117,7 @@ class Hardware:
         try:
             self.bus.close()
         finally:
-            if self.network is not None:
-                self.network.disconnect()
-            else:
-                self.can_bus.shutdown()
+            self.bus.shutdown()
 
 
 def open_drive_bus(bus_cfg: BusConfig, drive_cfg: DriveConfig) -> Hardware:

@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from avic_hw_bridge.bridge import Bridge, BridgeConfig  # noqa: E402
-from avic_hw_bridge.epos4 import DriveFeedback  # noqa: E402
+from avic_hw_bridge.drives.base import DriveFeedback  # noqa: E402
 from avic_hw_bridge.rig import EmulatedRig  # noqa: E402
 from avic_hw_bridge.units import JointLimits  # noqa: E402
 

@@ -4,7 +4,7 @@ import math
 import pytest
 
 from avic_hw_bridge.bridge import ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, safe
-from avic_hw_bridge.epos4 import DriveFeedback
+from avic_hw_bridge.drives.base import DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
 DT = 0.001

@@ -5,9 +5,10 @@ import can
 import numpy as np
 
 from avic_hw_bridge import ati_netft as rdt
-from avic_hw_bridge import myrio_protocol as mp
 from avic_hw_bridge.bridge import Bridge, BridgeConfig
-from avic_hw_bridge.epos4 import DriveFeedback, decode_state
+from avic_hw_bridge.drives import myrio as mp
+from avic_hw_bridge.drives.base import DriveFeedback
+from avic_hw_bridge.drives.epos4 import decode_state
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 N = 100_000
@@ -78,7 +79,7 @@ def test_fuzz_epos4_master_receive_path():
 
     rng = random.Random(99)
     with EmulatedRig("epos4", start=False) as rig:
-        net = rig.hw.network
+        net = rig.hw.bus.network
         ids = [base + node for base in (0x180, 0x280, 0x80, 0x700) for node in (1, 2, 3)]
         for can_id, data in frames(rng, ids):
             if can_id in (0, 0x80) or 0x580 <= can_id < 0x600 or 0x600 <= can_id < 0x680:

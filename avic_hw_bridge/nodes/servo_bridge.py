@@ -1,8 +1,9 @@
 """servo_bridge: /joint_command -> the joint drives over CAN -> /joint_states (replaces plant_sim).
 
-A thin node over avic_hw_bridge.bridge.BridgeLoop with a drive bus of profile `epos4`
-(CiA 402 cyclic synchronous position, avic_hw_bridge.epos4) or `myrio` (the myRIO PID
-protocol, docs/myrio_can_protocol.md), on any python-can interface (socketcan, pcan,
+A thin node over avic_hw_bridge.bridge.BridgeLoop with a drive bus of a profile in
+avic_hw_bridge.drives.profiles: `epos4` (CiA 402 cyclic synchronous position,
+avic_hw_bridge.drives.epos4) or `myrio` (the myRIO PID protocol, docs/myrio_can_protocol.md,
+avic_hw_bridge.drives.myrio), on any python-can interface (socketcan, pcan,
 kvaser, slcan, virtual, udp_multicast, ...).
 
 /joint_states: names joint1..jointn, frame base_link, position (rad), velocity (rad/s) and
@@ -46,6 +47,7 @@ from avic_control.ros.node import WAIT_READY, AvicNode
 from avic_control.ros.runtime import ParameterError, ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH
 from avic_hw_bridge.bridge import HardwareFault
+from avic_hw_bridge.drives.profiles import DRIVES
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
 
 FAULT_LINGER_S = 0.2
@@ -63,7 +65,7 @@ SPECS = [
     ParamSpec("bitrate", int, 1000000, "CAN bit rate (bit/s); 0: leave the interface's", range=(0, 8000000),
               read_only=True),
     ParamSpec("udp_port", int, 43113, "udp_multicast only: UDP port", range=(1024, 65535), read_only=True),
-    ParamSpec("profile", str, "epos4", "drive profile", choices=("epos4", "myrio"), read_only=True),
+    ParamSpec("profile", str, "epos4", "drive profile", choices=tuple(DRIVES), read_only=True),
     # The three arrays below are read at start only; not read_only because declare_parameters sets an
     # empty array's type after declaring it, which rclpy refuses for a read-only parameter.
     ParamSpec("node_ids", INT_ARRAY, [], "epos4: CANopen node id of each joint; []: 1..n", range=(1, 127)),

@@ -1,4 +1,5 @@
-"""The avic <-> myRIO-1900 CAN protocol (docs/myrio_can_protocol.md): codec and master side.
+"""The avic <-> myRIO-1900 CAN protocol (docs/myrio_can_protocol.md): codec and master side, the
+drive profile `myrio` (a drives.base.DriveBus).
 
 The myRIO runs the joint PID loops; the bridge sends one setpoint frame per joint per cycle
 and the myRIO answers each with one feedback frame (and every `telemetry_every` cycles a
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 
 import can
 
-from avic_hw_bridge.epos4 import DriveFeedback
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, can_bus_off
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 PROTOCOL_VERSION = 1
@@ -193,7 +194,7 @@ def describe_status(status: int) -> str:
     return f"status 0x{status:02X} ({', '.join(names) or 'disabled'})"
 
 
-class MyRioBus:
+class MyRioBus(DriveBus):
     """Master side on a python-can bus: one setpoint per joint per cycle, feedback checked.
 
     actions (bridge): run/enable -> ENABLE, quick_stop -> ENABLE | QUICK_STOP, fault_reset ->
@@ -203,6 +204,13 @@ class MyRioBus:
     """
 
     profile = "myrio"
+
+    @classmethod
+    def open(cls, cfg, can_bus: can.BusABC) -> "MyRioBus":
+        """The joints of `cfg` (hardware.DriveConfig) on `can_bus`: ids from myrio_base_id, a joint
+        silent for heartbeat_timeout_s is lost."""
+        return cls(can_bus, cfg.scalings, cfg.limits, cfg.period_s, base=cfg.myrio_base_id,
+                   alive_timeout_s=cfg.heartbeat_timeout_s, torque_constant_nm_a=cfg.torque_constant_nm_a)
 
     def __init__(self, bus: can.BusABC, scalings: list[JointScaling], limits: list[JointLimits],
                  period_s: float, *, base: int = DEFAULT_BASE, alive_timeout_s: float = 0.1,
@@ -318,16 +326,15 @@ class MyRioBus:
                                          describe_status(fb.status)))
         return out
 
-    def pop_events(self) -> list[str]:
+    def pop_events(self) -> list[tuple[str, str]]:
+        """Fault flags and fault codes as they appear ('joint 2: status 0x0A (fault, following
+        error)'), each an error."""
         with self._lock:
             out, self._events = self._events, []
-        return out
+        return [("error", text) for text in out]
 
     def bus_off(self) -> bool:
-        try:
-            return self.bus.state == can.BusState.ERROR
-        except (AttributeError, NotImplementedError):
-            return False
+        return can_bus_off(self.bus)
 
     def diagnostics(self) -> dict:
         return {**{f"rejected_{k}": v for k, v in self.rejected.items()}, "error_frames": self.error_frames,
@@ -340,3 +347,6 @@ class MyRioBus:
             time.sleep(self.period_s)
         if self.notifier is not None:
             self.notifier.stop()
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()

@@ -1,4 +1,5 @@
-"""Maxon EPOS4 (any CiA 402 drive) in cyclic synchronous position mode, master side (pure, no ROS).
+"""Maxon EPOS4 (any CiA 402 drive) in cyclic synchronous position mode, master side (pure, no ROS):
+the drive profile `epos4`, a drives.base.DriveBus.
 
 Built on python `canopen`: every drive is a `canopen.BaseNode402`; SDO, PDO mapping, NMT,
 SYNC and EMCY are canopen's services, the CiA 402 state decoding and the controlword of each
@@ -50,6 +51,7 @@ from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, can_bus_off
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 log = logging.getLogger(__name__)
@@ -207,25 +209,12 @@ def controlword_towards(state: str, target: str = "OPERATION ENABLED") -> int | 
     return State402.TRANSITIONTABLE.get((state, nxt))
 
 
-# Bridge drive states (avic_hw_bridge.bridge) of each CiA 402 state.
+# Bridge drive states (DriveFeedback.state) of each CiA 402 state.
 BRIDGE_STATE = {
     "OPERATION ENABLED": "enabled", "QUICK STOP ACTIVE": "quick_stop", "FAULT": "fault",
     "FAULT REACTION ACTIVE": "fault", "SWITCH ON DISABLED": "disabled", "READY TO SWITCH ON": "disabled",
     "SWITCHED ON": "disabled", "NOT READY TO SWITCH ON": "disabled", "UNKNOWN": "unknown",
 }
-
-
-@dataclass
-class DriveFeedback:
-    """What one drive reported for one cycle, in joint SI units (bridge input)."""
-
-    position: float
-    velocity: float
-    effort: float
-    state: str                  # enabled, quick_stop, fault, disabled, unknown
-    fresh: bool                 # updated for the current cycle
-    alive: bool                 # heartbeat (or feedback stream) present
-    detail: str = ""            # profile-specific: CiA 402 state name, flags, last EMCY
 
 
 @dataclass
@@ -260,7 +249,7 @@ class _ErrorFrameListener(can.Listener):
             self.counters.error_frames += 1
 
 
-class Epos4Bus:
+class Epos4Bus(DriveBus):
     """N EPOS4 drives on one canopen Network: configuration, one exchange per SYNC, supervision.
 
     actions per drive (from the bridge): 'enable', 'run', 'quick_stop', 'fault_reset',
@@ -268,6 +257,16 @@ class Epos4Bus:
     """
 
     profile = "epos4"
+
+    @classmethod
+    def open(cls, cfg, can_bus: can.BusABC) -> "Epos4Bus":
+        """A canopen Network on `can_bus` with the drives of `cfg` (hardware.DriveConfig), connected."""
+        network = canopen.Network(can_bus)
+        bus = cls(network, cfg.node_ids, cfg.scalings, cfg.limits, cfg.period_s, master_node_id=cfg.master_node_id,
+                  heartbeat_ms=cfg.heartbeat_ms, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
+                  following_error_window_rad=cfg.following_error_rad, tpdo2_every=cfg.tpdo2_every)
+        network.connect()
+        return bus
 
     def __init__(self, network: canopen.Network, node_ids, scalings: list[JointScaling],
                  limits: list[JointLimits], period_s: float, *, master_node_id: int = 0x7F,
@@ -482,21 +481,14 @@ class Epos4Bus:
                 detail=f"{state} sw=0x{sw:04X}" + (f", last {last.text}" if last else "")))
         return out
 
-    def pop_events(self) -> list[str]:
-        """EMCYs since the last call, decoded ('node 2: EMCY 0x8611 following error ...')."""
+    def pop_events(self) -> list[tuple[str, str]]:
+        """EMCYs since the last call, decoded ('node 2: EMCY 0x8611 following error ...'): level
+        'ok' for the CiA 301 class 0x00xx (error reset / no error), else 'error'."""
         new, self._emcy_new = self._emcy_new, []
-        return [e.text for e in new]
-
-    def new_faults(self, events: list[str]) -> list[str]:
-        """The events that are faults (an EMCY 'error reset' 0x0000 is not)."""
-        return [e for e in events if "EMCY 0x00" not in e]
+        return [("ok" if e.code & 0xFF00 == 0 else "error", e.text) for e in new]
 
     def bus_off(self) -> bool:
-        """True when the interface reports bus off (python-can BusState.ERROR)."""
-        try:
-            return self.network.bus.state == can.BusState.ERROR
-        except (AttributeError, NotImplementedError):
-            return False
+        return can_bus_off(self.network.bus)
 
     def diagnostics(self) -> dict:
         c = self.counters
@@ -522,6 +514,10 @@ class Epos4Bus:
             self._hb_task.stop()
             self._hb_task = None
         self._configured = False
+
+    def shutdown(self) -> None:
+        """Disconnect the canopen Network, which shuts its python-can bus down."""
+        self.network.disconnect()
 
 
 def unpack_emcy(data: bytes) -> tuple[int, int, bytes]:
