@@ -16,7 +16,7 @@ import time
 import can
 
 from avic_control.scenario import load_scenario
-from avic_hw_bridge.drive_emulator import build_emulator
+from avic_hw_bridge.emulated.profiles import build_emulator
 from avic_hw_bridge.hardware import DriveConfig, Hardware
 
 _channels = itertools.count()

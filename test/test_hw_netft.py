@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from avic_hw_bridge import ati_netft as rdt
+from avic_hw_bridge.emulated.netft import NetFtServer
 
 
 def test_request_and_record_layout():
@@ -25,12 +26,12 @@ def test_request_and_record_layout():
 
 def test_emulated_sensor_binds_to_loopback_only():
     with pytest.raises(ValueError, match="loopback"):
-        rdt.NetFtServer("0.0.0.0", 0)
+        NetFtServer("0.0.0.0", 0)
 
 
 @pytest.fixture
 def sensor():
-    server = rdt.NetFtServer("127.0.0.1", 0, counts_per_force=1e6, counts_per_torque=1e6, period_s=0.001).start()
+    server = NetFtServer("127.0.0.1", 0, counts_per_force=1e6, counts_per_torque=1e6, period_s=0.001).start()
     yield server
     server.close()
 
@@ -142,7 +143,7 @@ def test_reconnect_when_the_sensor_starts_late():
                              retry_initial_s=0.02, retry_max_s=0.05).start()
     try:
         time.sleep(0.1)                                       # nobody there: requests refused/lost
-        server = rdt.NetFtServer("127.0.0.1", port).start()
+        server = NetFtServer("127.0.0.1", port).start()
         try:
             assert wait(lambda: client.latest(0.01) is not None, 1.0), client.stats
         finally:

@@ -2,9 +2,9 @@
 import pytest
 from canopen.profiles.p402 import State402
 
-from avic_hw_bridge.drive_emulator import DEVICE_TRANSITIONS, STATUSWORD, Cia402Device
 from avic_hw_bridge.drives import myrio as mp
 from avic_hw_bridge.drives.epos4 import build_object_dictionary, controlword_towards, decode_state, describe_emcy
+from avic_hw_bridge.emulated.epos4 import DEVICE_TRANSITIONS, STATUSWORD, Cia402Device
 
 
 # --- myRIO protocol -----------------------------------------------------------------------

@@ -13,7 +13,7 @@ import pytest
 CASES = {
     "servo_bridge": """
         import can
-        from avic_hw_bridge.drive_emulator import build_emulator
+        from avic_hw_bridge.emulated.profiles import build_emulator
         from avic_hw_bridge.hardware import DriveConfig
         from avic_hw_bridge.nodes.servo_bridge import ServoBridge
         from avic_control.scenario import load_scenario

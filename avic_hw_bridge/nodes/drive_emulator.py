@@ -5,9 +5,10 @@
                    [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]...
 
 No ROS: it speaks CAN (python-can) and UDP only, like the hardware it replaces. The drives
-move the scenario's simulated robot (avic_hw_bridge.drive_emulator); the F/T sensor streams
-on 127.0.0.1 only. `--inject` schedules a fault (see avic_hw_bridge.drive_emulator for the
-kinds) SECONDS after the first SYNC/setpoint, joint J counted from 1. Prints `READY` on
+(avic_hw_bridge.emulated.profiles) move the scenario's simulated robot (emulated.arm); the F/T
+sensor (emulated.netft) streams on 127.0.0.1 only. `--inject` schedules a fault (see
+avic_hw_bridge.emulated.profiles for the kinds) SECONDS after the first SYNC/setpoint, joint J
+counted from 1. Prints `READY` on
 stdout when it listens; stops on SIGINT/SIGTERM (exit 0).
 """
 from __future__ import annotations
@@ -19,8 +20,10 @@ import threading
 import time
 
 from avic_control.scenario import load_scenario
-from avic_hw_bridge.ati_netft import DEFAULT_PORT, NetFtServer
-from avic_hw_bridge.drive_emulator import FAULT_KINDS, build_emulator, scalings_from_scenario
+from avic_hw_bridge.ati_netft import DEFAULT_PORT
+from avic_hw_bridge.emulated.arm import scalings_from_scenario
+from avic_hw_bridge.emulated.netft import NetFtServer
+from avic_hw_bridge.emulated.profiles import EMULATORS, FAULT_KINDS, build_emulator
 from avic_hw_bridge.hardware import BusConfig
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"   # interface-local: never leaves the host
@@ -47,7 +50,7 @@ def parse_inject(text: str) -> tuple[str, float, int, dict]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="drive_emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="flat")
-    p.add_argument("--profile", choices=("epos4", "myrio"), default="epos4")
+    p.add_argument("--profile", choices=tuple(EMULATORS), default="epos4")
     p.add_argument("--interface", default="udp_multicast")
     p.add_argument("--channel", default=DEFAULT_GROUP)
     p.add_argument("--port", type=int, default=43113, help="udp_multicast UDP port")
@@ -81,10 +84,9 @@ def main(argv=None) -> int:
                          counts_per_torque=args.counts_per_torque, period_s=scenario.control_period_s).start()
     bus = BusConfig(args.interface, args.channel, 0, args.port).open()
     node_ids = [int(v) for v in args.node_ids.split(",")] if args.node_ids else None
-    extra = {"watchdog_s": args.watchdog_s} if args.profile == "myrio" else {}
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
                               scalings=scalings_from_scenario(scenario, args.counts_per_rev, args.velocity_unit),
-                              **extra)
+                              watchdog_s=args.watchdog_s)
     emulator.start()
     print(f"READY drive_emulator {args.profile} x{emulator.arm.n} on {args.interface}:{args.channel}"
           + (f", Net F/T on 127.0.0.1:{ft.port}" if ft else ""), flush=True)

@@ -1,14 +1,5 @@
-"""Emulated hardware: N drives (EPOS4 / CiA 402 or myRIO) on a python-can bus, backed by avic_sim.
-
-The drives move the same simulated robot the batch simulator and plant_sim use
-(`avic_control.loop.build_plant(scenario)`: arm dynamics, DC motors, 60:1 gears, the PID servo,
-the environment), one control period per SYNC (EPOS4) or per complete set of setpoints
-(myRIO). The contact wrench goes through the scenario's F/T sensor model
-(`build_sensor`) and out as an ATI Net F/T stream (`ati_netft.NetFtServer`, loopback only),
-so the hardware graph runs exactly its real code paths.
-
-Time: the plant advances one control period per SYNC, whatever the wall time between two
-SYNCs, so the emulation is as fast as the bridge drives it (lockstep) or real time (free-run).
+"""Emulated EPOS4 drives: N CiA 402 drives (EPOS4 object dictionary) on a python-can bus, moving
+one emulated.arm.EmulatedArm. The drive profile `epos4` of emulated.profiles.
 
 Drive semantics (EPOS4 in CSP): the target received before SYNC k is latched at SYNC k and
 the reference ramps linearly from the previous target to it over [t_k, t_k+1) (the drive's
@@ -25,21 +16,11 @@ TPDO data are refreshed from the plant before they are sent on SYNC, the own PDO
 configuration is re-read from the store when NMT goes OPERATIONAL (the master writes it by
 SDO), the master's heartbeat is consumed per 0x1016.
 
-Fault injection (`inject(kind, joint, **kw)`), for tests and for the drive_emulator
-executable's `--inject`:
-  emcy              the drive faults with an EMCY (code, register)
-  heartbeat_loss    the drive goes silent: no heartbeat, no PDO, no SDO answer (myRIO: no feedback)
-  bus_error         `count` CAN error frames on the bus
-  truncated         the next `count` feedback frames of the drive are cut short
-  corrupt           the next feedback frame carries random bytes (right length; myRIO: bad CRC)
-  following_error   the drive's position loop sees an extra `offset_rad` of error (a jammed
-                    axis): EPOS4 faults with EMCY 0x8611 after the following-error time-out
-  ft_dropout        the F/T sensor is silent for `seconds`
-  ft_status         the F/T records carry status word `status`
+The object dictionary is the master's (drives.epos4.build_object_dictionary): one definition
+for both sides. Fault injection: emulated.profiles.
 """
 from __future__ import annotations
 
-import logging
 import random
 import struct
 import threading
@@ -47,15 +28,11 @@ import time
 
 import can
 import canopen
-import numpy as np
 
-from avic_control.build import build_plant, build_sensor
-from avic_hw_bridge.ati_netft import NetFtServer
-from avic_hw_bridge.drives import myrio as mp
 from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
+from avic_hw_bridge.emulated.arm import EmulatedArm
+from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
 from avic_hw_bridge.units import JointScaling
-
-log = logging.getLogger(__name__)
 
 # --- CiA 402 device side ------------------------------------------------------------------
 DEVICE_COMMANDS = [  # (mask, value, command), first match; fault reset is the 0->1 edge of bit 7
@@ -146,59 +123,7 @@ class Cia402Device:
         return self.state == "OPERATION ENABLED"
 
 
-# --- the arm ------------------------------------------------------------------------------
-class EmulatedArm:
-    """The scenario's plant + F/T sensor model, stepped one control period at a time."""
-
-    def __init__(self, scenario):
-        self.scenario = scenario
-        self.plant = build_plant(scenario)
-        self.plant.warm_up()   # no multi-second stall at the first SYNC (numba compilation)
-        self.sensor = build_sensor(scenario)
-        self.n = self.plant.n
-        self.period = scenario.control_period_s
-        self.hold = self.plant.q.copy()           # reference of a joint that is not enabled
-        self._ref0 = self.plant.q.copy()          # ramp start of the current interval
-        self._ref1 = self.plant.q.copy()          # ramp end (latched target)
-        self.steps = 0
-        self.raw_wrench = self.measure()
-
-    def latch(self, targets, enabled) -> None:
-        """At a SYNC: the next interval ramps from the last target to `targets` (rad)."""
-        for i in range(self.n):
-            if enabled[i]:
-                self._ref0[i] = self._ref1[i]
-                self._ref1[i] = targets[i]
-            else:
-                self._ref0[i] = self._ref1[i] = self.hold[i]
-
-    def advance(self) -> None:
-        """Integrate the interval since the last SYNC with the latched ramp."""
-        self.plant.step(self._ref0.copy(), (self._ref1 - self._ref0) / self.period)
-        self.steps += 1
-        self.raw_wrench = self.measure()
-
-    def measure(self) -> np.ndarray:
-        return self.sensor.measure(self.plant.tool_force, float(np.sum(self.plant.q)))
-
-    def freeze(self, i: int) -> None:
-        """Joint i leaves the powered state: hold it where it is."""
-        self.hold[i] = self._ref0[i] = self._ref1[i] = float(self.plant.q[i])
-
-    def demand(self, i: int) -> float:
-        """The reference at the current instant (end of the last integrated ramp)."""
-        return float(self._ref0[i])
-
-
-def scalings_from_scenario(scenario, counts_per_rev: int = 4096, velocity_unit: str = "rpm") -> list[JointScaling]:
-    motor = scenario.robot["motor"]
-    n = len(scenario.robot["arm"]["lengths_m"])
-    return [JointScaling(counts_per_rev=counts_per_rev, gear_ratio=float(motor["gear_ratio"]),
-                         velocity_unit=velocity_unit, gear_efficiency=float(motor.get("gear_efficiency", 0.7)))
-            for _ in range(n)]
-
-
-# --- EPOS4 emulation ----------------------------------------------------------------------
+# --- the drives on the bus ---------------------------------------------------------------
 class _EmulatedEpos4:
     def __init__(self, emulator: "Epos4Emulator", joint: int, node_id: int):
         self.em = emulator
@@ -367,6 +292,13 @@ class Epos4Emulator:
 
     profile = "epos4"
 
+    @classmethod
+    def build(cls, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling], ft: NetFtServer | None = None,
+              *, node_ids=None, watchdog_s: float | None = None) -> "Epos4Emulator":
+        """emulated.profiles.build_emulator's entry: node ids 1..n unless given. watchdog_s is the
+        myRIO's: an EPOS4 watches the master's heartbeat instead, as the master sets up (0x1016)."""
+        return cls(bus, arm, node_ids or list(range(1, arm.n + 1)), scalings, ft)
+
     def __init__(self, bus: can.BusABC, arm: EmulatedArm, node_ids, scalings: list[JointScaling],
                  ft: NetFtServer | None = None):
         if len(node_ids) != arm.n or len(scalings) != arm.n:
@@ -463,203 +395,4 @@ class Epos4Emulator:
             elif kind == "following_error":
                 d.fe_offset_inc = d.scaling.rad_to_inc(float(kw.get("offset_rad", 0.5))) - d.scaling.rad_to_inc(0.0)
             else:
-                _inject_ft(self.ft, kind, kw)
-
-
-def _inject_ft(ft: NetFtServer | None, kind: str, kw: dict) -> None:
-    if kind == "ft_dropout" and ft is not None:
-        ft.pause(float(kw.get("seconds", 0.5)))
-    elif kind == "ft_status" and ft is not None:
-        ft.status = int(kw.get("status", 0x80000000))
-    elif kind == "ft_garbage" and ft is not None:
-        ft.send_garbage(int(kw.get("count", 1)))
-    else:
-        raise ValueError(f"unknown fault {kind!r} (or no F/T sensor for it)")
-
-
-# --- myRIO emulation ----------------------------------------------------------------------
-class MyRioEmulator:
-    """The myRIO-1900 side of docs/myrio_can_protocol.md for N joints, moving one EmulatedArm.
-
-    Steps the plant when the setpoints of all joints with one new seq are in, then answers
-    each joint with a feedback frame (telemetry every `telemetry_every` steps). Per joint:
-    ENABLE tracks the setpoint (ramp with the velocity feed-forward over the period); QUICK
-    STOP or a setpoint gap above `watchdog_s` holds the position (status QUICK_STOP /
-    WATCHDOG); a following error above `following_error_rad` faults (FAULT +
-    FOLLOWING_ERROR, fault code 1) until FAULT_RESET.
-    """
-
-    profile = "myrio"
-
-    def __init__(self, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling],
-                 ft: NetFtServer | None = None, *, base: int = mp.DEFAULT_BASE, watchdog_s: float = 0.05,
-                 following_error_rad: float = 0.1, telemetry_every: int = 10, torque_constant_nm_a: float = 0.034):
-        self.bus, self.arm, self.scalings, self.ft = bus, arm, scalings, ft
-        self.n = arm.n
-        self.base = base
-        self.watchdog_s = watchdog_s
-        self.fe_rad = following_error_rad
-        self.telemetry_every = telemetry_every
-        self.kt = torque_constant_nm_a
-        self.status = [0] * self.n
-        self.fault_code = [0] * self.n
-        self.setpoints: dict[int, mp.Setpoint] = {}
-        self.last_seq = None
-        self.last_rx = time.monotonic()
-        self.silent = [False] * self.n
-        self.truncate = [0] * self.n
-        self.corrupt = [0] * self.n
-        self.fe_offset = [0.0] * self.n
-        self.rejected = {"id": 0, "length": 0, "crc": 0, "version": 0, "stale": 0}
-        self.steps = 0
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self.notifier = None
-        self._supervisor = threading.Thread(target=self._supervise, name="myrio-supervisor", daemon=True)
-
-    def start(self) -> "MyRioEmulator":
-        self.notifier = can.Notifier(self.bus, [self.on_message], timeout=0.1)
-        self._supervisor.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        if self.notifier is not None:
-            self.notifier.stop()
-        if self._supervisor.is_alive():
-            self._supervisor.join(1.0)
-        self.bus.shutdown()
-
-    def on_message(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
-        rel = msg.arbitration_id - self.base
-        if not mp.SETPOINT <= rel < mp.SETPOINT + self.n:
-            return
-        try:
-            sp = mp.decode_setpoint(msg.arbitration_id, msg.data, self.base, self.n)
-        except mp.FrameError as exc:
-            self.rejected[exc.reason] += 1
-            return
-        with self._lock:
-            if self.last_seq is not None and sp.seq == self.last_seq:
-                self.rejected["stale"] += 1
-                return
-            self.setpoints[sp.joint] = sp
-            if len(self.setpoints) == self.n and len({s.seq for s in self.setpoints.values()}) == 1:
-                self._cycle(sp.seq)
-
-    def _cycle(self, seq: int) -> None:
-        now = time.monotonic()
-        if self.last_seq is not None:
-            self.arm.advance()
-            self.steps += 1
-            if self.ft is not None:
-                self.ft.update(self.arm.raw_wrench)
-        watchdog = now - self.last_rx > self.watchdog_s and self.last_seq is not None
-        self.last_seq, self.last_rx = seq, now
-        targets, enabled = [], []
-        for j in range(self.n):
-            sp, sc = self.setpoints[j], self.scalings[j]
-            st = self.status[j]
-            q = float(self.arm.plant.q[j])
-            if sp.command & mp.CMD_FAULT_RESET:
-                st, self.fault_code[j] = 0, 0
-                self.fe_offset[j] = 0.0
-            elif st & mp.ST_FAULT:
-                pass
-            elif watchdog or st & mp.ST_WATCHDOG:
-                st = (st | mp.ST_WATCHDOG | mp.ST_QUICK_STOP) & ~mp.ST_ENABLED
-            elif sp.command & mp.CMD_QUICK_STOP:
-                st = (st | mp.ST_QUICK_STOP) & ~mp.ST_ENABLED
-            elif sp.command & mp.CMD_ENABLE:
-                if not st & mp.ST_ENABLED:
-                    self.arm.freeze(j)
-                st = (st | mp.ST_ENABLED) & ~mp.ST_QUICK_STOP
-            else:
-                st &= ~(mp.ST_ENABLED | mp.ST_QUICK_STOP)
-            if st & mp.ST_ENABLED and abs(self.arm.demand(j) - q + self.fe_offset[j]) > self.fe_rad:
-                st = (st | mp.ST_FAULT | mp.ST_FOLLOWING_ERROR) & ~mp.ST_ENABLED
-                self.fault_code[j] = 1
-            if self.status[j] & mp.ST_ENABLED and not st & mp.ST_ENABLED:
-                self.arm.freeze(j)
-            self.status[j] = st
-            targets.append(sc.inc_to_rad(sp.position))
-            enabled.append(bool(st & mp.ST_ENABLED))
-        self.arm.latch(targets, enabled)
-        self.setpoints.clear()
-        self._reply(seq)
-
-    def _reply(self, seq: int) -> None:
-        p = self.arm.plant
-        for j in range(self.n):
-            if self.silent[j]:
-                continue
-            sc = self.scalings[j]
-            fb = mp.Feedback(j, seq, self.status[j], sc.rad_to_inc(float(p.q[j])),
-                             round(sc.rad_s_to_inc_s(float(p.qd[j])) / mp.VELOCITY_LSB))
-            can_id, data = mp.encode_feedback(fb, self.base)
-            if self.truncate[j] > 0:
-                self.truncate[j] -= 1
-                data = data[:5]
-            elif self.corrupt[j] > 0:
-                self.corrupt[j] -= 1
-                data = data[:7] + bytes([data[7] ^ 0x5A])
-            self._send(can_id, data)
-            if self.telemetry_every and self.steps % self.telemetry_every == 0:
-                current = float(p.current[j])
-                t = mp.Telemetry(j, seq, self.fault_code[j], round(current * 1000),
-                                 round(float(self.arm.plant.motor_voltage[j]) * 1000))
-                self._send(*mp.encode_telemetry(t, self.base))
-
-    def _send(self, can_id: int, data: bytes) -> None:
-        try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        except can.CanError:
-            pass
-
-    def _supervise(self) -> None:
-        while not self._stop.wait(0.01):
-            with self._lock:
-                if self.last_seq is not None and time.monotonic() - self.last_rx > self.watchdog_s:
-                    for j in range(self.n):
-                        if self.status[j] & mp.ST_ENABLED:
-                            self.arm.freeze(j)
-                            self.status[j] = (self.status[j] | mp.ST_WATCHDOG | mp.ST_QUICK_STOP) & ~mp.ST_ENABLED
-                            self.fault_code[j] = 2
-
-    def inject(self, kind: str, joint: int = 0, **kw) -> None:
-        with self._lock:
-            if kind == "emcy":   # an external fault reported by the myRIO
-                self.status[joint] = (self.status[joint] | mp.ST_FAULT) & ~mp.ST_ENABLED
-                self.fault_code[joint] = int(kw.get("fault_code", 6))
-                self.arm.freeze(joint)
-            elif kind == "heartbeat_loss":
-                self.silent[joint] = True
-            elif kind == "bus_error":
-                for _ in range(int(kw.get("count", 10))):
-                    self.bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
-            elif kind == "truncated":
-                self.truncate[joint] = int(kw.get("count", 1))
-            elif kind == "corrupt":
-                self.corrupt[joint] = int(kw.get("count", 1))
-            elif kind == "following_error":
-                self.fe_offset[joint] = float(kw.get("offset_rad", 0.5))
-            else:
-                _inject_ft(self.ft, kind, kw)
-
-
-FAULT_KINDS = ("emcy", "heartbeat_loss", "bus_error", "truncated", "corrupt", "following_error",
-               "ft_dropout", "ft_status", "ft_garbage")
-
-
-def build_emulator(profile: str, bus: can.BusABC, scenario, *, node_ids=None, scalings=None, ft=None, **kw):
-    """An Epos4Emulator or MyRioEmulator for `scenario` on `bus` (not started)."""
-    arm = EmulatedArm(scenario)
-    scalings = scalings or scalings_from_scenario(scenario)
-    if profile == "epos4":
-        return Epos4Emulator(bus, arm, node_ids or list(range(1, arm.n + 1)), scalings, ft)
-    if profile == "myrio":
-        kt = float(scenario.robot["motor"]["torque_constant_nm_a"])
-        return MyRioEmulator(bus, arm, scalings, ft, torque_constant_nm_a=kt, **kw)
-    raise ValueError(f"unknown drive profile {profile!r}: epos4 or myrio")
+                inject_ft(self.ft, kind, kw)
