@@ -4,11 +4,11 @@ import random
 import can
 import numpy as np
 
-from avic_hw_bridge import ati_netft as rdt
 from avic_hw_bridge.bridge import Bridge, BridgeConfig
 from avic_hw_bridge.drives import myrio as mp
 from avic_hw_bridge.drives.base import DriveFeedback
 from avic_hw_bridge.drives.epos4 import decode_state
+from avic_hw_bridge.ft_sources import netft as rdt
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 N = 100_000

@@ -4,8 +4,8 @@ import time
 import numpy as np
 import pytest
 
-from avic_hw_bridge import ati_netft as rdt
 from avic_hw_bridge.emulated.netft import NetFtServer
+from avic_hw_bridge.ft_sources import netft as rdt
 
 
 def test_request_and_record_layout():

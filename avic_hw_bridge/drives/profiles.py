@@ -13,7 +13,6 @@ DRIVES: dict[str, type[DriveBus]] = {bus.profile: bus for bus in (Epos4Bus, MyRi
 
 def drive_bus_class(profile: str) -> type[DriveBus]:
     """The DriveBus of `profile`; ValueError naming the known ones otherwise."""
-    try:
-        return DRIVES[profile]
-    except KeyError:
-        raise ValueError(f"unknown drive profile {profile!r}: {' or '.join(DRIVES)}") from None
+    if profile not in DRIVES:
+        raise ValueError(f"unknown drive profile {profile!r}: {' or '.join(DRIVES)}")
+    return DRIVES[profile]

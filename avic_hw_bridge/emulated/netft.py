@@ -1,4 +1,5 @@
-"""An emulated ATI Net F/T: the sensor side of RDT over UDP (ati_netft), on a loopback address only.
+"""An emulated ATI Net F/T: the sensor side of RDT over UDP (ft_sources.netft), on a loopback
+address only.
 
 The drive emulators feed it the wrench of their simulated arm after each plant step
 (emulated.arm); the ft_sensor_driver's netft source reads it as it would a real sensor.
@@ -10,8 +11,8 @@ import socket
 import threading
 import time
 
-from avic_hw_bridge.ati_netft import (CMD_START_BUFFERED, CMD_START_REALTIME, CMD_STOP, DEFAULT_PORT, RdtError,
-                                      decode_request, encode_record, wrench_to_counts)
+from avic_hw_bridge.ft_sources.netft import (CMD_START_BUFFERED, CMD_START_REALTIME, CMD_STOP, DEFAULT_PORT,
+                                             RdtError, decode_request, encode_record, wrench_to_counts)
 
 FT_FAULTS = ("ft_dropout", "ft_status", "ft_garbage")
 """The faults inject_ft injects: silence for `seconds`, status word `status`, `count` datagrams

@@ -20,10 +20,10 @@ import threading
 import time
 
 from avic_control.scenario import load_scenario
-from avic_hw_bridge.ati_netft import DEFAULT_PORT
 from avic_hw_bridge.emulated.arm import scalings_from_scenario
 from avic_hw_bridge.emulated.netft import NetFtServer
 from avic_hw_bridge.emulated.profiles import EMULATORS, FAULT_KINDS, build_emulator
+from avic_hw_bridge.ft_sources.netft import DEFAULT_PORT
 from avic_hw_bridge.hardware import BusConfig
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"   # interface-local: never leaves the host

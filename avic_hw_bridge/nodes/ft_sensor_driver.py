@@ -1,20 +1,20 @@
 """ft_sensor_driver: raw F/T samples -> /wrench (bias removed, base frame, low-passed).
 
-Backend `sim` reads /ft_sensor/raw (frame ft_sensor) from plant_sim. The sensor frame turns
-with the last link, so each raw sample is paired with the /joint_states of the same stamp
-for the tool angle. The processing is avic_control.ft_processing.WrenchProcessor, the
-object the batch simulator runs. ~/tare (std_srvs/Trigger) takes the mean of the last
-`tare_samples` raw samples as the bias; ~/reset_tare clears it. Saturation and dropouts go
-to /diagnostics.
+The raw samples come from the F/T source the `backend` parameter picks
+(avic_hw_bridge.ft_sources.backends): `sim` reads /ft_sensor/raw (frame ft_sensor) from
+plant_sim (ft_sources.sim); `netft` streams from an ATI Net F/T, RDT over UDP
+(ft_sources.netft). The sensor frame turns with the last link, so each raw sample is paired
+with the /joint_states of the same stamp for the tool angle, and the /wrench is stamped like
+it: every message of a step keeps the step's stamp. The processing is
+avic_control.ft_processing.WrenchProcessor, the object the batch simulator runs. ~/tare
+(std_srvs/Trigger) takes the mean of the last `tare_samples` raw samples as the bias;
+~/reset_tare clears it. Saturation and dropouts go to /diagnostics.
 
-Backend `netft` streams from an ATI Net F/T (avic_hw_bridge.ati_netft.NetFtClient, RDT over
-UDP). The sensor runs on its own clock, so each /joint_states (the servo bridge's step t_k)
-takes the newest record not older than `max_sample_age_s`, and the /wrench is stamped t_k:
-every message of a step keeps the step's stamp. No fresh record, or a latched fault (a
-dropout longer than `fault_after_s`, a non-zero sensor status), means no /wrench for that
-step (the controller then holds and the servo bridge's watchdog stops the arm); the
-fault goes to /diagnostics and stays until ~/reset (std_srvs/Trigger) finds the stream
-healthy again. Dropouts re-request the stream with exponential back-off.
+A source with its own stream (netft) steps on /joint_states: a step it has no fresh record
+for, or one with a latched fault (a dropout longer than `fault_after_s`, a non-zero sensor
+status), gets no /wrench (the controller then holds and the servo bridge's watchdog stops
+the arm); the source's state changes go to /diagnostics, a latched fault stays until ~/reset
+(std_srvs/Trigger) finds the stream healthy again, and the state is reported every second.
 """
 from __future__ import annotations
 
@@ -32,13 +32,11 @@ from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
 from avic_control.ros.node import AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH, seconds
-from avic_hw_bridge.ati_netft import NetFtClient
-
-BACKENDS = ("sim", "netft")
+from avic_hw_bridge.ft_sources.backends import FT_SOURCES, open_ft_source
 
 SPECS = [
     ParamSpec("backend", str, "sim", "where samples come from: sim (/ft_sensor/raw) or netft (ATI Net F/T, UDP)",
-              choices=BACKENDS, read_only=True),
+              choices=tuple(FT_SOURCES), read_only=True),
     ParamSpec("tare_samples", int, 50, "raw samples averaged by ~/tare", range=(1, 100000)),
     ParamSpec("netft_host", str, "127.0.0.1", "netft: the sensor's IP address", read_only=True),
     ParamSpec("netft_port", int, 49152, "netft: the sensor's RDT UDP port", range=(1, 65535), read_only=True),
@@ -56,7 +54,7 @@ SPECS = [
               range=(1e-3, 10.0), read_only=True),
     ParamSpec("retry_max_s", float, 2.0, "netft: longest re-request delay", range=(1e-3, 60.0), read_only=True),
 ]
-PENDING = 64  # stamps kept while waiting for the matching sample on the other topic
+PENDING = 64  # joint-state stamps kept while waiting for the matching raw sample
 
 
 class FtSensorDriver(AvicNode):
@@ -64,16 +62,16 @@ class FtSensorDriver(AvicNode):
         super().__init__("ft_sensor_driver", SPECS)
         self.processor = build_processor(self.scenario)
         self.pub = self.create_publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
-        self.netft = None
-        if self.params["backend"] == "sim":
-            self.create_subscription(WrenchStamped, "/ft_sensor/raw", self.on_raw, 10)
-        else:
-            self.start_netft()
+        self.source = open_ft_source(self.params["backend"], self.params)
+        if self.source.raw_topic is not None:
+            self.create_subscription(WrenchStamped, self.source.raw_topic, self.on_raw, 10)
+        if self.source.latches_faults:
+            self.create_service(Trigger, "~/reset", self.on_reset)
+            self.create_timer(1.0, self.report_source)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
         self.create_service(Trigger, "~/tare", self.on_tare)
         self.create_service(Trigger, "~/reset_tare", self.on_reset_tare)
         self.angles = OrderedDict()     # ns -> tool angle
-        self.raws = OrderedDict()       # ns -> raw sample waiting for its joint state
         self.recent = deque(maxlen=self.params["tare_samples"])
         self.last_ns = -1
         self.last_msg = None
@@ -81,28 +79,26 @@ class FtSensorDriver(AvicNode):
 
     def on_joints(self, msg: JointState) -> None:
         ns = to_ns(msg.header.stamp)
-        # the netft backend steps on /joint_states (no raw topic): it answers a resent one
-        if self.answered(ns, "/joint_states", republish=self.netft is not None):
+        # a source with its own stream steps on /joint_states (no raw topic): it answers a resent one
+        if self.answered(ns, "/joint_states", republish=self.source.raw_topic is None):
             return
         self.angles[ns] = float(np.sum(msg.position))
         while len(self.angles) > PENDING:
             self.angles.popitem(last=False)
-        if self.netft is not None:
-            self.on_netft_step(ns)
-        elif ns in self.raws:
-            self.process(ns, self.raws.pop(ns))
+        raw = self.source.sample(ns)
+        self.report_source_events(ns)
+        if raw is not None:
+            self.process(ns, raw)
 
     def on_raw(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        if self.answered(ns, "/ft_sensor/raw", republish=True):
+        if self.answered(ns, self.source.raw_topic, republish=True):
             return
         raw = wrench_array(msg)
         if ns in self.angles:
             self.process(ns, raw)
         else:
-            self.raws[ns] = raw
-            while len(self.raws) > PENDING:
-                self.raws.popitem(last=False)
+            self.source.put(ns, raw)
 
     def answered(self, ns: int, topic: str, republish: bool) -> bool:
         """True if the message stamped ns is not a new step (AvicNode.stamp_verdict): a resent
@@ -140,56 +136,22 @@ class FtSensorDriver(AvicNode):
         response.success, response.message = True, "bias cleared"
         return response
 
-
-    # --- netft backend ------------------------------------------------------------------
-    def start_netft(self) -> None:
-        p = self.params
-        self.netft = NetFtClient(p["netft_host"], p["netft_port"], counts_per_force=p["counts_per_force"],
-                                 counts_per_torque=p["counts_per_torque"], dropout_timeout_s=p["dropout_timeout_s"],
-                                 fault_after_s=p["fault_after_s"], retry_initial_s=p["retry_initial_s"],
-                                 retry_max_s=p["retry_max_s"]).start()
-        self.netft_state = "ok"
-        self.netft_missing = 0
-        self.create_service(Trigger, "~/reset", self.on_reset)
-        self.create_timer(1.0, self.report_netft)
-
-    def on_netft_step(self, ns: int) -> None:
-        client = self.netft
-        if client.fault is not None:
-            self.netft_missing += 1
-            self.set_netft_state("fault", f"F/T fault latched: {client.fault}", ns)
-            return
-        sample = client.latest(self.params["max_sample_age_s"])
-        if sample is None:
-            self.netft_missing += 1
-            self.set_netft_state("dropout", "F/T dropout: no fresh RDT record", ns)
-            return
-        self.set_netft_state("ok", "F/T stream ok", ns)
-        self.process(ns, sample.wrench)
-
-    def set_netft_state(self, state: str, message: str, ns: int) -> None:
-        if state != self.netft_state:
-            self.netft_state = state
-            level = {"ok": "ok", "dropout": "warn", "fault": "error"}[state]
+    # --- the source's state -------------------------------------------------------------
+    def report_source_events(self, ns: int) -> None:
+        for level, message, values in self.source.pop_events():
             (self.get_logger().error if level == "error" else self.get_logger().info)(message)
-            self.report(level, message, {"stamp_ns": ns, **self.netft_values()}, ns)
+            self.report(level, message, {"stamp_ns": ns, **values}, ns)
 
-    def netft_values(self) -> dict:
-        return {**self.netft.stats, "missing_steps": self.netft_missing, "fault": self.netft.fault or ""}
-
-    def report_netft(self) -> None:
-        level = {"ok": "ok", "dropout": "warn", "fault": "error"}[self.netft_state]
-        self.report(level, f"netft {self.netft_state}", self.netft_values())
+    def report_source(self) -> None:
+        self.report(*self.source.status())
 
     def on_reset(self, request, response):
-        response.success, response.message = self.netft.reset()
-        if response.success:
-            self.set_netft_state("ok", "F/T fault reset", self.last_ns)
+        response.success, response.message = self.source.reset()
+        self.report_source_events(self.last_ns)
         return response
 
     def destroy_node(self):
-        if self.netft is not None:
-            self.netft.close()
+        self.source.close()
         super().destroy_node()
 
 

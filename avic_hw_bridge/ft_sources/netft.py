@@ -1,7 +1,6 @@
-"""ATI Net F/T (and Axia) Raw Data Transfer (RDT) over UDP: protocol and client (the emulated
-sensor is avic_hw_bridge.emulated.netft).
-
-Pure Python, no ROS (the ft_sensor_driver node's `netft` backend wraps `NetFtClient`).
+"""F/T source `netft`: an ATI Net F/T (or Axia) streaming Raw Data Transfer (RDT) over UDP;
+the protocol, its client and the source over it (pure, no ROS). The emulated sensor is
+avic_hw_bridge.emulated.netft.
 
 Protocol (ATI 9620-05-NET FT manual, "RDT"), all fields big-endian, sensor port 49152:
   request  (8 bytes):  uint16 command_header = 0x1234, uint16 command, uint32 sample_count
@@ -19,6 +18,12 @@ lost records (gaps in rdt_sequence), rejects datagrams of the wrong size, and tr
 stream silent for `dropout_timeout_s` as a dropout: it then re-sends the start request with
 exponential back-off (`retry_initial_s` doubling up to `retry_max_s`). A dropout longer than
 `fault_after_s`, or a record with a non-zero status, latches a fault until `reset()`.
+
+`NetFtSource` is the ft_sensor_driver's `netft` backend over a NetFtClient. The sensor runs on
+its own clock, so the step stamped t_k (its /joint_states) takes the newest record not older
+than `max_sample_age_s`. No fresh record (a dropout), or a latched fault, means no raw wrench
+for that step; the source's state (ok, dropout, fault) goes to /diagnostics when it changes,
+and a fault stays until reset() finds the stream healthy again.
 """
 from __future__ import annotations
 
@@ -27,9 +32,13 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+from avic_hw_bridge.ft_sources.base import FtSource
 
 DEFAULT_PORT = 49152
 COMMAND_HEADER = 0x1234
@@ -249,3 +258,68 @@ class NetFtClient:
             return False, "still no fresh RDT record"
         self.fault = None
         return True, "fault cleared"
+
+
+STATE_LEVELS = {"ok": "ok", "dropout": "warn", "fault": "error"}
+"""The /diagnostics level of each NetFtSource state."""
+
+
+class NetFtSource(FtSource):
+    """The newest fresh RDT record at each step, from a started NetFtClient (see the module docstring)."""
+
+    backend = "netft"
+    latches_faults = True
+
+    def __init__(self, client: NetFtClient, params: Mapping[str, Any]):
+        self.client = client
+        self.params = params            # live: max_sample_age_s may change at run time
+        self.state = "ok"
+        self.missing = 0                # steps without a raw wrench
+        self._events: list[tuple[str, str, dict]] = []
+
+    @classmethod
+    def open(cls, params: Mapping[str, Any]) -> NetFtSource:
+        p = params
+        client = NetFtClient(p["netft_host"], p["netft_port"], counts_per_force=p["counts_per_force"],
+                             counts_per_torque=p["counts_per_torque"], dropout_timeout_s=p["dropout_timeout_s"],
+                             fault_after_s=p["fault_after_s"], retry_initial_s=p["retry_initial_s"],
+                             retry_max_s=p["retry_max_s"]).start()
+        return cls(client, params)
+
+    def sample(self, ns: int) -> np.ndarray | None:
+        client = self.client
+        if client.fault is not None:
+            self.missing += 1
+            self._set_state("fault", f"F/T fault latched: {client.fault}")
+            return None
+        s = client.latest(self.params["max_sample_age_s"])
+        if s is None:
+            self.missing += 1
+            self._set_state("dropout", "F/T dropout: no fresh RDT record")
+            return None
+        self._set_state("ok", "F/T stream ok")
+        return s.wrench
+
+    def _set_state(self, state: str, message: str) -> None:
+        if state != self.state:
+            self.state = state
+            self._events.append((STATE_LEVELS[state], message, self.values()))
+
+    def values(self) -> dict:
+        return {**self.client.stats, "missing_steps": self.missing, "fault": self.client.fault or ""}
+
+    def pop_events(self) -> list[tuple[str, str, dict]]:
+        out, self._events = self._events, []
+        return out
+
+    def status(self) -> tuple[str, str, dict]:
+        return STATE_LEVELS[self.state], f"netft {self.state}", self.values()
+
+    def reset(self) -> tuple[bool, str]:
+        done, why = self.client.reset()
+        if done:
+            self._set_state("ok", "F/T fault reset")
+        return done, why
+
+    def close(self) -> None:
+        self.client.close()
