@@ -332,9 +332,10 @@ class BridgeLoop:
     has received step 0 on every topic, as plant_sim's wait_ready).
     """
 
-    def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run", feedback_timeout_s: float | None = None,
-                 on_state=None, on_event=None, on_clock=None, resend_s: float = 0.2, max_resends: int = 25,
-                 answers: StepAnswers | None = None, steps: int | None = None, gate=None):
+    def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
+                 feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None,
+                 resend_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
+                 steps: int | None = None, gate=None):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
         self.bridge = bridge

@@ -51,7 +51,8 @@ class DriveBus(ABC):
 
     @abstractmethod
     def configure(self) -> None:
-        """Set the drives up for cyclic operation; raises if one does not answer or cannot."""
+        """Set the drives up for cyclic operation (blocking); raises if that fails (EPOS4: a drive
+        that does not answer its SDOs or sends no heartbeat)."""
 
     @abstractmethod
     def send(self, targets_rad, velocities_rad_s, actions) -> None:

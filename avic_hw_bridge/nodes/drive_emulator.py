@@ -8,8 +8,7 @@ No ROS: it speaks CAN (python-can) and UDP only, like the hardware it replaces. 
 (avic_hw_bridge.emulated.profiles) move the scenario's simulated robot (emulated.arm); the F/T
 sensor (emulated.netft) streams on 127.0.0.1 only. `--inject` schedules a fault (see
 avic_hw_bridge.emulated.profiles for the kinds) SECONDS after the first SYNC/setpoint, joint J
-counted from 1. Prints `READY` on
-stdout when it listens; stops on SIGINT/SIGTERM (exit 0).
+counted from 1. Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0).
 """
 from __future__ import annotations
 
