@@ -1,6 +1,6 @@
-"""ATI Net F/T (and Axia) Raw Data Transfer (RDT) over UDP: protocol, client, emulated sensor.
-
-Pure Python, no ROS (the ft_sensor_driver node's `netft` backend wraps `NetFtClient`).
+"""F/T source `netft`: an ATI Net F/T (or Axia) streaming Raw Data Transfer (RDT) over UDP;
+the protocol, its client and the source over it (pure, no ROS). The emulated sensor is
+avic_hw_bridge.emulated.netft.
 
 Protocol (ATI 9620-05-NET FT manual, "RDT"), all fields big-endian, sensor port 49152:
   request  (8 bytes):  uint16 command_header = 0x1234, uint16 command, uint32 sample_count
@@ -18,18 +18,27 @@ lost records (gaps in rdt_sequence), rejects datagrams of the wrong size, and tr
 stream silent for `dropout_timeout_s` as a dropout: it then re-sends the start request with
 exponential back-off (`retry_initial_s` doubling up to `retry_max_s`). A dropout longer than
 `fault_after_s`, or a record with a non-zero status, latches a fault until `reset()`.
+
+`NetFtSource` is the ft_sensor_driver's `netft` backend over a NetFtClient. The sensor runs on
+its own clock, so the step stamped t_k (its /joint_states) takes the newest record not older
+than `max_sample_age_s`. No fresh record (a dropout), or a latched fault, means no raw wrench
+for that step; the source's state (ok, dropout, fault) goes to /diagnostics when it changes,
+and a fault stays until reset() finds the stream healthy again.
 """
 from __future__ import annotations
 
-import ipaddress
 import math
 import socket
 import struct
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+from avic_hw_bridge.ft_sources.base import FtSource
 
 DEFAULT_PORT = 49152
 COMMAND_HEADER = 0x1234
@@ -95,12 +104,6 @@ def wrench_to_counts(wrench, counts_per_force: float, counts_per_torque: float) 
         v = w * s if math.isfinite(w) else 0.0
         out.append(int(max(-(1 << 31), min((1 << 31) - 1, round(v)))))
     return out
-
-
-def check_loopback(host: str) -> None:
-    """Emulated sensors bind to loopback only (ValueError otherwise)."""
-    if not ipaddress.ip_address(host).is_loopback:
-        raise ValueError(f"the emulated sensor binds to a loopback address only, got {host}")
 
 
 @dataclass
@@ -257,112 +260,66 @@ class NetFtClient:
         return True, "fault cleared"
 
 
-class NetFtServer:
-    """An emulated Net F/T on a loopback address: answers RDT requests with streamed records.
+STATE_LEVELS = {"ok": "ok", "dropout": "warn", "fault": "error"}
+"""The /diagnostics level of each NetFtSource state."""
 
-    `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
-    streaming client at once (the emulator calls it after each plant step); with no update,
-    records repeat every `period_s`, as a free-running sensor does. Fault injection:
-    `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
-    datagrams of a wrong size).
-    """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                 counts_per_force: float = 1e6, counts_per_torque: float = 1e6, period_s: float = 0.001):
-        check_loopback(host)
-        self.cpf, self.cpt = counts_per_force, counts_per_torque
-        self.period_s = float(period_s)
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
-        self.sock.settimeout(self.period_s)
-        self.address = self.sock.getsockname()
-        self.clients: dict = {}          # address -> remaining samples (0: endless)
-        self.status = 0
-        self.rdt_sequence = 0
-        self.ft_sequence = 0
-        self.requests = 0
-        self._counts = [0] * 6
-        self._silent_until = 0.0
-        self._garbage = 0
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="netft-server", daemon=True)
-        self._last_sent = 0.0
+class NetFtSource(FtSource):
+    """The newest fresh RDT record at each step, from a started NetFtClient (see the module docstring)."""
 
-    @property
-    def port(self) -> int:
-        return self.address[1]
+    backend = "netft"
+    latches_faults = True
 
-    def start(self) -> "NetFtServer":
-        self._thread.start()
-        return self
+    def __init__(self, client: NetFtClient, params: Mapping[str, Any]):
+        self.client = client
+        self.params = params            # live: max_sample_age_s may change at run time
+        self.state = "ok"
+        self.missing = 0                # steps without a raw wrench
+        self._events: list[tuple[str, str, dict]] = []
+
+    @classmethod
+    def open(cls, params: Mapping[str, Any]) -> NetFtSource:
+        p = params
+        client = NetFtClient(p["netft_host"], p["netft_port"], counts_per_force=p["counts_per_force"],
+                             counts_per_torque=p["counts_per_torque"], dropout_timeout_s=p["dropout_timeout_s"],
+                             fault_after_s=p["fault_after_s"], retry_initial_s=p["retry_initial_s"],
+                             retry_max_s=p["retry_max_s"]).start()
+        return cls(client, params)
+
+    def sample(self, ns: int) -> np.ndarray | None:
+        client = self.client
+        if client.fault is not None:
+            self.missing += 1
+            self._set_state("fault", f"F/T fault latched: {client.fault}")
+            return None
+        s = client.latest(self.params["max_sample_age_s"])
+        if s is None:
+            self.missing += 1
+            self._set_state("dropout", "F/T dropout: no fresh RDT record")
+            return None
+        self._set_state("ok", "F/T stream ok")
+        return s.wrench
+
+    def _set_state(self, state: str, message: str) -> None:
+        if state != self.state:
+            self.state = state
+            self._events.append((STATE_LEVELS[state], message, self.values()))
+
+    def values(self) -> dict:
+        return {**self.client.stats, "missing_steps": self.missing, "fault": self.client.fault or ""}
+
+    def pop_events(self) -> list[tuple[str, str, dict]]:
+        out, self._events = self._events, []
+        return out
+
+    def status(self) -> tuple[str, str, dict]:
+        return STATE_LEVELS[self.state], f"netft {self.state}", self.values()
+
+    def reset(self) -> tuple[bool, str]:
+        done, why = self.client.reset()
+        if done:
+            self._set_state("ok", "F/T fault reset")
+        return done, why
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(1.0)
-        self.sock.close()
-
-    def pause(self, seconds: float) -> None:
-        self._silent_until = time.monotonic() + seconds
-
-    def send_garbage(self, n: int = 1) -> None:
-        self._garbage += n
-
-    def update(self, wrench) -> None:
-        with self._lock:
-            self._counts = wrench_to_counts(wrench, self.cpf, self.cpt)
-            self.ft_sequence += 1
-        self._send()
-
-    def _send(self) -> None:
-        """One record to every streaming client. Numbering and sending are one step under the
-        lock: update() (the emulator's thread) and the repeat in _run() both send, and a record
-        numbered first but sent second would arrive out of order."""
-        if time.monotonic() < self._silent_until:
-            return
-        with self._lock:
-            if not self.clients:
-                return
-            self.rdt_sequence += 1
-            data = encode_record(self.rdt_sequence, self.ft_sequence, self.status, self._counts)
-            for address, remaining in list(self.clients.items()):
-                try:
-                    if self._garbage > 0:
-                        self._garbage -= 1
-                        self.sock.sendto(data[:-5], address)
-                        continue
-                    self.sock.sendto(data, address)
-                except OSError:
-                    continue
-                if remaining:
-                    if remaining <= 1:
-                        self.clients.pop(address, None)
-                    else:
-                        self.clients[address] = remaining - 1
-            self._last_sent = time.monotonic()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data, address = self.sock.recvfrom(64)
-            except socket.timeout:
-                data = None
-            except OSError:
-                if self._stop.is_set():
-                    return
-                data = None
-            if data is not None:
-                try:
-                    command, count = decode_request(data)
-                except RdtError:
-                    continue
-                self.requests += 1
-                with self._lock:
-                    if command in (CMD_START_REALTIME, CMD_START_BUFFERED):
-                        self.clients[address] = count
-                    elif command == CMD_STOP:
-                        self.clients.pop(address, None)
-            if time.monotonic() - self._last_sent >= self.period_s:
-                self._send()
+        self.client.close()
