@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.bridge import Bridge, BridgeConfig, BridgeLoop
 from avic_hw_bridge.drives.myrio import DEFAULT_BASE
 from avic_hw_bridge.drives.profiles import drive_bus_class
@@ -60,7 +61,7 @@ class DriveConfig:
     heartbeat_timeout_s: float = 0.25
     following_error_rad: float = 0.1
     tpdo2_every: int = 4
-    torque_constant_nm_a: float = 0.034
+    torque_constant_nm_a: float = DcMotor.torque_constant_nm_a
 
     @classmethod
     def from_scenario(cls, scenario, *, profile="epos4", node_ids=None, counts_per_rev=4096, gear_ratio=None,
@@ -68,17 +69,17 @@ class DriveConfig:
                       qd_max_rad_s=3.0, **kw) -> "DriveConfig":
         robot = scenario.robot
         n = len(robot["arm"]["lengths_m"])
-        motor = robot["motor"]
-        gear = float(motor["gear_ratio"]) if gear_ratio is None else float(gear_ratio)
+        motor = DcMotor.from_config(robot["motor"])
+        gear = motor.gear_ratio if gear_ratio is None else float(gear_ratio)
         directions = directions or [1] * n
         offsets = offsets_rad or [0.0] * n
         scalings = [JointScaling(counts_per_rev, gear, int(directions[i]), float(offsets[i]), velocity_unit,
-                                 rated_torque_mNm, float(motor.get("gear_efficiency", 0.7))) for i in range(n)]
+                                 rated_torque_mNm, motor.gear_efficiency) for i in range(n)]
         bounds = np.asarray(robot["arm"].get("joint_limits_rad", [[-np.pi, np.pi]] * n), dtype=float)
         limits = [JointLimits(float(lo), float(hi), float(qd_max_rad_s)) for lo, hi in bounds]
         return cls(profile=profile, scalings=scalings, limits=limits, period_s=scenario.control_period_s,
                    node_ids=list(node_ids or range(1, n + 1)),
-                   torque_constant_nm_a=float(motor["torque_constant_nm_a"]), **kw)
+                   torque_constant_nm_a=motor.torque_constant_nm_a, **kw)
 
 
 class Hardware:

@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from avic_control.plant.motor import DcMotor
+
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
 INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
 VELOCITY_UNITS = ("rpm", "inc/s")
@@ -39,12 +41,12 @@ class JointScaling:
     """Unit conversion of one joint (see the module docstring for the formulas)."""
 
     counts_per_rev: int = 4096
-    gear_ratio: float = 60.0
+    gear_ratio: float = DcMotor.gear_ratio
     direction: int = 1
     offset_rad: float = 0.0
     velocity_unit: str = "rpm"
     rated_torque_mNm: float = 93.4      # motor rated torque (0x6076); DCX 35 L nominal, check the datasheet
-    gear_efficiency: float = 0.70
+    gear_efficiency: float = DcMotor.gear_efficiency
 
     def __post_init__(self) -> None:
         if int(self.counts_per_rev) != self.counts_per_rev or self.counts_per_rev <= 0:

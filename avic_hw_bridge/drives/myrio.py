@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import can
 
+from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, can_bus_off
 from avic_hw_bridge.units import JointLimits, JointScaling
 
@@ -214,7 +215,7 @@ class MyRioBus(DriveBus):
 
     def __init__(self, bus: can.BusABC, scalings: list[JointScaling], limits: list[JointLimits],
                  period_s: float, *, base: int = DEFAULT_BASE, alive_timeout_s: float = 0.1,
-                 torque_constant_nm_a: float = 0.034):
+                 torque_constant_nm_a: float = DcMotor.torque_constant_nm_a):
         self.bus = bus
         self.n = len(scalings)
         if not 1 <= self.n <= MAX_JOINTS or len(limits) != self.n:

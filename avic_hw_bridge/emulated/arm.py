@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 from avic_control.build import build_plant, build_sensor
+from avic_control.robot_model import tool_angle
+from avic_hw_bridge.hardware import DriveConfig
 from avic_hw_bridge.units import JointScaling
 
 
@@ -53,7 +55,7 @@ class EmulatedArm:
         self.raw_wrench = self.measure()
 
     def measure(self) -> np.ndarray:
-        return self.sensor.measure(self.plant.tool_force, float(np.sum(self.plant.q)))
+        return self.sensor.measure(self.plant.tool_force, tool_angle(self.plant.q))
 
     def freeze(self, i: int) -> None:
         """Joint i leaves the powered state: hold it where it is."""
@@ -65,8 +67,5 @@ class EmulatedArm:
 
 
 def scalings_from_scenario(scenario, counts_per_rev: int = 4096, velocity_unit: str = "rpm") -> list[JointScaling]:
-    motor = scenario.robot["motor"]
-    n = len(scenario.robot["arm"]["lengths_m"])
-    return [JointScaling(counts_per_rev=counts_per_rev, gear_ratio=float(motor["gear_ratio"]),
-                         velocity_unit=velocity_unit, gear_efficiency=float(motor.get("gear_efficiency", 0.7)))
-            for _ in range(n)]
+    """The drives' scalings as the bridge computes them (DriveConfig.from_scenario)."""
+    return DriveConfig.from_scenario(scenario, counts_per_rev=counts_per_rev, velocity_unit=velocity_unit).scalings

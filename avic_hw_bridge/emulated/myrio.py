@@ -10,6 +10,7 @@ import time
 
 import can
 
+from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.drives import myrio as mp
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
@@ -34,7 +35,7 @@ class MyRioEmulator:
               *, node_ids=None, watchdog_s: float = 0.05) -> "MyRioEmulator":
         """emulated.profiles.build_emulator's entry: the motors' torque constant from the arm's
         scenario. node_ids are the EPOS4's: the myRIO's joints are its frame ids (from `base`)."""
-        kt = float(arm.scenario.robot["motor"]["torque_constant_nm_a"])
+        kt = DcMotor.from_config(arm.scenario.robot["motor"]).torque_constant_nm_a
         return cls(bus, arm, scalings, ft, watchdog_s=watchdog_s, torque_constant_nm_a=kt)
 
     def __init__(self, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling],

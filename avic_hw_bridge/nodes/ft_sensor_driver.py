@@ -27,6 +27,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avic_control.build import build_processor
+from avic_control.robot_model import tool_angle
 from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
 from avic_control.ros.node import AvicNode
@@ -82,7 +83,7 @@ class FtSensorDriver(AvicNode):
         # a source with its own stream steps on /joint_states (no raw topic): it answers a resent one
         if self.answered(ns, "/joint_states", republish=self.source.raw_topic is None):
             return
-        self.angles[ns] = float(np.sum(msg.position))
+        self.angles[ns] = tool_angle(msg.position)
         while len(self.angles) > PENDING:
             self.angles.popitem(last=False)
         raw = self.source.sample(ns)
