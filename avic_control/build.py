@@ -29,7 +29,7 @@ def build_task(scenario: Scenario) -> SurfaceTask:
 def build_ik(scenario: Scenario, method: str) -> IkResolver:
     ik = scenario.ik
     return IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
-                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.control_period_s)
+                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
 
 
 def initial_configuration(scenario: Scenario) -> np.ndarray:
@@ -41,7 +41,7 @@ def initial_configuration(scenario: Scenario) -> np.ndarray:
 def build_plant(scenario: Scenario, environment=None) -> Plant:
     env = build_environment(scenario) if environment is None else environment
     return Plant.from_config(scenario.robot, build_arm(scenario), env, initial_configuration(scenario),
-                             period_s=scenario.control_period_s)
+                             period_s=scenario.period_s)
 
 
 def build_sensor(scenario: Scenario) -> FtSensorModel:
@@ -52,14 +52,14 @@ def build_sensor(scenario: Scenario) -> FtSensorModel:
 
 def build_processor(scenario: Scenario) -> WrenchProcessor:
     s = scenario.sensor
-    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.control_period_s,
+    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.period_s,
                            rated_force_N=s["rated_force_N"])
 
 
 def build_controller(scenario: Scenario, kind: str):
     """The outer loop (impedance.py); gamma unchecked (stability.check_gamma)."""
     task = build_task(scenario)
-    period_s = scenario.control_period_s
+    period_s = scenario.period_s
     if kind == "classical":
         c = scenario.classical
         return ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_s=period_s)

@@ -81,7 +81,7 @@ class ClosedLoop:
         out = self.force_loop.step(t, wrench)
         q_prev = self.ik.q
         q_cmd = self.ik.step(out.x_c)
-        qd_cmd = joint_rate(q_cmd, q_prev, self.scenario.control_period_s)
+        qd_cmd = joint_rate(q_cmd, q_prev, self.scenario.period_s)
         sample = Sample(t, q, plant.qd.copy(), plant.effort, f_true, raw, wrench,
                         out.f_d, out.x_c, q_cmd, out.psi, out.mode)
         plant.step(q_cmd, qd_cmd)

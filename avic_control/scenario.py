@@ -108,12 +108,15 @@ class Scenario:
     avic: M, B, K_free, gamma (2,), delta_x_e_m      (eq. 31-35)
     ik: kappa_m, lambda_max_m, k1, mu                (eq. 7, 11, 8)
     sensor: noise_std_N, bias (6,), seed, rated_force_N, cutoff_hz
+
+    period_s is the control period (the file's control_period_s), period_ns the same in integer
+    ns: the one name of the period everywhere in the code.
     """
 
     name: str
     description: str
     duration_s: float
-    control_period_s: float
+    period_s: float
     surface: dict
     stiffness: StiffnessSchedule
     trajectory: dict
@@ -141,13 +144,13 @@ class Scenario:
         it the stretched-out arm loses the surface (flat for 30 s: contact lost 50 %, 300 N
         retracts, w down to 0.29 cm^2). The stiffness schedule bounds nothing: its last k_e
         holds on."""
-        return min(_reach_end_s(self), (MAX_STEPS - 1) * self.control_period_s)
+        return min(_reach_end_s(self), (MAX_STEPS - 1) * self.period_s)
 
     @property
     def period_ns(self) -> int:
         """The control period in integer ns, the time base of every stamp (a whole number of ns,
         checked at load)."""
-        return round(self.control_period_s * 1e9)
+        return round(self.period_s * 1e9)
 
     def steps(self, requested: float | None = None) -> int:
         """The number of steps of a run asked for `requested` (run_duration): steps 0..n-1 are
@@ -167,7 +170,7 @@ class Scenario:
         if requested <= limit:
             return float(requested)
         if limit < _reach_end_s(self):
-            why = f"{MAX_STEPS:,} steps of {self.control_period_s:g} s, the most a run may have"
+            why = f"{MAX_STEPS:,} steps of {self.period_s:g} s, the most a run may have"
         else:
             why = f"where its path leaves the arm's reach, {_reach_m(self):.3f} m"
         raise ValueError(f"{requested:g} s is past {self.name}'s longest meaningful run, "

@@ -103,7 +103,7 @@ def ideal_servo_model(scenario: Scenario, k_e: float, M=None, B=None) -> AxisMod
     ctrl = AdaptiveImpedance(task, a["M"] if M is None else M, a["B"] if B is None else B,
                              a["K_free"], [0.0, 0.0], a["delta_x_e_m"],
                              contact_threshold=scenario.force["contact_threshold_N"],
-                             period_s=scenario.control_period_s)
+                             period_s=scenario.period_s)
     n, x_s, f_d = task.normal, task.start, task.desired_wrench()
     pen = task.desired_force / k_e
     e_eq = (a["delta_x_e_m"] - pen) * n  # x_c = x_e' - e = x_s + pen n
@@ -157,7 +157,7 @@ def full_loop_model(scenario: Scenario, k_e: float, settle_s: float = 1.0) -> Ax
     surface = build_environment(sc).surface
     env = Environment(surface, StiffnessSchedule([0.0], [k_e]))
     settle = ClosedLoop(sc_cl, "classical", "dls", environment=env)
-    for _ in range(int(settle_s / sc.control_period_s)):
+    for _ in range(int(settle_s / sc.period_s)):
         sample = settle.step()
     loop = ClosedLoop(sc, "avic", "dls", environment=env)
     loop.plant.state = settle.plant.state
@@ -211,7 +211,7 @@ def stiffness_range(scenario: Scenario) -> list:
 
 def analyse(scenario: Scenario) -> StabilityReport:
     a = scenario.avic
-    xi = scenario.control_period_s
+    xi = scenario.period_s
     M, B = list(map(float, a["M"])), list(map(float, a["B"]))
     ks = stiffness_range(scenario)
     return StabilityReport(
@@ -255,7 +255,7 @@ def check_gamma(scenario: Scenario, gamma) -> None:
     worst = max(models, key=lambda mdl: mdl.radius(g))
     rho = worst.radius(g)
     if rho > 1 + MARGIN:
-        xi = scenario.control_period_s
+        xi = scenario.period_s
         bounds = [paper_bound(m, b, xi) for m, b in zip(scenario.avic["M"], scenario.avic["B"])]
         limit = min(mdl.limit() for mdl in models)
         raise UnstableGammaError(

@@ -341,11 +341,11 @@ class BridgeLoop:
         self.bridge = bridge
         self.bus = bus
         self.timing = timing
-        self.period = bridge.cfg.period_s
-        self.period_ns = round(self.period * 1e9)
+        self.period_s = bridge.cfg.period_s
+        self.period_ns = round(self.period_s * 1e9)
         if feedback_timeout_s is None:   # lockstep has no deadline: wait for slow (emulated) feedback
             # (0.5 s: a loaded 2-core machine stalls the emulator's process for 100s of ms)
-            feedback_timeout_s = 0.8 * self.period if timing == "free-run" else max(0.8 * self.period, 0.5)
+            feedback_timeout_s = 0.8 * self.period_s if timing == "free-run" else max(0.8 * self.period_s, 0.5)
         self.feedback_timeout_s = feedback_timeout_s
         self.on_state = on_state or (lambda *a: None)
         self.on_event = on_event or (lambda *a: None)
@@ -427,10 +427,10 @@ class BridgeLoop:
                     now = time.monotonic()
                     if now < next_t:
                         time.sleep(next_t - now)
-                    elif now - next_t > self.period:
+                    elif now - next_t > self.period_s:
                         self.stats.overruns += 1
                         next_t = now
-                    next_t += self.period
+                    next_t += self.period_s
                     self.stamp_ns = time.time_ns()
                 else:
                     self._wait_lockstep()
@@ -476,7 +476,7 @@ class BridgeLoop:
                     resends += not held
                 self._cmd.wait(0.01)
         if self.bridge.state not in LOCKSTEP_STATES:
-            time.sleep(self.period)
+            time.sleep(self.period_s)
 
     def cycle(self) -> None:
         t0 = time.monotonic()
@@ -504,7 +504,7 @@ class BridgeLoop:
         t_sync = time.monotonic()
         self.on_clock(self.stamp_ns)
         # latched: no step to wait for, and stop() must not wait for a silent drive's time-out
-        ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period)
+        ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period_s)
         t_fb = time.monotonic()
         self._feedback = self.bus.feedback(t_fb)
         if ok:

@@ -77,7 +77,7 @@ class DriveConfig:
                                  rated_torque_mNm, motor.gear_efficiency) for i in range(n)]
         bounds = np.asarray(robot["arm"].get("joint_limits_rad", [[-np.pi, np.pi]] * n), dtype=float)
         limits = [JointLimits(float(lo), float(hi), float(qd_max_rad_s)) for lo, hi in bounds]
-        return cls(profile=profile, scalings=scalings, limits=limits, period_s=scenario.control_period_s,
+        return cls(profile=profile, scalings=scalings, limits=limits, period_s=scenario.period_s,
                    node_ids=list(node_ids or range(1, n + 1)),
                    torque_constant_nm_a=motor.torque_constant_nm_a, **kw)
 

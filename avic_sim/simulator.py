@@ -72,7 +72,7 @@ def run_metrics(log: RunLog) -> dict:
         "controller": log.controller,
         "ik": log.ik,
         "duration_s": float(log.t[-1] - log.t[0]),
-        "control_period_s": sc.control_period_s,
+        "control_period_s": sc.period_s,
     }
     out.update(compute_metrics(log.t, log.wrench, log.f_d, log.x, log.manipulability, metrics_context(sc)))
     out["real_time_factor"] = float((log.t[-1] - log.t[0]) / log.wall_time_s) if log.wall_time_s else None

@@ -30,7 +30,7 @@ def test_shipped_scenario_loads_with_the_paper_parameters(name):
     sc = load_scenario(name)
     times, k_e, b = PAPER[name]
     assert sc.name == name and sc.source == config_dir() / "scenarios" / f"{name}.yaml"
-    assert sc.duration_s == 10.0 and sc.control_period_s == 0.001
+    assert sc.duration_s == 10.0 and sc.period_s == 0.001
     assert list(sc.stiffness_times) == times and list(sc.stiffness_values) == k_e
     assert sc.stiffness.switch_times == tuple(times[1:])
     np.testing.assert_array_equal(sc.avic["M"], [1.0, 1.0])

@@ -69,7 +69,7 @@ def test_a_duration_between_two_steps_ends_on_the_step_before_it(duration, steps
     sc = load_scenario("flat")
     assert sc.steps(duration) == steps
     log = run(sc, duration=duration, progress=False)
-    assert len(log.t) == steps and log.t[-1] == pytest.approx((steps - 1) * sc.control_period_s)
+    assert len(log.t) == steps and log.t[-1] == pytest.approx((steps - 1) * sc.period_s)
 
 
 def test_a_node_stops_on_the_batch_runs_last_step(ros_processes):

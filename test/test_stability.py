@@ -94,7 +94,7 @@ def test_ideal_servo_limit_is_b_xi_over_m(flat, k_e):
     """flat, ideal servo: the hand-derived polynomial's roots are the model's and its limit is
     b xi / m = 0.26 for every k_e (the module's margin 1e-6 on |lambda| puts it < 1e-4 above)."""
     m, b, xi = 1.0, 260.0, 0.001
-    assert (list(flat.avic["M"]), list(flat.avic["B"]), flat.control_period_s) == ([m, m], [b, b], xi)
+    assert (list(flat.avic["M"]), list(flat.avic["B"]), flat.period_s) == ([m, m], [b, b], xi)
     model = ideal_servo_model(flat, k_e)
     a, c = b * xi / m, k_e * xi ** 2 / m
     for g in (0.1, 0.98 * a, 1.02 * a):
@@ -117,7 +117,7 @@ def _growth(err, window=1000):
 def ideal_servo_run(scenario, k_e, gamma, steps, kick_m=1e-5):
     """Normal force error (N) of AdaptiveImpedance on a k_e spring, the tool reaching x_c one
     period later, from rest at f_e = f_d with the tool kick_m deeper."""
-    a, dt, f_d = scenario.avic, scenario.control_period_s, scenario.force["desired_N"]
+    a, dt, f_d = scenario.avic, scenario.period_s, scenario.force["desired_N"]
     n = np.asarray(scenario.surface["normal"], float)
     x_s = np.asarray(scenario.trajectory["start_m"], float)
     task = SurfaceTask.create(x_s, [0.0, 0.0], n, f_d)

@@ -38,7 +38,7 @@ class IkResolverNode(AvicNode):
         self.ik = build_ik(self.scenario, self.params["ik"])
         if self.params["k1"] >= 0:
             self.ik.k1 = self.params["k1"]
-        self.period_s = self.scenario.control_period_s
+        self.period_s = self.scenario.period_s
         self.pub = self.create_publisher(JointState, "/joint_command", PUBLISH_DEPTH)
         self.pub_w = self.create_publisher(Float64, "~/manipulability", PUBLISH_DEPTH)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)

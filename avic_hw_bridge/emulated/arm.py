@@ -32,7 +32,7 @@ class EmulatedArm:
         self.plant.warm_up()   # no multi-second stall at the first SYNC (numba compilation)
         self.sensor = build_sensor(scenario)
         self.n = self.plant.n
-        self.period = scenario.control_period_s
+        self.period_s = scenario.period_s
         self.hold = self.plant.q.copy()           # reference of a joint that is not enabled
         self._ref0 = self.plant.q.copy()          # ramp start of the current interval
         self._ref1 = self.plant.q.copy()          # ramp end (latched target)
@@ -50,7 +50,7 @@ class EmulatedArm:
 
     def advance(self) -> None:
         """Integrate the interval since the last SYNC with the latched ramp."""
-        self.plant.step(self._ref0.copy(), (self._ref1 - self._ref0) / self.period)
+        self.plant.step(self._ref0.copy(), (self._ref1 - self._ref0) / self.period_s)
         self.steps += 1
         self.raw_wrench = self.measure()
 

@@ -118,7 +118,7 @@ class PlantSim(AvicNode):
         self.publish_step()
         self.create_timer(self.params["resend_timeout_s"] / 2, self.resend, clock=self.wall)
         if not self.lockstep:
-            self.create_timer(self.scenario.control_period_s, self.tick, clock=self.wall)
+            self.create_timer(self.scenario.period_s, self.tick, clock=self.wall)
 
     def on_ready(self, topic: str) -> None:
         if self.lockstep and self.k == 0 and self.command is not None and all(self.ready.values()):

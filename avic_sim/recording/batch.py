@@ -89,7 +89,7 @@ def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, *
     names = joint_names(n_joints)
     # The IK resolver's joint rate command, starting from the plant's q.
     q_prev = np.vstack([log.q[:1], log.q_cmd[:-1]])
-    qd_cmd = joint_rate(log.q_cmd, q_prev, sc.control_period_s)
+    qd_cmd = joint_rate(log.q_cmd, q_prev, sc.period_s)
     _, w_cmd = tool_kinematics(build_arm(sc), log.q_cmd)
     started = datetime.now(timezone.utc) - timedelta(seconds=float(log.wall_time_s or 0.0))
     meta = run_metadata(sc, log.controller, log.ik, nodes={"avic_sim.simulator": {

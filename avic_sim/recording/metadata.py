@@ -84,7 +84,7 @@ def run_metadata(scenario=None, controller: str | None = None, ik: str | None = 
     }
     if hasattr(scenario, "raw"):
         out["scenario_raw"] = metadata_json(scenario.raw)
-        out["control_period_s"] = repr(float(scenario.control_period_s))
+        out["control_period_s"] = repr(float(scenario.period_s))
     for key, value in extra.items():
         out[key] = value if isinstance(value, str) else metadata_json(value) if isinstance(value, (dict, list, tuple)) \
             else repr(value) if isinstance(value, float) else str(value)
