@@ -18,9 +18,8 @@ from std_msgs.msg import Float64
 
 from avic_control.build import IK_METHODS, build_ik
 from avic_control.redundancy import joint_rate
-from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import joint_state, to_ns
-from avic_control.ros.node import AvicNode
+from avic_control.ros.node import AvicNode, StepReply
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH
 
@@ -48,8 +47,7 @@ class IkResolverNode(AvicNode):
         self.js_ok = True
         self.initialised = False
         self.pending = {}       # poses waiting for the joint state of their stamp (start-up only)
-        self.last_ns = -1
-        self.last_msgs = ()
+        self.reply = StepReply(self.pub, self.pub_w)
         self.holding = False
 
     def on_change(self, changed: dict):
@@ -68,11 +66,7 @@ class IkResolverNode(AvicNode):
 
     def on_pose(self, msg: PoseStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        verdict = self.stamp_verdict("/commanded_pose", ns, self.last_ns)
-        if verdict == REPEAT:
-            for pub, m in zip((self.pub, self.pub_w), self.last_msgs):
-                pub.publish(m)
-        if verdict != NEW:
+        if not self.new_step("/commanded_pose", ns, self.reply):
             return
         if not self.initialised:
             if ns not in self.js:
@@ -101,11 +95,8 @@ class IkResolverNode(AvicNode):
                 self.get_logger().warn(f"holding: {problem}")
                 self.report("warn", f"hold: {problem}", {"stamp_ns": ns}, ns)
             self.holding = True
-        cmd = joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s))
-        w = Float64(data=self.ik.arm.manipulability(q_cmd))
-        self.last_ns, self.last_msgs = ns, (cmd, w)
-        self.pub.publish(cmd)
-        self.pub_w.publish(w)
+        self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s)),
+                             Float64(data=self.ik.arm.manipulability(q_cmd))))
         self.done_at(ns)
 
 

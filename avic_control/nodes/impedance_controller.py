@@ -20,9 +20,8 @@ from std_msgs.msg import String
 from avic_control.build import CONTROLLERS, build_controller
 from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
-from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
-from avic_control.ros.node import AvicNode
+from avic_control.ros.node import AvicNode, StepReply
 from avic_control.ros.runtime import ParameterError, ParamSpec, run
 from avic_control.scenario import load_scenario
 from avic_control.stability import check_gamma
@@ -81,17 +80,13 @@ class ImpedanceController(AvicNode):
         self.create_subscription(WrenchStamped, "/wrench", self.on_wrench, 10)
         self.create_subscription(WrenchStamped, "/desired_wrench", self.on_desired, 10)
         self.ns0 = None
-        self.last_ns = -1
-        self.outputs = ()
+        self.reply = StepReply(self.pub_pose, self.pub_fd, self.pub_err, self.pub_psi, self.pub_mode)
         self.mode = None
 
     def on_wrench(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
         now = self.get_clock().now().nanoseconds
-        verdict = self.stamp_verdict("/wrench", ns, self.last_ns, now)
-        if verdict == REPEAT:
-            self.publish(self.outputs)  # a resent step: same answer, no new step
-        if verdict != NEW:
+        if not self.new_step("/wrench", ns, self.reply, now):
             return
         if self.ns0 is None:
             self.ns0 = ns
@@ -103,15 +98,10 @@ class ImpedanceController(AvicNode):
         elif out.mode != self.mode and self.mode in ("hold", "retract"):
             self.report("ok", f"resumed ({out.mode})", {"stamp_ns": ns}, ns)
         self.mode = out.mode
-        self.last_ns = ns
-        self.outputs = (pose_stamped(ns, out.x_c), wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]),
-                        vector3_stamped(ns, out.force_error), vector3_stamped(ns, out.psi), String(data=out.mode))
-        self.publish(self.outputs)
+        self.reply.send(ns, (pose_stamped(ns, out.x_c), wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]),
+                             vector3_stamped(ns, out.force_error), vector3_stamped(ns, out.psi),
+                             String(data=out.mode)))
         self.done_at(ns)
-
-    def publish(self, outputs) -> None:
-        for pub, msg in zip((self.pub_pose, self.pub_fd, self.pub_err, self.pub_psi, self.pub_mode), outputs):
-            pub.publish(msg)
 
     def on_desired(self, msg: WrenchStamped) -> None:
         try:

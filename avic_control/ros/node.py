@@ -10,7 +10,7 @@ from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import Bool
 
-from avic_control.ros.lockstep import AHEAD, CHAIN, STALE, StepAnswers, classify, drop_reason
+from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_control.ros.messages import diagnostics
 from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_control.scenario import load_scenario
@@ -36,6 +36,25 @@ WAIT_READY = ParamSpec(
     "(the recorder has received every topic); [\"\"]: none", read_only=True,
     validator=lambda items: next((f"{t!r} is not a topic" for t in items if t and not t.startswith("/")), None))
 """The parameter of the nodes that own the first step (plant_sim, servo_bridge); see watch_ready."""
+
+
+class StepReply:
+    """What a node published for the step it answered last, on which publishers: a resent step
+    (lockstep REPEAT) is answered again with these very messages, never recomputed."""
+
+    def __init__(self, *publishers):
+        self.publishers = publishers
+        self.ns = -1
+        self.messages = ()
+
+    def send(self, ns: int, messages) -> None:
+        """Answer the step stamped ns with `messages` (one per publisher) and keep them."""
+        self.ns, self.messages = ns, tuple(messages)
+        self.resend()
+
+    def resend(self) -> None:
+        for pub, msg in zip(self.publishers, self.messages):
+            pub.publish(msg)
 
 
 class AvicNode(Node):
@@ -78,6 +97,15 @@ class AvicNode(Node):
             else:
                 self.get_logger().info(line, throttle_duration_sec=1.0)
         return verdict
+
+    def new_step(self, topic: str, ns: int, reply: StepReply, clock_ns: int | None = None,
+                 resend: bool = True) -> bool:
+        """True if the message stamped ns starts a step this node has not answered (stamp_verdict
+        against reply.ns); a resent step is answered again from `reply` if `resend`."""
+        verdict = self.stamp_verdict(topic, ns, reply.ns, clock_ns)
+        if verdict == REPEAT and resend:
+            reply.resend()
+        return verdict == NEW
 
     def watch_ready(self, on_ready=None) -> dict:
         """{topic: False} for every `wait_ready` topic (WAIT_READY), updated with the Bool each

@@ -28,9 +28,8 @@ from std_srvs.srv import Trigger
 
 from avic_control.build import build_processor
 from avic_control.robot_model import tool_angle
-from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
-from avic_control.ros.node import AvicNode
+from avic_control.ros.node import AvicNode, StepReply
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH, seconds
 from avic_hw_bridge.ft_sources.backends import FT_SOURCES, open_ft_source
@@ -74,14 +73,13 @@ class FtSensorDriver(AvicNode):
         self.create_service(Trigger, "~/reset_tare", self.on_reset_tare)
         self.angles = OrderedDict()     # ns -> tool angle
         self.recent = deque(maxlen=self.params["tare_samples"])
-        self.last_ns = -1
-        self.last_msg = None
+        self.reply = StepReply(self.pub)
         self.flags = {"saturated": 0, "dropout": 0}
 
     def on_joints(self, msg: JointState) -> None:
         ns = to_ns(msg.header.stamp)
         # a source with its own stream steps on /joint_states (no raw topic): it answers a resent one
-        if self.answered(ns, "/joint_states", republish=self.source.raw_topic is None):
+        if not self.new_step("/joint_states", ns, self.reply, resend=self.source.raw_topic is None):
             return
         self.angles[ns] = tool_angle(msg.position)
         while len(self.angles) > PENDING:
@@ -93,21 +91,13 @@ class FtSensorDriver(AvicNode):
 
     def on_raw(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        if self.answered(ns, self.source.raw_topic, republish=True):
+        if not self.new_step(self.source.raw_topic, ns, self.reply):
             return
         raw = wrench_array(msg)
         if ns in self.angles:
             self.process(ns, raw)
         else:
             self.source.put(ns, raw)
-
-    def answered(self, ns: int, topic: str, republish: bool) -> bool:
-        """True if the message stamped ns is not a new step (AvicNode.stamp_verdict): a resent
-        step is answered again from the cache if `republish`, any other is dropped."""
-        verdict = self.stamp_verdict(topic, ns, self.last_ns)
-        if verdict == REPEAT and republish and self.last_msg is not None:
-            self.pub.publish(self.last_msg)
-        return verdict != NEW
 
     def process(self, ns: int, raw: np.ndarray) -> None:
         self.recent.append(raw)
@@ -117,9 +107,7 @@ class FtSensorDriver(AvicNode):
             if getattr(st, flag):
                 self.flags[flag] += 1
                 self.report("warn", f"F/T {flag}", {"stamp_ns": ns, **self.flags}, ns)
-        self.last_ns = ns
-        self.last_msg = wrench_stamped(ns, w)
-        self.pub.publish(self.last_msg)
+        self.reply.send(ns, (wrench_stamped(ns, w),))
         self.done_at(ns)
 
     def on_tare(self, request, response):
@@ -148,7 +136,7 @@ class FtSensorDriver(AvicNode):
 
     def on_reset(self, request, response):
         response.success, response.message = self.source.reset()
-        self.report_source_events(self.last_ns)
+        self.report_source_events(self.reply.ns)
         return response
 
     def destroy_node(self):
