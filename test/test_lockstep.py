@@ -29,3 +29,24 @@ def test_step_answers_name_the_first_silent_node_of_the_chain():
     assert unanswered(3, 3 * MS, 25, 0.2, answers) == (
         "step 3 (0.003000 s) unanswered after 25 resends (5 s): no /joint_command stamped 0.003000 s after the "
         "/commanded_pose (newest 0.002000 s): ik_resolver went silent")
+
+
+def test_a_resent_step_is_answered_again_with_the_same_messages():
+    from avic_control.ros.node import StepReply
+
+    sent = []
+
+    class Publisher:
+        def __init__(self, topic):
+            self.topic = topic
+
+        def publish(self, msg):
+            sent.append((self.topic, msg))
+
+    reply = StepReply(Publisher("/commanded_pose"), Publisher("/impedance_controller/mode"))
+    reply.resend()                       # nothing answered yet: nothing to send again
+    assert sent == [] and reply.ns == -1
+    reply.send(4 * MS, ("pose k=4", "mode k=4"))
+    reply.resend()
+    assert reply.ns == 4 * MS
+    assert sent == [("/commanded_pose", "pose k=4"), ("/impedance_controller/mode", "mode k=4")] * 2
