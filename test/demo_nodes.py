@@ -11,13 +11,15 @@ prints one line `RECEIVED <data>` per message on stdout, and stops on its own (e
 """
 from __future__ import annotations
 
+import os
 import sys
+import time
 
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from avic_control.ros.runtime import ParamSpec, declare_parameters, run, wait_for_subscribers
+from avic_control.ros.runtime import CLEANUP_TIMEOUT_S, ParamSpec, declare_parameters, run, wait_for_subscribers
 
 TALKER_PARAMS = (
     ParamSpec("rate_hz", float, 20.0, "publish rate (Hz)", range=(0.1, 1000.0)),
@@ -27,6 +29,8 @@ TALKER_PARAMS = (
 )
 LISTENER_PARAMS = (
     ParamSpec("max_messages", int, 0, "stop after this many messages (0: never)", range=(0, 1_000_000)),
+    ParamSpec("stuck_in_destroy_s", float, 0.0, "destroy_node takes this long (a stuck clean-up)",
+              range=(0.0, 600.0)),
 )
 
 
@@ -61,6 +65,10 @@ class Listener(Node):
         self.create_subscription(String, "chatter", self._on_message, 10)
         print("READY listener", flush=True)
 
+    def destroy_node(self) -> None:
+        time.sleep(self.params["stuck_in_destroy_s"])
+        super().destroy_node()
+
     def _on_message(self, msg: String) -> None:
         self.received += 1
         print(f"RECEIVED {msg.data}", flush=True)
@@ -77,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) < 2 or argv[1] not in NODES:
         sys.stderr.write(f"usage: {argv[0]} {{{'|'.join(NODES)}}} [--ros-args ...]\n")
         return 2
-    return run(NODES[argv[1]], argv, prog=f"demo_{argv[1]}")
+    cleanup = float(os.environ.get("DEMO_CLEANUP_TIMEOUT_S", CLEANUP_TIMEOUT_S))
+    return run(NODES[argv[1]], argv, prog=f"demo_{argv[1]}", cleanup_timeout_s=cleanup)
 
 
 if __name__ == "__main__":

@@ -161,6 +161,22 @@ def test_sigusr1_prints_every_threads_stack_and_the_node_goes_on(ros_processes):
     assert listener.wait(2.0) == 0, listener.stderr()
 
 
+def test_a_clean_up_stuck_past_its_timeout_ends_the_process_with_every_threads_stack(ros_processes):
+    """Seen: a node whose run was over hung in its clean-up, in native code with the GIL held,
+    deaf to SIGTERM, until SIGKILL (plant_sim, 1 exit in ~40 under load). run() now gives the
+    clean-up cleanup_timeout_s; here destroy_node is stuck for 60 s and the timeout is 1 s."""
+    listener = ros_processes.start_script("listener", DEMO, "listener", "--ros-args", "-p", "stuck_in_destroy_s:=60.0",
+                                          extra_env={"DEMO_CLEANUP_TIMEOUT_S": "1.0"})
+    listener.wait_for_output(r"^READY listener", START_TIMEOUT_S)
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    listener.signal(signal.SIGTERM)
+    assert listener.wait(10.0) == 1, listener.stderr()
+    assert time.monotonic() - t0 < 5.0
+    err = listener.stderr()
+    assert "Timeout (0:00:01)!" in err and "in destroy_node" in err, err
+
+
 @pytest.mark.parametrize("override, name, value", [
     ("rate_hz:=-1.0", "rate_hz", "-1.0"),
     ("rate_hz:=5", "rate_hz", "5"),

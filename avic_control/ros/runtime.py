@@ -29,7 +29,10 @@ returns 2 for an invalid parameter (`ParameterError`), 1 for any other error.
 
 SIGUSR1 prints the Python stack of every thread on stderr (faulthandler) and the node goes on:
 what a supervisor sends before SIGKILL to a node that did not stop, so its log says where it
-was stuck (scripts/graph.sh and the tests' RosProcessGroup do).
+was stuck (scripts/graph.sh and the tests' RosProcessGroup do). The clean-up after the spin
+(executor, node, context) has `cleanup_timeout_s`: a clean-up stuck longer - seen in native
+code with the GIL held, deaf to SIGTERM - ends the process with exit code 1 and every
+thread's stack on stderr (faulthandler's watchdog thread needs no GIL), instead of a hang.
 
 Parameters: `declare_parameters(node, specs, on_change=...)` declares typed parameters whose
 descriptor carries the description and, for numbers, the FloatingPointRange/IntegerRange
@@ -64,6 +67,7 @@ from rclpy.task import Future
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_PARAMETER = 2
+CLEANUP_TIMEOUT_S = 10.0  # the clean-up after the spin takes < 0.5 s; past this the process ends (run)
 
 _PYTHON_TYPES = {
     bool: Parameter.Type.BOOL,
@@ -334,12 +338,13 @@ def _program_name() -> str:
 
 
 def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
-        prog: str | None = None, poll_s: float = 0.1) -> int:
+        prog: str | None = None, poll_s: float = 0.1, cleanup_timeout_s: float = CLEANUP_TIMEOUT_S) -> int:
     """Initialise rclpy, build the node, spin it until asked to stop, clean up; return an exit code.
 
     args: the command line for rclpy.init (None: sys.argv); `--ros-args` in it set the
     parameters, remaps and log level. prog: the name in error lines (default argv[0]).
     poll_s: at most this long between two looks at the stop conditions (see module doc).
+    cleanup_timeout_s: the longest the clean-up may take before the process ends (module doc).
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
     """
     prog = prog or _program_name()
@@ -392,6 +397,7 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
             node.get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
         return code
     finally:
+        faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)
         if executor is not None:
             # First, while the node and the context are alive: shutdown() detaches the executor's
             # callbacks from every rcl entity (remove_node only queues that for a next spin). Left
@@ -407,4 +413,5 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
             pass
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        faulthandler.cancel_dump_traceback_later()
 
