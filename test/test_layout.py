@@ -43,3 +43,11 @@ def test_every_pure_module_is_under_the_no_ros_contract():
     expected = {name for name, path in modules()
                 if path.name != "__init__.py" and ".nodes." not in name and name not in NODE_KIT}
     assert pure == expected
+
+
+def test_readme_what_is_where_names_every_module():
+    readme = (ROOT / "README.md").read_text()
+    table = readme[readme.index("## What is where"):readme.index("## The ROS graph")]
+    missing = [name for name, path in modules() if path.name != "__init__.py" and f"`{path.stem}" not in table
+               and f" {path.stem}" not in table]
+    assert not missing, "README 'What is where' does not name these modules"
