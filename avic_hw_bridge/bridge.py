@@ -32,7 +32,6 @@ Per cycle (`step`):
 """
 from __future__ import annotations
 
-import gc
 import math
 import re
 import threading
@@ -371,13 +370,7 @@ class BridgeLoop:
         self.failed: BaseException | None = None   # set if the loop thread died
 
     def start(self) -> None:
-        """Start the cycle thread, with the heap collected and frozen first: a full collection
-        scans every object of the process under the GIL, and one that came due inside the loop
-        (the garbage of a rig closed just before, in the test process) took 142 ms and tripped
-        the 50 ms command watchdog. Collected here, where a pause costs nothing, and frozen
-        (gc.freeze) until stop(), collections during the loop see only what it allocates."""
-        gc.collect()
-        gc.freeze()
+        """Start the cycle thread (on the heap Hardware collected and froze)."""
         self.bridge.start(self.now())
         self._thread.start()
 
@@ -387,7 +380,6 @@ class BridgeLoop:
             self._cmd.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
-        gc.unfreeze()
 
     def now(self) -> float:
         """The bridge's time (s): monotonic in free-run, the step's sim time in lockstep."""

@@ -7,6 +7,7 @@ profile picks the drives.base.DriveBus from drives.profiles.DRIVES.
 """
 from __future__ import annotations
 
+import gc
 import ipaddress
 from dataclasses import dataclass, field
 
@@ -86,6 +87,15 @@ class Hardware:
     """An opened bus with configured drives; `make_loop` gives the BridgeLoop over them."""
 
     def __init__(self, cfg: DriveConfig, can_bus: can.BusABC):
+        """Open the drive bus on a collected and frozen heap. A full collection scans every
+        object of the process under the GIL: one that came due in the 1 kHz loop (the garbage of
+        a rig closed just before, in the test process) took 142 ms and tripped the 50 ms command
+        watchdog; done when the loop started, the heartbeats it held back looked 0.1 s old to the
+        first cycle (drive silent). Done here, before the bus listens, where a pause costs
+        nothing, and frozen (gc.freeze) until close(): later collections see only what the loop
+        allocates."""
+        gc.collect()
+        gc.freeze()
         self.cfg = cfg
         self.bus = drive_bus_class(cfg.profile).open(cfg, can_bus)
 
@@ -119,6 +129,7 @@ class Hardware:
             self.bus.close()
         finally:
             self.bus.shutdown()
+            gc.unfreeze()
 
 
 def open_drive_bus(bus_cfg: BusConfig, drive_cfg: DriveConfig) -> Hardware:

@@ -135,9 +135,37 @@ def test_a_full_collection_during_the_loop_does_not_scan_the_heap_it_started_wit
         time.sleep(0.05)
         rig.stop_following()
         assert rig.bridge.state == "RUNNING", rig.bridge.status()
-    assert gc.get_freeze_count() == 0                         # stop() gave the heap back to the collector
+    assert gc.get_freeze_count() == 0                         # close() gave the heap back to the collector
     assert during < before / 5, (during, before)
     del heap
+
+
+def test_the_heap_is_collected_and_frozen_before_the_bus_listens(monkeypatch):
+    """Collected when the loop started (the fix above, first version), a 0.5 s collection held
+    back the heartbeats already on the bus, and the first cycle found the drives silent for
+    0.1 s: 'drive 2 silent (heartbeat lost)' in CI, 1 rig start in 4 on a 2-million-object heap.
+    Hardware collects and freezes before it opens the bus, so the consumer starts after it."""
+    import gc
+
+    from avic_hw_bridge import hardware
+
+    frozen_at_open = []
+    real = hardware.drive_bus_class
+
+    def spying(profile):
+        bus_class = real(profile)
+
+        class Spy:
+            @staticmethod
+            def open(*args, **kw):
+                frozen_at_open.append(gc.get_freeze_count())
+                return bus_class.open(*args, **kw)
+        return Spy
+
+    monkeypatch.setattr(hardware, "drive_bus_class", spying)
+    with EmulatedRig("epos4") as rig:
+        assert rig.wait_state("RUNNING", 2.0), rig.bridge.status()
+    assert frozen_at_open and frozen_at_open[0] > 0
 
 
 def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_silent_node():
