@@ -153,10 +153,13 @@ class Scenario:
         return round(self.period_s * 1e9)
 
     def steps(self, requested: float | None = None) -> int:
-        """The number of steps of a run asked for `requested` (run_duration): steps 0..n-1 are
-        stamped k * period_ns, the last at or before the duration (1.5 ms at 1 ms: steps 0, 1).
-        The one formula of the batch run, the nodes and the recording check."""
-        return round(self.run_duration(requested) * 1e9) // self.period_ns + 1
+        """The number of steps of a run asked for `requested` (run_duration, validated)."""
+        return self.steps_in(self.run_duration(requested))
+
+    def steps_in(self, duration_s: float) -> int:
+        """Steps 0..n-1 stamped k * period_ns, the last at or before duration_s (1.5 ms at 1 ms:
+        steps 0, 1). The one formula of the batch run, the nodes and the recording check."""
+        return round(duration_s * 1e9) // self.period_ns + 1
 
     def run_duration(self, requested: float | None = None) -> float:
         """The duration (s) of a run asked for `requested`: None or 0 mean duration_s; else

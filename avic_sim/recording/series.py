@@ -134,7 +134,7 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     period = scenario.period_ns
     end_ns = round(float(t[-1]) * 1e9)
     steps, expected = len(t), expected_end_s(run, scenario)
-    expected_steps = None if expected is None else round(expected * 1e9) // period + 1
+    expected_steps = None if expected is None else scenario.steps_in(expected)
     upto = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
     gap = max(upto - steps, 0)
     recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
