@@ -38,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from avic_control.ros.lockstep import StepAnswers, StepUnanswered, unanswered
+from avic_control.ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
@@ -321,7 +321,7 @@ class BridgeLoop:
     epoch) at the SYNC. 'lockstep' (emulated drives only): cycle k+1 starts when the command
     stamped like the newest joint state (t_k) has arrived, stamps are k x period from 0, and
     `on_clock` is called with each stamp (the node publishes /clock). While it waits, step k is
-    resent every resend_s; after max_resends resends the loop ends with `failed` a
+    resent every resend_timeout_s; after max_resends resends the loop ends with `failed` a
     lockstep.StepUnanswered naming the silent node (from `answers`, a lockstep.StepAnswers).
     on_state(stamp_ns, q, qd, effort): a joint state sampled at that cycle's SYNC.
     on_event(level, message, values): bridge transitions and EMCYs (for /diagnostics).
@@ -333,7 +333,7 @@ class BridgeLoop:
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
                  feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None,
-                 resend_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
+                 resend_timeout_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
                  steps: int | None = None, gate=None):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
@@ -349,8 +349,7 @@ class BridgeLoop:
         self.on_state = on_state or (lambda *a: None)
         self.on_event = on_event or (lambda *a: None)
         self.on_clock = on_clock or (lambda ns: None)
-        self.resend_s = resend_s
-        self.max_resends = max_resends
+        self.resends = Resends(resend_timeout_s, max_resends)
         self.answers = answers or StepAnswers()
         self.steps = steps if timing == "lockstep" else None
         self.completed = threading.Event()
@@ -449,23 +448,19 @@ class BridgeLoop:
         if self._last_state is None:
             return
         want = self._last_state[0]
-        last_resend = time.monotonic()
-        resends = 0
+        resends = self.resends
+        resends.sent()
         with self._cmd:
             # ENABLING too: the graph answers those steps as well, so every stamp gets its command
             while not self._stop.is_set() and self.bridge.state in LOCKSTEP_STATES and self._pending_reset is None:
                 held = self.k == 1 and not self.gate()
                 if self._cmd_stamp >= want and not held:
                     break
-                now = time.monotonic()
-                if now - last_resend > self.resend_s:
-                    if resends >= self.max_resends and not held:
-                        raise StepUnanswered(unanswered(want // self.period_ns, want, resends, self.resend_s,
-                                                        self.answers))
+                if resends.left_s() <= 0:
+                    resends.take(lambda n: unanswered(want // self.period_ns, want, n, resends.timeout_s,
+                                                      self.answers), held)   # StepUnanswered when spent
                     self.on_clock(want)  # lost message: resend the step
                     self.on_state(*self._last_state)
-                    last_resend = now
-                    resends += not held
                 self._cmd.wait(0.01)
         if self.bridge.state not in LOCKSTEP_STATES:
             time.sleep(self.period_s)

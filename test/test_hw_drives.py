@@ -175,7 +175,7 @@ def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_sil
     from avic_control.ros.lockstep import StepUnanswered
 
     ms = 1_000_000
-    with EmulatedRig("epos4", timing="lockstep", start=False, loop_kw={"resend_s": 0.02, "max_resends": 5}) as rig:
+    with EmulatedRig("epos4", timing="lockstep", start=False, loop_kw={"resend_timeout_s": 0.02, "max_resends": 5}) as rig:
         loop, answers = rig.loop, rig.loop.answers
 
         def upstream(ns, q, qd, effort):    # the graph: every step answered until 50 ms

@@ -1,6 +1,8 @@
 """avic_control.ros.lockstep: the stamp guard of every node and who went silent."""
-from avic_control.ros.lockstep import (AHEAD, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason,
-                                       unanswered)
+import pytest
+
+from avic_control.ros.lockstep import (AHEAD, NEW, REPEAT, STALE, Resends, StepAnswers, StepUnanswered, classify,
+                                       drop_reason, unanswered)
 
 MS = 1_000_000
 
@@ -29,6 +31,24 @@ def test_step_answers_name_the_first_silent_node_of_the_chain():
     assert unanswered(3, 3 * MS, 25, 0.2, answers) == (
         "step 3 (0.003000 s) unanswered after 25 resends (5 s): no /joint_command stamped 0.003000 s after the "
         "/commanded_pose (newest 0.002000 s): ik_resolver went silent")
+
+
+def test_resends_fall_due_after_the_timeout_are_free_while_held_and_end_at_the_limit():
+    resends = Resends(timeout_s=60.0, limit=2)
+    assert 59.0 < resends.left_s() <= 60.0                 # just sent: none due for a minute
+    why = "step 7 unanswered after {} resends".format
+    resends.take(why, held=True)
+    resends.take(why, held=True)                           # held at step 0: not counted
+    assert (resends.count, resends.total) == (0, 2)
+    resends.take(why)
+    resends.take(why)
+    with pytest.raises(StepUnanswered, match="^step 7 unanswered after 2 resends$"):
+        resends.take(why)
+    assert (resends.count, resends.total) == (2, 4)
+    resends.sent()                                         # the next step: its own count
+    resends.take(why)
+    assert (resends.count, resends.total) == (1, 5)
+    assert Resends(timeout_s=0.0, limit=1).left_s() <= 0.0
 
 
 def test_a_resent_step_is_answered_again_with_the_same_messages():

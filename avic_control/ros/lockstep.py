@@ -9,8 +9,15 @@ never takes the place of the step the plant waits for.
 `StepAnswers` keeps the newest stamp seen on each topic of the chain that answers a step, so
 the owner of the steps (plant_sim, servo_bridge) can name the node that went silent when a
 step stays unanswered after `max_resends` resends (StepUnanswered: the run fails).
+
+`Resends` is when the owner of a step (plant_sim, servo_bridge's BridgeLoop, the replayer)
+sends it again and when it gives up: one policy, whether the owner waits on a timer or a
+condition.
 """
 from __future__ import annotations
+
+import time
+from typing import Callable
 
 NEW, REPEAT, STALE, AHEAD = "new", "repeat", "stale", "ahead"
 
@@ -63,7 +70,37 @@ class StepUnanswered(RuntimeError):
     """A lockstep step still unanswered after max_resends resends: the run fails."""
 
 
-def unanswered(k: int, ns: int, resends: int, resend_s: float, answers: StepAnswers) -> str:
+class Resends:
+    """The resends of the step being waited on: one due `timeout_s` of wall time after the
+    last send; none counted while the run is held at step 0 (waiting for the recorder), and
+    StepUnanswered(why(count)) when one more is due after `limit` of them."""
+
+    def __init__(self, timeout_s: float, limit: int):
+        self.timeout_s = timeout_s
+        self.limit = limit
+        self.count = 0          # of the step being waited on
+        self.total = 0          # of the run, held ones included
+        self.sent_at = time.monotonic()
+
+    def sent(self) -> None:
+        """A new step went out: its wait starts."""
+        self.sent_at = time.monotonic()
+        self.count = 0
+
+    def left_s(self) -> float:
+        """Wall time until the next resend is due (<= 0: due)."""
+        return self.sent_at + self.timeout_s - time.monotonic()
+
+    def take(self, why: Callable[[int], str], held: bool = False) -> None:
+        """Count the resend the caller sends now, or raise StepUnanswered if the limit is spent."""
+        if not held and self.count >= self.limit:
+            raise StepUnanswered(why(self.count))
+        self.count += not held
+        self.total += 1
+        self.sent_at = time.monotonic()
+
+
+def unanswered(k: int, ns: int, resends: int, resend_timeout_s: float, answers: StepAnswers) -> str:
     """The one-line reason of a StepUnanswered."""
-    return (f"step {k} ({ns / 1e9:.6f} s) unanswered after {resends} resends ({resends * resend_s:g} s): "
+    return (f"step {k} ({ns / 1e9:.6f} s) unanswered after {resends} resends ({resends * resend_timeout_s:g} s): "
             f"{answers.silent(ns)}")

@@ -138,7 +138,7 @@ class ServoBridge(AvicNode):
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.answers = self.watch_answers()
         self.hw = open_drive_bus(bus_cfg, drive)          # configures the drives (SDO, PDO, NMT)
-        self.loop = self.hw.make_loop(timing=p["timing"], resend_s=p["resend_timeout_s"],
+        self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
                                       max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event,

@@ -24,7 +24,7 @@ from sensor_msgs.msg import JointState
 
 from avic_control.build import build_plant, build_sensor
 from avic_control.robot_model import tool_angle
-from avic_control.ros.lockstep import NEW, StepUnanswered, unanswered
+from avic_control.ros.lockstep import NEW, Resends, StepUnanswered, unanswered
 from avic_control.ros.messages import joint_state, to_ns, to_time, wrench_stamped
 from avic_control.ros.node import WAIT_READY, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
@@ -79,8 +79,7 @@ class PlantSim(AvicNode):
         self.last_command = None
         self.deadline_misses = 0
         self.cycle_s = []
-        self.resends = 0
-        self.step_resends = 0        # of step k
+        self.resends = Resends(self.params["resend_timeout_s"], self.params["max_resends"])
         self._t_start = time.monotonic()
         self._ready_at = None
         self._run_start = None
@@ -138,6 +137,7 @@ class PlantSim(AvicNode):
         stamp = to_time(ns)
         self._msgs = (ClockMsg(clock=stamp), joint_state(ns, q, self.plant.qd, self.plant.effort),
                       wrench_stamped(ns, raw, SENSOR_FRAME))
+        self.resends.sent()
         self.send()
 
     def send(self) -> None:
@@ -154,15 +154,14 @@ class PlantSim(AvicNode):
                           f"{[t for t, ok in self.ready.items() if not ok]}")
             return
         if self.started and not self.finished.done() and (self.lockstep or self.held) and \
-                time.monotonic() - self.last_sent > self.params["resend_timeout_s"]:
-            if self.lockstep and not self.held and self.step_resends >= self.params["max_resends"]:
-                reason = unanswered(self.k, self.k * self.period_ns, self.step_resends,
-                                    self.params["resend_timeout_s"], self.answers)
-                self.report("error", reason, self.summary(), self.k * self.period_ns)
-                self.fail_run(reason, StepUnanswered(reason))  # run() prints it, exit code 1
+                self.resends.left_s() <= 0:
+            ns = self.k * self.period_ns
+            try:
+                self.resends.take(lambda n: unanswered(self.k, ns, n, self.resends.timeout_s, self.answers), self.held)
+            except StepUnanswered as exc:
+                self.report("error", str(exc), self.summary(), ns)
+                self.fail_run(str(exc), exc)  # run() prints it, exit code 1
                 return
-            self.resends += 1
-            self.step_resends += not self.held
             self.send()
 
     def on_command(self, msg: JointState) -> None:
@@ -207,7 +206,6 @@ class PlantSim(AvicNode):
         self.plant.step(*cmd)
         self.last_command, self.command = cmd, None
         self.k += 1
-        self.step_resends = 0
         if self.complete:
             self._run_end = time.monotonic()
             self.report("ok", "run complete", self.summary(), (self.k - 1) * self.period_ns)
@@ -229,7 +227,7 @@ class PlantSim(AvicNode):
                 "real_time_factor": round(seconds((self.k - 1) * self.period_ns) / wall, 4) if wall else None,
                 "cycle_p50_ms": round(float(np.percentile(cyc, 50)), 4) if cyc.size else None,
                 "cycle_p99_ms": round(float(np.percentile(cyc, 99)), 4) if cyc.size else None,
-                "deadline_misses": self.deadline_misses, "resends": self.resends,
+                "deadline_misses": self.deadline_misses, "resends": self.resends.total,
                 "mode": "lockstep" if self.lockstep else "free-run"}
 
     def on_finish(self) -> None:

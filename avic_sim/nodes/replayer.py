@@ -32,6 +32,7 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.task import Future
 from tqdm import tqdm
 
+from avic_control.ros.lockstep import Resends, StepUnanswered
 from avic_control.ros.messages import message_class
 from avic_control.ros.runtime import run
 from avic_control.topics import PUBLISH_DEPTH, stamp_ns
@@ -133,7 +134,7 @@ class Replayer(Node):
             self.stats["complete"] = True
         except _Stopped:
             self.stats["stopped"] = True
-        except ReplayFailure as exc:
+        except (ReplayFailure, StepUnanswered) as exc:
             sys.stderr.write(f"{PROG}: error: {exc}\n")
             code = 1
         except Exception:  # noqa: BLE001 - reported, exit code 1
@@ -222,8 +223,14 @@ class Replayer(Node):
         count, newest = self.answers[topic]
         return newest >= stamp if self.plan.wait_for[topic][1] else count > marks[topic]
 
+    def _unanswered(self, stamp: int, marks: dict, resends: int) -> str:
+        late = [t for t in self.plan.wait_for if not self._answered_one(t, stamp, marks)]
+        return (f"no answer on {', '.join(late)} to the step stamped {stamp / 1e9:.9f} s after {resends} resends "
+                f"({self.plan.resend_timeout_s:g} s each)")
+
     def _run_lockstep(self) -> None:
         plan = self.plan
+        resends = Resends(plan.resend_timeout_s, plan.max_resends)
         t0 = time.monotonic_ns()
         with self._bar("step") as bar:
             for step in plan.schedule():
@@ -231,16 +238,15 @@ class Replayer(Node):
                     self._sleep((t0 + step.offset_ns - time.monotonic_ns()) / 1e9)
                 with self.cond:
                     marks = {t: a[0] for t, a in self.answers.items()}
-                resends = 0
+                resends.sent()
                 while True:
                     if self._stop.is_set():
                         raise _Stopped
                     for topic, data in step.messages:
                         self._publish(topic, data)
-                    sent = time.monotonic()
                     with self.cond:
                         while not self._answered(step.stamp_ns, marks) and not self._stop.is_set():
-                            left = sent + plan.resend_timeout_s - time.monotonic()
+                            left = resends.left_s()
                             if left <= 0:
                                 break
                             self.cond.wait(min(left, 0.1))
@@ -249,13 +255,8 @@ class Replayer(Node):
                         break
                     if self._stop.is_set():
                         raise _Stopped
-                    if resends >= plan.max_resends:
-                        late = [t for t in plan.wait_for if not self._answered_one(t, step.stamp_ns, marks)]
-                        raise ReplayFailure(f"no answer on {', '.join(late)} to the step stamped "
-                                            f"{step.stamp_ns / 1e9:.9f} s after {resends} resends "
-                                            f"({plan.resend_timeout_s:g} s each)")
-                    resends += 1
-                    self.stats["resends"] += 1
+                    resends.take(lambda n: self._unanswered(step.stamp_ns, marks, n))
+                    self.stats["resends"] = resends.total
                 self.stats["steps"] += 1
                 bar.update(1)
 
