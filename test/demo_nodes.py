@@ -4,7 +4,9 @@
     python test/demo_nodes.py listener [--ros-args -p max_messages:=3]
 
 talker publishes std_msgs/String "<mode> <n>" on `chatter` at `rate_hz` (a timer); its
-parameters exercise the range, choices and on_change paths of `declare_parameters`.
+parameters exercise the range, choices and on_change paths of `declare_parameters`. With
+`burst` > 0 it publishes that many messages 1 ms apart instead (after printing `BURST`) and
+stops: its run then ends as a graph node's does when its last step is out.
 listener has no timer (only a subscription, so EventsExecutor has nothing to wake it); it
 prints one line `RECEIVED <data>` per message on stdout, and stops on its own (exit 0) after
 `max_messages` messages when that is > 0.
@@ -26,11 +28,14 @@ TALKER_PARAMS = (
     ParamSpec("mode", str, "count", "message prefix", choices=("count", "hello")),
     ParamSpec("wait_for_subscribers", int, 0, "block at start until this many subscribers (0: no wait)",
               range=(0, 10)),
+    ParamSpec("burst", int, 0, "publish this many messages 1 ms apart, then stop (0: the timer)", range=(0, 100000)),
+    ParamSpec("depth", int, 10, "publisher history depth (reliable, keep last)", range=(1, 100000)),
 )
 LISTENER_PARAMS = (
     ParamSpec("max_messages", int, 0, "stop after this many messages (0: never)", range=(0, 1_000_000)),
     ParamSpec("stuck_in_destroy_s", float, 0.0, "destroy_node takes this long (a stuck clean-up)",
               range=(0.0, 600.0)),
+    ParamSpec("depth", int, 10, "subscription history depth (reliable, keep last)", range=(1, 100000)),
 )
 
 
@@ -38,12 +43,16 @@ class Talker(Node):
     def __init__(self) -> None:
         super().__init__("talker")
         self.params = declare_parameters(self, TALKER_PARAMS, on_change=self._on_change)
-        self.publisher = self.create_publisher(String, "chatter", 10)
+        self.publisher = self.create_publisher(String, "chatter", self.params["depth"])
         self.count = 0
+        self.finished = Future()
         wanted = self.params["wait_for_subscribers"]
         if wanted and not wait_for_subscribers(self, self.publisher, wanted, timeout_s=10.0):
             raise RuntimeError(f"no {wanted} subscriber(s) on chatter after 10 s")
-        self.timer = self.create_timer(1.0 / self.params["rate_hz"], self._tick)
+        if self.params["burst"]:
+            self.timer = self.create_timer(0.5, self._burst)   # the subscriber's side of the match settles
+        else:
+            self.timer = self.create_timer(1.0 / self.params["rate_hz"], self._tick)
         print("READY talker", flush=True)
 
     def _on_change(self, changed: dict) -> str | None:
@@ -55,6 +64,16 @@ class Talker(Node):
         self.count += 1
         self.publisher.publish(String(data=f"{self.params['mode']} {self.count}"))
 
+    def _burst(self) -> None:
+        self.timer.cancel()
+        if self.finished.done():
+            return
+        print("BURST", flush=True)
+        for _ in range(self.params["burst"]):
+            self._tick()
+            time.sleep(0.001)
+        self.finished.set_result(0)
+
 
 class Listener(Node):
     def __init__(self) -> None:
@@ -62,7 +81,7 @@ class Listener(Node):
         self.params = declare_parameters(self, LISTENER_PARAMS)
         self.finished = Future()
         self.received = 0
-        self.create_subscription(String, "chatter", self._on_message, 10)
+        self.create_subscription(String, "chatter", self._on_message, self.params["depth"])
         print("READY listener", flush=True)
 
     def destroy_node(self) -> None:

@@ -136,6 +136,29 @@ def test_message_crosses_on_loopback_and_sockets_stay_on_loopback(ros_processes)
     assert time.monotonic() - t0 < 2.0
 
 
+def test_a_subscriber_that_stalls_during_a_burst_still_gets_every_message(ros_processes):
+    """Seen in CI: a recording whose every topic but one stopped at step 47 of 501 - the recorder
+    stalled under load, the transport dropped what queued for it, and the repair waits for the
+    writer's heartbeat (Fast DDS: every 3 s), but the nodes ended 1 s later and their writers
+    went with what was never acknowledged. Reproduced here with a listener SIGSTOPped for 0.5 s
+    during a 300-message burst: it received ~70. Now writers heartbeat every 50 ms (the Fast DDS
+    profile) and run() waits, bounded, for every reliable subscriber's acknowledgement before it
+    destroys the node."""
+    n = 300
+    listener = _start(ros_processes, "listener", f"max_messages:={n}", "depth:=1000")
+    listener.wait_for_output(r"^READY listener", START_TIMEOUT_S)
+    talker = _start(ros_processes, "talker", f"burst:={n}", "depth:=1000", "wait_for_subscribers:=1")
+    talker.wait_for_output(r"^BURST", START_TIMEOUT_S)
+    time.sleep(0.05)
+    listener.signal(signal.SIGSTOP)
+    time.sleep(0.5)
+    listener.signal(signal.SIGCONT)
+    assert talker.wait(START_TIMEOUT_S) == 0, talker.stderr()
+    assert listener.wait(10.0) == 0, f"{listener.stdout().count('RECEIVED')} of {n} received"
+    assert [line.split()[-1] for line in listener.stdout().splitlines() if line.startswith("RECEIVED")] == \
+        [str(i) for i in range(1, n + 1)]
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_stops_timer_free_node(ros_processes, signum):
     listener = _start(ros_processes, "listener")

@@ -29,8 +29,11 @@ returns 2 for an invalid parameter (`ParameterError`), 1 for any other error.
 
 SIGUSR1 prints the Python stack of every thread on stderr (faulthandler) and the node goes on:
 what a supervisor sends before SIGKILL to a node that did not stop, so its log says where it
-was stuck (scripts/graph.sh and the tests' RosProcessGroup do). The clean-up after the spin
-(executor, node, context) has `cleanup_timeout_s`: a clean-up stuck longer - seen in native
+was stuck (scripts/graph.sh and the tests' RosProcessGroup do). Before the clean-up the node's
+publishers wait, `delivery_timeout_s` in all, until every reliable subscriber acknowledged what
+they sent: a subscriber that stalled (a loaded recorder) gets the transport's repairs (Fast DDS
+heartbeats every 50 ms, config/fastdds_localhost.xml) before the writers are gone with what it
+never received. The clean-up after the spin (executor, node, context) has `cleanup_timeout_s`: a clean-up stuck longer - seen in native
 code with the GIL held, deaf to SIGTERM - ends the process with exit code 1 and every
 thread's stack on stderr (faulthandler's watchdog thread needs no GIL), instead of a hang.
 
@@ -56,6 +59,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
@@ -67,6 +71,7 @@ from rclpy.task import Future
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_PARAMETER = 2
+DELIVERY_TIMEOUT_S = 2.0  # the publishers' wait for acknowledgements at the end (run); ~0.05 s when all is well
 CLEANUP_TIMEOUT_S = 10.0  # the clean-up after the spin takes < 0.5 s; past this the process ends (run)
 
 _PYTHON_TYPES = {
@@ -337,14 +342,32 @@ def _program_name() -> str:
     return Path(argv0).stem or "avic"
 
 
+def _deliver(node: Node, timeout_s: float) -> None:
+    """Wait until every subscriber of the node's reliable publishers acknowledged all they were
+    sent, timeout_s at most in all; a warning names the topics still unacknowledged."""
+    deadline = time.monotonic() + timeout_s
+    late = []
+    for pub in list(node.publishers):
+        left = max(deadline - time.monotonic(), 0.0)
+        try:
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                late.append(pub.topic_name)
+        except Exception as exc:  # noqa: BLE001 - an invalid handle at shutdown: nothing to deliver
+            late.append(f"{pub.topic_name} ({type(exc).__name__})")
+    if late:
+        node.get_logger().warn(f"not acknowledged by every subscriber within {timeout_s:g} s: {', '.join(late)}")
+
+
 def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
-        prog: str | None = None, poll_s: float = 0.1, cleanup_timeout_s: float = CLEANUP_TIMEOUT_S) -> int:
+        prog: str | None = None, poll_s: float = 0.1, cleanup_timeout_s: float = CLEANUP_TIMEOUT_S,
+        delivery_timeout_s: float = DELIVERY_TIMEOUT_S) -> int:
     """Initialise rclpy, build the node, spin it until asked to stop, clean up; return an exit code.
 
     args: the command line for rclpy.init (None: sys.argv); `--ros-args` in it set the
     parameters, remaps and log level. prog: the name in error lines (default argv[0]).
     poll_s: at most this long between two looks at the stop conditions (see module doc).
     cleanup_timeout_s: the longest the clean-up may take before the process ends (module doc).
+    delivery_timeout_s: the longest the publishers wait for acknowledgements at the end (module doc).
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
     """
     prog = prog or _program_name()
@@ -397,7 +420,10 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
             node.get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
         return code
     finally:
-        faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)
+        faulthandler.dump_traceback_later(cleanup_timeout_s + delivery_timeout_s, exit=True)
+        if node is not None and context.ok():
+            _deliver(node, delivery_timeout_s)
+        faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)   # re-armed for the clean-up
         if executor is not None:
             # First, while the node and the context are alive: shutdown() detaches the executor's
             # callbacks from every rcl entity (remove_node only queues that for a next spin). Left

@@ -26,7 +26,6 @@ import time
 import traceback
 from datetime import datetime, timezone
 
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
@@ -130,7 +129,6 @@ class Replayer(Node):
                 self._run_lockstep()
             else:
                 self._run_timed()
-            self._drain()
             self.stats["complete"] = True
         except _Stopped:
             self.stats["stopped"] = True
@@ -259,15 +257,6 @@ class Replayer(Node):
                     self.stats["resends"] = resends.total
                 self.stats["steps"] += 1
                 bar.update(1)
-
-    def _drain(self) -> None:
-        """Give the reliable publishers time to deliver the last messages (1 s at most)."""
-        deadline = time.monotonic() + 1.0
-        for pub in self.pubs.values():
-            left = deadline - time.monotonic()
-            if left <= 0 or self._stop.is_set():
-                break
-            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
     def destroy_node(self):
         self._stop.set()
