@@ -14,6 +14,7 @@ from avic_control.plant.robot import Plant
 from avic_control.plant.sensor import FtSensorModel
 from avic_control.redundancy import IkResolver
 from avic_control.scenario import Scenario, build_arm, build_environment
+from avic_control.tool_load import ToolLoad
 from avic_control.trajectory import SurfaceTask
 
 CONTROLLERS = ("avic", "classical")
@@ -44,16 +45,22 @@ def build_plant(scenario: Scenario, environment=None) -> Plant:
                              period_s=scenario.period_s)
 
 
+def build_tool_load(scenario: Scenario) -> ToolLoad:
+    tool = scenario.robot["tool"]
+    return ToolLoad(tool["mass_kg"], tuple(tool["com_m"].tolist()), tuple(map(float, scenario.robot["gravity_m_s2"])))
+
+
 def build_sensor(scenario: Scenario) -> FtSensorModel:
     s = scenario.sensor
     return FtSensorModel(noise_std_N=s["noise_std_N"], bias=s["bias"], seed=s["seed"],
-                         rated_force_N=s["rated_force_N"])
+                         rated_force_N=s["rated_force_N"], tool=build_tool_load(scenario))
 
 
 def build_processor(scenario: Scenario) -> WrenchProcessor:
+    """The F/T chain; it removes the tool's weight (robot.tool) if sensor.gravity_compensation."""
     s = scenario.sensor
-    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.period_s,
-                           rated_force_N=s["rated_force_N"])
+    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.period_s, rated_force_N=s["rated_force_N"],
+                           tool=build_tool_load(scenario) if s["gravity_compensation"] else None)
 
 
 def build_controller(scenario: Scenario, kind: str):

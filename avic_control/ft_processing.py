@@ -1,9 +1,10 @@
 """F/T signal chain (Fig. 4): raw sensor wrench -> base-frame wrench for the controllers.
 
 Pure and shared: the ROS `ft_sensor_driver` node and the batch simulator run the same
-object, so both see the same filtered f_tool. Per sample: subtract the bias (tare), flag
-saturation, rotate from `ft_sensor` to `base_link` by the tool angle, low-pass with a
-Butterworth filter. The paper gives no filter; the cutoff is a scenario parameter.
+object, so both see the same filtered f_tool. Per sample: subtract the bias (tare) and the
+tool's expected weight (gravity compensation, avic_control.tool_load), flag saturation, rotate
+from `ft_sensor` to `base_link` by the tool angle, low-pass with a Butterworth filter. The
+paper gives no filter; the cutoff is a scenario parameter.
 """
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from avic_control.tool_load import ToolLoad
 
 SATURATION_FRACTION = 0.98  # |raw force| at or above this fraction of the rated range is flagged
 
@@ -95,7 +98,11 @@ class WrenchStatus:
 
 
 class WrenchProcessor:
-    """Bias removal, saturation/dropout detection, frame rotation and Butterworth low-pass.
+    """Bias and tool-weight removal, saturation/dropout detection, frame rotation, low-pass.
+
+    tool: the tool's weight to remove from each sample at its tool angle (None: none). The
+    bias is then what is left of a sample once the contact force and the expected weight are
+    gone, so a tare taken at one pose stays right at every other.
 
     The filter is scipy's `butter(order, cutoff_hz, fs=1 / period_s, output='sos')` (the same
     matrix from `butter_lowpass_sos`, without scipy), designed once and stepped here per sample
@@ -111,7 +118,7 @@ class WrenchProcessor:
     """
 
     def __init__(self, cutoff_hz: float, period_s: float, order: int = 2, *,
-                 rated_force_N: float, dropout_timeout_s: float | None = None):
+                 rated_force_N: float, dropout_timeout_s: float | None = None, tool: ToolLoad | None = None):
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         if not rated_force_N > 0:
@@ -119,6 +126,7 @@ class WrenchProcessor:
         self.cutoff_hz = float(cutoff_hz)
         self.period_s = float(period_s)
         self.rated_force_N = float(rated_force_N)
+        self.tool = tool
         self.dropout_timeout_s = (5.0 * period_s if dropout_timeout_s is None
                                   else float(dropout_timeout_s))
         self.sos = butter_lowpass_sos(order, self.cutoff_hz, 1.0 / self.period_s)
@@ -132,13 +140,19 @@ class WrenchProcessor:
         self._restart = True
         self._output = [0.0] * 6  # the last output, floats
 
-    def tare(self, samples) -> np.ndarray:
-        """~/tare: the mean of the given recent raw samples (N x 6) becomes the bias."""
+    def tare(self, samples, tool_angles) -> np.ndarray:
+        """~/tare: the mean of the given recent raw samples (N x 6), each less the tool's weight
+        at its tool angle (N,), becomes the bias; the arm is assumed out of contact."""
         samples = np.asarray(samples, dtype=float)
+        angles = np.asarray(tool_angles, dtype=float)
         if samples.ndim != 2 or samples.shape[1] != 6 or samples.shape[0] == 0:
             raise ValueError(f"tare needs an (N, 6) array of raw samples, got {samples.shape}")
-        if not np.all(np.isfinite(samples)):
-            raise ValueError("tare samples must be finite")
+        if angles.shape != samples.shape[:1]:
+            raise ValueError(f"tare needs one tool angle per sample, got {angles.shape} for {samples.shape[0]}")
+        if not (np.all(np.isfinite(samples)) and np.all(np.isfinite(angles))):
+            raise ValueError("tare samples and tool angles must be finite")
+        if self.tool is not None:
+            samples = samples - np.array([self.tool.wrench(phi) for phi in angles.tolist()])
         self.bias = samples.mean(axis=0)
         self._restart = True
         return self.bias
@@ -170,6 +184,9 @@ class WrenchProcessor:
         status.saturated = max(abs(r0), abs(r1), abs(r2)) >= SATURATION_FRACTION * self.rated_force_N
 
         w0, w1, w2, w3, w4, w5 = [r - b for r, b in zip(raw, self.bias.tolist())]
+        if self.tool is not None:
+            g0, g1, _, _, _, g5 = self.tool.wrench(tool_angle)
+            w0, w1, w5 = w0 - g0, w1 - g1, w5 - g5
         c, s = math.cos(tool_angle), math.sin(tool_angle)
         # R(phi) on the force and on the torque.
         x = [c * w0 - s * w1, s * w0 + c * w1, w2, c * w3 - s * w4, s * w3 + c * w4, w5]

@@ -33,7 +33,7 @@ SCHEMA: dict[str, tuple[str, ...] | None] = {
     "classical": ("M", "B", "K", "k_e_nominal"),
     "avic": ("M", "B", "K_free", "gamma", "delta_x_e_m"),
     "ik": ("kappa_m", "lambda_max_m", "k1", "mu"),
-    "sensor": ("noise_std_N", "bias", "seed", "rated_force_N", "cutoff_hz"),
+    "sensor": ("noise_std_N", "bias", "seed", "rated_force_N", "cutoff_hz", "gravity_compensation"),
     "robot": None,
 }
 OPTIONAL = ("description", "robot")
@@ -472,9 +472,13 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
     if cutoff >= nyquist:
         raise sec.error("cutoff_hz",
                         f"must be below the Nyquist frequency {nyquist:g} Hz of control_period_s")
+    compensation = sec.raw("gravity_compensation") if sec.has("gravity_compensation") else True
+    if not isinstance(compensation, bool):
+        raise sec.error("gravity_compensation", f"expected true or false, got {compensation!r}")
     sensor = {"noise_std_N": sec.num("noise_std_N", low=0.0, strict=False),
               "bias": sec.vec("bias", 6, "Fx, Fy, Fz, Tx, Ty, Tz"), "seed": seed,
-              "rated_force_N": sec.num("rated_force_N", low=0.0), "cutoff_hz": cutoff}
+              "rated_force_N": sec.num("rated_force_N", low=0.0), "cutoff_hz": cutoff,
+              "gravity_compensation": compensation}
 
     scenario = Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
                         force, classical, avic, ik, sensor, robot, path, raw)
@@ -516,10 +520,13 @@ def _validate_robot(path: Path, data: dict) -> tuple[dict, int]:
             if isinstance(value, list) and len(value) != n:
                 raise ScenarioError(f"{path}: robot.{section}.{key}: expected {n} values "
                                     f"(one per joint of the {n}R arm), got {len(value)}")
-    if "gravity_m_s2" in robot:
-        gravity = np.asarray(robot["gravity_m_s2"], dtype=float)
-        if gravity.shape != (2,) or not np.all(np.isfinite(gravity)):
-            raise ScenarioError(f"{path}: robot.gravity_m_s2: expected an in-plane [gx, gy]")
+    gravity = np.asarray(robot.get("gravity_m_s2", ()), dtype=float)
+    if gravity.shape != (2,) or not np.all(np.isfinite(gravity)):
+        raise ScenarioError(f"{path}: robot.gravity_m_s2: expected an in-plane [gx, gy]")
+    sec = _Section(path, robot.setdefault("tool", {"mass_kg": 0.0, "com_m": [0.0, 0.0]}), "robot.tool",
+                   ("mass_kg", "com_m"))
+    robot["tool"] = {"mass_kg": sec.num("mass_kg", low=0.0, strict=False),
+                     "com_m": sec.vec("com_m", 2, "x, y in ft_sensor")}
     return robot, n
 
 

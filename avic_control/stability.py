@@ -14,8 +14,10 @@ gamma enters the map affinely (psi_k = psi_{k-1} + gamma (f_d - f_e)_{k-1} / b),
 stiffness needs one linearisation per axis and the limit is found by bisection on
 eigenvalues alone. The analysis holds the contact point still, zeroes Coulomb friction (not
 differentiable at rest; dropping it removes damping, so the result is conservative) and sensor
-noise, and uses plain DLS (the normalised null-space step of eq. 11 is not differentiable at
-its optimum). Eigenvalues at 1 that gamma does not move (the free tangential impedance axis,
+noise and the tool's weight (uncompensated, a constant force in base_link: it moves the
+equilibrium, which the free tangential axis then never reaches, not the linear dynamics), and
+uses plain DLS (the normalised null-space step of eq. 11 is not differentiable at its
+optimum). Eigenvalues at 1 that gamma does not move (the free tangential impedance axis,
 the IK self-motion) are marginal integrators and count as stable.
 """
 from __future__ import annotations
@@ -122,9 +124,10 @@ def ideal_servo_model(scenario: Scenario, k_e: float, M=None, B=None) -> AxisMod
 # --- full loop -------------------------------------------------------------------------------
 
 def _analysis_scenario(scenario: Scenario) -> Scenario:
-    """Contact point held still, no sensor noise, no Coulomb friction, plain DLS."""
+    """Contact point held still, no sensor noise, no Coulomb friction, no tool weight, plain DLS."""
     robot = copy.deepcopy(scenario.robot)
     robot["friction"]["coulomb_Nm"] = [0.0] * len(robot["friction"]["coulomb_Nm"])
+    robot["tool"]["mass_kg"] = 0.0
     return dataclasses.replace(
         scenario,
         trajectory={**scenario.trajectory, "velocity_m_s": [0.0, 0.0]},

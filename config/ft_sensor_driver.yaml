@@ -1,8 +1,8 @@
-# ft_sensor_driver: raw F/T samples -> /wrench (tare, saturation/dropout checks, base frame, low-pass).
+# ft_sensor_driver: raw F/T samples -> /wrench (tare, tool gravity compensation, saturation/dropout checks, base frame, low-pass).
 ft_sensor_driver:
   ros__parameters:
     use_sim_time: true
-    scenario: flat             # the sensor section gives cutoff_hz and rated_force_N
+    scenario: flat             # the sensor section gives cutoff_hz, rated_force_N and gravity_compensation; robot.tool the tool
     stop_after_s: 0.0
     backend: sim               # sim: /ft_sensor/raw from plant_sim
     tare_samples: 50

@@ -7,6 +7,12 @@ arm:
   # com_m and inertia_kg_m2 are optional: thin rods by default (L/2 and m L^2 / 12).
   joint_limits_rad: [[-2.8, 2.8], [-2.8, 2.8], [-2.8, 2.8]]
 gravity_m_s2: [0.0, -9.81]              # vertical plane (the paper does not say; docs/conventions.md)
+# The tool mounted after the wrist F/T sensor (the paper names none): its weight is in every raw
+# F/T sample (avic_control/tool_load.py). com_m is in ft_sensor, x along the last link. The arm's
+# dynamics take the tool as part of link 3's mass (assumption); only the sensor sees it apart.
+tool:
+  mass_kg: 0.0
+  com_m: [0.0, 0.0]
 # Joint-side friction of motor + gearhead (the paper gives none). A DCX 35 L draws a no-load
 # current of the order of 0.1 A, i.e. ~3 mN m at the rotor, ~0.1 N m through a 60:1, 70 %
 # gearhead; split here into a Coulomb part and a viscous part of the same order at 5 rad/s.

@@ -84,7 +84,7 @@ def test_tare_removes_the_bias():
     sensor = FtSensorModel(0.02, bias, seed=3, rated_force_N=660.0)
     proc = processor()
     unloaded = np.array([sensor.measure([0.0, 0.0], 1.7) for _ in range(400)])
-    estimate = proc.tare(unloaded)
+    estimate = proc.tare(unloaded, np.full(400, 1.7))
     np.testing.assert_allclose(estimate, bias, atol=4 * 0.02 / math.sqrt(400))
     np.testing.assert_allclose(proc.bias, estimate)
     f_tool = np.array([-20.0, 0.0])
@@ -97,9 +97,9 @@ def test_tare_removes_the_bias():
 
 def test_tare_needs_n_by_6_finite_samples():
     with pytest.raises(ValueError, match=r"\(N, 6\)"):
-        processor().tare(np.zeros((10, 3)))
+        processor().tare(np.zeros((10, 3)), np.zeros(10))
     with pytest.raises(ValueError, match="finite"):
-        processor().tare(np.full((2, 6), np.nan))
+        processor().tare(np.full((2, 6), np.nan), np.zeros(2))
 
 
 def test_saturation_flag_at_98_percent_of_the_rated_force():

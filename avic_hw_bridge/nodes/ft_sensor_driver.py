@@ -6,9 +6,12 @@ plant_sim (ft_sources.sim); `netft` streams from an ATI Net F/T, RDT over UDP
 (ft_sources.netft). The sensor frame turns with the last link, so each raw sample is paired
 with the /joint_states of the same stamp for the tool angle, and the /wrench is stamped like
 it: every message of a step keeps the step's stamp. The processing is
-avic_control.ft_processing.WrenchProcessor, the object the batch simulator runs. ~/tare
-(std_srvs/Trigger) takes the mean of the last `tare_samples` raw samples as the bias;
-~/reset_tare clears it. Saturation and dropouts go to /diagnostics.
+avic_control.ft_processing.WrenchProcessor, the object the batch simulator runs; it removes
+the weight of the tool (the scenario's robot.tool: mass, centre of mass in ft_sensor) at each
+sample's tool angle when sensor.gravity_compensation is true. ~/tare (std_srvs/Trigger) takes
+the mean of the last `tare_samples` raw samples, each less the tool's weight at its own pose,
+as the bias (out of contact), so a later pose does not bring the weight back; ~/reset_tare
+clears it. Saturation and dropouts go to /diagnostics.
 
 A source with its own stream (netft) steps on /joint_states: a step it has no fresh record
 for, or one with a latched fault (a dropout longer than `fault_after_s`, a non-zero sensor
@@ -100,7 +103,7 @@ class FtSensorDriver(AvicNode):
             self.source.put(ns, raw)
 
     def process(self, ns: int, raw: np.ndarray) -> None:
-        self.recent.append(raw)
+        self.recent.append((raw, self.angles[ns]))
         w = self.processor.process(seconds(ns), raw, self.angles[ns])
         st = self.processor.status
         for flag in self.flags:
@@ -112,7 +115,8 @@ class FtSensorDriver(AvicNode):
 
     def on_tare(self, request, response):
         try:
-            bias = self.processor.tare(np.array(self.recent))
+            bias = self.processor.tare(np.array([raw for raw, _ in self.recent]).reshape(-1, 6),
+                                       [phi for _, phi in self.recent])
         except ValueError as exc:
             response.success, response.message = False, str(exc)
             return response

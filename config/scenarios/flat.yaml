@@ -55,3 +55,4 @@ sensor:
   seed: 1                   # noise seed: batch and ROS runs of this scenario see the same noise
   rated_force_N: 660.0      # rated range assumption (ATI Mini45-class): well above the 20 N f_d and the paper's 62 N overshoot
   cutoff_hz: 200.0          # Butterworth low-pass: well above the impedance bandwidth (~1-10 Hz), below Nyquist (500 Hz)
+  gravity_compensation: true  # remove the expected weight of robot.tool from each sample (avic_control/tool_load.py)
