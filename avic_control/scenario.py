@@ -27,7 +27,7 @@ SCHEMA: dict[str, tuple[str, ...] | None] = {
     "duration_s": None,
     "control_period_s": None,
     "surface": ("profile", "origin_m", "normal", "s_start_m", "s_end_m", "depth_m", "height_m"),
-    "stiffness": ("times_s", "k_e_N_m"),
+    "stiffness": ("times_s", "k_e_N_m", "transition_s"),
     "trajectory": ("start_m", "velocity_m_s", "q_seed_rad"),
     "force": ("desired_N", "contact_threshold_N"),
     "classical": ("M", "B", "K", "k_e_nominal"),
@@ -558,4 +558,11 @@ def _validate_stiffness(sec: _Section) -> StiffnessSchedule:
     k_e = sec.vec("k_e_N_m", times.size, "one stiffness per switch time", low=0.0)
     if times.size == 0 or times[0] != 0 or np.any(np.diff(times) <= 0):
         raise sec.error("times_s", f"must start at 0 and increase strictly, got {times.tolist()}")
-    return StiffnessSchedule(times, k_e)
+    transitions = 0.0   # optional: the paper's changes are steps
+    if sec.has("transition_s"):
+        transitions = (sec.num("transition_s", low=0.0, strict=False) if _is_number(sec.raw("transition_s"))
+                       else sec.vec("transition_s", times.size - 1, "one per stiffness change", low=0.0, strict=False))
+    try:
+        return StiffnessSchedule(times, k_e, transitions)
+    except ValueError as exc:
+        raise sec.error("transition_s", str(exc)) from None

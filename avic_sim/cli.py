@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -13,7 +14,7 @@ from avic_control.ros.env import ros_environment
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides
 from avic_control.stability import analyse
 from avic_sim import strict_json
-from avic_sim.compare import compare, table1_check
+from avic_sim.compare import TRANSITIONS_S, compare, table1_check
 from avic_sim.figures import compare_figure
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.recover import recover
@@ -39,6 +40,17 @@ def _overrides(args) -> dict:
     if getattr(args, "xi", None) is not None:
         out["control_period_s"] = args.xi
     return out
+
+
+def _transition_list(text: str) -> tuple:
+    """--transitions: comma-separated finite times >= 0 (s); '' for none."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected times in s separated by commas, got {text!r}") from None
+    if not all(math.isfinite(v) and v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"transition times must be finite and >= 0 s, got {text!r}")
+    return values
 
 
 def _load(args):
@@ -154,7 +166,7 @@ def cmd_tune_pid(args) -> int:
 
 def cmd_compare(args) -> int:
     sc = _load(args)
-    res = compare(sc, progress=False if args.json else None)
+    res = compare(sc, progress=False if args.json else None, transitions_s=args.transitions)
     res["table1"]["rows"] = table1_check(build_arm(sc))
     if args.json:
         _print_json(res)
@@ -184,6 +196,13 @@ def cmd_compare(args) -> int:
     idx_ok = sum(r["index_in_band"] for r in res["table1"]["rows"])
     total = len(res["table1"]["rows"])
     print(f"  positions consistent with the printed angles: {pos_ok}/{total}; indices: {idx_ok}/{total}")
+    if res["transition_study"]:
+        print("overshoot per stiffness change with the change ramped over T (0: the paper's step), DLS:")
+        print("  T s     classical N          AVIC N               reduction %")
+        for row in res["transition_study"]:
+            print(f"  {row['transition_s']:<6g}  " + "  ".join(
+                ", ".join(f"{v:7.3f}" for v in row[key]).ljust(19) for key in ("classical_N", "avic_N"))
+                + "  " + ", ".join(f"{v:6.2f}" for v in row["reduction_pct"]))
     return 0
 
 
@@ -405,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("compare", help="classical vs AVIC, DLS vs DLS+SA, Table 1 - beside the paper's numbers")
     scenario_opts(c, optional=True)
+    c.add_argument("--transitions", type=_transition_list, default=TRANSITIONS_S, metavar="T,T,...",
+                   help="also compare the overshoot with every stiffness change ramped over each of these times, s "
+                        f"(default {','.join(map(str, TRANSITIONS_S))}; '' for none)")
     c.set_defaults(func=cmd_compare)
 
     a = sub.add_parser(

@@ -1,10 +1,18 @@
-"""The paper's headline claims recomputed: overshoot reduction, manipulability gain, Table 1."""
+"""The paper's headline claims recomputed: overshoot reduction, manipulability gain, Table 1.
+
+The paper's stiffness changes are steps, under which the overshoot reduction does not
+reproduce (README "Results"); `transition_study` repeats the classical/AVIC comparison with
+each change ramped over a transition time instead, to find where, if anywhere, it does.
+"""
 from __future__ import annotations
 
+import copy
+import dataclasses
 import itertools
 
 import numpy as np
 
+from avic_control.plant.environment import StiffnessSchedule
 from avic_control.robot_model import PlanarArm
 from avic_control.scenario import Scenario
 from avic_sim import paper
@@ -50,7 +58,32 @@ def reduction_pct(reference: float, value: float) -> float:
     return float((reference - value) / reference * 100) if reference else float("nan")
 
 
-def compare(scenario: Scenario, progress: bool | None = None) -> dict:
+TRANSITIONS_S = (0.0, 0.05, 0.2, 0.5, 1.0)
+"""The transition times `avic compare` tries beside the step (s)."""
+
+
+def with_transition(scenario: Scenario, transition_s: float) -> Scenario:
+    """The scenario with every stiffness change ramped over transition_s (0: a step)."""
+    raw = copy.deepcopy(scenario.raw)
+    raw["stiffness"]["transition_s"] = float(transition_s)
+    st = scenario.stiffness
+    return dataclasses.replace(scenario, stiffness=StiffnessSchedule(st.times_s, st.k_e, transition_s), raw=raw)
+
+
+def transition_study(scenario: Scenario, transitions_s=TRANSITIONS_S, ik: str = "dls",
+                     progress: bool | None = None) -> list:
+    """Per transition time: classical and AVIC overshoot after each change (N) and AVIC's reduction (%)."""
+    rows = []
+    for transition in transitions_s:
+        sc = with_transition(scenario, transition)
+        cl, av = (run_metrics(run(sc, ctrl, ik, progress=progress))["force"]["overshoot_N"]
+                  for ctrl in ("classical", "avic"))
+        rows.append({"transition_s": float(transition), "classical_N": cl, "avic_N": av,
+                     "reduction_pct": [reduction_pct(c, a) for c, a in zip(cl, av)]})
+    return rows
+
+
+def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRANSITIONS_S) -> dict:
     """Classical vs AVIC (same IK) and DLS vs DLS+SA (AVIC), with the paper's numbers beside."""
     runs = {}
     for ctrl, ik in (("classical", "dls"), ("avic", "dls"), ("avic", "dls-sa")):
@@ -71,4 +104,5 @@ def compare(scenario: Scenario, progress: bool | None = None) -> dict:
             "matches_paper": bool(abs(gain - paper.MANIPULABILITY_GAIN_PCT) < 1.0),
         },
         "table1": {"gain_from_printed_indices": table1_gain_pct()},
+        "transition_study": transition_study(scenario, transitions_s, progress=progress) if transitions_s else [],
     }

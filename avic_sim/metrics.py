@@ -3,8 +3,9 @@
 All force metrics use the force the controller acted on (the F/T driver's output, /wrench),
 projected on the surface's inward normal: f_n = f_e . n with f_e = -f_tool, and the error
 f_n - |f_d|.
-- force.overshoot_N[i]: peak |f_n - f_d| in the window [t_s, t_s + window) after the i-th
-  stiffness switch (window = min(overshoot_window_s, time to the next switch)).
+- force.overshoot_N[i]: peak |f_n - f_d| in the window [t_s, t_s + T + window) after the i-th
+  stiffness switch at t_s, with T its transition time (0: a step) and window
+  overshoot_window_s, cut at the next switch.
 - force.steady_state_error_N[i]: mean of f_n - f_d over the last `settle_window_s` before
   each switch and before the end of the run (one more entry than switches).
 - force.rms_error_N: RMS of f_n - f_d after the initial contact transient (t >= skip_s).
@@ -28,6 +29,7 @@ class MetricsContext:
     path_velocity: np.ndarray
     switch_times: tuple
     contact_threshold: float
+    transition_times: tuple = ()   # one per switch (s); missing ones: 0, a step
     skip_s: float = 0.5
     overshoot_window_s: float = 0.5
     settle_window_s: float = 0.2
@@ -48,7 +50,8 @@ def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> d
     for i, ts in enumerate(ctx.switch_times):
         if ts > end:
             break
-        stop = min(ts + ctx.overshoot_window_s, bounds[i + 1])
+        ramp = ctx.transition_times[i] if i < len(ctx.transition_times) else 0.0
+        stop = min(ts + ramp + ctx.overshoot_window_s, bounds[i + 1])
         win = (t >= ts) & (t < stop)
         overshoot.append(float(np.max(np.abs(err[win]))) if win.any() else float("nan"))
     for ts in [s for s in ctx.switch_times if s <= end] + [bounds[-1]]:

@@ -25,6 +25,7 @@ def metrics_context(scenario: Scenario) -> MetricsContext:
         path_start=np.asarray(tr["start_m"], dtype=float),
         path_velocity=np.asarray(tr["velocity_m_s"], dtype=float),
         switch_times=tuple(float(s) for s in scenario.stiffness_times[1:]),
+        transition_times=scenario.stiffness.transitions_s,
         contact_threshold=scenario.force["contact_threshold_N"],
     )
 

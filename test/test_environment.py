@@ -125,3 +125,16 @@ def test_surface_validation(args, match):
 def test_feature_validation(profile, feature, match):
     with pytest.raises(ValueError, match=match):
         wall(profile, **feature)
+
+
+def test_a_stiffness_change_may_ramp_over_its_transition_time():
+    ramped = StiffnessSchedule([0.0, 3.5, 7.0], [10000.0, 8000.0, 6000.0], transitions_s=[0.5, 1.0])
+    for t, k_e in ((3.4999, 10000.0), (3.5, 10000.0), (3.75, 9000.0), (3.875, 8500.0), (4.0, 8000.0),
+                   (6.9, 8000.0), (7.0, 8000.0), (7.25, 7500.0), (8.0, 6000.0), (20.0, 6000.0)):
+        assert ramped(t) == pytest.approx(k_e, rel=1e-12), t
+    assert StiffnessSchedule([0.0, 3.5], [10000.0, 8000.0], transitions_s=0.2).transitions_s == (0.2,)
+    assert FLAT_SCHEDULE.transitions_s == (0.0, 0.0)          # the paper's steps
+    for transitions, match in (([0.5], "one transition time per stiffness change"), ([-0.1, 0.0], ">= 0"),
+                               ([4.0, 0.0], "must end by the next switch")):
+        with pytest.raises(ValueError, match=match):
+            StiffnessSchedule([0.0, 3.5, 7.0], [10000.0, 8000.0, 6000.0], transitions_s=transitions)

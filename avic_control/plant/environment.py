@@ -1,4 +1,4 @@
-"""Environment of sec. 4: a spring surface (Fig. 1/3) with a piecewise-constant stiffness k_e(t).
+"""Environment of sec. 4: a spring surface (Fig. 1/3) with a stepwise stiffness k_e(t).
 
 Contact model (docs/conventions.md): penetration d = (p - origin) . n - offset(s) with n the
 inward unit normal (into the material), s = (p - origin) . t the tangential coordinate and
@@ -6,7 +6,8 @@ t = (-n_y, n_x); the tool exerts f_e = k_e(t) max(d, 0) n (eq. 37's sign) and th
 environment pushes back on it with f_tool = -f_e. The contact law runs at every physics
 substep, inside the plant's compiled loop: the kernels below (`stiffness_at`, `penetration`,
 `contact_force`) are its one definition, called by these classes and by the plant alike, on
-the arrays `StiffnessSchedule.arrays` and `Surface.geometry`.
+the arrays `StiffnessSchedule.arrays` and `Surface.geometry`. The paper's stiffness changes are
+steps; a change may also take a transition time, over which k_e ramps linearly (0: the step).
 """
 from __future__ import annotations
 
@@ -30,11 +31,14 @@ OX, OY, NX, NY, S_START, S_END, STEP = range(7)
 
 
 @kernel
-def stiffness_at(times, k_e, t):
-    """k_e[i] for the last times[i] <= t (times increasing, times[0] = 0); k_e[0] for t < 0."""
+def stiffness_at(times, k_e, ramps, t):
+    """k_e[i] for the last times[i] <= t (times increasing, times[0] = 0; k_e[0] for t < 0),
+    reached linearly from k_e[i-1] over [times[i], times[i] + ramps[i]) when ramps[i] > 0."""
     i = 0
     while i + 1 < times.size and times[i + 1] <= t:
         i += 1
+    if i > 0 and t < times[i] + ramps[i]:
+        return k_e[i - 1] + (k_e[i] - k_e[i - 1]) * ((t - times[i]) / ramps[i])
     return k_e[i]
 
 
@@ -50,23 +54,25 @@ def penetration(geometry, px, py):
 
 
 @kernel
-def contact_force(geometry, times, k_e, t, px, py):
+def contact_force(geometry, times, k_e, ramps, t, px, py):
     """f_tool = -k_e(t) max(d, 0) n (N, base frame) at tool position p, as a pair (f_x, f_y)."""
     d = penetration(geometry, px, py)
     if d <= 0.0:
         return 0.0, 0.0
-    f = stiffness_at(times, k_e, t) * d
+    f = stiffness_at(times, k_e, ramps, t) * d
     return f * -geometry[NX], f * -geometry[NY]
 
 
 class StiffnessSchedule:
-    """Piecewise-constant k_e(t) (N/m): k_e[i] on times_s[i] <= t < times_s[i+1].
+    """Stepwise k_e(t) (N/m): k_e[i] on times_s[i] <= t < times_s[i+1].
 
     The paper's schedules (sec. 4.1-4.4) switch at 3.5/7 s or 4/6 s; the last value holds to
-    the end of the run, and t < 0 gets the first value.
+    the end of the run, and t < 0 gets the first value. transitions_s (one per change, i.e.
+    per switch time after the first; a number for all; default 0): the change at times_s[i]
+    ramps linearly over transitions_s[i-1], which must end before the next switch.
     """
 
-    def __init__(self, times_s, k_e):
+    def __init__(self, times_s, k_e, transitions_s=0.0):
         times = [float(v) for v in times_s]
         values = [float(v) for v in k_e]
         if not times or len(times) != len(values):
@@ -78,9 +84,19 @@ class StiffnessSchedule:
             raise ValueError(f"switch times must be strictly increasing, got {times}")
         if not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"stiffness must be finite and > 0 N/m, got {values}")
+        ramps = ([float(transitions_s)] * (len(times) - 1) if np.ndim(transitions_s) == 0
+                 else [float(v) for v in transitions_s])
+        if len(ramps) != len(times) - 1:
+            raise ValueError(f"need one transition time per stiffness change ({len(times) - 1}), got {len(ramps)}")
+        if not all(math.isfinite(r) and r >= 0 for r in ramps):
+            raise ValueError(f"transition times must be finite and >= 0 s, got {ramps}")
+        late = [r for r, a, b in zip(ramps, times[1:], times[2:]) if a + r > b]
+        if late:
+            raise ValueError(f"a transition must end by the next switch, got {ramps} for switches at {times[1:]}")
         self.times_s = tuple(times)
         self.k_e = tuple(values)
-        self.arrays = (np.array(times), np.array(values))  # for the kernels
+        self.transitions_s = tuple(ramps)
+        self.arrays = (np.array(times), np.array(values), np.array([0.0, *ramps]))  # for the kernels
 
     @property
     def switch_times(self) -> tuple[float, ...]:
@@ -91,7 +107,8 @@ class StiffnessSchedule:
         return float(stiffness_at(*self.arrays, float(t)))
 
     def __repr__(self) -> str:
-        return f"StiffnessSchedule(times_s={list(self.times_s)}, k_e={list(self.k_e)})"
+        return (f"StiffnessSchedule(times_s={list(self.times_s)}, k_e={list(self.k_e)}, "
+                f"transitions_s={list(self.transitions_s)})")
 
 
 class Surface:
@@ -161,8 +178,8 @@ class Environment:
         self.schedule = schedule
 
     @property
-    def contact_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(geometry, times, k_e): the arguments of `contact_force`, which the plant's compiled
+    def contact_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(geometry, times, k_e, ramps): the arguments of `contact_force`, which the plant's compiled
         substep loop evaluates itself instead of calling force_on_tool."""
         return (self.surface.geometry, *self.schedule.arrays)
 

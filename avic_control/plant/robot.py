@@ -48,7 +48,7 @@ def integrate(state, voltage, q_cmd, qd_cmd, t0, h, k_first, k_last, servo, elec
     servo: PidServo.kernel_args; elec = (tau_v, tau_qd, tau_i, i_v, i_qd, i_i), the exact
     armature step as [tau_mean; i_next] = (tau_v, i_v) V + (tau_qd, i_qd) qd + (tau_i, i_i) i
     per joint; dynamics: tuple(DynamicsConstants); extra: reflected rotor inertia; contact:
-    (geometry, times, k_e) of environment.contact_force, used if use_contact, else the force
+    (geometry, times, k_e, ramps) of environment.contact_force, used if use_contact, else the force
     on the tool is f_tool = (fx, fy) throughout; work: (n + 10, n) buffer. Each substep: PID ->
     voltage, exact current step (mean current -> torque), contact force at fk(q), eq. 13,
     then symplectic Euler qd += h qdd, q += h qd. Returns 0, or k + 1 if H was not positive
@@ -74,7 +74,7 @@ def integrate(state, voltage, q_cmd, qd_cmd, t0, h, k_first, k_last, servo, elec
             for j in range(n):
                 px += c[j] * lengths[j]
                 py += s[j] * lengths[j]
-            fx, fy = contact_force(contact[0], contact[1], contact[2], t0 + k * h, px, py)
+            fx, fy = contact_force(contact[0], contact[1], contact[2], contact[3], t0 + k * h, px, py)
         if not accelerations(phi, c, s, qd, tau, fx, fy, extra, dynamics, work[10:], work[6:10], qdd):
             return k + 1
         for j in range(n):
@@ -147,7 +147,7 @@ class Plant:
         self._elec = (kt * mv, kt * mq, kt * mi, iv, iq, ii)
         contact = getattr(environment, "contact_model", None)
         self._use_contact = contact is not None
-        self._contact = contact if contact is not None else (np.zeros(7), np.zeros(1), np.ones(1))
+        self._contact = contact if contact is not None else (np.zeros(7), np.zeros(1), np.ones(1), np.zeros(1))
         self._work = np.zeros((n + 10, n))
         self._zero_rate = np.zeros(n)
         # integrate's constant arguments (the models' parameters are fixed once built).
