@@ -25,7 +25,7 @@
   <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-msgpack</exec_depend>
-  <!-- No rosdep keys: canopen, mcap, mcap-ros2-support come from pip (requirements.txt). -->
+  <!-- No rosdep keys: canopen, mcap, mcap-ros2-support, dask[distributed], pyarrow come from pip (requirements.txt). -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -23,6 +23,8 @@ INSTALL_REQUIRES = [
     "msgpack>=1.0",
     "mcap>=1.2",
     "mcap-ros2-support>=0.5",
+    "dask[distributed]>=2024.8",
+    "pyarrow>=15",
 ]
 
 setup(

@@ -15,7 +15,7 @@ from avic_control.scenario import build_arm, config_dir, list_scenarios, load_sc
 from avic_control.stability import analyse
 from avic_sim import strict_json
 from avic_sim.compare import TRANSITIONS_S, compare, table1_check
-from avic_sim.figures import compare_figure
+from avic_sim.figures import compare_figure, sweep_figures
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
@@ -204,6 +204,37 @@ def cmd_compare(args) -> int:
                 ", ".join(f"{v:7.3f}" for v in row[key]).ljust(19) for key in ("classical_N", "avic_N"))
                 + "  " + ", ".join(f"{v:6.2f}" for v in row["reduction_pct"]))
     return 0
+
+
+# --- sweep -----------------------------------------------------------------------------------
+
+def cmd_sweep(args) -> int:
+    from avic_sim.sweep import Sweep, SweepError, execute, parse_axis
+
+    try:
+        axes = tuple(parse_axis(text) for text in args.grid)
+        sweep = Sweep(args.scenario, axes, args.controller, args.ik, parse_overrides(args.set or []))
+        out = Path(args.out)
+        rows = execute(sweep, out, scheduler=args.scheduler, workers=args.workers, only_stable=args.only_stable,
+                       progress=False if args.json else None)
+    except SweepError as exc:
+        print(f"avic sweep: error: {exc}", file=sys.stderr)
+        return 2
+    figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
+    failed = [r for r in rows if r.get("status") != "ok"]
+    summary = {"points": len(rows), "failed": len(failed), "unstable": sum(r.get("stable") is False for r in rows),
+               "table": str(out / "sweep.parquet"), "csv": str(out / "sweep.csv"),
+               "figures": [str(p) for p in figures]}
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{summary['points']} points ({summary['unstable']} with an unstable gamma, {summary['failed']} failed) "
+              f"in {summary['table']} and {summary['csv']}")
+        for path in figures:
+            print(f"  figure {path}")
+        for r in failed[:5]:
+            print(f"  {r['point']}: {r['status']}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 # --- analyze, recover (MCAP recordings) ------------------------------------------------------
@@ -428,6 +459,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also compare the overshoot with every stiffness change ramped over each of these times, s "
                         f"(default {','.join(map(str, TRANSITIONS_S))}; '' for none)")
     c.set_defaults(func=cmd_compare)
+
+    w = sub.add_parser("sweep", help="batch runs over a grid of scenario keys (Dask), into a resumable table",
+                       description="Batch runs over the product of the --grid axes, on a local Dask cluster "
+                                   "(one worker per core) or --scheduler; DIR/sweep.parquet and sweep.csv hold a "
+                                   "row per point (its values, metrics, gamma stability, status), rewritten after "
+                                   "each point: a second run with the same arguments resumes. Figures: each "
+                                   "metric over one axis, or a heatmap per metric over two.")
+    w.add_argument("scenario", help="scenario name or YAML file")
+    w.add_argument("--grid", action="append", required=True, metavar="KEY=START:STOP:N|KEY=V1,V2,...",
+                   help="an axis: a dotted scenario key (or gamma, B, M, transition_s) over N values from START "
+                        "to STOP, or over the listed values (repeatable)")
+    w.add_argument("--controller", choices=("avic", "classical"), default="avic")
+    w.add_argument("--ik", choices=("dls", "dls-sa"), default="dls")
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="a scenario override for every point")
+    w.add_argument("--out", required=True, metavar="DIR", help="where the table and the figures go")
+    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler (default: a local "
+                   "cluster on 127.0.0.1)")
+    w.add_argument("--workers", type=int, metavar="N", help="local cluster size (default: one per core)")
+    w.add_argument("--only-stable", action="store_true", help="refuse a grid with a gamma the loop check finds "
+                   "unstable (default: run them too, marked)")
+    w.add_argument("--json", action="store_true", help="a summary on stdout, no progress bar")
+    w.set_defaults(func=cmd_sweep)
 
     a = sub.add_parser(
         "analyze", help="metrics, figures and a report of a recorded run (MCAP)",

@@ -1,8 +1,9 @@
-"""PNG figures of a run, like the paper's Figs. 6-10 (matplotlib, Agg backend)."""
+"""PNG figures of a run, like the paper's Figs. 6-10, and of a sweep (matplotlib, Agg backend)."""
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 
 
 def _plt():
@@ -111,3 +112,76 @@ def compare_figure(runs: dict, out_path: Path, switch_times=()) -> Path:
     fig.savefig(out_path, dpi=110)
     plt.close(fig)
     return out_path
+
+
+SWEEP_METRICS = ("force.rms_error_N", "force.overshoot_N", "position.rms_error_m", "manipulability.mean",
+                 "contact_lost_fraction")
+"""What a sweep figure shows (force.overshoot_N: the largest over the stiffness changes)."""
+
+
+def _sweep_value(row: dict, metric: str) -> float:
+    if metric == "force.overshoot_N":
+        values = [v for k, v in row.items() if k.startswith("force.overshoot_N.") and v is not None]
+        return max(values) if values else float("nan")
+    value = row.get(metric)
+    return float("nan") if value is None else float(value)
+
+
+def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
+    """Each metric over one axis (line plots, one PNG) or two (a heatmap per metric); points
+    gamma-unstable by stability.check_gamma are marked x, failed ones are blank. None for more
+    axes. axes: (key, values) in grid order."""
+    if not 1 <= len(axes) <= 2:
+        return []
+    plt = _plt()
+    out_dir = Path(out_dir)
+    by_point = {tuple(repr(r.get(key)) for key, _ in axes): r for r in rows}
+    labels = [[f"{v:.4g}" if isinstance(v, float) else str(v) for v in values] for _, values in axes]
+    written = []
+    if len(axes) == 1:
+        (key, values), = axes
+        fig, axs = plt.subplots(len(SWEEP_METRICS), 1, figsize=(6.5, 1.9 * len(SWEEP_METRICS)), sharex=True)
+        x = np.arange(len(values))
+        for ax, metric in zip(axs, SWEEP_METRICS):
+            cells = [by_point.get((repr(v),), {}) for v in values]
+            y = np.array([_sweep_value(c, metric) if c.get("status") == "ok" else np.nan for c in cells])
+            ax.plot(x, y, "o-", ms=3, lw=1.0)
+            bad = [i for i, c in enumerate(cells) if c.get("stable") is False]
+            ax.plot(x[bad], y[bad], "x", color="tab:red", ms=7, label="gamma unstable (eq. 51 loop check)")
+            ax.set_ylabel(metric, fontsize=7)
+            if bad:
+                ax.legend(fontsize=7)
+        axs[-1].set_xticks(x, labels[0], rotation=60, fontsize=7)
+        axs[-1].set_xlabel(key)
+        fig.tight_layout()
+        path = out_dir / "sweep.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return [path]
+    (key0, values0), (key1, values1) = axes
+    for metric in SWEEP_METRICS:
+        grid = np.full((len(values0), len(values1)), np.nan)
+        unstable = []
+        for i, v0 in enumerate(values0):
+            for j, v1 in enumerate(values1):
+                cell = by_point.get((repr(v0), repr(v1)), {})
+                if cell.get("status") == "ok":
+                    grid[i, j] = _sweep_value(cell, metric)
+                if cell.get("stable") is False:
+                    unstable.append((j, i))
+        fig, ax = plt.subplots(figsize=(6.5, 5))
+        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        fig.colorbar(image, ax=ax, label=metric)
+        if unstable:
+            ax.plot(*zip(*unstable), "x", color="tab:red", ms=6, label="gamma unstable (loop check)")
+            ax.legend(fontsize=7, loc="upper right")
+        ax.set_xticks(range(len(values1)), labels[1], rotation=60, fontsize=7)
+        ax.set_yticks(range(len(values0)), labels[0], fontsize=7)
+        ax.set_xlabel(key1)
+        ax.set_ylabel(key0)
+        fig.tight_layout()
+        path = out_dir / f"sweep_{metric.replace('.', '_')}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written

@@ -31,13 +31,15 @@ def metrics_context(scenario: Scenario) -> MetricsContext:
 
 
 def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration: float | None = None,
-        progress: bool | None = None, loop: ClosedLoop | None = None) -> RunLog:
+        progress: bool | None = None, loop: ClosedLoop | None = None, check_stability: bool = True) -> RunLog:
     """Run the closed loop for `duration` s (Scenario.run_duration: None or 0 the scenario's,
     at most its max_duration_s); progress bar on stderr. The log's columns are allocated up
-    front, a fixed number of bytes a step (324 for a 3R arm)."""
+    front, a fixed number of bytes a step (324 for a 3R arm). An AVIC gamma that
+    stability.check_gamma finds unstable is refused unless check_stability is False (a sweep
+    runs it to map the outcome)."""
     steps = scenario.steps(duration)
     loop = ClosedLoop(scenario, controller, ik) if loop is None else loop
-    if loop.controller_kind == "avic":
+    if check_stability and loop.controller_kind == "avic":
         check_gamma(scenario, loop.controller.gamma)
     arm = build_arm(scenario)
     env = loop.plant.environment

@@ -12,6 +12,7 @@ NODE_KIT = {"avic_control.ros.node", "avic_control.ros.runtime", "avic_control.r
 LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",
     ("avic_sim.cli", "avic_sim.nodes.replayer"): "rclpy, once `avic replay` has set the ROS environment",
+    ("avic_sim.cli", "avic_sim.sweep"): "dask.distributed and pyarrow (~0.6 s) for `avic sweep` only",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
 }
