@@ -12,8 +12,8 @@ into the same DIR is refused.
 
 Why Dask (dask.distributed): the runs are independent, seconds long and numpy/numba-bound, so
 a pool of worker processes is what they need; distributed gives that on this machine with no
-set-up (an embedded LocalCluster, one single-threaded worker per core, on 127.0.0.1, no
-dashboard), and the same code on a cluster (`--scheduler tcp://HOST:PORT`), with futures
+set-up (an embedded LocalCluster, one single-threaded worker per core, everything on
+127.0.0.1, its dashboard on a free port), and the same code on a cluster (`--scheduler tcp://HOST:PORT`), with futures
 completed in any order for the progress bar.
 """
 from __future__ import annotations
@@ -210,7 +210,7 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
                 raise SweepError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
         else:
             cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address=None)
+                                   host="127.0.0.1", dashboard_address="127.0.0.1:0")
             client = Client(cluster)
         with client:
             futures = [client.submit(run_point, sweep.scenario, sweep.sets or {}, p, sweep.controller, sweep.ik,

@@ -87,11 +87,13 @@ def test_a_real_scheduler_and_two_workers_give_the_local_table(local, tmp_path):
     sweep, out = local
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
-    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard", "--dashboard-address", "127.0.0.1:0"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         procs += [subprocess.Popen([str(DASK), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                                    "--nworkers", "1", "--no-dashboard"],
+                                    "--nworkers", "1", "--no-dashboard",
+                                    "--dashboard-address", "127.0.0.1:0"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
         from dask.distributed import Client
         deadline = time.monotonic() + 60
