@@ -15,7 +15,7 @@ from avic_control.scenario import build_arm, config_dir, list_scenarios, load_sc
 from avic_control.stability import analyse
 from avic_sim import strict_json
 from avic_sim.compare import TRANSITIONS_S, compare, table1_check
-from avic_sim.figures import compare_figure, sweep_figures
+from avic_sim.figures import compare_figure, stability_map_figure, sweep_figures
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
@@ -128,6 +128,8 @@ def cmd_sim(args) -> int:
 # --- stability -------------------------------------------------------------------------------
 
 def cmd_stability(args) -> int:
+    if args.map:
+        return _stability_map(args)
     rep = analyse(_load(args)).to_dict()
     if args.json:
         _print_json(rep)
@@ -141,6 +143,42 @@ def cmd_stability(args) -> int:
     print("  discrete loop, full plant (implemented):  "
           + ", ".join(f"k_e {k} N/m: gamma < {v:.4f}" for k, v in rep["full_loop_limit"].items()))
     print(f"  actual limit over the stiffness range:    gamma < {rep['actual_limit']:.4f}")
+    return 0
+
+
+def _stability_map(args) -> int:
+    from avic_sim.stability_map import stability_map
+    from avic_sim.sweep import SweepError, parse_axis
+
+    try:
+        gammas, bs = parse_axis(f"gamma={args.map_gamma}").values, parse_axis(f"B={args.map_b}").values
+        out = Path(args.out or f"runs/stability-map-{Path(args.scenario).stem}")
+        result = stability_map(args.scenario, gammas, bs, out, _overrides(args), workers=args.workers,
+                               progress=False if args.json else None)
+    except SweepError as exc:
+        print(f"avic stability: error: {exc}", file=sys.stderr)
+        return 2
+    path = stability_map_figure(result, out / "stability_map.png", f"{args.scenario}: measured outcome of each run")
+    if args.json:
+        _print_json({"gammas": result["gammas"], "bs": result["bs"], "figure": str(path),
+                     "outcome": [{"gamma": g, "B": b, "outcome": c} for (g, b), c in result["outcome"].items()],
+                     "bounds": [{"B": b, **v} for b, v in result["bounds"].items()]})
+        return 0
+    print(f"stability map of {args.scenario}: S settled, R ringing (rms force error > 1 N), L contact lost, "
+          "- failed; | eq. 51 bound, # the loop's linear limit")
+    print("  gamma   " + " ".join(f"{b:>6g}" for b in bs) + "   (B, N s/m)")
+    for g in reversed(gammas):
+        cells = []
+        for b in bs:
+            c = {"settled": "S", "ringing": "R", "contact lost": "L"}.get(result["outcome"][(g, b)], "-")
+            bound = result["bounds"][b]
+            mark = "#" if g >= bound["loop"] else " "
+            mark += "|" if g >= bound["paper_eq51"] else " "
+            cells.append(f"{c:>4s}{mark}")
+        print(f"  {g:<7.4g} " + " ".join(cells))
+    print("  limits: " + ", ".join(f"B {b:g}: eq. 51 {v['paper_eq51']:.4f}, loop {v['loop']:.4f}"
+                                   for b, v in result["bounds"].items()))
+    print(f"figure {path}; table {out / 'sweep.parquet'}")
     return 0
 
 
@@ -445,6 +483,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--m", type=float, help="impedance mass M on both axes, kg")
     st.add_argument("--b", type=float, help="impedance damping B on both axes, N s/m")
     st.add_argument("--xi", type=float, help="sampling period xi, s")
+    st.add_argument("--map", action="store_true", help="run the loop over gamma x B (avic sweep) and draw each "
+                    "run's outcome (settled, ringing, contact lost) with eq. 51's bound and the loop's limit")
+    st.add_argument("--map-gamma", default="0.02:0.3:15", metavar="START:STOP:N|V1,V2,...", help="--map: gammas")
+    st.add_argument("--map-b", default="100,180,260,340,420", metavar="START:STOP:N|V1,V2,...", help="--map: B values")
+    st.add_argument("--out", metavar="DIR", help="--map: where the table and the figure go "
+                    "(default runs/stability-map-SCENARIO)")
+    st.add_argument("--workers", type=int, metavar="N", help="--map: local cluster size (default: one per core)")
     st.set_defaults(func=cmd_stability)
 
     t = sub.add_parser("tune-pid", help="tune the joint PID gains by SQP (SLSQP) and write them")

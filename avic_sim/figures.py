@@ -185,3 +185,30 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
         plt.close(fig)
         written.append(path)
     return written
+
+
+MAP_STYLE = {"settled": ("o", "tab:green"), "ringing": ("s", "tab:orange"), "contact lost": ("X", "tab:red")}
+
+
+def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
+    """avic stability --map: each point's measured outcome over (B, gamma), with eq. 51's bound and
+    the implemented loop's linear limit as curves over B (result: stability_map.stability_map)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8.0, 4.8))
+    for label, (marker, color) in MAP_STYLE.items():
+        points = [(b, g) for (g, b), c in result["outcome"].items() if c == label]
+        if points:
+            ax.scatter(*zip(*points), marker=marker, color=color, s=36, label=label, zorder=3)
+    bs = result["bs"]
+    ax.plot(bs, [result["bounds"][b]["paper_eq51"] for b in bs], "k--", lw=1.2, label="paper, eq. 51")
+    ax.plot(bs, [result["bounds"][b]["loop"] for b in bs], "k-", lw=1.2, label="implemented loop, linear limit")
+    ax.set_xlabel("B (N s/m)")
+    ax.set_ylabel("gamma")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path

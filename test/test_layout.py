@@ -13,6 +13,7 @@ LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",
     ("avic_sim.cli", "avic_sim.nodes.replayer"): "rclpy, once `avic replay` has set the ROS environment",
     ("avic_sim.cli", "avic_sim.sweep"): "dask.distributed and pyarrow (~0.6 s) for `avic sweep` only",
+    ("avic_sim.cli", "avic_sim.stability_map"): "the same (it runs a sweep), for `avic stability --map` only",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
 }
