@@ -213,3 +213,41 @@ class PlanarArm:
     def clip_floats(self, q: list[float]) -> list[float]:
         """clip_to_limits on a list of floats."""
         return [min(max(v, lo), hi) for v, (lo, hi) in zip(q, self._limits)]
+
+    def within_limits(self, q: list[float]) -> bool:
+        return all(lo <= v <= hi for v, (lo, hi) in zip(q, self._limits))
+
+    def self_motion(self, p, tool_angle: float) -> list[list[float]]:
+        """3R only: the joint vectors (0, 1 or 2, elbow down and up) that put the tool at p with the
+        last link at tool_angle phi, within the joint limits. The wrist is p - L3 (cos phi, sin phi);
+        the first two links reach it as a 2R arm (law of cosines); q3 = phi - q1 - q2, wrapped."""
+        if self.n != 3:
+            raise ValueError(f"the self-motion is parametrised by the tool angle for a 3R arm, got {self.n}R")
+        l1, l2, l3 = self._lengths
+        wx, wy = float(p[0]) - l3 * math.cos(tool_angle), float(p[1]) - l3 * math.sin(tool_angle)
+        c2 = (wx * wx + wy * wy - l1 * l1 - l2 * l2) / (2 * l1 * l2)
+        if abs(c2) > 1.0:
+            return []
+        out = []
+        for q2 in {math.acos(c2), -math.acos(c2)}:
+            q1 = math.atan2(wy, wx) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+            q1 = math.remainder(q1, 2 * math.pi)
+            q = [q1, q2, math.remainder(tool_angle - q1 - q2, 2 * math.pi)]
+            if self.within_limits(q):
+                out.append(q)
+        return out
+
+    def max_manipulability(self, p, samples: int = 3600) -> tuple[float, list[float]]:
+        """3R only: the largest index w over the self-motion at tool position p, within the joint
+        limits, and its joint vector; (nan, []) if no pose reaches p. The tool angle is scanned
+        at 2 pi / samples, then again at 1/100 of that around the best one."""
+        def best(angles):
+            return max(((self.manipulability(q), q) for a in angles for q in self.self_motion(p, a)),
+                       default=(math.nan, []), key=lambda wq: wq[0])
+
+        step = 2 * math.pi / samples
+        w, q = best(i * step for i in range(samples))
+        if not q:
+            return w, q
+        phi = tool_angle(q)
+        return max((w, q), best(phi + (i - 100) * step / 100 for i in range(201)), key=lambda wq: wq[0])

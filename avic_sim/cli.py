@@ -234,6 +234,12 @@ def cmd_compare(args) -> int:
     idx_ok = sum(r["index_in_band"] for r in res["table1"]["rows"])
     total = len(res["table1"]["rows"])
     print(f"  positions consistent with the printed angles: {pos_ok}/{total}; indices: {idx_ok}/{total}")
+    print("Table 1 against the most the arm can reach over its self-motion (w cm^2; max: at the same tool position):")
+    print("  row (x, y) cm        printed DLS  DLS+SA   max | run (nearest sample) DLS  DLS+SA   max")
+    for r in res["table1"]["reachable"]:
+        print(f"  {r['row']:3d} ({r['printed_xy_cm'][0]:5.1f}, {r['printed_xy_cm'][1]:6.2f})   {r['printed_dls_cm2']:7.2f} "
+              f"{r['printed_dls_sa_cm2']:7.2f} {r['max_at_printed_sa_cm2']:7.2f} | {r['dls_cm2']:7.2f} "
+              f"{r['dls_sa_cm2']:7.2f} {r['max_at_dls_sa_cm2']:7.2f}")
     if res["transition_study"]:
         print("overshoot per stiffness change with the change ramped over T (0: the paper's step), DLS:")
         print("  T s     classical N          AVIC N               reduction %")

@@ -14,7 +14,7 @@ import numpy as np
 
 from avic_control.plant.environment import StiffnessSchedule
 from avic_control.robot_model import PlanarArm
-from avic_control.scenario import Scenario
+from avic_control.scenario import Scenario, build_arm
 from avic_sim import paper
 from avic_sim.simulator import run, run_metrics
 
@@ -44,6 +44,26 @@ def table1_check(arm: PlanarArm) -> list:
                 "printed_index_cm2": float(w_printed), "index_cm2": round(float(w), 3),
                 "index_in_band": bool(ws.min() - 0.005 <= w_printed <= ws.max() + 0.005),
             })
+    return rows
+
+
+def table1_reachable(arm: PlanarArm, logs: dict) -> list:
+    """Per row of Table 1: the largest index the arm reaches over its self-motion
+    (PlanarArm.max_manipulability; no collision model) where the printed DLS+SA angles put the
+    tool (the printed positions are ~1 cm off those, table1_check), beside the printed indices;
+    and each run's own index at its sample nearest the printed position, with the largest one
+    reachable at that sample's position (cm^2, cm)."""
+    rows = []
+    for i, r in enumerate(paper.TABLE1, start=1):
+        p = r[:2] / 100
+        row = {"row": i, "printed_xy_cm": r[:2].tolist(), "printed_dls_cm2": float(r[5]),
+               "printed_dls_sa_cm2": float(r[9]), "max_at_printed_sa_cm2": arm.max_manipulability(arm.fk(r[6:9]))[0] * 1e4}
+        for name, log in logs.items():
+            k = int(np.argmin(np.hypot(*(log.x - p).T)))
+            row[f"{name}_cm2"] = float(log.manipulability[k] * 1e4)
+            row[f"{name}_distance_cm"] = float(np.hypot(*(log.x[k] - p)) * 100)
+            row[f"max_at_{name}_cm2"] = arm.max_manipulability(log.x[k])[0] * 1e4
+        rows.append(row)
     return rows
 
 
@@ -85,9 +105,10 @@ def transition_study(scenario: Scenario, transitions_s=TRANSITIONS_S, ik: str = 
 
 def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRANSITIONS_S) -> dict:
     """Classical vs AVIC (same IK) and DLS vs DLS+SA (AVIC), with the paper's numbers beside."""
-    runs = {}
+    runs, logs = {}, {}
     for ctrl, ik in (("classical", "dls"), ("avic", "dls"), ("avic", "dls-sa")):
-        runs[f"{ctrl}+{ik}"] = run_metrics(run(scenario, ctrl, ik, progress=progress))
+        logs[f"{ctrl}+{ik}"] = log = run(scenario, ctrl, ik, progress=progress)
+        runs[f"{ctrl}+{ik}"] = run_metrics(log)
     cl, av, sa = runs["classical+dls"], runs["avic+dls"], runs["avic+dls-sa"]
     per_switch = [reduction_pct(c, a) for c, a in zip(cl["force"]["overshoot_N"], av["force"]["overshoot_N"])]
     best = max(per_switch) if per_switch else float("nan")
@@ -103,6 +124,8 @@ def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRAN
             "mean_index": gain, "paper": paper.MANIPULABILITY_GAIN_PCT,
             "matches_paper": bool(abs(gain - paper.MANIPULABILITY_GAIN_PCT) < 1.0),
         },
-        "table1": {"gain_from_printed_indices": table1_gain_pct()},
+        "table1": {"gain_from_printed_indices": table1_gain_pct(),
+                   "reachable": table1_reachable(build_arm(scenario), {"dls": logs["avic+dls"],
+                                                                       "dls_sa": logs["avic+dls-sa"]})},
         "transition_study": transition_study(scenario, transitions_s, progress=progress) if transitions_s else [],
     }

@@ -30,3 +30,21 @@ def test_a_transition_time_is_a_scenario_key():
         load_scenario("flat", {"stiffness.transition_s": 4.0})
     with pytest.raises(ScenarioError, match="stiffness.transition_s: expected 2 values"):
         load_scenario("flat", {"stiffness.transition_s": [0.1]})
+
+
+def test_table1_beside_the_most_the_arm_reaches_there():
+    from avic_control.scenario import build_arm
+    from avic_sim.compare import table1_reachable
+    from avic_sim.simulator import run
+
+    crack = load_scenario("crack")
+    logs = {"dls_sa": run(crack, "avic", "dls-sa", progress=False)}
+    rows = table1_reachable(build_arm(crack), logs)
+    assert [r["row"] for r in rows] == list(range(1, 18))
+    assert rows[0]["max_at_printed_sa_cm2"] == pytest.approx(757.85, abs=0.01)
+    assert rows[16]["max_at_printed_sa_cm2"] == pytest.approx(972.82, abs=0.01)
+    for r in rows:
+        assert r["dls_sa_cm2"] <= r["max_at_dls_sa_cm2"] + 1e-6        # nothing beats the optimum
+    # from row 11 on, DLS+SA sits on the self-motion's optimum
+    assert all(r["max_at_dls_sa_cm2"] - r["dls_sa_cm2"] < 0.01 for r in rows[10:])
+    assert rows[0]["max_at_dls_sa_cm2"] - rows[0]["dls_sa_cm2"] > 100.0  # at the seed: far from it

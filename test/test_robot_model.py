@@ -54,3 +54,21 @@ def test_table1_indices_match_within_rounding_of_the_printed_angles():
     for r in paper.TABLE1:
         for q, w in ((r[2:5], r[5]), (r[6:9], r[9])):
             assert ARM.manipulability(q) * 1e4 == pytest.approx(w, rel=0.015)
+
+
+def test_the_best_index_over_the_self_motion_beats_a_fine_scan_and_reaches_the_point():
+    import math
+
+    from avic_control.scenario import build_arm, load_scenario
+
+    arm = build_arm(load_scenario("crack"))
+    p = np.array([0.165, -0.323])                                   # Table 1, row 17
+    w, q = arm.max_manipulability(p)
+    np.testing.assert_allclose(arm.fk(q), p, atol=1e-12)
+    assert arm.within_limits(q) and w == pytest.approx(arm.manipulability(q))
+    scan = max(arm.manipulability(q2) for i in range(20000)
+               for q2 in arm.self_motion(p, 2 * math.pi * i / 20000))
+    assert scan - 1e-9 <= w <= scan + 1e-6 * scan               # the refined optimum, not a sample's
+    for q2 in arm.self_motion(p, 0.7):                              # both elbows, each on the point
+        np.testing.assert_allclose(arm.fk(q2), p, atol=1e-12)
+    assert arm.max_manipulability([0.6, 0.0]) == (pytest.approx(float("nan"), nan_ok=True), [])  # out of reach
