@@ -15,6 +15,16 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    """Lay out, write (110 dpi, the directory made if needed) and close a figure."""
+    path = Path(path)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> list:
     """Write position, force, force error, manipulability, psi and path figures; return the paths.
 
@@ -23,7 +33,6 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
     """
     plt = _plt()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     t = series["t"]
     written = []
 
@@ -33,11 +42,7 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
 
     def save(fig, name):
         fig.suptitle(title, fontsize=10)
-        fig.tight_layout()
-        path = out_dir / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(plt, fig, out_dir / name))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for i, (ax, lab) in enumerate(zip(axes, ("x", "y"))):
@@ -106,12 +111,7 @@ def compare_figure(runs: dict, out_path: Path, switch_times=()) -> Path:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("force error (N)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return _save(plt, fig, out_path)
 
 
 SWEEP_METRICS = ("force.rms_error_N", "force.overshoot_N", "position.rms_error_m", "manipulability.mean",
@@ -153,11 +153,7 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
                 ax.legend(fontsize=7)
         axs[-1].set_xticks(x, labels[0], rotation=60, fontsize=7)
         axs[-1].set_xlabel(key)
-        fig.tight_layout()
-        path = out_dir / "sweep.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        return [path]
+        return [_save(plt, fig, out_dir / "sweep.png")]
     (key0, values0), (key1, values1) = axes
     for metric in SWEEP_METRICS:
         grid = np.full((len(values0), len(values1)), np.nan)
@@ -179,11 +175,7 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
         ax.set_yticks(range(len(values0)), labels[0], fontsize=7)
         ax.set_xlabel(key1)
         ax.set_ylabel(key0)
-        fig.tight_layout()
-        path = out_dir / f"sweep_{metric.replace('.', '_')}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(plt, fig, out_dir / f"sweep_{metric.replace('.', '_')}.png"))
     return written
 
 
@@ -206,9 +198,4 @@ def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
     ax.set_ylabel("gamma")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return _save(plt, fig, out_path)
