@@ -14,7 +14,7 @@ from avic_control.ros.env import ros_environment
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides
 from avic_control.stability import analyse
 from avic_sim import strict_json
-from avic_sim.compare import TRANSITIONS_S, compare, table1_check
+from avic_sim.compare import TRANSITIONS_S, compare
 from avic_sim.figures import compare_figure, stability_map_figure, sweep_figures
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.recover import recover
@@ -205,7 +205,6 @@ def cmd_tune_pid(args) -> int:
 def cmd_compare(args) -> int:
     sc = _load(args)
     res = compare(sc, progress=False if args.json else None, transitions_s=args.transitions)
-    res["table1"]["rows"] = table1_check(build_arm(sc))
     if args.json:
         _print_json(res)
         return 0

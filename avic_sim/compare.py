@@ -110,6 +110,7 @@ def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRAN
         logs[f"{ctrl}+{ik}"] = log = run(scenario, ctrl, ik, progress=progress)
         runs[f"{ctrl}+{ik}"] = run_metrics(log)
     cl, av, sa = runs["classical+dls"], runs["avic+dls"], runs["avic+dls-sa"]
+    arm = build_arm(scenario)
     per_switch = [reduction_pct(c, a) for c, a in zip(cl["force"]["overshoot_N"], av["force"]["overshoot_N"])]
     best = max(per_switch) if per_switch else float("nan")
     gain = (sa["manipulability"]["mean"] / av["manipulability"]["mean"] - 1) * 100
@@ -124,8 +125,7 @@ def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRAN
             "mean_index": gain, "paper": paper.MANIPULABILITY_GAIN_PCT,
             "matches_paper": bool(abs(gain - paper.MANIPULABILITY_GAIN_PCT) < 1.0),
         },
-        "table1": {"gain_from_printed_indices": table1_gain_pct(),
-                   "reachable": table1_reachable(build_arm(scenario), {"dls": logs["avic+dls"],
-                                                                       "dls_sa": logs["avic+dls-sa"]})},
+        "table1": {"gain_from_printed_indices": table1_gain_pct(), "rows": table1_check(arm),
+                   "reachable": table1_reachable(arm, {"dls": logs["avic+dls"], "dls_sa": logs["avic+dls-sa"]})},
         "transition_study": transition_study(scenario, transitions_s, progress=progress) if transitions_s else [],
     }

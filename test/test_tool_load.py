@@ -17,6 +17,7 @@ from avic_control.build import build_processor, build_sensor
 from avic_control.scenario import ScenarioError, config_dir, load_scenario
 from avic_control.tool_load import ToolLoad
 from avic_sim.simulator import run, run_metrics
+from avic_sim.sweep import flatten
 
 G = (0.0, -9.81)
 TOOL = {"robot.tool.mass_kg": 0.2, "robot.tool.com_m": [0.05, 0.01]}
@@ -86,17 +87,10 @@ def test_a_flat_run_with_a_heavy_tool_needs_compensation():
     assert m_bare["force.rms_error_N"] > 10 * m_weightless["force.rms_error_N"]
 
 
-def _numbers(metrics: dict, prefix: str = "") -> dict:
-    """The metrics' numbers by dotted key, wall-clock speed left out."""
-    out = {}
-    for key, value in metrics.items():
-        if isinstance(value, dict):
-            out.update(_numbers(value, f"{prefix}{key}."))
-        elif isinstance(value, list):
-            out.update({f"{prefix}{key}.{i}": v for i, v in enumerate(value)})
-        elif isinstance(value, (int, float)) and key != "real_time_factor":
-            out[prefix + key] = value
-    return out
+def _numbers(metrics: dict) -> dict:
+    """The metrics' numbers by dotted key (avic_sim.sweep.flatten), wall-clock speed left out."""
+    return {k: v for k, v in flatten(metrics).items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "real_time_factor"}
 
 
 def test_the_driver_tares_with_the_weight_at_the_tare_pose(ros_processes, tmp_path):
