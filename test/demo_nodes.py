@@ -9,7 +9,8 @@ parameters exercise the range, choices and on_change paths of `declare_parameter
 stops: its run then ends as a graph node's does when its last step is out.
 listener has no timer (only a subscription, so EventsExecutor has nothing to wake it); it
 prints one line `RECEIVED <data>` per message on stdout, and stops on its own (exit 0) after
-`max_messages` messages when that is > 0.
+`max_messages` messages when that is > 0. Its destroy_node prints `DESTROYING sched_idle=<bool>
+cpus=<n>` (how run() schedules the tear-down) and then takes `stuck_in_destroy_s`.
 """
 from __future__ import annotations
 
@@ -85,6 +86,8 @@ class Listener(Node):
         print("READY listener", flush=True)
 
     def destroy_node(self) -> None:
+        idle = os.sched_getscheduler(0) == os.SCHED_IDLE
+        print(f"DESTROYING sched_idle={idle} cpus={len(os.sched_getaffinity(0))}", flush=True)
         time.sleep(self.params["stuck_in_destroy_s"])
         super().destroy_node()
 

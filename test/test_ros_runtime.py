@@ -6,6 +6,7 @@ its own OS process on the loopback Fast DDS profile and a domain of its own per 
 from __future__ import annotations
 
 import math
+import os
 import signal
 import socket
 import time
@@ -18,6 +19,7 @@ from avic_control.ros.env import (free_domain_id, is_safe_domain_id, metatraffic
                                   ros_environment)
 
 DEMO = Path(__file__).with_name("demo_nodes.py")
+REPO_ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0  # process start (rclpy import, bootstrap) plus 1-3 s discovery
 
 
@@ -198,7 +200,44 @@ def test_a_clean_up_stuck_past_its_timeout_ends_the_process_with_every_threads_s
     assert time.monotonic() - t0 < 5.0
     err = listener.stderr()
     assert "Timeout (0:00:01)!" in err and "in destroy_node" in err, err
+    assert "DESTROYING sched_idle=True cpus=1" in listener.stdout()   # inside run()'s yielding_teardown
 
+
+
+TEARDOWN_PROBE = """
+import json, os, threading
+from avic_control.ros.runtime import _thread_ids, yielding_teardown
+release = threading.Event()
+threading.Thread(target=release.wait).start()                   # a thread started before, as DDS's are
+affinity = lambda: {t: sorted(os.sched_getaffinity(t)) for t in _thread_ids()}
+before = (os.sched_getscheduler(0), affinity())
+with yielding_teardown():
+    inside = (os.sched_getscheduler(0), affinity())
+after = (os.sched_getscheduler(0), affinity())
+release.set()
+print(json.dumps({"idle": os.SCHED_IDLE, "before": before, "inside": inside, "after": after}))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux scheduling calls and two CPUs")
+def test_the_dds_tear_down_runs_on_one_cpu_with_the_caller_at_sched_idle_then_both_are_restored():
+    """The work-around for Fast DDS 2.14's set_listener spin at participant deletion (runtime.
+    yielding_teardown): inside, every thread is on the same single CPU and the caller is
+    SCHED_IDLE; after, both are as before. In a process of its own: its scheduling changes."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", TEARDOWN_PROBE], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)), check=True).stdout
+    probe = json.loads(out)
+    (policy, before), (inside_policy, inside), (after_policy, after) = probe["before"], probe["inside"], probe["after"]
+    assert len(before) >= 2 and any(len(cpus) >= 2 for cpus in before.values()), before
+    assert inside_policy == probe["idle"] != policy
+    assert set(inside) == set(before) and len({tuple(c) for c in inside.values()}) == 1, inside
+    assert len(next(iter(inside.values()))) == 1, inside
+    assert after_policy == policy and after == before
 
 @pytest.mark.parametrize("override, name, value", [
     ("rate_hz:=-1.0", "rate_hz", "-1.0"),

@@ -33,9 +33,12 @@ was stuck (scripts/graph.sh and the tests' RosProcessGroup do). Before the clean
 publishers wait, `delivery_timeout_s` in all, until every reliable subscriber acknowledged what
 they sent: a subscriber that stalled (a loaded recorder) gets the transport's repairs (Fast DDS
 heartbeats every 50 ms, config/fastdds_localhost.xml) before the writers are gone with what it
-never received. The clean-up after the spin (executor, node, context) has `cleanup_timeout_s`: a clean-up stuck longer - seen in native
-code with the GIL held, deaf to SIGTERM - ends the process with exit code 1 and every
-thread's stack on stderr (faulthandler's watchdog thread needs no GIL), instead of a hang.
+never received. The clean-up after the spin (executor, node, context) runs inside
+`yielding_teardown` (every thread on one CPU, the caller at SCHED_IDLE), the work-around for
+a livelock in Fast DDS's participant deletion (see there). It has `cleanup_timeout_s`: a
+clean-up stuck longer - native code with the GIL held, deaf to SIGTERM - ends the process
+with exit code 1 and every thread's stack on stderr (faulthandler's watchdog thread needs no
+GIL), instead of a hang.
 
 Parameters: `declare_parameters(node, specs, on_change=...)` declares typed parameters whose
 descriptor carries the description and, for numbers, the FloatingPointRange/IntegerRange
@@ -45,14 +48,16 @@ the reason in SetParametersResult.
 """
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import math
+import os
 import signal
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -342,6 +347,63 @@ def _program_name() -> str:
     return Path(argv0).stem or "avic"
 
 
+@contextlib.contextmanager
+def yielding_teardown() -> Iterator[None]:
+    """Run the block with every thread of the process on one CPU and the calling thread at
+    SCHED_IDLE, then restore both (Linux; where the OS refuses either, without it).
+
+    For the DDS tear-down. When the last node goes, rmw_fastrtps calls Fast DDS 2.14's
+    DomainParticipant::set_listener(nullptr), which waits for running discovery callbacks
+    until steady_clock::max(). The libstdc++ of this build converts that deadline to
+    system_clock and overflows: each wait returns at once, and the thread spins on the
+    participant's mutex, letting go of it for an instant per turn. A callback that needs the
+    mutex to finish (a peer's reader or writer just left) starves, and the exit hangs with the
+    GIL held: 2 node exits in ~780 under load (gdb: set_listener against onReaderDiscovery in
+    the callback's Sentry). On one CPU, the callback thread that the spinner's unlock wakes
+    preempts a SCHED_IDLE spinner at once and takes the free mutex.
+    """
+    saved = {}
+    for tid in _thread_ids():
+        try:
+            saved[tid] = os.sched_getaffinity(tid)
+        except OSError:  # the thread ended meanwhile
+            continue
+    policy = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "SCHED_IDLE") else None
+    try:
+        if saved:
+            cpu = {min(os.sched_getaffinity(0))}
+            for tid in saved:
+                try:
+                    os.sched_setaffinity(tid, cpu)
+                except OSError:
+                    pass
+        if policy is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            except OSError:
+                policy = None
+        yield
+    finally:
+        if policy is not None:
+            try:
+                os.sched_setscheduler(0, *policy)
+            except OSError:  # leaving SCHED_IDLE may need RLIMIT_NICE headroom that an unprivileged user lacks
+                pass
+        for tid, cpus in saved.items():
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except OSError:
+                pass
+
+
+def _thread_ids() -> list[int]:
+    """The kernel ids of this process's threads (none where /proc/self/task is missing)."""
+    try:
+        return [int(name) for name in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
+
+
 def _deliver(node: Node, timeout_s: float) -> None:
     """Wait until every subscriber of the node's reliable publishers acknowledged all they were
     sent, timeout_s at most in all; a warning names the topics still unacknowledged."""
@@ -424,19 +486,20 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
         if node is not None and context.ok():
             _deliver(node, delivery_timeout_s)
         faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)   # re-armed for the clean-up
-        if executor is not None:
-            # First, while the node and the context are alive: shutdown() detaches the executor's
-            # callbacks from every rcl entity (remove_node only queues that for a next spin). Left
-            # to the executor's destructor, it ran after context.try_shutdown(), when run() had
-            # returned, and about one node exit in 40 hung there for good: busy inside Fast DDS
-            # in EventHandler.__exit__ with the GIL held, deaf to SIGTERM (py-spy).
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        try:
-            context.try_shutdown()
-        except Exception:  # noqa: BLE001 - not initialised
-            pass
+        with yielding_teardown():
+            if executor is not None:
+                # First, while the node and the context are alive: shutdown() detaches the executor's
+                # callbacks from every rcl entity (remove_node only queues that for a next spin). Left
+                # to the executor's destructor, it ran after context.try_shutdown(), when run() had
+                # returned, and about one node exit in 40 hung there for good: busy inside Fast DDS
+                # in EventHandler.__exit__ with the GIL held, deaf to SIGTERM (py-spy).
+                executor.shutdown()
+            if node is not None:
+                node.destroy_node()
+            try:
+                context.try_shutdown()
+            except Exception:  # noqa: BLE001 - not initialised
+                pass
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         faulthandler.cancel_dump_traceback_later()
