@@ -94,6 +94,18 @@ def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
     return out
 
 
+def rate_override(rate_hz: float) -> dict[str, float]:
+    """The override that runs a scenario at rate_hz: {"control_period_s": 1 / rate_hz}, for
+    a rate whose period is a whole number of ns (1000, 500, 250, 200 Hz, ...)."""
+    if not (isinstance(rate_hz, numbers.Real) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise ScenarioError(f"rate: expected a rate > 0 Hz, got {rate_hz!r}")
+    period_ns = 1e9 / rate_hz
+    if abs(period_ns - round(period_ns)) > 1e-3:
+        raise ScenarioError(f"rate {rate_hz:g} Hz: its period {period_ns:,.3f} ns is not a whole number of ns "
+                            "(a rate that divides 1e9: 1000, 500, 250, 200, ...)")
+    return {"control_period_s": round(period_ns) / 1e9}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A validated scenario (sec. 4). Each section is a dict with the keys of SCHEMA and typed

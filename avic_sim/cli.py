@@ -11,7 +11,7 @@ import numpy as np
 import yaml
 
 from avic_control.ros.env import ros_environment
-from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides
+from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides, rate_override
 from avic_control.stability import analyse
 from avic_sim import strict_json
 from avic_sim.compare import TRANSITIONS_S, compare
@@ -39,6 +39,8 @@ def _overrides(args) -> dict:
         out["avic.M"] = [args.m, args.m]
     if getattr(args, "xi", None) is not None:
         out["control_period_s"] = args.xi
+    if getattr(args, "rate", None) is not None:
+        out.update(rate_override(args.rate))
     return out
 
 
@@ -479,6 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, help="simulated time, s (omitted or 0: the scenario's duration_s; "
                    "at most its longest meaningful run, Scenario.max_duration_s)")
     s.add_argument("--out", help="directory for metrics.json, PNG figures and run.mcap (the topics)")
+    s.add_argument("--rate", type=float, metavar="HZ", help="control rate: control_period_s = 1/HZ (the "
+                   "scenario's unless given; the gamma check uses it)")
     s.add_argument("--gamma", type=float, help="AVIC update rate on both axes")
     s.add_argument("--b", type=float, help="AVIC initial damping B on both axes, N s/m")
     s.set_defaults(func=cmd_sim)
@@ -488,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--m", type=float, help="impedance mass M on both axes, kg")
     st.add_argument("--b", type=float, help="impedance damping B on both axes, N s/m")
     st.add_argument("--xi", type=float, help="sampling period xi, s")
+    st.add_argument("--rate", type=float, metavar="HZ", help="control rate, Hz: xi = 1/HZ (wins over --xi)")
     st.add_argument("--map", action="store_true", help="run the loop over gamma x B (avic sweep) and draw each "
                     "run's outcome (settled, ringing, contact lost) with eq. 51's bound and the loop's limit")
     st.add_argument("--map-gamma", default="0.02:0.3:15", metavar="START:STOP:N|V1,V2,...", help="--map: gammas")

@@ -4,5 +4,7 @@ ft_sensor_driver:
     use_sim_time: true
     scenario: flat             # the sensor section gives cutoff_hz, rated_force_N and gravity_compensation; robot.tool the tool
     stop_after_s: 0.0
+    rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
+    set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     backend: sim               # sim: /ft_sensor/raw from plant_sim
     tare_samples: 50

@@ -5,6 +5,8 @@ impedance_controller:
     use_sim_time: true
     scenario: flat
     stop_after_s: 0.0
+    rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
+    set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     controller: avic           # avic | classical
     desired_force_N: 0.0       # 0: the scenario's force.desired_N
     # M: [1.0, 1.0]            # kg, per axis (unset: the scenario's)

@@ -4,6 +4,8 @@ plant_sim:
     use_sim_time: true
     scenario: flat             # config/scenarios/<name>.yaml or a YAML path
     stop_after_s: 0.0          # 0: the scenario's duration
+    rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
+    set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     lockstep: true             # false: free-run on the wall clock (deadline misses counted)
     resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time
     max_resends: 25            # lockstep: a step unanswered after this many resends (5 s) fails the run

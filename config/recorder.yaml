@@ -4,4 +4,6 @@ recorder:
     use_sim_time: true
     scenario: flat
     stop_after_s: 0.0
+    rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
+    set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     output: ""                 # empty: runs/<UTC time>/run.mcap

@@ -6,6 +6,8 @@ servo_bridge:
     use_sim_time: false        # free-run: stamps are the wall clock at each SYNC
     scenario: flat             # robot (gear ratio, limits) and control period
     stop_after_s: 0.0          # 0: the scenario's duration; < 0: until stopped
+    rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
+    set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     interface: socketcan       # python-can interface: socketcan, pcan, kvaser, slcan, virtual, udp_multicast
     channel: can0
     bitrate: 1000000           # bit/s; 0: leave the interface's

@@ -173,19 +173,31 @@ avic_needs_value() {  # avic_needs_value OPTION ARGS_LEFT: a usage error (exit 2
   [ "$2" -ge 2 ] || { echo "$(basename "$0"): $1 needs a value" >&2; exit 2; }
 }
 
-avic_duration() {  # avic_duration SCENARIO VALUE: the --duration of a run of SCENARIO in s, as a ROS
-  # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s); exit 2 if invalid
+avic_duration() {  # avic_duration SCENARIO DURATION RATE [KEY=VALUE...]: check the scenario with the nodes'
+  # overrides (set:=[KEY=VALUE...], rate_hz:=RATE; RATE "" or 0: the scenario's) and print DURATION as a ROS
+  # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s; "" stays "");
+  # exit 2 naming the problem if any is invalid
   "$AVIC_VENV/bin/python" - "$(basename "$0")" "$@" <<'PY'
 import sys
-from avic_control.scenario import load_scenario
-prog, name, value = sys.argv[1:]
+from avic_control.scenario import load_scenario, parse_overrides, rate_override
+prog, name, value, *rest = sys.argv[1:]
+rate, sets = (rest[0], rest[1:]) if rest else ("", [])
 def refuse(message):
     print(f"{prog}: {message}", file=sys.stderr)
     sys.exit(2)
 try:
-    scenario = load_scenario(name)
+    rate_hz = float(rate or 0)
+except ValueError:
+    refuse(f"--rate must be a number of Hz, got {rate!r}")
+try:
+    overrides = parse_overrides(sets)
+    if rate_hz:
+        overrides.update(rate_override(rate_hz))
+    scenario = load_scenario(name, overrides)
 except ValueError as exc:
     refuse(exc)
+if not value:
+    sys.exit(0)
 try:
     seconds = float(value)
 except ValueError:
@@ -195,6 +207,17 @@ try:
 except ValueError as exc:
     refuse(f"--duration: {exc}")
 PY
+}
+
+avic_set_list() {  # avic_set_list [KEY=VALUE...]: the nodes' `set` parameter, a YAML list of strings
+  local items=() item
+  for item in "$@"; do
+    case "$item" in *'"'*|*'\\'*) echo "$(basename "$0"): --set $item: no quotes or backslashes" >&2; return 2 ;; esac
+    items+=("\"$item\"")
+  done
+  [ "${#items[@]}" -gt 0 ] || items=('""')   # none: [""], an empty list has no type for ROS
+  local IFS=,
+  echo "[${items[*]}]"
 }
 
 avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owner ended, each other node

@@ -3,7 +3,7 @@
 # backend, impedance_controller, ik_resolver and recorder, each as its own process; record it to
 # MCAP and print its metrics (the same code as `avic sim` and run_sim.sh).
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                     [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
+#                     [--rate HZ] [--set KEY=VALUE]... [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
 #                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
@@ -14,17 +14,20 @@
 # to it (a fault S seconds after the first SYNC, e.g. heartbeat_loss@3:joint=1).
 # Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g.
 # servo_bridge on a latched drive fault) ends the run at once, exit 1, naming it. Node parameters:
-# config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file.
+# config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
+# change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
-interface="" channel="" netft_host="" extra_params="" inject=()
+interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=()
 while [ $# -gt 0 ]; do
-  case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file) avic_needs_value "$1" $# ;; esac
+  case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
+    --rate) rate="$2"; shift 2 ;;
+    --set) sets+=("$2"); shift 2 ;;
     --controller) controller="$2"; shift 2 ;;
     --ik) ik="$2"; shift 2 ;;
     --duration) duration="$2"; shift 2 ;;
@@ -38,14 +41,16 @@ while [ $# -gt 0 ]; do
     --netft-host) netft_host="$2"; shift 2 ;;
     --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
 done
 case "$controller" in avic|classical) ;; *) echo "run_hw.sh: --controller avic|classical" >&2; exit 2 ;; esac
 case "$ik" in dls|dls-sa) ;; *) echo "run_hw.sh: --ik dls|dls-sa" >&2; exit 2 ;; esac
-[ -z "$duration" ] || duration="$(avic_duration "$scenario" "$duration")"
+duration="$(avic_duration "$scenario" "$duration" "$rate" ${sets[@]+"${sets[@]}"})" || exit 2
+set_list="$(avic_set_list ${sets[@]+"${sets[@]}"})" || exit 2
+rate="$(printf '%.9f' "${rate:-0}")"   # a ROS double: 500 would be an integer
 case "$profile" in epos4|myrio) ;; *) echo "run_hw.sh: --profile epos4|myrio" >&2; exit 2 ;; esac
 [ -n "$timing" ] || { [ "$emulate" = 1 ] && timing=lockstep || timing=free-run; }
 case "$timing" in free-run|lockstep) ;; *) echo "run_hw.sh: --timing free-run|lockstep" >&2; exit 2 ;; esac
@@ -94,6 +99,8 @@ cat > "$params" <<EOF
 /**:
   ros__parameters:
     scenario: "$scenario"
+    rate_hz: $rate
+    set: $set_list
     use_sim_time: $sim_time
     stop_after_s: ${duration:-0.0}
 servo_bridge:
@@ -130,8 +137,10 @@ ros_args=(--params-file "$params")
 echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on ${interface:-socketcan}:${channel:-can0}," \
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
 if [ "$emulate" = 1 ]; then
-  avic_spawn drive_emulator --scenario "$scenario" --profile "$profile" --interface "$interface" \
-    --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" "${inject[@]}"
+  emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
+  avic_spawn drive_emulator --scenario "$scenario" --rate "$rate" --profile "$profile" --interface "$interface" \
+    --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" \
+    ${emulator_sets[@]+"${emulator_sets[@]}"} ${inject[@]+"${inject[@]}"}
   for _ in $(seq 400); do grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break; sleep 0.05; done
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }

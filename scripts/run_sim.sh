@@ -1,35 +1,40 @@
 #!/usr/bin/env bash
 # Run the simulated ROS 2 graph on one scenario, record it to MCAP and print its metrics.
 #   scripts/run_sim.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                      [--out DIR] [--json]
+#                      [--rate HZ] [--set KEY=VALUE]... [--out DIR] [--json]
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
 # its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C.
 # The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
 # from the duration (graph.sh avic_deadline); the line before the exit names the node that
 # failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.
-# The metrics come from the recording, computed by the same code as `avic sim`.
+# The metrics come from the recording, computed by the same code as `avic sim`. --rate and --set
+# change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
-scenario=flat controller=avic ik=dls duration="" out="" json=0
+scenario=flat controller=avic ik=dls duration="" out="" json=0 rate="" sets=()
 while [ $# -gt 0 ]; do
-  case "$1" in --controller|--ik|--duration|--out) avic_needs_value "$1" $# ;; esac
+  case "$1" in --controller|--ik|--duration|--out|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
+    --rate) rate="$2"; shift 2 ;;
+    --set) sets+=("$2"); shift 2 ;;
     --controller) controller="$2"; shift 2 ;;
     --ik) ik="$2"; shift 2 ;;
     --duration) duration="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --json) json=1; shift ;;
-    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
     -*) echo "run_sim.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
 done
 case "$controller" in avic|classical) ;; *) echo "run_sim.sh: --controller avic|classical" >&2; exit 2 ;; esac
 case "$ik" in dls|dls-sa) ;; *) echo "run_sim.sh: --ik dls|dls-sa" >&2; exit 2 ;; esac
-[ -z "$duration" ] || duration="$(avic_duration "$scenario" "$duration")"
+duration="$(avic_duration "$scenario" "$duration" "$rate" ${sets[@]+"${sets[@]}"})" || exit 2
+set_list="$(avic_set_list ${sets[@]+"${sets[@]}"})" || exit 2
+rate="$(printf '%.9f' "${rate:-0}")"   # a ROS double: 500 would be an integer
 
 export AVIC_RUN_DIR="${out:-$AVIC_ROOT/runs/sim-$scenario-$controller-$ik-$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$AVIC_RUN_DIR"
@@ -38,7 +43,7 @@ avic_ros_environment --new || exit 2
 deadline="$(avic_deadline "$scenario" "$duration")" || exit 2
 trap 'echo "run_sim.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
 
-common=(-p "scenario:=$scenario")
+common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
 avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik"

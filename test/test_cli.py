@@ -52,6 +52,22 @@ def test_sim_json_and_metrics_json_are_strict(capsys, tmp_path):
     assert printed == written
 
 
+
+def test_rate_sets_the_control_period_of_sim_and_the_gamma_bounds_of_stability(capsys):
+    assert cli.main(["sim", "flat", "--rate", "500", "--duration", "0.3", "--json"]) == 0
+    m = strict_loads(capsys.readouterr().out)
+    assert m["control_period_s"] == 0.002 and m["duration_s"] == pytest.approx(0.3)
+    limits = {}
+    for rate in ("1000", "500"):
+        assert cli.main(["stability", "flat", "--rate", rate, "--json"]) == 0
+        rep = strict_loads(capsys.readouterr().out)
+        limits[rate] = (rep["xi_s"], round(rep["actual_limit"], 4), round(rep["paper_bound_eq51"][0], 4))
+    assert limits == {"1000": (0.001, 0.1874, 0.2063), "500": (0.002, 0.5459, 0.3421)}
+    err = usage_error(capsys, ["sim", "flat", "--rate", "300"])
+    assert "rate 300 Hz: its period 3,333,333.333 ns is not a whole number of ns" in err, err
+    err = usage_error(capsys, ["sim", "flat", "--rate", "250"])
+    assert "sensor.cutoff_hz: must be below the Nyquist frequency 125 Hz" in err, err
+
 @pytest.mark.parametrize("angles", [["nan", "0", "0"], ["inf", "0", "0"], ["--", "0", "-inf", "0"]])
 def test_kinematics_refuses_non_finite_angles(capsys, angles):
     err = usage_error(capsys, ["kinematics", "fk", *angles])

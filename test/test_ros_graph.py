@@ -232,6 +232,19 @@ def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros
 
 
 def test_invalid_parameters_stop_the_node_at_start_with_a_clear_message(ros_processes):
+    # the rate's nodes first, all at once: gamma 0.6 is unstable at 500 Hz too (limit recomputed for
+    # 2 ms: 0.5459; at 1 kHz it is 0.1874), 300 Hz has no whole-ns period, 250 Hz is below the F/T
+    # filter's 2 x 200 Hz
+    at_500 = start(ros_processes, "impedance_controller", "gamma:=[0.6, 0.6]", "rate_hz:=500.0")
+    odd_rate = start(ros_processes, "plant_sim", "rate_hz:=300.0")
+    nyquist = start(ros_processes, "ft_sensor_driver", "rate_hz:=250.0")
+    assert at_500.wait(60) == 2 and "unstable" in at_500.stderr(), at_500.stderr()
+    assert "its actual limit is gamma < 0.5459" in at_500.stderr(), at_500.stderr()
+    assert odd_rate.wait(60) == 2
+    assert "invalid parameter 'rate_hz' = 300.0: rate 300 Hz: its period 3,333,333.333 ns is not a whole " \
+        "number of ns" in odd_rate.stderr(), odd_rate.stderr()
+    assert nyquist.wait(60) == 2
+    assert "sensor.cutoff_hz: must be below the Nyquist frequency 125 Hz" in nyquist.stderr(), nyquist.stderr()
     unstable = start(ros_processes, "impedance_controller", "gamma:=[5.0, 5.0]")
     assert unstable.wait(60) == 2
     err = unstable.stderr()

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from avic_control.scenario import (MAX_STEPS, ScenarioError, build_arm, build_environment, config_dir,
-                                   list_scenarios, load_scenario, parse_overrides)
+                                   list_scenarios, load_scenario, parse_overrides, rate_override)
 
 # name: (switch times, k_e (N/m), initial AVIC B) from sec. 4.1-4.4
 PAPER = {
@@ -314,3 +314,17 @@ def test_a_standing_path_is_bounded_by_the_step_cap():
 def test_a_scenario_longer_than_its_path_is_refused(override, message):
     with pytest.raises(ScenarioError, match=message):
         load_scenario("flat", override)
+
+
+def test_a_rate_is_the_override_of_its_whole_ns_period_and_refused_otherwise():
+    assert [rate_override(r)["control_period_s"] for r in (1000, 500.0, 250, 200, 2000)] == \
+        [0.001, 0.002, 0.004, 0.005, 0.0005]
+    assert load_scenario("flat", rate_override(500)).period_ns == 2_000_000
+    with pytest.raises(ScenarioError, match=r"rate 300 Hz: its period 3,333,333.333 ns is not a whole number of ns"):
+        rate_override(300)
+    for bad in (0, -1.0, float("nan"), float("inf"), "1000"):
+        with pytest.raises(ScenarioError, match="expected a rate > 0 Hz"):
+            rate_override(bad)
+    with pytest.raises(ScenarioError, match="sensor.cutoff_hz: must be below the Nyquist frequency 125 Hz"):
+        load_scenario("flat", rate_override(250))      # flat's F/T filter is at 200 Hz
+    assert load_scenario("flat", {"sensor.cutoff_hz": 100.0, **rate_override(250)}).period_s == 0.004

@@ -44,6 +44,24 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path):
     assert len(pids) == 5 and not any(map(_alive, pids))
 
 
+def test_run_sim_at_250_hz_is_the_batch_run_at_250_hz(ros_processes, tmp_path):
+    """--rate and --set reach every node (rate_hz, set) and the recording: the metrics are those of
+    `avic sim --rate 250 --set sensor.cutoff_hz=100.0` (the F/T filter below the 125 Hz Nyquist)."""
+    from avic_control.scenario import load_scenario, rate_override
+    from avic_sim.simulator import run, run_metrics
+
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--rate", "250", "--set", "sensor.cutoff_hz=100.0",
+                                             "--duration", "1", "--json", "--out", str(tmp_path / "run")])
+    assert script.wait(180) == 0, script.stderr()[-3000:]
+    metrics = json.loads(script.stdout())
+    scenario = load_scenario("flat", {"sensor.cutoff_hz": 100.0, **rate_override(250)})
+    batch = json.loads(json.dumps(run_metrics(run(scenario, "avic", "dls", duration=1.0, progress=False))))
+    assert metrics["control_period_s"] == batch["control_period_s"] == 0.004
+    assert metrics["recording"]["complete"]
+    for section, key in (("force", "rms_error_N"), ("force", "max_N"), ("manipulability", "mean")):
+        assert math.isclose(metrics[section][key], batch[section][key], rel_tol=1e-9), (section, key)
+
+
 def test_ctrl_c_stops_every_process_the_script_started(ros_processes, tmp_path):
     script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(tmp_path / "run")])
     script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
@@ -61,12 +79,20 @@ def test_bad_arguments_exit_2_with_the_reason():
     for args, reason in ((["--duration", "abc"], "--duration must be a number"),
                          (["--controller", "pid"], "--controller avic|classical"),
                          (["--bogus"], "unknown option --bogus"),
-                         (["--duration"], "run_sim.sh: --duration needs a value")):   # was `$2: unbound variable`, 1
+                         (["--duration"], "run_sim.sh: --duration needs a value"),   # was `$2: unbound variable`, 1
+                         (["--rate", "fast"], "run_sim.sh: --rate must be a number of Hz, got 'fast'"),
+                         (["--rate", "300"], "run_sim.sh: rate 300 Hz: its period 3,333,333.333 ns"),
+                         (["--rate", "250"], "sensor.cutoff_hz: must be below the Nyquist frequency 125 Hz"),
+                         (["--set", "no_such_key=1"], "no_such_key"),
+                         (["--set", 'sensor.cutoff_hz="1'], "the value is not YAML")):
         done = subprocess.run(["bash", SCRIPT, "flat", *args], capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and reason in done.stderr, (args, done.stderr)
     done = subprocess.run(["bash", HW_SCRIPT, "flat", "--emulate", "--profile"], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 2 and "run_hw.sh: --profile needs a value" in done.stderr, done.stderr
+    done = subprocess.run(["bash", HW_SCRIPT, "flat", "--emulate", "--rate", "300"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "run_hw.sh: rate 300 Hz: its period" in done.stderr, done.stderr
 
 
 @pytest.mark.parametrize("script", [[SCRIPT], [HW_SCRIPT, "--emulate"]], ids=["run_sim", "run_hw"])

@@ -60,7 +60,7 @@ class ImpedanceController(AvicNode):
         overrides = {key: [float(v) for v in p[name]] for name, key in GAIN_KEYS[self.kind].items() if p[name]}
         if overrides:
             try:
-                self.scenario = load_scenario(p["scenario"], overrides)
+                self.scenario = load_scenario(p["scenario"], {**self.scenario_overrides, **overrides})
             except ValueError as exc:
                 raise ParameterError(", ".join(overrides), list(overrides.values()), str(exc)) from None
         try:

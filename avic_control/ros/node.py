@@ -13,7 +13,7 @@ from std_msgs.msg import Bool
 from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_control.ros.messages import diagnostics
 from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
-from avic_control.scenario import load_scenario
+from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_control.topics import PUBLISH_DEPTH, RUN_END, stamp_ns
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
@@ -25,6 +25,10 @@ LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
 
 COMMON = [
     ParamSpec("scenario", str, "flat", "scenario name (config/scenarios) or YAML file", read_only=True),
+    ParamSpec("rate_hz", float, 0.0, "control rate (Hz): the scenario's control_period_s becomes 1/rate_hz "
+              "(a whole number of ns); 0: the scenario's", range=(0.0, 1e9), read_only=True),
+    ParamSpec("set", Parameter.Type.STRING_ARRAY, [""], "scenario overrides KEY=VALUE, as `avic sim --set` "
+              "(e.g. sensor.cutoff_hz=100.0); [\"\"]: none", read_only=True),
     ParamSpec("stop_after_s", float, 0.0, "stop after the step stamped at this time (s); 0: the scenario's "
               "duration_s, < 0: never; at most the scenario's longest meaningful run (max_duration_s)",
               range=(-1.0, 1e6)),
@@ -63,8 +67,15 @@ class AvicNode(Node):
     def __init__(self, name: str, specs, on_change=None, owns_run: bool = False):
         super().__init__(name)
         self.params = declare_parameters(self, COMMON + list(specs), on_change=on_change)
+        self.scenario_overrides = {}   # `set`, then `rate_hz`: a node that reloads the scenario applies them too
+        for name, parse in (("set", lambda v: parse_overrides(item for item in v if item)),
+                            ("rate_hz", lambda v: rate_override(v) if v else {})):
+            try:
+                self.scenario_overrides.update(parse(self.params[name]))
+            except ValueError as exc:
+                raise ParameterError(name, self.params[name], str(exc)) from None
         try:
-            self.scenario = load_scenario(self.params["scenario"])
+            self.scenario = load_scenario(self.params["scenario"], self.scenario_overrides)
         except ValueError as exc:
             raise ParameterError("scenario", self.params["scenario"], str(exc)) from None
         stop = self.params["stop_after_s"]

@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 
-from avic_control.scenario import load_scenario
+from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_hw_bridge.emulated.arm import scalings_from_scenario
 from avic_hw_bridge.emulated.netft import NetFtServer
 from avic_hw_bridge.emulated.profiles import EMULATORS, FAULT_KINDS, build_emulator
@@ -49,6 +49,9 @@ def parse_inject(text: str) -> tuple[str, float, int, dict]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="drive_emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="flat")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+                   help="control rate: the scenario's control_period_s becomes 1/HZ (0: the scenario's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
     p.add_argument("--profile", choices=tuple(EMULATORS), default="epos4")
     p.add_argument("--interface", default="udp_multicast")
     p.add_argument("--channel", default=DEFAULT_GROUP)
@@ -70,7 +73,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
     try:
-        scenario = load_scenario(args.scenario)
+        overrides = {**parse_overrides(args.set), **(rate_override(args.rate) if args.rate else {})}
+        scenario = load_scenario(args.scenario, overrides)
     except ValueError as exc:
         sys.stderr.write(f"drive_emulator: error: {exc}\n")
         return 2
