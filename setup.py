@@ -54,6 +54,7 @@ setup(
             "servo_bridge = avic_hw_bridge.nodes.servo_bridge:main",
             "drive_emulator = avic_hw_bridge.nodes.drive_emulator:main",
             "recorder = avic_sim.nodes.recorder:main",
+            "control_chain = avic_hw_bridge.nodes.control_chain:main",
         ],
     },
 )

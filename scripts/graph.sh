@@ -82,6 +82,13 @@ avic_start() {  # avic_start EXE [ros args...]: one node with config/EXE.yaml, t
   avic_spawn "$exe" --ros-args --params-file "$AVIC_ROOT/config/$exe.yaml" "$@"
 }
 
+AVIC_CHAIN=()
+avic_compose() {  # avic_compose EXE [ros args...]: one node of the next control_chain (avic_spawn control_chain
+  # "${AVIC_CHAIN[@]}"), with config/EXE.yaml, then the args: what avic_start gives its own process
+  local exe="$1"; shift
+  AVIC_CHAIN+=(--node "$exe" --ros-args --params-file "$AVIC_ROOT/config/$exe.yaml" "$@")
+}
+
 avic_name() {  # avic_name PID: the executable started as PID
   local i
   for i in "${!AVIC_PIDS[@]}"; do [ "${AVIC_PIDS[$i]}" = "$1" ] && { echo "${AVIC_NAMES[$i]}"; return; }; done

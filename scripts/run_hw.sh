@@ -3,7 +3,7 @@
 # backend, impedance_controller, ik_resolver and recorder, each as its own process; record it to
 # MCAP and print its metrics (the same code as `avic sim` and run_sim.sh).
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                     [--rate HZ] [--set KEY=VALUE]... [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
+#                     [--rate HZ] [--set KEY=VALUE]... [--composed] [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
 #                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
@@ -16,13 +16,15 @@
 # servo_bridge on a latched drive fault) ends the run at once, exit 1, naming it. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
+# --composed: ft_sensor_driver, impedance_controller, ik_resolver and servo_bridge in one process
+# (control_chain, in-process delivery); the recorder and drive_emulator in their own.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
-interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=()
+interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=() composed=0
 while [ $# -gt 0 ]; do
   case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
@@ -41,7 +43,8 @@ while [ $# -gt 0 ]; do
     --netft-host) netft_host="$2"; shift 2 ;;
     --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
-    -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --composed) composed=1; shift ;;
+    -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -146,10 +149,14 @@ if [ "$emulate" = 1 ]; then
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
 fi
 avic_start recorder "${ros_args[@]}"
-avic_start ft_sensor_driver "${ros_args[@]}"
-avic_start impedance_controller "${ros_args[@]}"
-avic_start ik_resolver "${ros_args[@]}"
-avic_start servo_bridge "${ros_args[@]}"
+start_node() {  # start_node EXE [ros args...]: its own process, or a node of control_chain (--composed)
+  if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
+}
+start_node ft_sensor_driver "${ros_args[@]}"
+start_node impedance_controller "${ros_args[@]}"
+start_node ik_resolver "${ros_args[@]}"
+start_node servo_bridge "${ros_args[@]}"
+[ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 bridge_pid="${AVIC_PIDS[-1]}"
 
 status=0
@@ -164,7 +171,8 @@ if [ "$status" != 0 ]; then
   echo "run_hw.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
-done_line="$(grep -h "done: " "$AVIC_RUN_DIR/servo_bridge.log" | tail -n 1 | sed 's/^.*done: //')"
+bridge_log="$AVIC_RUN_DIR/$(avic_name "$bridge_pid").log"   # servo_bridge.log, or control_chain.log
+done_line="$(grep -h "\[servo_bridge\]: done: " "$bridge_log" | tail -n 1 | sed 's/^.*done: //')"
 echo "run_hw.sh: servo_bridge $done_line" >&2
 if [ "$json" = 1 ]; then
   "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json
@@ -172,6 +180,6 @@ else
   "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --plot "$AVIC_RUN_DIR"
 fi
 if [[ "$done_line" != *"'state': 'RUNNING'"* ]]; then   # quick-stopped or faulted: a safe end, not a run
-  echo "run_hw.sh: the drives did not finish the run in RUNNING (see the state above and $AVIC_RUN_DIR/servo_bridge.log)" >&2
+  echo "run_hw.sh: the drives did not finish the run in RUNNING (see the state above and $bridge_log)" >&2
   exit 1
 fi

@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
 # Run the simulated ROS 2 graph on one scenario, record it to MCAP and print its metrics.
 #   scripts/run_sim.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                      [--rate HZ] [--set KEY=VALUE]... [--out DIR] [--json]
+#                      [--rate HZ] [--set KEY=VALUE]... [--composed] [--out DIR] [--json]
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
 # its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C.
 # The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
 # from the duration (graph.sh avic_deadline); the line before the exit names the node that
 # failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.
 # The metrics come from the recording, computed by the same code as `avic sim`. --rate and --set
-# change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set).
+# change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set). --composed:
+# ft_sensor_driver, impedance_controller, ik_resolver and plant_sim in one process (control_chain,
+# in-process delivery), the recorder in its own.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
-scenario=flat controller=avic ik=dls duration="" out="" json=0 rate="" sets=()
+scenario=flat controller=avic ik=dls duration="" out="" json=0 rate="" sets=() composed=0
 while [ $# -gt 0 ]; do
   case "$1" in --controller|--ik|--duration|--out|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
@@ -25,7 +27,8 @@ while [ $# -gt 0 ]; do
     --duration) duration="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --json) json=1; shift ;;
-    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    --composed) composed=1; shift ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     -*) echo "run_sim.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -47,10 +50,14 @@ common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
 avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik"
-avic_start ft_sensor_driver "${common[@]}"
-avic_start impedance_controller "${common[@]}" -p "controller:=$controller"
-avic_start ik_resolver "${common[@]}" -p "ik:=$ik"
-avic_start plant_sim "${common[@]}"
+start_node() {  # start_node EXE [ros args...]: its own process, or a node of control_chain (--composed)
+  if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
+}
+start_node ft_sensor_driver "${common[@]}"
+start_node impedance_controller "${common[@]}" -p "controller:=$controller"
+start_node ik_resolver "${common[@]}" -p "ik:=$ik"
+start_node plant_sim "${common[@]}"
+[ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 plant_pid="${AVIC_PIDS[-1]}"
 
 status=0

@@ -2,6 +2,7 @@
 
     python test/demo_nodes.py talker   [--ros-args -p rate_hz:=50.0 -p mode:=count]
     python test/demo_nodes.py listener [--ros-args -p max_messages:=3]
+    python test/demo_nodes.py chain    --node talker [--ros-args ...] --node listener [--ros-args ...]
 
 talker publishes std_msgs/String "<mode> <n>" on `chatter` at `rate_hz` (a timer); its
 parameters exercise the range, choices and on_change paths of `declare_parameters`. With
@@ -9,7 +10,9 @@ parameters exercise the range, choices and on_change paths of `declare_parameter
 stops: its run then ends as a graph node's does when its last step is out.
 listener has no timer (only a subscription, so EventsExecutor has nothing to wake it); it
 prints one line `RECEIVED <data>` per message on stdout, and stops on its own (exit 0) after
-`max_messages` messages when that is > 0. Its destroy_node prints `DESTROYING sched_idle=<bool>
+`max_messages` messages when that is > 0, and raises RuntimeError on message `raise_at` (> 0).
+`chain` runs both in one process (composition.run_composed, each with its own command line, as
+control_chain does). Its destroy_node prints `DESTROYING sched_idle=<bool>
 cpus=<n>` (how run() schedules the tear-down) and then takes `stuck_in_destroy_s`.
 """
 from __future__ import annotations
@@ -22,6 +25,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
+from avic_control.ros.composition import node_options, run_composed
 from avic_control.ros.runtime import CLEANUP_TIMEOUT_S, ParamSpec, declare_parameters, run, wait_for_subscribers
 
 TALKER_PARAMS = (
@@ -37,12 +41,13 @@ LISTENER_PARAMS = (
     ParamSpec("stuck_in_destroy_s", float, 0.0, "destroy_node takes this long (a stuck clean-up)",
               range=(0.0, 600.0)),
     ParamSpec("depth", int, 10, "subscription history depth (reliable, keep last)", range=(1, 100000)),
+    ParamSpec("raise_at", int, 0, "raise RuntimeError on this message (0: never)", range=(0, 1_000_000)),
 )
 
 
 class Talker(Node):
     def __init__(self) -> None:
-        super().__init__("talker")
+        super().__init__("talker", **node_options())
         self.params = declare_parameters(self, TALKER_PARAMS, on_change=self._on_change)
         self.publisher = self.create_publisher(String, "chatter", self.params["depth"])
         self.count = 0
@@ -78,7 +83,7 @@ class Talker(Node):
 
 class Listener(Node):
     def __init__(self) -> None:
-        super().__init__("listener")
+        super().__init__("listener", **node_options())
         self.params = declare_parameters(self, LISTENER_PARAMS)
         self.finished = Future()
         self.received = 0
@@ -93,6 +98,8 @@ class Listener(Node):
 
     def _on_message(self, msg: String) -> None:
         self.received += 1
+        if self.received == self.params["raise_at"]:
+            raise RuntimeError(f"raise_at {self.received}")
         print(f"RECEIVED {msg.data}", flush=True)
         limit = self.params["max_messages"]
         if limit and self.received >= limit and not self.finished.done():
@@ -104,8 +111,13 @@ NODES = {"talker": Talker, "listener": Listener}
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
+    if len(argv) > 1 and argv[1] == "chain":
+        groups = [[]]
+        for arg in argv[2:]:
+            groups.append([]) if arg == "--node" else groups[-1].append(arg)
+        return run_composed([(g[0], NODES[g[0]], g[1:]) for g in groups[1:]], prog="demo_chain")
     if len(argv) < 2 or argv[1] not in NODES:
-        sys.stderr.write(f"usage: {argv[0]} {{{'|'.join(NODES)}}} [--ros-args ...]\n")
+        sys.stderr.write(f"usage: {argv[0]} {{{'|'.join(NODES)}|chain}} [--ros-args ...]\n")
         return 2
     cleanup = float(os.environ.get("DEMO_CLEANUP_TIMEOUT_S", CLEANUP_TIMEOUT_S))
     return run(NODES[argv[1]], argv, prog=f"demo_{argv[1]}", cleanup_timeout_s=cleanup)

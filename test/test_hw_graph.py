@@ -29,8 +29,10 @@ RUN_HW = str(REPO_ROOT / "scripts" / "run_hw.sh")
 DURATION_S = 1.0
 
 
-@pytest.mark.parametrize("profile", ["epos4", "myrio"])
-def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_path, profile):
+@pytest.mark.parametrize("profile, composed", [("epos4", False), ("myrio", False), ("epos4", True)],
+                         ids=["epos4", "myrio", "epos4-composed"])
+def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_path, profile, composed):
+    """composed: run_hw.sh --composed, servo_bridge and the chain's three nodes in one process."""
     from avic_control.scenario import load_scenario
     from avic_sim.recording.reader import iter_messages
     from avic_sim.recording.series import run_log_from_mcap
@@ -39,10 +41,10 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     out = tmp_path / "run"
     script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate",
                                             "--profile", profile, "--duration", str(DURATION_S), "--json",
-                                            "--out", str(out)])
+                                            "--out", str(out), *(["--composed"] if composed else [])])
     assert script.wait(180) == 0, script.stderr()[-3000:]
     hw_metrics = json.loads(script.stdout())
-    bridge_log = (out / "servo_bridge.log").read_text()
+    bridge_log = (out / ("control_chain.log" if composed else "servo_bridge.log")).read_text()
     assert "drives enabled" in bridge_log and "'state': 'RUNNING'" in bridge_log, bridge_log[-2000:]
 
     hw = run_log_from_mcap(out / "run.mcap")

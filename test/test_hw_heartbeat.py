@@ -5,7 +5,7 @@
   quick-stops and ends its run with exit code 1, naming the drives. (Under run_hw.sh the
   script sees the killed process first and names it; a lost drive on a live bus is
   test_hw_graph's heartbeat_loss case.)
-- The master's side (kill -9 servo_bridge): every emulated EPOS4 consumes the bridge's heartbeat
+- The master's side (kill -9 servo_bridge, alone or in a control_chain process): every emulated EPOS4 consumes the bridge's heartbeat
   (0x1016:1, which the bridge configures: heartbeat_timeout_s), so each one enters FAULT and
   sends an EMCY with error code 0x8130 (CiA 301: heartbeat error) once it stops.
 """
@@ -16,6 +16,7 @@ import struct
 import time
 
 import can
+import pytest
 from avic_hw_bridge.nodes.drive_emulator import DEFAULT_GROUP
 
 HEARTBEAT_ERROR = 0x8130
@@ -35,12 +36,16 @@ def _emulator(ros_processes, port):
     return emulator
 
 
-def _bridge(ros_processes, port, *params):
-    """servo_bridge alone on the emulated bus (no graph to wait for), free-run."""
+def _bridge(ros_processes, port, *params, composed=False):
+    """servo_bridge alone on the emulated bus (no graph to wait for), free-run; composed: the one
+    node of a control_chain process."""
     args = ["--ros-args", "-p", "interface:=udp_multicast", "-p", f"channel:={DEFAULT_GROUP}", "-p", f"udp_port:={port}",
             "-p", "expected_subscribers:=0", "-p", 'wait_ready:=[""]', "-p", "use_sim_time:=false"]
     for p in params:
         args += ["-p", p]
+    if composed:
+        return ros_processes.start_module("control_chain", "avic_hw_bridge.nodes.control_chain",
+                                          "--node", "servo_bridge", *args)
     return ros_processes.start_module("servo_bridge", "avic_hw_bridge.nodes.servo_bridge", *args)
 
 
@@ -62,11 +67,12 @@ def test_killing_the_drives_process_latches_the_heartbeat_fault_and_ends_the_run
     assert took < 2.0, took   # the detection, then the quick stop and the clean-up
 
 
-def test_killing_the_bridge_faults_every_drive_with_a_heartbeat_emcy(ros_processes, tmp_path):
+@pytest.mark.parametrize("composed", [False, True], ids=["servo_bridge", "control_chain"])
+def test_killing_the_bridge_faults_every_drive_with_a_heartbeat_emcy(ros_processes, tmp_path, composed):
     port = _free_udp_port()
     emulator = _emulator(ros_processes, port)
     with can.Bus(interface="udp_multicast", channel=DEFAULT_GROUP, port=port) as listener:
-        bridge = _bridge(ros_processes, port, "command_timeout_s:=10.0")
+        bridge = _bridge(ros_processes, port, "command_timeout_s:=10.0", composed=composed)
         # running: the drives enabled, NMT operational, the bridge's heartbeat (0x77F) on the bus
         deadline = time.monotonic() + 60
         beats = 0

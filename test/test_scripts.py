@@ -23,13 +23,16 @@ def _alive(pid: int) -> bool:
         return f.read().split(") ")[1][0] != "Z"
 
 
-def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path):
+@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
+def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed):
+    """Five processes, or (--composed) the recorder and one control_chain process with the other
+    four nodes (in-process delivery between them): the batch run's metrics, to 1e-9."""
     from avic_control.scenario import load_scenario
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"
     script = ros_processes.start("run_sim", ["bash", SCRIPT, "crack", "--controller", "classical", "--duration",
-                                             "0.5", "--json", "--out", str(out)])
+                                             "0.5", "--json", "--out", str(out), *(["--composed"] if composed else [])])
     assert script.wait(180) == 0, script.stderr()[-3000:]
     metrics = json.loads(script.stdout())  # stdout holds only the JSON (logs on stderr)
     batch = json.loads(json.dumps(run_metrics(run(load_scenario("crack"), "classical", "dls", duration=0.5,
@@ -40,8 +43,11 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path):
     assert math.isclose(metrics["force"]["rms_error_N"], batch["force"]["rms_error_N"], rel_tol=1e-9)
     assert math.isclose(metrics["manipulability"]["mean"], batch["manipulability"]["mean"], rel_tol=1e-9)
     assert (out / "run.mcap").is_file()
-    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", script.stderr())]
-    assert len(pids) == 5 and not any(map(_alive, pids))
+    started = re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())
+    assert [name for name, _ in started] == (["recorder", "control_chain"] if composed else
+                                             ["recorder", "ft_sensor_driver", "impedance_controller", "ik_resolver",
+                                              "plant_sim"])
+    assert not any(_alive(int(pid)) for _, pid in started)
 
 
 def test_run_sim_at_250_hz_is_the_batch_run_at_250_hz(ros_processes, tmp_path):

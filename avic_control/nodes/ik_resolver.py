@@ -97,7 +97,7 @@ class IkResolverNode(AvicNode):
             self.holding = True
         self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s)),
                              Float64(data=self.ik.arm.manipulability(q_cmd))))
-        self.done_at(ns)
+        self.done_at(self.run_ns(ns))
 
 
 def main(args=None):

@@ -101,7 +101,7 @@ class ImpedanceController(AvicNode):
         self.reply.send(ns, (pose_stamped(ns, out.x_c), wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]),
                              vector3_stamped(ns, out.force_error), vector3_stamped(ns, out.psi),
                              String(data=out.mode)))
-        self.done_at(ns)
+        self.done_at(self.run_ns(ns))
 
     def on_desired(self, msg: WrenchStamped) -> None:
         try:

@@ -10,6 +10,7 @@ from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import Bool
 
+from avic_control.ros.composition import composed, node_options
 from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_control.ros.messages import diagnostics
 from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
@@ -65,7 +66,9 @@ class AvicNode(Node):
     """A node built from a scenario; `finished` completes when it has done its part of a run."""
 
     def __init__(self, name: str, specs, on_change=None, owns_run: bool = False):
-        super().__init__(name)
+        settings = composed()
+        self._bus = None if settings is None else settings.bus   # in a container: in-process delivery
+        super().__init__(name, **node_options())
         self.params = declare_parameters(self, COMMON + list(specs), on_change=on_change)
         self.scenario_overrides = {}   # `set`, then `rate_hz`: a node that reloads the scenario applies them too
         for name, parse in (("set", lambda v: parse_overrides(item for item in v if item)),
@@ -87,6 +90,8 @@ class AvicNode(Node):
             raise ParameterError("stop_after_s", stop, str(exc)) from None
         self.stop_ns = None if self.steps is None else (self.steps - 1) * self.scenario.period_ns
         self.finished = Future()
+        self._origin_ns = None         # run_ns: the first stamp this node saw
+        self._ending = False           # winding down (done_at, /run_end): one linger timer
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.dropped = 0               # messages refused by stamp_verdict
@@ -94,6 +99,27 @@ class AvicNode(Node):
             self._pub_run_end = self.create_publisher(DiagnosticArray, RUN_END, LATCHED)
         else:
             self.create_subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
+
+    def create_publisher(self, msg_type, topic, qos_profile, **kw):
+        """rclpy's; in a container, wrapped for in-process delivery (intra_process)."""
+        pub = super().create_publisher(msg_type, topic, qos_profile, **kw)
+        bus = getattr(self, "_bus", None)   # None too while rclpy's own __init__ creates its publishers
+        return pub if bus is None else bus.publisher(pub)
+
+    def create_subscription(self, msg_type, topic, callback, qos_profile, **kw):
+        """rclpy's; in a container, also registered for in-process delivery (intra_process)."""
+        sub = super().create_subscription(msg_type, topic, callback, qos_profile, **kw)
+        bus = getattr(self, "_bus", None)
+        if bus is None:
+            return sub
+        depth = qos_profile if isinstance(qos_profile, int) else qos_profile.depth
+        return bus.subscription(self, sub, callback, depth, raw=kw.get("raw", False))
+
+    def count_subscribers(self, topic_name: str) -> int:
+        """rclpy's count, plus the composed subscribers that in-process delivery serves."""
+        count = super().count_subscribers(topic_name)
+        bus = getattr(self, "_bus", None)
+        return count if bus is None else count + bus.local_subscriber_count(self.resolve_topic_name(topic_name))
 
     def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
         """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);
@@ -163,8 +189,13 @@ class AvicNode(Node):
 
     def _on_run_end(self, msg: DiagnosticArray) -> None:
         status = msg.status[0]
-        if status.level == DiagnosticStatus.OK or self.finished.done():
-            return  # a complete run: each node ends on its own last step (done_at)
+        if self.finished.done():
+            return
+        if status.level == DiagnosticStatus.OK:
+            # a complete run: each node ends on its own last step (done_at); one that missed it (a
+            # free-run step lost, a late start) ends with the owner
+            self._wind_down()
+            return
         self.get_logger().error(f"the run failed ({status.hardware_id}: {status.message}): stopping")
         self.on_run_failed(f"{status.hardware_id}: {status.message}")
         self.create_timer(FAILED_LINGER_S, self._finish, clock=self._wall)
@@ -172,12 +203,25 @@ class AvicNode(Node):
     def on_run_failed(self, reason: str) -> None:
         """Hook: the run's owner said on /run_end that the run failed (the node stops next)."""
 
+    def run_ns(self, ns: int) -> int:
+        """A stamp counted from the run's start, the first stamp this node saw: with sim time the
+        stamps already start at 0, in free-run they are the wall clock (ns since the epoch)."""
+        if self._origin_ns is None:
+            self._origin_ns = ns
+        return ns - self._origin_ns
+
     def done_at(self, ns: int) -> bool:
-        """True (and the node winds down) once the step stamped ns is the run's last."""
+        """True once ns (from the run's start: run_ns) is the run's last step or past it; the node
+        then winds down (LINGER_S of wall time for its last messages, then `finished`)."""
         if self.stop_ns is None or ns < self.stop_ns or self.finished.done():
             return False
-        self.create_timer(LINGER_S, self._finish, clock=self._wall)
+        self._wind_down()
         return True
+
+    def _wind_down(self) -> None:
+        if not self._ending:
+            self._ending = True
+            self.create_timer(LINGER_S, self._finish, clock=self._wall)
 
     def _finish(self) -> None:
         if not self.finished.done():

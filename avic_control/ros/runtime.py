@@ -107,11 +107,16 @@ _REL_TOL = 1e-6  # rclpy's Node.PARAM_REL_TOL: range edges within it are accepte
 class ParameterError(ValueError):
     """An invalid parameter value: names the parameter, the value and the reason."""
 
-    def __init__(self, name: str, value: Any, reason: str) -> None:
-        super().__init__(f"invalid parameter '{name}' = {value!r}: {reason}")
+    def __init__(self, name: str, value: Any, reason: str, node: str | None = None) -> None:
+        super().__init__(f"{node + ': ' if node else ''}invalid parameter '{name}' = {value!r}: {reason}")
         self.name = name
         self.value = value
         self.reason = reason
+        self.node = node
+
+
+class NodeError(RuntimeError):
+    """A node could not be built; the message names it (spin_nodes prints it as it is)."""
 
 
 @dataclass(frozen=True)
@@ -432,12 +437,26 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
     delivery_timeout_s: the longest the publishers wait for acknowledgements at the end (module doc).
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
     """
+    return spin_nodes(lambda: [node_factory()], args, prog=prog, poll_s=poll_s,
+                      cleanup_timeout_s=cleanup_timeout_s, delivery_timeout_s=delivery_timeout_s)
+
+
+def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = None, *, prog: str | None = None,
+               poll_s: float = 0.1, cleanup_timeout_s: float = CLEANUP_TIMEOUT_S,
+               delivery_timeout_s: float = DELIVERY_TIMEOUT_S, bus=None) -> int:
+    """`run` for the nodes that build() returns, all on one executor (composition.run_composed).
+
+    The run ends when every node has finished (a node's failure ends it at once), on a stop
+    request, or when a callback raises; an error line names the node when there are several.
+    bus: an intra_process.IntraProcessBus the nodes were built on: sealed before the first spin,
+    its first subscriber failure ends the run, its outbox is sent before the clean-up.
+    """
     prog = prog or _program_name()
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = _StopRequest()
     previous = {sig: signal.signal(sig, stop.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     context = rclpy.get_default_context()
-    node = None
+    nodes: list[Node] = []
     executor = None
     code = EXIT_OK
     try:
@@ -447,44 +466,64 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
             _print_error(prog, f"cannot initialise ROS: {exc}")
             return EXIT_FAILURE
         try:
-            node = node_factory()
+            nodes = build()
         except ParameterError as exc:
             _print_error(prog, str(exc))
             return EXIT_BAD_PARAMETER
         except (KeyboardInterrupt, ExternalShutdownException):
             return EXIT_OK
+        except NodeError as exc:
+            _print_error(prog, str(exc))
+            return EXIT_FAILURE
         except Exception as exc:
             _print_error(prog, f"{type(exc).__name__}: {exc}")
             return EXIT_FAILURE
 
         executor = EventsExecutor(context=context)
-        executor.add_node(node)
-        finished = getattr(node, "finished", None)
-        waiter = finished if isinstance(finished, Future) else Future()
-        is_set = finished.is_set if isinstance(finished, threading.Event) else (lambda: False)
+        for node in nodes:
+            executor.add_node(node)
+        if bus is not None:
+            bus.executor = executor
+            for dds_subscription, node in bus.seal():
+                node.destroy_subscription(dds_subscription)
+        waiter, is_set = _all_finished(nodes)
+        failure = bus.failure if bus is not None else Future()
+        name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
         try:
-            while stop.signum is None and not waiter.done() and not is_set() and context.ok():
+            while (stop.signum is None and not waiter.done() and not is_set() and not failure.done()
+                   and context.ok()):
                 executor.spin_until_future_complete(waiter, timeout_sec=poll_s)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
-        except Exception:  # a callback raised
+        except Exception as exc:  # a callback raised
             traceback.print_exc()
-            _print_error(prog, "a callback raised; stopping")
+            culprit = _node_of(exc, nodes)
+            _print_error(prog, f"{name(culprit) if culprit else ''}a callback raised ({type(exc).__name__}: {exc}); "
+                               "stopping")
             code = EXIT_FAILURE
-        if waiter.done():
-            exc = waiter.exception()
+        if failure.done():
+            node_name, exc = failure.result()
+            traceback.print_exception(exc)
+            _print_error(prog, f"{node_name}: a callback raised ({type(exc).__name__}: {exc}); stopping")
+            code = EXIT_FAILURE
+        elif waiter.done():
+            node, exc, result = waiter.result()
             if exc is not None:
-                _print_error(prog, f"{type(exc).__name__}: {exc}")
+                _print_error(prog, f"{name(node)}{type(exc).__name__}: {exc}")
                 code = EXIT_FAILURE
-            elif isinstance(waiter.result(), int) and not isinstance(waiter.result(), bool):
-                code = waiter.result()
+            elif isinstance(result, int) and not isinstance(result, bool):
+                code = result
         if stop.signum is not None:
-            node.get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
+            nodes[0].get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
         return code
     finally:
         faulthandler.dump_traceback_later(cleanup_timeout_s + delivery_timeout_s, exit=True)
-        if node is not None and context.ok():
-            _deliver(node, delivery_timeout_s)
+        if bus is not None and context.ok():
+            bus.flush()
+        deadline = time.monotonic() + delivery_timeout_s
+        for node in nodes:
+            if context.ok():
+                _deliver(node, max(deadline - time.monotonic(), 0.0))
         faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)   # re-armed for the clean-up
         with yielding_teardown():
             if executor is not None:
@@ -494,7 +533,7 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
                 # returned, and about one node exit in 40 hung there for good: busy inside Fast DDS
                 # in EventHandler.__exit__ with the GIL held, deaf to SIGTERM (py-spy).
                 executor.shutdown()
-            if node is not None:
+            for node in nodes:
                 node.destroy_node()
             try:
                 context.try_shutdown()
@@ -503,4 +542,39 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         faulthandler.cancel_dump_traceback_later()
+
+
+def _all_finished(nodes: list[Node]) -> tuple[Future, Callable[[], bool]]:
+    """A Future done when every node's `finished` Future is (result (node, None, code) with the
+    first non-zero exit code, else 0), or at once on a failure ((node, exception, None) or a
+    non-zero code); and a test that every node's `finished` Event, if any, is set."""
+    waiter = Future()
+    futures = [(n, n.finished) for n in nodes if isinstance(getattr(n, "finished", None), Future)]
+    events = [n.finished for n in nodes if isinstance(getattr(n, "finished", None), threading.Event)]
+
+    def on_done(_=None) -> None:
+        if waiter.done():
+            return
+        for node, f in futures:
+            if f.done() and (f.exception() is not None or f.result() not in (None, 0)):
+                waiter.set_result((node, f.exception(), None if f.exception() else f.result()))
+                return
+        if futures and all(f.done() for _, f in futures):
+            waiter.set_result((futures[0][0], None, 0))
+
+    for _, f in futures:
+        f.add_done_callback(on_done)
+    return waiter, (lambda: bool(events) and all(e.is_set() for e in events))
+
+
+def _node_of(exc: BaseException, nodes: list[Node]) -> Node | None:
+    """The innermost of `nodes` whose method is on the exception's traceback."""
+    found = None
+    tb = exc.__traceback__
+    while tb is not None:
+        owner = tb.tb_frame.f_locals.get("self")
+        if any(owner is n for n in nodes):
+            found = owner
+        tb = tb.tb_next
+    return found
 

@@ -111,7 +111,7 @@ class FtSensorDriver(AvicNode):
                 self.flags[flag] += 1
                 self.report("warn", f"F/T {flag}", {"stamp_ns": ns, **self.flags}, ns)
         self.reply.send(ns, (wrench_stamped(ns, w),))
-        self.done_at(ns)
+        self.done_at(self.run_ns(ns))
 
     def on_tare(self, request, response):
         try:

@@ -110,7 +110,7 @@ class Recorder(AvicNode):
                 ns = stamp_ns(data)
                 stamps.add(ns)
                 if step_topic:
-                    self.last_stamp[topic] = max(self.last_stamp[topic], ns)
+                    self.last_stamp[topic] = max(self.last_stamp[topic], self.run_ns(ns))
                     if self.stop_ns is not None and min(self.last_stamp.values()) >= self.stop_ns:
                         self.done_at(self.stop_ns)
 

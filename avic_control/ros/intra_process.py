@@ -1,0 +1,151 @@
+"""In-process delivery between composed nodes: what rclcpp's intra-process communication does
+and rclpy lacks (composition.run_composed uses it; the nodes never see it).
+
+A message that a composed node publishes reaches the composed subscribers of that topic as the
+very object published (no serialization, no DDS round trip; subscribers must not modify it),
+in publish order, from the executor's task queue (`Executor.create_task`): a subscriber's
+callback runs after the publisher's callback returned, never nested inside it. Each
+subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
+and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
+as nothing else can lose a message). A raw subscription gets the serialized bytes.
+
+The same message still goes out over DDS to the subscribers in other processes (recorder,
+viewers), later: the bus keeps those publications in an outbox and sends them once it has
+delivered a message on `flush_after` (the chain's /joint_command: the cycle's command is out),
+or when the outbox reaches `outbox_limit`, so an observer never delays the loop. A publisher
+with no subscriber in another process skips DDS altogether.
+
+A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
+neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`
+(all nodes built, before the first spin) hands back those DDS subscriptions for removal; such
+a subscriber then hears no publisher of another process on that topic. Subscriptions to any
+other topic stay on DDS. A callback that raises stops the deliveries: `failure` completes
+with (node name, exception) and the container ends the run.
+"""
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+from rclpy.serialization import serialize_message
+from rclpy.task import Future
+
+OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
+
+
+class LocalSubscription:
+    """One composed subscription: its queue, its callback, and the DDS subscription it replaces."""
+
+    def __init__(self, bus: "IntraProcessBus", node, topic: str, callback: Callable[[Any], None],
+                 depth: int, raw: bool, dds_subscription):
+        self.bus, self.node, self.topic_name = bus, node, topic
+        self.callback, self.raw, self.dds = callback, raw, dds_subscription
+        self.queue: deque = deque()
+        self.depth = max(int(depth), 1)
+        self.dropped = 0
+        self.active = False      # set by seal(): the topic has a composed publisher
+        self._scheduled = False
+
+    def get_publisher_count(self) -> int:
+        """Composed publishers of the topic, plus those DDS sees while the DDS subscription lives."""
+        local = len(self.bus.publishers.get(self.topic_name, ()))
+        return local if self.active else local + self.dds.get_publisher_count()
+
+    def __getattr__(self, name):
+        return getattr(self.dds, name)
+
+    def _offer(self, msg) -> None:
+        if len(self.queue) >= self.depth:
+            self.queue.popleft()
+            self.dropped += 1
+        self.queue.append(msg)
+        if not self._scheduled:
+            self._scheduled = True
+            self.bus.executor.create_task(self._drain)
+
+    def _drain(self) -> None:
+        self._scheduled = False
+        while self.queue and not self.bus.failure.done():
+            msg = self.queue.popleft()
+            try:
+                self.callback(serialize_message(msg) if self.raw else msg)
+            except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
+                self.bus.failure.set_result((self.node.get_name(), exc))
+                return
+            if self.topic_name == self.bus.flush_after:
+                self.bus.flush()
+
+
+class LocalPublisher:
+    """A composed node's publisher: local delivery now, the DDS publication in the outbox."""
+
+    def __init__(self, bus: "IntraProcessBus", dds_publisher):
+        self.bus, self.dds = bus, dds_publisher
+        self.topic_name = dds_publisher.topic_name
+
+    def publish(self, msg) -> None:
+        self.bus.publish(self, msg)
+
+    def get_subscription_count(self) -> int:
+        """DDS subscribers (other processes once sealed) plus the composed ones."""
+        return self.dds.get_subscription_count() + sum(
+            s.active for s in self.bus.subscriptions.get(self.topic_name, ()))
+
+    def __getattr__(self, name):
+        return getattr(self.dds, name)
+
+
+class IntraProcessBus:
+    """The composed nodes' topics in one process; see the module doc."""
+
+    def __init__(self, executor, flush_after: str = "/joint_command", outbox_limit: int = OUTBOX_LIMIT):
+        self.executor = executor
+        self.flush_after = flush_after
+        self.outbox_limit = outbox_limit
+        self.publishers: dict[str, list[LocalPublisher]] = {}
+        self.subscriptions: dict[str, list[LocalSubscription]] = {}
+        self.outbox: deque = deque()
+        self.failure = Future()
+        self.sealed = False
+
+    def publisher(self, dds_publisher) -> LocalPublisher:
+        pub = LocalPublisher(self, dds_publisher)
+        self.publishers.setdefault(pub.topic_name, []).append(pub)
+        return pub
+
+    def subscription(self, node, dds_subscription, callback, depth: int, raw: bool = False) -> LocalSubscription:
+        sub = LocalSubscription(self, node, dds_subscription.topic_name, callback, depth, raw, dds_subscription)
+        self.subscriptions.setdefault(sub.topic_name, []).append(sub)
+        return sub
+
+    def seal(self) -> list:
+        """Every node is built: a subscription on a topic with a composed publisher goes local.
+        Returns (DDS subscription, its node) for each one that local delivery replaces (the caller
+        destroys them)."""
+        replaced = []
+        for topic, subs in self.subscriptions.items():
+            if topic in self.publishers:
+                for sub in subs:
+                    sub.active = True
+                    replaced.append((sub.dds, sub.node))
+        self.sealed = True
+        return replaced
+
+    def local_subscriber_count(self, topic: str) -> int:
+        return sum(s.active for s in self.subscriptions.get(topic, ()))
+
+    def publish(self, pub: LocalPublisher, msg) -> None:
+        for sub in self.subscriptions.get(pub.topic_name, ()):
+            if sub.active:
+                sub._offer(msg)
+        if pub.dds.get_subscription_count():
+            self.outbox.append((pub.dds, msg))
+            if len(self.outbox) >= self.outbox_limit:
+                self.flush()
+
+    def flush(self) -> None:
+        """Send the outbox over DDS, in publish order."""
+        while self.outbox:
+            dds, msg = self.outbox.popleft()
+            dds.publish(msg)

@@ -1,0 +1,70 @@
+"""control_chain: the control chain's nodes in one process (a ROS 2 composition container).
+
+    control_chain --node ft_sensor_driver --ros-args --params-file config/ft_sensor_driver.yaml ... \\
+                  --node impedance_controller --ros-args ... --node ik_resolver --ros-args ... \\
+                  --node plant_sim --ros-args ...            (or servo_bridge)
+
+Each `--node NAME` is one of the executables below; the arguments up to the next `--node` are
+its command line, the same as its own process would get (parameters files, `-p`, `-r`).
+The nodes are built in order and spin together on one executor; the chain's messages between
+them go in-process (avic_control.ros.intra_process) and over DDS to the other processes (the
+recorder, viewers) once the cycle's /joint_command is out. scripts/run_sim.sh and run_hw.sh
+start it with `--composed`. Exit codes: 0 when every node ended its run, 2 on an invalid
+parameter, 1 when a node failed or raised; the error line names the node.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+from avic_control.ros.composition import run_composed
+
+COMPONENTS = {
+    "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver:FtSensorDriver",
+    "impedance_controller": "avic_control.nodes.impedance_controller:ImpedanceController",
+    "ik_resolver": "avic_control.nodes.ik_resolver:IkResolverNode",
+    "plant_sim": "avic_sim.nodes.plant_sim:PlantSim",
+    "servo_bridge": "avic_hw_bridge.nodes.servo_bridge:ServoBridge",
+}
+"""The nodes a container can hold: executable name -> module:class (imported only when asked for)."""
+
+
+def parse(argv: list[str]) -> list[tuple[str, list[str]]]:
+    """`--node NAME args... --node NAME args...` -> [(NAME, args), ...]; ValueError on anything else."""
+    groups: list[tuple[str, list[str]]] = []
+    for arg in argv:
+        if groups and groups[-1][0] == "--node":
+            name = arg
+            if name not in COMPONENTS:
+                raise ValueError(f"--node {name}: not a composable node (one of {', '.join(COMPONENTS)})")
+            if name in (n for n, _ in groups[:-1]):
+                raise ValueError(f"--node {name}: given twice")
+            groups[-1] = (name, [])
+        elif arg == "--node":
+            groups.append(("--node", []))
+        elif groups:
+            groups[-1][1].append(arg)
+        else:
+            raise ValueError(f"{arg!r} before the first --node")
+    if not groups or groups[-1][0] == "--node":
+        raise ValueError("usage: control_chain --node NAME [--ros-args ...] [--node NAME ...]")
+    return groups
+
+
+def load(name: str):
+    module, _, cls = COMPONENTS[name].partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        groups = parse(argv)
+    except ValueError as exc:
+        sys.stderr.write(f"control_chain: error: {exc}\n")
+        return 2
+    return run_composed([(name, load(name), args) for name, args in groups], prog="control_chain")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

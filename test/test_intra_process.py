@@ -1,0 +1,159 @@
+"""avic_control.ros.intra_process on its own: order, depth, reliability, raw bytes, a subscriber
+that raises, and the DDS copies for another process's subscriber (here: another context, its own
+participant), which go out only once the flush topic was delivered."""
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+from std_msgs.msg import Int32, String
+
+from avic_control.ros.intra_process import IntraProcessBus
+
+
+@pytest.fixture
+def composed(ros_client):
+    """Two plain nodes in a context of their own on an EventsExecutor, with a bus (not sealed)."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from avic_control.ros.runtime import yielding_teardown
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+               signal_handler_options=SignalHandlerOptions.NO)
+    nodes = [rclpy.create_node(name, context=context) for name in ("talker", "listener")]
+    executor = EventsExecutor(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    bus = IntraProcessBus(executor, flush_after="/flush")
+    try:
+        yield bus, nodes, executor
+    finally:
+        with yielding_teardown():
+            executor.shutdown()
+            for node in nodes:
+                node.destroy_node()
+            context.try_shutdown()
+
+
+def _seal(bus):
+    for dds, node in bus.seal():
+        node.destroy_subscription(dds)
+
+
+def _spin(executor, until, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while not until() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    assert until()
+
+
+def test_messages_arrive_in_order_as_the_published_objects_after_the_publishers_callback(composed):
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    got, inside = [], []
+    publishing = [False]
+
+    def on_number(m):
+        got.append(m)
+        inside.append(publishing[0])
+
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", on_number, 10), on_number, 10)
+    _seal(bus)
+    sent = [Int32(data=k) for k in range(5)]
+
+    def burst():
+        publishing[0] = True
+        for m in sent:
+            pub.publish(m)
+        publishing[0] = False
+
+    executor.create_task(burst)
+    _spin(executor, lambda: len(got) == 5)
+    assert [m.data for m in got] == [0, 1, 2, 3, 4] and all(a is b for a, b in zip(got, sent))
+    assert inside == [False] * 5              # delivered from the task queue, not nested in publish()
+    assert listener.count_subscribers("/numbers") == 0   # its DDS subscription is gone: no DDS copy
+
+
+def test_depth_keeps_the_newest_and_counts_the_rest_reliable_and_best_effort_alike(composed):
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    got = {"reliable": [], "best_effort": [], "shallow": []}
+    subs = {}
+    for key, depth, rel in (("reliable", 100, QoSReliabilityPolicy.RELIABLE),
+                            ("best_effort", 100, QoSReliabilityPolicy.BEST_EFFORT),
+                            ("shallow", 3, QoSReliabilityPolicy.RELIABLE)):
+        qos = QoSProfile(depth=depth, reliability=rel)
+        cb = (lambda k: lambda m: got[k].append(m.data))(key)
+        subs[key] = bus.subscription(listener, listener.create_subscription(Int32, "/numbers", cb, qos), cb, depth)
+    _seal(bus)
+    for k in range(50):          # all before any delivery: the queues fill up
+        pub.publish(Int32(data=k))
+    _spin(executor, lambda: [len(v) for v in got.values()] == [50, 50, 3])
+    assert got["reliable"] == got["best_effort"] == list(range(50))
+    assert got["shallow"] == [47, 48, 49] and subs["shallow"].dropped == 47 and subs["reliable"].dropped == 0
+
+
+def test_a_raw_subscription_gets_the_serialized_message(composed):
+    from rclpy.serialization import serialize_message
+
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(String, "/text", 10))
+    got = []
+    bus.subscription(listener, listener.create_subscription(String, "/text", got.append, 10, raw=True),
+                     got.append, 10, raw=True)
+    _seal(bus)
+    pub.publish(String(data="hello"))
+    _spin(executor, lambda: got)
+    assert got == [serialize_message(String(data="hello"))]
+
+
+def test_a_subscriber_that_raises_stops_the_deliveries_and_is_named(composed):
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    got = []
+
+    def fragile(m):
+        if m.data == 2:
+            raise RuntimeError("no twos")
+        got.append(m.data)
+
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", fragile, 10), fragile, 10)
+    _seal(bus)
+    for k in range(5):
+        pub.publish(Int32(data=k))    # never raises: the subscriber runs later
+    _spin(executor, bus.failure.done)
+    node, exc = bus.failure.result()
+    assert node == "listener" and isinstance(exc, RuntimeError) and str(exc) == "no twos"
+    executor.spin_once(timeout_sec=0.1)
+    assert got == [0, 1]
+
+
+def test_another_processs_subscriber_gets_the_dds_copy_once_the_flush_topic_is_delivered(composed, ros_client):
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
+    flush = bus.publisher(talker.create_publisher(Int32, "/flush", 10))
+    local = []
+    bus.subscription(listener, listener.create_subscription(Int32, "/flush", local.append, 10), local.append, 10)
+    remote = []
+    ros_client.node.create_subscription(Int32, "/numbers", lambda m: remote.append(m.data), 100)
+    _seal(bus)
+    _spin(executor, lambda: pub.get_subscription_count() == 1)       # the remote one only
+    assert pub.get_subscription_count() == 1 and flush.get_subscription_count() == 1   # local listener
+    for k in range(10):
+        pub.publish(Int32(data=k))
+    assert len(bus.outbox) == 10            # held: nothing delivered on /flush yet
+    for _ in range(5):
+        ros_client.executor.spin_once(timeout_sec=0.05)
+    assert remote == []
+    flush.publish(Int32(data=0))             # no remote subscriber: not in the outbox
+    _spin(executor, lambda: local)
+    assert not bus.outbox
+    deadline = time.monotonic() + 5
+    while len(remote) < 10 and time.monotonic() < deadline:
+        ros_client.executor.spin_once(timeout_sec=0.05)
+    assert remote == list(range(10))
