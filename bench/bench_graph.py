@@ -55,13 +55,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+sys.path.insert(0, str(ROOT / "test"))
 
 from avic_control.ros.env import ros_environment  # noqa: E402
 from procstat import CpuSampler  # noqa: E402
+from ros_processes import NODE_MODULES  # noqa: E402
 
-MODULES = {"recorder": "avic_sim.nodes.recorder", "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",
-           "impedance_controller": "avic_control.nodes.impedance_controller",
-           "ik_resolver": "avic_control.nodes.ik_resolver", "plant_sim": "avic_sim.nodes.plant_sim"}
 SHORT = {"plant_sim": "plant", "ft_sensor_driver": "ft", "impedance_controller": "imp", "ik_resolver": "ik",
          "recorder": "rec"}
 NO_RECORDER_WAIT = '["/joint_states=2", "/ft_sensor/raw=1", "/wrench=2", "/commanded_pose=2", "/joint_command=1"]'
@@ -81,7 +80,7 @@ def run_graph(scenario: str, duration: float, lockstep: bool, recorder: bool, ou
     """Start the graph, wait for plant_sim; return its summary plus traces and CPU samples."""
     env = ros_environment(None)
     venv_bin = Path(sys.executable).parent
-    nodes = [n for n in MODULES if recorder or n != "recorder"]
+    nodes = [n for n in NODE_MODULES if recorder or n != "recorder"]
     procs, sampler, stopped, logs = {}, CpuSampler().start(), [], []
     try:
         for exe in nodes:
@@ -97,7 +96,7 @@ def run_graph(scenario: str, duration: float, lockstep: bool, recorder: bool, ou
             if trace and (exe != "recorder" or cprofile in (exe, SHORT[exe])):
                 # the recorder stays untraced (its 12 callbacks a step would add the most overhead; its
                 # CPU comes from /proc), unless it is the one to profile
-                args = [sys.executable, str(ROOT / "bench" / "node_trace.py"), MODULES[exe]] + ros
+                args = [sys.executable, str(ROOT / "bench" / "node_trace.py"), NODE_MODULES[exe]] + ros
                 node_env["AVIC_TRACE_OUT"] = str(out / f"{exe}-{tag}.trace.json")
                 if cprofile in (exe, SHORT[exe]):
                     node_env["AVIC_TRACE_CPROFILE"] = str(out / f"{exe}-{tag}.cprofile.txt")

@@ -27,15 +27,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "test"))
 
 from avic_control.ros.env import free_domain_id  # noqa: E402
-from ros_processes import RosProcessGroup  # noqa: E402
+from ros_processes import NODE_MODULES, RosProcessGroup  # noqa: E402
 
-NODES = {
-    "recorder": "avic_sim.nodes.recorder",
-    "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",
-    "impedance_controller": "avic_control.nodes.impedance_controller",
-    "ik_resolver": "avic_control.nodes.ik_resolver",
-    "plant_sim": "avic_sim.nodes.plant_sim",
-}
 PLAIN = ROOT / "bench" / "teardown_plain.py"
 ARMS = ("yielding", "plain")
 
@@ -45,7 +38,7 @@ def run_graph(out: Path, plain: bool) -> list[tuple[str, int, bool]]:
     group = RosProcessGroup(free_domain_id(), out)
     common = ["scenario:=flat", "stop_after_s:=0.5"]
     procs = []
-    for name, module in NODES.items():
+    for name, module in NODE_MODULES.items():
         args = ["--ros-args", "--params-file", str(ROOT / "config" / f"{name}.yaml")]
         extra = common + ([f"output:={out / 'run.mcap'}"] if name == "recorder" else []) \
             + (["lockstep:=false"] if name == "plant_sim" else [])

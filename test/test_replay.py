@@ -12,7 +12,7 @@ import time
 import warnings
 
 import pytest
-from ros_processes import REPO_ROOT
+from ros_processes import NODE_MODULES, REPO_ROOT
 
 from avic_control.topics import stamp_ns
 from avic_sim import cli
@@ -205,9 +205,6 @@ def test_a_corrupt_chunk_stops_the_replay_naming_it(tmp_path):
 # --- live: replay into a fresh impedance_controller --------------------------------------------
 
 DURATION = 0.5
-NODES = {"recorder": "avic_sim.nodes.recorder", "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",
-         "impedance_controller": "avic_control.nodes.impedance_controller",
-         "ik_resolver": "avic_control.nodes.ik_resolver", "plant_sim": "avic_sim.nodes.plant_sim"}
 OUTPUTS = ("/commanded_pose", "/impedance_controller/psi", "/impedance_controller/force_error",
            "/impedance_controller/desired_wrench")
 
@@ -217,7 +214,7 @@ def start(group, exe, *params):
     args = ["--ros-args", "--params-file", str(REPO_ROOT / "config" / f"{exe}.yaml")]
     for p in params:
         args += ["-p", p]
-    return group.start_module(exe, NODES[exe], *args)
+    return group.start_module(exe, NODE_MODULES[exe], *args)
 
 
 @pytest.fixture(scope="module")

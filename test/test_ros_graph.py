@@ -6,22 +6,15 @@ import time
 
 import numpy as np
 import pytest
-from ros_processes import REPO_ROOT
+from ros_processes import NODE_MODULES, REPO_ROOT
 
-NODES = {
-    "recorder": "avic_sim.nodes.recorder",
-    "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",
-    "impedance_controller": "avic_control.nodes.impedance_controller",
-    "ik_resolver": "avic_control.nodes.ik_resolver",
-    "plant_sim": "avic_sim.nodes.plant_sim",
-}
 
 
 def start(group, exe, *params):
     args = ["--ros-args", "--params-file", str(REPO_ROOT / "config" / f"{exe}.yaml")]
     for p in params:
         args += ["-p", p]
-    return group.start_module(exe, NODES[exe], *args)
+    return group.start_module(exe, NODE_MODULES[exe], *args)
 
 
 def flatten(d, prefix=""):
