@@ -7,7 +7,9 @@ in publish order, from the executor's task queue (`Executor.create_task`): a sub
 callback runs after the publisher's callback returned, never nested inside it. Each
 subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
 and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
-as nothing else can lose a message). A raw subscription gets the serialized bytes.
+as nothing else can lose a message). A raw subscription gets the serialized bytes. publish()
+may be called from any thread (servo_bridge's cycle thread): the executor's task queue takes
+posts from any thread, and the deliveries run in the executor.
 
 The same message still goes out over DDS to the subscribers in other processes (recorder,
 viewers), later: the bus keeps those publications in an outbox and sends them once it has
