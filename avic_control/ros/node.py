@@ -192,9 +192,7 @@ class AvicNode(Node):
         if self.finished.done():
             return
         if status.level == DiagnosticStatus.OK:
-            # a complete run: each node ends on its own last step (done_at); one that missed it (a
-            # free-run step lost, a late start) ends with the owner
-            self._wind_down()
+            self.on_run_complete()
             return
         self.get_logger().error(f"the run failed ({status.hardware_id}: {status.message}): stopping")
         self.on_run_failed(f"{status.hardware_id}: {status.message}")
@@ -202,6 +200,12 @@ class AvicNode(Node):
 
     def on_run_failed(self, reason: str) -> None:
         """Hook: the run's owner said on /run_end that the run failed (the node stops next)."""
+
+    def on_run_complete(self) -> None:
+        """Hook: the run's owner said on /run_end that the run is complete. Each node ends on its
+        own last step (done_at); one that missed it (a free-run step lost, a late start) winds
+        down here."""
+        self._wind_down()
 
     def run_ns(self, ns: int) -> int:
         """A stamp counted from the run's start, the first stamp this node saw: with sim time the

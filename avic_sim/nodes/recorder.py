@@ -185,6 +185,10 @@ class Recorder(AvicNode):
         self.missing, self.total = missing, sum(counts.values())
         self.writer = None
 
+    def on_run_complete(self) -> None:
+        """The recorder ends once it holds every topic's last step (done_at) or after idle_timeout_s,
+        not on /run_end: steps still queued for it when the owner ends are recorded too."""
+
     def on_run_failed(self, reason: str) -> None:
         self.run_failed = reason  # into avic_run_end; the file is closed next (on_finish)
 
