@@ -195,6 +195,15 @@ def _spin_for(ros_client, seconds):
         ros_client.executor.spin_once(timeout_sec=0.02)
 
 
+def _delivered(publisher) -> None:
+    """Until the node under test has the message (acknowledged): what it is sent next reaches its
+    executor after it. A fixed pause was not enough under load: /wrench got there before the
+    /clock sent 50 ms earlier and was dropped as ahead of the clock."""
+    from rclpy.duration import Duration
+
+    assert publisher.wait_for_all_acked(Duration(seconds=5.0)), publisher.topic_name
+
+
 def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros_client):
     from rosgraph_msgs.msg import Clock
 
@@ -203,13 +212,13 @@ def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros
     ctrl = start(ros_processes, "impedance_controller", "stop_after_s:=-1.0")
     pub, clock, got = _client_pubsub(ros_client)
     deadline = time.monotonic() + 30
-    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    while min(pub.get_subscription_count(), clock.get_subscription_count()) < 1 and time.monotonic() < deadline:
         _spin_for(ros_client, 0.1)
-    assert pub.get_subscription_count() == 1, ctrl.stderr()
+    assert pub.get_subscription_count() == 1 and clock.get_subscription_count() == 1, ctrl.stderr()
 
     def send(ns, fx, now_ns=None):
         clock.publish(Clock(clock=to_time(now_ns if now_ns is not None else ns)))
-        _spin_for(ros_client, 0.05)
+        _delivered(clock)
         pub.publish(wrench_stamped(ns, [-fx, 0, 0, 0, 0, 0]))
         _spin_for(ros_client, 0.15)
 
@@ -289,15 +298,15 @@ def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     pose = node.create_publisher(PoseStamped, "/commanded_pose", 10)
     clock = node.create_publisher(Clock, "/clock", 10)
     deadline = time.monotonic() + 30
-    while pose.get_subscription_count() < 1 and time.monotonic() < deadline:
+    while min(p.get_subscription_count() for p in (js, pose, clock)) < 1 and time.monotonic() < deadline:
         _spin_for(ros_client, 0.1)
     q0 = [-0.85, 2.16, 0.39]
     js.publish(joint_state(0, q0))
-    _spin_for(ros_client, 0.1)
+    _delivered(js)
     pose.publish(pose_stamped(0, [0.165, 0.17]))
     _spin_for(ros_client, 0.3)
     clock.publish(Clock(clock=to_time(200_000_000)))
-    _spin_for(ros_client, 0.05)
+    _delivered(clock)
     pose.publish(pose_stamped(200_000_000, [0.166, 0.17]))  # the newest joint state is 0.2 s old
     _spin_for(ros_client, 0.5)
     assert len(cmds) == 2, cmds
