@@ -1,6 +1,9 @@
 """avic_control.ros.intra_process on its own: order, depth, reliability, raw bytes, a subscriber
 that raises, and the DDS copies for another process's subscriber (here: another context, its own
-participant), which go out only once the flush topic was delivered."""
+participant), which go out only once the flush topic was delivered. The bus runs here on rclpy's
+SingleThreadedExecutor (its task queue is the same contract as EventsExecutor's, which the
+composed runs of test_scripts and test_hw_graph use in their own processes): no native executor
+in the pytest process."""
 from __future__ import annotations
 
 import os
@@ -15,29 +18,26 @@ from avic_control.ros.intra_process import IntraProcessBus
 
 @pytest.fixture
 def composed(ros_client):
-    """Two plain nodes in a context of their own on an EventsExecutor, with a bus (not sealed)."""
+    """Two plain nodes in a context of their own on one executor, with a bus (not sealed)."""
     import rclpy
-    from rclpy.experimental import EventsExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-
-    from avic_control.ros.runtime import yielding_teardown
 
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
                signal_handler_options=SignalHandlerOptions.NO)
     nodes = [rclpy.create_node(name, context=context) for name in ("talker", "listener")]
-    executor = EventsExecutor(context=context)
+    executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
     bus = IntraProcessBus(executor, flush_after="/flush")
     try:
         yield bus, nodes, executor
     finally:
-        with yielding_teardown():
-            executor.shutdown()
-            for node in nodes:
-                node.destroy_node()
-            context.try_shutdown()
+        executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        context.try_shutdown()
 
 
 def _seal(bus):
