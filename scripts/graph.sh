@@ -89,6 +89,12 @@ avic_compose() {  # avic_compose EXE [ros args...]: one node of the next control
   AVIC_CHAIN+=(--node "$exe" --ros-args --params-file "$AVIC_ROOT/config/$exe.yaml" "$@")
 }
 
+avic_node() {  # avic_node COMPOSED EXE [ros args...]: avic_start (COMPOSED 0: its own process) or
+  # avic_compose (1: a node of the next control_chain)
+  local composed="$1"; shift
+  if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
+}
+
 avic_name() {  # avic_name PID: the executable started as PID
   local i
   for i in "${!AVIC_PIDS[@]}"; do [ "${AVIC_PIDS[$i]}" = "$1" ] && { echo "${AVIC_NAMES[$i]}"; return; }; done

@@ -149,13 +149,10 @@ if [ "$emulate" = 1 ]; then
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
 fi
 avic_start recorder "${ros_args[@]}"
-start_node() {  # start_node EXE [ros args...]: its own process, or a node of control_chain (--composed)
-  if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
-}
-start_node ft_sensor_driver "${ros_args[@]}"
-start_node impedance_controller "${ros_args[@]}"
-start_node ik_resolver "${ros_args[@]}"
-start_node servo_bridge "${ros_args[@]}"
+avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
+avic_node "$composed" impedance_controller "${ros_args[@]}"
+avic_node "$composed" ik_resolver "${ros_args[@]}"
+avic_node "$composed" servo_bridge "${ros_args[@]}"
 [ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 bridge_pid="${AVIC_PIDS[-1]}"
 

@@ -50,13 +50,10 @@ common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
 avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik"
-start_node() {  # start_node EXE [ros args...]: its own process, or a node of control_chain (--composed)
-  if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
-}
-start_node ft_sensor_driver "${common[@]}"
-start_node impedance_controller "${common[@]}" -p "controller:=$controller"
-start_node ik_resolver "${common[@]}" -p "ik:=$ik"
-start_node plant_sim "${common[@]}"
+avic_node "$composed" ft_sensor_driver "${common[@]}"
+avic_node "$composed" impedance_controller "${common[@]}" -p "controller:=$controller"
+avic_node "$composed" ik_resolver "${common[@]}" -p "ik:=$ik"
+avic_node "$composed" plant_sim "${common[@]}"
 [ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 plant_pid="${AVIC_PIDS[-1]}"
 

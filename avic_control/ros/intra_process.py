@@ -109,7 +109,6 @@ class IntraProcessBus:
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
         self.failure = Future()
-        self.sealed = False
 
     def publisher(self, dds_publisher) -> LocalPublisher:
         pub = LocalPublisher(self, dds_publisher)
@@ -131,7 +130,6 @@ class IntraProcessBus:
                 for sub in subs:
                     sub.active = True
                     replaced.append((sub.dds, sub.node))
-        self.sealed = True
         return replaced
 
     def local_subscriber_count(self, topic: str) -> int:
