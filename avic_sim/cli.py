@@ -101,6 +101,13 @@ def _summary(m: dict) -> str:
     return "\n".join(lines)
 
 
+def _wall_clock_steps(status: dict) -> str:
+    """The steps of a free-run hardware run (series.wall_clock_status): its loop skips the
+    cycles it cannot hold, which are deadline misses, not losses of the recording."""
+    return (f"{status['steps']} on the wall clock, {status['cycles_skipped']} cycles of the period skipped "
+            "(deadline misses)")
+
+
 def cmd_sim(args) -> int:
     if args.list:
         for name, desc in list_scenarios():
@@ -326,6 +333,8 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
                     "package_version", "wall_time_s"):
             if run.get(key) not in (None, ""):
                 lines.append(f"| {key} | {_cell(run[key])} |")
+        if status.get("stamps") == "wall clock":
+            lines.append(f"| steps | {_wall_clock_steps(status)} |")
         lines.append("")
     flat = [_flat(m) for m in metrics]
     lines += ["## Metrics", "", "Computed by `compute_metrics` from the recording, as `avic sim` writes "
@@ -379,9 +388,11 @@ def cmd_analyze(args) -> int:
         printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]
         _print_json(printed[0] if len(runs) == 1 else {"runs": dict(zip(labels, printed))})
         return code
-    for label, m in zip(labels, metrics):
+    for label, m, status in zip(labels, metrics, statuses):
         print(label)
         print(_summary(m))
+        if status.get("stamps") == "wall clock":
+            print(f"  steps                {_wall_clock_steps(status)}")
     if args.plot:
         print(f"wrote {args.plot}/report.md, metrics.json and figures")
     return code

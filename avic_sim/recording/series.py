@@ -1,7 +1,12 @@
 """A recorded run for analysis: its time series (series_from_mcap, one streaming pass of the
 fast scanner, avic_sim.recording.scan), its RunLog (run_log_from_mcap: the input of
 run_metrics() and the figures, as for a batch run), and whether the file holds the whole run
-(recording_status: closed, no corrupt chunk, every step up to the run's last, expected_end_s)."""
+(recording_status: closed, no corrupt chunk, every step up to the run's last, expected_end_s).
+
+Sim-time stamps (lockstep, plant_sim, the batch) are times from the run's start as they are. A
+free-run hardware run (servo_bridge timing free-run) is stamped on the wall clock (ns since the
+epoch, avic_sim.recording.steps): its times count from its first step, its steps are the ones
+the owner published, and the cycles its loop skipped are reported apart, as deadline misses."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,11 +20,20 @@ from avic_sim.recording.batch import tool_kinematics
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
+from avic_sim.recording.steps import PUBLISHED, cycles_skipped, run_steps, steps_missing, wall_clock_stamps
 from avic_sim.run_log import RunLog
 
 
 SERIES_TOPICS = ("/wrench", "/impedance_controller/desired_wrench", "/joint_states", "/impedance_controller/psi",
                  "/impedance_controller/mode", "/commanded_pose", "/joint_command", "/ft_sensor/raw")
+STEP_TOPICS = ("/joint_states", "/wrench", "/impedance_controller/desired_wrench", "/impedance_controller/psi",
+               "/commanded_pose", "/joint_command")
+"""The stamped topics of SERIES_TOPICS that carry every step of a run on hardware too: the steps
+of a wall-clock run are their stamps (steps.run_steps). Not /ft_sensor/raw: only the simulated
+sensor publishes it."""
+ROW_KEYS = ("t", "stamp_ns", "log_time_ns", "wrench", "raw_wrench", "f_d", "psi", "x_c", "q", "qd", "effort", "q_cmd",
+            "mode")
+"""The keys of series_from_mcap with one row per step."""
 
 
 def _keep_last(stamps: np.ndarray) -> np.ndarray:
@@ -56,16 +70,23 @@ def _align_stamped(ref_ns: np.ndarray, cols: dict, key: str, width: int) -> np.n
 def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     """The time series of a recorded run, one row per /wrench stamp (one streaming pass).
 
-    t (N,) s from the /wrench stamps (t = seconds(stamp)); wrench (N, 6) /wrench; raw_wrench
-    (N, 6) /ft_sensor/raw; f_d (N, 2) /impedance_controller/desired_wrench; q, qd, effort
+    t (N,) s from the /wrench stamps: t = seconds(stamp) on sim time; on the wall clock
+    (steps.wall_clock_stamps: servo_bridge's timing free-run) t = seconds(stamp - origin_ns),
+    origin_ns the run's first step (the first /joint_states stamp, or an earlier answer's if the
+    recorder lost it: the origin the nodes count from, AvicNode.run_ns), so t[0] = 0 as on sim
+    time, but with the loop's jitter and gaps where it skipped cycles. wrench (N, 6) /wrench;
+    raw_wrench (N, 6) /ft_sensor/raw; f_d (N, 2) /impedance_controller/desired_wrench; q, qd, effort
     (N, n) /joint_states; q_cmd (N, n) /joint_command; x_c (N, 2) /commanded_pose; psi (N, 2);
     all matched to the /wrench stamp (NaN where a step is missing; a republished stamp keeps
     its last message). mode (N,) str: /impedance_controller/mode carries no stamp, so each
     step takes the first mode logged at or after its /wrench message. Also stamp_ns,
     log_time_ns, metadata {name: {key: value}}, run (parse_run_metadata), counts (messages per
     topic in the file), truncated (no summary: the file was not closed) and corrupt (the first
-    chunk that failed its CRC, a CorruptChunk, or None): the series stop before it.
+    chunk that failed its CRC, a CorruptChunk, or None): the series stop before it. origin_ns
+    (0 on sim time) and stamps: on the wall clock {topic: sorted stamps} of STEP_TOPICS, the
+    run's steps for recording_status; None on sim time.
     """
+    topics = tuple(topics)
     scan = FastScan(topics).scan(path)
     by_topic = {}
     for cid in list(scan.columns):
@@ -81,8 +102,15 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     js = by_topic.get("/joint_states", {})
     if "position" in js:
         n_joints = js["position"].reshape(len(js["log_ns"]), -1).shape[1]
+    run = parse_run_metadata(scan.metadata)
+    period = run.get("control_period_s")
+    stamps, origin = None, 0
+    if wall_clock_stamps(run.get("nodes"), js.get("stamp_ns", ref), round(period * 1e9) if period else None):
+        none = np.zeros(0, dtype=np.int64)
+        stamps = {t: np.unique(by_topic.get(t, {}).get("stamp_ns", none)) for t in STEP_TOPICS if t in topics}
+        origin = int(run_steps(stamps, None)[0])
     out = {
-        "t": ref / 1e9,  # avic_control.loop.seconds()
+        "t": ref / 1e9 if stamps is None else (ref - origin) / 1e9,  # avic_control.loop.seconds()
         "stamp_ns": ref,
         "log_time_ns": wrench["log_ns"][keep],
         "wrench": np.asarray(wrench["w"], dtype=float)[keep],
@@ -104,7 +132,8 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     else:
         out["mode"] = np.full(len(ref), "", dtype=str)
     out["metadata"] = scan.metadata
-    out["run"] = parse_run_metadata(scan.metadata)
+    out["run"] = run
+    out["origin_ns"], out["stamps"] = origin, stamps
     out["counts"] = dict(scan.counts)
     out["truncated"] = scan.truncated
     out["corrupt"] = scan.corrupt
@@ -124,13 +153,19 @@ def expected_end_s(run: dict, scenario) -> float | None:
     return None if stop < 0 else stop or float(scenario.duration_s)
 
 
-def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None) -> dict:
+def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None,
+                     stamps: dict | None = None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
     the file was closed, no chunk is corrupt, its last /wrench step is the run's last
     (expected_end_s), no step is missing from /wrench up to it, and the recorder (avic_run_end
-    steps_missing) missed no step on any topic."""
+    steps_missing) missed no step on any topic.
+
+    stamps: a wall-clock run's {topic: stamps} (series_from_mcap's `stamps`; None on sim time,
+    where step k is k x period): see wall_clock_status."""
+    if stamps is not None:
+        return wall_clock_status(run, scenario, truncated, corrupt, stamps)
     period = scenario.period_ns
     end_ns = round(float(t[-1]) * 1e9)
     steps, expected = len(t), expected_end_s(run, scenario)
@@ -159,16 +194,77 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
             "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes}
 
 
+def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None, stamps: dict) -> dict:
+    """recording_status of a run stamped on the wall clock (servo_bridge timing free-run).
+
+    Its steps are the stamps the owner published (steps.run_steps over `stamps`, {topic:
+    stamps} of series.STEP_TOPICS), from the first (origin_ns; end_s counts from it) to the
+    first at or after expected_end_s, the step on which the owner ended the run (in a truncated
+    file or before a corrupt chunk: the last step every topic has). complete as
+    recording_status, with the steps counted on those instead of a k x period grid: no topic
+    lacks one of them (steps_missing_by_topic; steps_missing: /wrench's), and the recorder's
+    avic_run_end steps_missing is taken only if it counted the same way (steps_of_run
+    "published"; a recorder before that counted duration / period, meaningless here).
+    The cycles of the period grid the loop skipped (cycles_skipped: deadline misses) and the
+    steps after the end (steps_after_end: the nodes' linger) are reported, not incomplete.
+    expected_steps is the number of cycles a loop holding every deadline runs (Scenario.steps_in).
+    """
+    period = scenario.period_ns
+    expected = expected_end_s(run, scenario)
+    expected_steps = None if expected is None else scenario.steps_in(expected)
+    every = run_steps(stamps, None)
+    steps = run_steps(stamps, None if expected is None else (expected_steps - 1) * period)
+    after = len(every) - len(steps)
+    if truncated or corrupt is not None:   # the file ends within a step: up to the last one every topic has
+        steps = steps[steps <= min(int(s[-1]) for s in stamps.values() if len(s))]
+    origin = int(steps[0])
+    end_s = (int(steps[-1]) - origin) / 1e9
+    missing = steps_missing(steps, stamps)
+    lacking = {k: v for k, v in missing.items() if v}
+    recorder = {}
+    if run.get("steps_of_run") == PUBLISHED:
+        recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
+    early = expected is not None and not after and end_s < (expected_steps - 1) * period / 1e9
+    of = "" if expected is None else f" of {expected:.3f} s"
+    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
+    if corrupt is not None:
+        notes.append(f"{corrupt}; analysed up to it ({end_s:.3f} s{of}); `avic recover` rewrites the "
+                     "file without it, keeping the valid chunks after it")
+    elif truncated:
+        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_s:.3f} s{of}); "
+                     "`avic recover` makes it a complete file")
+    elif early:
+        notes.append(f"the run ended early: its last step is at {end_s:.3f} s{of} ({len(steps)} steps)")
+    if lacking:
+        notes.append(f"steps of the run are missing (of its {len(steps)} steps, the stamps the owner published, "
+                     f"up to {end_s:.3f} s): " + ", ".join(f"{k} {v}" for k, v in sorted(lacking.items())))
+    if recorder:
+        notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
+    return {"complete": not notes, "end_s": end_s, "expected_end_s": expected, "steps": len(steps),
+            "expected_steps": expected_steps, "steps_missing": missing.get("/wrench", 0),
+            "recorder_steps_missing": recorder, "truncated": truncated,
+            "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
+            "stamps": "wall clock", "origin_ns": origin, "steps_missing_by_topic": missing,
+            "cycles_skipped": cycles_skipped(steps, period), "steps_after_end": after}
+
+
 def run_log_from_mcap(path):
     """A RunLog of a recorded run (batch or ROS), for run_metrics() and figure_series(): the
     same code that writes metrics.json and the figures of `avic sim --out`.
 
     x and manipulability come from q through the scenario's arm (tool_kinematics, equal to the
     batch's row-by-row values); columns a recording does not carry (f_tool_true, k_e, and any
-    RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown)."""
+    RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown).
+    A wall-clock run (free-run hardware) keeps its rows up to the run's last step
+    (wall_clock_status end_s): the ones after it are the nodes' linger, which a sim-time run
+    does not have."""
     s = series_from_mcap(path)
     run = s["run"]
     scenario = scenario_from_metadata(run)
+    status = recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"], stamps=s["stamps"])
+    if s["stamps"] is not None:
+        n = int(np.searchsorted(s["t"], status["end_s"], side="right"))
+        s.update({key: s[key][:n] for key in ROW_KEYS})
     x, w = tool_kinematics(build_arm(scenario), s["q"])
     n = len(s["t"])
     given = {
@@ -177,7 +273,7 @@ def run_log_from_mcap(path):
         "x_c": s["x_c"], "wrench": s["wrench"], "f_d": s["f_d"], "psi": s["psi"], "mode": s["mode"],
         "raw_wrench": s["raw_wrench"], "manipulability": w, "wall_time_s": float(run.get("wall_time_s") or 0.0),
         "extra": {"source": str(path), "metadata": s["metadata"], "run": run, "counts": s["counts"],
-                  "recording": recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"])},
+                  "recording": status},
     }
     kwargs = {}
     for f in dataclasses.fields(RunLog):
