@@ -7,7 +7,11 @@ avic_sim.recording.writer.McapRunWriter (profile ros2, ros2msg schemas, cdr, off
 small chunks flushed at least every 100 ms). The `avic_run` metadata record holds the
 scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
 that is never closed); at the end an `avic_run_end` record adds every node's parameters, the
-per-topic message counts and the steps each topic missed.
+per-topic message counts and the steps each topic missed (avic_sim.recording.steps): on sim
+time, the run's steps (duration / period) minus the stamps received; on the wall clock
+(servo_bridge timing free-run, whose loop skips cycles it cannot hold) the steps the owner
+published that the topic lacks, /joint_states also against the `published` counter of
+servo_bridge's last /diagnostics (steps_of_run "published").
 SIGINT/SIGTERM close the file cleanly with its summary.
 
 Readiness: the recorder publishes true on /recorder/ready (transient local) once every topic
@@ -24,18 +28,21 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
 
-from avic_control.ros.messages import message_class
+from avic_control.ros.messages import message_class, to_ns
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
+from avic_sim.recording.steps import recorded_steps_missing
 from avic_sim.recording.writer import McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
@@ -86,6 +93,7 @@ class Recorder(AvicNode):
                                                         raw=True)
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
+        self.published = None          # (servo_bridge's `published` counter, its stamp), last /diagnostics
         self.node_params: dict = {}    # {node: {parameter: value}}
         self._param_clients: dict = {}        # {node: (list_parameters, get_parameters) clients}
         self._asked: set = set()
@@ -100,10 +108,13 @@ class Recorder(AvicNode):
     def _callback(self, topic: str):
         step_topic = topic in self.last_stamp
         stamps = self.stamps.get(topic)
+        diagnostics = topic == "/diagnostics"
 
         def on_message(data: bytes) -> None:
             self.writer.write_serialized(topic, data, time.time_ns())
             self.received.add(topic)
+            if diagnostics and b"servo_bridge" in data:
+                self.note_published(data)
             if self.last_rx is not None:
                 self.last_rx = time.monotonic()
             if stamps is not None:
@@ -115,6 +126,16 @@ class Recorder(AvicNode):
                         self.done_at(self.stop_ns)
 
         return on_message
+
+    def note_published(self, data: bytes) -> None:
+        """Keep servo_bridge's `published` counter (the /joint_states it sent) and the stamp of
+        the /diagnostics that carries it, for the /joint_states missed in a wall-clock run."""
+        msg = deserialize_message(data, DiagnosticArray)
+        for status in msg.status:
+            if status.hardware_id == "servo_bridge":
+                value = next((kv.value for kv in status.values if kv.key == "published"), None)
+                if value is not None and value.isdigit():
+                    self.published = (int(value), to_ns(msg.header.stamp))
 
     def check_ready(self) -> None:
         """Ready once every `require` topic is received (or matched) and the parameters of every
@@ -177,10 +198,10 @@ class Recorder(AvicNode):
     def close(self) -> None:
         if self.writer is None:
             return
-        expected = self.steps
-        missing = {t: (expected - len(s)) if expected else None for t, s in self.stamps.items()}
+        missing, steps_of_run = recorded_steps_missing(self.stamps, self.node_params, self.scenario.period_ns,
+                                                       self.steps, self.stop_ns, self.published)
         counts = self.writer.close(run_metadata_end(self.node_params, self.writer.counts(), missing,
-                                                    time.monotonic() - self._started, self.run_failed))
+                                                    time.monotonic() - self._started, self.run_failed, steps_of_run))
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
         self.missing, self.total = missing, sum(counts.values())
         self.writer = None
@@ -203,11 +224,17 @@ class Recorder(AvicNode):
         return super().destroy_node()
 
 
-def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str) -> dict:
-    return {"nodes": json.dumps(node_params, sort_keys=True, default=str),
-            "message_counts": json.dumps(counts, sort_keys=True),
-            "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s),
-            "run_failed": run_failed}
+def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str,
+                     steps_of_run: str = "") -> dict:
+    """The avic_run_end record; steps_of_run only for a wall-clock run (what steps_missing counts
+    against, avic_sim.recording.steps.PUBLISHED)."""
+    end = {"nodes": json.dumps(node_params, sort_keys=True, default=str),
+           "message_counts": json.dumps(counts, sort_keys=True),
+           "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s),
+           "run_failed": run_failed}
+    if steps_of_run:
+        end["steps_of_run"] = steps_of_run
+    return end
 
 
 def main(args=None):
