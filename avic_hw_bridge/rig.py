@@ -29,7 +29,7 @@ class EmulatedRig:
         self.channel = f"avic-rig-{os.getpid()}-{next(_channels)}"
         self.cfg = DriveConfig.from_scenario(self.scenario, profile=profile, **drive_kw)
         self.emulator = build_emulator(profile, can.Bus(interface="virtual", channel=self.channel), self.scenario,
-                                       scalings=self.cfg.scalings).start()
+                                       scalings=self.cfg.scalings, timing=timing).start()
         self.states: list = []
         self.events: list = []
         self.hw = None

@@ -141,7 +141,7 @@ echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on $
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
 if [ "$emulate" = 1 ]; then
   emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
-  avic_spawn drive_emulator --scenario "$scenario" --rate "$rate" --profile "$profile" --interface "$interface" \
+  avic_spawn drive_emulator --scenario "$scenario" --rate "$rate" --profile "$profile" --timing "$timing" --interface "$interface" \
     --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" \
     ${emulator_sets[@]+"${emulator_sets[@]}"} ${inject[@]+"${inject[@]}"}
   for _ in $(seq 400); do grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break; sleep 0.05; done

@@ -7,13 +7,21 @@ setpoints (myRIO). The contact wrench goes through the scenario's F/T sensor mod
 (`build_sensor`); the emulators hand it to an emulated Net F/T (emulated.netft.NetFtServer,
 loopback only), so the hardware graph runs exactly its real code paths.
 
-Time: the plant advances one control period per SYNC, whatever the wall time between two
-SYNCs, so the emulation is as fast as the bridge drives it (lockstep) or real time (free-run).
-A drive latches its targets with `latch` at a SYNC and the plant integrates the ramp to them
-with `advance` at the next; a joint whose drive is not powered is held where it was (`freeze`:
-the holding brake of a real axis, emulated by the servo holding that position).
+Time: in lockstep the plant advances one control period per SYNC, whatever the wall time
+between two SYNCs, so the emulation is as fast as the bridge drives it. In free-run
+(`realtime`) it follows the wall clock as real drives do: a SYNC that comes whole periods
+late finds the plant held at the last target for those periods (`catch_up`), so the plant's
+time stays the master's stamps' time even when the master misses a cycle.
+At SYNC k a drive samples the plant (its TPDOs), then `latch`es its targets and `advance`
+integrates the ramp to them over [t_k, t_k+1) at once: the plant then already holds the state
+SYNC k+1 samples, and its integration (~0.1 ms) is off the SYNC-to-feedback path, as a real
+drive's sampling is. A joint whose drive is not powered is held where it was (`freeze`: the
+holding brake of a real axis, emulated by the servo holding that position); a freeze between
+two SYNCs takes effect at the next one (a synchronous RPDO's CiA 301 timing).
 """
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 
@@ -26,8 +34,9 @@ from avic_hw_bridge.units import JointScaling
 class EmulatedArm:
     """The scenario's plant + F/T sensor model, stepped one control period at a time."""
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, *, realtime: bool = False):
         self.scenario = scenario
+        self.realtime = realtime
         self.plant = build_plant(scenario)
         self.plant.warm_up()   # no multi-second stall at the first SYNC (numba compilation)
         self.sensor = build_sensor(scenario)
@@ -37,7 +46,29 @@ class EmulatedArm:
         self._ref0 = self.plant.q.copy()          # ramp start of the current interval
         self._ref1 = self.plant.q.copy()          # ramp end (latched target)
         self.steps = 0
+        self.held_periods = 0                     # free-run: periods held for late SYNCs (catch_up)
+        self.work_s = deque(maxlen=100_000)       # the emulator's work per SYNC (s), for work_summary
+        self._t_first = None
         self.raw_wrench = self.measure()
+
+    def catch_up(self, now: float) -> None:
+        """At a SYNC, before sampling (free-run only): hold the last target for every whole
+        period the wall clock (`now`, time.monotonic()) has run past the plant since the first
+        SYNC."""
+        if not self.realtime:
+            return
+        if self._t_first is None:
+            self._t_first = now
+            return
+        behind = round((now - self._t_first) / self.period_s) - self.steps
+        if behind > 0:
+            hold = self._ref1.copy()
+            for _ in range(behind):
+                self.plant.step(hold)
+            self.steps += behind
+            self.held_periods += behind
+            self._ref0[:] = hold
+            self.raw_wrench = self.measure()
 
     def latch(self, targets, enabled) -> None:
         """At a SYNC: the next interval ramps from the last target to `targets` (rad)."""
@@ -49,10 +80,18 @@ class EmulatedArm:
                 self._ref0[i] = self._ref1[i] = self.hold[i]
 
     def advance(self) -> None:
-        """Integrate the interval since the last SYNC with the latched ramp."""
+        """Integrate the interval from this SYNC to the next with the latched ramp."""
         self.plant.step(self._ref0.copy(), (self._ref1 - self._ref0) / self.period_s)
         self.steps += 1
         self.raw_wrench = self.measure()
+
+    def work_summary(self) -> str:
+        """'work per SYNC p50 .. us, p99 .. us, max .. us' of the SYNCs in work_s."""
+        if not self.work_s:
+            return "no SYNC"
+        us = np.asarray(self.work_s) * 1e6
+        p50, p99 = np.percentile(us, [50, 99])
+        return f"work per SYNC p50 {p50:.0f} us, p99 {p99:.0f} us, max {us.max():.0f} us"
 
     def measure(self) -> np.ndarray:
         return self.sensor.measure(self.plant.tool_force, tool_angle(self.plant.q))
@@ -62,8 +101,8 @@ class EmulatedArm:
         self.hold[i] = self._ref0[i] = self._ref1[i] = float(self.plant.q[i])
 
     def demand(self, i: int) -> float:
-        """The reference at the current instant (end of the last integrated ramp)."""
-        return float(self._ref0[i])
+        """The reference at the plant's instant (the end of the last integrated ramp)."""
+        return float(self._ref1[i])
 
 
 def scalings_from_scenario(scenario, counts_per_rev: int = 4096, velocity_unit: str = "rpm") -> list[JointScaling]:

@@ -1,18 +1,18 @@
 """Emulated EPOS4 drives: N CiA 402 drives (EPOS4 object dictionary) on a python-can bus, moving
 one emulated.arm.EmulatedArm. The drive profile `epos4` of emulated.profiles.
 
-Drive semantics (EPOS4 in CSP): the target received before SYNC k is latched at SYNC k and
-the reference ramps linearly from the previous target to it over [t_k, t_k+1) (the drive's
-interpolation over 0x60C2); at SYNC k+1 the plant is integrated over that interval, the
-actual values are sampled and the TPDOs sent. So a command reaches the arm one period
-later than in plant_sim (which holds q_cmd(t_k) from t_k on): the real drive's delay.
+Drive semantics (EPOS4 in CSP): at SYNC k the actual values are sampled and the TPDOs sent;
+the target received before SYNC k is then latched and the reference ramps linearly from the
+previous target to it over [t_k, t_k+1) (the drive's interpolation over 0x60C2), which the
+plant integrates at once, ready for SYNC k+1 (emulated.arm). So a command reaches the arm
+one period later than in plant_sim (which holds q_cmd(t_k) from t_k on): the real drive's delay.
 Outside OPERATION ENABLED the joint is held where it was when it left that state (the
 holding brake of a real axis, emulated by the servo holding that position).
 
 CiA 402 device state machine: `DEVICE_TRANSITIONS` (state, command) -> state, commands
 decoded from the controlword by `DEVICE_COMMANDS` (CiA 402 table 'device control commands').
 canopen LocalNode glue: RPDO data are copied into the object store on reception, the
-TPDO data are refreshed from the plant before they are sent on SYNC, the own PDO
+TPDO data are read from the plant (the mapped objects, in order) when sent on SYNC, the own PDO
 configuration is re-read from the store when NMT goes OPERATIONAL (the master writes it by
 SDO), the master's heartbeat is consumed per 0x1016.
 
@@ -140,6 +140,7 @@ class _EmulatedEpos4:
         self.master_hb_t = None
         self.hb_suspect = None
         self.pdo_ready = False
+        self.sync_tpdos = []           # (pdo, transmission type, [(index, subindex)]) per synchronous TPDO
         self.target = 0
         self.node.add_read_callback(self.on_read)
         self.node.add_write_callback(self.on_write)
@@ -222,6 +223,11 @@ class _EmulatedEpos4:
             for pdo in self.node.rpdo.values():
                 if pdo.enabled:
                     pdo.add_callback(self.on_rpdo)
+            # the synchronous TPDOs and what they map, read once here (canopen's PdoMap
+            # variables cost ~30 us a PDO per SYNC): each mapped object's bytes, in order
+            self.sync_tpdos = [(pdo, pdo.trans_type, [(var.index, var.subindex) for var in pdo])
+                               for pdo in self.node.tpdo.values()
+                               if pdo.enabled and pdo.trans_type is not None and 1 <= pdo.trans_type <= 240]
             self.pdo_ready = True
         elif self.node.nmt.state != "OPERATIONAL":
             if self.pdo_ready:
@@ -247,14 +253,10 @@ class _EmulatedEpos4:
         if self.silent or not self.pdo_ready:
             return
         self.sync_count += 1
-        for pdo in self.node.tpdo.values():
-            if not pdo.enabled or pdo.trans_type is None or not 1 <= pdo.trans_type <= 240:
+        for pdo, trans_type, mapped in self.sync_tpdos:
+            if self.sync_count % trans_type:
                 continue
-            if self.sync_count % pdo.trans_type:
-                continue
-            for var in pdo:
-                var.set_data(self.node.get_data(var.index, var.subindex))
-            data = bytes(pdo.data)
+            data = b"".join(self.node.get_data(index, subindex) for index, subindex in mapped)
             if pdo is self.node.tpdo[1] and self.truncate > 0:
                 self.truncate -= 1
                 data = data[:3]
@@ -340,10 +342,12 @@ class Epos4Emulator:
                 d.master_hb_t = now
 
     def on_sync(self, can_id, data, timestamp) -> None:
+        """Sample (F/T, following error, TPDOs), latch the targets, then integrate the plant to
+        the next SYNC: the feedback goes out before the plant step (emulated.arm)."""
+        t0 = time.perf_counter()
         with self._lock:
             self.syncs += 1
-            if self.syncs > 1:
-                self.arm.advance()
+            self.arm.catch_up(time.monotonic())
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
             now = time.monotonic()
@@ -354,6 +358,8 @@ class Epos4Emulator:
             targets = [self.scalings[d.joint].inc_to_rad(d.target) for d in self.drives]
             enabled = [d.dev.powered and d.mode() == 8 and not d.silent for d in self.drives]
             self.arm.latch(targets, enabled)
+            self.arm.advance()
+        self.arm.work_s.append(time.perf_counter() - t0)
 
     def _supervise(self) -> None:
         while not self._stop.wait(0.005):

@@ -20,8 +20,9 @@ from avic_hw_bridge.units import JointScaling
 class MyRioEmulator:
     """The myRIO-1900 side of docs/myrio_can_protocol.md for N joints, moving one EmulatedArm.
 
-    Steps the plant when the setpoints of all joints with one new seq are in, then answers
-    each joint with a feedback frame (telemetry every `telemetry_every` steps). Per joint:
+    When the setpoints of all joints with one new seq are in, it answers each joint with a
+    feedback frame (telemetry every `telemetry_every` steps), then steps the plant to the next
+    cycle (emulated.arm). Per joint:
     ENABLE tracks the setpoint (ramp with the velocity feed-forward over the period); QUICK
     STOP or a setpoint gap above `watchdog_s` holds the position (status QUICK_STOP /
     WATCHDOG); a following error above `following_error_rad` faults (FAULT +
@@ -97,9 +98,10 @@ class MyRioEmulator:
                 self._cycle(sp.seq)
 
     def _cycle(self, seq: int) -> None:
+        t0 = time.perf_counter()
         now = time.monotonic()
+        self.arm.catch_up(now)
         if self.last_seq is not None:
-            self.arm.advance()
             self.steps += 1
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
@@ -136,6 +138,8 @@ class MyRioEmulator:
         self.arm.latch(targets, enabled)
         self.setpoints.clear()
         self._reply(seq)
+        self.arm.advance()   # to the next cycle's instant, after the reply (emulated.arm)
+        self.arm.work_s.append(time.perf_counter() - t0)
 
     def _reply(self, seq: int) -> None:
         p = self.arm.plant

@@ -33,12 +33,15 @@ FAULT_KINDS = DRIVE_FAULTS + FT_FAULTS
 
 
 def build_emulator(profile: str, bus: can.BusABC, scenario, *, node_ids=None, scalings=None, ft=None,
-                   watchdog_s: float = 0.05):
+                   watchdog_s: float = 0.05, timing: str = "lockstep"):
     """The emulator of `profile` for `scenario` on `bus` (not started), feeding `ft` (an
     emulated.netft.NetFtServer) if given. node_ids: EPOS4 only (default 1..n); watchdog_s:
-    the myRIO's setpoint watchdog only (wall time)."""
+    the myRIO's setpoint watchdog only (wall time); timing: the master's, `free-run` (the
+    plant follows the wall clock) or `lockstep` (one period per SYNC): emulated.arm."""
     if profile not in EMULATORS:
         raise ValueError(f"unknown drive profile {profile!r}: {' or '.join(EMULATORS)}")
-    arm = EmulatedArm(scenario)
+    if timing not in ("free-run", "lockstep"):
+        raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
+    arm = EmulatedArm(scenario, realtime=timing == "free-run")
     return EMULATORS[profile].build(bus, arm, scalings or scalings_from_scenario(scenario), ft,
                                     node_ids=node_ids, watchdog_s=watchdog_s)

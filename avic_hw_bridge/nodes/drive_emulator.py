@@ -1,6 +1,6 @@
 """drive_emulator: emulated joint drives on a CAN bus + an emulated ATI Net F/T (a plain process).
 
-    drive_emulator [--scenario flat] [--profile epos4|myrio] [--interface udp_multicast]
+    drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface udp_multicast]
                    [--channel ff11:...] [--port 43113] [--node-ids 1,2,3]
                    [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]...
 
@@ -8,7 +8,8 @@ No ROS: it speaks CAN (python-can) and UDP only, like the hardware it replaces. 
 (avic_hw_bridge.emulated.profiles) move the scenario's simulated robot (emulated.arm); the F/T
 sensor (emulated.netft) streams on 127.0.0.1 only. `--inject` schedules a fault (see
 avic_hw_bridge.emulated.profiles for the kinds) SECONDS after the first SYNC/setpoint, joint J
-counted from 1. Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0).
+counted from 1. Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0),
+printing its plant steps and its work per SYNC (p50, p99, max).
 """
 from __future__ import annotations
 
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control rate: the scenario's control_period_s becomes 1/HZ (0: the scenario's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
     p.add_argument("--profile", choices=tuple(EMULATORS), default="epos4")
+    p.add_argument("--timing", choices=("free-run", "lockstep"), default="free-run",
+                   help="the master's: free-run, the plant follows the wall clock as real drives do; "
+                        "lockstep, one control period per SYNC")
     p.add_argument("--interface", default="udp_multicast")
     p.add_argument("--channel", default=DEFAULT_GROUP)
     p.add_argument("--port", type=int, default=43113, help="udp_multicast UDP port")
@@ -89,7 +93,7 @@ def main(argv=None) -> int:
     node_ids = [int(v) for v in args.node_ids.split(",")] if args.node_ids else None
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
                               scalings=scalings_from_scenario(scenario, args.counts_per_rev, args.velocity_unit),
-                              watchdog_s=args.watchdog_s)
+                              watchdog_s=args.watchdog_s, timing=args.timing)
     emulator.start()
     print(f"READY drive_emulator {args.profile} x{emulator.arm.n} on {args.interface}:{args.channel}"
           + (f", Net F/T on 127.0.0.1:{ft.port}" if ft else ""), flush=True)
@@ -107,7 +111,9 @@ def main(argv=None) -> int:
             if args.duration and time.monotonic() - started > args.duration:
                 break
     finally:
-        print(f"STOPPING after {emulator.arm.steps} plant steps", flush=True)
+        arm = emulator.arm
+        print(f"STOPPING after {arm.steps} plant steps ({arm.held_periods} held for late SYNCs); "
+              f"{arm.work_summary()}", flush=True)
         emulator.close()
         if ft is not None:
             ft.close()
