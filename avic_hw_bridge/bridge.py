@@ -38,6 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from avic_control.realtime import prepare_cycle_thread, release_cycle_thread
 from avic_control.ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
@@ -329,12 +330,15 @@ class BridgeLoop:
     stamped t_{steps-1} has arrived and sets `completed`; None: until stopped.
     gate (lockstep): the loop holds at step 0, resending it, until gate() is true (the recorder
     has received step 0 on every topic, as plant_sim's wait_ready).
+    Free-run: the cycle thread is prepared by avic_control.realtime (SCHED_FIFO at
+    fifo_priority if > 0, memory locked, garbage collected between cycles) and reports which
+    of these took effect through on_event.
     """
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
                  feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None,
                  resend_timeout_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
-                 steps: int | None = None, gate=None):
+                 steps: int | None = None, gate=None, fifo_priority: int = 0):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
         self.bridge = bridge
@@ -354,6 +358,7 @@ class BridgeLoop:
         self.steps = steps if timing == "lockstep" else None
         self.completed = threading.Event()
         self.gate = gate or (lambda: True)
+        self.fifo_priority = fifo_priority
         self.stats = LoopStats()
         self.k = 0
         self.stamp_ns = 0
@@ -411,9 +416,15 @@ class BridgeLoop:
         return box["result"]
 
     def _run(self) -> None:
+        collector = None
         try:
+            if self.timing == "free-run":
+                report, collector = prepare_cycle_thread(self.fifo_priority)
+                self.on_event("ok", report.line(), {})
             next_t = time.monotonic()
             while not self._stop.is_set():
+                if collector is not None:
+                    collector.collect()      # after the last cycle's work, before the sleep
                 if self.timing == "free-run":
                     now = time.monotonic()
                     if now < next_t:
@@ -441,6 +452,9 @@ class BridgeLoop:
                 self.on_event("error", f"bridge loop died: {type(exc).__name__}: {exc}", {})
             finally:
                 raise
+        finally:
+            if collector is not None:
+                release_cycle_thread()
 
     def _wait_lockstep(self) -> None:
         """Wait for the command stamped like the newest joint state, resending that state; at

@@ -97,6 +97,8 @@ SPECS = [
               range=(1, 240), read_only=True),
     ParamSpec("timing", str, "free-run", "free-run (wall clock) or lockstep (emulated drives only)",
               choices=("free-run", "lockstep"), read_only=True),
+    ParamSpec("fifo_priority", int, 0, "free-run: SCHED_FIFO priority of the cycle thread, 0: not "
+              "(avic_control.realtime says why not by default)", range=(0, 99), read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
     ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
@@ -140,6 +142,7 @@ class ServoBridge(AvicNode):
         self.hw = open_drive_bus(bus_cfg, drive)          # configures the drives (SDO, PDO, NMT)
         self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
                                       max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
+                                      fifo_priority=p["fifo_priority"],
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event,
                                       on_clock=self.on_clock if self.lockstep else None)

@@ -1,0 +1,117 @@
+"""Real-time practice for a cyclic thread, as far as Python and the OS allow (no ROS).
+
+`prepare_cycle_thread()` is called once by the thread that runs a control cycle on the wall
+clock (bridge.BridgeLoop in free-run), before its first cycle:
+- SCHED_FIFO at `priority` for that thread when asked (priority > 0) and the OS permits it
+  (root or CAP_SYS_NICE). The thread sleeps to each deadline and never busy-waits: a busy
+  SCHED_FIFO thread is stalled ~50 ms a second by Linux's RT throttling
+  (sched_rt_runtime_us). Off by default: in a process whose other threads share the GIL with
+  it (composed mode: the executor runs the chain), the FIFO thread preempts the GIL's holder
+  only to wait for it, and the cycle got worse here (README "Real time");
+- mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page fault to disk in the cycle
+  (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);
+- CPU affinity only to an isolated CPU (/sys/devices/system/cpu/isolated, the isolcpus=
+  boot option): pinning to a CPU the scheduler still shares gains nothing;
+- garbage collection out of the cycle: the heap of start-up is frozen (gc.freeze) and the
+  automatic collector is off; `GcBetweenCycles.collect()` runs the generation that is due,
+  as the collector would, after a cycle's work and before the thread sleeps.
+
+`RealtimeReport.line()` is the one log line saying which of these took effect.
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+import threading
+from dataclasses import dataclass
+
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+ISOLATED_CPUS = "/sys/devices/system/cpu/isolated"
+
+
+@dataclass
+class RealtimeReport:
+    scheduler: str          # "SCHED_FIFO 50" or why not
+    memory: str             # "locked (mlockall)" or why not
+    affinity: str           # "CPU 3 (isolated)" or why not
+    gc: str
+
+    def line(self) -> str:
+        return (f"real time: scheduler {self.scheduler}; memory {self.memory}; affinity {self.affinity}; "
+                f"gc {self.gc}")
+
+
+def parse_cpu_list(text: str) -> list[int]:
+    """'1,3-5' -> [1, 3, 4, 5] (the kernel's cpu list format); '' -> []."""
+    cpus: list[int] = []
+    for part in filter(None, text.strip().split(",")):
+        lo, _, hi = part.partition("-")
+        cpus += range(int(lo), int(hi or lo) + 1)
+    return cpus
+
+
+def isolated_cpus(path: str = ISOLATED_CPUS) -> list[int]:
+    try:
+        with open(path) as f:
+            return parse_cpu_list(f.read())
+    except OSError:
+        return []
+
+
+def _lock_memory() -> str:
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        return "locked (mlockall, on fault)"
+    return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
+
+
+def _fifo(priority: int) -> str:
+    if priority <= 0:
+        return "SCHED_OTHER (SCHED_FIFO not asked for)"
+    try:
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
+    return f"SCHED_FIFO {priority}"
+
+
+def _affinity() -> str:
+    cpus = sorted(set(isolated_cpus()) & os.sched_getaffinity(0))
+    if not cpus:
+        return "not set (no isolated CPU)"
+    os.sched_setaffinity(threading.get_native_id(), {cpus[-1]})
+    return f"CPU {cpus[-1]} (isolated)"
+
+
+class GcBetweenCycles:
+    """The collector's work moved to a point of the caller's choosing (between cycles): the
+    same generation schedule as CPython's automatic collector (thresholds gc.get_threshold())."""
+
+    def __init__(self):
+        self.thresholds = gc.get_threshold()
+        self.collections = 0
+
+    def collect(self) -> int | None:
+        """Collect the generation that is due, if any; returns it (None: nothing due)."""
+        counts = gc.get_count()
+        if counts[0] < self.thresholds[0]:
+            return None
+        gen = 2 if counts[2] >= self.thresholds[2] else 1 if counts[1] >= self.thresholds[1] else 0
+        gc.collect(gen)
+        self.collections += 1
+        return gen
+
+
+def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCycles]:
+    """Apply what the OS permits to the calling thread and process (module docstring)."""
+    gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
+    gc.disable()
+    report = RealtimeReport(scheduler=_fifo(priority), memory=_lock_memory(), affinity=_affinity(),
+                            gc="frozen heap, collector off, due generations collected between cycles")
+    return report, GcBetweenCycles()
+
+
+def release_cycle_thread() -> None:
+    """Undo what prepare_cycle_thread did that outlives the thread: the collector back on."""
+    gc.enable()
