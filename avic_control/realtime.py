@@ -85,12 +85,21 @@ def _affinity() -> str:
 
 
 class GcBetweenCycles:
-    """The collector's work moved to a point of the caller's choosing (between cycles): the
-    same generation schedule as CPython's automatic collector (thresholds gc.get_threshold())."""
+    """The collector's work moved to a point of the caller's choosing (between cycles), on the
+    automatic collector's thresholds (gc.get_threshold()): generation 0 once threshold0 new
+    objects are tracked, 1 after threshold1 collections of 0, 2 after threshold2 of 1. The
+    automatic collector is off from here to close()."""
 
     def __init__(self):
         self.thresholds = gc.get_threshold()
         self.collections = 0
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+
+    def close(self) -> None:
+        """The automatic collector back as it was."""
+        if self._was_enabled:
+            gc.enable()
 
     def collect(self) -> int | None:
         """Collect the generation that is due, if any; returns it (None: nothing due)."""
@@ -104,14 +113,9 @@ class GcBetweenCycles:
 
 
 def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCycles]:
-    """Apply what the OS permits to the calling thread and process (module docstring)."""
+    """Apply what the OS permits to the calling thread and process (module docstring); the
+    caller collects between its cycles with the GcBetweenCycles and closes it when it ends."""
     gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
-    gc.disable()
     report = RealtimeReport(scheduler=_fifo(priority), memory=_lock_memory(), affinity=_affinity(),
                             gc="frozen heap, collector off, due generations collected between cycles")
     return report, GcBetweenCycles()
-
-
-def release_cycle_thread() -> None:
-    """Undo what prepare_cycle_thread did that outlives the thread: the collector back on."""
-    gc.enable()

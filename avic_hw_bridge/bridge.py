@@ -38,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from avic_control.realtime import prepare_cycle_thread, release_cycle_thread
+from avic_control.realtime import prepare_cycle_thread
 from avic_control.ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
@@ -454,7 +454,7 @@ class BridgeLoop:
                 raise
         finally:
             if collector is not None:
-                release_cycle_thread()
+                collector.close()
 
     def _wait_lockstep(self) -> None:
         """Wait for the command stamped like the newest joint state, resending that state; at

@@ -195,3 +195,35 @@ def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_sil
         assert str(loop.failed) == reason and ("error", reason) in rig.events
         assert [s[0] for s in rig.states].count(50 * ms) == 6      # sent once, resent 5 times
         assert loop.k == 51 and not loop.completed.is_set()
+
+
+def test_a_free_run_emulated_plant_follows_the_wall_clock():
+    """Real drives run on the wall clock: a SYNC 3 periods after the last finds the plant moved
+    through the ramp to the latched target, then held there for the 2 periods it missed, as a
+    twin plant stepped by hand; jitter under half a period holds nothing; in lockstep nothing."""
+    import numpy as np
+
+    from avic_control.build import build_plant
+    from avic_control.scenario import load_scenario
+    from avic_hw_bridge.emulated.arm import EmulatedArm
+
+    sc = load_scenario("flat")
+    period = sc.period_s
+    free, lockstep, twin = EmulatedArm(sc, realtime=True), EmulatedArm(sc), build_plant(sc)
+    q0 = free.plant.q.copy()
+    target = q0 + np.array([0.002, -0.001, 0.0])
+    for arm in (free, lockstep):
+        arm.catch_up(100.0)                          # SYNC 1: the origin
+        arm.latch(target, [True] * 3)
+        arm.advance()
+        arm.catch_up(100.0 + 1.4 * period)           # SYNC 2, 0.4 period late: on time
+    assert free.steps == lockstep.steps == 1 and free.held_periods == 0
+    free.catch_up(100.0 + 3.0 * period)
+    lockstep.catch_up(100.0 + 3.0 * period)
+    assert (free.steps, free.held_periods) == (3, 2)
+    assert (lockstep.steps, lockstep.held_periods) == (1, 0)
+    twin.step(q0, (target - q0) / period)
+    twin.step(target)
+    twin.step(target)
+    np.testing.assert_allclose(free.plant.q, twin.q, rtol=0, atol=1e-12)
+    assert abs(free.demand(0) - target[0]) < 1e-15

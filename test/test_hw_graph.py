@@ -46,6 +46,9 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     hw_metrics = json.loads(script.stdout())
     bridge_log = (out / ("control_chain.log" if composed else "servo_bridge.log")).read_text()
     assert "drives enabled" in bridge_log and "'state': 'RUNNING'" in bridge_log, bridge_log[-2000:]
+    # lockstep: one plant period per SYNC, never one held for a late SYNC (free-run only)
+    assert re.search(r"^STOPPING after \d+ plant steps \(0 held for late SYNCs\); work per SYNC p50 \d+ us, "
+                     r"p99 \d+ us", (out / "drive_emulator.log").read_text(), re.M)
 
     hw = run_log_from_mcap(out / "run.mcap")
     batch = run(load_scenario("flat"), "avic", "dls", duration=DURATION_S, progress=False)

@@ -61,6 +61,9 @@ def test_killing_the_drives_process_latches_the_heartbeat_fault_and_ends_the_run
     assert bridge.wait(10) == 1, bridge.stderr()[-3000:]
     took = time.monotonic() - killed
     err = bridge.stderr()
+    # the free-run cycle thread said what real-time practice took effect (avic_control.realtime)
+    assert re.search(r"\[servo_bridge\]: real time: scheduler SCHED_OTHER \(SCHED_FIFO not asked for\); memory "
+                     r"(not )?locked.*; gc frozen heap, collector off", err), err[-3000:]
     # at 1 kHz the missing feedback (20 cycles) shows before the heartbeat's 0.25 s time-out
     assert re.search(r"servo_bridge: error: HardwareFault: FAULT: drive \d (feedback lost \(\d+ cycles\)|silent "
                      r"\(heartbeat lost\)).*; drives quick-stopped", err), err[-3000:]

@@ -1,0 +1,89 @@
+"""avic_control.realtime: what a wall-clock cycle thread gets, checked in a fresh process (it
+changes the process: memory locks, the collector, the thread's scheduler)."""
+import gc
+import os
+import subprocess
+import sys
+
+import pytest
+
+from avic_control.realtime import GcBetweenCycles, isolated_cpus, parse_cpu_list
+
+PROBE = r"""
+import gc, os, threading
+from avic_control.realtime import prepare_cycle_thread
+out = {}
+def cycle_thread():
+    report, collector = prepare_cycle_thread(int(os.environ["PRIORITY"]))
+    out["line"] = report.line()
+    out["policy"] = os.sched_getscheduler(threading.get_native_id())
+    out["gc_on_in_cycle"] = gc.isenabled()
+    out["frozen"] = gc.get_freeze_count()
+    collector.close()
+t = threading.Thread(target=cycle_thread); t.start(); t.join()
+locked = [l for l in open("/proc/self/status") if l.startswith("VmLck")][0].split()[1]
+print(repr({**out, "gc_on_after": gc.isenabled(), "main_policy": os.sched_getscheduler(0), "vmlck_kb": int(locked)}))
+"""
+
+
+def probe(priority: int) -> dict:
+    env = {**os.environ, "PRIORITY": str(priority)}
+    done = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return eval(done.stdout)  # noqa: S307 - our own repr of a dict
+
+
+def test_the_cycle_thread_gets_locked_memory_and_the_collector_off_and_says_so():
+    got = probe(0)
+    root = os.geteuid() == 0
+    assert got["line"].startswith("real time: scheduler SCHED_OTHER (SCHED_FIFO not asked for); memory ")
+    assert ("memory locked (mlockall, on fault)" in got["line"]) == root, got["line"]
+    if root:
+        assert got["vmlck_kb"] > 0       # pages touched since are locked
+    assert "affinity not set (no isolated CPU)" in got["line"] or "(isolated)" in got["line"]
+    assert got["policy"] == os.SCHED_OTHER
+    assert not got["gc_on_in_cycle"] and got["frozen"] > 0
+    assert got["gc_on_after"]            # close() gave the process its collector back
+
+
+def test_sched_fifo_for_the_cycle_thread_only_when_asked():
+    got = probe(20)
+    if os.geteuid() != 0:
+        assert "SCHED_FIFO refused" in got["line"], got["line"]
+        return
+    assert got["line"].startswith("real time: scheduler SCHED_FIFO 20;"), got["line"]
+    assert got["policy"] == os.SCHED_FIFO
+    assert got["main_policy"] == os.SCHED_OTHER      # the thread, not the process
+
+
+@pytest.mark.parametrize("text, cpus", [("", []), ("3", [3]), ("1,3-5", [1, 3, 4, 5]), ("0-1\n", [0, 1])])
+def test_the_kernels_cpu_list_format(text, cpus, tmp_path):
+    assert parse_cpu_list(text) == cpus
+    path = tmp_path / "isolated"
+    path.write_text(text)
+    assert isolated_cpus(str(path)) == cpus
+    assert isolated_cpus(str(tmp_path / "absent")) == []
+
+
+def test_collections_between_cycles_follow_the_collectors_own_schedule():
+    """Thresholds (10, 2, 2): generation 0 once 10 new objects are tracked, generation 1 after two
+    generation-0 collections, generation 2 at the next due point after two of generation 1;
+    nothing due, nothing done."""
+    old = gc.get_threshold()
+    gc.set_threshold(10, 2, 2)
+    collector = GcBetweenCycles()
+    try:
+        gc.collect()
+        assert not gc.isenabled()
+        keep, done = [], []
+        for _ in range(9):
+            keep += [[] for _ in range(12)]
+            done.append(collector.collect())
+            done.append(collector.collect())     # right after one: nothing due
+        assert done[1::2] == [None] * 9
+        assert done[0::2] == [0, 0, 1, 0, 0, 1, 2, 0, 0]
+        assert collector.collections == 9
+    finally:
+        collector.close()
+        gc.set_threshold(*old)
+    assert gc.isenabled()
