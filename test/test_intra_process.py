@@ -79,6 +79,69 @@ def test_messages_arrive_in_order_as_the_published_objects_after_the_publishers_
     assert listener.count_subscribers("/numbers") == 0   # its DDS subscription is gone: no DDS copy
 
 
+def test_one_pump_task_delivers_a_burst_across_topics_in_publish_order_answers_last(composed):
+    """Alternating topics keep their publish order across subscriptions; what a callback
+    publishes is delivered after the turns already queued; the whole burst, answers included,
+    costs one task of the executor's queue, not one per message."""
+    bus, (talker, listener), executor = composed
+    pubs = {t: bus.publisher(talker.create_publisher(Int32, t, 10)) for t in ("/a", "/b")}
+    answer = bus.publisher(listener.create_publisher(Int32, "/answer", 10))
+    log = []
+
+    def on(topic):
+        def cb(m):
+            log.append((topic, m.data))
+            if topic == "/a":
+                answer.publish(Int32(data=m.data))
+        return cb
+
+    for topic in ("/a", "/b", "/answer"):
+        cb = on(topic)
+        bus.subscription(listener, listener.create_subscription(Int32, topic, cb, 10), cb, 10)
+    _seal(bus)
+    posted = []
+    real = executor.create_task
+    executor.create_task = lambda fn, *a, **kw: (posted.append(fn), real(fn, *a, **kw))[1]
+
+    def burst():
+        for k in range(3):
+            pubs["/a"].publish(Int32(data=k))
+            pubs["/b"].publish(Int32(data=10 + k))
+
+    real(burst)
+    _spin(executor, lambda: len(log) == 9)
+    assert log == [("/a", 0), ("/b", 10), ("/a", 1), ("/b", 11), ("/a", 2), ("/b", 12),
+                   ("/answer", 0), ("/answer", 1), ("/answer", 2)]
+    assert posted == [bus._pump]
+
+
+def test_a_thread_publishing_while_the_executor_delivers_strands_nothing(composed):
+    """servo_bridge's cycle thread publishes while the pump runs in the executor: every message
+    arrives in order or is counted as dropped by depth, and the last one always arrives (the turns
+    and the pump's flag change under one lock)."""
+    import threading
+
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    got = []
+    cb = lambda m: got.append(m.data)  # noqa: E731
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", cb, 10), cb, 10)
+    _seal(bus)
+
+    def cycle_thread():
+        for k in range(2000):
+            pub.publish(Int32(data=k))
+            if k % 5 == 0:
+                time.sleep(0)
+
+    thread = threading.Thread(target=cycle_thread)
+    thread.start()
+    _spin(executor, lambda: not thread.is_alive() and len(got) >= 2000 - bus.subscriptions["/numbers"][0].dropped)
+    thread.join()
+    dropped = bus.subscriptions["/numbers"][0].dropped
+    assert len(got) == 2000 - dropped and got == sorted(got) and got[-1] == 1999
+
+
 def test_depth_keeps_the_newest_and_counts_the_rest_reliable_and_best_effort_alike(composed):
     bus, (talker, listener), executor = composed
     pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))

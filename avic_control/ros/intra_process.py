@@ -3,8 +3,10 @@ and rclpy lacks (composition.run_composed uses it; the nodes never see it).
 
 A message that a composed node publishes reaches the composed subscribers of that topic as the
 very object published (no serialization, no DDS round trip; subscribers must not modify it),
-in publish order, from the executor's task queue (`Executor.create_task`): a subscriber's
-callback runs after the publisher's callback returned, never nested inside it. Each
+in publish order, from one pump task in the executor's task queue (`Executor.create_task`,
+posted when the bus has a delivery pending and no pump is: one rclpy Task per burst of
+deliveries, not one per message): a subscriber's callback runs after the publisher's callback
+returned, never nested inside it. Each
 subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
 and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
 as nothing else can lose a message). A raw subscription gets the serialized bytes. publish()
@@ -26,6 +28,7 @@ with (node name, exception) and the container ends the run.
 """
 from __future__ import annotations
 
+import threading
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -47,7 +50,6 @@ class LocalSubscription:
         self.depth = max(int(depth), 1)
         self.dropped = 0
         self.active = False      # set by seal(): the topic has a composed publisher
-        self._scheduled = False
 
     def get_publisher_count(self) -> int:
         """Composed publishers of the topic, plus those DDS sees while the DDS subscription lives."""
@@ -62,21 +64,20 @@ class LocalSubscription:
             self.queue.popleft()
             self.dropped += 1
         self.queue.append(msg)
-        if not self._scheduled:
-            self._scheduled = True
-            self.bus.executor.create_task(self._drain)
+        self.bus._pending(self)
 
-    def _drain(self) -> None:
-        self._scheduled = False
-        while self.queue and not self.bus.failure.done():
-            msg = self.queue.popleft()
-            try:
-                self.callback(serialize_message(msg) if self.raw else msg)
-            except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
-                self.bus.failure.set_result((self.node.get_name(), exc))
-                return
-            if self.topic_name == self.bus.flush_after:
-                self.bus.flush()
+    def _deliver(self) -> None:
+        """The oldest queued message to the callback (none left: the turn of a dropped one)."""
+        if not self.queue:
+            return
+        msg = self.queue.popleft()
+        try:
+            self.callback(serialize_message(msg) if self.raw else msg)
+        except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
+            self.bus.failure.set_result((self.node.get_name(), exc))
+            return
+        if self.topic_name == self.bus.flush_after:
+            self.bus.flush()
 
 
 class LocalPublisher:
@@ -109,6 +110,9 @@ class IntraProcessBus:
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
         self.failure = Future()
+        self._turns: deque = deque()     # one entry per offered message, in publish order
+        self._pumping = False            # a pump task is posted or running
+        self._lock = threading.Lock()
 
     def publisher(self, dds_publisher) -> LocalPublisher:
         pub = LocalPublisher(self, dds_publisher)
@@ -143,6 +147,26 @@ class IntraProcessBus:
             self.outbox.append((pub.dds, msg))
             if len(self.outbox) >= self.outbox_limit:
                 self.flush()
+
+    def _pending(self, sub: LocalSubscription) -> None:
+        """sub has a new message: its turn goes last; post the pump unless it is posted or running
+        (from any thread: the turns and the pump's flag change under one lock)."""
+        with self._lock:
+            self._turns.append(sub)
+            if self._pumping:
+                return
+            self._pumping = True
+        self.executor.create_task(self._pump)
+
+    def _pump(self) -> None:
+        """Deliver every turn, those the deliveries add included, in order; stop at a failure."""
+        while True:
+            with self._lock:
+                if not self._turns or self.failure.done():
+                    self._pumping = False
+                    return
+                sub = self._turns.popleft()
+            sub._deliver()
 
     def flush(self) -> None:
         """Send the outbox over DDS, in publish order."""
