@@ -26,7 +26,9 @@ every 4th SYNC by default (~78 %); velocity and effort are then held up to 3 cyc
 
 Per cycle (`send`): RPDO1 of every drive, then SYNC. The drives latch the targets and sample
 the actual values at the SYNC and answer with their TPDOs; `wait_feedback` returns when the
-TPDO1 of every drive for this SYNC is in.
+TPDO1 of every drive for this SYNC is in. The cyclic PDOs are packed and unpacked with one
+struct.Struct each, made from the mapping `_map_pdos` writes (`CyclicPdo`), not through
+canopen's PdoMap variables: those cost ~20 us a frame, several times a cycle.
 
 Supervision: heartbeat consumer per drive (a drive silent for `heartbeat_timeout_s` is
 reported `alive = False`: the bridge then quick-stops the others), EMCY decoded (error code,
@@ -217,6 +219,24 @@ BRIDGE_STATE = {
 }
 
 
+class CyclicPdo:
+    """One mapped PDO as a struct.Struct of its objects' types, in mapping order."""
+
+    def __init__(self, pdo):
+        self.cob_id = pdo.cob_id
+        self.indices = [var.index for var in pdo]
+        self.struct = struct.Struct("<" + "".join(odlib.ODVariable.STRUCT_TYPES[var.od.data_type].format.lstrip("<")
+                                                  for var in pdo))
+
+    def pack(self, *values) -> bytes:
+        return self.struct.pack(*values)
+
+    def unpack_into(self, data: bytes, values: dict) -> None:
+        """The objects' values by index into `values` (BaseNode402.tpdo_values)."""
+        for index, value in zip(self.indices, self.struct.unpack(data)):
+            values[index] = value
+
+
 @dataclass
 class EmcyRecord:
     node_id: int
@@ -308,6 +328,8 @@ class Epos4Bus(DriveBus):
         self._rx_cycle = [-1] * self.n
         self._heartbeat_t = [None] * self.n
         self._last_cw = [0] * self.n
+        self._last_target = [0] * self.n
+        self._rpdo1: list[CyclicPdo] = []
         self._hb_task = None
         self._configured = False
         self.network.listeners.append(_ErrorFrameListener(self.counters))
@@ -383,11 +405,13 @@ class Epos4Bus(DriveBus):
         for pdo in node.rpdo.values():
             if pdo.enabled and pdo.cob_id in net.subscribers:
                 net.unsubscribe(pdo.cob_id, pdo.on_message)
-        # TPDOs: length-checked before canopen decodes them.
+        # TPDOs: length-checked, then unpacked into the node's tpdo_values (as canopen's
+        # BaseNode402 would); RPDO1 packed by send()
+        self._rpdo1.append(CyclicPdo(node.rpdo[1]))
         for pdo in (node.tpdo[1], node.tpdo[2]):
             net.unsubscribe(pdo.cob_id, pdo.on_message)
-            net.subscribe(pdo.cob_id, self._checked(pdo.on_message, len(pdo.data)))
-        node.tpdo[1].add_callback(lambda _map, i=i: self._on_tpdo1(i))
+            net.subscribe(pdo.cob_id, self._checked(self._on_tpdo(i, CyclicPdo(pdo), pdo is node.tpdo[1]),
+                                                    len(pdo.data)))
         net.unsubscribe(0x80 + node.id, node.emcy.on_emcy)
         net.subscribe(0x80 + node.id, self._checked(node.emcy.on_emcy, 8))
         node.emcy.add_callback(lambda e, nid=node.id: self._on_emcy(nid, e))
@@ -403,6 +427,15 @@ class Epos4Bus(DriveBus):
                 self.counters.rx_invalid += 1
                 return
             handler(can_id, data, timestamp)
+        return on_frame
+
+    def _on_tpdo(self, i: int, layout: CyclicPdo, first: bool):
+        values = self.nodes[i].tpdo_values
+
+        def on_frame(can_id, data, timestamp):
+            layout.unpack_into(data, values)
+            if first:
+                self._on_tpdo1(i)
         return on_frame
 
     def _on_tpdo1(self, i: int) -> None:
@@ -445,17 +478,21 @@ class Epos4Bus(DriveBus):
         with self._lock:
             self._cycle += 1
             self._fresh.clear()
-        for i, node in enumerate(self.nodes):
+        for i in range(self.n):
             cw = self.controlword(i, actions[i])
             self._last_cw[i] = cw
-            node.controlword = cw
-            node.rpdo_pointers[0x607A].raw = self.scalings[i].rad_to_inc(targets_rad[i])
-            self._transmit(node.rpdo[1].transmit)
+            self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
+            self._send_rpdo1(i, cw)
         self._transmit(self.network.sync.transmit)
 
-    def _transmit(self, fn) -> None:
+    def _send_rpdo1(self, i: int, cw: int) -> None:
+        """RPDO1 of drive i: controlword cw and its last target."""
+        rpdo = self._rpdo1[i]
+        self._transmit(self.network.send_message, rpdo.cob_id, rpdo.pack(cw, self._last_target[i]))
+
+    def _transmit(self, fn, *args) -> None:
         try:
-            fn()
+            fn(*args)
         except can.CanError:
             self.counters.tx_errors += 1
 
@@ -500,9 +537,8 @@ class Epos4Bus(DriveBus):
         """Quick stop, then power off (shutdown) and back to PRE-OPERATIONAL; master heartbeat off."""
         if self._configured:
             for state_cw in (State402.CW_QUICK_STOP, State402.CW_SHUTDOWN):
-                for node in self.nodes:
-                    node.controlword = state_cw
-                    self._transmit(node.rpdo[1].transmit)
+                for i in range(self.n):
+                    self._send_rpdo1(i, state_cw)
                 self._transmit(self.network.sync.transmit)
                 time.sleep(2 * self.period_s)
             for node in self.nodes:
