@@ -97,8 +97,9 @@ class GcBetweenCycles:
         gc.disable()
 
     def close(self) -> None:
-        """The automatic collector back as it was."""
+        """The automatic collector back as it was (once)."""
         if self._was_enabled:
+            self._was_enabled = False
             gc.enable()
 
     def collect(self) -> int | None:

@@ -371,12 +371,42 @@ class BridgeLoop:
         self._feedback = None
         self._last_state = None
         self._t_last = 0.0
-        self.failed: BaseException | None = None   # set if the loop thread died
+        self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
+        self.failed: BaseException | None = None   # set if the loop died
 
-    def start(self) -> None:
-        """Start the cycle thread (on the heap Hardware collected and froze)."""
+    def start(self, *, thread: bool = True) -> None:
+        """Start cycling (on the heap Hardware collected and froze): in the loop's own thread, or
+        (free-run, thread=False) on the thread of whoever calls tick() once a period."""
+        if not thread and self.timing != "free-run":
+            raise ValueError("lockstep cycles in the loop's own thread")
         self.bridge.start(self.now())
-        self._thread.start()
+        if thread:
+            self._thread.start()
+
+    def tick(self) -> None:
+        """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
+        timer of its executor, so that in a composed process the cycle and the chain it feeds run
+        on one thread, with no interpreter lock passed back and forth between two. A tick more
+        than 1.5 periods after the last counts as an overrun. An error ends the loop (`failed`)."""
+        if self._stop.is_set() or self.failed is not None:
+            return
+        try:
+            if self._collector is None:
+                self._prepare()
+            else:
+                self._collector.collect()    # after the last cycle's work and the chain's
+            if self._t_last and time.monotonic() - self._t_last > 1.5 * self.period_s:
+                self.stats.overruns += 1
+            self.stamp_ns = time.time_ns()
+            self.cycle()
+        except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
+            self.failed = exc
+            self.on_event("error", f"bridge loop died: {type(exc).__name__}: {exc}", {})
+
+    def _prepare(self) -> None:
+        """Real-time practice for the thread that runs the free-run cycles (avic_control.realtime)."""
+        report, self._collector = prepare_cycle_thread(self.fifo_priority)
+        self.on_event("ok", report.line(), {})
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
@@ -384,6 +414,8 @@ class BridgeLoop:
             self._cmd.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        if self._collector is not None and not self._thread.is_alive():
+            self._collector.close()
 
     def now(self) -> float:
         """The bridge's time (s): monotonic in free-run, the step's sim time in lockstep."""
@@ -416,15 +448,13 @@ class BridgeLoop:
         return box["result"]
 
     def _run(self) -> None:
-        collector = None
         try:
             if self.timing == "free-run":
-                report, collector = prepare_cycle_thread(self.fifo_priority)
-                self.on_event("ok", report.line(), {})
+                self._prepare()
             next_t = time.monotonic()
             while not self._stop.is_set():
-                if collector is not None:
-                    collector.collect()      # after the last cycle's work, before the sleep
+                if self._collector is not None:
+                    self._collector.collect()      # after the last cycle's work, before the sleep
                 if self.timing == "free-run":
                     now = time.monotonic()
                     if now < next_t:
@@ -453,8 +483,8 @@ class BridgeLoop:
             finally:
                 raise
         finally:
-            if collector is not None:
-                collector.close()
+            if self._collector is not None:
+                self._collector.close()
 
     def _wait_lockstep(self) -> None:
         """Wait for the command stamped like the newest joint state, resending that state; at

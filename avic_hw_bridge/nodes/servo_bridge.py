@@ -20,8 +20,10 @@ plant_sim publishes. Stamps:
   /commanded_pose, as plant_sim does).
 A /joint_command stamped ahead of the newest joint state, or older than the newest command,
 is logged and dropped (avic_control.ros.lockstep).
-The bridge itself never waits on ROS in free-run: it runs in its own thread at the control
-rate and uses the newest command.
+The bridge itself never waits on ROS in free-run: a steady timer of the node's executor runs
+one cycle a period (BridgeLoop.tick: SYNC, feedback, /joint_states) and uses the newest
+command; in a composed process the chain then answers on that same thread. Lockstep cycles
+in a thread of the loop's own.
 
 A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives are
 quick-stopped, the fault goes to /diagnostics, and the node exits 1 FAULT_LINGER_S later with
@@ -173,10 +175,12 @@ class ServoBridge(AvicNode):
             return
         self.started = True
         self.discovery.cancel()
-        self.loop.start()
+        self.loop.start(thread=self.lockstep)
+        if not self.lockstep:   # the cycle on this node's executor thread, as plant_sim's tick
+            self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall)
         self.get_logger().info(f"running ({self.params['timing']})")
 
-    # --- from the loop thread -------------------------------------------------------
+    # --- from the loop (its thread in lockstep, this executor in free-run) ----------------
     def on_clock(self, ns: int) -> None:
         self.pub_clock.publish(ClockMsg(clock=to_time(ns)))
 
