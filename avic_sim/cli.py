@@ -103,9 +103,10 @@ def _summary(m: dict) -> str:
 
 def _wall_clock_steps(status: dict) -> str:
     """The steps of a free-run hardware run (series.wall_clock_status): its loop skips the
-    cycles it cannot hold, which are deadline misses, not losses of the recording."""
-    return (f"{status['steps']} on the wall clock, {status['cycles_skipped']} cycles of the period skipped "
-            "(deadline misses)")
+    cycles it cannot hold and its chain the steps it cannot answer, which are deadline misses,
+    not losses of the recording."""
+    return (f"{status['steps']} on the wall clock, {status['cycles_skipped']} cycles of the period skipped, "
+            f"{status.get('steps_unanswered', 0)} steps unanswered (deadline misses)")
 
 
 def cmd_sim(args) -> int:

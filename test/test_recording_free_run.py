@@ -155,7 +155,7 @@ def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run
     assert cli.main(["analyze", str(free_run)]) == 0
     out, err = capsys.readouterr()
     assert err == "" and "| 1.001 s at 1 ms" in out
-    line = f"{STEPS} on the wall clock, {SKIPPED} cycles of the period skipped (deadline misses)"
+    line = f"{STEPS} on the wall clock, {SKIPPED} cycles of the period skipped, 0 steps unanswered (deadline misses)"
     assert out.splitlines()[-1] == f"  steps                {line}"
     assert cli.main(["analyze", str(free_run), "--plot", str(tmp_path)]) == 0
     report = (tmp_path / "report.md").read_text()
@@ -183,6 +183,29 @@ def test_steps_missing_count_per_topic_against_the_published_steps(batch, tmp_pa
     out, err = capsys.readouterr()
     assert json.loads(out)["recording"]["notes"] == notes
     assert err == "".join(f"avic analyze: {path}: {note}\n" for note in notes)
+
+
+def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp_path, capsys):
+    """Steps 800 and 801 have their /joint_states and nothing else (ft_sensor_driver had no fresh
+    F/T sample: no /wrench, so no answer downstream): 2 steps unanswered, the recording complete;
+    the recorder counts them the same way."""
+    from avic_sim.recording.series import STEP_TOPICS
+
+    drop = {(t, k) for t in STEP_TOPICS if t != "/joint_states" for k in (800, 801)}
+    path = write_free_run(batch, tmp_path / "dropout.mcap", drop)
+    status = run_log_from_mcap(path).extra["recording"]
+    assert status["complete"] and status["notes"] == [], status["notes"]
+    assert (status["steps"], status["steps_unanswered"], status["cycles_skipped"]) == (STEPS, 2, SKIPPED)
+    assert set(status["steps_missing_by_topic"].values()) == {0}
+    stamps = {t: STAMPS[IN_RUN & ~np.isin(KS, [800, 801]) if t != "/joint_states" else IN_RUN]
+              for t in ("/joint_states", "/wrench", "/joint_command")}
+    missing, of_run = recorded_steps_missing(stamps, NODES, PERIOD, None, None)
+    assert missing == {"/joint_states": 0, "/wrench": 0, "/joint_command": 0} and of_run == PUBLISHED
+    stamps["/joint_command"] = stamps["/joint_command"][1:]       # a lost message: lacks on one topic
+    assert recorded_steps_missing(stamps, NODES, PERIOD, None, None)[0]["/joint_command"] == 1
+    assert cli.main(["analyze", str(path)]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].endswith(f"{SKIPPED} cycles of the period skipped, "
+                                                             "2 steps unanswered (deadline misses)")
 
 
 def test_a_truncated_free_run_file_is_known_by_its_stamps(free_run, tmp_path):

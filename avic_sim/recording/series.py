@@ -20,7 +20,7 @@ from avic_sim.recording.batch import tool_kinematics
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
-from avic_sim.recording.steps import PUBLISHED, cycles_skipped, run_steps, steps_missing, wall_clock_stamps
+from avic_sim.recording.steps import PUBLISHED, cycles_skipped, run_steps, steps_missing, unanswered, wall_clock_stamps
 from avic_sim.run_log import RunLog
 
 
@@ -205,8 +205,10 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
     lacks one of them (steps_missing_by_topic; steps_missing: /wrench's), and the recorder's
     avic_run_end steps_missing is taken only if it counted the same way (steps_of_run
     "published"; a recorder before that counted duration / period, meaningless here).
-    The cycles of the period grid the loop skipped (cycles_skipped: deadline misses) and the
-    steps after the end (steps_after_end: the nodes' linger) are reported, not incomplete.
+    The cycles of the period grid the loop skipped (cycles_skipped: deadline misses), the steps
+    the chain answered on none of its topics (steps_unanswered: its misses, e.g. an F/T
+    dropout; steps.unanswered) and the steps after the end (steps_after_end: the nodes'
+    linger) are reported, not incomplete.
     expected_steps is the number of cycles a loop holding every deadline runs (Scenario.steps_in).
     """
     period = scenario.period_ns
@@ -245,7 +247,8 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
             "recorder_steps_missing": recorder, "truncated": truncated,
             "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
             "stamps": "wall clock", "origin_ns": origin, "steps_missing_by_topic": missing,
-            "cycles_skipped": cycles_skipped(steps, period), "steps_after_end": after}
+            "cycles_skipped": cycles_skipped(steps, period), "steps_unanswered": len(unanswered(steps, stamps)),
+            "steps_after_end": after}
 
 
 def run_log_from_mcap(path):

@@ -13,7 +13,9 @@ time bases:
   topics (each answers a /joint_states stamp, so a /joint_states message the recorder lost
   still shows), counted from the first (the origin every node counts from, AvicNode.run_ns).
   The cycles of the period grid without a step (cycles_skipped) are the loop's deadline misses,
-  not losses of the recording.
+  not losses of the recording; so are the steps the chain answered on none of its topics
+  (unanswered: a node skipped them, e.g. ft_sensor_driver on an F/T dropout). A loss of the
+  recording is a step one topic lacks where another answer topic has it (steps_missing).
 """
 from __future__ import annotations
 
@@ -61,9 +63,27 @@ def run_steps(stamps: dict, stop_ns: int | None) -> np.ndarray:
     return steps
 
 
+OWNER_TOPIC = "/joint_states"
+"""The owner's topic: every other stamped topic answers one of its steps."""
+
+
+def unanswered(steps: np.ndarray, stamps: dict) -> np.ndarray:
+    """The steps no topic but the owner's has: the chain answered none of its topics for them.
+    In free-run a node skips a step it cannot answer (ft_sensor_driver on an F/T dropout: no
+    fresh sample within max_sample_age_s), so these are the chain's misses, not recording
+    losses (a lost message lacks on one topic, not on all)."""
+    answers = [_array(s) for topic, s in stamps.items() if topic != OWNER_TOPIC]
+    if not answers:
+        return steps[:0]
+    return steps[~np.isin(steps, np.concatenate(answers))]
+
+
 def steps_missing(steps: np.ndarray, stamps: dict) -> dict[str, int]:
-    """{topic: how many of `steps` the topic's stamps lack}."""
-    return {topic: int(np.count_nonzero(~np.isin(steps, _array(s)))) for topic, s in stamps.items()}
+    """{topic: how many of `steps` the topic's stamps lack}: the owner's topic against every
+    step, the others against the steps the chain answered (not the unanswered ones)."""
+    answered = steps[~np.isin(steps, unanswered(steps, stamps))]
+    return {topic: int(np.count_nonzero(~np.isin(steps if topic == OWNER_TOPIC else answered, _array(s))))
+            for topic, s in stamps.items()}
 
 
 def cycles_skipped(steps: np.ndarray, period_ns: int) -> int:
