@@ -1,0 +1,192 @@
+"""Free-run deadline misses by mode and rate, beside this machine's own floor, in one run.
+
+    .venv/bin/python bench/bench_rates.py [--duration 10] [--rates 1000,500,250]
+        [--modes five,composed] [--scenario flat] [--keep DIR]
+
+For each rate, each mode runs the simulated graph in free-run on the wall clock with the
+recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose command has not
+arrived by the next tick is a deadline miss):
+- five:     plant_sim, ft_sensor_driver, impedance_controller, ik_resolver, recorder, one
+            process each (scripts/run_sim.sh);
+- composed: the first four in one control_chain process (in-process delivery), the recorder
+            in its own (run_sim.sh --composed).
+Then the floor, at the same rate: a trivial Python loop in its own process on absolute
+deadlines, sleeping to each, busy each cycle for as long as the composed chain's CPU per
+step in this run (capped at 90 % of the period). A floor miss is a cycle whose work ends
+after the next deadline.
+
+Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
+/joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
+for the floor: misses and wake-up lateness p50/p99. 250 Hz runs with sensor.cutoff_hz=100
+(the 500 Hz default is above its Nyquist frequency). Prints the table and exits 0 whatever
+the numbers are (2 on bad arguments).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+sys.path.insert(0, str(ROOT / "test"))
+
+from avic_control.ros.env import ros_environment  # noqa: E402
+from procstat import CpuSampler  # noqa: E402
+from ros_processes import NODE_MODULES  # noqa: E402
+
+CHAIN = ("ft_sensor_driver", "impedance_controller", "ik_resolver", "plant_sim")
+FLOOR = r"""
+import sys, time
+period, work, seconds = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+late, misses, n = [], 0, int(seconds / period)
+deadline = time.monotonic() + 0.1
+for _ in range(n):
+    deadline += period
+    now = time.monotonic()
+    if deadline > now:
+        time.sleep(deadline - now)
+    woke = time.monotonic()
+    late.append(woke - deadline)
+    while time.monotonic() - woke < work:
+        pass
+    misses += time.monotonic() > deadline + period
+late.sort()
+print(misses, n, late[n // 2], late[int(n * 0.99)])
+"""
+
+
+def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str) -> list[str]:
+    args = ["--ros-args", "--params-file", str(ROOT / "config" / f"{exe}.yaml"), "-p", f"scenario:={scenario}",
+            "-p", f"stop_after_s:={duration}", "-p", f"rate_hz:={rate:.9f}"]
+    if rate == 250:
+        args += ["-p", 'set:=["sensor.cutoff_hz=100.0"]']
+    if exe == "plant_sim":
+        args += ["-p", "lockstep:=false"]
+    if exe == "recorder":
+        args += ["-p", f"output:={out / tag}.mcap"]
+    return args
+
+
+def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path) -> dict:
+    """One free-run graph; plant_sim's summary, CPU per step and the chain process's CPU per step."""
+    tag = f"{mode}-{rate:g}"
+    env = ros_environment(None)
+    py = sys.executable
+    if mode == "composed":
+        chain = [py, "-m", "avic_hw_bridge.nodes.control_chain"]
+        for exe in CHAIN:
+            chain += ["--node", exe] + node_args(exe, scenario, duration, rate, out, tag)
+        cmds = {"control_chain": chain}
+    else:
+        cmds = {exe: [py, "-m", NODE_MODULES[exe]] + node_args(exe, scenario, duration, rate, out, tag)
+                for exe in CHAIN}
+    cmds["recorder"] = [py, "-m", NODE_MODULES["recorder"]] + node_args("recorder", scenario, duration, rate, out, tag)
+    owner = "control_chain" if mode == "composed" else "plant_sim"
+    logs, procs, sampler = {}, {}, CpuSampler().start()
+    try:
+        for name, cmd in cmds.items():
+            logs[name] = out / f"{tag}-{name}.log"
+            procs[name] = subprocess.Popen(cmd, env=env, stdout=logs[name].open("w"), stderr=subprocess.STDOUT)
+            sampler.watch({name: procs[name].pid})
+        t0 = None          # plant_sim released step 0 (seen within 10 ms)
+        limit = time.monotonic() + 90 + 3 * duration
+        while time.monotonic() < limit and procs[owner].poll() is None:
+            text = logs[owner].read_text()
+            if t0 is None and "graph complete; running" in text:
+                t0 = time.monotonic_ns()
+            if "done: {" in text:
+                break
+            time.sleep(0.01)
+        for p in procs.values():
+            try:
+                p.wait(timeout=max(limit - time.monotonic(), 10))
+            except subprocess.TimeoutExpired:
+                p.terminate()
+                p.wait(10)
+    finally:
+        sampler.stop()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    match = re.search(r"done: (\{.*\})", logs[owner].read_text())
+    if not match or t0 is None:
+        raise RuntimeError(f"{tag}: no run summary; {logs[owner]}:\n{logs[owner].read_text()[-1500:]}")
+    summary = json.loads(match.group(1))
+    win = sampler.window(t0, t0 + round(summary["wall_time_s"] * 1e9))
+    steps = max(summary["steps"], 1)
+    cpu = {name: p["total"] for name, p in win["procs"].items()}
+    chain_cpu = cpu.get("control_chain", sum(cpu.get(exe, 0.0) for exe in CHAIN))
+    return {"summary": summary, "cpu_ms": sum(cpu.values()) * 1e3 / steps, "chain_cpu_ms": chain_cpu * 1e3 / steps,
+            "others": win["others_s"] / max(win["wall_s"], 1e-9)}
+
+
+def run_floor(rate: float, work_s: float, seconds: float) -> dict:
+    done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds)],
+                          capture_output=True, text=True, timeout=seconds + 60, check=True)
+    misses, n, p50, p99 = done.stdout.split()
+    return {"misses": int(misses), "steps": int(n), "late_p50_ms": float(p50) * 1e3, "late_p99_ms": float(p99) * 1e3,
+            "work_ms": work_s * 1e3}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=10.0, help="seconds of free-run per cell (default 10)")
+    ap.add_argument("--rates", default="1000,500,250")
+    ap.add_argument("--modes", default="five,composed")
+    ap.add_argument("--scenario", default="flat")
+    ap.add_argument("--keep", metavar="DIR", help="keep logs and recordings in DIR")
+    args = ap.parse_args()
+    rates = [float(r) for r in args.rates.split(",")]
+    modes = [m for m in args.modes.split(",") if m]
+    if any(m not in ("five", "composed") for m in modes) or not modes:
+        ap.error("--modes: five and/or composed")
+    tmp = None if args.keep else tempfile.TemporaryDirectory()
+    out = Path(args.keep or tmp.name)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    try:
+        for rate in rates:
+            cells = {}
+            for mode in modes:
+                try:
+                    cells[mode] = run_graph(mode, args.scenario, args.duration, rate, out)
+                except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
+                    cells[mode] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
+            chain = next((cells[m]["chain_cpu_ms"] for m in ("composed", "five") if "chain_cpu_ms" in cells.get(m, {})),
+                         0.1)
+            work = min(chain * 1e-3, 0.9 / rate)
+            cells["floor"] = run_floor(rate, work, args.duration)
+            rows.append((rate, cells))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on; misses = steps whose command came "
+          f"after the next tick (floor: cycles whose work ended after the next deadline)")
+    print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others")
+    for rate, cells in rows:
+        for mode in modes:
+            c = cells[mode]
+            if "error" in c:
+                print(f"  {rate:5.0f}  {mode:9s}  failed: {c['error']}")
+                continue
+            s = c["summary"]
+            print(f"  {rate:5.0f}  {mode:9s}  {s['deadline_misses'] / max(s['steps'], 1) * 100:7.2f} %   "
+                  f"{s['cycle_p50_ms'] or float('nan'):7.3f} {s['cycle_p99_ms'] or float('nan'):7.3f}  | "
+                  f"{c['cpu_ms']:7.3f}     | {c['others']:.2f}")
+        f = cells["floor"]
+        print(f"  {rate:5.0f}  floor      {f['misses'] / f['steps'] * 100:7.2f} %   wake-up late p50 "
+              f"{f['late_p50_ms']:.3f} p99 {f['late_p99_ms']:.3f} ms, {f['work_ms']:.3f} ms busy a cycle")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
