@@ -1,13 +1,16 @@
 """Real-time practice for a cyclic thread, as far as Python and the OS allow (no ROS).
 
 `prepare_cycle_thread()` is called once by the thread that runs a control cycle on the wall
-clock (bridge.BridgeLoop in free-run), before its first cycle:
+clock (bridge.BridgeLoop in free-run: its own thread, or the executor's that calls tick()),
+before its first cycle:
 - SCHED_FIFO at `priority` for that thread when asked (priority > 0) and the OS permits it
   (root or CAP_SYS_NICE). The thread sleeps to each deadline and never busy-waits: a busy
   SCHED_FIFO thread is stalled ~50 ms a second by Linux's RT throttling
-  (sched_rt_runtime_us). Off by default: in a process whose other threads share the GIL with
-  it (composed mode: the executor runs the chain), the FIFO thread preempts the GIL's holder
-  only to wait for it, and the cycle got worse here (README "Real time");
+  (sched_rt_runtime_us). Threads it starts later inherit the policy. It pays only for the
+  thread that also runs what the cycle feeds: a cycle thread beside the executor that runs
+  the chain preempted the interpreter lock's holder only to wait for it, and got worse; the
+  executor's own thread (servo_bridge's free-run ticks) skipped 3-4x fewer cycles at 500 Hz
+  (README "The hardware path");
 - mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page fault to disk in the cycle
   (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);
 - CPU affinity only to an isolated CPU (/sys/devices/system/cpu/isolated, the isolcpus=

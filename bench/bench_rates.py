@@ -11,9 +11,11 @@ arrived by the next tick is a deadline miss):
 - composed: the first four in one control_chain process (in-process delivery), the recorder
             in its own (run_sim.sh --composed).
 Then the floor, at the same rate: a trivial Python loop in its own process on absolute
-deadlines, sleeping to each, busy each cycle for as long as the composed chain's CPU per
-step in this run (capped at 90 % of the period). A floor miss is a cycle whose work ends
-after the next deadline.
+deadlines, sleeping to each, busy each cycle for as long as the composed chain's own work
+per cycle in this run (its cycle p50: publish of step k to its /joint_command, all on one
+thread; capped at 90 % of the period). A floor miss is a cycle whose work ends after the next
+deadline. The CPU a step costs after its command (the DDS copies for the recorder) is in the
+CPU column, not in the floor's work.
 
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
@@ -77,7 +79,7 @@ def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, 
 
 
 def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path) -> dict:
-    """One free-run graph; plant_sim's summary, CPU per step and the chain process's CPU per step."""
+    """One free-run graph: plant_sim's summary, the graph's CPU per step, others' load."""
     tag = f"{mode}-{rate:g}"
     env = ros_environment(None)
     py = sys.executable
@@ -124,8 +126,7 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
     win = sampler.window(t0, t0 + round(summary["wall_time_s"] * 1e9))
     steps = max(summary["steps"], 1)
     cpu = {name: p["total"] for name, p in win["procs"].items()}
-    chain_cpu = cpu.get("control_chain", sum(cpu.get(exe, 0.0) for exe in CHAIN))
-    return {"summary": summary, "cpu_ms": sum(cpu.values()) * 1e3 / steps, "chain_cpu_ms": chain_cpu * 1e3 / steps,
+    return {"summary": summary, "cpu_ms": sum(cpu.values()) * 1e3 / steps,
             "others": win["others_s"] / max(win["wall_s"], 1e-9)}
 
 
@@ -161,9 +162,9 @@ def main() -> int:
                     cells[mode] = run_graph(mode, args.scenario, args.duration, rate, out)
                 except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
                     cells[mode] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
-            chain = next((cells[m]["chain_cpu_ms"] for m in ("composed", "five") if "chain_cpu_ms" in cells.get(m, {})),
-                         0.1)
-            work = min(chain * 1e-3, 0.9 / rate)
+            cycle = next((cells[m]["summary"]["cycle_p50_ms"] for m in ("composed", "five")
+                          if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
+            work = min(cycle * 1e-3, 0.9 / rate)
             cells["floor"] = run_floor(rate, work, args.duration)
             rows.append((rate, cells))
     finally:

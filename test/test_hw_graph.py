@@ -18,7 +18,9 @@ Once the transient has decayed (t >= 0.6 s of the 1 s run) the two force traces 
 manipulability mean to 0.1 %.
 """
 import json
+import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -120,3 +122,37 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     assert not status["complete"] and status["notes"][0] == f"the run failed: {end['run_failed']}", status
     recorded = [s.message for m in iter_messages(out / "run.mcap", topics=["/diagnostics"]) for s in m.message.status]
     assert f"drive {joint} silent (heartbeat lost)" in recorded, recorded[-10:]
+
+
+def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, tmp_path):
+    """run_hw.sh --emulate --composed --timing free-run: the drives stay RUNNING; /joint_states is
+    stamped with the wall clock and every node counts from the first step; the cycle runs on the
+    executor's thread, prepared for real time (SCHED_FIFO 50 from config/servo_bridge.yaml as
+    root); the emulated plant follows the wall clock; `avic analyze` reads the recording as a
+    complete free-run run. Function only: how many cycles this machine skips is bench_rates'.
+    The watchdog gets 0.5 s (a loaded CI machine stalls a process for tens of ms)."""
+    from avic_sim.recording.reader import iter_messages
+    from avic_sim.recording.series import run_log_from_mcap
+
+    extra = tmp_path / "extra.yaml"
+    extra.write_text("servo_bridge:\n  ros__parameters:\n    command_timeout_s: 0.5\n")
+    out = tmp_path / "run"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--composed", "--timing", "free-run",
+                                            "--rate", "250", "--set", "sensor.cutoff_hz=100.0", "--duration", "1.0",
+                                            "--params-file", str(extra), "--json", "--out", str(out)])
+    assert script.wait(180) == 0, script.stderr()[-3000:]
+    metrics = json.loads(script.stdout())
+    status = metrics["recording"]
+    assert status["complete"] and status["stamps"] == "wall clock", status
+    assert status["steps"] + status["cycles_skipped"] >= 250 and status["steps"] > 100, status
+    chain_log = (out / "control_chain.log").read_text()
+    assert "'state': 'RUNNING'" in chain_log and "'watchdog': 0" in chain_log, chain_log[-2000:]
+    scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
+    assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
+    emulator = (out / "drive_emulator.log").read_text()
+    assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs\)", emulator, re.M), emulator
+    first = next(iter_messages(out / "run.mcap", topics=["/joint_states"])).message.header.stamp
+    assert abs(first.sec + first.nanosec * 1e-9 - time.time()) < 300     # the wall clock, not sim time
+    hw = run_log_from_mcap(out / "run.mcap")
+    assert hw.t[0] == 0.0 and 0.99 < hw.t[-1] <= 1.01 and np.all(np.diff(hw.t) > 0)
+    assert metrics["contact_lost_fraction"] == 0.0 and np.isfinite(metrics["force"]["rms_error_N"])

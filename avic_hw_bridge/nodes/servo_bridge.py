@@ -99,8 +99,8 @@ SPECS = [
               range=(1, 240), read_only=True),
     ParamSpec("timing", str, "free-run", "free-run (wall clock) or lockstep (emulated drives only)",
               choices=("free-run", "lockstep"), read_only=True),
-    ParamSpec("fifo_priority", int, 0, "free-run: SCHED_FIFO priority of the cycle thread, 0: not "
-              "(avic_control.realtime says why not by default)", range=(0, 99), read_only=True),
+    ParamSpec("fifo_priority", int, 0, "free-run: SCHED_FIFO priority of the executor thread the cycle "
+              "runs on, where the OS permits it; 0: not (avic_control.realtime)", range=(0, 99), read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
     ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
