@@ -153,6 +153,24 @@ def expected_end_s(run: dict, scenario) -> float | None:
     return None if stop < 0 else stop or float(scenario.duration_s)
 
 
+def _end_notes(run: dict, corrupt: CorruptChunk | None, truncated: bool, end_s: float, expected: float | None,
+               early: str | None) -> list[str]:
+    """The notes on how the run and its file ended (recording_status, wall_clock_status): the
+    run failed; a corrupt chunk, else not closed, else ended early (`early`: its step count, or
+    None when it did not)."""
+    of = "" if expected is None else f" of {expected:.3f} s"
+    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
+    if corrupt is not None:
+        notes.append(f"{corrupt}; analysed up to it ({end_s:.3f} s{of}); `avic recover` rewrites the "
+                     "file without it, keeping the valid chunks after it")
+    elif truncated:
+        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_s:.3f} s{of}); "
+                     "`avic recover` makes it a complete file")
+    elif early is not None:
+        notes.append(f"the run ended early: its last step is at {end_s:.3f} s{of} {early}")
+    return notes
+
+
 def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None,
                      stamps: dict | None = None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
@@ -174,17 +192,8 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     gap = max(upto - steps, 0)
     recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
     early = expected_steps is not None and upto < expected_steps
-    of = "" if expected is None else f" of {expected:.3f} s"
-    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
-    if corrupt is not None:
-        notes.append(f"{corrupt}; analysed up to it ({end_ns / 1e9:.3f} s{of}); `avic recover` rewrites the "
-                     "file without it, keeping the valid chunks after it")
-    elif truncated:
-        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_ns / 1e9:.3f} s{of}); "
-                     "`avic recover` makes it a complete file")
-    elif early:
-        notes.append(f"the run ended early: its last step is at {end_ns / 1e9:.3f} s{of} "
-                     f"({upto} of {expected_steps} steps)")
+    notes = _end_notes(run, corrupt, truncated, end_ns / 1e9, expected,
+                       f"({upto} of {expected_steps} steps)" if early else None)
     if gap:
         notes.append(f"{gap} of the {upto} steps up to {end_ns / 1e9:.3f} s are missing from /wrench")
     if recorder:
@@ -227,16 +236,7 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
     if run.get("steps_of_run") == PUBLISHED:
         recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
     early = expected is not None and not after and end_s < (expected_steps - 1) * period / 1e9
-    of = "" if expected is None else f" of {expected:.3f} s"
-    notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
-    if corrupt is not None:
-        notes.append(f"{corrupt}; analysed up to it ({end_s:.3f} s{of}); `avic recover` rewrites the "
-                     "file without it, keeping the valid chunks after it")
-    elif truncated:
-        notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_s:.3f} s{of}); "
-                     "`avic recover` makes it a complete file")
-    elif early:
-        notes.append(f"the run ended early: its last step is at {end_s:.3f} s{of} ({len(steps)} steps)")
+    notes = _end_notes(run, corrupt, truncated, end_s, expected, f"({len(steps)} steps)" if early else None)
     if lacking:
         notes.append(f"steps of the run are missing (of its {len(steps)} steps, the stamps the owner published, "
                      f"up to {end_s:.3f} s): " + ", ".join(f"{k} {v}" for k, v in sorted(lacking.items())))
