@@ -2,8 +2,9 @@
 
 `Bridge` is the logic (no I/O, time passed in, so tests are deterministic); `BridgeLoop`
 runs it against a drive bus (a `drives.base.DriveBus`: `drives.epos4.Epos4Bus`,
-`drives.myrio.MyRioBus`) in a thread of its own, one cycle per control period; the
-servo_bridge node and bench/bench_bridge.py wrap `BridgeLoop`.
+`drives.myrio.MyRioBus`), one cycle per control period, in a thread of its own or (free-run)
+from its owner's timer (`BridgeLoop.tick`: servo_bridge's executor); the servo_bridge node and
+bench/bench_bridge.py wrap `BridgeLoop`.
 
 Bridge states and events are data (`TRANSITIONS`, in the style of canopen's
 State402.TRANSITIONTABLE); what the drives are told in each state is `ACTIONS`:
@@ -316,7 +317,8 @@ LOCKSTEP_STATES = ("ENABLING", "RUNNING")
 
 
 class BridgeLoop:
-    """Runs Bridge + a drive bus, one cycle per period, in its own thread.
+    """Runs Bridge + a drive bus, one cycle per period: in its own thread (start()), or in
+    free-run from the caller's timer (start(thread=False), then tick() every period).
 
     timing 'free-run': cycles on the monotonic clock, stamps are the wall clock (ns since the
     epoch) at the SYNC. 'lockstep' (emulated drives only): cycle k+1 starts when the command
@@ -330,9 +332,9 @@ class BridgeLoop:
     stamped t_{steps-1} has arrived and sets `completed`; None: until stopped.
     gate (lockstep): the loop holds at step 0, resending it, until gate() is true (the recorder
     has received step 0 on every topic, as plant_sim's wait_ready).
-    Free-run: the cycle thread is prepared by avic_control.realtime (SCHED_FIFO at
-    fifo_priority if > 0, memory locked, garbage collected between cycles) and reports which
-    of these took effect through on_event.
+    Free-run: the thread the cycles run on is prepared by avic_control.realtime (SCHED_FIFO at
+    fifo_priority if > 0, memory locked, garbage collected between cycles), which reports
+    which of these took effect through on_event.
     """
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",

@@ -317,7 +317,6 @@ class Epos4Emulator:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._supervisor = threading.Thread(target=self._supervise, name="emulator-supervisor", daemon=True)
-        self.syncs = 0
 
     def start(self) -> "Epos4Emulator":
         self.network.connect()
@@ -346,7 +345,6 @@ class Epos4Emulator:
         the next SYNC: the feedback goes out before the plant step (emulated.arm)."""
         t0 = time.perf_counter()
         with self._lock:
-            self.syncs += 1
             self.arm.catch_up(time.monotonic())
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
