@@ -106,7 +106,7 @@ def _wall_clock_steps(status: dict) -> str:
     cycles it cannot hold and its chain the steps it cannot answer, which are deadline misses,
     not losses of the recording."""
     return (f"{status['steps']} on the wall clock, {status['cycles_skipped']} cycles of the period skipped, "
-            f"{status.get('steps_unanswered', 0)} steps unanswered (deadline misses)")
+            f"{status['steps_unanswered']} steps unanswered (deadline misses)")
 
 
 def cmd_sim(args) -> int:

@@ -345,10 +345,10 @@ class Epos4Emulator:
         the next SYNC: the feedback goes out before the plant step (emulated.arm)."""
         t0 = time.perf_counter()
         with self._lock:
-            self.arm.catch_up(time.monotonic())
+            now = time.monotonic()
+            self.arm.catch_up(now)
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
-            now = time.monotonic()
             for d in self.drives:
                 d.check_following_error(now)
             for d in self.drives:
