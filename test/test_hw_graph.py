@@ -131,6 +131,7 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     root); the emulated plant follows the wall clock; `avic analyze` reads the recording as a
     complete free-run run. Function only: how many cycles this machine skips is bench_rates'.
     The watchdog gets 0.5 s (a loaded CI machine stalls a process for tens of ms)."""
+    from avic_control.ros.messages import to_ns
     from avic_sim.recording.reader import iter_messages
     from avic_sim.recording.series import run_log_from_mcap
 
@@ -151,8 +152,13 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     emulator = (out / "drive_emulator.log").read_text()
     assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs\)", emulator, re.M), emulator
-    first = next(iter_messages(out / "run.mcap", topics=["/joint_states"])).message.header.stamp
-    assert abs(first.sec + first.nanosec * 1e-9 - time.time()) < 300     # the wall clock, not sim time
+    def stamps(topic):
+        return sorted(to_ns(m.message.header.stamp) for m in iter_messages(out / "run.mcap", topics=[topic]))
+
+    origin, first_wrench = stamps("/joint_states")[0], stamps("/wrench")[0]
+    assert abs(origin * 1e-9 - time.time()) < 300     # the wall clock, not sim time
     hw = run_log_from_mcap(out / "run.mcap")
-    assert hw.t[0] == 0.0 and 0.99 < hw.t[-1] <= 1.01 and np.all(np.diff(hw.t) > 0)
+    # times from the run's first step; the rows are /wrench's, whose first step may come a few
+    # cycles later (the F/T stream's first fresh sample: an unanswered step before it)
+    assert hw.t[0] == (first_wrench - origin) / 1e9 and 0.99 < hw.t[-1] <= 1.01 and np.all(np.diff(hw.t) > 0)
     assert metrics["contact_lost_fraction"] == 0.0 and np.isfinite(metrics["force"]["rms_error_N"])

@@ -74,7 +74,9 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     (steps.wall_clock_stamps: servo_bridge's timing free-run) t = seconds(stamp - origin_ns),
     origin_ns the run's first step (the first /joint_states stamp, or an earlier answer's if the
     recorder lost it: the origin the nodes count from, AvicNode.run_ns), so t[0] = 0 as on sim
-    time, but with the loop's jitter and gaps where it skipped cycles. wrench (N, 6) /wrench;
+    time when the first step has its /wrench (later when the chain left the first steps
+    unanswered, e.g. before the first fresh F/T sample), with the loop's jitter and gaps where
+    it skipped cycles. wrench (N, 6) /wrench;
     raw_wrench (N, 6) /ft_sensor/raw; f_d (N, 2) /impedance_controller/desired_wrench; q, qd, effort
     (N, n) /joint_states; q_cmd (N, n) /joint_command; x_c (N, 2) /commanded_pose; psi (N, 2);
     all matched to the /wrench stamp (NaN where a step is missing; a republished stamp keeps
