@@ -55,6 +55,7 @@ setup(
             "drive_emulator = avic_hw_bridge.nodes.drive_emulator:main",
             "recorder = avic_sim.nodes.recorder:main",
             "control_chain = avic_hw_bridge.nodes.control_chain:main",
+            "avic_lifecycle = avic_control.ros.lifecycle:main",
         ],
     },
 )

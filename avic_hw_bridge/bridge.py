@@ -12,6 +12,12 @@ State402.TRANSITIONTABLE); what the drives are told in each state is `ACTIONS`:
   INIT --start--> ENABLING --all_enabled--> RUNNING --watchdog--> QUICK_STOP
   ENABLING/RUNNING/QUICK_STOP --fault--> FAULT;  ENABLING --enable_timeout--> FAULT
   FAULT/QUICK_STOP --reset--> ENABLING;  any --stop--> STOPPED
+  ENABLING/RUNNING/QUICK_STOP/FAULT --deactivate--> DISABLING --stopped--> INIT --start--> ENABLING
+
+DISABLING (servo_bridge's lifecycle deactivate) quick-stops the drives until every one that
+answers is quick-stopped, faulted or disabled and at a standstill (STANDSTILL x qd_max), then
+INIT disables them; deactivate clears the latched faults and the command as reset() does, so a
+later start enables the drives again and re-arms the watchdog on the first new command.
 
 Faults latch: FAULT and QUICK_STOP are left only by `reset()` (the node's ~/reset); a cause
 still present after a reset (a silent drive) faults again on the next cycle. In FAULT every
@@ -44,7 +50,7 @@ from avic_control.ros.lockstep import Resends, StepAnswers, StepUnanswered, unan
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
-STATES = ("INIT", "ENABLING", "RUNNING", "QUICK_STOP", "FAULT", "STOPPED")
+STATES = ("INIT", "ENABLING", "RUNNING", "QUICK_STOP", "FAULT", "DISABLING", "STOPPED")
 TRANSITIONS = {
     ("INIT", "start"): "ENABLING",
     ("ENABLING", "all_enabled"): "RUNNING",
@@ -55,15 +61,19 @@ TRANSITIONS = {
     ("QUICK_STOP", "fault"): "FAULT",
     ("QUICK_STOP", "reset"): "ENABLING",
     ("FAULT", "reset"): "ENABLING",
+    **{(s, "deactivate"): "DISABLING" for s in ("ENABLING", "RUNNING", "QUICK_STOP", "FAULT")},
+    ("DISABLING", "stopped"): "INIT",
     **{(s, "stop"): "STOPPED" for s in STATES},
 }
 # What the drives are told in each bridge state (a faulted drive is reset only in ENABLING).
 ACTIONS = {"INIT": "disable", "ENABLING": "fault_reset", "RUNNING": "run", "QUICK_STOP": "quick_stop",
-           "FAULT": "quick_stop", "STOPPED": "quick_stop"}
+           "FAULT": "quick_stop", "DISABLING": "quick_stop", "STOPPED": "quick_stop"}
 SAFE_DRIVE_STATES = ("quick_stop", "fault", "disabled")
 LATCHED_STATES = ("FAULT", "QUICK_STOP")
 """Left only by reset(); the servo_bridge node ends the run in either (end_on_fault)."""
 MAX_LATCHED = 16
+STANDSTILL = 0.01
+"""DISABLING ends when every answering drive moves slower than this fraction of its qd_max."""
 
 
 def _kind(cause: str) -> str:
@@ -146,14 +156,29 @@ class Bridge:
         """~/reset: clear the latched faults and re-enable (FAULT or QUICK_STOP only)."""
         if self.state not in ("FAULT", "QUICK_STOP"):
             return False, f"nothing to reset in state {self.state}"
+        cleared = self._clear()
+        self.counters.resets += 1
+        self._fire("reset", now, f"reset: cleared {cleared}")
+        return True, f"cleared: {cleared}"
+
+    def deactivate(self, now: float) -> bool:
+        """Quick stop, then disable (DISABLING, then INIT); False in a state it does not apply to."""
+        if (self.state, "deactivate") not in TRANSITIONS:
+            return False
+        latched = self.latched()
+        self._clear()
+        self._fire("deactivate", now, "deactivating: quick stop, then disable" +
+                   (f" (cleared {latched})" if latched else ""))
+        return True
+
+    def _clear(self) -> str:
+        """Forget the latched faults, the command and the missed feedback; what was cleared."""
         cleared = "; ".join(self.faults) or "watchdog"
         self.faults.clear()
         self._command = None
         self._armed = False
         self._missed = [0] * self.n
-        self.counters.resets += 1
-        self._fire("reset", now, f"reset: cleared {cleared}")
-        return True, f"cleared: {cleared}"
+        return cleared
 
     # --- the cycle ---------------------------------------------------------------------
     def step(self, now: float, feedback: list[DriveFeedback], drive_faults: list[str] = ()) -> CycleOutput:
@@ -181,6 +206,10 @@ class Bridge:
                 states = ", ".join(f"{i + 1}: {fb.detail or fb.state}" for i, fb in enumerate(feedback))
                 self.faults.append(f"enable timeout ({states})")
                 self._fire("enable_timeout", now, self.faults[-1])
+        if self.state == "DISABLING" and all(
+                fb.state in SAFE_DRIVE_STATES and abs(fb.velocity) <= STANDSTILL * lim.qd_max
+                for fb, lim in zip(feedback, self.cfg.limits) if fb.alive and fb.fresh):
+            self._fire("stopped", now, "drives quick-stopped: disabling")
         if self.state == "RUNNING" and self._armed and now - self._command[2] > self.cfg.command_timeout_s:
             self.counters.watchdog += 1
             self._fire("watchdog", now, f"no command for {now - self._command[2]:.3f} s "
@@ -378,11 +407,15 @@ class BridgeLoop:
 
     def start(self, *, thread: bool = True) -> None:
         """Start cycling (on the heap Hardware collected and froze): in the loop's own thread, or
-        (free-run, thread=False) on the thread of whoever calls tick() once a period."""
+        (free-run, thread=False) on the thread of whoever calls tick() once a period. Again after
+        stop() and disable(): the bridge enables the drives again."""
         if not thread and self.timing != "free-run":
             raise ValueError("lockstep cycles in the loop's own thread")
+        self._stop.clear()
+        self._t_last = 0.0
         self.bridge.start(self.now())
         if thread:
+            self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
             self._thread.start()
 
     def tick(self) -> None:
@@ -418,6 +451,24 @@ class BridgeLoop:
             self._thread.join(timeout_s)
         if self._collector is not None and not self._thread.is_alive():
             self._collector.close()
+            self._collector = None
+
+    def disable(self, timeout_s: float = 1.0) -> tuple[bool, str]:
+        """After stop(), on the caller's thread, one cycle a period: the bridge's deactivate
+        (quick stop, then disable) until it is INIT and every drive that answers is disabled,
+        the bus kept; (False, why) if that takes longer than timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        self.bridge.deactivate(self.now())
+        while True:
+            fb = self._feedback or self._blank()
+            if self.bridge.state == "INIT" and all(f.state == "disabled" for f in fb if f.alive and f.fresh):
+                return True, "drives quick-stopped and disabled"
+            if time.monotonic() > deadline:
+                states = ", ".join(f"{i + 1}: {f.detail or f.state}" for i, f in enumerate(fb))
+                return False, f"drives not disabled after {timeout_s:g} s (bridge {self.bridge.state}; {states})"
+            self.stamp_ns = time.time_ns() if self.timing == "free-run" else self.k * self.period_ns
+            self.cycle()
+            time.sleep(self.period_s)
 
     def now(self) -> float:
         """The bridge's time (s): monotonic in free-run, the step's sim time in lockstep."""
@@ -513,7 +564,7 @@ class BridgeLoop:
 
     def cycle(self) -> None:
         t0 = time.monotonic()
-        if self.stats.cycle:
+        if self._t_last:   # not the first cycle since start()
             self.stats.add("period", t0 - self._t_last)
         self._t_last = t0
         b = self.bridge

@@ -18,6 +18,11 @@ for, or one with a latched fault (a dropout longer than `fault_after_s`, a non-z
 status), gets no /wrench (the controller then holds and the servo bridge's watchdog stops
 the arm); the source's state changes go to /diagnostics, a latched fault stays until ~/reset
 (std_srvs/Trigger) finds the stream healthy again, and the state is reported every second.
+
+A managed node (avic_control.ros.lifecycle; /ft_sensor_driver/change_state, get_state):
+configure opens the source (netft: the UDP socket, the RDT stream requested), activate starts
+answering steps with /wrench, deactivate stops that (the source kept), cleanup closes the
+source. `autostart` (default true) steps it to active when it starts.
 """
 from __future__ import annotations
 
@@ -32,7 +37,8 @@ from std_srvs.srv import Trigger
 from avic_control.build import build_processor
 from avic_control.robot_model import tool_angle
 from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
-from avic_control.ros.node import AvicNode, StepReply
+from avic_control.ros.lifecycle import AvicLifecycleNode
+from avic_control.ros.node import StepReply
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH, seconds
 from avic_hw_bridge.ft_sources.backends import FT_SOURCES, open_ft_source
@@ -60,15 +66,17 @@ SPECS = [
 PENDING = 64  # joint-state stamps kept while waiting for the matching raw sample
 
 
-class FtSensorDriver(AvicNode):
+class FtSensorDriver(AvicLifecycleNode):
     def __init__(self):
         super().__init__("ft_sensor_driver", SPECS)
         self.processor = build_processor(self.scenario)
         self.pub = self.create_publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
-        self.source = open_ft_source(self.params["backend"], self.params)
-        if self.source.raw_topic is not None:
-            self.create_subscription(WrenchStamped, self.source.raw_topic, self.on_raw, 10)
-        if self.source.latches_faults:
+        self.kind = FT_SOURCES[self.params["backend"]]
+        self.source = None      # configure .. cleanup
+        self.active = False
+        if self.kind.raw_topic is not None:
+            self.create_subscription(WrenchStamped, self.kind.raw_topic, self.on_raw, 10)
+        if self.kind.latches_faults:
             self.create_service(Trigger, "~/reset", self.on_reset)
             self.create_timer(1.0, self.report_source)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
@@ -78,11 +86,30 @@ class FtSensorDriver(AvicNode):
         self.recent = deque(maxlen=self.params["tare_samples"])
         self.reply = StepReply(self.pub)
         self.flags = {"saturated": 0, "dropout": 0}
+        self.autostart()
+
+    # --- lifecycle (avic_control.ros.lifecycle) -------------------------------------
+    def configure(self) -> None:
+        self.source = open_ft_source(self.params["backend"], self.params)
+
+    def activate(self) -> None:
+        self.active = True
+
+    def deactivate(self) -> None:
+        self.active = False
+
+    def cleanup(self) -> None:
+        self.active = False
+        if self.source is not None:
+            self.source.close()
+        self.source = None
 
     def on_joints(self, msg: JointState) -> None:
+        if not self.active:
+            return
         ns = to_ns(msg.header.stamp)
         # a source with its own stream steps on /joint_states (no raw topic): it answers a resent one
-        if not self.new_step("/joint_states", ns, self.reply, resend=self.source.raw_topic is None):
+        if not self.new_step("/joint_states", ns, self.reply, resend=self.kind.raw_topic is None):
             return
         self.angles[ns] = tool_angle(msg.position)
         while len(self.angles) > PENDING:
@@ -93,8 +120,10 @@ class FtSensorDriver(AvicNode):
             self.process(ns, raw)
 
     def on_raw(self, msg: WrenchStamped) -> None:
+        if not self.active:
+            return
         ns = to_ns(msg.header.stamp)
-        if not self.new_step(self.source.raw_topic, ns, self.reply):
+        if not self.new_step(self.kind.raw_topic, ns, self.reply):
             return
         raw = wrench_array(msg)
         if ns in self.angles:
@@ -136,16 +165,22 @@ class FtSensorDriver(AvicNode):
             self.report(level, message, {"stamp_ns": ns, **values}, ns)
 
     def report_source(self) -> None:
-        self.report(*self.source.status())
+        if self.source is not None:
+            self.report(*self.source.status())
 
     def on_reset(self, request, response):
+        if self.source is None:
+            response.success, response.message = False, "not configured"
+            return response
         response.success, response.message = self.source.reset()
         self.report_source_events(self.reply.ns)
         return response
 
     def destroy_node(self):
-        self.source.close()
-        super().destroy_node()
+        try:
+            self.cleanup()
+        finally:
+            super().destroy_node()
 
 
 def main(args=None):

@@ -25,6 +25,16 @@ one cycle a period (BridgeLoop.tick: SYNC, feedback, /joint_states) and uses the
 command; in a composed process the chain then answers on that same thread. Lockstep cycles
 in a thread of the loop's own.
 
+A managed node (avic_control.ros.lifecycle; /servo_bridge/change_state, get_state):
+- configure: open the bus, SDO set-up, PDO mapping, NMT, heartbeat checks (a drive that does
+  not answer: back to unconfigured, the reason logged and on /diagnostics);
+- activate: the cycle starts once the graph is up (expected_subscribers, wait_ready) and the
+  bridge enables the drives (a fault if they are not enabled within enable_timeout_s);
+- deactivate: the cycle stops, then quick stop, then disable (Bridge DISABLING, INIT), the bus
+  kept; a later activate enables the drives again and re-arms the watchdog;
+- cleanup: quick stop, power off, NMT pre-operational, bus closed; shutdown: from any state.
+`autostart` (default true) steps it to active when it starts; the scripts step it themselves.
+
 A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives are
 quick-stopped, the fault goes to /diagnostics, and the node exits 1 FAULT_LINGER_S later with
 the cause (the scripts then stop the other nodes; the recorder closes its file). With
@@ -45,7 +55,8 @@ from std_srvs.srv import Trigger
 
 from avic_control.ros.lockstep import NEW, REPEAT
 from avic_control.ros.messages import joint_state, to_ns, to_time
-from avic_control.ros.node import WAIT_READY, AvicNode
+from avic_control.ros.lifecycle import AvicLifecycleNode
+from avic_control.ros.node import WAIT_READY
 from avic_control.ros.runtime import ParameterError, ParamSpec, run
 from avic_control.topics import PUBLISH_DEPTH, joint_names
 from avic_hw_bridge.bridge import HardwareFault
@@ -87,8 +98,8 @@ SPECS = [
               read_only=True),
     ParamSpec("command_timeout_s", float, 0.05, "watchdog: quick stop after this long without a command",
               range=(0.002, 10.0), read_only=True),
-    ParamSpec("enable_timeout_s", float, 2.0, "fault if the drives are not enabled after this", range=(0.01, 60.0),
-              read_only=True),
+    ParamSpec("enable_timeout_s", float, 2.0, "fault if the drives are not enabled after this (and fail a "
+              "deactivate that has not disabled them after this)", range=(0.01, 60.0), read_only=True),
     ParamSpec("heartbeat_ms", int, 50, "epos4: heartbeat period of the drives and of the bridge", range=(1, 10000),
               read_only=True),
     ParamSpec("heartbeat_timeout_s", float, 0.25, "a drive silent this long is lost (quick stop of the others)",
@@ -113,7 +124,7 @@ SPECS = [
 ]
 
 
-class ServoBridge(AvicNode):
+class ServoBridge(AvicLifecycleNode):
     def __init__(self):
         super().__init__("servo_bridge", SPECS, owns_run=True)
         p = self.params
@@ -127,7 +138,7 @@ class ServoBridge(AvicNode):
         self.n = n
         self.names = joint_names(n)
         self.lockstep = p["timing"] == "lockstep"
-        drive = DriveConfig.from_scenario(
+        self.drive = DriveConfig.from_scenario(
             sc, profile=p["profile"], node_ids=p["node_ids"] or None, master_node_id=p["master_node_id"],
             myrio_base_id=p["myrio_base_id"], counts_per_rev=p["counts_per_rev"], gear_ratio=p["gear_ratio"] or None,
             directions=p["directions"] or None, offsets_rad=p["offsets_rad"] or None,
@@ -135,19 +146,15 @@ class ServoBridge(AvicNode):
             command_timeout_s=p["command_timeout_s"], enable_timeout_s=p["enable_timeout_s"],
             heartbeat_ms=p["heartbeat_ms"], heartbeat_timeout_s=p["heartbeat_timeout_s"],
             following_error_rad=p["following_error_rad"], tpdo2_every=p["tpdo2_every"])
-        bus_cfg = BusConfig(p["interface"], p["channel"], p["bitrate"], p["udp_port"])
+        self.bus_cfg = BusConfig(p["interface"], p["channel"], p["bitrate"], p["udp_port"])
         self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
         self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH) if self.lockstep else None
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.answers = self.watch_answers()
-        self.hw = open_drive_bus(bus_cfg, drive)          # configures the drives (SDO, PDO, NMT)
-        self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
-                                      max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
-                                      fifo_priority=p["fifo_priority"],
-                                      gate=lambda: all(self.ready.values()),
-                                      on_state=self.on_state, on_event=self.on_event,
-                                      on_clock=self.on_clock if self.lockstep else None)
+        self.hw = None          # configure .. cleanup
+        self.loop = None
+        self.cycle_timers = []  # activate .. deactivate: the discovery, then (free-run) the cycle
         self.ns0 = None
         self.started = False
         self.ending = False
@@ -156,10 +163,48 @@ class ServoBridge(AvicNode):
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._t_start = time.monotonic()
         self.ready = self.watch_ready()
-        self.discovery = self.create_timer(0.05, self.try_start, clock=self.wall)
         self.create_timer(1.0, self.report_status, clock=self.wall)
         self.create_timer(0.02, self.check_end, clock=self.wall)
-        self.get_logger().info(f"{drive.profile} drives configured on {bus_cfg.interface}:{bus_cfg.channel}")
+        self.autostart()
+
+    # --- lifecycle (avic_control.ros.lifecycle) -------------------------------------
+    def configure(self) -> None:
+        p = self.params
+        self.hw = open_drive_bus(self.bus_cfg, self.drive)          # configures the drives (SDO, PDO, NMT)
+        self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
+                                      max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
+                                      fifo_priority=p["fifo_priority"],
+                                      gate=lambda: all(self.ready.values()),
+                                      on_state=self.on_state, on_event=self.on_event,
+                                      on_clock=self.on_clock if self.lockstep else None)
+        self.get_logger().info(f"{self.drive.profile} drives configured on {self.bus_cfg.interface}:"
+                               f"{self.bus_cfg.channel}")
+
+    def activate(self) -> None:
+        self._t_start = time.monotonic()
+        self.cycle_timers.append(self.create_timer(0.05, self.try_start, clock=self.wall))
+
+    def deactivate(self) -> None:
+        self._stop_cycle()
+        ok, message = self.loop.disable(self.params["enable_timeout_s"])
+        if not ok:
+            raise HardwareFault(message)
+        self.get_logger().info(f"deactivated: {message}")
+
+    def cleanup(self) -> None:
+        if self.loop is not None:
+            self._stop_cycle()
+            self.loop.bridge.stop(time.monotonic())
+        if self.hw is not None:
+            self.hw.close()    # quick stop, power off, bus closed
+        self.hw = self.loop = None
+
+    def _stop_cycle(self) -> None:
+        for timer in self.cycle_timers:
+            self.destroy_timer(timer)
+        self.cycle_timers.clear()
+        self.loop.stop()
+        self.started = False
 
     def try_start(self) -> None:
         if self.started:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
@@ -174,10 +219,10 @@ class ServoBridge(AvicNode):
                               f"/joint_command publishers, not ready: {[t for t, ok in self.ready.items() if not ok]}")
             return
         self.started = True
-        self.discovery.cancel()
+        self.destroy_timer(self.cycle_timers.pop())
         self.loop.start(thread=self.lockstep)
         if not self.lockstep:   # the cycle on this node's executor thread, as plant_sim's tick
-            self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall)
+            self.cycle_timers.append(self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall))
         self.get_logger().info(f"running ({self.params['timing']})")
 
     # --- from the loop (its thread in lockstep, this executor in free-run) ----------------
@@ -205,6 +250,8 @@ class ServoBridge(AvicNode):
 
     # --- ROS side -------------------------------------------------------------------
     def check_end(self) -> None:
+        if self.loop is None:
+            return
         if self.loop.failed is not None and not self.finished.done():
             self.fail_run(str(self.loop.failed), self.loop.failed)   # the drives are quick-stopped by close()
             return
@@ -227,6 +274,8 @@ class ServoBridge(AvicNode):
             self.announce_end("run complete", failed=False)
 
     def on_command(self, msg: JointState) -> None:
+        if self.loop is None:
+            return
         if msg.name and list(msg.name) != self.names:
             self.loop.bridge.counters.rejected += 1
             return
@@ -236,11 +285,16 @@ class ServoBridge(AvicNode):
             self.loop.set_command(ns, msg.position, msg.velocity)
 
     def on_reset(self, request, response):
+        if self.loop is None:
+            response.success, response.message = False, "not configured"
+            return response
         response.success, response.message = self.loop.reset()
         self.report("ok" if response.success else "warn", f"~/reset: {response.message}", self.loop.bridge.status())
         return response
 
     def report_status(self) -> None:
+        if self.loop is None:
+            return
         st = self.loop.bridge.status()
         level = {"FAULT": "error", "QUICK_STOP": "error"}.get(st["state"], "ok")
         self.report(level, st["state"], {**st, **self.hw.bus.diagnostics(), **self.hw.timing(self.loop),
@@ -248,13 +302,11 @@ class ServoBridge(AvicNode):
 
     def on_finish(self) -> None:
         self.report_status()
-        self.get_logger().info(f"done: {self.loop.bridge.status()}")
+        self.get_logger().info(f"done: {self.loop.bridge.status() if self.loop else 'not configured'}")
 
     def destroy_node(self):
         try:
-            self.loop.stop()
-            self.loop.bridge.stop(time.monotonic())
-            self.hw.close()
+            self.cleanup()
         finally:
             super().destroy_node()
 
