@@ -95,6 +95,16 @@ avic_node() {  # avic_node COMPOSED EXE [ros args...]: avic_start (COMPOSED 0: i
   if [ "$composed" = 1 ]; then avic_compose "$@"; else avic_start "$@"; fi
 }
 
+avic_lifecycle_up() {  # avic_lifecycle_up NODE...: step each managed node (autostart false) configure ->
+  # activate through its lifecycle services (avic_lifecycle set, as `ros2 lifecycle set`), in order;
+  # 1 as soon as a transition (its reason in avic_lifecycle.log) or another of our nodes fails, named (avic_fail)
+  local node
+  for node in "$@"; do
+    avic_spawn avic_lifecycle set "$node" configure activate
+    avic_wait_pid "${AVIC_PIDS[-1]}" "$AVIC_STARTUP_S" || { avic_fail "${AVIC_PIDS[-1]}" "$node not active"; return 1; }
+  done
+}
+
 avic_name() {  # avic_name PID: the executable started as PID
   local i
   for i in "${!AVIC_PIDS[@]}"; do [ "${AVIC_PIDS[$i]}" = "$1" ] && { echo "${AVIC_NAMES[$i]}"; return; }; done

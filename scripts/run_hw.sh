@@ -18,6 +18,8 @@
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 # --composed: ft_sensor_driver, impedance_controller, ik_resolver and servo_bridge in one process
 # (control_chain, in-process delivery); the recorder and drive_emulator in their own.
+# servo_bridge and ft_sensor_driver are managed nodes started unconfigured (autostart false): the
+# script steps them configure -> activate through their lifecycle services (graph.sh avic_lifecycle_up).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
@@ -44,7 +46,7 @@ while [ $# -gt 0 ]; do
     --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
     --composed) composed=1; shift ;;
-    -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -115,8 +117,10 @@ servo_bridge:
     timing: "$timing"
     expected_subscribers: 3
     heartbeat_timeout_s: $heartbeat_timeout
+    autostart: false
 ft_sensor_driver:
   ros__parameters:
+    autostart: false
     backend: netft
     netft_host: "${netft_host:-192.168.1.1}"
     netft_port: $netft_port
@@ -158,7 +162,7 @@ bridge_pid="${AVIC_PIDS[-1]}"
 
 status=0
 skip=("$bridge_pid"); [ "$emulate" = 1 ] && skip+=("${AVIC_PIDS[0]}")   # the emulator runs until stopped
-if avic_wait_owner "$bridge_pid" "$deadline"; then
+if avic_lifecycle_up ft_sensor_driver servo_bridge && avic_wait_owner "$bridge_pid" "$deadline"; then
   avic_wait_rest 15 "${skip[@]}" || status=1
 else
   status=1     # e.g. a latched drive fault: servo_bridge quick-stopped the drives and exited 1
