@@ -11,10 +11,11 @@ holding brake of a real axis, emulated by the servo holding that position).
 
 CiA 402 device state machine: `DEVICE_TRANSITIONS` (state, command) -> state, commands
 decoded from the controlword by `DEVICE_COMMANDS` (CiA 402 table 'device control commands').
-canopen LocalNode glue: RPDO data are copied into the object store on reception, the
-TPDO data are read from the plant (the mapped objects, in order) when sent on SYNC, the own PDO
-configuration is re-read from the store when NMT goes OPERATIONAL (the master writes it by
-SDO), the master's heartbeat is consumed per 0x1016.
+canopen LocalNode glue: the object store holds what the master writes by SDO; the PDOs follow
+CiA 301 (emulated.pdo: transmission types, inhibit time, event timer, the configuration read
+when NMT goes OPERATIONAL and writable only before); RPDO data are written into the store when
+they take effect; TPDO data are read from the drive (the mapped objects, in order), whose actual
+values are those sampled at the last SYNC; the master's heartbeat is consumed per 0x1016.
 
 The object dictionary is the master's (drives.epos4.build_object_dictionary): one definition
 for both sides. Fault injection: emulated.profiles.
@@ -32,6 +33,7 @@ import canopen
 from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
+from avic_hw_bridge.emulated.pdo import EMCY_PDO_LENGTH, TPDO_COMM, PdoSet
 from avic_hw_bridge.units import JointScaling
 
 # --- CiA 402 device side ------------------------------------------------------------------
@@ -135,12 +137,12 @@ class _EmulatedEpos4:
         self.corrupt = 0
         self.fe_offset_inc = 0
         self.fe_since = None
-        self.sync_count = 0
         self.master_hb = None          # (master id, timeout s)
         self.master_hb_t = None
         self.hb_suspect = None
-        self.pdo_ready = False
-        self.sync_tpdos = []           # (pdo, transmission type, [(index, subindex)]) per synchronous TPDO
+        od = self.node.object_dictionary
+        self.pdos = PdoSet(sum(1 for index in od if TPDO_COMM <= index < TPDO_COMM + 0x200))
+        self.operational = False
         self.target = 0
         self.node.add_read_callback(self.on_read)
         self.node.add_write_callback(self.on_write)
@@ -153,17 +155,16 @@ class _EmulatedEpos4:
         return self.scaling.rad_to_inc(float(self.em.arm.plant.q[self.joint]))
 
     def on_read(self, index, subindex, od):
-        p = self.em.arm.plant
+        q, qd, effort = (float(v[self.joint]) for v in self.em.sampled)   # at the last SYNC
         sc = self.scaling
         if index == 0x6041:
             return self.dev.statusword
         if index == 0x6064:
-            return self.actual_inc()
+            return sc.rad_to_inc(q)
         if index == 0x606C:
-            return sc.velocity_to_raw(float(p.qd[self.joint]))
+            return sc.velocity_to_raw(qd)
         if index == 0x6077:
-            return max(-32768, min(32767, sc.nm_to_permille(float(p.effort[self.joint])) if abs(
-                float(p.effort[self.joint])) < 1e4 else 0))
+            return max(-32768, min(32767, sc.nm_to_permille(effort) if abs(effort) < 1e4 else 0))
         if index == 0x6061:
             return self.node.data_store.get(0x6060, {}).get(0, b"\0")[0] if 0x6060 in self.node.data_store else 0
         if index == 0x603F:
@@ -175,8 +176,11 @@ class _EmulatedEpos4:
         return None
 
     def on_write(self, index, subindex, od, data):
+        self.pdos.check_write(self.node, index, subindex, data, self.node.nmt.state == "OPERATIONAL")
         if index == 0x6040:
             self.controlword(struct.unpack("<H", bytes(data))[0])
+        elif index == 0x607A:
+            self.target = struct.unpack("<i", bytes(data))[0]
         elif index == 0x1016 and subindex == 1:
             value = struct.unpack("<I", bytes(data))[0]
             master, ms = value >> 16 & 0x7F, value & 0xFFFF
@@ -213,60 +217,59 @@ class _EmulatedEpos4:
                 pass
 
     def on_nmt(self, can_id, data, timestamp) -> None:
-        if self.node.nmt.state == "OPERATIONAL" and not self.pdo_ready:
-            net = self.em.network
-            self.node.rpdo.read()
-            self.node.tpdo.read()
-            for pdo in self.node.tpdo.values():       # our own TPDOs come back on echoing buses
-                if pdo.enabled and pdo.cob_id in net.subscribers:
-                    net.unsubscribe(pdo.cob_id, pdo.on_message)
-            for pdo in self.node.rpdo.values():
-                if pdo.enabled:
-                    pdo.add_callback(self.on_rpdo)
-            # the synchronous TPDOs and what they map, read once here (canopen's PdoMap
-            # variables cost ~30 us a PDO per SYNC): each mapped object's bytes, in order
-            self.sync_tpdos = [(pdo, pdo.trans_type, [(var.index, var.subindex) for var in pdo])
-                               for pdo in self.node.tpdo.values()
-                               if pdo.enabled and pdo.trans_type is not None and 1 <= pdo.trans_type <= 240]
-            self.pdo_ready = True
-        elif self.node.nmt.state != "OPERATIONAL":
-            if self.pdo_ready:
-                for pdo in self.node.rpdo.values():
-                    pdo.callbacks.clear()
-                    if pdo.enabled and pdo.cob_id in self.em.network.subscribers:
-                        self.em.network.unsubscribe(pdo.cob_id, pdo.on_message)
-            self.pdo_ready = False
+        with self.em._lock:
+            self._follow_nmt()
 
-    def on_rpdo(self, pdo) -> None:
+    def _follow_nmt(self) -> None:
+        net = self.em.network
+        if self.node.nmt.state == "OPERATIONAL" and not self.operational:
+            for cob_id in self.pdos.start(self.node.get_data):
+                net.subscribe(cob_id, self.on_rpdo)
+            self.operational = True
+            self.events(time.monotonic())
+        elif self.node.nmt.state != "OPERATIONAL" and self.operational:
+            for cob_id in self.pdos.rpdos:
+                net.unsubscribe(cob_id, self.on_rpdo)
+            self.pdos.stop()
+            self.operational = False
+
+    def on_rpdo(self, can_id, data, timestamp) -> None:
+        with self.em._lock:
+            if self.silent or not self.operational:
+                return
+            writes = self.pdos.receive(can_id, data)
+            if writes is None:
+                self.send_emcy(EMCY_PDO_LENGTH, 0x10)
+                return
+            self.write(writes)
+            self.events(time.monotonic())
+
+    def write(self, writes) -> None:
+        """RPDO data taking effect: into the object store, the controlword last (its transition
+        then sees the new target)."""
+        for index, subindex, data in sorted(writes, key=lambda w: w[0] == 0x6040):
+            self.node.set_data(index, subindex, data)
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        """A TPDO onto the bus (the injected faults cut or garble the first TPDO's)."""
         if self.silent:
             return
-        for var in pdo:
-            data = bytes(var.get_data())
-            self.node.data_store.setdefault(var.index, {})[var.subindex] = data
-            if var.index == 0x607A:
-                self.target = var.raw
-        for var in pdo:
-            if var.index == 0x6040:
-                self.controlword(var.raw)
+        if cob_id == self.pdos.tpdos[0].cob_id and self.truncate > 0:
+            self.truncate -= 1
+            data = data[:3]
+        elif cob_id == self.pdos.tpdos[0].cob_id and self.corrupt > 0:
+            self.corrupt -= 1
+            data = bytes(random.getrandbits(8) for _ in data)
+        try:
+            self.em.network.send_message(cob_id, data)
+        except can.CanError:
+            pass
 
-    def transmit_tpdos(self) -> None:
-        if self.silent or not self.pdo_ready:
-            return
-        self.sync_count += 1
-        for pdo, trans_type, mapped in self.sync_tpdos:
-            if self.sync_count % trans_type:
-                continue
-            data = b"".join(self.node.get_data(index, subindex) for index, subindex in mapped)
-            if pdo is self.node.tpdo[1] and self.truncate > 0:
-                self.truncate -= 1
-                data = data[:3]
-            elif pdo is self.node.tpdo[1] and self.corrupt > 0:
-                self.corrupt -= 1
-                data = bytes(random.getrandbits(8) for _ in data)
-            try:
-                self.em.network.send_message(pdo.cob_id, data)
-            except can.CanError:
-                pass
+    def events(self, now: float) -> float | None:
+        """The event-driven TPDOs due now (emulated.pdo); the next instant one may fall due."""
+        if self.silent or not self.operational:
+            return None
+        return self.pdos.events(now, self.node.get_data, self.send)
 
     def check_following_error(self, now: float) -> None:
         if not self.dev.powered:
@@ -309,6 +312,8 @@ class Epos4Emulator:
         self.scalings = scalings
         self.ft = ft
         self.network = canopen.Network(bus)
+        p = arm.plant
+        self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())   # the actual values at the last SYNC
         self.drives = [_EmulatedEpos4(self, j, node_id) for j, node_id in enumerate(node_ids)]
         for d in self.drives:
             self.network.add_node(d.node)
@@ -347,12 +352,18 @@ class Epos4Emulator:
         with self._lock:
             now = time.monotonic()
             self.arm.catch_up(now)
+            for d in self.drives:
+                if d.operational and not d.silent:
+                    d.write(d.pdos.synchronous_writes())
+            p = self.arm.plant
+            self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
             for d in self.drives:
                 d.check_following_error(now)
             for d in self.drives:
-                d.transmit_tpdos()
+                if d.operational and not d.silent:
+                    d.pdos.on_sync(now, d.node.get_data, d.send)
             targets = [self.scalings[d.joint].inc_to_rad(d.target) for d in self.drives]
             enabled = [d.dev.powered and d.mode() == 8 and not d.silent for d in self.drives]
             self.arm.latch(targets, enabled)
@@ -360,24 +371,35 @@ class Epos4Emulator:
         self.arm.work_s.append(time.perf_counter() - t0)
 
     def _supervise(self) -> None:
-        while not self._stop.wait(0.005):
+        """The master's heartbeat (0x1016) and the event-driven TPDOs' timers (inhibit time,
+        event timer), every 5 ms or at the next timer, whichever is first."""
+        wait = 0.005
+        while not self._stop.wait(wait):
             now = time.monotonic()
+            wait = 0.005
             with self._lock:
                 for d in self.drives:
-                    if d.silent or d.master_hb is None or d.node.nmt.state != "OPERATIONAL":
-                        continue
-                    if d.master_hb_t is None:
-                        d.master_hb_t = now
-                    elif now - d.master_hb_t > d.master_hb[1] and d.dev.state != "FAULT":
-                        # seen twice, 10 ms apart: a stalled process must first let its receive
-                        # thread drain the heartbeats that did arrive
-                        if d.hb_suspect is not None and now - d.hb_suspect >= 0.01:
-                            d.fault(0x8130, 0x10)
-                            d.hb_suspect = None
-                        elif d.hb_suspect is None:
-                            d.hb_suspect = now
-                        continue
-                    d.hb_suspect = None
+                    self._watch_master(d, now)
+                    nxt = d.events(now)
+                    if nxt is not None:
+                        wait = min(wait, max(nxt - now, 0.0005))
+
+    @staticmethod
+    def _watch_master(d: _EmulatedEpos4, now: float) -> None:
+        if d.silent or d.master_hb is None or d.node.nmt.state != "OPERATIONAL":
+            return
+        if d.master_hb_t is None:
+            d.master_hb_t = now
+        elif now - d.master_hb_t > d.master_hb[1] and d.dev.state != "FAULT":
+            # seen twice, 10 ms apart: a stalled process must first let its receive
+            # thread drain the heartbeats that did arrive
+            if d.hb_suspect is not None and now - d.hb_suspect >= 0.01:
+                d.fault(0x8130, 0x10)
+                d.hb_suspect = None
+            elif d.hb_suspect is None:
+                d.hb_suspect = now
+            return
+        d.hb_suspect = None
 
     # --- fault injection ---------------------------------------------------------------
     def inject(self, kind: str, joint: int = 0, **kw) -> None:
