@@ -132,6 +132,9 @@ class Bridge:
 
     # --- inputs ------------------------------------------------------------------------
     def start(self, now: float) -> None:
+        """INIT -> ENABLING; a command from before (a deactivated run's last) does not arm the watchdog."""
+        if self.state == "INIT":
+            self._clear()
         self._fire("start", now, "enabling the drives")
 
     def stop(self, now: float) -> None:

@@ -73,6 +73,28 @@ def test_watchdog_quick_stop_latches_until_reset():
     assert b.state == "RUNNING"
 
 
+def test_deactivate_quick_stops_to_a_standstill_then_disables_and_a_start_enables_again():
+    b = running_bridge()
+    b.set_command([0.0, 0.0], None, 0.003)
+    b.step(0.004, [fb(), fb()])
+    assert b.deactivate(0.005) and b.state == "DISABLING"
+    moving = DriveFeedback(0.0, 0.5, 0.0, "quick_stop", True, True)    # 0.5 rad/s > 1 % of qd_max 2 rad/s
+    assert b.step(0.006, [fb(), fb()]).actions == ["quick_stop"] * 2       # not stopped yet
+    assert b.step(0.007, [fb(state="quick_stop"), moving]).actions == ["quick_stop"] * 2
+    assert b.state == "DISABLING"
+    out = b.step(0.008, [fb(state="quick_stop")] * 2)
+    assert b.state == "INIT" and out.actions == ["disable"] * 2
+    assert b.latched() is None and b.step(1.0, [fb(state="disabled")] * 2).actions == ["disable"] * 2
+    assert not b.deactivate(1.0)                          # nothing to deactivate in INIT
+    b.set_command([0.1, 0.1], None, 1.0)                  # a late answer from before the start
+    b.start(2.0)
+    b.step(2.001, [fb(state="disabled")] * 2)
+    b.step(2.002, [fb(), fb()])
+    assert b.state == "RUNNING"
+    b.step(2.1, [fb(), fb()])
+    assert b.state == "RUNNING"                           # that command armed no watchdog
+
+
 @pytest.mark.parametrize("feedback, cause", [
     ([fb(), fb(alive=False)], "drive 2 silent"),
     ([fb(), fb(state="fault")], "drive 2 FAULT"),

@@ -162,3 +162,32 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     # cycles later (the F/T stream's first fresh sample: an unanswered step before it)
     assert hw.t[0] == (first_wrench - origin) / 1e9 and 0.99 < hw.t[-1] <= 1.01 and np.all(np.diff(hw.t) > 0)
     assert metrics["contact_lost_fraction"] == 0.0 and np.isfinite(metrics["force"]["rms_error_N"])
+
+
+def test_a_running_hardware_graph_is_deactivated_and_reactivated_through_the_lifecycle_services(
+        ros_processes, tmp_path):
+    """run_hw.sh --emulate (lockstep): `avic_lifecycle set servo_bridge deactivate`, then activate,
+    in the middle of the run, nothing restarted: the drives quick-stopped and disabled, enabled
+    again, and the run ends complete in RUNNING."""
+    out = tmp_path / "run"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "2.0", "--json",
+                                            "--out", str(out)])
+    log = out / "servo_bridge.log"
+    deadline = time.monotonic() + 120
+    while not (log.exists() and "running (lockstep)" in log.read_text()):
+        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
+        time.sleep(0.1)
+    time.sleep(1.0)
+    for transition, state in (("deactivate", "inactive"), ("activate", "active")):
+        step = ros_processes.start_module(f"lifecycle_{transition}", "avic_control.ros.lifecycle",
+                                          "set", "servo_bridge", transition)
+        assert step.wait(60) == 0, step.stderr()
+        assert step.stdout().strip() == f"servo_bridge: {transition}: now {state}"
+        time.sleep(1.0)
+    assert script.wait(180) == 0, script.stderr()[-3000:]
+    metrics = json.loads(script.stdout())
+    assert metrics["recording"]["complete"]
+    text = log.read_text()
+    assert text.count("drives enabled") == 2, text[-3000:]
+    assert "deactivated: drives quick-stopped and disabled" in text
+    assert "'state': 'RUNNING'" in text.split("done: ")[-1]
