@@ -14,13 +14,14 @@ from avic_control.ros.env import ros_environment
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides, rate_override
 from avic_control.stability import analyse
 from avic_sim import strict_json
-from avic_sim.compare import TRANSITIONS_S, compare
+from avic_sim import paper_figures
+from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
 from avic_sim.figures import compare_figure, stability_map_figure, sweep_figures
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
 from avic_sim.replay import make_plan
-from avic_sim.report import figure_series, write_run
+from avic_sim.report import figure_series, write_compare, write_run
 from avic_sim.simulator import metrics_context, run, run_metrics
 
 
@@ -214,7 +215,10 @@ def cmd_tune_pid(args) -> int:
 
 def cmd_compare(args) -> int:
     sc = _load(args)
-    res = compare(sc, progress=False if args.json else None, transitions_s=args.transitions)
+    progress = False if args.json else None
+    logs = compare_runs(sc, progress)
+    res = compare(sc, progress=progress, transitions_s=args.transitions, logs=logs)
+    written = write_compare(res, logs, Path(args.plot)) if args.plot else []
     if args.json:
         _print_json(res)
         return 0
@@ -256,6 +260,8 @@ def cmd_compare(args) -> int:
             print(f"  {row['transition_s']:<6g}  " + "  ".join(
                 ", ".join(f"{v:7.3f}" for v in row[key]).ljust(19) for key in ("classical_N", "avic_N"))
                 + "  " + ", ".join(f"{v:6.2f}" for v in row["reduction_pct"]))
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 
@@ -383,7 +389,9 @@ def cmd_analyze(args) -> int:
             end = max(float(log.t[-1]) for _, log in runs)
             switches = [ts for ts in metrics_context(runs[0][1].scenario).switch_times if ts <= end]
             path = compare_figure(err, out / "compare_force_error.png", switches)
-            figures.append(("both", [path.relative_to(out)]))
+            tracking = paper_figures.write(paper_figures.tracking_figure([log for _, log in runs], " vs ".join(labels)),
+                                           out / "compare_tracking.png")
+            figures.append(("both", [path.relative_to(out), tracking.relative_to(out)]))
         (out / "report.md").write_text(_report_md(runs, metrics, labels, figures))
     if args.json:
         printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]
@@ -525,6 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--transitions", type=_transition_list, default=TRANSITIONS_S, metavar="T,T,...",
                    help="also compare the overshoot with every stiffness change ramped over each of these times, s "
                         f"(default {','.join(map(str, TRANSITIONS_S))}; '' for none)")
+    c.add_argument("--plot", metavar="DIR", help="write the paper's figures of the comparison (position and force "
+                   "tracking, manipulability with Table 1, the arm), compare.json and report.md to DIR")
     c.set_defaults(func=cmd_compare)
 
     w = sub.add_parser("sweep", help="batch runs over a grid of scenario keys (Dask), into a resumable table",

@@ -103,12 +103,20 @@ def transition_study(scenario: Scenario, transitions_s=TRANSITIONS_S, ik: str = 
     return rows
 
 
-def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRANSITIONS_S) -> dict:
-    """Classical vs AVIC (same IK) and DLS vs DLS+SA (AVIC), with the paper's numbers beside."""
-    runs, logs = {}, {}
-    for ctrl, ik in (("classical", "dls"), ("avic", "dls"), ("avic", "dls-sa")):
-        logs[f"{ctrl}+{ik}"] = log = run(scenario, ctrl, ik, progress=progress)
-        runs[f"{ctrl}+{ik}"] = run_metrics(log)
+RUNS = (("classical", "dls"), ("avic", "dls"), ("avic", "dls-sa"))
+"""The runs a comparison makes, as (controller, ik), named 'controller+ik'."""
+
+
+def compare_runs(scenario: Scenario, progress: bool | None = None) -> dict:
+    """The RUNS of the scenario: 'controller+ik' -> RunLog."""
+    return {f"{ctrl}+{ik}": run(scenario, ctrl, ik, progress=progress) for ctrl, ik in RUNS}
+
+
+def compare(scenario: Scenario, progress: bool | None = None, transitions_s=TRANSITIONS_S, logs: dict | None = None) -> dict:
+    """Classical vs AVIC (same IK) and DLS vs DLS+SA (AVIC), with the paper's numbers beside;
+    logs: compare_runs' (made here if None)."""
+    logs = compare_runs(scenario, progress) if logs is None else logs
+    runs = {name: run_metrics(log) for name, log in logs.items()}
     cl, av, sa = runs["classical+dls"], runs["avic+dls"], runs["avic+dls-sa"]
     arm = build_arm(scenario)
     per_switch = [reduction_pct(c, a) for c, a in zip(cl["force"]["overshoot_N"], av["force"]["overshoot_N"])]

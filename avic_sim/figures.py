@@ -1,4 +1,5 @@
-"""PNG figures of a run, like the paper's Figs. 6-10, and of a sweep (matplotlib, Agg backend)."""
+"""PNG figures of a run (position, force, force error, manipulability, psi), of a sweep and
+of the stability map (matplotlib, Agg backend). The paper's own figures: avic_sim.paper_figures."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -15,7 +17,7 @@ def _plt():
     return plt
 
 
-def _save(plt, fig, path) -> Path:
+def save_figure(plt, fig, path) -> Path:
     """Lay out, write (110 dpi, the directory made if needed) and close a figure."""
     path = Path(path)
     fig.tight_layout()
@@ -26,12 +28,13 @@ def _save(plt, fig, path) -> Path:
 
 
 def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> list:
-    """Write position, force, force error, manipulability, psi and path figures; return the paths.
+    """Write position, force, force error, manipulability and psi figures; return the paths (the
+    tool path over the surface and the arm: avic_sim.paper_figures, tracking.png and arm.png).
 
     `series` holds arrays t, x (N,2), x_ref (N,2), f_n (N,), f_d_n (N,), manipulability (N,),
-    psi (N,2) (may be absent for classical), surface (M,2) points of the surface profile.
+    psi (N,2) (may be absent for classical).
     """
-    plt = _plt()
+    plt = pyplot()
     out_dir = Path(out_dir)
     t = series["t"]
     written = []
@@ -42,7 +45,7 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
 
     def save(fig, name):
         fig.suptitle(title, fontsize=10)
-        written.append(_save(plt, fig, out_dir / name))
+        written.append(save_figure(plt, fig, out_dir / name))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for i, (ax, lab) in enumerate(zip(axes, ("x", "y"))):
@@ -87,21 +90,12 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
         ax.legend(fontsize=8)
         save(fig, "psi.png")
 
-    fig, ax = plt.subplots(figsize=(5, 5))
-    if series.get("surface") is not None:
-        ax.plot(series["surface"][:, 0] * 100, series["surface"][:, 1] * 100, "k-", lw=1.5, label="surface")
-    ax.plot(series["x"][:, 0] * 100, series["x"][:, 1] * 100, lw=1.2, label="tool path")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (cm)")
-    ax.set_ylabel("y (cm)")
-    ax.legend(fontsize=8)
-    save(fig, "path.png")
     return written
 
 
 def compare_figure(runs: dict, out_path: Path, switch_times=()) -> Path:
     """Force error of several runs on one axis (e.g. classical vs AVIC); runs: label -> (t, err)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for label, (t, err) in runs.items():
         ax.plot(t, err, lw=1.0, label=label)
@@ -111,7 +105,7 @@ def compare_figure(runs: dict, out_path: Path, switch_times=()) -> Path:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("force error (N)")
     ax.legend(fontsize=8)
-    return _save(plt, fig, out_path)
+    return save_figure(plt, fig, out_path)
 
 
 SWEEP_METRICS = ("force.rms_error_N", "force.overshoot_N", "position.rms_error_m", "manipulability.mean",
@@ -133,7 +127,7 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
     axes. axes: (key, values) in grid order."""
     if not 1 <= len(axes) <= 2:
         return []
-    plt = _plt()
+    plt = pyplot()
     out_dir = Path(out_dir)
     by_point = {tuple(repr(r.get(key)) for key, _ in axes): r for r in rows}
     labels = [[f"{v:.4g}" if isinstance(v, float) else str(v) for v in values] for _, values in axes]
@@ -153,7 +147,7 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
                 ax.legend(fontsize=7)
         axs[-1].set_xticks(x, labels[0], rotation=60, fontsize=7)
         axs[-1].set_xlabel(key)
-        return [_save(plt, fig, out_dir / "sweep.png")]
+        return [save_figure(plt, fig, out_dir / "sweep.png")]
     (key0, values0), (key1, values1) = axes
     for metric in SWEEP_METRICS:
         grid = np.full((len(values0), len(values1)), np.nan)
@@ -175,7 +169,7 @@ def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
         ax.set_yticks(range(len(values0)), labels[0], fontsize=7)
         ax.set_xlabel(key1)
         ax.set_ylabel(key0)
-        written.append(_save(plt, fig, out_dir / f"sweep_{metric.replace('.', '_')}.png"))
+        written.append(save_figure(plt, fig, out_dir / f"sweep_{metric.replace('.', '_')}.png"))
     return written
 
 
@@ -185,7 +179,7 @@ MAP_STYLE = {"settled": ("o", "tab:green"), "ringing": ("s", "tab:orange"), "con
 def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
     """avic stability --map: each point's measured outcome over (B, gamma), with eq. 51's bound and
     the implemented loop's linear limit as curves over B (result: stability_map.stability_map)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.0, 4.8))
     for label, (marker, color) in MAP_STYLE.items():
         points = [(b, g) for (g, b), c in result["outcome"].items() if c == label]
@@ -198,4 +192,4 @@ def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
     ax.set_ylabel("gamma")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(plt, fig, out_path)
+    return save_figure(plt, fig, out_path)

@@ -1,4 +1,5 @@
-"""What `avic sim --out DIR` writes: metrics.json and the figures of a run."""
+"""What `avic sim --out DIR` writes (metrics.json and the figures of a run) and what
+`avic compare --plot DIR` writes (the paper's figures of the comparison and report.md)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,25 +8,25 @@ import numpy as np
 
 from avic_sim import strict_json
 from avic_sim.figures import write_figures
+from avic_sim import paper_figures
+from avic_sim.paper_figures import normal_forces
 from avic_sim.recording.batch import write_run_mcap
 from avic_sim.run_log import RunLog
 from avic_sim.simulator import metrics_context
 
 
 def figure_series(log: RunLog) -> dict:
-    """The arrays write_figures() plots, from a batch run."""
+    """The arrays write_figures() plots, from a run."""
     ctx = metrics_context(log.scenario)
-    n = ctx.normal
-    env = None
+    f_n, f_d_n = normal_forces(log)
     return {
         "t": log.t,
         "x": log.x,
         "x_ref": ctx.path_start + np.outer(log.t, ctx.path_velocity),
-        "f_n": -log.wrench[:, :2] @ n,
-        "f_d_n": log.f_d @ n,
+        "f_n": f_n,
+        "f_d_n": f_d_n,
         "manipulability": log.manipulability,
         "psi": log.psi if log.controller == "avic" else None,
-        "surface": env,
     }
 
 
@@ -39,7 +40,37 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     title = f"{sc.name}: {log.controller} + {log.ik}"
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,
                                                          metrics_context(sc).switch_times)
+    written += [paper_figures.write(paper_figures.tracking_figure([log], title), out_dir / "tracking.png"),
+                paper_figures.write(paper_figures.arm_figure(log, title), out_dir / "arm.png")]
     if mcap:
         write_run_mcap(log, out_dir / "run.mcap")
         written.append(out_dir / "run.mcap")
     return written
+
+
+def write_compare(res: dict, logs: dict, out_dir: Path) -> list:
+    """`avic compare --plot DIR`: the paper's figures of the comparison (avic_sim.paper_figures:
+    tracking.png, classical and AVIC with DLS overlaid; manipulability.png, AVIC with DLS and
+    DLS+SA; arm.png, AVIC + DLS+SA), compare.json and report.md embedding them."""
+    out_dir = Path(out_dir)
+    name = res["scenario"]
+    pf = paper_figures
+    figures = [
+        pf.write(pf.tracking_figure([logs["classical+dls"], logs["avic+dls"]], f"{name}: classical vs AVIC (DLS)"),
+                 out_dir / "tracking.png"),
+        pf.write(pf.manipulability_figure(logs["avic+dls"], logs["avic+dls-sa"], f"{name}: AVIC, DLS vs DLS+SA"),
+                 out_dir / "manipulability.png"),
+        pf.write(pf.arm_figure(logs["avic+dls-sa"], f"{name}: AVIC + DLS+SA"), out_dir / "arm.png"),
+    ]
+    (out_dir / "compare.json").write_text(strict_json.dumps(res) + "\n")
+    red, gain = res["overshoot_reduction_pct"], res["manipulability_gain_pct"]
+    lines = [f"# {name}: classical vs AVIC, DLS vs DLS+SA", "",
+             "| run | overshoot per stiffness change (N) | mean manipulability (cm^2) |", "|---|---|---|"]
+    for label, m in res["runs"].items():
+        lines.append(f"| {label} | {', '.join(f'{v:.3f}' for v in m['force']['overshoot_N'])} | "
+                     f"{m['manipulability']['mean'] * 1e4:.2f} |")
+    lines += ["", f"Overshoot reduction, AVIC vs classical: best {red['best']:.2f} % (paper {red['paper']} %). "
+              f"Manipulability gain, DLS+SA vs DLS: {gain['mean_index']:.2f} % (paper {gain['paper']} %).", ""]
+    lines += [f"![{f.stem}]({f.name})" for f in figures]
+    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    return figures + [out_dir / "compare.json", out_dir / "report.md"]

@@ -398,8 +398,9 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
     capsys.readouterr()
-    for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "path.png",
-                 "compare_force_error.png", "compare/force.png", "report.md", "metrics.json"):
+    for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "tracking.png",
+                 "arm.png", "compare_force_error.png", "compare_tracking.png", "compare/force.png", "report.md",
+                 "metrics.json"):
         assert (plots / name).is_file() and (plots / name).stat().st_size > 0, name
     report = (plots / "report.md").read_text()
     assert "| force.rms_error_N |" in report and "![" in report and "difference" in report

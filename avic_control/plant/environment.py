@@ -165,6 +165,21 @@ class Surface:
         """Surface displacement along n at tangential coordinate s (m), sharp edges included."""
         return self.step if self.s_start <= s <= self.s_end else 0.0
 
+    def polyline(self, s_min: float, s_max: float) -> np.ndarray:
+        """The profile between tangential coordinates s_min < s_max (m) as (N, 2) points in
+        base_link, m, its crack or burr with vertical edges (two points at each edge)."""
+        s = [s_min] + [e for e in (self.s_start, self.s_end) if s_min < e < s_max and self.step] + [s_max]
+        points = []
+        for a, b in zip(s[:-1], s[1:]):
+            depth = self.offset(0.5 * (a + b))
+            points += [self.origin + a * self.tangent + depth * self.normal,
+                       self.origin + b * self.tangent + depth * self.normal]
+        return np.array(points)
+
+    def coordinate(self, p) -> float:
+        """s of point p: its tangential coordinate (m) from the origin."""
+        return float((np.asarray(p, dtype=float) - self.origin) @ self.tangent)
+
     def penetration(self, p) -> float:
         """d = (p - origin) . n - offset(s), m; > 0 inside the material."""
         return float(penetration(self.geometry, float(p[0]), float(p[1])))
