@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("avic_control", "avic_sim", "avic_hw_bridge")
 NODE_KIT = {"avic_control.ros.node", "avic_control.ros.runtime", "avic_control.ros.messages",
-            "avic_control.ros.composition", "avic_control.ros.intra_process"}
+            "avic_control.ros.composition", "avic_control.ros.intra_process", "avic_control.ros.lifecycle"}
 
 LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",
