@@ -25,6 +25,7 @@ INSTALL_REQUIRES = [
     "mcap-ros2-support>=0.5",
     "dask[distributed]>=2024.8",
     "pyarrow>=15",
+    "foxglove-sdk>=0.30",
 ]
 
 setup(
@@ -34,7 +35,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.json")),
         (f"share/{PACKAGE}/config/scenarios", glob("config/scenarios/*.yaml")),
     ],
     install_requires=INSTALL_REQUIRES,
@@ -54,6 +55,7 @@ setup(
             "servo_bridge = avic_hw_bridge.nodes.servo_bridge:main",
             "drive_emulator = avic_hw_bridge.nodes.drive_emulator:main",
             "recorder = avic_sim.nodes.recorder:main",
+            "live_view = avic_sim.nodes.live_view:main",
             "control_chain = avic_hw_bridge.nodes.control_chain:main",
             "avic_lifecycle = avic_control.ros.lifecycle:main",
         ],

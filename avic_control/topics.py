@@ -27,6 +27,11 @@ OPTIONAL_TOPICS: dict[str, str] = {"/desired_wrench": "geometry_msgs/msg/WrenchS
                                    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
                                    "/run_end": "diagnostic_msgs/msg/DiagnosticArray"}
 """Topics the recorder also records when they are published (the batch has none)."""
+MARKERS = "/markers"
+MARKERS_TYPE = "visualization_msgs/msg/MarkerArray"
+"""The arm, the surface, x_c and the force for a 3D view (avic_control.scene), stamped with the
+step of the /commanded_pose they show: what the live viewer serves and the recorder writes, each
+building it from the topics above (no node publishes it on the graph)."""
 RUN_END = "/run_end"
 """The run's owner (plant_sim, servo_bridge) says here, latched, that the run is over: one
 DiagnosticArray status, OK "run complete" or ERROR with why it failed (a latched hardware fault,

@@ -10,11 +10,16 @@ import importlib
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
+from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
 
 from avic_control.topics import BASE_FRAME, joint_names
 
+MARKER_TYPES = {"line_strip": Marker.LINE_STRIP, "sphere_list": Marker.SPHERE_LIST, "sphere": Marker.SPHERE,
+                "cube": Marker.CUBE, "arrow": Marker.ARROW}
+"""avic_control.scene's primitive kinds as visualization_msgs/Marker types."""
 LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR,
           "stale": DiagnosticStatus.STALE}
 
@@ -82,3 +87,30 @@ def diagnostics(node_name: str, level: str, message: str, values: dict, ns: int)
     arr = DiagnosticArray(status=[status])
     arr.header.stamp = to_time(ns)
     return arr
+
+
+def marker_array(ns: int, primitives) -> MarkerArray:
+    """avic_control.scene primitives as one MarkerArray stamped ns in BASE_FRAME: one Marker per
+    primitive (namespace its name, id 0, action ADD, i.e. replace; lifetime 0, forever). A sphere
+    or cube sits at its pose (its one point); lines, sphere lists and arrows take their points."""
+    out = MarkerArray()
+    stamp = to_time(ns)
+    for prim in primitives:
+        m = Marker()
+        m.header.stamp = stamp
+        m.header.frame_id = BASE_FRAME
+        m.ns = prim.name
+        m.id = 0
+        m.type = MARKER_TYPES[prim.kind]
+        m.action = Marker.ADD
+        m.pose.orientation.w = 1.0
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in prim.scale)
+        m.color = ColorRGBA(r=float(prim.color[0]), g=float(prim.color[1]), b=float(prim.color[2]),
+                            a=float(prim.color[3]))
+        if prim.kind in ("sphere", "cube"):
+            p = m.pose.position
+            p.x, p.y, p.z = (float(v) for v in prim.points[0])
+        else:
+            m.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in prim.points]
+        out.markers.append(m)
+    return out

@@ -1,0 +1,299 @@
+"""live_view (avic_sim/live_view.py, avic_sim/nodes/live_view.py) and the scene it draws
+(avic_control/scene.py): the decimation, the markers' numbers, and a live lockstep run watched by
+an independent Foxglove WebSocket client (test/foxglove_ws_client.py, from the protocol's spec)
+whose decoded messages are what the recorder wrote for the same stamps, with the server bound to
+loopback only and the run's metrics those of the batch run."""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ros_processes import NODE_MODULES, REPO_ROOT
+
+from avic_control.scenario import load_scenario
+from avic_control.scene import FORCE_SCALE_M_PER_N, Scene, surface_profile
+from avic_sim.live_view import Decimator, is_loopback, is_stamped
+
+MS = 1_000_000
+
+
+# --- pure parts --------------------------------------------------------------------------------
+
+def test_decimator_passes_the_first_message_of_each_slot_by_stamp():
+    d = Decimator(100.0)   # 10 ms slots
+    stamps = [0, 1 * MS, 9 * MS, 10 * MS, 10 * MS, 11 * MS, 25 * MS, 30 * MS]
+    assert [s for s in stamps if d.due(s)] == [0, 10 * MS, 25 * MS, 30 * MS]   # a resent 10 ms goes once
+    assert d.due(5 * MS)             # back in time (a replay started again): a new slot
+    every = Decimator(0.0)
+    assert all(every.due(s) for s in (0, 0, 1, 1))
+    with pytest.raises(ValueError):
+        Decimator(-1.0)
+
+
+def test_stamped_types_and_loopback_addresses():
+    assert is_stamped("sensor_msgs/msg/JointState") and is_stamped("rosgraph_msgs/msg/Clock")
+    assert not is_stamped("std_msgs/msg/Float64") and not is_stamped("std_msgs/msg/String")
+    assert is_loopback("127.0.0.1") and is_loopback("127.3.2.1") and is_loopback("::1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.1") and not is_loopback("localhost")
+
+
+def test_the_scene_draws_the_arm_by_forward_kinematics():
+    scene = Scene.from_scenario(load_scenario("flat"))
+    q = np.array([0.3, 1.1, -0.7])
+    prims = {p.name: p for p in scene.primitives(q, x_c=(0.16, 0.05), f_tool=(-20.0, 1.0, 0.0))}
+    L = scene.arm.lengths
+    phi = np.cumsum(q)
+    joints = [np.zeros(2)]
+    for i in range(3):
+        joints.append(joints[-1] + L[i] * np.array([math.cos(phi[i]), math.sin(phi[i])]))
+    links = np.array(prims["links"].points)
+    assert links.shape == (4, 3) and np.allclose(links[:, 2], 0.0)
+    assert np.allclose(links[:, :2], joints, atol=1e-12)              # every link end = FK of its chain
+    assert np.allclose(links[-1, :2], scene.arm.fk(q), atol=1e-12)   # the tip = eq. 1
+    assert np.allclose(np.array(prims["joints"].points)[:, :2], joints[:3])   # base + joints, not the tip
+    assert np.allclose(prims["tool"].points[0][:2], scene.arm.fk(q))
+    assert prims["x_c"].points[0] == (0.16, 0.05, 0.0)
+    tail, head = np.array(prims["force"].points)
+    assert np.allclose(tail[:2], scene.arm.fk(q))
+    assert np.allclose(head[:2] - tail[:2], FORCE_SCALE_M_PER_N * np.array([20.0, -1.0]))   # f_e = -f_tool
+    assert "force" not in {p.name for p in scene.primitives(q, f_tool=(0.0, 0.0))}        # no contact, no arrow
+    assert {p.kind for p in prims.values()} == {"line_strip", "sphere_list", "cube", "sphere", "arrow"}
+
+
+def test_the_surface_profile_has_the_crack_and_the_burr():
+    crack = load_scenario("crack")
+    surface = Scene.from_scenario(crack).surface
+    pts = np.array(surface_profile(surface, -0.2, 0.2))
+    depth = crack.surface["depth_m"]
+    n = surface.normal
+    offsets = (pts - surface.origin) @ n      # along the inward normal
+    assert len(pts) == 6                        # before, in and after the groove: 3 pieces, 2 points each
+    assert np.allclose(offsets, [0, 0, depth, depth, 0, 0])
+    s = (pts - surface.origin) @ surface.tangent
+    assert np.allclose(s, [-0.2, surface.s_start, surface.s_start, surface.s_end, surface.s_end, 0.2])
+    burr = Scene.from_scenario(load_scenario("burr")).surface
+    assert np.allclose((np.array(surface_profile(burr, -0.2, 0.2)) - burr.origin) @ burr.normal,
+                       [0, 0, burr.step, burr.step, 0, 0]) and burr.step < 0   # a bump: out of the material
+    flat = Scene.from_scenario(load_scenario("flat"))
+    assert len(flat.surface_points) == 2
+    # the profile covers the run's path: the contact point's s over the run, with the margin
+    trajectory = load_scenario("flat").trajectory
+    end = np.asarray(trajectory["start_m"]) + np.asarray(trajectory["velocity_m_s"]) * 10.0
+    s_path = [flat.surface.coordinate(p) if hasattr(flat.surface, "coordinate")
+              else float((np.asarray(p) - flat.surface.origin) @ flat.surface.tangent)
+              for p in (trajectory["start_m"], end)]
+    s_drawn = [float((np.asarray(p[:2]) - flat.surface.origin) @ flat.surface.tangent) for p in flat.surface_points]
+    assert min(s_drawn) < min(s_path) and max(s_drawn) > max(s_path)
+
+
+def test_marker_array_carries_the_primitives():
+    from visualization_msgs.msg import Marker
+
+    from avic_control.ros.messages import marker_array
+
+    scene = Scene.from_scenario(load_scenario("crack"))
+    prims = scene.primitives([0.3, 1.1, -0.7], x_c=(0.16, 0.05), f_tool=(-20.0, 0.0))
+    msg = marker_array(1_234_000_000, prims)
+    assert [m.ns for m in msg.markers] == [p.name for p in prims]
+    by_ns = {m.ns: m for m in msg.markers}
+    assert by_ns["links"].type == Marker.LINE_STRIP and len(by_ns["links"].points) == 4
+    assert by_ns["tool"].type == Marker.CUBE and by_ns["force"].type == Marker.ARROW
+    assert (by_ns["x_c"].pose.position.x, by_ns["x_c"].pose.position.y) == (0.16, 0.05)
+    assert all(m.header.frame_id == "base_link" and m.header.stamp.sec == 1 and m.header.stamp.nanosec == 234_000_000
+               and m.pose.orientation.w == 1.0 and m.color.a == 1.0 for m in msg.markers)
+
+
+# --- a live run --------------------------------------------------------------------------------
+
+def start(group, exe, *params):
+    module = "avic_sim.nodes.live_view" if exe == "live_view" else NODE_MODULES[exe]
+    args = ["--ros-args", "--params-file", str(REPO_ROOT / "config" / f"{exe}.yaml")]
+    for p in params:
+        args += ["-p", p]
+    return group.start_module(exe, module, *args)
+
+
+def tcp_listening(pid: int) -> list[tuple[str, int]]:
+    """(address, port) of every listening TCP socket of process pid, from /proc (IPv6 as hex)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:   # 0A: LISTEN
+                address, port = fields[1].split(":")
+                if len(address) == 8:
+                    address = ".".join(str(int(address[i:i + 2], 16)) for i in (6, 4, 2, 0))
+                out.append((address, int(port, 16)))
+    return out
+
+
+def recorded(mcap, topics):
+    """{topic: {stamp ns: (set of raw CDR payloads, decoded message)}} of a recording."""
+    from avic_control.topics import stamp_ns
+    from avic_sim.recording.reader import iter_messages, iter_raw_messages
+
+    out = {t: {} for t in topics}
+    for _, channel, msg in iter_raw_messages(mcap, topics):
+        out[channel.topic].setdefault(stamp_ns(msg.data), [set(), None])[0].add(bytes(msg.data))
+    for m in iter_messages(mcap, topics):
+        h = m.message.header.stamp
+        out[m.topic][h.sec * 1_000_000_000 + h.nanosec][1] = m.message
+    return out
+
+
+@pytest.mark.parametrize("publish_hz", [100.0, 0.0], ids=["100Hz", "every-message"])
+def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path, publish_hz):
+    """A lockstep crack run (1 kHz, 1 s) with live_view, watched by an independent client from the
+    first step: the advertised channels are the graph's topics with the recorder's schemas; every
+    /wrench, /joint_states and /markers it gets, decoded with the advertised schema, is what the
+    recorder wrote for that stamp (the very bytes); at 100 Hz exactly the steps at multiples of
+    10 ms, each once. The server listens on 127.0.0.1 only, and the metrics are the batch run's."""
+    from foxglove_ws_client import FoxgloveClient
+    from test_ros_graph import assert_batch_metrics
+
+    from avic_control.topics import MARKERS, OPTIONAL_TOPICS, TOPICS, stamp_ns
+    from avic_sim.recording.schemas import cdr_decoder, message_definition
+
+    duration, scenario = 1.0, "crack"
+    mcap = tmp_path / "run.mcap"
+    common = [f"scenario:={scenario}", f"stop_after_s:={duration}"]
+    viewer = start(ros_processes, "live_view", *common, "port:=0", f"publish_hz:={publish_hz}")
+    url = viewer.wait_for_output(r"serving (ws://\S+)", 60).group(1)
+    port = int(url.rsplit(":", 1)[1])
+    assert url.startswith("ws://127.0.0.1:")
+    # bound to loopback only: its one listening socket is 127.0.0.1:port, nothing on 0.0.0.0 or ::
+    assert tcp_listening(viewer.pid) == [("127.0.0.1", port)]
+
+    topics = {**TOPICS, **OPTIONAL_TOPICS, MARKERS: "visualization_msgs/msg/MarkerArray"}
+    with FoxgloveClient(url) as client:
+        assert client.subprotocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
+        channels = client.wait_for_topics(topics, 10)
+        assert client.server_info is not None and client.server_info["op"] == "serverInfo"
+        for topic, type_name in topics.items():   # the recorder's schemas, CDR
+            c = channels[topic]
+            assert (c.encoding, c.schema_name, c.schema_encoding) == ("cdr", type_name, "ros2msg"), c
+            assert c.schema == message_definition(type_name)
+        client.subscribe(channels[t] for t in ("/wrench", "/joint_states", MARKERS))
+        time.sleep(0.5)   # the subscription reaches the server before step 0
+
+        procs = [start(ros_processes, "recorder", *common, f"output:={mcap}", "controller:=avic", "ik:=dls"),
+                 start(ros_processes, "ft_sensor_driver", *common),
+                 start(ros_processes, "impedance_controller", *common, "controller:=avic"),
+                 start(ros_processes, "ik_resolver", *common, "ik:=dls"),
+                 start(ros_processes, "plant_sim", *common)]
+        got = {"/wrench": [], "/joint_states": [], MARKERS: []}
+        deadline = time.monotonic() + 150
+        while not client.closed and time.monotonic() < deadline:   # the viewer ends with the run
+            m = client.recv(1.0)
+            if m is not None:
+                got[m.channel.topic].append(m)
+        assert client.closed, "the viewer did not end with the run"
+        assert not any(s.get("level", 0) >= 2 for s in client.statuses), client.statuses   # refused nothing
+    for p in reversed(procs):
+        assert p.wait(60) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}\n{p.stdout()[-2000:]}"
+    assert viewer.wait(30) == 0, viewer.stderr()[-2000:]
+
+    rec = recorded(mcap, ["/wrench", "/joint_states", "/commanded_pose"])
+    steps = round(duration * 1000) + 1
+    for topic in ("/wrench", "/joint_states"):
+        msgs = got[topic]
+        stamps = [stamp_ns(m.payload) for m in msgs]
+        assert stamps == sorted(stamps), topic     # in order; every message: a resent step comes again
+        # Nothing in the graph waits for a viewer: a publisher may match it some steps into the run
+        # (seen: /wrench from step 249 on), and its first message is the first after the match.
+        assert len(stamps) >= 20, (topic, len(stamps))
+        after = [k * MS for k in range(steps) if k * MS > stamps[0] and (not publish_hz or k % 10 == 0)]
+        stamps = sorted(set(stamps))
+        if publish_hz:   # at most one a 10 ms slot: the first that came, the step at the multiple unless it was lost
+            assert len({s // (10 * MS) for s in stamps}) == len(stamps), (topic, [s / MS for s in stamps])
+            off = [s / MS for s in stamps[1:] if s % (10 * MS)]
+            assert len(off) <= 0.5 * len(stamps), (topic, off)
+        # best effort: a viewer starved of CPU loses messages, the loop none (here, 2 cores: 100 Hz got
+        # 90-100 % of its steps, every message 88 %)
+        assert len(stamps) - 1 >= 0.5 * len(after), (topic, len(stamps), len(after))
+        c = msgs[0].channel
+        decode = cdr_decoder(c.schema_name, c.schema)   # from what was advertised
+        for m, ns in zip(msgs, stamps):
+            raw, message = rec[topic][ns]
+            assert m.payload in raw, (topic, ns)       # the very bytes the recorder wrote for this stamp
+            live = decode(m.payload)
+            if topic == "/wrench":
+                assert (live.wrench.force.x, live.wrench.force.y, live.wrench.torque.z) == \
+                       (message.wrench.force.x, message.wrench.force.y, message.wrench.torque.z)
+            else:
+                assert list(live.position) == list(message.position) and list(live.velocity) == list(message.velocity)
+            assert live.header.frame_id == message.header.frame_id
+
+    # /markers: one per /commanded_pose sent, the arm at that step's recorded joint angles (FK)
+    markers = got[MARKERS]
+    assert len(markers) >= 20, len(markers)
+    decode = cdr_decoder(markers[0].channel.schema_name, markers[0].channel.schema)
+    scene = Scene.from_scenario(load_scenario(scenario))
+    for m in markers[:: max(1, len(markers) // 20)]:
+        arr = decode(m.payload)
+        by_ns = {mk.ns: mk for mk in arr.markers}
+        stamp = arr.markers[0].header.stamp
+        ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        q = rec["/joint_states"][ns][1].position
+        pose = rec["/commanded_pose"][ns][1].pose.position
+        links = np.array([(p.x, p.y) for p in by_ns["links"].points])
+        assert np.allclose(links, scene.arm.link_points(np.array(q)), atol=1e-12)
+        assert (by_ns["x_c"].pose.position.x, by_ns["x_c"].pose.position.y) == (pose.x, pose.y)
+
+    assert_batch_metrics(mcap, scenario, "avic", "dls", duration)   # the loop did not notice the viewer
+
+
+# --- the Foxglove layout -----------------------------------------------------------------------
+
+def test_the_foxglove_layout_shows_the_graphs_topics():
+    """config/foxglove_layout.json (the app's layout export format): every panel of the tree is
+    configured, and every plotted path names a topic of the graph and a field its type has."""
+    import json
+    import re
+
+    from avic_control.ros.messages import message_class
+    from avic_control.topics import MARKERS, OPTIONAL_TOPICS, TOPICS
+
+    doc = json.loads((REPO_ROOT / "config" / "foxglove_layout.json").read_text())
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    panels = leaves(doc["layout"])
+    assert sorted(panels) == sorted(doc["configById"])
+    kinds = {p.split("!")[0] for p in panels}
+    assert {"3D", "Plot", "DiagnosticSummary"} <= kinds
+    assert doc["configById"]["3D!arm"]["topics"][MARKERS]["visible"] and \
+        doc["configById"]["3D!arm"]["followTf"] == "base_link"
+    assert doc["configById"]["DiagnosticSummary!diagnostics"]["topicToRender"] == "/diagnostics"
+    graph = {**TOPICS, **OPTIONAL_TOPICS}
+    plotted = set()
+    for pid in panels:
+        for series in doc["configById"][pid].get("paths", []):
+            value = series["value"]
+            topic = next(t for t in sorted(graph, key=len, reverse=True) if value.startswith(t + "."))
+            plotted.add(topic)
+            kind = message_class(graph[topic])
+            for field in value[len(topic) + 1:].split("."):
+                if field.startswith("@"):    # a math modifier (@negative)
+                    continue
+                name = re.sub(r"\[\d+\]$", "", field)
+                types = kind.get_fields_and_field_types()
+                assert name in types, (value, name, sorted(types))
+                type_name = re.sub(r"^sequence<(.*)>$|\[\d*\]$", r"\1", types[name])
+                if "/" in type_name:
+                    kind = message_class(type_name.replace("/", "/msg/", 1))
+    assert plotted == {"/wrench", "/impedance_controller/desired_wrench", "/impedance_controller/force_error",
+                       "/impedance_controller/psi", "/ik_resolver/manipulability", "/joint_states"}
