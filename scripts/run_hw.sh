@@ -3,7 +3,7 @@
 # backend, impedance_controller, ik_resolver and recorder, each as its own process; record it to
 # MCAP and print its metrics (the same code as `avic sim` and run_sim.sh).
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                     [--rate HZ] [--set KEY=VALUE]... [--composed] [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
+#                     [--rate HZ] [--set KEY=VALUE]... [--composed] [--live] [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
 #                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
@@ -20,13 +20,15 @@
 # (control_chain, in-process delivery); the recorder and drive_emulator in their own.
 # servo_bridge and ft_sensor_driver are managed nodes started unconfigured (autostart false): the
 # script steps them configure -> activate through their lifecycle services (graph.sh avic_lifecycle_up).
+# --live: live_view too, the run live in Foxglove on ws://127.0.0.1:8765 (another address: host in
+# --params-file; AVIC_LIVE_PORT another port, 0 a free one).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
-interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=() composed=0
+interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=() composed=0 live=0
 while [ $# -gt 0 ]; do
   case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
@@ -46,7 +48,8 @@ while [ $# -gt 0 ]; do
     --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
     --composed) composed=1; shift ;;
-    -h|--help) sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --live) live=1; shift ;;
+    -h|--help) sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -153,6 +156,7 @@ if [ "$emulate" = 1 ]; then
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
 fi
 avic_start recorder "${ros_args[@]}"
+[ "$live" = 0 ] || avic_start live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
 avic_node "$composed" impedance_controller "${ros_args[@]}"
 avic_node "$composed" ik_resolver "${ros_args[@]}"

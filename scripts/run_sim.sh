@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run the simulated ROS 2 graph on one scenario, record it to MCAP and print its metrics.
 #   scripts/run_sim.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
-#                      [--rate HZ] [--set KEY=VALUE]... [--composed] [--out DIR] [--json]
+#                      [--rate HZ] [--set KEY=VALUE]... [--composed] [--live] [--out DIR] [--json]
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
 # its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C.
 # The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
@@ -10,13 +10,15 @@
 # The metrics come from the recording, computed by the same code as `avic sim`. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set). --composed:
 # ft_sensor_driver, impedance_controller, ik_resolver and plant_sim in one process (control_chain,
-# in-process delivery), the recorder in its own.
+# in-process delivery), the recorder in its own. --live: live_view too, the run live in Foxglove on
+# ws://127.0.0.1:8765 (config/live_view.yaml; AVIC_LIVE_PORT another port, 0 a free one; README
+# "Live view in Foxglove").
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
 source "$here/graph.sh"
 
-scenario=flat controller=avic ik=dls duration="" out="" json=0 rate="" sets=() composed=0
+scenario=flat controller=avic ik=dls duration="" out="" json=0 rate="" sets=() composed=0 live=0
 while [ $# -gt 0 ]; do
   case "$1" in --controller|--ik|--duration|--out|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
@@ -28,7 +30,8 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --json) json=1; shift ;;
     --composed) composed=1; shift ;;
-    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    --live) live=1; shift ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     -*) echo "run_sim.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
@@ -50,6 +53,7 @@ common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
 avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik"
+[ "$live" = 0 ] || avic_start live_view "${common[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${common[@]}"
 avic_node "$composed" impedance_controller "${common[@]}" -p "controller:=$controller"
 avic_node "$composed" ik_resolver "${common[@]}" -p "ik:=$ik"

@@ -23,16 +23,20 @@ def _alive(pid: int) -> bool:
         return f.read().split(") ")[1][0] != "Z"
 
 
-@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
-def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed):
+@pytest.mark.parametrize("composed,live", [(False, False), (True, False), (False, True)],
+                         ids=["processes", "composed", "live"])
+def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, live):
     """Five processes, or (--composed) the recorder and one control_chain process with the other
-    four nodes (in-process delivery between them): the batch run's metrics, to 1e-9."""
+    four nodes (in-process delivery between them), or (--live) the five with live_view watching at
+    the full graph rate of 1 kHz: the batch run's metrics, to 1e-9; every step recorded."""
     from avic_control.scenario import load_scenario
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"
     script = ros_processes.start("run_sim", ["bash", SCRIPT, "crack", "--controller", "classical", "--duration",
-                                             "0.5", "--json", "--out", str(out), *(["--composed"] if composed else [])])
+                                             "0.5", "--json", "--out", str(out), *(["--composed"] if composed else []),
+                                             *(["--live"] if live else [])],
+                                 extra_env={"AVIC_LIVE_PORT": "0"})   # 0: a free port
     assert script.wait(180) == 0, script.stderr()[-3000:]
     metrics = json.loads(script.stdout())  # stdout holds only the JSON (logs on stderr)
     batch = json.loads(json.dumps(run_metrics(run(load_scenario("crack"), "classical", "dls", duration=0.5,
@@ -45,8 +49,12 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed):
     assert (out / "run.mcap").is_file()
     started = re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())
     assert [name for name, _ in started] == (["recorder", "control_chain"] if composed else
-                                             ["recorder", "ft_sensor_driver", "impedance_controller", "ik_resolver",
-                                              "plant_sim"])
+                                             ["recorder", *(["live_view"] if live else []), "ft_sensor_driver",
+                                              "impedance_controller", "ik_resolver", "plant_sim"])
+    if live:   # it served the run and ended with it, on its own
+        log = (out / "live_view.log").read_text()
+        assert re.search(r"serving ws://127\.0\.0\.1:\d+", log) and "sent " in log, log[-2000:]
+        assert "stopped live_view" not in script.stderr()
     assert not any(_alive(int(pid)) for _, pid in started)
 
 
