@@ -9,7 +9,7 @@ Everything lies in the x-y plane of `base_link` (z = 0), in m:
 - `joints`: a sphere at the base and at each joint (the tip excluded);
 - `tool`: a cube at the tool tip, fk(q);
 - `surface`: the profile along the scenario's path, its crack or burr drawn with vertical edges
-  (`surface_profile`); the same in every frame;
+  (`Surface.polyline`, the profile's one home); the same in every frame;
 - `x_c`: a sphere at the commanded point (/commanded_pose), when there is one;
 - `force`: an arrow from the tool tip along f_e = -f_tool (docs/conventions.md: /wrench carries
   the force on the tool, f_e the force the tool exerts), FORCE_SCALE_M_PER_N long per newton,
@@ -64,22 +64,6 @@ def _xyz(p) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), 0.0)
 
 
-def surface_profile(surface: Surface, s_min: float, s_max: float) -> list[tuple[float, float]]:
-    """The surface between tangential coordinates s_min < s_max (m) as (x, y) points: a straight
-    piece per stretch of constant offset, joined by vertical edges at a crack's or burr's ends
-    (two points at each edge)."""
-    if not s_min < s_max:
-        raise ValueError(f"need s_min < s_max, got {s_min} >= {s_max}")
-    cuts = [s_min] + [e for e in (surface.s_start, surface.s_end) if surface.step and s_min < e < s_max] + [s_max]
-    points = []
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        depth = surface.offset(0.5 * (a + b))
-        for s in (a, b):
-            p = surface.origin + s * surface.tangent + depth * surface.normal
-            points.append((float(p[0]), float(p[1])))
-    return points
-
-
 class Scene:
     """What a frame shows of one scenario: the arm's geometry and the surface profile (fixed),
     then per frame the joint angles, the commanded point and the force."""
@@ -87,7 +71,7 @@ class Scene:
     def __init__(self, arm: PlanarArm, surface: Surface, s_range: tuple[float, float]):
         self.arm = arm
         self.surface = surface
-        self.surface_points = tuple(_xyz(p) for p in surface_profile(surface, *s_range))
+        self.surface_points = tuple(_xyz(p) for p in surface.polyline(*s_range))
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, duration_s: float | None = None) -> "Scene":
@@ -97,7 +81,7 @@ class Scene:
         start = np.asarray(scenario.trajectory["start_m"], dtype=float)
         velocity = np.asarray(scenario.trajectory["velocity_m_s"], dtype=float)
         duration = scenario.duration_s if duration_s is None else duration_s
-        s0, s1 = (float((p - surface.origin) @ surface.tangent) for p in (start, start + velocity * duration))
+        s0, s1 = surface.coordinate(start), surface.coordinate(start + velocity * duration)
         lo, hi = min(s0, s1) - SURFACE_MARGIN_M, max(s0, s1) + SURFACE_MARGIN_M
         return cls(build_arm(scenario), surface, (lo, hi))
 

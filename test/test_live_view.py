@@ -15,7 +15,7 @@ import pytest
 from ros_processes import NODE_MODULES, REPO_ROOT
 
 from avic_control.scenario import load_scenario
-from avic_control.scene import FORCE_SCALE_M_PER_N, Scene, surface_profile
+from avic_control.scene import FORCE_SCALE_M_PER_N, Scene
 from avic_sim.live_view import Decimator, is_loopback, is_stamped
 
 MS = 1_000_000
@@ -64,10 +64,10 @@ def test_the_scene_draws_the_arm_by_forward_kinematics():
     assert {p.kind for p in prims.values()} == {"line_strip", "sphere_list", "cube", "sphere", "arrow"}
 
 
-def test_the_surface_profile_has_the_crack_and_the_burr():
+def test_the_scene_draws_the_surface_with_its_crack_or_burr_along_the_path():
     crack = load_scenario("crack")
     surface = Scene.from_scenario(crack).surface
-    pts = np.array(surface_profile(surface, -0.2, 0.2))
+    pts = np.array(surface.polyline(-0.2, 0.2))
     depth = crack.surface["depth_m"]
     n = surface.normal
     offsets = (pts - surface.origin) @ n      # along the inward normal
@@ -76,17 +76,15 @@ def test_the_surface_profile_has_the_crack_and_the_burr():
     s = (pts - surface.origin) @ surface.tangent
     assert np.allclose(s, [-0.2, surface.s_start, surface.s_start, surface.s_end, surface.s_end, 0.2])
     burr = Scene.from_scenario(load_scenario("burr")).surface
-    assert np.allclose((np.array(surface_profile(burr, -0.2, 0.2)) - burr.origin) @ burr.normal,
+    assert np.allclose((np.array(burr.polyline(-0.2, 0.2)) - burr.origin) @ burr.normal,
                        [0, 0, burr.step, burr.step, 0, 0]) and burr.step < 0   # a bump: out of the material
     flat = Scene.from_scenario(load_scenario("flat"))
     assert len(flat.surface_points) == 2
     # the profile covers the run's path: the contact point's s over the run, with the margin
     trajectory = load_scenario("flat").trajectory
     end = np.asarray(trajectory["start_m"]) + np.asarray(trajectory["velocity_m_s"]) * 10.0
-    s_path = [flat.surface.coordinate(p) if hasattr(flat.surface, "coordinate")
-              else float((np.asarray(p) - flat.surface.origin) @ flat.surface.tangent)
-              for p in (trajectory["start_m"], end)]
-    s_drawn = [float((np.asarray(p[:2]) - flat.surface.origin) @ flat.surface.tangent) for p in flat.surface_points]
+    s_path = [flat.surface.coordinate(p) for p in (trajectory["start_m"], end)]
+    s_drawn = [flat.surface.coordinate(p[:2]) for p in flat.surface_points]
     assert min(s_drawn) < min(s_path) and max(s_drawn) > max(s_path)
 
 
