@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from avic_sim import strict_json
 from avic_sim import paper_figures
 from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
 from avic_sim.figures import compare_figure, stability_map_figure, sweep_figures
-from avic_sim.recording.reader import CorruptChunk
+from avic_sim.recording.reader import CorruptChunk, read_metadata
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
 from avic_sim.replay import make_plan
@@ -448,6 +449,27 @@ def _ros_environment(domain_id: int | None) -> int:
     return domain_id
 
 
+def _start_live_view(run_path) -> subprocess.Popen:
+    """`avic replay --live`: live_view in its own process on this domain (config/live_view.yaml,
+    the recording's scenario for the surface), its log on stderr; the replay waits for its
+    subscriptions like any consumer's (--discovery-timeout)."""
+    scenario = read_metadata(run_path).get("avic_run", {}).get("scenario") or "flat"
+    argv = [sys.executable, "-m", "avic_sim.nodes.live_view", "--ros-args", "--params-file",
+            str(config_dir() / "live_view.yaml"), "-p", f"scenario:={scenario}", "-p", "stop_after_s:=-1.0"]
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=sys.stderr)
+
+
+def _stop(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM the process we started, SIGKILL it after timeout_s."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 def cmd_replay(args) -> int:
     plan = make_plan(args.run, args.topics, args.rate, args.clock, args.wait_for or (), args.timing,
                      args.resend_timeout, args.max_resends, args.discovery_timeout, args.settle, args.out)
@@ -458,7 +480,12 @@ def cmd_replay(args) -> int:
     how = (f"lockstep, waiting for {', '.join(plan.wait_for)}" + (f", paced at {plan.rate:g}x" if plan.rate else "")
            if plan.lockstep else f"timed by {plan.timing} time at {plan.rate:g}x" if plan.rate else "as fast as possible")
     print(f"avic replay: {args.run} -> ROS_DOMAIN_ID {domain}: {what} ({how})", file=sys.stderr)
-    code, stats = replay(plan, progress=not args.no_progress and not args.json)
+    viewer = _start_live_view(args.run) if args.live else None
+    try:
+        code, stats = replay(plan, progress=not args.no_progress and not args.json)
+    finally:
+        if viewer is not None:
+            _stop(viewer)
     if args.json:
         _print_json({"exit_code": code, **stats})
     elif stats.get("messages"):
@@ -626,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(else exit 1) and a subscriber on some replayed topic (lockstep: else exit 1)")
     rp.add_argument("--settle", type=float, default=0.5, metavar="S",
                     help="then start once no match has changed for S s (default 0.5); start the consumer first")
+    rp.add_argument("--live", action="store_true",
+                    help="also start live_view (config/live_view.yaml): the replay live in Foxglove on "
+                    "ws://127.0.0.1:8765, stopped when the replay ends")
     rp.add_argument("--out", metavar="OUT.mcap",
                     help="write what was published and the --wait-for answers (as received) to OUT.mcap")
     rp.add_argument("--domain-id", type=int, metavar="N", help="ROS domain of the live graph (default: ROS_DOMAIN_ID)")
