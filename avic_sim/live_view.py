@@ -3,12 +3,9 @@ each as the CDR the graph carries with the `ros2msg` schema the recorder writes
 (avic_sim.recording.schemas.message_definition, the one home of schemas), and the per-topic
 decimation by stamp. No ROS import: avic_sim.nodes.live_view subscribes and hands over bytes.
 
-Decimation (`Decimator`): time is cut into slots of 1/rate; a message goes out if it is the
-first one of its topic in its slot. In lockstep at 1 kHz and 100 Hz, that is each step stamped
-at a multiple of 10 ms, and a resent step (same stamp) never goes out twice. Stamped topics
-(a std_msgs/Header or a builtin_interfaces/Time first) are cut on their stamps, the others
-(Float64, String) on the time they arrive. A stamp going back (a replay started again) starts
-a new slot at once.
+Decimation (avic_sim.markers.Decimator) is per topic, on the stamps of stamped topics (a
+std_msgs/Header or a builtin_interfaces/Time first: `is_stamped`), on the arrival time of the
+others (Float64, String).
 """
 from __future__ import annotations
 
@@ -23,50 +20,6 @@ from avic_sim.recording.schemas import message_definition
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_RATE_HZ = 100.0
-
-
-class Decimator:
-    """At most one message per slot of period_ns (0: every message)."""
-
-    def __init__(self, rate_hz: float):
-        if not rate_hz >= 0:
-            raise ValueError(f"rate must be >= 0 Hz, got {rate_hz}")
-        self.period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
-        self._slot = None
-
-    def due(self, ns: int) -> bool:
-        """True if a message at ns (stamp or arrival, ns) is the first of its slot."""
-        if not self.period_ns:
-            return True
-        slot = ns // self.period_ns
-        if slot == self._slot:
-            return False
-        self._slot = slot
-        return True
-
-
-class Recent:
-    """The last `size` messages of a topic by stamp: the one of a given step, even when another
-    topic's message of that step arrives first (the markers of /commanded_pose k take
-    /joint_states k and /wrench k, whichever came first)."""
-
-    def __init__(self, size: int = 32):
-        self.size = size
-        self._by_ns: dict[int, bytes] = {}
-
-    def put(self, ns: int, data: bytes) -> None:
-        self._by_ns.pop(ns, None)
-        self._by_ns[ns] = data
-        if len(self._by_ns) > self.size:
-            del self._by_ns[next(iter(self._by_ns))]
-
-    def at(self, ns: int) -> bytes | None:
-        """The message stamped ns, else the newest one stamped before ns, else None."""
-        data = self._by_ns.get(ns)
-        if data is not None:
-            return data
-        before = [k for k in self._by_ns if k < ns]
-        return self._by_ns[max(before)] if before else None
 
 
 @functools.lru_cache(maxsize=None)

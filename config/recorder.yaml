@@ -7,3 +7,4 @@ recorder:
     rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
     set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     output: ""                 # empty: runs/<UTC time>/run.mcap
+    markers_hz: 50.0           # /markers (the arm for Foxglove's 3D panel) at this rate of the steps; 0: none

@@ -16,7 +16,8 @@ from ros_processes import NODE_MODULES, REPO_ROOT
 
 from avic_control.scenario import load_scenario
 from avic_control.scene import FORCE_SCALE_M_PER_N, Scene
-from avic_sim.live_view import Decimator, is_loopback, is_stamped
+from avic_sim.live_view import is_loopback, is_stamped
+from avic_sim.markers import Decimator
 
 MS = 1_000_000
 
@@ -248,6 +249,20 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
         pose = rec["/commanded_pose"][ns][1].pose.position
         links = np.array([(p.x, p.y) for p in by_ns["links"].points])
         assert np.allclose(links, scene.arm.link_points(np.array(q)), atol=1e-12)
+        assert (by_ns["x_c"].pose.position.x, by_ns["x_c"].pose.position.y) == (pose.x, pose.y)
+
+    # the recording has the arm too: the recorder's /markers at 50 Hz of the steps (markers_hz),
+    # each the arm at its step's recorded joint angles, x_c the recorded command
+    from avic_sim.recording.reader import iter_messages
+
+    written = [m.message for m in iter_messages(mcap, topics=[MARKERS])]
+    stamps = [a.markers[0].header.stamp.sec * 1_000_000_000 + a.markers[0].header.stamp.nanosec for a in written]
+    assert stamps == [k * 20 * MS for k in range(steps // 20 + 1)], stamps[:5]
+    for arr, ns in zip(written, stamps):
+        by_ns = {mk.ns: mk for mk in arr.markers}
+        links = np.array([(p.x, p.y) for p in by_ns["links"].points])
+        assert np.allclose(links, scene.arm.link_points(np.array(rec["/joint_states"][ns][1].position)), atol=1e-12)
+        pose = rec["/commanded_pose"][ns][1].pose.position
         assert (by_ns["x_c"].pose.position.x, by_ns["x_c"].pose.position.y) == (pose.x, pose.y)
 
     assert_batch_metrics(mcap, scenario, "avic", "dls", duration)   # the loop did not notice the viewer

@@ -11,11 +11,12 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from avic_control.topics import BASE_FRAME, joint_names
+from avic_control.topics import BASE_FRAME, OPTIONAL_TOPICS, TOPICS, joint_names
 
 MARKER_TYPES = {"line_strip": Marker.LINE_STRIP, "sphere_list": Marker.SPHERE_LIST, "sphere": Marker.SPHERE,
                 "cube": Marker.CUBE, "arrow": Marker.ARROW}
@@ -87,6 +88,12 @@ def diagnostics(node_name: str, level: str, message: str, values: dict, ns: int)
     arr = DiagnosticArray(status=[status])
     arr.header.stamp = to_time(ns)
     return arr
+
+
+def decode_topic(topic: str, data: bytes):
+    """The message of a graph topic (avic_control.topics) from its CDR, e.g. for
+    avic_sim.markers.StepMarkers."""
+    return deserialize_message(data, message_class({**TOPICS, **OPTIONAL_TOPICS}[topic]))
 
 
 def marker_array(ns: int, primitives) -> MarkerArray:

@@ -2,7 +2,8 @@
 raw, is served as it came (CDR, the recorder's ros2msg schemas) over foxglove-sdk's WebSocket
 server (avic_sim.live_view.LiveServer), decimated per topic by stamp to `publish_hz`, plus
 /markers: the arm, the surface, x_c and the force (avic_control.scene) at each /commanded_pose
-that goes out, with that step's /joint_states and /wrench (avic_sim.live_view.Recent).
+that goes out, with that step's /joint_states and /wrench (avic_sim.markers.StepMarkers, which
+the recorder uses too).
 
 An observer in its own process, as the recorder is, that never slows the loop: its
 subscriptions are best effort, keep last 10, so no publisher of the graph keeps a sample, sends
@@ -16,18 +17,17 @@ from __future__ import annotations
 import sys
 import time
 
-from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
-from rclpy.serialization import deserialize_message, serialize_message
-from sensor_msgs.msg import JointState
+from rclpy.serialization import serialize_message
 
-from avic_control.ros.messages import marker_array, message_class
+from avic_control.ros.messages import decode_topic, marker_array, message_class
 from avic_control.ros.node import AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
 from avic_control.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
-from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, Decimator, LiveServer, \
-    Recent, check_host, is_loopback, is_stamped
+from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback, \
+    is_stamped
+from avic_sim.markers import MARKER_TOPICS, Decimator, StepMarkers
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # what the recorder records (docs/topics.md)
 OBSERVER = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.BEST_EFFORT,
@@ -48,9 +48,8 @@ class LiveView(AvicNode):
     def __init__(self):
         super().__init__("live_view", SPECS)
         host, rate = self.params["host"], self.params["publish_hz"]
-        self.scene = Scene.from_scenario(self.scenario)
+        self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate, decode_topic)
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])
-        self.recent = {"/joint_states": Recent(), "/wrench": Recent()}
         self.sent = {t: 0 for t in (*GRAPH_TOPICS, MARKERS)}
         for topic, type_name in GRAPH_TOPICS.items():
             self.create_subscription(message_class(type_name), topic, self._callback(topic, rate), OBSERVER,
@@ -65,39 +64,20 @@ class LiveView(AvicNode):
     def _callback(self, topic: str, rate: float):
         decimator = Decimator(rate if topic in TOPICS else 0.0)
         stamped = is_stamped(GRAPH_TOPICS[topic])
-        recent = self.recent.get(topic)
-        markers = topic == "/commanded_pose"
+        markers = topic in MARKER_TOPICS
         log = self.server.log
 
         def on_message(data: bytes) -> None:
             now = time.time_ns()
-            ns = stamp_ns(data) if stamped else time.monotonic_ns()
-            if recent is not None:
-                recent.put(ns, data)
-            if not decimator.due(ns):
-                return
-            log(topic, data, now)
-            self.sent[topic] += 1
-            if markers:
-                self.send_markers(data, now)
+            if decimator.due(stamp_ns(data) if stamped else time.monotonic_ns()):
+                log(topic, data, now)
+                self.sent[topic] += 1
+            scene = self.markers.offer(topic, data) if markers else None
+            if scene is not None:
+                log(MARKERS, serialize_message(marker_array(*scene)), now)
+                self.sent[MARKERS] += 1
 
         return on_message
-
-    def send_markers(self, pose_data: bytes, now: int) -> None:
-        """/markers for the step of this /commanded_pose, with that step's /joint_states and /wrench
-        (else the newest before it)."""
-        ns = stamp_ns(pose_data)
-        js = self.recent["/joint_states"].at(ns)
-        if js is None:
-            return
-        q = deserialize_message(js, JointState).position
-        pose = deserialize_message(pose_data, PoseStamped)
-        wrench = self.recent["/wrench"].at(ns)
-        f = None if wrench is None else deserialize_message(wrench, WrenchStamped).wrench.force
-        prims = self.scene.primitives(q, (pose.pose.position.x, pose.pose.position.y),
-                                      None if f is None else (f.x, f.y))
-        self.server.log(MARKERS, serialize_message(marker_array(ns, prims)), now)
-        self.sent[MARKERS] += 1
 
     def on_finish(self) -> None:
         self.get_logger().info(f"sent {sum(self.sent.values())} messages: {self.sent}")

@@ -12,7 +12,9 @@ time, the run's steps (duration / period) minus the stamps received; on the wall
 (servo_bridge timing free-run, whose loop skips cycles it cannot hold) the steps the owner
 published that the topic lacks, /joint_states also against the `published` counter of
 servo_bridge's last /diagnostics (steps_of_run "published").
-SIGINT/SIGTERM close the file cleanly with its summary.
+SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
+the force, avic_sim.markers.StepMarkers as the live view draws them) are written at
+`markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording.
 
 Readiness: the recorder publishes true on /recorder/ready (transient local) once every topic
 of `require` has delivered a message (`ready_on: received`; plant_sim holds and resends step 0
@@ -33,13 +35,15 @@ from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Bool
 
-from avic_control.ros.messages import message_class, to_ns
+from avic_control.ros.messages import decode_topic, marker_array, message_class, to_ns
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
-from avic_control.topics import OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
+from avic_control.scene import Scene
+from avic_control.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
+from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.steps import recorded_steps_missing
@@ -62,6 +66,8 @@ SPECS = [
     ParamSpec("ik", str, "", "recorded in the metadata", read_only=True),
     ParamSpec("idle_timeout_s", float, 5.0, "close the file when no message came for this long (wall s) "
               "before the run's last step arrived", range=(0.1, 3600.0), read_only=True),
+    ParamSpec("markers_hz", float, 50.0, "/markers (the arm, for Foxglove's 3D panel) written at this rate of "
+              "the steps' stamps; 0: none", range=(0.0, 1e6), read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
               "or has a matched publisher (matched)", choices=("received", "matched"), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(TOPICS),
@@ -87,6 +93,10 @@ class Recorder(AvicNode):
         self.subs = {}
         self.received = set()
         self._topics_ok_at = None
+        self.markers = None
+        if self.params["markers_hz"] > 0:
+            self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
+            self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.subs[topic] = self.create_subscription(message_class(type_name), topic, self._callback(topic), qos,
@@ -109,10 +119,15 @@ class Recorder(AvicNode):
         step_topic = topic in self.last_stamp
         stamps = self.stamps.get(topic)
         diagnostics = topic == "/diagnostics"
+        markers = self.markers if topic in MARKER_TOPICS else None
 
         def on_message(data: bytes) -> None:
-            self.writer.write_serialized(topic, data, time.time_ns())
+            now = time.time_ns()
+            self.writer.write_serialized(topic, data, now)
             self.received.add(topic)
+            scene = markers.offer(topic, data) if markers is not None else None
+            if scene is not None:
+                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
             if self.last_rx is not None:

@@ -1,0 +1,95 @@
+"""The /markers of a run, from the graph's own messages: what the live view serves to Foxglove and
+the recorder writes into the MCAP, one implementation (no ROS import: the nodes decode the raw
+messages, and turn the primitives into a MarkerArray with avic_control.ros.messages.marker_array).
+
+`StepMarkers` is offered every /joint_states, /wrench and /commanded_pose message as it comes; at
+each /commanded_pose that its `Decimator` lets through it gives the scene (avic_control.scene) of
+that step: the arm at the step's joint angles, x_c, and the step's force (`Recent`: whichever of
+the three topics arrives first).
+
+Decimation: time is cut into slots of 1/rate; a message goes out if it is the first one of its
+topic in its slot. In lockstep at 1 kHz and 100 Hz, that is each step stamped at a multiple of
+10 ms, and a resent step (same stamp) never goes out twice. A stamp going back (a replay started
+again) starts a new slot at once.
+"""
+from __future__ import annotations
+
+from avic_control.scene import Scene
+from avic_control.topics import stamp_ns
+
+MARKER_TOPICS = ("/joint_states", "/wrench", "/commanded_pose")
+"""What StepMarkers is offered: the step's joint angles, force and commanded point."""
+
+
+class Decimator:
+    """At most one message per slot of period_ns (0: every message)."""
+
+    def __init__(self, rate_hz: float):
+        if not rate_hz >= 0:
+            raise ValueError(f"rate must be >= 0 Hz, got {rate_hz}")
+        self.period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
+        self._slot = None
+
+    def due(self, ns: int) -> bool:
+        """True if a message at ns (stamp or arrival, ns) is the first of its slot."""
+        if not self.period_ns:
+            return True
+        slot = ns // self.period_ns
+        if slot == self._slot:
+            return False
+        self._slot = slot
+        return True
+
+
+class Recent:
+    """The last `size` messages of a topic by stamp: the one of a given step, even when another
+    topic's message of that step arrives first (the markers of /commanded_pose k take
+    /joint_states k and /wrench k, whichever came first)."""
+
+    def __init__(self, size: int = 32):
+        self.size = size
+        self._by_ns: dict[int, bytes] = {}
+
+    def put(self, ns: int, data: bytes) -> None:
+        self._by_ns.pop(ns, None)
+        self._by_ns[ns] = data
+        if len(self._by_ns) > self.size:
+            del self._by_ns[next(iter(self._by_ns))]
+
+    def at(self, ns: int) -> bytes | None:
+        """The message stamped ns, else the newest one stamped before ns, else None."""
+        data = self._by_ns.get(ns)
+        if data is not None:
+            return data
+        before = [k for k in self._by_ns if k < ns]
+        return self._by_ns[max(before)] if before else None
+
+
+class StepMarkers:
+    """The scene of each decimated /commanded_pose step. decode(topic, data) gives the message:
+    a JointState (position), a WrenchStamped (wrench.force), a PoseStamped (pose.position)."""
+
+    def __init__(self, scene: Scene, rate_hz: float, decode):
+        self.scene = scene
+        self.decimator = Decimator(rate_hz)
+        self.decode = decode
+        self.recent = {"/joint_states": Recent(), "/wrench": Recent()}
+
+    def offer(self, topic: str, data: bytes):
+        """(stamp ns, primitives) when this message is a /commanded_pose whose markers are due and
+        its step's joint angles are known, else None."""
+        ns = stamp_ns(data)
+        recent = self.recent.get(topic)
+        if recent is not None:
+            recent.put(ns, data)
+            return None
+        if topic != "/commanded_pose" or not self.decimator.due(ns):
+            return None
+        joints = self.recent["/joint_states"].at(ns)
+        if joints is None:
+            return None
+        wrench = self.recent["/wrench"].at(ns)
+        position = self.decode(topic, data).pose.position
+        force = None if wrench is None else self.decode("/wrench", wrench).wrench.force
+        return ns, self.scene.primitives(self.decode("/joint_states", joints).position, (position.x, position.y),
+                                         None if force is None else (force.x, force.y))
