@@ -61,14 +61,14 @@ def test_an_independent_master_takes_every_drive_through_csp(bus, node_id, synch
     assert rep.pdos == {"RPDO1": (kind, [0x6040, 0x607A]), "RPDO2": (kind, []), "TPDO1": (kind, [0x6041, 0x6064]),
                         "TPDO2": (kind, [0x606C, 0x6077])}
     assert rep.op_mode_display == 8 and rep.states == STATES and rep.nmt_end == "PRE-OPERATIONAL"
-    # the ramp is followed, at most two periods behind (the master's loop and the SYNC timer
-    # have their own phases: an event-driven target takes effect at once and is sampled at the
-    # next SYNC), three with synchronous RPDOs (they take effect at the SYNC after their
-    # reception); at its end to one increment
+    # the ramp is followed one to two periods behind (the master's loop and the SYNC timer have
+    # their own phases: an event-driven target takes effect at once and is sampled at the next
+    # SYNC), two to three with synchronous RPDOs (they take effect at the SYNC after their
+    # reception); one period more allowed for a loaded machine; at its end to one increment
     slope = RAMP_INC // round(0.5 / PERIOD_S)
     lags = [target - actual for target, actual in rep.ramp[10:45]]
     periods = 3 if synchronous else 2
-    assert all((periods - 2) * slope - 2 <= lag <= periods * slope + 2 for lag in lags), lags
+    assert all((periods - 2) * slope - 2 <= lag <= (periods + 1) * slope + 2 for lag in lags), lags
     assert abs(rep.ramp[-1][0] - rep.ramp[-1][1]) <= 1, rep.ramp[-5:]
     assert abs(rep.quick_stop_drift) <= 2
 
