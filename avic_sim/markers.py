@@ -2,10 +2,9 @@
 the recorder writes into the MCAP, one implementation (no ROS import: the nodes decode the raw
 messages, and turn the primitives into a MarkerArray with avic_control.ros.messages.marker_array).
 
-`StepMarkers` is offered every /joint_states, /wrench and /commanded_pose message as it comes; at
+`StepMarkers` is offered every /joint_states, /wrench and /commanded_pose message as it comes; for
 each /commanded_pose that its `Decimator` lets through it gives the scene (avic_control.scene) of
-that step: the arm at the step's joint angles, x_c, and the step's force (`Recent`: whichever of
-the three topics arrives first).
+that step, the arm at the step's joint angles, x_c and the step's force, once the three are in.
 
 Decimation: time is cut into slots of 1/rate; a message goes out if it is the first one of its
 topic in its slot. In lockstep at 1 kHz and 100 Hz, that is each step stamped at a multiple of
@@ -42,9 +41,7 @@ class Decimator:
 
 
 class Recent:
-    """The last `size` messages of a topic by stamp: the one of a given step, even when another
-    topic's message of that step arrives first (the markers of /commanded_pose k take
-    /joint_states k and /wrench k, whichever came first)."""
+    """The last `size` messages of a topic, by stamp."""
 
     def __init__(self, size: int = 32):
         self.size = size
@@ -56,40 +53,45 @@ class Recent:
         if len(self._by_ns) > self.size:
             del self._by_ns[next(iter(self._by_ns))]
 
-    def at(self, ns: int) -> bytes | None:
-        """The message stamped ns, else the newest one stamped before ns, else None."""
-        data = self._by_ns.get(ns)
-        if data is not None:
-            return data
-        before = [k for k in self._by_ns if k < ns]
-        return self._by_ns[max(before)] if before else None
+    def get(self, ns: int) -> bytes | None:
+        return self._by_ns.get(ns)
 
 
 class StepMarkers:
-    """The scene of each decimated /commanded_pose step. decode(topic, data) gives the message:
-    a JointState (position), a WrenchStamped (wrench.force), a PoseStamped (pose.position)."""
+    """The scene of each decimated /commanded_pose step, once that step's /joint_states and /wrench
+    are in too: the three come from different writers, in any order. decode(topic, data) gives the
+    message: a JointState (position), a WrenchStamped (wrench.force), a PoseStamped (pose.position).
+    A step still waiting when a later one is complete, or one of more than `pending` waiting, is
+    dropped (a lost message)."""
 
-    def __init__(self, scene: Scene, rate_hz: float, decode):
+    def __init__(self, scene: Scene, rate_hz: float, decode, pending: int = 8):
         self.scene = scene
         self.decimator = Decimator(rate_hz)
         self.decode = decode
+        self.pending = pending
         self.recent = {"/joint_states": Recent(), "/wrench": Recent()}
+        self._poses: dict[int, bytes] = {}     # due /commanded_pose messages waiting for their step
 
     def offer(self, topic: str, data: bytes):
-        """(stamp ns, primitives) when this message is a /commanded_pose whose markers are due and
-        its step's joint angles are known, else None."""
+        """(stamp ns, primitives) when this message completes a due step, else None."""
         ns = stamp_ns(data)
         recent = self.recent.get(topic)
         if recent is not None:
             recent.put(ns, data)
+        elif topic == "/commanded_pose" and self.decimator.due(ns):
+            self._poses[ns] = data
+            if len(self._poses) > self.pending:
+                del self._poses[min(self._poses)]
+        else:
             return None
-        if topic != "/commanded_pose" or not self.decimator.due(ns):
-            return None
-        joints = self.recent["/joint_states"].at(ns)
-        if joints is None:
-            return None
-        wrench = self.recent["/wrench"].at(ns)
-        position = self.decode(topic, data).pose.position
-        force = None if wrench is None else self.decode("/wrench", wrench).wrench.force
-        return ns, self.scene.primitives(self.decode("/joint_states", joints).position, (position.x, position.y),
-                                         None if force is None else (force.x, force.y))
+        for step in sorted(self._poses):
+            joints, wrench = self.recent["/joint_states"].get(step), self.recent["/wrench"].get(step)
+            if joints is not None and wrench is not None:
+                pose = self._poses.pop(step)
+                for older in [k for k in self._poses if k < step]:
+                    del self._poses[older]
+                position = self.decode("/commanded_pose", pose).pose.position
+                force = self.decode("/wrench", wrench).wrench.force
+                return step, self.scene.primitives(self.decode("/joint_states", joints).position,
+                                                   (position.x, position.y), (force.x, force.y))
+        return None

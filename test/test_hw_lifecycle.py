@@ -50,9 +50,12 @@ class BusLog:
                         out.append(state)
         return out
 
-    def wait_states(self, state: str, since: float, timeout_s: float = 10.0) -> None:
+    def wait_states(self, state, since: float, timeout_s: float = 10.0) -> None:
+        """Until every drive's last state since `since` is `state` (or one of a tuple of them): this
+        process's receive thread may still be behind the bus when a service call returns."""
+        states = (state,) if isinstance(state, str) else tuple(state)
         deadline = time.monotonic() + timeout_s
-        while not all(self.states(n, since)[-1:] == [state] for n in DRIVES):
+        while not all(self.states(n, since)[-1:] and self.states(n, since)[-1] in states for n in DRIVES):
             assert time.monotonic() < deadline, {n: self.states(n, since) for n in DRIVES}
             time.sleep(0.02)
 
@@ -94,6 +97,7 @@ def test_servo_bridge_steps_through_its_lifecycle_services(ros_processes, lifecy
             t = time.monotonic()
             assert lifecycle.set("servo_bridge", "deactivate") == (True, "")
             done = time.monotonic()
+            log.wait_states("SWITCH ON DISABLED", t)
             for n in DRIVES:
                 assert log.states(n, t) == ["OPERATION ENABLED", "QUICK STOP ACTIVE", "SWITCH ON DISABLED"], \
                     (n, log.states(n, t))
@@ -125,8 +129,7 @@ def test_servo_bridge_steps_through_its_lifecycle_services(ros_processes, lifecy
             t = time.monotonic()
             assert lifecycle.set("servo_bridge", "shutdown") == (True, "")
             assert bridge.wait(15) == 0, bridge.stderr()[-3000:]
-            for n in DRIVES:
-                assert log.states(n, t)[-1] in ("SWITCH ON DISABLED", "READY TO SWITCH ON"), log.states(n, t)
+            log.wait_states(("SWITCH ON DISABLED", "READY TO SWITCH ON"), t)
         finally:
             log.notifier.stop()
 
