@@ -13,6 +13,7 @@ import time
 
 import canopen
 import cia402_master
+import numpy as np
 import pytest
 from avic_hw_bridge.nodes.drive_emulator import DEFAULT_GROUP
 from canopen.sdo import SdoAbortedError
@@ -25,7 +26,9 @@ STATES = ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP 
 
 @pytest.fixture(scope="module")
 def bus(tmp_path_factory):
-    """A canopen Network on the bus of one drive_emulator process (3 drives), for the module."""
+    """A canopen Network on the bus of one drive_emulator process (3 drives), for the module; the
+    emulated arm moves one period per SYNC (lockstep), so that a SYNC the loaded machine delays
+    delays the plant with it."""
     from avic_control.ros.env import free_domain_id
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -41,7 +44,7 @@ def bus(tmp_path_factory):
 def _network(group, port):
     emulator = group.start_module(
         "drive_emulator", "avic_hw_bridge.nodes.drive_emulator", "--scenario", "flat", "--rate", str(1 / PERIOD_S),
-        "--set", "sensor.cutoff_hz=20", "--profile", "epos4", "--interface", "udp_multicast",
+        "--set", "sensor.cutoff_hz=20", "--profile", "epos4", "--timing", "lockstep", "--interface", "udp_multicast",
         "--channel", DEFAULT_GROUP, "--port", str(port), "--netft-port", "0")
     emulator.wait_for_output(r"^READY", 60)
     network = canopen.Network()
@@ -64,11 +67,14 @@ def test_an_independent_master_takes_every_drive_through_csp(bus, node_id, synch
     # the ramp is followed one to two periods behind (the master's loop and the SYNC timer have
     # their own phases: an event-driven target takes effect at once and is sampled at the next
     # SYNC), two to three with synchronous RPDOs (they take effect at the SYNC after their
-    # reception); one period more allowed for a loaded machine; at its end to one increment
+    # reception): so the median lag; a loaded machine delays single periods of the master's loop,
+    # the SYNC timer or the drives (CI), so each lag within two periods more; at its end to one
+    # increment
     slope = RAMP_INC // round(0.5 / PERIOD_S)
     lags = [target - actual for target, actual in rep.ramp[10:45]]
     periods = 3 if synchronous else 2
-    assert all((periods - 2) * slope - 2 <= lag <= (periods + 1) * slope + 2 for lag in lags), lags
+    assert (periods - 2) * slope - 2 <= np.median(lags) <= periods * slope + 2, str(lags)
+    assert all(-2 <= lag <= (periods + 2) * slope + 2 for lag in lags), str(lags)
     assert abs(rep.ramp[-1][0] - rep.ramp[-1][1]) <= 1, rep.ramp[-5:]
     assert abs(rep.quick_stop_drift) <= 2
 
