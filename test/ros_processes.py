@@ -157,32 +157,48 @@ class RosProcessGroup:
         return codes
 
 
-def udp_sockets(pid: int) -> list[tuple[str, int]]:
-    """(local IPv4 address, port) of every UDP socket that process `pid` holds, from /proc."""
+def _socket_inodes(pid: int) -> set[str]:
+    """The inodes of the sockets process `pid` holds open (its /proc fd links)."""
     inodes = set()
-    fd_dir = Path(f"/proc/{pid}/fd")
-    for fd in fd_dir.iterdir():
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
         try:
             target = os.readlink(fd)
         except OSError:
             continue
         if target.startswith("socket:["):
             inodes.add(target[8:-1])
-    sockets = []
-    for table in ("udp", "udp6"):
+    return inodes
+
+
+def _sockets(pid: int, tables, listening: bool = False) -> list[tuple[str, int]]:
+    """(local address, port) of each socket of `pid` in /proc/<pid>/net/<table> (listening: only
+    those in state LISTEN, 0A)."""
+    inodes = _socket_inodes(pid)
+    out = []
+    for table in tables:
         path = Path(f"/proc/{pid}/net/{table}")
         if not path.exists():
             continue
         for line in path.read_text().splitlines()[1:]:
             fields = line.split()
-            if len(fields) > 9 and fields[9] in inodes:
+            if len(fields) > 9 and fields[9] in inodes and (not listening or fields[3] == "0A"):
                 address, port = fields[1].split(":")
-                sockets.append((_proc_address(address), int(port, 16)))
-    return sockets
+                out.append((_proc_address(address), int(port, 16)))
+    return out
+
+
+def udp_sockets(pid: int) -> list[tuple[str, int]]:
+    """(local IPv4 address, port) of every UDP socket that process `pid` holds, from /proc."""
+    return _sockets(pid, ("udp", "udp6"))
+
+
+def tcp_listening(pid: int) -> list[tuple[str, int]]:
+    """(address, port) of every listening TCP socket of process `pid` (IPv6 as hex), from /proc."""
+    return _sockets(pid, ("tcp", "tcp6"), listening=True)
 
 
 def _proc_address(hex_address: str) -> str:
-    """/proc/net/udp writes IPv4 addresses as little-endian hex (0100007F = 127.0.0.1)."""
+    """/proc/net/{udp,tcp} write IPv4 addresses as little-endian hex (0100007F = 127.0.0.1)."""
     if len(hex_address) == 8:
         return ".".join(str(int(hex_address[i:i + 2], 16)) for i in (6, 4, 2, 0))
     return hex_address  # IPv6: left as is, the tests only expect IPv4

@@ -6,13 +6,11 @@ loopback only and the run's metrics those of the batch run."""
 from __future__ import annotations
 
 import math
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_processes import NODE_MODULES, REPO_ROOT
+from ros_processes import NODE_MODULES, REPO_ROOT, tcp_listening
 
 from avic_control.scenario import load_scenario
 from avic_control.scene import FORCE_SCALE_M_PER_N, Scene
@@ -114,28 +112,6 @@ def start(group, exe, *params):
     for p in params:
         args += ["-p", p]
     return group.start_module(exe, module, *args)
-
-
-def tcp_listening(pid: int) -> list[tuple[str, int]]:
-    """(address, port) of every listening TCP socket of process pid, from /proc (IPv6 as hex)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    out = []
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A" and fields[9] in inodes:   # 0A: LISTEN
-                address, port = fields[1].split(":")
-                if len(address) == 8:
-                    address = ".".join(str(int(address[i:i + 2], 16)) for i in (6, 4, 2, 0))
-                out.append((address, int(port, 16)))
-    return out
 
 
 def recorded(mcap, topics):
