@@ -155,15 +155,16 @@ class _EmulatedEpos4:
         return self.scaling.rad_to_inc(float(self.em.arm.plant.q[self.joint]))
 
     def on_read(self, index, subindex, od):
-        q, qd, effort = (float(v[self.joint]) for v in self.em.sampled)   # at the last SYNC
+        """The drive's live objects; the actual values as sampled at the last SYNC."""
         sc = self.scaling
         if index == 0x6041:
             return self.dev.statusword
         if index == 0x6064:
-            return sc.rad_to_inc(q)
+            return sc.rad_to_inc(float(self.em.sampled[0][self.joint]))
         if index == 0x606C:
-            return sc.velocity_to_raw(qd)
+            return sc.velocity_to_raw(float(self.em.sampled[1][self.joint]))
         if index == 0x6077:
+            effort = float(self.em.sampled[2][self.joint])
             return max(-32768, min(32767, sc.nm_to_permille(effort) if abs(effort) < 1e4 else 0))
         if index == 0x6061:
             return self.node.data_store.get(0x6060, {}).get(0, b"\0")[0] if 0x6060 in self.node.data_store else 0
