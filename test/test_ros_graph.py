@@ -211,16 +211,26 @@ def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros
 
     ctrl = start(ros_processes, "impedance_controller", "stop_after_s:=-1.0")
     pub, clock, got = _client_pubsub(ros_client)
+    node = ros_client.node
+    matched = lambda: min(pub.get_subscription_count(), clock.get_subscription_count(),  # noqa: E731
+                          node.count_publishers("/impedance_controller/mode"), node.count_publishers("/diagnostics"))
     deadline = time.monotonic() + 30
-    while min(pub.get_subscription_count(), clock.get_subscription_count()) < 1 and time.monotonic() < deadline:
+    while matched() < 1 and time.monotonic() < deadline:
         _spin_for(ros_client, 0.1)
     assert pub.get_subscription_count() == 1 and clock.get_subscription_count() == 1, ctrl.stderr()
+    assert matched() >= 1, ctrl.stderr()
 
     def send(ns, fx, now_ns=None):
+        """One step: /clock, then the /wrench, then until the controller has answered it (its
+        /mode): a starved controller took the three /clock messages queued ahead of the first
+        /wrench (CI: every step then 'hold', the first as 0.9 s old)."""
+        answered = len(got["mode"]) + 1
         clock.publish(Clock(clock=to_time(now_ns if now_ns is not None else ns)))
         _delivered(clock)
         pub.publish(wrench_stamped(ns, [-fx, 0, 0, 0, 0, 0]))
-        _spin_for(ros_client, 0.15)
+        deadline = time.monotonic() + 10
+        while len(got["mode"]) < answered and time.monotonic() < deadline:
+            _spin_for(ros_client, 0.02)
 
     send(0, 10.0)
     send(1_000_000, float("nan"))
