@@ -66,18 +66,19 @@ def test_the_kernels_cpu_list_format(text, cpus, tmp_path):
 
 
 def test_collections_between_cycles_follow_the_collectors_own_schedule():
-    """Thresholds (10, 2, 2): generation 0 once 10 new objects are tracked, generation 1 after two
-    generation-0 collections, generation 2 at the next due point after two of generation 1;
-    nothing due, nothing done."""
+    """Thresholds (5000, 2, 2): generation 0 once 5000 new objects are tracked, generation 1 after
+    two generation-0 collections, generation 2 at the next due point after two of generation 1;
+    nothing due, nothing done. (Thresholds of 10 failed in CI: a thread left by another test of
+    the process tracked that many objects between two calls.)"""
     old = gc.get_threshold()
-    gc.set_threshold(10, 2, 2)
+    gc.set_threshold(5000, 2, 2)
     collector = GcBetweenCycles()
     try:
         gc.collect()
         assert not gc.isenabled()
         keep, done = [], []
         for _ in range(9):
-            keep += [[] for _ in range(12)]
+            keep += [[] for _ in range(6000)]
             done.append(collector.collect())
             done.append(collector.collect())     # right after one: nothing due
         assert done[1::2] == [None] * 9

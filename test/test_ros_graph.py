@@ -354,3 +354,44 @@ def test_recorder_closes_the_file_with_its_summary_on_sigterm(ros_processes, tmp
     assert is_complete(mcap)
     assert "message_counts" in read_metadata(mcap)["avic_run_end"]
     assert read_metadata(mcap)["avic_run"]["scenario"] == "flat"
+
+
+def test_the_recorders_idle_clock_starts_at_the_runs_first_step(ros_processes, ros_client, tmp_path):
+    """Ready, then 1.5 s with no step (run_hw.sh steps servo_bridge through its lifecycle after the
+    recorder is up: CI took 5.6 s there, and the recorder, idle since ready, closed the file
+    before the run began); idle_timeout_s 0.5 counts from the first step: the run is recorded to
+    its last step and the file closed as complete."""
+    import json
+
+    from rclpy.qos import QoSDurabilityPolicy, QoSProfile
+    from std_msgs.msg import Bool
+
+    from avic_control.ros.messages import joint_state, message_class, pose_stamped, wrench_stamped
+    from avic_control.topics import TOPICS
+    from avic_sim.recording.reader import read_metadata
+
+    mcap = tmp_path / "run.mcap"
+    rec = start(ros_processes, "recorder", f"output:={mcap}", "stop_after_s:=0.003", "idle_timeout_s:=0.5",
+                "ready_on:=matched", "use_sim_time:=false", "markers_hz:=0.0")
+    node = ros_client.node
+    pubs = {topic: node.create_publisher(message_class(type_name), topic, 10) for topic, type_name in TOPICS.items()}
+    ready = []
+    node.create_subscription(Bool, "/recorder/ready", lambda m: ready.append(m.data),
+                             QoSProfile(depth=1, durability=QoSDurabilityPolicy.TRANSIENT_LOCAL))
+    deadline = time.monotonic() + 30
+    while not (ready and all(p.get_subscription_count() for p in pubs.values())) and time.monotonic() < deadline:
+        _spin_for(ros_client, 0.05)
+    assert ready == [True], rec.stderr()[-2000:]
+    _spin_for(ros_client, 1.5)                       # three idle timeouts before the first step
+    assert rec.running(), rec.stderr()[-2000:]
+    for k in range(4):                               # steps 0..3 ms: the run of stop_after_s 0.003
+        ns = k * 1_000_000
+        pubs["/joint_states"].publish(joint_state(ns, [0.1, 0.2, 0.3]))
+        pubs["/wrench"].publish(wrench_stamped(ns, [0.0] * 6))
+        pubs["/commanded_pose"].publish(pose_stamped(ns, [0.165, 0.17]))
+        pubs["/joint_command"].publish(joint_state(ns, [0.1, 0.2, 0.3]))
+        _spin_for(ros_client, 0.02)
+    assert rec.wait(30) == 0, rec.stderr()[-2000:]
+    assert "no message for" not in rec.stderr(), rec.stderr()[-2000:]
+    counts = json.loads(read_metadata(mcap)["avic_run_end"]["message_counts"])
+    assert all(counts[t] == 4 for t in ("/joint_states", "/wrench", "/commanded_pose", "/joint_command")), counts

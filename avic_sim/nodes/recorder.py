@@ -65,7 +65,7 @@ SPECS = [
     ParamSpec("controller", str, "", "recorded in the metadata (what run_sim.sh started)", read_only=True),
     ParamSpec("ik", str, "", "recorded in the metadata", read_only=True),
     ParamSpec("idle_timeout_s", float, 5.0, "close the file when no message came for this long (wall s) "
-              "before the run's last step arrived", range=(0.1, 3600.0), read_only=True),
+              "between the run's first step and its last", range=(0.1, 3600.0), read_only=True),
     ParamSpec("markers_hz", float, 50.0, "/markers (the arm, for Foxglove's 3D panel) written at this rate of "
               "the steps' stamps; 0: none", range=(0.0, 1e6), read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
@@ -112,7 +112,7 @@ class Recorder(AvicNode):
         self.create_timer(0.05, self.writer.flush_if_due, clock=wall)
         self.ready_sent = False
         self.ready_timer = self.create_timer(0.02, self.check_ready, clock=wall)
-        self.last_rx = None            # monotonic time of the newest message, once ready
+        self.last_rx = None            # monotonic time of the newest message, from the first step after ready
         self.create_timer(0.5, self.check_idle, clock=wall)
 
     def _callback(self, topic: str):
@@ -130,8 +130,8 @@ class Recorder(AvicNode):
                 self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
-            if self.last_rx is not None:
-                self.last_rx = time.monotonic()
+            if self.last_rx is not None or (step_topic and self.ready_sent):
+                self.last_rx = time.monotonic()   # the idle clock runs from the run's first step
             if stamps is not None:
                 ns = stamp_ns(data)
                 stamps.add(ns)
@@ -175,7 +175,6 @@ class Recorder(AvicNode):
             self.get_logger().warn(f"no parameters from {waiting} within {PARAMETERS_TIMEOUT_S:g} s")
         self.ready_sent = True
         self.ready_timer.cancel()
-        self.last_rx = time.monotonic()
         self.pub_ready.publish(Bool(data=True))
         self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}, parameters of "
                                f"{len(self.node_params)} nodes: ready")
