@@ -41,9 +41,11 @@ class Decimator:
 
 
 class Recent:
-    """The last `size` messages of a topic, by stamp."""
+    """The last `size` messages of a topic, by stamp: 2 s of a 1 kHz run, so that a step's message
+    is still here when another topic, lagging behind it, brings the same step (CI: a loaded
+    recorder took /commanded_pose more than 32 steps after /joint_states)."""
 
-    def __init__(self, size: int = 32):
+    def __init__(self, size: int = 2000):
         self.size = size
         self._by_ns: dict[int, bytes] = {}
 
@@ -61,10 +63,10 @@ class StepMarkers:
     """The scene of each decimated /commanded_pose step, once that step's /joint_states and /wrench
     are in too: the three come from different writers, in any order. decode(topic, data) gives the
     message: a JointState (position), a WrenchStamped (wrench.force), a PoseStamped (pose.position).
-    A step still waiting when a later one is complete, or one of more than `pending` waiting, is
-    dropped (a lost message)."""
+    Each topic comes in order, so a step still waiting when a later one is complete lost one of its
+    messages: it is dropped, as is the oldest of more than `pending` waiting."""
 
-    def __init__(self, scene: Scene, rate_hz: float, decode, pending: int = 8):
+    def __init__(self, scene: Scene, rate_hz: float, decode, pending: int = 100):
         self.scene = scene
         self.decimator = Decimator(rate_hz)
         self.decode = decode
