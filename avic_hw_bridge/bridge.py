@@ -15,8 +15,9 @@ State402.TRANSITIONTABLE); what the drives are told in each state is `ACTIONS`:
   ENABLING/RUNNING/QUICK_STOP/FAULT --deactivate--> DISABLING --stopped--> INIT --start--> ENABLING
 
 DISABLING (servo_bridge's lifecycle deactivate) quick-stops the drives until every one that
-answers is quick-stopped, faulted or disabled and at a standstill (STANDSTILL x qd_max), then
-INIT disables them; deactivate clears the latched faults and the command as reset() does, so a
+answers has reported, in a fresh feedback, being quick-stopped, faulted or disabled and at a
+standstill (STANDSTILL x qd_max), then INIT disables them (a drive whose feedback is late is not
+taken as stopped: disabling it from OPERATION ENABLED would skip the quick-stop ramp); deactivate clears the latched faults and the command as reset() does, so a
 later start enables the drives again and re-arms the watchdog on the first new command.
 
 Faults latch: FAULT and QUICK_STOP are left only by `reset()` (the node's ~/reset); a cause
@@ -129,6 +130,7 @@ class Bridge:
         self._missed = [0] * self.n
         self._last_pos: list[float | None] = [None] * self.n
         self._seen = [False] * self.n        # a drive is told nothing but 'disable' before its first feedback
+        self._halted = [False] * self.n      # DISABLING: reported quick-stopped at a standstill
 
     # --- inputs ------------------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -170,6 +172,7 @@ class Bridge:
             return False
         latched = self.latched()
         self._clear()
+        self._halted = [False] * self.n
         self._fire("deactivate", now, "deactivating: quick stop, then disable" +
                    (f" (cleared {latched})" if latched else ""))
         return True
@@ -209,10 +212,12 @@ class Bridge:
                 states = ", ".join(f"{i + 1}: {fb.detail or fb.state}" for i, fb in enumerate(feedback))
                 self.faults.append(f"enable timeout ({states})")
                 self._fire("enable_timeout", now, self.faults[-1])
-        if self.state == "DISABLING" and all(
-                fb.state in SAFE_DRIVE_STATES and abs(fb.velocity) <= STANDSTILL * lim.qd_max
-                for fb, lim in zip(feedback, self.cfg.limits) if fb.alive and fb.fresh):
-            self._fire("stopped", now, "drives quick-stopped: disabling")
+        if self.state == "DISABLING":
+            for i, (fb, lim) in enumerate(zip(feedback, self.cfg.limits)):
+                self._halted[i] = self._halted[i] or (fb.fresh and fb.state in SAFE_DRIVE_STATES
+                                                      and abs(fb.velocity) <= STANDSTILL * lim.qd_max)
+            if all(halted or not fb.alive for halted, fb in zip(self._halted, feedback)):
+                self._fire("stopped", now, "drives quick-stopped: disabling")
         if self.state == "RUNNING" and self._armed and now - self._command[2] > self.cfg.command_timeout_s:
             self.counters.watchdog += 1
             self._fire("watchdog", now, f"no command for {now - self._command[2]:.3f} s "

@@ -82,7 +82,10 @@ def test_deactivate_quick_stops_to_a_standstill_then_disables_and_a_start_enable
     assert b.step(0.006, [fb(), fb()]).actions == ["quick_stop"] * 2       # not stopped yet
     assert b.step(0.007, [fb(state="quick_stop"), moving]).actions == ["quick_stop"] * 2
     assert b.state == "DISABLING"
-    out = b.step(0.008, [fb(state="quick_stop")] * 2)
+    stale = fb(fresh=False)                             # drive 2 late: still OPERATION ENABLED as last seen
+    assert b.step(0.0075, [fb(state="quick_stop"), stale]).actions == ["quick_stop"] * 2
+    assert b.state == "DISABLING"
+    out = b.step(0.008, [fb(fresh=False), fb(state="quick_stop")])   # drive 1 stopped at 0.0075
     assert b.state == "INIT" and out.actions == ["disable"] * 2
     assert b.latched() is None and b.step(1.0, [fb(state="disabled")] * 2).actions == ["disable"] * 2
     assert not b.deactivate(1.0)                          # nothing to deactivate in INIT
