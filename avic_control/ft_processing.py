@@ -4,7 +4,9 @@ Pure and shared: the ROS `ft_sensor_driver` node and the batch simulator run the
 object, so both see the same filtered f_tool. Per sample: subtract the bias (tare) and the
 tool's expected weight (gravity compensation, avic_control.tool_load), flag saturation, rotate
 from `ft_sensor` to `base_link` by the tool angle, low-pass with a Butterworth filter. The
-paper gives no filter; the cutoff is a scenario parameter.
+paper gives no filter; the cutoff is a scenario parameter. The per-sample arithmetic is one
+compiled kernel, `filter_step` (avic_control.jit); the flags and the dropout bookkeeping stay in
+WrenchProcessor.process.
 """
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avic_control.tool_load import ToolLoad
+from avic_control.jit import kernel
+from avic_control.tool_load import ToolLoad, weight_at
 
 SATURATION_FRACTION = 0.98  # |raw force| at or above this fraction of the rated range is flagged
 
@@ -88,6 +91,48 @@ def sos_steady_state(sos: np.ndarray) -> np.ndarray:
     return zi
 
 
+@kernel
+def filter_step(raw, bias, weight, tool_angle, sos, zi, restart, z, y):
+    """One sample through the chain on all six channels: y (6,) and the state z are written.
+
+    raw, bias (6,); weight: the tool's weight at the tool angle phi (ToolLoad.wrench, a 6-tuple);
+    sos (n, 6) with a0 = 1, zi = sos_steady_state(sos) (n, 2); z (12 n,) the filter state
+    (WrenchProcessor.state), updated in place. In order:
+
+        w = raw - bias - weight                                 (tare, gravity compensation)
+        x = [R(phi) w[:3], R(phi) w[3:]],  R(phi) = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        restart: z[12 i + 6 m + k] = zi[i, m] x[k]              (steady state of x, no transient)
+        section i = 0 .. n-1, x -> y, in transposed direct form II per channel k:
+            y = b0 x + z1,  z1 <- b1 x - a1 y + z2,  z2 <- b2 x - a2 y,  then x = y
+
+    with z1 = z[12 i:12 i + 6] and z2 = z[12 i + 6:12 i + 12], section i's two delays (a
+    channel's delays are those of scipy's sosfilt along axis 0: z.reshape(n, 2, 6)).
+    """
+    c, s = math.cos(tool_angle), math.sin(tool_angle)
+    w0 = raw[0] - bias[0] - weight[0]
+    w1 = raw[1] - bias[1] - weight[1]
+    w3 = raw[3] - bias[3] - weight[3]
+    w4 = raw[4] - bias[4] - weight[4]
+    y[0] = c * w0 - s * w1
+    y[1] = s * w0 + c * w1
+    y[2] = raw[2] - bias[2] - weight[2]
+    y[3] = c * w3 - s * w4
+    y[4] = s * w3 + c * w4
+    y[5] = raw[5] - bias[5] - weight[5]
+    if restart:
+        for i in range(zi.shape[0]):
+            for m in range(2):
+                for k in range(6):
+                    z[12 * i + 6 * m + k] = zi[i, m] * y[k]
+    for i in range(sos.shape[0]):
+        b0, b1, b2, a1, a2 = sos[i, 0], sos[i, 1], sos[i, 2], sos[i, 4], sos[i, 5]
+        for k in range(6):
+            x = y[k]
+            y[k] = b0 * x + z[12 * i + k]
+            z[12 * i + k] = b1 * x - a1 * y[k] + z[12 * i + 6 + k]
+            z[12 * i + 6 + k] = b2 * x - a2 * y[k]
+
+
 @dataclass
 class WrenchStatus:
     """Status of the latest sample: `saturated` and `dropout` flags; `samples` received so far."""
@@ -105,12 +150,12 @@ class WrenchProcessor:
     gone, so a tare taken at one pose stays right at every other.
 
     The filter is scipy's `butter(order, cutoff_hz, fs=1 / period_s, output='sos')` (the same
-    matrix from `butter_lowpass_sos`, without scipy), designed once and stepped here per sample
-    in transposed direct form II on all six channels. Its whole state is the vector `state`
-    (n_sections x 2 x 6, flattened), so a simulator can copy it for a snapshot or perturb it for
-    a linearisation. The first sample (and the first after a tare or a time gap) sets the state
-    to the steady state of that input (`sos_steady_state`, scipy's `sosfilt_zi`), so a constant
-    wrench passes with no transient.
+    matrix from `butter_lowpass_sos`, without scipy), designed once and stepped per sample in
+    transposed direct form II on all six channels (`filter_step`). Its whole state is the vector
+    `state` (n_sections x 2 x 6, flattened), so a simulator can copy it for a snapshot or perturb
+    it for a linearisation. The first sample (and the first after a tare or a time gap) sets the
+    state to the steady state of that input (`sos_steady_state`, scipy's `sosfilt_zi`), so a
+    constant wrench passes with no transient.
 
     Dropout: a gap between sample times above dropout_timeout_s (default: five sample periods)
     flags the sample and restarts the filter on it; a non-finite sample is flagged and skipped,
@@ -131,14 +176,12 @@ class WrenchProcessor:
                                   else float(dropout_timeout_s))
         self.sos = butter_lowpass_sos(order, self.cutoff_hz, 1.0 / self.period_s)
         self._zi = sos_steady_state(self.sos)  # (n_sections, 2) steady state for a unit input
-        self._coef = [tuple(float(c) for c in sec) for sec in self.sos]
-        self._zi_floats = self._zi.tolist()
         self.state = np.zeros(self._zi.size * 6)
         self.bias = np.zeros(6)
         self.status = WrenchStatus()
         self._last_t: float | None = None
         self._restart = True
-        self._output = [0.0] * 6  # the last output, floats
+        self._output = np.zeros(6)  # the last output
 
     def tare(self, samples, tool_angles) -> np.ndarray:
         """~/tare: the mean of the given recent raw samples (N x 6), each less the tool's weight
@@ -165,45 +208,33 @@ class WrenchProcessor:
     def process(self, t: float, raw_wrench, tool_angle: float) -> np.ndarray:
         """Base-frame wrench (6,) for the raw sample taken at time t (s), tool angle phi (rad).
 
-        In plain floats, channel by channel (numpy's per-call cost on 6-vectors is several times
-        the arithmetic); `state` is read once and replaced by one new array, the result is a new
-        array too.
+        The flags here, the arithmetic in `filter_step`. `state` is not written: it is replaced
+        by a new array, and the result is a new array too.
         """
-        raw = raw_wrench.tolist() if isinstance(raw_wrench, np.ndarray) else [float(v) for v in raw_wrench]
-        if len(raw) != 6:
-            raise ValueError(f"a raw wrench has 6 entries [Fx, Fy, Fz, Tx, Ty, Tz], got {len(raw)}")
+        raw = np.asarray(raw_wrench, dtype=float)
+        if raw.shape != (6,):
+            raise ValueError(f"a raw wrench has 6 entries [Fx, Fy, Fz, Tx, Ty, Tz], got shape {raw.shape}")
         status = self.status
         status.samples += 1
-        if not (all(map(math.isfinite, raw)) and math.isfinite(tool_angle)):
+        r = raw.tolist()
+        if not (all(map(math.isfinite, r)) and math.isfinite(tool_angle)):
             status.dropout, status.saturated = True, False
-            return np.array(self._output)
+            return self._output.copy()
         gap = self._last_t is not None and t - self._last_t > self.dropout_timeout_s
         status.dropout = bool(gap)
         self._last_t = t
-        r0, r1, r2, r3, r4, r5 = raw
-        status.saturated = max(abs(r0), abs(r1), abs(r2)) >= SATURATION_FRACTION * self.rated_force_N
-
-        w0, w1, w2, w3, w4, w5 = [r - b for r, b in zip(raw, self.bias.tolist())]
-        if self.tool is not None:
-            g0, g1, _, _, _, g5 = self.tool.wrench(tool_angle)
-            w0, w1, w5 = w0 - g0, w1 - g1, w5 - g5
-        c, s = math.cos(tool_angle), math.sin(tool_angle)
-        # R(phi) on the force and on the torque.
-        x = [c * w0 - s * w1, s * w0 + c * w1, w2, c * w3 - s * w4, s * w3 + c * w4, w5]
-        # state[12 i:12 i + 6] and state[12 i + 6:12 i + 12] are section i's two delays.
-        if self._restart or status.dropout:
-            z = [zij * xk for sec in self._zi_floats for zij in sec for xk in x]
+        status.saturated = max(abs(r[0]), abs(r[1]), abs(r[2])) >= SATURATION_FRACTION * self.rated_force_N
+        restart = self._restart or status.dropout
+        if restart:
+            z = np.empty(self._zi.size * 6)
             self._restart = False
         else:
-            z = self.state.tolist()
-            if len(z) != 12 * len(self._coef):
-                raise ValueError(f"state must have {12 * len(self._coef)} entries, got {len(z)}")
-        for i, (b0, b1, b2, _, a1, a2) in enumerate(self._coef):
-            z1, z2 = z[12 * i:12 * i + 6], z[12 * i + 6:12 * i + 12]
-            y = [b0 * xk + z1k for xk, z1k in zip(x, z1)]
-            z[12 * i:12 * i + 6] = [b1 * xk - a1 * yk + z2k for xk, yk, z2k in zip(x, y, z2)]
-            z[12 * i + 6:12 * i + 12] = [b2 * xk - a2 * yk for xk, yk in zip(x, y)]
-            x = y
-        self.state = np.array(z)
-        self._output = x
-        return np.array(x)
+            z = self.state.astype(float)  # a copy, written by filter_step
+            if z.shape != (self._zi.size * 6,):
+                raise ValueError(f"state must have {self._zi.size * 6} entries, got shape {z.shape}")
+        weight = weight_at(self.tool, tool_angle)
+        y = np.empty(6)
+        filter_step(raw, self.bias, weight, float(tool_angle), self.sos, self._zi, restart, z, y)
+        self.state = z
+        self._output = y
+        return y.copy()

@@ -9,8 +9,10 @@ Sign convention: eq. 37's f_e = k_e (x - x_e) along the inward normal, so the co
 error is eq. 29's e = x_e' - x_c (x_c = x_e' - e). The paper's eq. 18-19 use the opposite
 pair; combined with eq. 37 as printed, the loop would push away from the surface.
 
-The per-step updates work on plain floats, one axis after the other (numpy's per-call cost on
-2-vectors is several times the arithmetic), and build one array per output.
+Each step is one compiled kernel (avic_control.jit), `pbic_step` and `avic_step`, written one
+axis after the other as the equations below; the classes hold the validated gains and the state
+and are what the batch simulator, the ROS node and the stability analysis call. The gains
+M, B, K (K_free), gamma are (2,) arrays, one entry per task axis.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avic_control.jit import kernel
 from avic_control.trajectory import SurfaceTask
 
 
@@ -33,11 +36,48 @@ def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.
     return arr
 
 
-def _two(value) -> list[float]:
-    """A per-axis gain as two floats; a scalar (e.g. assigned directly) applies to both axes."""
-    if isinstance(value, np.ndarray) and value.shape == (2,):
-        return value.tolist()
-    return np.broadcast_to(np.asarray(value, dtype=float), (2,)).tolist()
+@kernel
+def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_r0: float, x_r1: float,
+              M: np.ndarray, B: np.ndarray, K: np.ndarray, period_s: float):
+    """ClassicalImpedance's step (eq. 20-21): (new state [E, E'], x_c, f_e - f_d), new arrays.
+
+    Per axis: E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M, E'_k = E'_{k-1} + xi E''_k,
+    E_k = E_{k-1} + xi E'_k, x_c = x_r - E; df = f_e - f_d, x_r the reference of eq. 26.
+    """
+    E0, E1, Ed0, Ed1 = state[0], state[1], state[2], state[3]
+    df0, df1 = f_e0 - f_d0, f_e1 - f_d1
+    Ed0 = Ed0 + period_s * ((df0 - B[0] * Ed0 - K[0] * E0) / M[0])
+    Ed1 = Ed1 + period_s * ((df1 - B[1] * Ed1 - K[1] * E1) / M[1])
+    E0, E1 = E0 + period_s * Ed0, E1 + period_s * Ed1
+    return np.array([E0, E1, Ed0, Ed1]), np.array([x_r0 - E0, x_r1 - E1]), np.array([df0, df1])
+
+
+@kernel
+def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_e0: float, x_e1: float,
+              M: np.ndarray, B: np.ndarray, K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float,
+              period_s: float):
+    """AdaptiveImpedance's step (eq. 32-35): (new state, x_c, f_e - f_d, in contact), new arrays.
+
+    state = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)], df = f_e - f_d, x_e' the estimated
+    surface point (eq. 31). Per axis, in contact (|f_e| >= contact_threshold):
+        psi_k = psi_{k-1} + gamma (f_d - f_e)_{k-1} / b,  e''_k = (df_k - b (e'_{k-1} + psi_k)) / m
+    in free space (psi held): e''_k = (df_k - b e'_{k-1} - K_free e_{k-1}) / m; then
+    e'_k = e'_{k-1} + xi e''_k, e_k = e_{k-1} + xi e'_k, x_c = x_e' - e.
+    """
+    e0, e1, ed0, ed1 = state[0], state[1], state[2], state[3]
+    psi0, psi1, prev0, prev1 = state[4], state[5], state[6], state[7]
+    df0, df1 = f_e0 - f_d0, f_e1 - f_d1
+    m0, m1, b0, b1 = M[0], M[1], B[0], B[1]
+    in_contact = math.hypot(f_e0, f_e1) >= contact_threshold
+    if in_contact:
+        psi0, psi1 = psi0 + gamma[0] * prev0 / b0, psi1 + gamma[1] * prev1 / b1          # eq. 35
+        edd0, edd1 = (df0 - b0 * (ed0 + psi0)) / m0, (df1 - b1 * (ed1 + psi1)) / m1      # eq. 34
+    else:
+        edd0, edd1 = (df0 - b0 * ed0 - K_free[0] * e0) / m0, (df1 - b1 * ed1 - K_free[1] * e1) / m1
+    ed0, ed1 = ed0 + period_s * edd0, ed1 + period_s * edd1
+    e0, e1 = e0 + period_s * ed0, e1 + period_s * ed1
+    new = np.array([e0, e1, ed0, ed1, psi0, psi1, f_d0 - f_e0, f_d1 - f_e1])
+    return new, np.array([x_e0 - e0, x_e1 - e1]), np.array([df0, df1]), in_contact
 
 
 @dataclass
@@ -73,18 +113,13 @@ class ClassicalImpedance:
         return self.task.surface_point(t) + np.asarray(f_d) / self.k_e_nominal
 
     def step(self, t: float, f_e, f_d) -> np.ndarray:
-        E0, E1, Ed0, Ed1 = self.state.tolist()
+        """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`pbic_step`)."""
         fd0, fd1 = float(f_d[0]), float(f_d[1])
-        df0, df1 = float(f_e[0]) - fd0, float(f_e[1]) - fd1
-        (m0, m1), (b0, b1), (k0, k1) = _two(self.M), _two(self.B), _two(self.K)
-        period_s = self.period_s
-        Ed0 = Ed0 + period_s * ((df0 - b0 * Ed0 - k0 * E0) / m0)
-        Ed1 = Ed1 + period_s * ((df1 - b1 * Ed1 - k1 * E1) / m1)
-        E0, E1 = E0 + period_s * Ed0, E1 + period_s * Ed1
-        self.force_error = np.array([df0, df1])
-        self.state = np.array([E0, E1, Ed0, Ed1])
         x0, x1 = self.task.surface_point_xy(t)  # x_r = x_e + f_d / k_e_nominal (eq. 26)
-        return np.array([(x0 + fd0 / self.k_e_nominal) - E0, (x1 + fd1 / self.k_e_nominal) - E1])
+        self.state, x_c, self.force_error = pbic_step(
+            self.state, float(f_e[0]), float(f_e[1]), fd0, fd1, x0 + fd0 / self.k_e_nominal,
+            x1 + fd1 / self.k_e_nominal, self.M, self.B, self.K, self.period_s)
+        return x_c
 
     def rebase(self, t: float, x_c, f_d) -> None:
         """Make the next output continue from x_c (bumpless): E = x_r(t) - x_c, E' kept."""
@@ -147,24 +182,13 @@ class AdaptiveImpedance:
         return self.task.surface_point(t) + self.delta_x_e * self.task.normal
 
     def step(self, t: float, f_e, f_d) -> np.ndarray:
-        e0, e1, ed0, ed1, psi0, psi1, prev0, prev1 = self.state.tolist()
-        fe0, fe1, fd0, fd1 = float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1])
-        df0, df1 = fe0 - fd0, fe1 - fd1
-        (m0, m1), (b0, b1) = _two(self.M), _two(self.B)
-        self.in_contact = math.hypot(fe0, fe1) >= self.contact_threshold
-        if self.in_contact:
-            g0, g1 = _two(self.gamma)
-            psi0, psi1 = psi0 + g0 * prev0 / b0, psi1 + g1 * prev1 / b1          # eq. 35
-            edd0, edd1 = (df0 - b0 * (ed0 + psi0)) / m0, (df1 - b1 * (ed1 + psi1)) / m1  # eq. 34
-        else:
-            k0, k1 = _two(self.K_free)
-            edd0, edd1 = (df0 - b0 * ed0 - k0 * e0) / m0, (df1 - b1 * ed1 - k1 * e1) / m1
-        ed0, ed1 = ed0 + self.period_s * edd0, ed1 + self.period_s * edd1
-        e0, e1 = e0 + self.period_s * ed0, e1 + self.period_s * ed1
-        self.force_error = np.array([df0, df1])
-        self.state = np.array([e0, e1, ed0, ed1, psi0, psi1, fd0 - fe0, fd1 - fe1])
+        """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`avic_step`)."""
         x0, x1 = self.task.surface_point_xy(t, self.delta_x_e)  # x_e' (eq. 31)
-        return np.array([x0 - e0, x1 - e1])
+        self.state, x_c, self.force_error, in_contact = avic_step(
+            self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), x0, x1,
+            self.M, self.B, self.K_free, self.gamma, self.contact_threshold, self.period_s)
+        self.in_contact = bool(in_contact)
+        return x_c
 
     def rebase(self, t: float, x_c, f_d=None) -> None:
         """Make the next output continue from x_c (bumpless): e = x_e'(t) - x_c; e', psi kept."""

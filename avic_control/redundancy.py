@@ -7,21 +7,22 @@ it moves its own joint command q so that fk(q) follows the commanded position x_
 
 with J# the DLS inverse (eq. 6-7), z = grad w (eq. 11) and the normalised Yoshikawa gain k.
 
-The functions below are the general matrix forms. IkResolver works on the 2 x n position
-Jacobian of a planar arm, where every matrix to invert is the 2 x 2 G = J J^T = [[a, b], [b, d]]:
-its smaller eigenvalue is sigma_min^2 (eq. 7), (G + lambda^2 I)^-1 is the explicit 2 x 2 inverse
-(eq. 6) and the projector of eq. 5 is applied as z - J^T G^-1 (J z), never formed. Those closed
-forms, in plain floats, replace an SVD, a solve and an inverse per control period.
+The first functions below are the general matrix forms, the readable reference (the tests
+check the compiled step against them). IkResolver's step is one compiled kernel, `clik_step`,
+on the 2 x n position Jacobian of a planar arm, where every matrix to invert is the 2 x 2
+G = J J^T = [[a, b], [b, d]]: its smaller eigenvalue is sigma_min^2 (eq. 7), (G + lambda^2 I)^-1
+is the explicit 2 x 2 inverse (eq. 6) and the projector of eq. 5 is applied as z - J^T G^-1 (J z),
+never formed. Those closed forms replace an SVD, a solve and an inverse per control period.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul
 
 import numpy as np
 
-from avic_control.robot_model import PlanarArm, floats
+from avic_control.jit import kernel
+from avic_control.robot_model import PlanarArm, chain_sums, gram, manipulability_gradient_from
 
 
 def pseudo_inverse(J: np.ndarray) -> np.ndarray:
@@ -29,6 +30,7 @@ def pseudo_inverse(J: np.ndarray) -> np.ndarray:
     return J.T @ np.linalg.inv(J @ J.T)
 
 
+@kernel
 def variable_damping(sigma_min: float, kappa: float, lambda_max: float) -> float:
     """Chiaverini's damping lambda^2 (eq. 7).
 
@@ -57,6 +59,7 @@ def gradient_projection(J: np.ndarray, grad: np.ndarray, mu: float) -> np.ndarra
     return mu * null_space_projector(J) @ grad
 
 
+@kernel
 def smallest_eigenvalue_2x2(a: float, b: float, d: float) -> float:
     """Smaller eigenvalue of the symmetric [[a, b], [b, d]]: sigma_min^2 of J when G = J J^T.
 
@@ -67,6 +70,7 @@ def smallest_eigenvalue_2x2(a: float, b: float, d: float) -> float:
     return max((a * d - b * b) / lam_max, 0.0) if lam_max > 0.0 else 0.0
 
 
+@kernel
 def solve_2x2(a: float, b: float, d: float, r0: float, r1: float) -> tuple[float, float]:
     """[[a, b], [b, d]]^-1 (r0, r1) by the explicit inverse [[d, -b], [-b, a]] / (a d - b^2)."""
     det = a * d - b * b
@@ -94,6 +98,43 @@ def joint_rate(q_cmd, q_prev, period_s: float):
     """The joint rate sent with q_cmd (JointState.velocity of /joint_command): the backward
     difference (q_cmd - q_prev) / period over one control step; arrays of steps work too."""
     return (q_cmd - q_prev) / period_s
+
+
+@kernel
+def clik_step(q: np.ndarray, x_c: np.ndarray, lengths: np.ndarray, limits: np.ndarray, kappa: float,
+              lambda_max: float, k1: float, period_s: float) -> np.ndarray:
+    """One CLIK step from q towards x_c: the new joint command (a new array).
+
+        q_k = clip(q + J# (x_c - fk(q)) + xi (I - J+ J) z k,  limits)
+
+    J# the DLS inverse J^T (G + lambda^2 I)^-1 with lambda^2 from sigma_min^2 of G (eq. 6-7);
+    the null-space term (eq. 8-11, as `yoshikawa_step`: z = grad w, k = k1 / (2 |P z|), zero
+    where the projected gradient vanishes) only if k1 > 0, with xi = period_s. (I - J+ J) z
+    is z - J^T G^-1 (J z) (eq. 4-5). limits: (n, 2) [lower, upper] (rad).
+    """
+    C, S = chain_sums(q, lengths)
+    a, b, d = gram(C, S)
+    lam_sq = variable_damping(math.sqrt(smallest_eigenvalue_2x2(a, b, d)), kappa, lambda_max)
+    y0, y1 = solve_2x2(a + lam_sq, b, d + lam_sq, x_c[0] - C[0], x_c[1] - S[0])
+    dq = C * y1 - S * y0
+    if k1 > 0.0:
+        z = manipulability_gradient_from(C, S, a, b, d)
+        jz0 = jz1 = 0.0
+        for i in range(z.size):
+            jz0 -= S[i] * z[i]
+            jz1 += C[i] * z[i]
+        y0, y1 = solve_2x2(a, b, d, jz0, jz1)
+        pz = z - (C * y1 - S * y0)
+        zpz = 0.0
+        for i in range(z.size):
+            zpz += z[i] * pz[i]
+        norm = math.sqrt(max(zpz, 0.0))
+        if norm >= 1e-12:
+            dq = dq + period_s * (pz * (k1 / (2.0 * norm)))
+    out = np.empty(q.size)
+    for i in range(q.size):
+        out[i] = min(max(q[i] + dq[i], limits[i, 0]), limits[i, 1])
+    return out
 
 
 @dataclass
@@ -128,63 +169,22 @@ class IkResolver:
     def q(self) -> np.ndarray:
         return self.state
 
-    def _dls(self, C, S, G, e0: float, e1: float) -> list[float]:
-        """J# e = J^T (G + lambda^2 I)^-1 e (eq. 6) with lambda^2 from sigma_min^2 of G (eq. 7).
-
-        C, S: the arm's chain sums (J[:, i] = (-S_i, C_i)); G = (a, b, d); e: task error (m).
-        """
-        a, b, d = G
-        lam_sq = variable_damping(math.sqrt(smallest_eigenvalue_2x2(a, b, d)), self.kappa, self.lambda_max)
-        y0, y1 = solve_2x2(a + lam_sq, b, d + lam_sq, e0, e1)
-        return [c * y1 - s * y0 for c, s in zip(C, S)]
-
-    def _yoshikawa(self, C, S, G) -> list[float]:
-        """(I - J+ J) z k of eq. 11 with z = grad w, as yoshikawa_step, by the closed forms.
-
-        (I - J+ J) z = z - J^T G^-1 (J z) (eq. 5, J+ = J^T G^-1 of eq. 4); zeros where the
-        projected gradient vanishes, as in yoshikawa_step.
-        """
+    def step(self, x_c) -> np.ndarray:
+        """One CLIK step towards the commanded position x_c (m); returns the new q command
+        (`clik_step`, with the null-space term for 'dls-sa')."""
         if not 0.0 <= self.k1 <= 1.0:
             raise ValueError(f"k1 must lie in [0, 1], got {self.k1}")
-        a, b, d = G
-        z = self.arm.manipulability_gradient_from(C, S, a, b, d)
-        jz0 = jz1 = 0.0
-        for c, s, zi in zip(C, S, z):
-            jz0 -= s * zi
-            jz1 += c * zi
-        y0, y1 = solve_2x2(a, b, d, jz0, jz1)
-        pz = [zi - (c * y1 - s * y0) for c, s, zi in zip(C, S, z)]
-        norm = math.sqrt(max(sum(map(mul, z, pz)), 0.0))
-        if norm < 1e-12:
-            return [0.0] * len(z)
-        gain = self.k1 / (2.0 * norm)
-        return [pzi * gain for pzi in pz]
-
-    def step(self, x_c) -> np.ndarray:
-        """One CLIK step towards the commanded position x_c (m); returns the new q command.
-
-        q_k = clip(q + J# (x_c - fk(q)) [+ xi (I - J+ J) z k]), every 2 x 2 in closed form.
-        """
-        q = floats(self.state)
-        x_c = floats(x_c)
-        C, S = self.arm.chain_sums(q)
-        G = self.arm.gram(C, S)
-        dq = self._dls(C, S, G, x_c[0] - C[0], x_c[1] - S[0])
-        if self.method == "dls-sa" and self.k1 > 0:
-            period_s = self.period_s
-            dq = [v + period_s * y for v, y in zip(dq, self._yoshikawa(C, S, G))]
-        self.state = np.array(self.arm.clip_floats([qi + v for qi, v in zip(q, dq)]))
+        k1 = self.k1 if self.method == "dls-sa" else 0.0
+        self.state = clik_step(self.state, np.asarray(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
+                               self.kappa, self.lambda_max, k1, self.period_s)
         return self.state
 
     def solve(self, x, q_seed, iterations: int = 200, tol: float = 1e-10) -> np.ndarray:
         """Static IK: iterate DLS (no null-space motion) from q_seed to fk(q) = x."""
-        q = floats(q_seed)
-        x0, x1 = floats(x)
+        q = np.asarray(q_seed, dtype=float)
+        x = np.asarray(x, dtype=float)
         for _ in range(iterations):
-            C, S = self.arm.chain_sums(q)
-            e0, e1 = x0 - C[0], x1 - S[0]
-            if math.hypot(e0, e1) < tol:
-                return np.array(q)
-            dq = self._dls(C, S, self.arm.gram(C, S), e0, e1)
-            q = self.arm.clip_floats([qi + v for qi, v in zip(q, dq)])
-        raise ValueError(f"IK did not converge to {[x0, x1]} from {list(q_seed)}")
+            if math.hypot(*(x - self.arm.fk(q))) < tol:
+                return q
+            q = clik_step(q, x, self.arm.lengths, self.arm.joint_limits, self.kappa, self.lambda_max, 0.0, 0.0)
+        raise ValueError(f"IK did not converge to {x.tolist()} from {list(q_seed)}")

@@ -6,7 +6,8 @@ phi_i = q_1 + ... + q_i. The task is the end-effector position (x, y), so a 3R a
 redundant degree of freedom.
 
 Every position-level quantity comes from the chain sums of `chain_sums` (one cos and one sin
-per link, plain floats: for n ~ 3 a float loop is cheaper than numpy's per-call overhead):
+per link; compiled, avic_control.jit, as are `gram` and the manipulability gradient, so the IK's
+step is compiled code end to end):
 
     C_i = sum_{j>=i} L_j cos phi_j,  S_i = sum_{j>=i} L_j sin phi_j,
     x = (C_1, S_1) (eq. 1),  J[:, i] = (-S_i, C_i) (eq. 2),  dJ[:, i]/dq_k = -(C, S)_{max(i,k)}.
@@ -16,20 +17,80 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from itertools import accumulate
-
 import numpy as np
+
+from avic_control.jit import kernel
 
 
 def tool_angle(q) -> float:
     """Orientation of the last link (and the wrist F/T sensor frame) in the plane, rad: the sum
     of the joint angles, in joint order (the batch and every node take this one)."""
-    return float(np.sum(q))
+    return sum(floats(q), 0.0)
 
 
 def floats(v) -> list[float]:
     """A short vector as a list of Python floats (numpy array, list or tuple)."""
     return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+@kernel
+def chain_sums(q: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C, S): C_i = sum_{j>=i} L_j cos phi_j, S_i = sum_{j>=i} L_j sin phi_j (m), phi = cumsum(q).
+
+    fk is (C[0], S[0]) and column i of J is (-S[i], C[i]) (module doc); the sums run from the
+    tip down.
+    """
+    n = lengths.size
+    C, S, phi = np.empty(n), np.empty(n), np.empty(n)
+    acc = 0.0
+    for i in range(n):
+        acc += q[i]
+        phi[i] = acc
+    c = s = 0.0
+    for i in range(n - 1, -1, -1):
+        c += lengths[i] * math.cos(phi[i])
+        s += lengths[i] * math.sin(phi[i])
+        C[i], S[i] = c, s
+    return C, S
+
+
+@kernel
+def gram(C: np.ndarray, S: np.ndarray) -> tuple[float, float, float]:
+    """G = J J^T = [[a, b], [b, d]] from the chain sums: (a, b, d), m^2."""
+    a = b = d = 0.0
+    for i in range(C.size):
+        a += S[i] * S[i]
+        b -= S[i] * C[i]
+        d += C[i] * C[i]
+    return a, b, d
+
+
+@kernel
+def manipulability_gradient_from(C: np.ndarray, S: np.ndarray, a: float, b: float, d: float) -> np.ndarray:
+    """dw/dq_k = w tr(G^-1 dJ_k J^T) from the chain sums and G = [[a, b], [b, d]].
+
+    dG/dq_k = dJ_k J^T + J dJ_k^T, so 1/2 tr(G^-1 dG_k) = tr(G^-1 M_k) with M_k = dJ_k J^T;
+    with J[:, i] = (-S_i, C_i), dJ_k[:, i] = -(C_m, S_m), m = max(i, k), and the explicit
+    G^-1 = [[d, -b], [-b, a]] / w^2: tr(G^-1 M_k) = (d M00 - b (M01 + M10) + a M11) / w^2.
+    Zeros at a singularity (w < 1e-12), where the gradient is undefined.
+    """
+    n = C.size
+    grad = np.zeros(n)
+    det = a * d - b * b
+    w = math.sqrt(max(det, 0.0))
+    if w < 1e-12:
+        return grad
+    for k in range(n):
+        # sum over i of (C_m, S_m) x (S_i, C_i), m = max(i, k): (C_k, S_k) for i < k, else (C_i, S_i).
+        m00 = m01 = m10 = m11 = 0.0
+        for i in range(n):
+            cm, sm = (C[k], S[k]) if i < k else (C[i], S[i])
+            m00 += cm * S[i]
+            m01 -= cm * C[i]
+            m10 += sm * S[i]
+            m11 -= sm * C[i]
+        grad[k] = w * ((d * m00 - b * (m01 + m10) + a * m11) / det)
+    return grad
 
 
 @dataclass(frozen=True)
@@ -70,36 +131,9 @@ class PlanarArm:
     def n(self) -> int:
         return self.lengths.size
 
-    @cached_property
-    def _lengths(self) -> list[float]:
-        return self.lengths.tolist()
-
-    def chain_sums(self, q) -> tuple[list[float], list[float]]:
-        """(C, S): C_i = sum_{j>=i} L_j cos phi_j, S_i = sum_{j>=i} L_j sin phi_j (floats, m).
-
-        phi = cumsum(q). fk is (C[0], S[0]) and column i of J is (-S[i], C[i]) (module doc).
-        The sums run from the tip down, as the reverse cumulative sums of `jacobian` did.
-        """
-        n = len(self._lengths)
-        C, S = [0.0] * n, [0.0] * n
-        c = s = 0.0
-        phi = list(accumulate(floats(q)))
-        for i in range(n - 1, -1, -1):
-            length, angle = self._lengths[i], phi[i]
-            c += length * math.cos(angle)
-            s += length * math.sin(angle)
-            C[i], S[i] = c, s
-        return C, S
-
-    @staticmethod
-    def gram(C, S) -> tuple[float, float, float]:
-        """G = J J^T = [[a, b], [b, d]] from the chain sums: (a, b, d), m^2."""
-        a = b = d = 0.0
-        for c, s in zip(C, S):
-            a += s * s
-            b -= s * c
-            d += c * c
-        return a, b, d
+    def chain_sums(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(C, S) of `chain_sums` for this arm's link lengths."""
+        return chain_sums(np.asarray(q, dtype=float), self.lengths)
 
     def link_points(self, q) -> np.ndarray:
         """(n+1, 2) positions of the base, every joint and the end effector (m)."""
@@ -115,7 +149,7 @@ class PlanarArm:
     def jacobian(self, q) -> np.ndarray:
         """Analytic 2 x n position Jacobian J = dx/dq (eq. 2): column i is (-S_i, C_i)."""
         C, S = self.chain_sums(q)
-        return np.array([[-s for s in S], C])
+        return np.array([-S, C])
 
     def jacobian_derivatives(self, q) -> np.ndarray:
         """(n, 2, n) array D with D[k] = dJ/dq_k, analytic.
@@ -137,7 +171,7 @@ class PlanarArm:
 
         Table 1 of the paper prints it in cm^2 (1 m^2 = 1e4 cm^2).
         """
-        a, b, d = self.gram(*self.chain_sums(q))
+        a, b, d = gram(*self.chain_sums(q))
         return math.sqrt(max(a * d - b * b, 0.0))
 
     def manipulability_gradient(self, q) -> np.ndarray:
@@ -150,38 +184,7 @@ class PlanarArm:
         1/2 w tr(G^-1 dG/dq_k). Undefined at a singularity (w = 0): returns zeros there.
         """
         C, S = self.chain_sums(q)
-        return np.array(self.manipulability_gradient_from(C, S, *self.gram(C, S)))
-
-    @staticmethod
-    def manipulability_gradient_from(C, S, a, b, d) -> list[float]:
-        """dw/dq_k = w tr(G^-1 dJ_k J^T) from the chain sums and G = [[a, b], [b, d]] (floats).
-
-        dG/dq_k = dJ_k J^T + J dJ_k^T, so 1/2 tr(G^-1 dG_k) = tr(G^-1 M_k) with M_k = dJ_k J^T;
-        with J[:, i] = (-S_i, C_i), dJ_k[:, i] = -(C_m, S_m), m = max(i, k), and the explicit
-        G^-1 = [[d, -b], [-b, a]] / w^2: tr(G^-1 M_k) = (d M00 - b (M01 + M10) + a M11) / w^2.
-        """
-        n = len(C)
-        det = a * d - b * b
-        w = math.sqrt(max(det, 0.0))
-        if w < 1e-12:
-            return [0.0] * n
-        grad = []
-        links = list(zip(C, S))
-        for k, (ck, sk) in enumerate(links):
-            # sum over i of (C_m, S_m) x (S_i, C_i), m = max(i, k): (C_k, S_k) for i < k, else (C_i, S_i).
-            m00 = m01 = m10 = m11 = 0.0
-            for ci, si in links[:k]:
-                m00 += ck * si
-                m01 -= ck * ci
-                m10 += sk * si
-                m11 -= sk * ci
-            for ci, si in links[k:]:
-                m00 += ci * si
-                m01 -= ci * ci
-                m10 += si * si
-                m11 -= si * ci
-            grad.append(w * ((d * m00 - b * (m01 + m10) + a * m11) / det))
-        return grad
+        return manipulability_gradient_from(C, S, *gram(C, S))
 
     def com_jacobians(self, q) -> np.ndarray:
         """(n, 2, n) linear Jacobians of each link's centre of mass (for the dynamics, eq. 12-13)."""
@@ -208,11 +211,7 @@ class PlanarArm:
         return [tuple(lim) for lim in self.joint_limits.tolist()]
 
     def clip_to_limits(self, q) -> np.ndarray:
-        return np.array(self.clip_floats(floats(q)))
-
-    def clip_floats(self, q: list[float]) -> list[float]:
-        """clip_to_limits on a list of floats."""
-        return [min(max(v, lo), hi) for v, (lo, hi) in zip(q, self._limits)]
+        return np.clip(np.asarray(q, dtype=float), self.joint_limits[:, 0], self.joint_limits[:, 1])
 
     def within_limits(self, q: list[float]) -> bool:
         return all(lo <= v <= hi for v, (lo, hi) in zip(q, self._limits))
@@ -223,7 +222,7 @@ class PlanarArm:
         the first two links reach it as a 2R arm (law of cosines); q3 = phi - q1 - q2, wrapped."""
         if self.n != 3:
             raise ValueError(f"the self-motion is parametrised by the tool angle for a 3R arm, got {self.n}R")
-        l1, l2, l3 = self._lengths
+        l1, l2, l3 = self.lengths.tolist()
         wx, wy = float(p[0]) - l3 * math.cos(tool_angle), float(p[1]) - l3 * math.sin(tool_angle)
         c2 = (wx * wx + wy * wy - l1 * l1 - l2 * l2) / (2 * l1 * l2)
         if abs(c2) > 1.0:

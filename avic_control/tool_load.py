@@ -38,3 +38,9 @@ class ToolLoad:
         wx, wy = self.mass_kg * self.gravity_m_s2[0], self.mass_kg * self.gravity_m_s2[1]
         fx, fy = c * wx + s * wy, -s * wx + c * wy          # R(phi)^T m g
         return [fx, fy, 0.0, 0.0, 0.0, self.com_m[0] * fy - self.com_m[1] * fx]
+
+
+def weight_at(tool: ToolLoad | None, tool_angle: float) -> tuple[float, ...]:
+    """ToolLoad.wrench(phi) as a 6-tuple (what the sensor's and the F/T chain's kernels take);
+    zeros without a tool."""
+    return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0) if tool is None else tuple(tool.wrench(tool_angle))

@@ -6,7 +6,7 @@ For each controller (AVIC and classical PBIC, side by side), with the scenario's
   then checks AVIC's gamma (stability.check_gamma) before its timed loop;
 - rt: the scenario's full duration through avic_sim.simulator.run, timed by run() around its
   control-step loop only (RunLog.wall_time_s); the RunLog assembly after the loop is not in it.
-The compiled kernels (avic_control/plant/jit.py) are loaded (or, on a fresh machine, compiled) once
+The compiled kernels (avic_control.jit.py) are loaded (or, on a fresh machine, compiled) once
 before anything is timed; that cost is printed as `jit`. Target (issue): rt >= 50x.
 
     .venv/bin/python bench/bench_sim.py [--scenario flat] [--ik dls] [--repeat 3]

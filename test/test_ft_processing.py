@@ -11,8 +11,9 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from avic_control.ft_processing import WrenchProcessor, butter_lowpass_sos, sos_steady_state
+from avic_control.ft_processing import WrenchProcessor, butter_lowpass_sos, filter_step, sos_steady_state
 from avic_control.plant.sensor import FtSensorModel
+from avic_control.tool_load import ToolLoad
 
 FS = 1000.0  # 1 ms control period
 DT = 1.0 / FS
@@ -132,10 +133,12 @@ def test_default_dropout_timeout_is_five_sample_periods():
 def test_dropout_on_non_finite_input_holds_the_output(bad):
     proc = processor()
     last = proc.process(0.0, wrench(12.0, -3.0), 0.0)
+    held = last.copy()
+    last[:] = 99.0  # the caller's array: the held output is not it
     state = proc.state.copy()
     out = proc.process(DT, bad, 0.0)
     assert proc.status.dropout
-    np.testing.assert_array_equal(out, last)
+    np.testing.assert_array_equal(out, held)
     np.testing.assert_array_equal(proc.state, state)
     proc.process(2 * DT, wrench(12.0, -3.0), 0.0)
     assert not proc.status.dropout
@@ -164,6 +167,74 @@ def test_cutoff_must_be_below_nyquist():
 def test_order_must_be_a_positive_integer(order):
     with pytest.raises(ValueError, match="order"):
         processor(order=order)
+
+
+def chain_reference(raw, bias, weight, phi, sos, state, restart):
+    """filter_step in numpy and scipy: (y, new state). Rotation as a matrix product, the filter
+    by scipy's sosfilt from the given state or, on a restart, from sosfilt_zi times the input."""
+    from scipy.signal import sosfilt, sosfilt_zi
+
+    c, s = math.cos(phi), math.sin(phi)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    w = np.asarray(raw) - bias - np.asarray(weight)
+    x = np.concatenate([R @ w[:3], R @ w[3:]])
+    zi = sosfilt_zi(sos)[:, :, None] * x if restart else np.reshape(state, (-1, 2, 6))
+    y, zf = sosfilt(sos, x[None, :], axis=0, zi=zi)
+    return y[0], zf.ravel()
+
+
+def assert_close_to(actual, reference, rel=1e-12):
+    """max |actual - reference| <= rel max |reference| (the error of a vector, not per entry)."""
+    error = np.max(np.abs(actual - reference))
+    assert error <= rel * np.max(np.abs(reference)), (error, actual, reference)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_filter_step_matches_its_reference_on_random_states(order):
+    """The kernel on 200 random samples, biases, tool weights, tool angles, designs (scipy's
+    butter, cutoff 0.01-0.45 fs) and filter states, half of them restarts, against
+    chain_reference."""
+    from scipy.signal import butter
+
+    rng = np.random.default_rng(order)
+    restarts = 0
+    for _ in range(200):
+        sos = butter(order, rng.uniform(0.01, 0.45) * FS, fs=FS, output="sos")
+        n = sos.shape[0]
+        raw = rng.normal(size=6) * [40.0, 40.0, 40.0, 4.0, 4.0, 4.0]
+        bias = rng.normal(size=6) * [2.0, 2.0, 2.0, 0.1, 0.1, 0.1]
+        weight = tuple((rng.normal(size=6) * [8.0, 8.0, 1.0, 0.1, 0.1, 0.5]).tolist())
+        phi = rng.uniform(-2 * math.pi, 2 * math.pi)
+        state = rng.normal(size=12 * n) * 30.0
+        restart = bool(rng.integers(2))
+        restarts += restart
+        z, y = state.copy(), np.empty(6)
+        filter_step(raw, bias, weight, phi, sos, sos_steady_state(sos), restart, z, y)
+        y_ref, z_ref = chain_reference(raw, bias, weight, phi, sos, state, restart)
+        assert_close_to(y, y_ref)
+        assert_close_to(z, z_ref)
+    assert 50 < restarts < 150
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_process_matches_the_reference_with_a_tool_a_bias_and_set_states(order):
+    """process() with gravity compensation, a tare and the state overwritten at random (as a
+    simulator does for a linearisation), sample by sample against chain_reference with the
+    tool's weight at each angle; the first sample restarts the filter."""
+    tool = ToolLoad(0.8, (0.01, 0.06), (0.0, -9.81))
+    proc = processor(130.0, order, tool=tool)
+    rng = np.random.default_rng(10 + order)
+    proc.tare(rng.normal(size=(5, 6)), rng.uniform(-3.0, 3.0, 5))
+    assert np.all(proc.bias != 0.0)
+    for k in range(200):
+        if k % 20 == 10:
+            proc.state = rng.normal(size=proc.state.size) * 10.0
+        state = proc.state.copy()
+        raw, phi = rng.normal(size=6) * 30.0, rng.uniform(-math.pi, math.pi)
+        out = proc.process(k * DT, raw, phi)
+        y_ref, z_ref = chain_reference(raw, proc.bias, tool.wrench(phi), phi, proc.sos, state, k == 0)
+        assert_close_to(out, y_ref)
+        assert_close_to(proc.state, z_ref)
 
 
 # (cutoff_hz, sample_rate_hz): the scenarios' 200 Hz at 1 kHz, low and high fractions of Nyquist,

@@ -101,3 +101,40 @@ def test_invalid_gains_are_refused():
         AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [0.1, 0.1], -0.001)
     with pytest.raises(ValueError, match="gamma"):
         AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [-0.1, 0.1], 0.002)
+
+
+def test_the_compiled_steps_equal_the_equations_in_vector_form_on_random_states():
+    """pbic_step and avic_step against eq. 20-21 and 32-35 written on numpy 2-vectors."""
+    rng = np.random.default_rng(3)
+    task = SurfaceTask.create([0.15, 0.15], [0.0075, -0.002], [0.6, -0.8], 20.0)
+    M, B, K, gamma, dt = np.array([1.0, 2.0]), np.array([260.0, 180.0]), np.array([40.0, 15.0]), np.array([0.05, 0.12]), 2e-3
+    pbic = ClassicalImpedance(task, M, B, K, k_e_nominal=8000.0, period_s=dt)
+    avic_ = AdaptiveImpedance(task, M, B, K, gamma, delta_x_e=0.002, contact_threshold=1.0, period_s=dt)
+    contacts = 0
+    for _ in range(300):
+        t, f_e, f_d = rng.uniform(0, 10), rng.normal(0, 2.0, 2) * rng.choice([0.1, 10.0]), rng.normal(0, 20.0, 2)
+        E, Ed = rng.normal(0, 1e-3, 2), rng.normal(0, 1e-2, 2)
+        pbic.state = np.concatenate([E, Ed])
+        x_c = pbic.step(t, f_e, f_d)
+        Ed = Ed + dt * (f_e - f_d - B * Ed - K * E) / M
+        E = E + dt * Ed
+        x_r = task.surface_point(t) + f_d / 8000.0
+        np.testing.assert_allclose(np.concatenate([x_c, pbic.state]), np.concatenate([x_r - E, E, Ed]), rtol=0, atol=1e-15)
+
+        e, ed, psi, prev = (rng.normal(0, s, 2) for s in (1e-3, 1e-2, 1e-2, 5.0))
+        avic_.state = np.concatenate([e, ed, psi, prev])
+        x_c = avic_.step(t, f_e, f_d)
+        contact = np.linalg.norm(f_e) >= 1.0
+        if contact:
+            psi = psi + gamma * prev / B
+            edd = (f_e - f_d - B * (ed + psi)) / M
+        else:
+            edd = (f_e - f_d - B * ed - K * e) / M
+        ed = ed + dt * edd
+        e = e + dt * ed
+        assert avic_.in_contact == contact
+        np.testing.assert_allclose(np.concatenate([x_c, avic_.state, avic_.force_error]),
+                                   np.concatenate([avic_.estimated_surface(t) - e, e, ed, psi, f_d - f_e, f_e - f_d]),
+                                   rtol=0, atol=1e-14)
+        contacts += contact
+    assert 50 < contacts < 250

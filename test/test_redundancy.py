@@ -79,3 +79,33 @@ def test_joint_limits_are_respected_and_bad_config_is_refused():
         IkResolver(arm, method="jacobian-transpose")
     with pytest.raises(ValueError):
         IkResolver(arm, k1=2.0)
+
+
+def reference_clik_step(arm, q, x_c, kappa, lambda_max, k1, period_s):
+    """The compiled step by the general matrix forms: SVD, solve, the projector formed."""
+    J = arm.jacobian(q)
+    lam_sq = variable_damping(np.linalg.svd(J, compute_uv=False).min(), kappa, lambda_max)
+    dq = dls_inverse(J, lam_sq) @ (x_c - arm.fk(q))
+    if k1 > 0:
+        dq = dq + period_s * yoshikawa_step(J, arm.manipulability_gradient(q), k1)
+    return arm.clip_to_limits(q + dq)
+
+
+@pytest.mark.parametrize("method", ["dls", "dls-sa"])
+def test_the_compiled_clik_step_equals_the_matrix_forms_on_random_states(method):
+    arm = PlanarArm.from_lengths([0.221, 0.156, 0.197], [0.25] * 3, joint_limits=[[-2.0, 2.0]] * 3)
+    ik = IkResolver(arm, method=method, kappa=0.05, lambda_max=0.03, k1=0.7, period_s=2e-3)
+    rng = np.random.default_rng(7)
+    damped = clipped = 0
+    for _ in range(500):
+        q = rng.uniform(-2.0, 2.0, 3)
+        if rng.random() < 0.5:                               # half of them near the stretched arm (singular)
+            q[1:] = rng.normal(0.0, 0.03, 2)
+        x_c = arm.fk(q) + rng.normal(0.0, 0.05, 2)
+        ik.reset(q)
+        got = ik.step(x_c)
+        want = reference_clik_step(arm, q, x_c, 0.05, 0.03, 0.7 if method == "dls-sa" else 0.0, 2e-3)
+        assert np.abs(got - want).max() < 1e-9, (q, x_c)      # the SVD's rounding near w = 0
+        damped += np.linalg.svd(arm.jacobian(q), compute_uv=False).min() < 0.05
+        clipped += bool(np.any(np.abs(got) == 2.0))
+    assert damped > 150 and clipped > 10       # both branches were exercised

@@ -4,11 +4,64 @@ import math
 import numpy as np
 import pytest
 
-from avic_control.plant.sensor import FtSensorModel
+from avic_control.plant.sensor import NOISE_BLOCK, FtSensorModel, sensor_sample
+from avic_control.tool_load import ToolLoad
 
 
 def noiseless(bias=np.zeros(6), rated=660.0):
     return FtSensorModel(0.0, bias, seed=1, rated_force_N=rated)
+
+
+def sample_reference(f_tool, phi, bias, weight, noise, rated):
+    """sensor_sample in numpy: bias + [R(phi)^T f_tool, 0 x 4] + weight + [noise (3,), 0 x 3],
+    the force channels clipped."""
+    c, s = math.cos(phi), math.sin(phi)
+    R = np.array([[c, -s], [s, c]])
+    raw = (bias + np.concatenate([R.T @ np.asarray(f_tool), np.zeros(4)]) + np.asarray(weight)
+           + np.concatenate([noise, np.zeros(3)]))
+    raw[:3] = np.clip(raw[:3], -rated, rated)
+    return raw
+
+
+def assert_close_to(actual, reference, rel=1e-12):
+    """max |actual - reference| <= rel max |reference|."""
+    error = np.max(np.abs(actual - reference))
+    assert error <= rel * np.max(np.abs(reference)), (error, actual, reference)
+
+
+def test_sensor_sample_matches_its_reference_on_random_inputs():
+    """The kernel on 200 random forces, tool angles, biases, planar tool weights (Fz = Tx = Ty =
+    0), noise blocks and rated ranges (each force channel clips in some)."""
+    rng = np.random.default_rng(0)
+    clipped = np.zeros(3, dtype=int)
+    for _ in range(200):
+        f_tool, phi = rng.normal(size=2) * 80.0, rng.uniform(-2 * math.pi, 2 * math.pi)
+        bias = rng.normal(size=6) * [2.0, 2.0, 2.0, 0.1, 0.1, 0.1]
+        fx, fy, tz = rng.normal(size=3) * [8.0, 8.0, 0.5]
+        weight = (fx, fy, 0.0, 0.0, 0.0, tz)
+        noise, i = rng.normal(size=30) * 20.0, 3 * int(rng.integers(10))
+        rated = rng.uniform(10.0, 200.0)
+        raw = np.empty(6)
+        sensor_sample(f_tool, phi, bias, weight, noise, i, rated, raw)
+        reference = sample_reference(f_tool, phi, bias, weight, noise[i:i + 3], rated)
+        assert_close_to(raw, reference)
+        clipped += np.abs(raw[:3]) == rated
+    assert np.all(clipped > 5) and np.all(clipped < 150), clipped
+
+
+def test_measure_draws_the_seed_stream_three_per_sample_in_order():
+    """measure() over 2.5 noise blocks with a tool, against sample_reference on
+    default_rng(seed).standard_normal((N, 3)) times the std: the same stream, sample by sample."""
+    tool = ToolLoad(0.8, (0.01, 0.06), (0.0, -9.81))
+    bias = np.array([1.0, -2.0, 0.5, 0.01, -0.02, 0.03])
+    sensor = FtSensorModel(0.3, bias, seed=5, rated_force_N=60.0, tool=tool)
+    n = 5 * NOISE_BLOCK // 2
+    noise = 0.3 * np.random.default_rng(5).standard_normal((n, 3))
+    rng = np.random.default_rng(1)
+    for k in range(n):
+        f_tool, phi = rng.normal(size=2) * 40.0, rng.uniform(-math.pi, math.pi)
+        reference = sample_reference(f_tool, phi, bias, tool.wrench(phi), noise[k], 60.0)
+        assert_close_to(sensor.measure(f_tool, phi), reference)
 
 
 def test_force_is_expressed_in_the_rotated_sensor_frame():

@@ -21,7 +21,7 @@ sum from link a to the tip,
     C qd = T^T (A o sin(phi_l - phi_m)) phid^2,  phid = T qd,
 
 b_g = gravity * sum_i m_i r_il. `accelerations` evaluates eq. 13 this way, compiled (see
-avic_control/plant/jit.py), with the link angles' cos/sin computed once and shared with the tool position
+avic_control.jit.py), with the link angles' cos/sin computed once and shared with the tool position
 the contact needs; the numpy methods below are the reference forms the tests check it against.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from avic_control.plant.jit import kernel
+from avic_control.jit import kernel
 from avic_control.robot_model import PlanarArm
 
 

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from avic_control.plant.jit import kernel
+from avic_control.jit import kernel
 
 # Feature parameters each profile takes (Surface keyword arguments besides origin_m, normal).
 FEATURE_KEYS = {

@@ -15,7 +15,7 @@ anyway. At h = 0.1 ms the fastest mechanical mode (servo or contact, a few hundr
 has h omega ~ 0.03.
 
 Cost: the substeps of one control period run in one compiled call, `integrate` (see
-avic_control/plant/jit.py), built from the models' own kernels (servo.pid_update, dynamics.link_angles
+avic_control.jit.py), built from the models' own kernels (servo.pid_update, dynamics.link_angles
 and .accelerations, environment.contact_force): for a 3R arm at 10 substeps, ~3 us of
 arithmetic per control period plus ~2 us for numba to type-check the call's arguments, against
 ~25 us per substep as numpy calls on 3-vectors (their per-call overhead, not the arithmetic,
@@ -31,7 +31,7 @@ import numpy as np
 
 from avic_control.plant.dynamics import ArmDynamics, accelerations, link_angles
 from avic_control.plant.environment import contact_force
-from avic_control.plant.jit import kernel
+from avic_control.jit import kernel
 from avic_control.plant.motor import DcMotor
 from avic_control.plant.servo import PidServo, pid_update
 from avic_control.robot_model import PlanarArm

@@ -4,7 +4,9 @@ The frame is attached to the last link, rotated by the tool angle phi = sum(q) a
 `base_link`. The planar contact gives an in-plane force only: raw = [R(phi)^T f_tool, 0, 0, 0, 0]
 + the tool's weight (avic_control.tool_load, robot.tool) + bias + noise, force channels
 saturated at +-rated_force_N. The paper names no sensor; this
-model feeds `avic_control.ft_processing.WrenchProcessor` exactly like a real one would.
+model feeds `avic_control.ft_processing.WrenchProcessor` exactly like a real one would. The
+arithmetic of a sample is the compiled kernel `sensor_sample` (avic_control.jit); the noise is
+drawn in FtSensorModel.measure.
 """
 from __future__ import annotations
 
@@ -12,9 +14,33 @@ import math
 
 import numpy as np
 
-from avic_control.tool_load import ToolLoad
+from avic_control.jit import kernel
+from avic_control.tool_load import ToolLoad, weight_at
 
 NOISE_BLOCK = 1024  # samples' worth of noise drawn per generator call (the same stream, fewer calls)
+
+
+@kernel
+def sensor_sample(f_tool, tool_angle, bias, weight, noise, i, rated_force_N, raw):
+    """One raw sample, written into raw (6,):
+
+        raw = clip(bias + [R(phi)^T f_tool, 0, 0, 0, 0] + weight + [noise[i:i + 3], 0, 0, 0])
+
+    R(phi)^T f_tool = (c fx + s fy, -s fx + c fy) for f_tool (2,) in base_link; weight: the
+    tool's weight at phi (ToolLoad.wrench, a 6-tuple), whose Fz, Tx, Ty are zero in the plane
+    and are not added; noise: the drawn block, already scaled by the noise std; clip: the force
+    channels to +-rated_force_N, max then min as np.clip. Summed in this order per channel.
+    """
+    c, s = math.cos(tool_angle), math.sin(tool_angle)
+    fx, fy = f_tool[0], f_tool[1]
+    hi = rated_force_N
+    lo = -hi
+    raw[0] = min(max((bias[0] + (c * fx + s * fy)) + weight[0] + noise[i], lo), hi)
+    raw[1] = min(max((bias[1] + (-s * fx + c * fy)) + weight[1] + noise[i + 1], lo), hi)
+    raw[2] = min(max(bias[2] + noise[i + 2], lo), hi)
+    raw[3] = bias[3]
+    raw[4] = bias[4]
+    raw[5] = bias[5] + weight[5]
 
 
 class FtSensorModel:
@@ -43,29 +69,18 @@ class FtSensorModel:
         self.rated_force_N = float(rated_force_N)
         self.tool = tool
         self._rng = np.random.default_rng(self.seed)
-        self._noise: list[float] = []  # the drawn block, used from _next on
+        self._noise = np.empty(0)  # the drawn block times noise_std_N, used from _next on
         self._next = 0
 
     def measure(self, f_tool, tool_angle: float) -> np.ndarray:
-        """One raw sample for the force on the tool f_tool (2,) (base frame) at tool angle phi.
-
-        raw = bias + [R(phi)^T f_tool, 0, 0, 0, 0] + tool weight + noise, force channels clipped
-        to the rated range; in floats (one numpy array is made, for the result).
-        """
-        c, s = math.cos(tool_angle), math.sin(tool_angle)
-        fx, fy = float(f_tool[0]), float(f_tool[1])
-        b0, b1, b2, b3, b4, b5 = self.bias.tolist()
+        """One raw sample (a new array) for the force on the tool f_tool (2,) (base frame) at
+        tool angle phi: `sensor_sample` on the next three draws of the noise stream."""
         i = self._next
-        if i == len(self._noise):
-            self._noise, i = self._rng.standard_normal(3 * NOISE_BLOCK).tolist(), 0
-        n0, n1, n2 = self._noise[i:i + 3]
+        if i == self._noise.size:
+            self._noise, i = self.noise_std_N * self._rng.standard_normal(3 * NOISE_BLOCK), 0
         self._next = i + 3
-        std, hi = self.noise_std_N, self.rated_force_N
-        lo = -hi
-        g0 = g1 = g5 = 0.0
-        if self.tool is not None:
-            g0, g1, _, _, _, g5 = self.tool.wrench(tool_angle)
-        # R(phi)^T f_tool on (Fx, Fy), the tool's weight, then the noise, then the clip (np.clip's max-then-min).
-        return np.array([min(max((b0 + (c * fx + s * fy)) + g0 + std * n0, lo), hi),
-                         min(max((b1 + (-s * fx + c * fy)) + g1 + std * n1, lo), hi),
-                         min(max(b2 + std * n2, lo), hi), b3, b4, b5 + g5])
+        weight = weight_at(self.tool, tool_angle)
+        raw = np.empty(6)
+        sensor_sample(np.asarray(f_tool, dtype=float), float(tool_angle), self.bias, weight, self._noise, i,
+                      self.rated_force_N, raw)
+        return raw

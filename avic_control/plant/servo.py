@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from avic_control.plant.jit import kernel
+from avic_control.jit import kernel
 
 
 @kernel
