@@ -201,7 +201,8 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
         assert len(stamps) - 1 >= 0.5 * len(after), (topic, len(stamps), len(after))
         c = msgs[0].channel
         decode = cdr_decoder(c.schema_name, c.schema)   # from what was advertised
-        for m, ns in zip(msgs, stamps):
+        for m in msgs:                                 # a resent step comes twice: each against its own stamp
+            ns = stamp_ns(m.payload)
             raw, message = rec[topic][ns]
             assert m.payload in raw, (topic, ns)       # the very bytes the recorder wrote for this stamp
             live = decode(m.payload)
