@@ -38,8 +38,10 @@ def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.
 
 @kernel
 def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_r0: float, x_r1: float,
-              M: np.ndarray, B: np.ndarray, K: np.ndarray, period_s: float):
-    """ClassicalImpedance's step (eq. 20-21): (new state [E, E'], x_c, f_e - f_d), new arrays.
+              M: np.ndarray, B: np.ndarray, K: np.ndarray, period_s: float, x_c: np.ndarray,
+              force_error: np.ndarray) -> None:
+    """ClassicalImpedance's step (eq. 20-21): state [E, E'] updated in place, x_c and
+    force_error = f_e - f_d written.
 
     Per axis: E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M, E'_k = E'_{k-1} + xi E''_k,
     E_k = E_{k-1} + xi E'_k, x_c = x_r - E; df = f_e - f_d, x_r the reference of eq. 26.
@@ -49,14 +51,17 @@ def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
     Ed0 = Ed0 + period_s * ((df0 - B[0] * Ed0 - K[0] * E0) / M[0])
     Ed1 = Ed1 + period_s * ((df1 - B[1] * Ed1 - K[1] * E1) / M[1])
     E0, E1 = E0 + period_s * Ed0, E1 + period_s * Ed1
-    return np.array([E0, E1, Ed0, Ed1]), np.array([x_r0 - E0, x_r1 - E1]), np.array([df0, df1])
+    state[0], state[1], state[2], state[3] = E0, E1, Ed0, Ed1
+    x_c[0], x_c[1] = x_r0 - E0, x_r1 - E1
+    force_error[0], force_error[1] = df0, df1
 
 
 @kernel
 def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_e0: float, x_e1: float,
               M: np.ndarray, B: np.ndarray, K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float,
-              period_s: float):
-    """AdaptiveImpedance's step (eq. 32-35): (new state, x_c, f_e - f_d, in contact), new arrays.
+              period_s: float, x_c: np.ndarray, force_error: np.ndarray) -> bool:
+    """AdaptiveImpedance's step (eq. 32-35): state updated in place, x_c and force_error =
+    f_e - f_d written; returns whether in contact.
 
     state = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)], df = f_e - f_d, x_e' the estimated
     surface point (eq. 31). Per axis, in contact (|f_e| >= contact_threshold):
@@ -76,8 +81,11 @@ def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
         edd0, edd1 = (df0 - b0 * ed0 - K_free[0] * e0) / m0, (df1 - b1 * ed1 - K_free[1] * e1) / m1
     ed0, ed1 = ed0 + period_s * edd0, ed1 + period_s * edd1
     e0, e1 = e0 + period_s * ed0, e1 + period_s * ed1
-    new = np.array([e0, e1, ed0, ed1, psi0, psi1, f_d0 - f_e0, f_d1 - f_e1])
-    return new, np.array([x_e0 - e0, x_e1 - e1]), np.array([df0, df1]), in_contact
+    state[0], state[1], state[2], state[3] = e0, e1, ed0, ed1
+    state[4], state[5], state[6], state[7] = psi0, psi1, f_d0 - f_e0, f_d1 - f_e1
+    x_c[0], x_c[1] = x_e0 - e0, x_e1 - e1
+    force_error[0], force_error[1] = df0, df1
+    return in_contact
 
 
 @dataclass
@@ -116,9 +124,9 @@ class ClassicalImpedance:
         """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`pbic_step`)."""
         fd0, fd1 = float(f_d[0]), float(f_d[1])
         x0, x1 = self.task.surface_point_xy(t)  # x_r = x_e + f_d / k_e_nominal (eq. 26)
-        self.state, x_c, self.force_error = pbic_step(
-            self.state, float(f_e[0]), float(f_e[1]), fd0, fd1, x0 + fd0 / self.k_e_nominal,
-            x1 + fd1 / self.k_e_nominal, self.M, self.B, self.K, self.period_s)
+        x_c, self.force_error = np.empty(2), np.empty(2)
+        pbic_step(self.state, float(f_e[0]), float(f_e[1]), fd0, fd1, x0 + fd0 / self.k_e_nominal,
+                  x1 + fd1 / self.k_e_nominal, self.M, self.B, self.K, self.period_s, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d) -> None:
@@ -184,10 +192,10 @@ class AdaptiveImpedance:
     def step(self, t: float, f_e, f_d) -> np.ndarray:
         """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`avic_step`)."""
         x0, x1 = self.task.surface_point_xy(t, self.delta_x_e)  # x_e' (eq. 31)
-        self.state, x_c, self.force_error, in_contact = avic_step(
-            self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), x0, x1,
-            self.M, self.B, self.K_free, self.gamma, self.contact_threshold, self.period_s)
-        self.in_contact = bool(in_contact)
+        x_c, self.force_error = np.empty(2), np.empty(2)
+        self.in_contact = avic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), x0, x1,
+                                    self.M, self.B, self.K_free, self.gamma, self.contact_threshold,
+                                    self.period_s, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d=None) -> None:

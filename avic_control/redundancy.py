@@ -102,8 +102,8 @@ def joint_rate(q_cmd, q_prev, period_s: float):
 
 @kernel
 def clik_step(q: np.ndarray, x_c: np.ndarray, lengths: np.ndarray, limits: np.ndarray, kappa: float,
-              lambda_max: float, k1: float, period_s: float) -> np.ndarray:
-    """One CLIK step from q towards x_c: the new joint command (a new array).
+              lambda_max: float, k1: float, period_s: float, out: np.ndarray) -> None:
+    """One CLIK step from q towards x_c: the new joint command, written into out (n,).
 
         q_k = clip(q + J# (x_c - fk(q)) + xi (I - J+ J) z k,  limits)
 
@@ -131,10 +131,8 @@ def clik_step(q: np.ndarray, x_c: np.ndarray, lengths: np.ndarray, limits: np.nd
         norm = math.sqrt(max(zpz, 0.0))
         if norm >= 1e-12:
             dq = dq + period_s * (pz * (k1 / (2.0 * norm)))
-    out = np.empty(q.size)
     for i in range(q.size):
         out[i] = min(max(q[i] + dq[i], limits[i, 0]), limits[i, 1])
-    return out
 
 
 @dataclass
@@ -175,9 +173,11 @@ class IkResolver:
         if not 0.0 <= self.k1 <= 1.0:
             raise ValueError(f"k1 must lie in [0, 1], got {self.k1}")
         k1 = self.k1 if self.method == "dls-sa" else 0.0
-        self.state = clik_step(self.state, np.asarray(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
-                               self.kappa, self.lambda_max, k1, self.period_s)
-        return self.state
+        q = np.empty(self.arm.n)          # a new array: a caller may keep the last command
+        clik_step(self.state, np.asarray(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
+                  self.kappa, self.lambda_max, k1, self.period_s, q)
+        self.state = q
+        return q
 
     def solve(self, x, q_seed, iterations: int = 200, tol: float = 1e-10) -> np.ndarray:
         """Static IK: iterate DLS (no null-space motion) from q_seed to fk(q) = x."""
@@ -186,5 +186,7 @@ class IkResolver:
         for _ in range(iterations):
             if math.hypot(*(x - self.arm.fk(q))) < tol:
                 return q
-            q = clik_step(q, x, self.arm.lengths, self.arm.joint_limits, self.kappa, self.lambda_max, 0.0, 0.0)
+            q_next = np.empty_like(q)
+            clik_step(q, x, self.arm.lengths, self.arm.joint_limits, self.kappa, self.lambda_max, 0.0, 0.0, q_next)
+            q = q_next
         raise ValueError(f"IK did not converge to {x.tolist()} from {list(q_seed)}")

@@ -55,6 +55,20 @@ def chain_sums(q: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 @kernel
+def tip(q: np.ndarray, lengths: np.ndarray) -> tuple[float, float]:
+    """The end-effector position (x, y) = (C_1, S_1) (eq. 1), m, as two floats."""
+    C, S = chain_sums(q, lengths)
+    return C[0], S[0]
+
+
+@kernel
+def manipulability_index(q: np.ndarray, lengths: np.ndarray) -> float:
+    """Yoshikawa's index w = sqrt(det(J J^T)) (sec. 2.2), m^2 for the position task."""
+    a, b, d = gram(*chain_sums(q, lengths))
+    return math.sqrt(max(a * d - b * b, 0.0))
+
+
+@kernel
 def gram(C: np.ndarray, S: np.ndarray) -> tuple[float, float, float]:
     """G = J J^T = [[a, b], [b, d]] from the chain sums: (a, b, d), m^2."""
     a = b = d = 0.0
@@ -143,8 +157,7 @@ class PlanarArm:
 
     def fk(self, q) -> np.ndarray:
         """End-effector position x = f(q) (eq. 1), m."""
-        C, S = self.chain_sums(q)
-        return np.array([C[0], S[0]])
+        return np.array(tip(np.asarray(q, dtype=float), self.lengths))
 
     def jacobian(self, q) -> np.ndarray:
         """Analytic 2 x n position Jacobian J = dx/dq (eq. 2): column i is (-S_i, C_i)."""
@@ -171,8 +184,7 @@ class PlanarArm:
 
         Table 1 of the paper prints it in cm^2 (1 m^2 = 1e4 cm^2).
         """
-        a, b, d = gram(*self.chain_sums(q))
-        return math.sqrt(max(a * d - b * b, 0.0))
+        return manipulability_index(np.asarray(q, dtype=float), self.lengths)
 
     def manipulability_gradient(self, q) -> np.ndarray:
         """Analytic gradient dw/dq (the vector z of eq. 11).

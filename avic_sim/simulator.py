@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sys
 import time
+from operator import attrgetter
 
 import numpy as np
 from tqdm import tqdm
@@ -47,6 +48,7 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
     sample = loop.step()
     cols = {name: np.empty((steps, *np.shape(value)), dtype=MODE_DTYPE if name == "mode" else float)
             for name, value in vars(sample).items()}
+    fields, columns = attrgetter(*cols), list(cols.values())
     # The bar appears only if the run lasts longer than a second (mininterval/delay).
     bar = tqdm(total=steps, unit="step", file=sys.stderr, delay=1.0, mininterval=0.5, leave=False,
                disable=(progress is False) or (progress is None and not sys.stderr.isatty()),
@@ -55,8 +57,8 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
         for k in range(steps):
             if k:
                 sample = loop.step()
-            for name, col in cols.items():
-                col[k] = getattr(sample, name)
+            for col, value in zip(columns, fields(sample)):
+                col[k] = value
             if k % 250 == 0:
                 bar.update(250 if k else 1)
     wall = time.perf_counter() - start

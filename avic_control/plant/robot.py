@@ -29,12 +29,12 @@ import copy
 
 import numpy as np
 
+from avic_control.jit import kernel
 from avic_control.plant.dynamics import ArmDynamics, accelerations, link_angles
 from avic_control.plant.environment import contact_force
-from avic_control.jit import kernel
 from avic_control.plant.motor import DcMotor
 from avic_control.plant.servo import PidServo, pid_update
-from avic_control.robot_model import PlanarArm
+from avic_control.robot_model import PlanarArm, tip
 
 SERVO_KEYS = ("kp", "ki", "kd", "derivative_filter_s", "anti_windup")
 
@@ -256,8 +256,7 @@ class Plant:
     def tool_force(self) -> np.ndarray:
         """True force ON the tool at the current state (N, base frame), a new array."""
         if self._use_contact:  # environment.Environment: its kernel, as in the substep loop
-            C, S = self.arm.chain_sums(self._q)
-            return np.array(contact_force(*self._contact, self.t, C[0], S[0]))
+            return np.array(contact_force(*self._contact, self.t, *tip(self._q, self.arm.lengths)))
         return np.array(self.environment.force_on_tool(self.t, self.arm.fk(self._q)), dtype=float)
 
     # --- integration --------------------------------------------------------------------
