@@ -1,7 +1,8 @@
 """From a scenario to the objects each node runs: one builder per piece of the loop.
 
 A node calls the builder of its piece at start, and ClosedLoop (loop.py) calls them all, so a
-lockstep ROS run and `avic sim` compute the same numbers. Stability of gamma is not checked
+lockstep ROS run and `avic sim` compute the same numbers. Each builder warms its piece's
+compiled kernels up (jit.warm_up), so no node stalls at its first message. Stability of gamma is not checked
 here: whoever runs a loop calls stability.check_gamma (the simulator, impedance_controller).
 """
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 
 from avic_control.ft_processing import WrenchProcessor
 from avic_control.impedance import AdaptiveImpedance, ClassicalImpedance
+from avic_control.jit import warm_up
 from avic_control.plant.robot import Plant
 from avic_control.plant.sensor import FtSensorModel
 from avic_control.redundancy import IkResolver
@@ -29,8 +31,10 @@ def build_task(scenario: Scenario) -> SurfaceTask:
 
 def build_ik(scenario: Scenario, method: str) -> IkResolver:
     ik = scenario.ik
-    return IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
-                      lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
+    resolver = IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
+                          lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
+    warm_up(resolver, "step", resolver.arm.fk(resolver.q))
+    return resolver
 
 
 def initial_configuration(scenario: Scenario) -> np.ndarray:
@@ -52,15 +56,20 @@ def build_tool_load(scenario: Scenario) -> ToolLoad:
 
 def build_sensor(scenario: Scenario) -> FtSensorModel:
     s = scenario.sensor
-    return FtSensorModel(noise_std_N=s["noise_std_N"], bias=s["bias"], seed=s["seed"],
-                         rated_force_N=s["rated_force_N"], tool=build_tool_load(scenario))
+    sensor = FtSensorModel(noise_std_N=s["noise_std_N"], bias=s["bias"], seed=s["seed"],
+                           rated_force_N=s["rated_force_N"], tool=build_tool_load(scenario))
+    warm_up(sensor, "measure", np.zeros(2), 0.0)
+    return sensor
 
 
 def build_processor(scenario: Scenario) -> WrenchProcessor:
     """The F/T chain; it removes the tool's weight (robot.tool) if sensor.gravity_compensation."""
     s = scenario.sensor
-    return WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.period_s, rated_force_N=s["rated_force_N"],
-                           tool=build_tool_load(scenario) if s["gravity_compensation"] else None)
+    processor = WrenchProcessor(cutoff_hz=s["cutoff_hz"], period_s=scenario.period_s,
+                                rated_force_N=s["rated_force_N"],
+                                tool=build_tool_load(scenario) if s["gravity_compensation"] else None)
+    warm_up(processor, "process", 0.0, np.zeros(6), 0.0)
+    return processor
 
 
 def build_controller(scenario: Scenario, kind: str):
@@ -69,9 +78,12 @@ def build_controller(scenario: Scenario, kind: str):
     period_s = scenario.period_s
     if kind == "classical":
         c = scenario.classical
-        return ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_s=period_s)
-    if kind == "avic":
+        controller = ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_s=period_s)
+    elif kind == "avic":
         a = scenario.avic
-        return AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], a["gamma"], a["delta_x_e_m"],
-                                 contact_threshold=scenario.force["contact_threshold_N"], period_s=period_s)
-    raise ValueError(f"unknown controller {kind!r}: use one of {', '.join(CONTROLLERS)}")
+        controller = AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], a["gamma"], a["delta_x_e_m"],
+                                       contact_threshold=scenario.force["contact_threshold_N"], period_s=period_s)
+    else:
+        raise ValueError(f"unknown controller {kind!r}: use one of {', '.join(CONTROLLERS)}")
+    warm_up(controller, "step", 0.0, (0.0, 0.0), task.desired_wrench())
+    return controller

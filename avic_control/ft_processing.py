@@ -211,7 +211,7 @@ class WrenchProcessor:
         The flags here, the arithmetic in `filter_step`. `state` is not written: it is replaced
         by a new array, and the result is a new array too.
         """
-        raw = np.asarray(raw_wrench, dtype=float)
+        raw = np.array(raw_wrench, dtype=float)   # own, writable: filter_step's one specialisation
         if raw.shape != (6,):
             raise ValueError(f"a raw wrench has 6 entries [Fx, Fy, Fz, Tx, Ty, Tz], got shape {raw.shape}")
         status = self.status

@@ -22,9 +22,18 @@ NUMBA_DISABLE_JIT=1 runs the same functions as plain Python (slow; for debugging
 """
 from __future__ import annotations
 
+import copy
+
 from numba import njit
 
 
 def kernel(func):
     """njit(cache=True, error_model="numpy") - see the module docstring."""
     return njit(cache=True, error_model="numpy")(func)
+
+
+def warm_up(piece, method: str, *args) -> None:
+    """piece.method(*args) on a deep copy of piece: its kernels are compiled (or loaded from the
+    cache) now, for the argument types of a real call, and not at the first message of a node
+    that must answer within a control period (~0.2 s with a warm cache, seconds without)."""
+    getattr(copy.deepcopy(piece), method)(*args)

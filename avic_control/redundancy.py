@@ -174,15 +174,15 @@ class IkResolver:
             raise ValueError(f"k1 must lie in [0, 1], got {self.k1}")
         k1 = self.k1 if self.method == "dls-sa" else 0.0
         q = np.empty(self.arm.n)          # a new array: a caller may keep the last command
-        clik_step(self.state, np.asarray(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
+        clik_step(self.state, np.array(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
                   self.kappa, self.lambda_max, k1, self.period_s, q)
         self.state = q
         return q
 
     def solve(self, x, q_seed, iterations: int = 200, tol: float = 1e-10) -> np.ndarray:
         """Static IK: iterate DLS (no null-space motion) from q_seed to fk(q) = x."""
-        q = np.asarray(q_seed, dtype=float)
-        x = np.asarray(x, dtype=float)
+        q = np.array(q_seed, dtype=float)   # own, writable copies: clik_step's one specialisation
+        x = np.array(x, dtype=float)
         for _ in range(iterations):
             if math.hypot(*(x - self.arm.fk(q))) < tol:
                 return q

@@ -56,7 +56,7 @@ class FtSensorModel:
     """
 
     def __init__(self, noise_std_N: float, bias, seed: int, rated_force_N: float, tool: ToolLoad | None = None):
-        bias = np.asarray(bias, dtype=float)
+        bias = np.array(bias, dtype=float)   # its own, writable: the kernel's one specialisation
         if bias.shape != (6,):
             raise ValueError(f"bias must have 6 entries [Fx, Fy, Fz, Tx, Ty, Tz], got {bias.size}")
         if not noise_std_N >= 0:
