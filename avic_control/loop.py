@@ -8,20 +8,40 @@ One control step k at t_k (docs/conventions.md), in the order of the ROS graph:
   plant_sim            holds q_cmd over [t_k, t_k+1)
 Every piece comes from its builder (build.py), the one each node calls at start, so a lockstep
 ROS run and `avic sim` compute the same numbers.
+
+Two ways through the same step: `ClosedLoop.step` calls the pieces one after the other, as the
+nodes do; `ClosedLoop.fill` (the batch simulator's) runs many steps in one compiled call,
+`run_steps`, which calls the pieces' own kernels in the same order with the same arguments. It
+takes only the force loop's normal path (a finite, fresh wrench under the force limit, nothing
+to rebase) and the compiled contact model; any other step, and the first, goes through `step`.
+test_loop checks that both give the same numbers bit for bit.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from operator import attrgetter
 
 import numpy as np
 
 from avic_control.build import (IK_METHODS, build_controller, build_ik, build_plant, build_processor,
                                 build_sensor)
-from avic_control.force_loop import ForceLoop
-from avic_control.redundancy import joint_rate
-from avic_control.robot_model import tool_angle
+from avic_control.force_loop import MODES, ForceLoop
+from avic_control.ft_processing import SATURATION_FRACTION, filter_step
+from avic_control.impedance import AdaptiveImpedance, avic_step, pbic_step
+from avic_control.jit import kernel
+from avic_control.plant.environment import contact_force
+from avic_control.plant.robot import integrate
+from avic_control.plant.sensor import sensor_sample
+from avic_control.redundancy import clik_step, joint_rate
+from avic_control.robot_model import tip, tool_angle
 from avic_control.scenario import Scenario
+from avic_control.tool_load import tool_weight
 from avic_control.topics import seconds
+
+DONE, NEEDS_STEP, PLANT_FAILED = 0, 1, 2
+"""run_steps' outcome: every step taken; step k needs ClosedLoop.step; the plant failed at k."""
+NO_WEIGHT = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -60,6 +80,7 @@ class ClosedLoop:
         self.force_loop = ForceLoop(self.controller)
         self.ik = build_ik(scenario, ik)
         self.ik.reset(self.plant.q)
+        self._plant_args = self.plant.compiled_args()
 
     @property
     def stamp_ns(self) -> int:
@@ -86,3 +107,161 @@ class ClosedLoop:
                         out.f_d, out.x_c, q_cmd, out.psi, out.mode)
         plant.step(q_cmd, qd_cmd)
         return sample
+
+    # --- many steps in one compiled call ----------------------------------------------------
+    def fill(self, cols: dict, start: int, stop: int) -> None:
+        """Steps start..stop-1 into rows start..stop-1 of `cols` (a preallocated column per Sample
+        field, the mode as its string): by run_steps while the steps take the normal path,
+        by step() for any that does not (module docstring). The loop owns its pieces: it hands
+        their states to run_steps and writes back what step() would have left in them."""
+        k = start
+        fields, columns = attrgetter(*cols), list(cols.values())
+        while k < stop:
+            if self._plant_args is not None and self.force_loop.x_c is not None:
+                k = self._run_compiled(cols, k, stop)
+            if k < stop:
+                for col, value in zip(columns, fields(self.step())):
+                    col[k] = value
+                k += 1
+
+    def _run_compiled(self, cols: dict, start: int, stop: int) -> int:
+        """run_steps from start to at most stop, each piece's state written back; where it stopped."""
+        plant, sensor, proc, loop, ctrl, ik = (self.plant, self.sensor, self.processor, self.force_loop,
+                                               self.controller, self.ik)
+        adaptive = isinstance(ctrl, AdaptiveImpedance)
+        task = ctrl.task
+        codes = np.empty(stop - start, dtype=np.int64)
+        force_error, q_ik, flags = np.empty(2), ik.state.copy(), np.zeros(2)
+        status = proc.status
+        last_t = math.inf if proc._last_t is None else proc._last_t     # None: no gap to measure
+        k, noise_next, outcome = run_steps(
+            start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
+            (sensor.bias, sensor._noise, sensor._next, sensor.rated_force_N,
+             NO_WEIGHT if sensor.tool is None else sensor.tool.parameters, sensor.tool is not None),
+            (proc.bias, proc.sos, proc._zi, proc.state, proc.rated_force_N,
+             NO_WEIGHT[:5] if proc.tool is None else proc.tool.parameters, proc.tool is not None,
+             proc._restart, last_t, proc.dropout_timeout_s),
+            (adaptive, ctrl.state, ctrl.M, ctrl.B, ctrl.K_free if adaptive else ctrl.K,
+             ctrl.gamma if adaptive else ctrl.M, ctrl.contact_threshold if adaptive else 1.0,
+             ctrl.delta_x_e if adaptive else ctrl.k_e_nominal, ctrl.period_s, task.start, task.velocity,
+             task.normal, loop.f_d, loop.force_limit_N, loop._paused),
+            (q_ik, ik.arm.lengths, ik.arm.joint_limits, ik.kappa, ik.lambda_max,
+             ik.k1 if ik.method == "dls-sa" else 0.0, ik.period_s),
+            self._plant_args,
+            (cols["t"], cols["q"], cols["qd"], cols["effort"], cols["f_tool_true"], cols["raw_wrench"],
+             cols["wrench"], cols["f_d"], cols["x_c"], cols["q_cmd"], cols["psi"], codes),
+            force_error, flags)
+        done = k - start
+        if done:
+            cols["mode"][start:k] = np.array(MODES)[codes[:done]]
+            sensor._next = noise_next
+            status.samples += done
+            status.dropout, status.saturated = False, bool(flags[0])
+            proc._last_t, proc._restart = float(cols["t"][k - 1]), False
+            proc._output = cols["wrench"][k - 1].copy()
+            loop.t, loop.mode, loop.x_c = float(cols["t"][k - 1]), MODES[codes[done - 1]], cols["x_c"][k - 1].copy()
+            ctrl.force_error = force_error
+            if adaptive:
+                ctrl.in_contact = codes[done - 1] == 0
+            ik.state = cols["q_cmd"][k - 1].copy()
+            plant.step_index += done
+        if outcome == PLANT_FAILED:
+            raise np.linalg.LinAlgError(f"mass matrix not positive definite at substep {int(flags[1]) - 1}")
+        return k
+
+
+@kernel
+def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, controller, ik, plant, cols,
+              force_error, flags):
+    """ClosedLoop.step for steps start..stop-1 (rows of cols; plant step step0 at start), the
+    pieces' kernels called in step()'s order with step()'s arguments. Stops before a step that
+    is not the normal path (NEEDS_STEP: a new noise block, a non-finite sample, a dropout, a
+    non-finite wrench, |f| above the force limit, a paused loop) or after a plant failure
+    (PLANT_FAILED, the substep + 1 in flags[1]); returns (the next row, the sensor's next noise
+    index, the outcome). The pieces' states are updated in place (the IK's in ik[0]); flags[0]
+    is the last sample's saturation flag, force_error the last step's f_e - f_d.
+    """
+    s_bias, noise, i_noise, s_rated, s_tool, s_has_tool = sensor
+    (p_bias, sos, zi, z, p_rated, p_tool, p_has_tool, restart, last_t, dropout_s) = processor
+    (adaptive, c_state, M, B, K, gamma, threshold, depth_or_k_e, c_period, start_xy, velocity, normal,
+     f_d, force_limit, paused) = controller
+    q_ik, lengths, limits, kappa, lambda_max, k1, ik_period = ik
+    (p_state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work, kt, arm_lengths,
+     plant_period) = plant
+    (t_col, q_col, qd_col, effort_col, f_true_col, raw_col, wrench_col, f_d_col, x_c_col, q_cmd_col,
+     psi_col, codes) = cols
+    n = q_ik.size
+    f_true, raw, y, z_next, qd_cmd = np.empty(2), np.empty(6), np.empty(6), np.empty(z.size), np.empty(n)
+    f_e = np.empty(2)
+    for k in range(start, stop):
+        step = step0 + k - start
+        t = (step * period_ns) / 1e9
+        q = p_state[:n]
+        phi = 0.0
+        for j in range(n):
+            phi += q[j]
+        # plant_sim: the true force at t_k, the raw sample (FtSensorModel.measure)
+        if i_noise == noise.size or paused:
+            return k, i_noise, NEEDS_STEP
+        px, py = tip(q, arm_lengths)
+        f_true[0], f_true[1] = contact_force(contact[0], contact[1], contact[2], contact[3],
+                                             step * plant_period, px, py)
+        weight = tool_weight(s_tool, phi) if s_has_tool else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        sensor_sample(f_true, phi, s_bias, weight, noise, i_noise, s_rated, raw)
+        # ft_sensor_driver (WrenchProcessor.process)
+        if not (np.all(np.isfinite(raw)) and math.isfinite(phi)) or t - last_t > dropout_s:
+            return k, i_noise, NEEDS_STEP
+        weight = tool_weight(p_tool, phi) if p_has_tool else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        if not restart:
+            z_next[:] = z
+        filter_step(raw, p_bias, weight, phi, sos, zi, restart, z_next, y)
+        # impedance_controller (ForceLoop.step, normal path)
+        fx, fy = y[0], y[1]
+        if not (math.isfinite(fx) and math.isfinite(fy)):
+            return k, i_noise, NEEDS_STEP
+        force = math.hypot(fx, fy)
+        if force > force_limit:
+            return k, i_noise, NEEDS_STEP
+        i_noise += 3
+        z[:] = z_next
+        restart = False
+        last_t = t
+        flags[0] = max(abs(raw[0]), abs(raw[1]), abs(raw[2])) >= SATURATION_FRACTION * p_rated
+        t_col[k] = t
+        q_col[k] = q
+        qd_col[k] = p_state[n:2 * n]
+        for j in range(n):
+            effort_col[k, j] = kt * p_state[2 * n + j]
+        f_true_col[k] = f_true
+        raw_col[k] = raw
+        wrench_col[k] = y
+        f_d_col[k] = f_d
+        x_c = x_c_col[k]
+        if adaptive:
+            x0 = start_xy[0] + velocity[0] * t + depth_or_k_e * normal[0]   # x_e' (eq. 31)
+            x1 = start_xy[1] + velocity[1] * t + depth_or_k_e * normal[1]
+            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], x0, x1, M, B, K, gamma, threshold,
+                                    c_period, x_c, f_e)
+            psi_col[k, 0], psi_col[k, 1] = c_state[4], c_state[5]
+        else:
+            x0 = start_xy[0] + velocity[0] * t + 0.0 * normal[0]
+            x1 = start_xy[1] + velocity[1] * t + 0.0 * normal[1]
+            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], x0 + f_d[0] / depth_or_k_e, x1 + f_d[1] / depth_or_k_e,
+                      M, B, K, c_period, x_c, f_e)
+            contact_now = force >= 1.0
+            psi_col[k, 0], psi_col[k, 1] = 0.0, 0.0
+        codes[k - start] = 0 if contact_now else 1
+        force_error[0], force_error[1] = f_e[0], f_e[1]
+        # ik_resolver
+        q_cmd = q_cmd_col[k]
+        clik_step(q_ik, x_c, lengths, limits, kappa, lambda_max, k1, ik_period, q_cmd)
+        for j in range(n):
+            qd_cmd[j] = (q_cmd[j] - q_ik[j]) / period_s
+        q_ik[:] = q_cmd
+        # plant_sim: hold q_cmd over [t_k, t_k+1)
+        failed = integrate(p_state, voltage, q_cmd, qd_cmd, step * plant_period, h, 0, substeps, servo, elec,
+                           dynamics, extra, contact, True, (0.0, 0.0), work)
+        if failed:
+            flags[1] = failed
+            return k + 1, i_noise, PLANT_FAILED
+    return stop, i_noise, DONE

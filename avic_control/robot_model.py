@@ -69,6 +69,24 @@ def manipulability_index(q: np.ndarray, lengths: np.ndarray) -> float:
 
 
 @kernel
+def tips(Q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """`tip` of every row of Q (N, n): (N, 2), m."""
+    out = np.empty((Q.shape[0], 2))
+    for k in range(Q.shape[0]):
+        out[k, 0], out[k, 1] = tip(Q[k], lengths)
+    return out
+
+
+@kernel
+def manipulability_indices(Q: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """`manipulability_index` of every row of Q (N, n): (N,), m^2."""
+    out = np.empty(Q.shape[0])
+    for k in range(Q.shape[0]):
+        out[k] = manipulability_index(Q[k], lengths)
+    return out
+
+
+@kernel
 def gram(C: np.ndarray, S: np.ndarray) -> tuple[float, float, float]:
     """G = J J^T = [[a, b], [b, d]] from the chain sums: (a, b, d), m^2."""
     a = b = d = 0.0

@@ -237,8 +237,10 @@ def _scenario_path(name_or_path) -> Path:
 
 
 def _read_yaml(path: Path) -> dict:
+    """The file's mapping; parsed by libyaml where PyYAML has it (~10x faster: a sweep loads
+    one scenario per point), by the pure-Python parser otherwise (the same safe subset)."""
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     except yaml.YAMLError as exc:
         raise ScenarioError(f"{path}: invalid YAML: {exc}") from exc
     if not isinstance(data, dict):

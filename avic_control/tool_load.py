@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+
+from avic_control.jit import kernel
 
 
 @dataclass(frozen=True)
@@ -32,15 +35,29 @@ class ToolLoad:
         if self.mass_kg < 0:
             raise ValueError(f"tool mass must be >= 0 kg, got {self.mass_kg}")
 
+    @cached_property
+    def parameters(self) -> tuple[float, float, float, float, float]:
+        """(m, c_x, c_y, g_x, g_y): tool_weight's arguments."""
+        return (float(self.mass_kg), float(self.com_m[0]), float(self.com_m[1]),
+                float(self.gravity_m_s2[0]), float(self.gravity_m_s2[1]))
+
     def wrench(self, tool_angle: float) -> list[float]:
         """[Fx, Fy, Fz, Tx, Ty, Tz] (N, N m) of the tool's weight in ft_sensor at tool angle phi."""
-        c, s = math.cos(tool_angle), math.sin(tool_angle)
-        wx, wy = self.mass_kg * self.gravity_m_s2[0], self.mass_kg * self.gravity_m_s2[1]
-        fx, fy = c * wx + s * wy, -s * wx + c * wy          # R(phi)^T m g
-        return [fx, fy, 0.0, 0.0, 0.0, self.com_m[0] * fy - self.com_m[1] * fx]
+        return list(tool_weight(self.parameters, float(tool_angle)))
+
+
+@kernel
+def tool_weight(tool: tuple[float, float, float, float, float], tool_angle: float) -> tuple[float, ...]:
+    """The module's wrench for tool = (m, c_x, c_y, g_x, g_y) at tool angle phi, a 6-tuple:
+    F = R(phi)^T m g, T_z = c_x F_y - c_y F_x."""
+    mass, com_x, com_y, g_x, g_y = tool
+    c, s = math.cos(tool_angle), math.sin(tool_angle)
+    wx, wy = mass * g_x, mass * g_y
+    fx, fy = c * wx + s * wy, -s * wx + c * wy          # R(phi)^T m g
+    return fx, fy, 0.0, 0.0, 0.0, com_x * fy - com_y * fx
 
 
 def weight_at(tool: ToolLoad | None, tool_angle: float) -> tuple[float, ...]:
     """ToolLoad.wrench(phi) as a 6-tuple (what the sensor's and the F/T chain's kernels take);
     zeros without a tool."""
-    return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0) if tool is None else tuple(tool.wrench(tool_angle))
+    return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0) if tool is None else tool_weight(tool.parameters, float(tool_angle))

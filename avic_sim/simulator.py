@@ -3,19 +3,20 @@ from __future__ import annotations
 
 import sys
 import time
-from operator import attrgetter
 
 import numpy as np
 from tqdm import tqdm
 
 from avic_control.force_loop import MODES
 from avic_control.loop import ClosedLoop
+from avic_control.robot_model import manipulability_indices, tips
 from avic_control.scenario import Scenario, build_arm
 from avic_control.stability import check_gamma
 from avic_sim.metrics import MetricsContext, compute_metrics
 from avic_sim.run_log import RunLog
 
 MODE_DTYPE = f"<U{max(map(len, MODES))}"
+PROGRESS_STEPS = 2500  # steps between two updates of the progress bar
 
 
 def metrics_context(scenario: Scenario) -> MetricsContext:
@@ -48,24 +49,21 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
     sample = loop.step()
     cols = {name: np.empty((steps, *np.shape(value)), dtype=MODE_DTYPE if name == "mode" else float)
             for name, value in vars(sample).items()}
-    fields, columns = attrgetter(*cols), list(cols.values())
+    for name, col in cols.items():
+        col[0] = getattr(sample, name)
     # The bar appears only if the run lasts longer than a second (mininterval/delay).
     bar = tqdm(total=steps, unit="step", file=sys.stderr, delay=1.0, mininterval=0.5, leave=False,
                disable=(progress is False) or (progress is None and not sys.stderr.isatty()),
                desc=f"{scenario.name}/{controller}/{ik}")
     with bar:
-        for k in range(steps):
-            if k:
-                sample = loop.step()
-            for col, value in zip(columns, fields(sample)):
-                col[k] = value
-            if k % 250 == 0:
-                bar.update(250 if k else 1)
+        bar.update(1)
+        for k in range(1, steps, PROGRESS_STEPS):   # ClosedLoop.fill: compiled, the same numbers as step()
+            stop = min(k + PROGRESS_STEPS, steps)
+            loop.fill(cols, k, stop)
+            bar.update(stop - k)
     wall = time.perf_counter() - start
-    x, w, k_e = np.empty((steps, 2)), np.empty(steps), np.empty(steps)
-    for k, (qk, tk) in enumerate(zip(cols["q"], cols["t"])):
-        x[k], w[k], k_e[k] = arm.fk(qk), arm.manipulability(qk), env.schedule(tk)
-    return RunLog(scenario=scenario, controller=controller, ik=ik, x=x, manipulability=w, k_e=k_e,
+    return RunLog(scenario=scenario, controller=controller, ik=ik, x=tips(cols["q"], arm.lengths),
+                  manipulability=manipulability_indices(cols["q"], arm.lengths), k_e=env.schedule.over(cols["t"]),
                   wall_time_s=wall, **cols)
 
 

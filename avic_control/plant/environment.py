@@ -43,6 +43,15 @@ def stiffness_at(times, k_e, ramps, t):
 
 
 @kernel
+def stiffness_over(times, k_e, ramps, t):
+    """stiffness_at for every entry of the array t."""
+    out = np.empty(t.size)
+    for k in range(t.size):
+        out[k] = stiffness_at(times, k_e, ramps, t[k])
+    return out
+
+
+@kernel
 def penetration(geometry, px, py):
     """d = (p - origin) . n - offset(s), s = (p - origin) . t, t = (-n_y, n_x) (m; > 0 inside)."""
     g = geometry
@@ -105,6 +114,10 @@ class StiffnessSchedule:
 
     def __call__(self, t: float) -> float:
         return float(stiffness_at(*self.arrays, float(t)))
+
+    def over(self, t) -> np.ndarray:
+        """k_e at each time of the array t (s)."""
+        return stiffness_over(*self.arrays, np.asarray(t, dtype=float))
 
     def __repr__(self) -> str:
         return (f"StiffnessSchedule(times_s={list(self.times_s)}, k_e={list(self.k_e)}, "

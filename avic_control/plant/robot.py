@@ -215,6 +215,15 @@ class Plant:
         twin.step(twin.q, np.zeros(self.n))
         _ = twin.tool_force
 
+    def compiled_args(self) -> tuple | None:
+        """What loop.run_steps takes of the plant, None if the environment is not the compiled
+        contact model: (state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work,
+        k_t, link lengths, period_s), integrate's arguments and the effort's k_t."""
+        if not self._use_contact:
+            return None
+        return (self._state, self.servo.voltage, self.h, self.substeps, *self._kernel_args, self._work,
+                self._kt, self.arm.lengths, self.period_s)
+
     def reset(self, q0, step_index: int = 0) -> None:
         """At rest at q0, currents and PID integrators pre-loaded to hold the static load.
 
