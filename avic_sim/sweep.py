@@ -5,8 +5,9 @@ the scenario with the point's values as overrides; its row holds the axis values
 (metrics.json's keys, flattened: `force.overshoot_N.0`, ...), whether stability.check_gamma
 finds its gamma stable (AVIC; an unstable point is run all the same, since the map is the
 point, unless --only-stable refuses the grid) and its status. The table is DIR/sweep.parquet
-(pyarrow) and DIR/sweep.csv, rewritten (to a temporary file, then renamed) after every point,
-so an interrupted sweep resumes: points already in the table are skipped. The sweep itself
+(pyarrow) and DIR/sweep.csv, rewritten (to a temporary file, then renamed) at most once a
+second while the sweep runs and at its end or interruption, so an interrupted sweep resumes:
+points already in the table are skipped. The sweep itself
 (scenario, controller, IK, --set, axes) is in the Parquet metadata; resuming another sweep
 into the same DIR is refused.
 
@@ -180,6 +181,11 @@ def read_table(out: Path, sweep: Sweep) -> list[dict]:
     return table.to_pylist()
 
 
+WRITE_EVERY_S = 1.0
+"""The table is rewritten at most this often while a sweep runs (a 1,000-row table takes ~20 ms),
+and at its end or interruption."""
+
+
 def write_table(out: Path, rows: list[dict], sweep: Sweep) -> None:
     """out/sweep.parquet and out/sweep.csv, each written to a temporary file and renamed."""
     table = pa.Table.from_pylist(sorted(rows, key=lambda r: r["point"]))
@@ -215,12 +221,20 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
         with client:
             futures = [client.submit(run_point, sweep.scenario, sweep.sets or {}, p, sweep.controller, sweep.ik,
                                      pure=False) for p in todo]
-            with tqdm(total=len(points), initial=len(points) - len(todo), unit="point", desc="sweep",
-                      disable=(progress is False) or None) as bar:
-                for future in as_completed(futures):
-                    rows.append(future.result())
+            written = len(rows)
+            try:
+                with tqdm(total=len(points), initial=len(points) - len(todo), unit="point", desc="sweep",
+                          disable=(progress is False) or None) as bar:
+                    last = time.monotonic()
+                    for future in as_completed(futures):
+                        rows.append(future.result())
+                        bar.update(1)
+                        if time.monotonic() - last >= WRITE_EVERY_S:
+                            write_table(out, rows, sweep)
+                            written, last = len(rows), time.monotonic()
+            finally:   # at the end, and on an interrupt: what was run is kept
+                if len(rows) > written:
                     write_table(out, rows, sweep)
-                    bar.update(1)
     finally:
         if cluster is not None:
             cluster.close()
