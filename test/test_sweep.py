@@ -77,6 +77,30 @@ def test_a_second_run_resumes_and_another_sweep_is_refused(local, tmp_path):
         execute(sweep, tmp_path / "strict", only_stable=True, progress=False)
 
 
+
+def test_an_interrupted_sweep_keeps_the_points_it_ran(tmp_path, monkeypatch):
+    """Ctrl-C after two of three points (within WRITE_EVERY_S of the start, so no timed write
+    came): the two are in the table, and the rerun runs only the third."""
+    import avic_sim.sweep as sweep_module
+
+    real = sweep_module.as_completed
+
+    def interrupted(futures):
+        for n, future in enumerate(real(futures)):
+            if n == 2:
+                raise KeyboardInterrupt
+            yield future
+
+    sweep = Sweep("flat", (parse_axis("gamma=0.05,0.06,0.07"),), sets={"duration_s": 0.2})
+    monkeypatch.setattr(sweep_module, "WRITE_EVERY_S", 1e9)
+    monkeypatch.setattr(sweep_module, "as_completed", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        execute(sweep, tmp_path, workers=1, progress=False)
+    assert len(_rows(tmp_path / "sweep.parquet")) == 2
+    monkeypatch.setattr(sweep_module, "as_completed", real)
+    rows = execute(sweep, tmp_path, workers=1, progress=False)
+    assert len(rows) == 3 and len(_rows(tmp_path / "sweep.parquet")) == 3
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
