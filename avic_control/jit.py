@@ -8,7 +8,8 @@ robot_model's chain sums, Gram matrix and manipulability gradient). As numpy cal
 3-vectors, each piece costs several times its arithmetic in per-call overhead. The classes
 around them (validation, state, flags, dropout and hold logic) stay plain Python, and the same
 kernels serve the batch simulator, the ROS nodes and the tests (one code path: a lockstep run
-equals the batch). A kernel's docstring holds its equations; the tests check each kernel
+equals the batch). The batch runs many steps in one call, loop.run_steps, which calls these
+same kernels in the nodes' order (test_loop: bit for bit equal to stepping the pieces). A kernel's docstring holds its equations; the tests check each kernel
 against a reference written the plain way (numpy matrix forms, scipy's sosfilt).
 
 Options, each on purpose:

@@ -6,8 +6,8 @@ For each controller (AVIC and classical PBIC, side by side), with the scenario's
   then checks AVIC's gamma (stability.check_gamma) before its timed loop;
 - rt: the scenario's full duration through avic_sim.simulator.run, timed by run() around its
   control-step loop only (RunLog.wall_time_s); the RunLog assembly after the loop is not in it.
-The compiled kernels (avic_control.jit.py) are loaded (or, on a fresh machine, compiled) once
-before anything is timed; that cost is printed as `jit`. Target (issue): rt >= 50x.
+The compiled kernels (avic_control/jit.py, loop.run_steps) are loaded (or, on a fresh machine,
+compiled) once before anything is timed; that cost is printed as `jit`. Target (issue): rt >= 50x.
 
     .venv/bin/python bench/bench_sim.py [--scenario flat] [--ik dls] [--repeat 3]
 
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     scenario = load_scenario(args.scenario)
     start = time.perf_counter()
-    ClosedLoop(scenario, "classical", args.ik).step()  # load/compile the kernels once
+    run(scenario, "classical", args.ik, duration=0.01, progress=False)  # load/compile the kernels once
     jit = time.perf_counter() - start
     parts = []
     for controller in ("avic", "classical"):
