@@ -40,13 +40,17 @@ class BusLog:
             return sum(1 for t, i, _ in self.frames if i == can_id and t >= since)
 
     def states(self, node_id: int, since: float) -> list[str]:
-        """The CiA 402 state of each TPDO1 of the drive since `since`, repeats collapsed."""
+        """The drive's CiA 402 state in force at `since` (its last TPDO1 before), then that of
+        each TPDO1 after, repeats collapsed. A drive at rest sends TPDO1 (transmission type 255)
+        only when a mapped value changes, so the state at `since` may have come long before."""
         out = []
         with self._lock:
             for t, i, data in self.frames:
-                if i == 0x180 + node_id and t >= since and len(data) >= 2:
+                if i == 0x180 + node_id and len(data) >= 2:
                     state = decode_state(struct.unpack_from("<H", data)[0])
-                    if not out or out[-1] != state:
+                    if t < since:
+                        out[:] = [state]
+                    elif not out or out[-1] != state:
                         out.append(state)
         return out
 
