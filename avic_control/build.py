@@ -15,6 +15,7 @@ from avic_control.jit import warm_up
 from avic_control.plant.robot import Plant
 from avic_control.plant.sensor import FtSensorModel
 from avic_control.redundancy import IkResolver
+from avic_control.robot_model import tool_angle
 from avic_control.scenario import Scenario, build_arm, build_environment
 from avic_control.tool_load import ToolLoad
 from avic_control.trajectory import SurfaceTask
@@ -59,6 +60,7 @@ def build_sensor(scenario: Scenario) -> FtSensorModel:
     sensor = FtSensorModel(noise_std_N=s["noise_std_N"], bias=s["bias"], seed=s["seed"],
                            rated_force_N=s["rated_force_N"], tool=build_tool_load(scenario))
     warm_up(sensor, "measure", np.zeros(2), 0.0)
+    tool_angle(np.zeros(1))   # its kernel too: plant_sim takes the tool angle of every step
     return sensor
 
 
@@ -69,6 +71,7 @@ def build_processor(scenario: Scenario) -> WrenchProcessor:
                                 rated_force_N=s["rated_force_N"],
                                 tool=build_tool_load(scenario) if s["gravity_compensation"] else None)
     warm_up(processor, "process", 0.0, np.zeros(6), 0.0)
+    tool_angle(np.zeros(1))   # its kernel too: ft_sensor_driver takes that of every joint state
     return processor
 
 

@@ -92,6 +92,17 @@ def sos_steady_state(sos: np.ndarray) -> np.ndarray:
 
 
 @kernel
+def sample_check(raw, tool_angle, rated_force_N):
+    """(finite, saturated) of a raw sample: every entry and phi finite; |F_x|, |F_y| or |F_z| at
+    or above SATURATION_FRACTION of the rated range."""
+    finite = math.isfinite(tool_angle)
+    for v in raw:
+        finite = finite and math.isfinite(v)
+    saturated = max(abs(raw[0]), abs(raw[1]), abs(raw[2])) >= SATURATION_FRACTION * rated_force_N
+    return finite, saturated
+
+
+@kernel
 def filter_step(raw, bias, weight, tool_angle, sos, zi, restart, z, y):
     """One sample through the chain on all six channels: y (6,) and the state z are written.
 
@@ -216,14 +227,14 @@ class WrenchProcessor:
             raise ValueError(f"a raw wrench has 6 entries [Fx, Fy, Fz, Tx, Ty, Tz], got shape {raw.shape}")
         status = self.status
         status.samples += 1
-        r = raw.tolist()
-        if not (all(map(math.isfinite, r)) and math.isfinite(tool_angle)):
+        finite, saturated = sample_check(raw, float(tool_angle), self.rated_force_N)
+        if not finite:
             status.dropout, status.saturated = True, False
             return self._output.copy()
         gap = self._last_t is not None and t - self._last_t > self.dropout_timeout_s
         status.dropout = bool(gap)
         self._last_t = t
-        status.saturated = max(abs(r[0]), abs(r[1]), abs(r[2])) >= SATURATION_FRACTION * self.rated_force_N
+        status.saturated = saturated
         restart = self._restart or status.dropout
         if restart:
             z = np.empty(self._zi.size * 6)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avic_control.jit import kernel
-from avic_control.trajectory import SurfaceTask
+from avic_control.trajectory import SurfaceTask, surface_point_at
 
 
 def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.ndarray:
@@ -37,15 +37,18 @@ def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.
 
 
 @kernel
-def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_r0: float, x_r1: float,
-              M: np.ndarray, B: np.ndarray, K: np.ndarray, period_s: float, x_c: np.ndarray,
-              force_error: np.ndarray) -> None:
-    """ClassicalImpedance's step (eq. 20-21): state [E, E'] updated in place, x_c and
+def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, start: np.ndarray,
+              velocity: np.ndarray, normal: np.ndarray, t: float, k_e_nominal: float, M: np.ndarray,
+              B: np.ndarray, K: np.ndarray, period_s: float, x_c: np.ndarray, force_error: np.ndarray) -> None:
+    """ClassicalImpedance's step (eq. 20-21) at t: state [E, E'] updated in place, x_c and
     force_error = f_e - f_d written.
 
     Per axis: E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M, E'_k = E'_{k-1} + xi E''_k,
-    E_k = E_{k-1} + xi E'_k, x_c = x_r - E; df = f_e - f_d, x_r the reference of eq. 26.
+    E_k = E_{k-1} + xi E'_k, x_c = x_r - E; df = f_e - f_d, x_r = x_e(t) + f_d / k_e_nominal
+    (eq. 26) on the task's path (start, velocity, normal).
     """
+    x_e0, x_e1 = surface_point_at(start, velocity, normal, t, 0.0)
+    x_r0, x_r1 = x_e0 + f_d0 / k_e_nominal, x_e1 + f_d1 / k_e_nominal
     E0, E1, Ed0, Ed1 = state[0], state[1], state[2], state[3]
     df0, df1 = f_e0 - f_d0, f_e1 - f_d1
     Ed0 = Ed0 + period_s * ((df0 - B[0] * Ed0 - K[0] * E0) / M[0])
@@ -57,18 +60,21 @@ def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
 
 
 @kernel
-def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, x_e0: float, x_e1: float,
-              M: np.ndarray, B: np.ndarray, K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float,
-              period_s: float, x_c: np.ndarray, force_error: np.ndarray) -> bool:
-    """AdaptiveImpedance's step (eq. 32-35): state updated in place, x_c and force_error =
+def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, start: np.ndarray,
+              velocity: np.ndarray, normal: np.ndarray, t: float, delta_x_e: float, M: np.ndarray, B: np.ndarray,
+              K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float, period_s: float, x_c: np.ndarray,
+              force_error: np.ndarray) -> bool:
+    """AdaptiveImpedance's step (eq. 32-35) at t: state updated in place, x_c and force_error =
     f_e - f_d written; returns whether in contact.
 
-    state = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)], df = f_e - f_d, x_e' the estimated
-    surface point (eq. 31). Per axis, in contact (|f_e| >= contact_threshold):
+    state = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)], df = f_e - f_d, x_e' = x_e(t) +
+    delta_x_e n the estimated surface point (eq. 31) on the task's path (start, velocity, normal).
+    Per axis, in contact (|f_e| >= contact_threshold):
         psi_k = psi_{k-1} + gamma (f_d - f_e)_{k-1} / b,  e''_k = (df_k - b (e'_{k-1} + psi_k)) / m
     in free space (psi held): e''_k = (df_k - b e'_{k-1} - K_free e_{k-1}) / m; then
     e'_k = e'_{k-1} + xi e''_k, e_k = e_{k-1} + xi e'_k, x_c = x_e' - e.
     """
+    x_e0, x_e1 = surface_point_at(start, velocity, normal, t, delta_x_e)
     e0, e1, ed0, ed1 = state[0], state[1], state[2], state[3]
     psi0, psi1, prev0, prev1 = state[4], state[5], state[6], state[7]
     df0, df1 = f_e0 - f_d0, f_e1 - f_d1
@@ -122,11 +128,9 @@ class ClassicalImpedance:
 
     def step(self, t: float, f_e, f_d) -> np.ndarray:
         """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`pbic_step`)."""
-        fd0, fd1 = float(f_d[0]), float(f_d[1])
-        x0, x1 = self.task.surface_point_xy(t)  # x_r = x_e + f_d / k_e_nominal (eq. 26)
         x_c, self.force_error = np.empty(2), np.empty(2)
-        pbic_step(self.state, float(f_e[0]), float(f_e[1]), fd0, fd1, x0 + fd0 / self.k_e_nominal,
-                  x1 + fd1 / self.k_e_nominal, self.M, self.B, self.K, self.period_s, x_c, self.force_error)
+        pbic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), *self.task.path,
+                  float(t), float(self.k_e_nominal), self.M, self.B, self.K, self.period_s, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d) -> None:
@@ -191,11 +195,10 @@ class AdaptiveImpedance:
 
     def step(self, t: float, f_e, f_d) -> np.ndarray:
         """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`avic_step`)."""
-        x0, x1 = self.task.surface_point_xy(t, self.delta_x_e)  # x_e' (eq. 31)
         x_c, self.force_error = np.empty(2), np.empty(2)
-        self.in_contact = avic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), x0, x1,
-                                    self.M, self.B, self.K_free, self.gamma, self.contact_threshold,
-                                    self.period_s, x_c, self.force_error)
+        self.in_contact = avic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]),
+                                    *self.task.path, float(t), float(self.delta_x_e), self.M, self.B, self.K_free,
+                                    self.gamma, float(self.contact_threshold), self.period_s, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d=None) -> None:

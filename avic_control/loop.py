@@ -27,14 +27,14 @@ import numpy as np
 from avic_control.build import (IK_METHODS, build_controller, build_ik, build_plant, build_processor,
                                 build_sensor)
 from avic_control.force_loop import MODES, ForceLoop
-from avic_control.ft_processing import SATURATION_FRACTION, filter_step
+from avic_control.ft_processing import filter_step, sample_check
 from avic_control.impedance import AdaptiveImpedance, avic_step, pbic_step
 from avic_control.jit import kernel
 from avic_control.plant.environment import contact_force
 from avic_control.plant.robot import integrate
 from avic_control.plant.sensor import sensor_sample
 from avic_control.redundancy import clik_step, joint_rate
-from avic_control.robot_model import tip, tool_angle
+from avic_control.robot_model import angle_sum, tip, tool_angle
 from avic_control.scenario import Scenario
 from avic_control.tool_load import tool_weight
 from avic_control.topics import seconds
@@ -197,9 +197,7 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         step = step0 + k - start
         t = (step * period_ns) / 1e9
         q = p_state[:n]
-        phi = 0.0
-        for j in range(n):
-            phi += q[j]
+        phi = angle_sum(q)
         # plant_sim: the true force at t_k, the raw sample (FtSensorModel.measure)
         if i_noise == noise.size or paused:
             return k, i_noise, NEEDS_STEP
@@ -209,7 +207,8 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         weight = tool_weight(s_tool, phi) if s_has_tool else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         sensor_sample(f_true, phi, s_bias, weight, noise, i_noise, s_rated, raw)
         # ft_sensor_driver (WrenchProcessor.process)
-        if not (np.all(np.isfinite(raw)) and math.isfinite(phi)) or t - last_t > dropout_s:
+        finite, saturated = sample_check(raw, phi, p_rated)
+        if not finite or t - last_t > dropout_s:
             return k, i_noise, NEEDS_STEP
         weight = tool_weight(p_tool, phi) if p_has_tool else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         if not restart:
@@ -226,7 +225,7 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         z[:] = z_next
         restart = False
         last_t = t
-        flags[0] = max(abs(raw[0]), abs(raw[1]), abs(raw[2])) >= SATURATION_FRACTION * p_rated
+        flags[0] = saturated
         t_col[k] = t
         q_col[k] = q
         qd_col[k] = p_state[n:2 * n]
@@ -238,15 +237,11 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         f_d_col[k] = f_d
         x_c = x_c_col[k]
         if adaptive:
-            x0 = start_xy[0] + velocity[0] * t + depth_or_k_e * normal[0]   # x_e' (eq. 31)
-            x1 = start_xy[1] + velocity[1] * t + depth_or_k_e * normal[1]
-            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], x0, x1, M, B, K, gamma, threshold,
-                                    c_period, x_c, f_e)
+            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
+                                    M, B, K, gamma, threshold, c_period, x_c, f_e)
             psi_col[k, 0], psi_col[k, 1] = c_state[4], c_state[5]
         else:
-            x0 = start_xy[0] + velocity[0] * t + 0.0 * normal[0]
-            x1 = start_xy[1] + velocity[1] * t + 0.0 * normal[1]
-            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], x0 + f_d[0] / depth_or_k_e, x1 + f_d[1] / depth_or_k_e,
+            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
                       M, B, K, c_period, x_c, f_e)
             contact_now = force >= 1.0
             psi_col[k, 0], psi_col[k, 1] = 0.0, 0.0

@@ -24,13 +24,17 @@ from avic_control.jit import kernel
 
 def tool_angle(q) -> float:
     """Orientation of the last link (and the wrist F/T sensor frame) in the plane, rad: the sum
-    of the joint angles, in joint order (the batch and every node take this one)."""
-    return sum(floats(q), 0.0)
+    of the joint angles, in joint order (the batch and every node take this one): angle_sum."""
+    return angle_sum(np.asarray(q, dtype=float))
 
 
-def floats(v) -> list[float]:
-    """A short vector as a list of Python floats (numpy array, list or tuple)."""
-    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+@kernel
+def angle_sum(q: np.ndarray) -> float:
+    """q_1 + ... + q_n, summed in joint order from 0: tool_angle."""
+    acc = 0.0
+    for v in q:
+        acc += v
+    return acc
 
 
 @kernel

@@ -6,6 +6,15 @@ from functools import cached_property
 
 import numpy as np
 
+from avic_control.jit import kernel
+
+
+@kernel
+def surface_point_at(start: np.ndarray, velocity: np.ndarray, normal: np.ndarray, t: float,
+                     depth: float) -> tuple[float, float]:
+    """x_e(t) + depth n = start + velocity t + depth n (m), two floats: the controllers' reference."""
+    return (start[0] + velocity[0] * t + depth * normal[0], start[1] + velocity[1] * t + depth * normal[1])
+
 
 @dataclass(frozen=True)
 class SurfaceTask:
@@ -26,20 +35,16 @@ class SurfaceTask:
         n = np.asarray(normal, dtype=float)
         if np.linalg.norm(n) == 0:
             raise ValueError("surface normal must be non-zero")
-        return cls(np.asarray(start, float), np.asarray(velocity, float), n / np.linalg.norm(n),
+        return cls(np.array(start, dtype=float), np.array(velocity, dtype=float), n / np.linalg.norm(n),
                    float(desired_force))
 
     def surface_point(self, t: float) -> np.ndarray:
         return self.start + self.velocity * t
 
     @cached_property
-    def _floats(self) -> tuple[float, float, float, float, float, float]:
-        return (*self.start.tolist(), *self.velocity.tolist(), *self.normal.tolist())
-
-    def surface_point_xy(self, t: float, depth: float = 0.0) -> tuple[float, float]:
-        """surface_point(t) + depth * normal as two floats (the controllers' per-step form)."""
-        sx, sy, vx, vy, nx, ny = self._floats
-        return sx + vx * t + depth * nx, sy + vy * t + depth * ny
+    def path(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(start, velocity, normal): surface_point_at's arguments."""
+        return self.start, self.velocity, self.normal
 
     def desired_wrench(self, desired_force: float | None = None) -> np.ndarray:
         """f_d as a base-frame vector (N) for a given magnitude (default: the task's)."""

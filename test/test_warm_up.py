@@ -6,12 +6,13 @@ import sys
 import textwrap
 
 CHECK = """
-    from avic_control import ft_processing, impedance, redundancy
+    from avic_control import ft_processing, impedance, redundancy, robot_model
     from avic_control.loop import ClosedLoop
     from avic_control.plant import sensor
     from avic_control.scenario import load_scenario
 
-    kernels = [redundancy.clik_step, impedance.{step}, ft_processing.filter_step, sensor.sensor_sample]
+    kernels = [redundancy.clik_step, impedance.{step}, ft_processing.filter_step, ft_processing.sample_check,
+               sensor.sensor_sample, robot_model.angle_sum]
     loop = ClosedLoop(load_scenario("flat"), "{controller}", "dls-sa")
     built = [list(k.signatures) for k in kernels]
     for _ in range(50):
