@@ -14,7 +14,7 @@ from avic_control.impedance import AdaptiveImpedance, ClassicalImpedance
 from avic_control.jit import warm_up
 from avic_control.plant.robot import Plant
 from avic_control.plant.sensor import FtSensorModel
-from avic_control.redundancy import IkResolver
+from avic_control.redundancy import IkResolver, joint_rate
 from avic_control.robot_model import tool_angle
 from avic_control.scenario import Scenario, build_arm, build_environment
 from avic_control.tool_load import ToolLoad
@@ -35,6 +35,7 @@ def build_ik(scenario: Scenario, method: str) -> IkResolver:
     resolver = IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
                           lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
     warm_up(resolver, "step", resolver.arm.fk(resolver.q))
+    joint_rate(resolver.q, resolver.q, resolver.period_s)   # its kernel too: sent with every command
     return resolver
 
 

@@ -162,7 +162,7 @@ class ClosedLoop:
             loop.t, loop.mode, loop.x_c = float(cols["t"][k - 1]), MODES[codes[done - 1]], cols["x_c"][k - 1].copy()
             ctrl.force_error = force_error
             if adaptive:
-                ctrl.in_contact = codes[done - 1] == 0
+                ctrl.in_contact = bool(codes[done - 1] == 0)
             ik.state = cols["q_cmd"][k - 1].copy()
             plant.step_index += done
         if outcome == PLANT_FAILED:
@@ -191,7 +191,7 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
     (t_col, q_col, qd_col, effort_col, f_true_col, raw_col, wrench_col, f_d_col, x_c_col, q_cmd_col,
      psi_col, codes) = cols
     n = q_ik.size
-    f_true, raw, y, z_next, qd_cmd = np.empty(2), np.empty(6), np.empty(6), np.empty(z.size), np.empty(n)
+    f_true, raw, y, z_next = np.empty(2), np.empty(6), np.empty(6), np.empty(z.size)
     f_e = np.empty(2)
     for k in range(start, stop):
         step = step0 + k - start
@@ -250,8 +250,7 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         # ik_resolver
         q_cmd = q_cmd_col[k]
         clik_step(q_ik, x_c, lengths, limits, kappa, lambda_max, k1, ik_period, q_cmd)
-        for j in range(n):
-            qd_cmd[j] = (q_cmd[j] - q_ik[j]) / period_s
+        qd_cmd = joint_rate(q_cmd, q_ik, period_s)
         q_ik[:] = q_cmd
         # plant_sim: hold q_cmd over [t_k, t_k+1)
         failed = integrate(p_state, voltage, q_cmd, qd_cmd, step * plant_period, h, 0, substeps, servo, elec,

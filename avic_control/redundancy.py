@@ -94,9 +94,10 @@ def yoshikawa_step(J: np.ndarray, z: np.ndarray, k1: float) -> np.ndarray:
     return Pz * (k1 / (2.0 * norm))
 
 
+@kernel
 def joint_rate(q_cmd, q_prev, period_s: float):
     """The joint rate sent with q_cmd (JointState.velocity of /joint_command): the backward
-    difference (q_cmd - q_prev) / period over one control step; arrays of steps work too."""
+    difference (q_cmd - q_prev) / period over one control step (arrays); arrays of steps work too."""
     return (q_cmd - q_prev) / period_s
 
 

@@ -12,7 +12,7 @@ CHECK = """
     from avic_control.scenario import load_scenario
 
     kernels = [redundancy.clik_step, impedance.{step}, ft_processing.filter_step, ft_processing.sample_check,
-               sensor.sensor_sample, robot_model.angle_sum]
+               sensor.sensor_sample, robot_model.angle_sum, redundancy.joint_rate]
     loop = ClosedLoop(load_scenario("flat"), "{controller}", "dls-sa")
     built = [list(k.signatures) for k in kernels]
     for _ in range(50):
