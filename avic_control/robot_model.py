@@ -181,6 +181,12 @@ class PlanarArm:
         """End-effector position x = f(q) (eq. 1), m."""
         return np.array(tip(np.asarray(q, dtype=float), self.lengths))
 
+    def tool_kinematics(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Tool position x (N, 2) and manipulability w (N,) of the joint rows q (N, n): `tips` and
+        `manipulability_indices`, float for float what fk and manipulability give row by row."""
+        q = np.array(np.atleast_2d(q), dtype=float)   # own, writable, C order: the kernels' one specialisation
+        return tips(q, self.lengths), manipulability_indices(q, self.lengths)
+
     def jacobian(self, q) -> np.ndarray:
         """Analytic 2 x n position Jacobian J = dx/dq (eq. 2): column i is (-S_i, C_i)."""
         C, S = self.chain_sums(q)

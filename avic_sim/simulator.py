@@ -9,7 +9,6 @@ from tqdm import tqdm
 
 from avic_control.force_loop import MODES
 from avic_control.loop import ClosedLoop
-from avic_control.robot_model import manipulability_indices, tips
 from avic_control.scenario import Scenario, build_arm
 from avic_control.stability import check_gamma
 from avic_sim.metrics import MetricsContext, compute_metrics
@@ -62,9 +61,9 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
             loop.fill(cols, k, stop)
             bar.update(stop - k)
     wall = time.perf_counter() - start
-    return RunLog(scenario=scenario, controller=controller, ik=ik, x=tips(cols["q"], arm.lengths),
-                  manipulability=manipulability_indices(cols["q"], arm.lengths), k_e=env.schedule.over(cols["t"]),
-                  wall_time_s=wall, **cols)
+    x, w = arm.tool_kinematics(cols["q"])
+    return RunLog(scenario=scenario, controller=controller, ik=ik, x=x, manipulability=w,
+                  k_e=env.schedule.over(cols["t"]), wall_time_s=wall, **cols)
 
 
 def run_metrics(log: RunLog) -> dict:

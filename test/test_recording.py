@@ -23,7 +23,7 @@ from avic_control.scenario import build_arm, load_scenario
 from avic_control.topics import FRAMES, TOPICS
 from avic_sim import cli
 from avic_sim.metrics import compute_metrics
-from avic_sim.recording.batch import tool_kinematics, write_run_mcap
+from avic_sim.recording.batch import write_run_mcap
 from avic_sim.recording.metadata import run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import TruncatedRecordingWarning, is_complete, iter_messages, read_metadata
 from avic_sim.recording.recover import recover
@@ -179,7 +179,7 @@ def test_metrics_from_the_recording_equal_the_batchs_exactly(batch):
     log, metrics, _, path = batch
     s = series_from_mcap(path)
     sc = scenario_from_metadata(s["run"])
-    x, w = tool_kinematics(build_arm(sc), s["q"])
+    x, w = build_arm(sc).tool_kinematics(s["q"])
     assert np.array_equal(x, log.x) and np.array_equal(w, log.manipulability)
     direct = compute_metrics(s["t"], s["wrench"], s["f_d"], x, w, metrics_context(sc))
     assert _json_text(direct) == _json_text(
@@ -191,7 +191,7 @@ def test_metrics_from_the_recording_equal_the_batchs_exactly(batch):
 def test_tool_kinematics_equals_the_arm_row_by_row():
     arm = build_arm(load_scenario("flat"))
     q = np.random.default_rng(7).uniform(-2.8, 2.8, (2000, arm.n))
-    x, w = tool_kinematics(arm, q)
+    x, w = arm.tool_kinematics(q)
     assert np.array_equal(x, [arm.fk(r) for r in q]) and np.array_equal(w, [arm.manipulability(r) for r in q])
 
 

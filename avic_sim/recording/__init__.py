@@ -15,7 +15,7 @@ This package holds no names: import each from the module that defines it.
   `scenario_from_metadata`), `package_version`, the git commit
 - `writer`: `McapRunWriter`, crash-safe to ~100 ms of data, and its unbuffered file
 - `cdr_layout`: fixed-layout CDR, numpy encode/decode of whole columns (`Layout`)
-- `batch`: a batch RunLog to MCAP (`write_run_mcap`), `stamps_ns`, `tool_kinematics`
+- `batch`: a batch RunLog to MCAP (`write_run_mcap`), `stamps_ns`
 - `reader`: file checks (`check_mcap_file`, `is_complete`), CRC-checked records,
   `iter_raw_messages`, `iter_messages`, `read_metadata`, `CorruptChunk`, `CorruptChunkError`,
   `TruncatedRecordingWarning`

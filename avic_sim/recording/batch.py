@@ -1,8 +1,7 @@
 """A batch RunLog into an MCAP recording, as the ROS graph would have published it
 (write_run_mcap: every topic of the contract, each step's messages encoded as whole columns
-through the fixed CDR layouts), and the run-time helpers it shares with the reader side:
-stamps_ns (times to exact ns stamps), tool_kinematics (tool position and manipulability of
-joint rows, as the batch computes them)."""
+through the fixed CDR layouts), and stamps_ns (times to exact ns stamps), which the reader
+side shares."""
 from __future__ import annotations
 
 import struct
@@ -36,48 +35,6 @@ def _sec_nsec(ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (ns // 1_000_000_000).astype(np.int32), (ns % 1_000_000_000).astype(np.uint32)
 
 
-def tool_kinematics(arm, q) -> tuple[np.ndarray, np.ndarray]:
-    """Tool position x (N, 2) and manipulability w (N,) of joint rows q, vectorised.
-
-    Float for float what `arm.fk(qi)` and `arm.manipulability(qi)` give row by row (the batch
-    simulator's RunLog.x and .manipulability), as it repeats PlanarArm's arithmetic in the
-    same order: phi = cumsum(q); chain sums C_i, S_i accumulated from the tip down;
-    G = [[a, b], [b, d]] summed over the links; w = sqrt(max(a d - b^2, 0)). A sample of rows
-    is checked against the per-row functions; if PlanarArm's arithmetic has changed and any
-    differs, every row is done row by row (exact, ~2.5 us per call and row).
-    """
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    if q.shape[0] == 0:
-        return np.zeros((0, 2)), np.zeros(0)
-    lengths = np.asarray(arm.lengths, dtype=float).tolist()
-    phi = np.cumsum(q, axis=1)
-    n = q.shape[1]
-    C, S = np.empty_like(phi), np.empty_like(phi)
-    c = s = np.zeros(len(q))
-    for i in range(n - 1, -1, -1):
-        c = c + lengths[i] * np.cos(phi[:, i])
-        s = s + lengths[i] * np.sin(phi[:, i])
-        C[:, i], S[:, i] = c, s
-    a = b = d = np.zeros(len(q))
-    for i in range(n):
-        a = a + S[:, i] * S[:, i]
-        b = b - S[:, i] * C[:, i]
-        d = d + C[:, i] * C[:, i]
-    det = a * d - b * b
-    x = np.stack([C[:, 0], S[:, 0]], axis=1)
-    w = np.sqrt(np.where(det < 0.0, 0.0, det))  # max(det, 0.0) of the per-row code, NaN kept
-    rows = np.unique(np.r_[0, len(q) - 1, np.linspace(0, len(q) - 1, 64).astype(int)])
-
-    def same(i):
-        wi = arm.manipulability(q[i])
-        return np.array_equal(arm.fk(q[i]), x[i], equal_nan=True) and (wi == w[i] or (wi != wi and w[i] != w[i]))
-
-    if not all(same(i) for i in rows):
-        x = np.array([arm.fk(qi) for qi in q])
-        w = np.array([arm.manipulability(qi) for qi in q])
-    return x, w
-
-
 def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, **writer_options) -> dict[str, int]:
     """Write a batch RunLog as the ROS graph would have published it: every topic of TOPICS,
     stamped t_k, log and publish time t_k, frames as FRAMES. metadata: extra avic_run keys.
@@ -90,7 +47,7 @@ def write_run_mcap(log, path, metadata: dict | None = None, block: int = 2000, *
     # The IK resolver's joint rate command, starting from the plant's q.
     q_prev = np.vstack([log.q[:1], log.q_cmd[:-1]])
     qd_cmd = joint_rate(log.q_cmd, q_prev, sc.period_s)
-    _, w_cmd = tool_kinematics(build_arm(sc), log.q_cmd)
+    _, w_cmd = build_arm(sc).tool_kinematics(log.q_cmd)
     started = datetime.now(timezone.utc) - timedelta(seconds=float(log.wall_time_s or 0.0))
     meta = run_metadata(sc, log.controller, log.ik, nodes={"avic_sim.simulator": {
         "scenario": sc.name, "controller": log.controller, "ik": log.ik,

@@ -16,7 +16,6 @@ from typing import Iterable
 import numpy as np
 
 from avic_control.scenario import build_arm
-from avic_sim.recording.batch import tool_kinematics
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
@@ -257,8 +256,8 @@ def run_log_from_mcap(path):
     """A RunLog of a recorded run (batch or ROS), for run_metrics() and figure_series(): the
     same code that writes metrics.json and the figures of `avic sim --out`.
 
-    x and manipulability come from q through the scenario's arm (tool_kinematics, equal to the
-    batch's row-by-row values); columns a recording does not carry (f_tool_true, k_e, and any
+    x and manipulability come from q through the scenario's arm (PlanarArm.tool_kinematics, the
+    batch's own); columns a recording does not carry (f_tool_true, k_e, and any
     RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown).
     A wall-clock run (free-run hardware) keeps its rows up to the run's last step
     (wall_clock_status end_s): the ones after it are the nodes' linger, which a sim-time run
@@ -270,7 +269,7 @@ def run_log_from_mcap(path):
     if s["stamps"] is not None:
         n = int(np.searchsorted(s["t"], status["end_s"], side="right"))
         s.update({key: s[key][:n] for key in ROW_KEYS})
-    x, w = tool_kinematics(build_arm(scenario), s["q"])
+    x, w = build_arm(scenario).tool_kinematics(s["q"])
     n = len(s["t"])
     given = {
         "scenario": scenario, "controller": run.get("controller") or "unknown", "ik": run.get("ik") or "unknown",
