@@ -1,8 +1,10 @@
 """Emulated EPOS4 drives: N CiA 402 drives (EPOS4 object dictionary) on a python-can bus, moving
 one emulated.arm.EmulatedArm. The drive profile `epos4` of emulated.profiles.
 
-Drive semantics (EPOS4 in CSP): at SYNC k the actual values are sampled and the TPDOs sent;
-the target received before SYNC k is then latched and the reference ramps linearly from the
+Drive semantics (EPOS4 in CSP): at SYNC k the actual values are sampled and the TPDOs sent
+(all drives' frames lowest COB-ID first, as CAN arbitration orders them: every TPDO1 before any
+TPDO2); the RPDOs received before SYNC k then take effect (a controlword's transition shows in
+the next SYNC's statusword), the target is latched and the reference ramps linearly from the
 previous target to it over [t_k, t_k+1) (the drive's interpolation over 0x60C2), which the
 plant integrates at once, ready for SYNC k+1 (emulated.arm). So a command reaches the arm
 one period later than in plant_sim (which holds q_cmd(t_k) from t_k on): the real drive's delay.
@@ -146,6 +148,11 @@ class _EmulatedEpos4:
         self.target = 0
         self.node.add_read_callback(self.on_read)
         self.node.add_write_callback(self.on_write)
+        self.fe_limits = self._fe_limits()    # 0x6065 window (inc), 0x6066 time-out (s): kept by on_write
+
+    def _fe_limits(self, written: dict | None = None) -> tuple[int, float]:
+        value = {i: (written or {}).get(i) or self.node.get_data(i, 0) for i in (0x6065, 0x6066)}
+        return int.from_bytes(value[0x6065], "little"), int.from_bytes(value[0x6066], "little") / 1000.0
 
     @property
     def scaling(self) -> JointScaling:
@@ -182,6 +189,8 @@ class _EmulatedEpos4:
             self.controlword(struct.unpack("<H", bytes(data))[0])
         elif index == 0x607A:
             self.target = struct.unpack("<i", bytes(data))[0]
+        elif index in (0x6065, 0x6066):
+            self.fe_limits = self._fe_limits({index: bytes(data)})
         elif index == 0x1016 and subindex == 1:
             value = struct.unpack("<I", bytes(data))[0]
             master, ms = value >> 16 & 0x7F, value & 0xFFFF
@@ -277,8 +286,7 @@ class _EmulatedEpos4:
             self.fe_since = None
             self.dev.following_error = False
             return
-        window = int.from_bytes(self.node.get_data(0x6065, 0), "little")
-        timeout = int.from_bytes(self.node.get_data(0x6066, 0), "little") / 1000.0
+        window, timeout = self.fe_limits
         error = self.scaling.rad_to_inc(self.em.arm.demand(self.joint)) - self.actual_inc() + self.fe_offset_inc
         if abs(error) > window:
             self.dev.following_error = True
@@ -347,24 +355,30 @@ class Epos4Emulator:
                 d.master_hb_t = now
 
     def on_sync(self, can_id, data, timestamp) -> None:
-        """Sample (F/T, following error, TPDOs), latch the targets, then integrate the plant to
-        the next SYNC: the feedback goes out before the plant step (emulated.arm)."""
+        """SYNC k: sample (F/T, following error) and send the TPDOs first, then let the RPDOs
+        received before it take effect (controlword, target), latch the targets and integrate
+        the plant to the next SYNC (emulated.arm). A drive samples at the SYNC and then acts on
+        what it latched, so TPDO1 carries the state from before SYNC k's controlword: the master
+        sees a transition one SYNC after it asked for it."""
         t0 = time.perf_counter()
         with self._lock:
             now = time.monotonic()
             self.arm.catch_up(now)
-            for d in self.drives:
-                if d.operational and not d.silent:
-                    d.write(d.pdos.synchronous_writes())
             p = self.arm.plant
             self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
             if self.ft is not None:
                 self.ft.update(self.arm.raw_wrench)
             for d in self.drives:
                 d.check_following_error(now)
+            frames = []   # every drive's synchronous TPDOs, sent as CAN arbitration orders them: lowest COB-ID first
             for d in self.drives:
                 if d.operational and not d.silent:
-                    d.pdos.on_sync(now, d.node.get_data, d.send)
+                    d.pdos.on_sync(now, d.node.get_data, lambda cob_id, data, d=d: frames.append((cob_id, d, data)))
+            for cob_id, d, data in sorted(frames, key=lambda f: f[0]):
+                d.send(cob_id, data)
+            for d in self.drives:
+                if d.operational and not d.silent:
+                    d.write(d.pdos.synchronous_writes())
             targets = [self.scalings[d.joint].inc_to_rad(d.target) for d in self.drives]
             enabled = [d.dev.powered and d.mode() == 8 and not d.silent for d in self.drives]
             self.arm.latch(targets, enabled)

@@ -29,8 +29,10 @@ class NetFtServer:
     """An emulated Net F/T on a loopback address: answers RDT requests with streamed records.
 
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
-    streaming client at once (the emulator calls it after each plant step); with no update,
-    records repeat every `period_s`, as a free-running sensor does. Fault injection:
+    streaming client at once (the emulator calls it at each SYNC); while no update comes,
+    records repeat every 2 `period_s`, as a free-running sensor streams (not every period: that
+    repeat raced each update and sent most records twice, and its wake-ups took the interpreter
+    lock from the emulator's SYNC handler, measured at 1 kHz: update() p50 44 us). Fault injection:
     `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
     datagrams of a wrong size).
     """
@@ -43,7 +45,8 @@ class NetFtServer:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
-        self.sock.settimeout(self.period_s)
+        self.repeat_s = 2 * self.period_s
+        self.sock.settimeout(self.repeat_s)
         self.address = self.sock.getsockname()
         self.clients: dict = {}          # address -> remaining samples (0: endless)
         self.status = 0
@@ -132,7 +135,7 @@ class NetFtServer:
                         self.clients[address] = count
                     elif command == CMD_STOP:
                         self.clients.pop(address, None)
-            if time.monotonic() - self._last_sent >= self.period_s:
+            if time.monotonic() - self._last_sent >= self.repeat_s:
                 self._send()
 
 

@@ -178,15 +178,15 @@ class PdoSet:
         for pdo in self.tpdos:
             if pdo.trans_type in EVENT_TYPES:
                 continue
-            data = self._data(pdo, read)
             if pdo.trans_type == 0:
+                data = self._data(pdo, read)
                 if data != pdo.last:
                     self._send(pdo, data, now, send)
                 continue
             pdo.syncs += 1
             if pdo.syncs >= pdo.trans_type:
                 pdo.syncs = 0
-                self._send(pdo, data, now, send)
+                self._send(pdo, self._data(pdo, read), now, send)   # sampled only when sent
         self.events(now, read, send)
 
     def events(self, now: float, read, send) -> float | None:
