@@ -41,6 +41,12 @@ def client_for(server, **kw):
     return rdt.NetFtClient("127.0.0.1", server.port, **kw).start()
 
 
+def polled(client):
+    """The client after it took what is queued (it reads its socket only when polled)."""
+    client.poll()
+    return client
+
+
 def wait(predicate, timeout_s=2.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not predicate():
@@ -113,9 +119,9 @@ def test_dropout_backoff_and_recovery(sensor):
         assert wait(lambda: client.latest(0.01) is not None)
         requests = sensor.requests
         sensor.pause(0.15)
-        assert wait(lambda: client.in_dropout, 0.5)
+        assert wait(lambda: polled(client).in_dropout, 0.5)
         assert client.latest(0.01) is None                  # no stale sample handed out
-        assert wait(lambda: not client.in_dropout, 1.0)       # the stream resumed
+        assert wait(lambda: not polled(client).in_dropout, 1.0)       # the stream resumed
         assert client.stats["dropouts"] == 1 and client.fault is None
         # re-requests while silent: 0.02, 0.04, 0.08 s apart (exponential back-off)
         assert 2 <= sensor.requests - requests <= 5, sensor.requests - requests
@@ -125,7 +131,7 @@ def test_long_dropout_latches_a_fault_until_reset(sensor):
     with client_for(sensor) as client:
         assert wait(lambda: client.latest(0.01) is not None)
         sensor.pause(0.5)
-        assert wait(lambda: client.fault is not None, 1.0)
+        assert wait(lambda: polled(client).fault is not None, 1.0)
         assert "no RDT record" in client.fault
         assert not client.reset()[0]                          # still silent
         assert wait(lambda: client.latest(0.01) is not None, 1.5)
@@ -156,8 +162,8 @@ def test_status_error_and_garbage(sensor):
     with client_for(sensor) as client:
         assert wait(lambda: client.latest(0.01) is not None)
         sensor.send_garbage(3)
-        assert wait(lambda: client.stats["invalid"] >= 3)
+        assert wait(lambda: polled(client).stats["invalid"] >= 3)
         assert client.fault is None
         sensor.status = rdt.STATUS_ERROR | 0x10
-        assert wait(lambda: client.fault is not None)
+        assert wait(lambda: polled(client).fault is not None)
         assert "status 0x80000010" in client.fault

@@ -18,6 +18,12 @@ lost records (gaps in rdt_sequence), rejects datagrams of the wrong size, and tr
 stream silent for `dropout_timeout_s` as a dropout: it then re-sends the start request with
 exponential back-off (`retry_initial_s` doubling up to `retry_max_s`). A dropout longer than
 `fault_after_s`, or a record with a non-zero status, latches a fault until `reset()`.
+It has no thread: `poll()` (which `latest()` calls first) takes every datagram queued since
+the last call, on its caller's thread (the driver's, once a step). A receive thread of its own
+woke at every record and took the interpreter lock from the control chain's cycle, which the
+hardware chain shares with it in one process (measured at 1 kHz, run_hw.sh --composed: 864
+and 1,268 cycles skipped of 5,000 with the thread, 524 and 960 without). A record counts as
+received when a poll took it, at most one step late.
 
 `NetFtSource` is the ft_sensor_driver's `netft` backend over a NetFtClient. The sensor runs on
 its own clock, so the step stamped t_k (its /joint_states) takes the newest record not older
@@ -30,7 +36,6 @@ from __future__ import annotations
 import math
 import socket
 import struct
-import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -114,7 +119,8 @@ class Sample:
 
 
 class NetFtClient:
-    """Streams RDT records from one sensor; `latest()` is the newest good sample (thread-safe)."""
+    """Streams RDT records from one sensor; `latest()` is the newest good sample (read on the
+    caller's thread: see the module docstring)."""
 
     def __init__(self, host: str, port: int = DEFAULT_PORT, *, counts_per_force: float = 1e6,
                  counts_per_torque: float = 1e6, dropout_timeout_s: float = 0.02,
@@ -135,29 +141,25 @@ class NetFtClient:
         self.stats = {"records": 0, "lost": 0, "invalid": 0, "status_errors": 0, "dropouts": 0,
                       "requests": 0, "send_errors": 0}
         self.fault: str | None = None
-        self._lock = threading.Lock()
         self._latest: Sample | None = None
         self._last_rdt: int | None = None
         self._in_dropout = False
         self._next_retry = 0.0
         self._retry = self.retry_initial_s
         self._started = self.clock()
-        self._stop = threading.Event()
+        self._open = False
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.sock.settimeout(min(0.05, self.dropout_timeout_s))
+        self.sock.setblocking(False)
         self.sock.connect(self.address)
-        self._thread = threading.Thread(target=self._run, name="netft-rx", daemon=True)
 
     def start(self) -> "NetFtClient":
         self._request()
-        self._thread.start()
+        self._open = True
         return self
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(1.0)
+        self._open = False
         try:
             self.sock.send(encode_request(CMD_STOP))
         except OSError:
@@ -165,7 +167,7 @@ class NetFtClient:
         self.sock.close()
 
     def __enter__(self):
-        return self if self._thread.is_alive() else self.start()
+        return self if self._open else self.start()
 
     def __exit__(self, *exc):
         self.close()
@@ -177,18 +179,15 @@ class NetFtClient:
         except OSError:  # e.g. ECONNREFUSED from an earlier datagram: retried by back-off
             self.stats["send_errors"] += 1
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
+    def poll(self) -> None:
+        """Take every datagram queued since the last poll, then supervise the stream."""
+        while True:
             try:
                 data = self.sock.recv(1024)
-            except socket.timeout:
-                data = None
-            except OSError:
-                data = None
-                time.sleep(0.005)
-            if data is not None:
-                self.on_datagram(data)
-            self.supervise()
+            except OSError:   # nothing queued (BlockingIOError), or e.g. ECONNREFUSED: supervise retries
+                break
+            self.on_datagram(data)
+        self.supervise()
 
     def on_datagram(self, data: bytes) -> None:
         """One received datagram (public for tests and fuzzing)."""
@@ -197,52 +196,48 @@ class NetFtClient:
         except RdtError:
             self.stats["invalid"] += 1
             return
-        now = self.clock()
-        with self._lock:
-            self.stats["records"] += 1
-            if self._last_rdt is not None:
-                gap = (rec.rdt_sequence - self._last_rdt) & 0xFFFFFFFF
-                if gap == 0 or gap > 0x7FFFFFFF:
-                    self.stats["invalid"] += 1      # duplicate or out of order: dropped
-                    return
-                self.stats["lost"] += gap - 1
-            self._last_rdt = rec.rdt_sequence
-            if rec.status != 0:
-                self.stats["status_errors"] += 1
-                self.fault = self.fault or f"sensor status 0x{rec.status:08X}"
+        self.stats["records"] += 1
+        if self._last_rdt is not None:
+            gap = (rec.rdt_sequence - self._last_rdt) & 0xFFFFFFFF
+            if gap == 0 or gap > 0x7FFFFFFF:
+                self.stats["invalid"] += 1      # duplicate or out of order: dropped
                 return
-            self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, now)
-            if self._in_dropout:
-                self._in_dropout = False
-                self._retry = self.retry_initial_s
+            self.stats["lost"] += gap - 1
+        self._last_rdt = rec.rdt_sequence
+        if rec.status != 0:
+            self.stats["status_errors"] += 1
+            self.fault = self.fault or f"sensor status 0x{rec.status:08X}"
+            return
+        self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, self.clock())
+        if self._in_dropout:
+            self._in_dropout = False
+            self._retry = self.retry_initial_s
 
     def supervise(self) -> None:
-        """Dropout detection, back-off re-requests, fault latching (called by the rx thread)."""
+        """Dropout detection, back-off re-requests, fault latching (each poll)."""
         now = self.clock()
-        with self._lock:
-            last = self._latest.received if self._latest is not None else self._started
-            silent = now - last
-            if silent <= self.dropout_timeout_s:
-                return
-            if not self._in_dropout:
-                self._in_dropout = True
-                self.stats["dropouts"] += 1
-                self._next_retry = now
-                self._retry = self.retry_initial_s
-            if silent > self.fault_after_s and self.fault is None:
-                self.fault = f"no RDT record for {silent:.3f} s (fault_after_s {self.fault_after_s:g})"
-            due = now >= self._next_retry
-            if due:
-                self._next_retry = now + self._retry
-                self._retry = min(2 * self._retry, self.retry_max_s)
+        last = self._latest.received if self._latest is not None else self._started
+        silent = now - last
+        if silent <= self.dropout_timeout_s:
+            return
+        if not self._in_dropout:
+            self._in_dropout = True
+            self.stats["dropouts"] += 1
+            self._next_retry = now
+            self._retry = self.retry_initial_s
+        if silent > self.fault_after_s and self.fault is None:
+            self.fault = f"no RDT record for {silent:.3f} s (fault_after_s {self.fault_after_s:g})"
+        due = now >= self._next_retry
         if due:
+            self._next_retry = now + self._retry
+            self._retry = min(2 * self._retry, self.retry_max_s)
             self._last_rdt = None  # a restarted sensor counts from anywhere
             self._request()
 
     def latest(self, max_age_s: float | None = None) -> Sample | None:
-        """The newest good sample, or None if there is none or it is older than max_age_s."""
-        with self._lock:
-            s = self._latest
+        """After a poll, the newest good sample, or None if there is none or it is older than max_age_s."""
+        self.poll()
+        s = self._latest
         if s is None or (max_age_s is not None and self.clock() - s.received > max_age_s):
             return None
         return s
@@ -288,11 +283,11 @@ class NetFtSource(FtSource):
 
     def sample(self, ns: int) -> np.ndarray | None:
         client = self.client
+        s = client.latest(self.params["max_sample_age_s"])   # polls the socket first
         if client.fault is not None:
             self.missing += 1
             self._set_state("fault", f"F/T fault latched: {client.fault}")
             return None
-        s = client.latest(self.params["max_sample_age_s"])
         if s is None:
             self.missing += 1
             self._set_state("dropout", "F/T dropout: no fresh RDT record")
