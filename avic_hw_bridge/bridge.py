@@ -334,18 +334,23 @@ class HardwareFault(RuntimeError):
 @dataclass
 class LoopStats:
     """Timing of the cycles (s): cycle = compute + bus time of one cycle, feedback = SYNC to
-    all feedback in, period = between two cycle starts."""
+    all feedback in, command = SYNC to the command answering that SYNC's joint state (the
+    chain's whole answer; one that came after a later SYNC is not counted), period = between
+    two cycle starts."""
 
     cycle: list = field(default_factory=list)
     feedback: list = field(default_factory=list)
+    command: list = field(default_factory=list)
     period: list = field(default_factory=list)
     overruns: int = 0
     keep: int = 100_000
 
     def add(self, name: str, value: float) -> None:
+        """Append; the oldest go in chunks of keep/10 (a del from the front per add moved the
+        whole list in every cycle once it was full)."""
         values = getattr(self, name)
         values.append(value)
-        if len(values) > self.keep:
+        if len(values) > self.keep + self.keep // 10:
             del values[: len(values) - self.keep]
 
 
@@ -365,6 +370,9 @@ class BridgeLoop:
     lockstep.StepUnanswered naming the silent node (from `answers`, a lockstep.StepAnswers).
     on_state(stamp_ns, q, qd, effort): a joint state sampled at that cycle's SYNC.
     on_event(level, message, values): bridge transitions and EMCYs (for /diagnostics).
+    on_sent(): each cycle once its SYNC is out, before the wait for the drives' answer: work
+    that must not delay the command but may fill that wait (servo_bridge: the DDS copies for
+    other processes, AvicNode.send_deferred).
     steps (lockstep): run steps 0..steps-1 as plant_sim does - the loop ends once the command
     stamped t_{steps-1} has arrived and sets `completed`; None: until stopped.
     gate (lockstep): the loop holds at step 0, resending it, until gate() is true (the recorder
@@ -375,7 +383,7 @@ class BridgeLoop:
     """
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
-                 feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None,
+                 feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None, on_sent=None,
                  resend_timeout_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
                  steps: int | None = None, gate=None, fifo_priority: int = 0):
         if timing not in ("free-run", "lockstep"):
@@ -392,6 +400,7 @@ class BridgeLoop:
         self.on_state = on_state or (lambda *a: None)
         self.on_event = on_event or (lambda *a: None)
         self.on_clock = on_clock or (lambda ns: None)
+        self.on_sent = on_sent or (lambda: None)
         self.resends = Resends(resend_timeout_s, max_resends)
         self.answers = answers or StepAnswers()
         self.steps = steps if timing == "lockstep" else None
@@ -409,6 +418,7 @@ class BridgeLoop:
         self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
         self._feedback = None
         self._last_state = None
+        self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
         self.failed: BaseException | None = None   # set if the loop died
@@ -425,6 +435,8 @@ class BridgeLoop:
         if thread:
             self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
             self._thread.start()
+        else:
+            self.bus.receive_on_cycle(True)
 
     def tick(self) -> None:
         """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
@@ -460,6 +472,7 @@ class BridgeLoop:
         if self._collector is not None and not self._thread.is_alive():
             self._collector.close()
             self._collector = None
+        self.bus.receive_on_cycle(False)
 
     def disable(self, timeout_s: float = 1.0) -> tuple[bool, str]:
         """After stop(), on the caller's thread, one cycle a period: the bridge's deactivate
@@ -493,6 +506,9 @@ class BridgeLoop:
         return self._cmd_stamp
 
     def set_command(self, stamp_ns: int, q, qd) -> None:
+        sent = self._sync_at.pop(stamp_ns, None)
+        if sent is not None:
+            self.stats.add("command", time.monotonic() - sent)
         with self._cmd:
             self.bridge.set_command(q, qd, self.now())
             self._cmd_stamp = max(self._cmd_stamp, stamp_ns)
@@ -582,6 +598,7 @@ class BridgeLoop:
             if pending is not None:
                 pending[1]["result"] = b.reset(now)
                 pending[0].set()
+            self.bus.poll()
             feedback = self._feedback or self._blank()
             drive_faults = []
             for level, text in self.bus.pop_events():
@@ -594,7 +611,9 @@ class BridgeLoop:
             self.on_event(level, message, {**b.status(), **self.bus.diagnostics()})
         self.bus.send(out.targets, out.velocities, out.actions)
         t_sync = time.monotonic()
+        self._sync_at = {self.stamp_ns: t_sync}   # the previous step's command, if it has not come, is late
         self.on_clock(self.stamp_ns)
+        self.on_sent()
         # latched: no step to wait for, and stop() must not wait for a silent drive's time-out
         ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period_s)
         t_fb = time.monotonic()

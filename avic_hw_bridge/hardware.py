@@ -114,11 +114,14 @@ class Hardware:
         return BridgeLoop(bridge, self.bus, **kw)
 
     @staticmethod
-    def timing(loop: BridgeLoop) -> dict:
+    def timing(loop: BridgeLoop, last: int | None = 1000) -> dict:
+        """Overruns and p50/p99 (ms) of the loop's timings (bridge.LoopStats), over its last
+        `last` cycles (None: all it keeps)."""
         s = loop.stats
         out = {"overruns": s.overruns}
-        for name in ("cycle", "feedback", "period"):
-            values = getattr(s, name)[-1000:]
+        for name in ("cycle", "feedback", "command", "period"):
+            values = getattr(s, name)
+            values = values[-last:] if last else values
             if values:
                 p50, p99 = np.percentile(values, [50, 99]) * 1e3
                 out[f"{name}_ms_p50"], out[f"{name}_ms_p99"] = round(float(p50), 3), round(float(p99), 3)

@@ -227,3 +227,63 @@ def test_a_free_run_emulated_plant_follows_the_wall_clock():
     twin.step(target)
     np.testing.assert_allclose(free.plant.q, twin.q, rtol=0, atol=1e-12)
     assert abs(free.demand(0) - target[0]) < 1e-15
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_free_run_cycles_on_the_callers_thread_read_the_bus_there_and_hand_it_back(profile):
+    """start(thread=False) + tick() (servo_bridge's free-run): the bus's receive thread stops and
+    the cycle reads the frames itself; the SYNC's answer is in when wait_feedback returns, the
+    DDS-copy slot (on_sent) comes between the send and that wait; stop() starts the thread again."""
+    order = []
+    with EmulatedRig(profile, start=False, loop_kw={"on_sent": lambda: order.append("sent")}) as rig:
+        bus = rig.hw.bus
+        for name in ("send", "wait_feedback"):
+            inner = getattr(bus, name)
+            setattr(bus, name, lambda *a, _inner=inner, _name=name: (order.append(_name), _inner(*a))[1])
+        rig.loop.start(thread=False)
+        assert bus.reception.holder.notifier is None               # the cycle reads the bus now
+        deadline = time.monotonic() + 3.0
+        while rig.bridge.state != "RUNNING" and time.monotonic() < deadline:
+            rig.loop.tick()
+            time.sleep(rig.loop.period_s)
+        assert rig.bridge.state == "RUNNING", (rig.bridge.status(), rig.events)
+        for _ in range(50):
+            rig.loop.tick()
+            rig.loop.set_command(rig.loop.published_ns, rig.states[-1][1], None)
+            time.sleep(rig.loop.period_s)
+        assert order[:3] == ["send", "sent", "wait_feedback"] and order.count("sent") == order.count("send")
+        assert rig.bridge.state == "RUNNING" and rig.loop.failed is None
+        assert rig.bridge.counters.missed_feedback < 5, rig.bridge.status()
+        assert len(rig.loop.stats.command) >= 40                       # SYNC -> its command, measured
+        rig.loop.stop()
+        assert bus.reception.holder.notifier is not None            # a receive thread again
+        before = len(rig.states)
+        rig.loop.start()                                             # and the loop's own thread works on it
+        assert rig.wait_for(lambda: len(rig.states) > before + 20, 2.0)
+
+
+def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
+    """All drives' TPDOs of one SYNC in CAN arbitration order: every TPDO1 (0x181..) before any
+    TPDO2 (0x281..), so the bridge's feedback (the TPDO1s) is complete as early as it can be."""
+    import can
+
+    with EmulatedRig("epos4", tpdo2_every=1) as rig:
+        assert rig.wait_state("RUNNING", 2.0), rig.bridge.status()
+        rig.follow(lambda t, q0: q0)
+        with can.Bus(interface="virtual", channel=rig.channel) as spy:
+            frames, deadline = [], time.monotonic() + 0.3
+            while time.monotonic() < deadline:
+                msg = spy.recv(0.05)
+                if msg is not None:
+                    frames.append(msg.arbitration_id)
+        rig.stop_following()
+    bursts, current = [], None
+    for cob_id in frames:
+        if cob_id == 0x80:
+            current = []
+            bursts.append(current)
+        elif current is not None and cob_id & 0x780 in (0x180, 0x280):   # TPDO1, TPDO2
+            current.append(cob_id)
+    full = [b for b in bursts if len(b) == 6]
+    assert len(full) > 100, bursts[:5]
+    assert all(b == [0x181, 0x182, 0x183, 0x281, 0x282, 0x283] for b in full), [b for b in full if b != sorted(b)][:3]

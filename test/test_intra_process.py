@@ -220,3 +220,33 @@ def test_another_processs_subscriber_gets_the_dds_copy_once_the_flush_topic_is_d
     while len(remote) < 10 and time.monotonic() < deadline:
         ros_client.executor.spin_once(timeout_sec=0.05)
     assert remote == list(range(10))
+
+
+def test_with_no_flush_topic_the_dds_copies_wait_for_flush_from_a_cycle_thread_in_order(composed, ros_client):
+    """flush_after None (servo_bridge's chain): delivering any topic sends nothing over DDS; the
+    owner's flush() does, from its cycle thread (BridgeLoop.on_sent), in publish order."""
+    import threading
+
+    bus, (talker, listener), executor = composed
+    bus.flush_after = None
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
+    local = []
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", local.append, 100), local.append, 100)
+    remote = []
+    ros_client.node.create_subscription(Int32, "/numbers", lambda m: remote.append(m.data), 100)
+    _seal(bus)
+    _spin(executor, lambda: pub.get_subscription_count() == 2)     # the remote one and the local one
+    for k in range(20):
+        pub.publish(Int32(data=k))
+    _spin(executor, lambda: len(local) == 20)
+    for _ in range(5):
+        ros_client.executor.spin_once(timeout_sec=0.05)
+    assert len(bus.outbox) == 20 and remote == []                 # delivered locally, held for DDS
+    flusher = threading.Thread(target=bus.flush)
+    flusher.start()
+    flusher.join(5)
+    assert not bus.outbox
+    deadline = time.monotonic() + 5
+    while len(remote) < 20 and time.monotonic() < deadline:
+        ros_client.executor.spin_once(timeout_sec=0.05)
+    assert remote == list(range(20))

@@ -16,8 +16,10 @@ posts from any thread, and the deliveries run in the executor.
 The same message still goes out over DDS to the subscribers in other processes (recorder,
 viewers), later: the bus keeps those publications in an outbox and sends them once it has
 delivered a message on `flush_after` (the chain's /joint_command: the cycle's command is out),
-or when the outbox reaches `outbox_limit`, so an observer never delays the loop. A publisher
-with no subscriber in another process skips DDS altogether.
+or, with flush_after None, when a node calls `flush()` (AvicNode.hold_deferred, send_deferred:
+servo_bridge in free-run, once its next SYNC is out, in the wait for the drives' answer), and
+whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher with no
+subscriber in another process skips DDS altogether.
 
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`
@@ -102,7 +104,7 @@ class LocalPublisher:
 class IntraProcessBus:
     """The composed nodes' topics in one process; see the module doc."""
 
-    def __init__(self, executor, flush_after: str = "/joint_command", outbox_limit: int = OUTBOX_LIMIT):
+    def __init__(self, executor, flush_after: str | None = "/joint_command", outbox_limit: int = OUTBOX_LIMIT):
         self.executor = executor
         self.flush_after = flush_after
         self.outbox_limit = outbox_limit
@@ -113,6 +115,7 @@ class IntraProcessBus:
         self._turns: deque = deque()     # one entry per offered message, in publish order
         self._pumping = False            # a pump task is posted or running
         self._lock = threading.Lock()
+        self._flushing = threading.Lock()   # flush() from a node's cycle thread and from the executor
 
     def publisher(self, dds_publisher) -> LocalPublisher:
         pub = LocalPublisher(self, dds_publisher)
@@ -169,7 +172,8 @@ class IntraProcessBus:
             sub._deliver()
 
     def flush(self) -> None:
-        """Send the outbox over DDS, in publish order."""
-        while self.outbox:
-            dds, msg = self.outbox.popleft()
-            dds.publish(msg)
+        """Send the outbox over DDS, in publish order (from any thread)."""
+        with self._flushing:
+            while self.outbox:
+                dds, msg = self.outbox.popleft()
+                dds.publish(msg)

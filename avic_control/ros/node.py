@@ -12,7 +12,7 @@ from std_msgs.msg import Bool
 
 from avic_control.ros.composition import composed, node_options
 from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
-from avic_control.ros.messages import diagnostics
+from avic_control.ros.messages import diagnostics, to_ns
 from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_control.topics import PUBLISH_DEPTH, RUN_END, stamp_ns
@@ -115,6 +115,20 @@ class AvicNode(Node):
         depth = qos_profile if isinstance(qos_profile, int) else qos_profile.depth
         return bus.subscription(self, sub, callback, depth, raw=kw.get("raw", False))
 
+    def hold_deferred(self) -> None:
+        """In a container: the publications held back for other processes (intra_process) go out
+        on send_deferred() only (or when the outbox is full), no longer once the chain's command
+        is delivered: for a node whose cycle sends them while it waits for I/O (servo_bridge in
+        free-run). Outside a container, nothing."""
+        if self._bus is not None:
+            self._bus.flush_after = None
+
+    def send_deferred(self) -> None:
+        """After hold_deferred(): the publications held back for other processes go out over DDS
+        now. A cyclic node calls it once its cycle's output is out, where it would otherwise wait."""
+        if self._bus is not None and self._bus.flush_after is None:
+            self._bus.flush()
+
     def count_subscribers(self, topic_name: str) -> int:
         """rclpy's count, plus the composed subscribers that in-process delivery serves."""
         count = super().count_subscribers(topic_name)
@@ -159,11 +173,16 @@ class AvicNode(Node):
         return ready
 
     def watch_answers(self) -> StepAnswers:
-        """A lockstep.StepAnswers kept up to date from raw subscriptions to the chain's /wrench and
-        /commanded_pose (their stamps only); the owner of the steps adds /joint_command itself."""
+        """A lockstep.StepAnswers kept up to date from the chain's /wrench and /commanded_pose
+        (their stamps only): raw subscriptions over DDS, typed in a container, where the local
+        delivery hands the message itself (a raw one would serialize it, ~20 us each); the owner
+        of the steps adds /joint_command itself."""
         answers = StepAnswers()
+        raw = self._bus is None
         for (topic, _), kind in zip(CHAIN, (WrenchStamped, PoseStamped)):
-            self.create_subscription(kind, topic, lambda data, t=topic: answers.saw(t, stamp_ns(data)), 10, raw=True)
+            stamp = stamp_ns if raw else (lambda msg: to_ns(msg.header.stamp))
+            self.create_subscription(kind, topic, lambda data, t=topic, stamp=stamp: answers.saw(t, stamp(data)), 10,
+                                     raw=raw)
         return answers
 
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:

@@ -9,13 +9,16 @@ over canopen; `drives.myrio.MyRioBus`, docs/myrio_can_protocol.md), named in
 The calls, in order:
   open(cfg, can_bus)            hardware.Hardware, from its DriveConfig and python-can bus
   configure()                   once, before the loop (blocking set-up of the drives)
-  per cycle (BridgeLoop.cycle): pop_events(), bus_off(), [Bridge.step], send(...),
+  per cycle (BridgeLoop.cycle): poll(), pop_events(), bus_off(), [Bridge.step], send(...),
                                 wait_feedback(timeout), feedback(now)
+  receive_on_cycle(on)          BridgeLoop, around free-run cycling on its caller's thread
   diagnostics()                 with every bridge event and servo_bridge's status report
   close(), then shutdown()      Hardware.close: stop the drives, then release the bus
 """
 from __future__ import annotations
 
+import threading
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
@@ -36,10 +39,66 @@ class DriveFeedback:
     detail: str = ""            # profile-specific: CiA 402 state name, flags, last EMCY
 
 
+class Reception:
+    """Who reads a bus's frames and hands them to `listeners` (python-can Listeners): a python-can
+    Notifier thread (set-up, between runs), or the cycle's own thread (after `stop_thread`:
+    free-run cycling, where `poll` and `wait` read the bus). On the cycle's thread, one thread does all of a cycle's CAN
+    I/O: a receive thread of its own would take the interpreter lock at every frame, so every
+    send and the wake-up for the feedback would wait for it (measured with the emulated EPOS4s
+    at 1 kHz: the last TPDO to the bridge's feedback p50 126 -> 31 us). Frames that come while
+    the cycle does other work wait in the interface's queue for the next poll.
+
+    holder: the object whose `notifier` attribute is the running Notifier (a canopen Network,
+    whose connect() starts one, or the drive bus itself); None there while on the cycle."""
+
+    NOTIFIER_TIMEOUT_S = 0.1
+
+    def __init__(self, holder, can_bus: can.BusABC, listeners: list):
+        self.holder, self.bus, self.listeners = holder, can_bus, listeners
+
+    @property
+    def on_cycle(self) -> bool:
+        return self.holder.notifier is None
+
+    def start_thread(self) -> None:
+        """A Notifier thread reads the bus (again)."""
+        if self.holder.notifier is None:
+            self.holder.notifier = can.Notifier(self.bus, self.listeners, self.NOTIFIER_TIMEOUT_S)
+
+    def stop_thread(self) -> None:
+        """The Notifier stops; from here on poll() and wait() read the bus, on the caller's thread."""
+        if self.holder.notifier is not None:
+            self.holder.notifier.stop()
+            self.holder.notifier = None
+
+    def poll(self) -> None:
+        """On the cycle: the frames queued since the last read, handed on now."""
+        if self.on_cycle:
+            self._read(0.0, lambda: False)
+
+    def wait(self, fresh: threading.Event, timeout_s: float) -> bool:
+        """True once `fresh` is set (by a listener), reading the bus on the cycle; False after timeout_s."""
+        if not self.on_cycle:
+            return fresh.wait(timeout_s)
+        self._read(timeout_s, fresh.is_set)
+        return fresh.is_set()
+
+    def _read(self, timeout_s: float, done) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                return
+            for listener in self.listeners:
+                listener(msg)
+
+
 class DriveBus(ABC):
     """N drives on one bus, one exchange per control cycle (see the module docstring)."""
 
     profile: ClassVar[str]
+    reception: Reception
+    """Set by the profile when it starts receiving (configure)."""
     """The name servo_bridge's `profile` parameter selects this bus by (drives.profiles)."""
 
     @classmethod
@@ -85,6 +144,15 @@ class DriveBus(ABC):
     @abstractmethod
     def close(self) -> None:
         """Stop the drives (quick stop, then power off) and end the cyclic exchange."""
+
+    def receive_on_cycle(self, on: bool) -> None:
+        """on: the caller's thread (the free-run cycle) reads the bus from here on, in poll() and
+        wait_feedback(); off: a receive thread again (Reception)."""
+        self.reception.stop_thread() if on else self.reception.start_thread()
+
+    def poll(self) -> None:
+        """Hand on the frames that came since the last cycle (on the cycle's thread; else nothing)."""
+        self.reception.poll()
 
     @abstractmethod
     def shutdown(self) -> None:

@@ -26,7 +26,8 @@ every 4th SYNC by default (~78 %); velocity and effort are then held up to 3 cyc
 
 Per cycle (`send`): RPDO1 of every drive, then SYNC. The drives latch the targets and sample
 the actual values at the SYNC and answer with their TPDOs; `wait_feedback` returns when the
-TPDO1 of every drive for this SYNC is in. The cyclic PDOs are packed and unpacked with one
+TPDO1 of every drive for this SYNC is in (in free-run reading the bus on the cycle's own
+thread: drives.base.Reception). The cyclic PDOs are packed and unpacked with one
 struct.Struct each, made from the mapping `_map_pdos` writes (`CyclicPdo`), not through
 canopen's PdoMap variables: those cost ~20 us a frame, several times a cycle.
 
@@ -53,7 +54,7 @@ from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 
-from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, can_bus_off
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 log = logging.getLogger(__name__)
@@ -286,6 +287,7 @@ class Epos4Bus(DriveBus):
                   heartbeat_ms=cfg.heartbeat_ms, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
                   following_error_window_rad=cfg.following_error_rad, tpdo2_every=cfg.tpdo2_every)
         network.connect()
+        bus.reception = Reception(network, network.bus, network.listeners)
         return bus
 
     def __init__(self, network: canopen.Network, node_ids, scalings: list[JointScaling],
@@ -497,7 +499,7 @@ class Epos4Bus(DriveBus):
             self.counters.tx_errors += 1
 
     def wait_feedback(self, timeout_s: float) -> bool:
-        ok = self._fresh.wait(timeout_s)
+        ok = self.reception.wait(self._fresh, timeout_s)
         if not ok:
             self.counters.late_feedback += 1
         return ok

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import can
 
 from avic_control.plant.motor import DcMotor
-from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, can_bus_off
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 PROTOCOL_VERSION = 1
@@ -245,7 +245,8 @@ class MyRioBus(DriveBus):
 
     def configure(self) -> None:
         self._t_configured = time.monotonic()
-        self.notifier = can.Notifier(self.bus, [self.on_message], timeout=0.1)
+        self.reception = Reception(self, self.bus, [self.on_message])
+        self.reception.start_thread()
 
     def on_message(self, msg: can.Message) -> None:
         """Every received frame (public for fuzzing); invalid ones are counted, never raised."""
@@ -308,7 +309,7 @@ class MyRioBus(DriveBus):
                 self.tx_errors += 1
 
     def wait_feedback(self, timeout_s: float) -> bool:
-        ok = self._fresh.wait(timeout_s)
+        ok = self.reception.wait(self._fresh, timeout_s)
         if not ok:
             self.late_feedback += 1
         return ok
@@ -347,7 +348,7 @@ class MyRioBus(DriveBus):
             self.send(hold, [0.0] * self.n, [action] * self.n)
             time.sleep(self.period_s)
         if self.notifier is not None:
-            self.notifier.stop()
+            self.reception.stop_thread()
 
     def shutdown(self) -> None:
         self.bus.shutdown()

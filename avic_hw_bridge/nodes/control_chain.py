@@ -8,7 +8,9 @@ Each `--node NAME` is one of the executables below; the arguments up to the next
 its command line, the same as its own process would get (parameters files, `-p`, `-r`).
 The nodes are built in order and spin together on one executor; the chain's messages between
 them go in-process (avic_control.ros.intra_process) and over DDS to the other processes (the
-recorder, viewers) once the cycle's /joint_command is out. scripts/run_sim.sh and run_hw.sh
+recorder, viewers) once the cycle's /joint_command is out: when it is delivered, or with
+servo_bridge in free-run once the next SYNC is sent, in the wait for the drives' answer
+(AvicNode.hold_deferred, send_deferred). scripts/run_sim.sh and run_hw.sh
 start it with `--composed`. Exit codes: 0 when every node ended its run, 2 on an invalid
 parameter, 1 when a node failed or raised; the error line names the node.
 """

@@ -44,6 +44,7 @@ faults and re-enables. Transitions, EMCYs (code, register, text) and faults go t
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 
@@ -152,6 +153,8 @@ class ServoBridge(AvicLifecycleNode):
         self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.answers = self.watch_answers()
+        if not self.lockstep:   # composed: the DDS copies go out in the wait for the drives (on_sent)
+            self.hold_deferred()
         self.hw = None          # configure .. cleanup
         self.loop = None
         self.cycle_timers = []  # activate .. deactivate: the discovery, then (free-run) the cycle
@@ -175,7 +178,7 @@ class ServoBridge(AvicLifecycleNode):
                                       max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
                                       fifo_priority=p["fifo_priority"],
                                       gate=lambda: all(self.ready.values()),
-                                      on_state=self.on_state, on_event=self.on_event,
+                                      on_state=self.on_state, on_event=self.on_event, on_sent=self.send_deferred,
                                       on_clock=self.on_clock if self.lockstep else None)
         self.get_logger().info(f"{self.drive.profile} drives configured on {self.bus_cfg.interface}:"
                                f"{self.bus_cfg.channel}")
@@ -303,6 +306,8 @@ class ServoBridge(AvicLifecycleNode):
     def on_finish(self) -> None:
         self.report_status()
         self.get_logger().info(f"done: {self.loop.bridge.status() if self.loop else 'not configured'}")
+        if self.loop is not None:
+            self.get_logger().info(f"timing of the run: {json.dumps(self.hw.timing(self.loop, last=None))}")
 
     def destroy_node(self):
         try:
