@@ -63,7 +63,8 @@ print(math.ceil(float(startup) + duration * float(margin) / float(rtf)))
 EOF
 }
 
-avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the background
+avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the background (at nice
+  # AVIC_NICE if set: avic_observer)
   local exe="$1"; shift
   local cmd
   if command -v ros2 >/dev/null 2>&1; then
@@ -71,6 +72,7 @@ avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the 
   else
     cmd=("$AVIC_VENV/bin/$exe")
   fi
+  [ -z "${AVIC_NICE:-}" ] || cmd=(nice -n "$AVIC_NICE" "${cmd[@]}")
   "${cmd[@]}" "$@" >"$AVIC_RUN_DIR/$exe.log" 2>&1 </dev/null &
   AVIC_PIDS+=("$!")
   AVIC_NAMES+=("$exe")
@@ -80,6 +82,13 @@ avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the 
 avic_start() {  # avic_start EXE [ros args...]: one node with config/EXE.yaml, then the args
   local exe="$1"; shift
   avic_spawn "$exe" --ros-args --params-file "$AVIC_ROOT/config/$exe.yaml" "$@"
+}
+
+avic_observer() {  # avic_observer TIMING EXE [ros args...]: avic_start for a node that only watches the
+  # run (recorder, live_view); in free-run at nice 10, so that it never takes a core the wall-clock
+  # loop and the drives need (it has the slack of its queues; the recorder counts what it missed per topic)
+  local timing="$1"; shift
+  if [ "$timing" = free-run ]; then AVIC_NICE=10 avic_start "$@"; else avic_start "$@"; fi
 }
 
 AVIC_CHAIN=()

@@ -155,8 +155,8 @@ if [ "$emulate" = 1 ]; then
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
 fi
-avic_start recorder "${ros_args[@]}"
-[ "$live" = 0 ] || avic_start live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
+avic_observer "$timing" recorder "${ros_args[@]}"
+[ "$live" = 0 ] || avic_observer "$timing" live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
 avic_node "$composed" impedance_controller "${ros_args[@]}"
 avic_node "$composed" ik_resolver "${ros_args[@]}"
