@@ -1,7 +1,7 @@
 """Free-run deadline misses by mode and rate, beside this machine's own floor, in one run.
 
     .venv/bin/python bench/bench_rates.py [--duration 10] [--rates 1000,500,250]
-        [--modes five,composed] [--scenario flat] [--keep DIR]
+        [--modes five,composed,hw] [--scenario flat] [--keep DIR]
 
 For each rate, each mode runs the simulated graph in free-run on the wall clock with the
 recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose command has not
@@ -17,15 +17,27 @@ thread; capped at 90 % of the period). A floor miss is a cycle whose work ends a
 deadline. The CPU a step costs after its command (the DDS copies for the recorder) is in the
 CPU column, not in the floor's work.
 
+- hw:       the hardware chain on emulated drives, `scripts/run_hw.sh --emulate --composed
+            --timing free-run`: ft_sensor_driver (Net F/T), impedance_controller, ik_resolver and
+            servo_bridge in one control_chain process, drive_emulator (3 EPOS4s on a udp_multicast
+            CAN bus, the Net F/T on 127.0.0.1) and the recorder (nice 10) in their own. A miss is
+            a cycle of the period grid with no step (the loop ran late past it: `avic analyze`'s
+            cycles_skipped); cycle is servo_bridge's SYNC k -> the command answering step k
+            (bridge.LoopStats.command). Also: watchdog trips, the bridge's state at the end and
+            the steps the recorder missed.
+
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
 for the floor: misses and wake-up lateness p50/p99. 250 Hz runs with sensor.cutoff_hz=100
-(the 500 Hz default is above its Nyquist frequency). Prints the table and exits 0 whatever
-the numbers are (2 on bad arguments).
+(the 500 Hz default is above its Nyquist frequency). The floor of a rate is busy for the work
+per cycle of the hw chain when that ran (its send and its answer: cycle - feedback + command -
+feedback, p50s), else of the composed chain. Prints the table and exits 0 whatever the numbers
+are (2 on bad arguments).
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import re
 import subprocess
@@ -130,6 +142,48 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
             "others": win["others_s"] / max(win["wall_s"], 1e-9)}
 
 
+def run_hw(scenario: str, duration: float, rate: float, out: Path) -> dict:
+    """One free-run run_hw.sh --emulate --composed: its metrics, the bridge's timing and state,
+    the recorder's missing steps, and the CPU of its processes per step."""
+    run = out / f"hw-{rate:g}"
+    cmd = ["bash", str(ROOT / "scripts" / "run_hw.sh"), scenario, "--emulate", "--composed", "--timing", "free-run",
+           "--rate", f"{rate:g}", "--duration", f"{duration:g}", "--out", str(run), "--json"]
+    if rate == 250:
+        cmd += ["--set", "sensor.cutoff_hz=100.0"]
+    err = out / f"hw-{rate:g}.stderr"
+    sampler = CpuSampler().start()
+    t0 = t1 = None
+    try:
+        with err.open("w") as stderr:
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
+            log = run / "control_chain.log"
+            while proc.poll() is None:
+                sampler.watch({name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)",
+                                                                           err.read_text())})
+                text = log.read_text() if log.exists() else ""
+                if t0 is None and "drives enabled" in text:
+                    t0 = time.monotonic_ns()
+                if t1 is None and "done: {" in text:
+                    t1 = time.monotonic_ns()
+                time.sleep(0.01)
+            stdout = proc.stdout.read()
+    finally:
+        sampler.stop()
+    chain = (run / "control_chain.log").read_text()
+    timing = re.search(r"timing of the run: (\{.*\})", chain)
+    done = re.search(r"done: (\{.*\})", chain)
+    missing = re.search(r"steps missing (\{.*?\})", (run / "recorder.log").read_text())
+    if proc.returncode != 0 or not timing or not done or t0 is None or t1 is None:
+        raise RuntimeError(f"run_hw.sh exit {proc.returncode}; {err}:\n{err.read_text()[-1500:]}")
+    recording = json.loads(stdout)["recording"]
+    win = sampler.window(t0, t1)
+    steps = max(recording["steps"], 1)
+    return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": ast.literal_eval(done.group(1)),
+            "recorder_missing": sum(ast.literal_eval(missing.group(1)).values()) if missing else None,
+            "cpu_ms": sum(p["total"] for p in win["procs"].values()) * 1e3 / steps,
+            "cpu_by_process": {name: {k: v * 1e3 / steps for k, v in p.items()} for name, p in win["procs"].items()}}
+
+
 def run_floor(rate: float, work_s: float, seconds: float) -> dict:
     done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds)],
                           capture_output=True, text=True, timeout=seconds + 60, check=True)
@@ -142,14 +196,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0, help="seconds of free-run per cell (default 10)")
     ap.add_argument("--rates", default="1000,500,250")
-    ap.add_argument("--modes", default="five,composed")
+    ap.add_argument("--modes", default="five,composed,hw")
     ap.add_argument("--scenario", default="flat")
     ap.add_argument("--keep", metavar="DIR", help="keep logs and recordings in DIR")
     args = ap.parse_args()
     rates = [float(r) for r in args.rates.split(",")]
     modes = [m for m in args.modes.split(",") if m]
-    if any(m not in ("five", "composed") for m in modes) or not modes:
-        ap.error("--modes: five and/or composed")
+    if any(m not in ("five", "composed", "hw") for m in modes) or not modes:
+        ap.error("--modes: any of five, composed, hw")
     tmp = None if args.keep else tempfile.TemporaryDirectory()
     out = Path(args.keep or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
@@ -159,11 +213,16 @@ def main() -> int:
             cells = {}
             for mode in modes:
                 try:
-                    cells[mode] = run_graph(mode, args.scenario, args.duration, rate, out)
+                    cells[mode] = (run_hw(args.scenario, args.duration, rate, out) if mode == "hw" else
+                                   run_graph(mode, args.scenario, args.duration, rate, out))
                 except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
                     cells[mode] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
-            cycle = next((cells[m]["summary"]["cycle_p50_ms"] for m in ("composed", "five")
-                          if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
+            hw = cells.get("hw", {}).get("timing")
+            if hw:   # the hardware chain's own work a cycle: its send and its answer
+                cycle = hw["cycle_ms_p50"] - 2 * hw["feedback_ms_p50"] + hw["command_ms_p50"]
+            else:
+                cycle = next((cells[m]["summary"]["cycle_p50_ms"] for m in ("composed", "five")
+                              if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
             work = min(cycle * 1e-3, 0.9 / rate)
             cells["floor"] = run_floor(rate, work, args.duration)
             rows.append((rate, cells))
@@ -172,12 +231,23 @@ def main() -> int:
             tmp.cleanup()
     print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on; misses = steps whose command came "
           f"after the next tick (floor: cycles whose work ended after the next deadline)")
-    print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others")
+    print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others (hw: the run's end)")
     for rate, cells in rows:
         for mode in modes:
             c = cells[mode]
             if "error" in c:
                 print(f"  {rate:5.0f}  {mode:9s}  failed: {c['error']}")
+                continue
+            if mode == "hw":
+                r, t, b = c["recording"], c["timing"], c["bridge"]
+                print(f"  {rate:5.0f}  {mode:9s}  {r['cycles_skipped'] / max(r['steps'] + r['cycles_skipped'], 1) * 100:7.2f} %   "
+                      f"{t['command_ms_p50']:7.3f} {t['command_ms_p99']:7.3f}  | {c['cpu_ms']:7.3f}     | "
+                      f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}")
+                print("                   CPU ms/step: " + "; ".join(
+                    f"{name} {kinds['total']:.2f} (" + ", ".join(f"{k} {v:.2f}" for k, v in kinds.items()
+                                                             if k != "total" and v >= 0.01) + ")"
+                    for name, kinds in sorted(c["cpu_by_process"].items(), key=lambda kv: -kv[1]["total"])
+                    if kinds["total"] >= 0.01))
                 continue
             s = c["summary"]
             print(f"  {rate:5.0f}  {mode:9s}  {s['deadline_misses'] / max(s['steps'], 1) * 100:7.2f} %   "
