@@ -115,16 +115,20 @@ class Hardware:
 
     @staticmethod
     def timing(loop: BridgeLoop, last: int | None = 1000) -> dict:
-        """Overruns and p50/p99 (ms) of the loop's timings (bridge.LoopStats), over its last
-        `last` cycles (None: all it keeps)."""
+        """Overruns and p50/p99 (ms, nearest rank) of the loop's timings (bridge.LoopStats), over
+        its last `last` cycles (None: all it keeps). By partition: servo_bridge's status report
+        computes it on the cycle's thread every second (np.percentile of the four lists took
+        0.43 ms, a cycle's slack)."""
         s = loop.stats
         out = {"overruns": s.overruns}
         for name in ("cycle", "feedback", "command", "period"):
             values = getattr(s, name)
             values = values[-last:] if last else values
             if values:
-                p50, p99 = np.percentile(values, [50, 99]) * 1e3
-                out[f"{name}_ms_p50"], out[f"{name}_ms_p99"] = round(float(p50), 3), round(float(p99), 3)
+                a = np.fromiter(values, float, len(values))
+                ranks = ((a.size - 1) // 2, round(0.99 * (a.size - 1)))
+                a.partition(ranks)
+                out[f"{name}_ms_p50"], out[f"{name}_ms_p99"] = (round(float(a[r]) * 1e3, 3) for r in ranks)
         return out
 
     def close(self) -> None:
