@@ -69,7 +69,9 @@ def _lock_memory() -> str:
     return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
 
 
-def _fifo(priority: int) -> str:
+def schedule_fifo(priority: int) -> str:
+    """SCHED_FIFO at `priority` for the calling thread (and the threads it starts later) when
+    priority > 0 and the OS permits it; says which ("SCHED_FIFO 50" or why not)."""
     if priority <= 0:
         return "SCHED_OTHER (SCHED_FIFO not asked for)"
     try:
@@ -120,6 +122,6 @@ def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCy
     """Apply what the OS permits to the calling thread and process (module docstring); the
     caller collects between its cycles with the GcBetweenCycles and closes it when it ends."""
     gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
-    report = RealtimeReport(scheduler=_fifo(priority), memory=_lock_memory(), affinity=_affinity(),
+    report = RealtimeReport(scheduler=schedule_fifo(priority), memory=_lock_memory(), affinity=_affinity(),
                             gc="frozen heap, collector off, due generations collected between cycles")
     return report, GcBetweenCycles()

@@ -9,6 +9,7 @@
   (0x1016:1, which the bridge configures: heartbeat_timeout_s), so each one enters FAULT and
   sends an EMCY with error code 0x8130 (CiA 301: heartbeat error) once it stops.
 """
+import os
 import re
 import signal
 import socket
@@ -97,3 +98,22 @@ def test_killing_the_bridge_faults_every_drive_with_a_heartbeat_emcy(ros_process
     # the error register: generic and communication error
     assert all(t < 2.0 and register & 0x11 == 0x11 for t, register in emcy.values()), emcy
     assert emulator.running()
+
+
+def test_the_emulated_drives_run_every_thread_at_the_fifo_priority_asked_for(ros_processes):
+    """drive_emulator --fifo-priority (run_hw.sh --emulate passes 40 in free-run): set before its
+    first thread starts, so the CAN receive thread that answers the SYNCs, the Net F/T server and
+    the supervisor all inherit it; the READY line says what took effect."""
+    emulator = ros_processes.start_module(
+        "drive_emulator", "avic_hw_bridge.nodes.drive_emulator", "--scenario", "flat", "--profile", "epos4",
+        "--interface", "udp_multicast", "--channel", DEFAULT_GROUP, "--port", str(_free_udp_port()),
+        "--netft-port", str(_free_udp_port()), "--fifo-priority", "30")
+    line = emulator.wait_for_output(r"^READY.*", 60).group(0)
+    if os.geteuid() != 0:
+        assert "SCHED_FIFO refused" in line, line
+        return
+    assert line.rstrip().endswith("; scheduler SCHED_FIFO 30"), line
+    pid = emulator.pid
+    fifo = [t for t in map(int, os.listdir(f"/proc/{pid}/task")) if os.sched_getscheduler(t) == os.SCHED_FIFO]
+    assert pid in fifo and len(fifo) >= 4        # main, CAN receive, Net F/T server, supervisor (not:
+    assert {os.sched_getparam(t).sched_priority for t in fifo} == {30}   # numpy's BLAS pool, made at import)

@@ -2,7 +2,7 @@
 
     drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface udp_multicast]
                    [--channel ff11:...] [--port 43113] [--node-ids 1,2,3]
-                   [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]...
+                   [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]... [--fifo-priority N]
 
 No ROS: it speaks CAN (python-can) and UDP only, like the hardware it replaces. The drives
 (avic_hw_bridge.emulated.profiles) move the scenario's simulated robot (emulated.arm); the F/T
@@ -10,6 +10,15 @@ sensor (emulated.netft) streams on 127.0.0.1 only. `--inject` schedules a fault 
 avic_hw_bridge.emulated.profiles for the kinds) SECONDS after the first SYNC/setpoint, joint J
 counted from 1. Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0),
 printing its plant steps and its work per SYNC (p50, p99, max).
+
+`--fifo-priority N` runs every thread of the emulator at SCHED_FIFO N where the OS permits it
+(set once its plant is built and compiled, before any thread starts: they inherit it), so the
+emulated drives answer a SYNC in bounded time, as real drives on their own processors do;
+every thread sleeps between frames. Off by default (run_hw.sh: AVIC_EMULATOR_FIFO). Measured at
+1 kHz, composed, 5 s: 1,128 and 824 cycles skipped of 5,000 without it, 137 and 59 with it (SYNC
+to the emulator's handler p50 189 -> 67-76 us). But on two cores the emulator and servo_bridge's
+cycle (SCHED_FIFO 50) then ask ~1.5 CPUs of real-time time: in ~10 runs of 10 s one tripped the
+command watchdog (a 0.1 s stall) and two lost the recorder more than its 1 s of queue.
 """
 from __future__ import annotations
 
@@ -19,6 +28,7 @@ import sys
 import threading
 import time
 
+from avic_control.realtime import schedule_fifo
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_hw_bridge.emulated.arm import scalings_from_scenario
 from avic_hw_bridge.emulated.netft import NetFtServer
@@ -70,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="myrio: setpoint watchdog (wall time); lockstep runs need more")
     p.add_argument("--inject", type=parse_inject, action="append", default=[], metavar="KIND@T[:k=v,...]")
     p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: never)")
+    p.add_argument("--fifo-priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
+                   help="SCHED_FIFO priority of every emulator thread where the OS permits it (0: not)")
     return p
 
 
@@ -88,15 +100,18 @@ def main(argv=None) -> int:
     ft = None
     if args.netft_port:
         ft = NetFtServer("127.0.0.1", args.netft_port, counts_per_force=args.counts_per_force,
-                         counts_per_torque=args.counts_per_torque, period_s=scenario.period_s).start()
+                         counts_per_torque=args.counts_per_torque, period_s=scenario.period_s)
     bus = BusConfig(args.interface, args.channel, 0, args.port).open()
     node_ids = [int(v) for v in args.node_ids.split(",")] if args.node_ids else None
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
                               scalings=scalings_from_scenario(scenario, args.counts_per_rev, args.velocity_unit),
                               watchdog_s=args.watchdog_s, timing=args.timing)
+    scheduler = schedule_fifo(args.fifo_priority)   # before the first thread: each inherits it
+    if ft is not None:
+        ft.start()
     emulator.start()
     print(f"READY drive_emulator {args.profile} x{emulator.arm.n} on {args.interface}:{args.channel}"
-          + (f", Net F/T on 127.0.0.1:{ft.port}" if ft else ""), flush=True)
+          + (f", Net F/T on 127.0.0.1:{ft.port}" if ft else "") + f"; scheduler {scheduler}", flush=True)
     pending = sorted(args.inject, key=lambda item: item[1])
     t0 = None
     started = time.monotonic()
