@@ -327,6 +327,14 @@ def safe(bridge: Bridge, feedback: list[DriveFeedback]) -> bool:
         fb.state in SAFE_DRIVE_STATES for fb in feedback if fb.alive and fb.fresh)
 
 
+def disabled(bridge: Bridge, feedback: list[DriveFeedback]) -> bool:
+    """The end of a deactivate: the bridge back in INIT and every drive that is alive reporting,
+    in this cycle's feedback, that it is disabled. A late feedback is no report: with every
+    feedback of a cycle late, the check used to pass on nobody's word, and the run ended with the
+    drives' last statusword on the bus still QUICK STOP ACTIVE."""
+    return bridge.state == "INIT" and all(fb.fresh and fb.state == "disabled" for fb in feedback if fb.alive)
+
+
 class HardwareFault(RuntimeError):
     """A latched fault that ended the run (the drives are quick-stopped)."""
 
@@ -482,7 +490,7 @@ class BridgeLoop:
         self.bridge.deactivate(self.now())
         while True:
             fb = self._feedback or self._blank()
-            if self.bridge.state == "INIT" and all(f.state == "disabled" for f in fb if f.alive and f.fresh):
+            if disabled(self.bridge, fb):
                 return True, "drives quick-stopped and disabled"
             if time.monotonic() > deadline:
                 states = ", ".join(f"{i + 1}: {f.detail or f.state}" for i, f in enumerate(fb))

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from avic_hw_bridge.bridge import ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, safe
+from avic_hw_bridge.bridge import ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, disabled, safe
 from avic_hw_bridge.drives.base import DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
@@ -96,6 +96,19 @@ def test_deactivate_quick_stops_to_a_standstill_then_disables_and_a_start_enable
     assert b.state == "RUNNING"
     b.step(2.1, [fb(), fb()])
     assert b.state == "RUNNING"                           # that command armed no watchdog
+
+
+def test_a_deactivate_ends_only_on_every_live_drives_fresh_report_of_being_disabled():
+    b = running_bridge()
+    b.deactivate(0.003)
+    b.step(0.004, [fb(state="quick_stop")] * 2)
+    assert b.state == "INIT"
+    assert not disabled(b, [fb(state="quick_stop")] * 2)
+    assert not disabled(b, [fb(state="quick_stop", fresh=False)] * 2)           # nobody's word
+    assert not disabled(b, [fb(state="disabled"), fb(state="disabled", fresh=False)])
+    assert disabled(b, [fb(state="disabled"), fb(state="quick_stop", alive=False)])   # a lost drive says nothing
+    assert disabled(b, [fb(state="disabled")] * 2)
+    assert not disabled(running_bridge(), [fb(state="disabled")] * 2)             # not deactivated
 
 
 @pytest.mark.parametrize("feedback, cause", [
