@@ -18,8 +18,8 @@ viewers), later: the bus keeps those publications in an outbox and sends them on
 delivered a message on `flush_after` (the chain's /joint_command: the cycle's command is out),
 or, with flush_after None, when a node calls `flush()` (AvicNode.hold_deferred, send_deferred:
 servo_bridge in free-run, once its next SYNC is out, in the wait for the drives' answer), and
-whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher with no
-subscriber in another process skips DDS altogether.
+whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher
+with no subscriber in another process skips DDS altogether.
 
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`

@@ -40,13 +40,14 @@ class DriveFeedback:
 
 
 class Reception:
-    """Who reads a bus's frames and hands them to `listeners` (python-can Listeners): a python-can
-    Notifier thread (set-up, between runs), or the cycle's own thread (after `stop_thread`:
-    free-run cycling, where `poll` and `wait` read the bus). On the cycle's thread, one thread does all of a cycle's CAN
-    I/O: a receive thread of its own would take the interpreter lock at every frame, so every
-    send and the wake-up for the feedback would wait for it (measured with the emulated EPOS4s
-    at 1 kHz: the last TPDO to the bridge's feedback p50 126 -> 31 us). Frames that come while
-    the cycle does other work wait in the interface's queue for the next poll.
+    """Who reads a bus's frames and hands them to `listeners` (callables of a can.Message): a
+    python-can Notifier thread (set-up, between runs), or the cycle's own thread (after
+    `stop_thread`: free-run cycling, where `poll` and `wait` read the bus). Then one thread does
+    all of a cycle's CAN I/O: a receive thread of its own would take the interpreter lock at
+    every frame, so every send and the wake-up for the feedback would wait for it (measured with
+    the emulated EPOS4s at 1 kHz: the last TPDO to the bridge's feedback p50 126 -> 31 us).
+    Frames that come while the cycle does other work wait in the interface's queue for the next
+    poll.
 
     holder: the object whose `notifier` attribute is the running Notifier (a canopen Network,
     whose connect() starts one, or the drive bus itself); None there while on the cycle."""
@@ -97,9 +98,9 @@ class DriveBus(ABC):
     """N drives on one bus, one exchange per control cycle (see the module docstring)."""
 
     profile: ClassVar[str]
-    reception: Reception
-    """Set by the profile when it starts receiving (configure)."""
     """The name servo_bridge's `profile` parameter selects this bus by (drives.profiles)."""
+    reception: Reception
+    """Who reads the bus; set by the profile once it receives (open or configure)."""
 
     @classmethod
     @abstractmethod

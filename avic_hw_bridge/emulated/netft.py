@@ -30,9 +30,9 @@ class NetFtServer:
 
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
     streaming client at once (the emulator calls it at each SYNC); while no update comes,
-    records repeat every 2 `period_s`, as a free-running sensor streams (not every period: that
-    repeat raced each update and sent most records twice, and its wake-ups took the interpreter
-    lock from the emulator's SYNC handler, measured at 1 kHz: update() p50 44 us). Fault injection:
+    records repeat every 2 `period_s`, as a free-running sensor streams (not every period: with
+    SYNCs about a period apart, that repeat could fall due between two and send a record twice,
+    and its thread woke, taking the interpreter lock, every period). Fault injection:
     `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
     datagrams of a wrong size).
     """
