@@ -152,7 +152,8 @@ def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_proce
     script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(out)])
     script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
     deadline = time.monotonic() + 60
-    while "ready" not in (out / "recorder.log").read_text() and time.monotonic() < deadline:
+    log = out / "recorder.log"   # the background shell that starts the recorder creates it: maybe not yet
+    while not (log.exists() and "ready" in log.read_text()) and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.0)  # running
     pids = _started(script)
