@@ -67,11 +67,17 @@ class EmulatedRig:
     def wait_state(self, state: str, timeout_s: float = 2.0) -> bool:
         return self.wait_for(lambda: self.bridge.state == state, timeout_s)
 
+    def wait_running(self, timeout_s: float = 2.0) -> bool:
+        """RUNNING and a joint state received: the bridge turns RUNNING in a cycle's step, before
+        that cycle's feedback reaches on_state, so `states` may still be empty at RUNNING."""
+        return self.wait_for(lambda: self.bridge.state == "RUNNING" and bool(self.states), timeout_s)
+
     def feedback(self):
         return self.hw.bus.feedback(time.monotonic())
 
     def follow(self, fn) -> None:
-        """Send q_cmd = fn(t, q0) (t from the first command, q0 the joint state then) every period."""
+        """Send q_cmd = fn(t, q0) (t from the first command, q0 the joint state then) every period;
+        after wait_running."""
         q0 = list(self.states[-1][1])
         period = self.cfg.period_s
 

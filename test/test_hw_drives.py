@@ -14,9 +14,7 @@ PROFILES = ["epos4", "myrio"]
 @pytest.fixture(params=PROFILES)
 def rig(request):
     with EmulatedRig(request.param) as r:
-        assert r.wait_state("RUNNING", 2.0), (r.bridge.status(), r.events)
-        # the bridge turns RUNNING in a cycle's step, before that cycle's feedback and on_state
-        assert r.wait_for(lambda: r.states, 2.0), "no joint state after RUNNING"
+        assert r.wait_running(2.0), (r.bridge.status(), r.events, len(r.states))
         yield r
 
 
@@ -126,7 +124,7 @@ def test_a_full_collection_during_the_loop_does_not_scan_the_heap_it_started_wit
     gc.collect()
     before = time.perf_counter() - t0
     with EmulatedRig("myrio") as rig:
-        assert rig.wait_state("RUNNING", 2.0), rig.bridge.status()
+        assert rig.wait_running(2.0), (rig.bridge.status(), len(rig.states))
         rig.follow(lambda t, q0: q0)
         time.sleep(0.05)
         t0 = time.perf_counter()
@@ -271,7 +269,7 @@ def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
     import can
 
     with EmulatedRig("epos4", tpdo2_every=1) as rig:
-        assert rig.wait_state("RUNNING", 2.0), rig.bridge.status()
+        assert rig.wait_running(2.0), (rig.bridge.status(), len(rig.states))
         rig.follow(lambda t, q0: q0)
         with can.Bus(interface="virtual", channel=rig.channel) as spy:
             frames, deadline = [], time.monotonic() + 0.3
