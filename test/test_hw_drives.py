@@ -272,8 +272,9 @@ def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
         assert rig.wait_running(2.0), (rig.bridge.status(), len(rig.states))
         rig.follow(lambda t, q0: q0)
         with can.Bus(interface="virtual", channel=rig.channel) as spy:
-            frames, deadline = [], time.monotonic() + 0.3
-            while time.monotonic() < deadline:
+            # 150 SYNCs, however long a loaded machine takes (94 came in 0.3 s on one)
+            frames, deadline = [], time.monotonic() + 10.0
+            while frames.count(0x80) < 150 and time.monotonic() < deadline:
                 msg = spy.recv(0.05)
                 if msg is not None:
                     frames.append(msg.arbitration_id)

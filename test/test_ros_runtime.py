@@ -134,8 +134,8 @@ def test_message_crosses_on_loopback_and_sockets_stay_on_loopback(ros_processes)
 
     t0 = time.monotonic()
     talker.signal(signal.SIGTERM)
-    assert talker.wait(2.0) == 0, talker.stderr()
-    assert time.monotonic() - t0 < 2.0
+    assert talker.wait(5.0) == 0, talker.stderr()     # a prompt exit, not a hang; 5 s for a loaded machine
+    assert time.monotonic() - t0 < 5.0
 
 
 def test_a_subscriber_that_stalls_during_a_burst_still_gets_every_message(ros_processes):
@@ -168,8 +168,8 @@ def test_signal_stops_timer_free_node(ros_processes, signum):
     time.sleep(0.3)  # let it enter the spin loop
     t0 = time.monotonic()
     listener.signal(signum)
-    assert listener.wait(2.0) == 0, listener.stderr()
-    assert time.monotonic() - t0 < 2.0
+    assert listener.wait(5.0) == 0, listener.stderr()   # a prompt exit, not a hang; 5 s for a loaded machine
+    assert time.monotonic() - t0 < 5.0
     assert f"stopping on {signal.Signals(signum).name}" in listener.stderr()
 
 
