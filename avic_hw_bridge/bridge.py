@@ -29,7 +29,8 @@ Per cycle (`step`):
   for more than `max_missed_cycles` cycles in a row, a drive reporting FAULT or an unknown
   state, a drive that leaves `enabled` on its own while RUNNING, a new EMCY / drive error,
   a following error above `following_error_rad`, a position jump no joint can make
-  (`implausible_factor` x qd_max x period), bus off;
+  (`implausible_factor` x qd_max x the time since the last sample, at least a period: a
+  free-run cycle that comes late finds the arm moved on for as long), bus off;
 - the command watchdog: RUNNING with no valid command for `command_timeout_s` -> QUICK_STOP.
   It is armed by the first command after the drives are enabled (before it, the bridge holds
   the position where they were enabled);
@@ -129,6 +130,7 @@ class Bridge:
         self._targets: list[float] | None = None
         self._missed = [0] * self.n
         self._last_pos: list[float | None] = [None] * self.n
+        self._last_pos_t = [0.0] * self.n    # `now` of the cycle that brought _last_pos
         self._seen = [False] * self.n        # a drive is told nothing but 'disable' before its first feedback
         self._halted = [False] * self.n      # DISABLING: reported quick-stopped at a standstill
 
@@ -197,7 +199,7 @@ class Bridge:
             else:
                 self._missed[i] += 1
                 self.counters.missed_feedback += 1
-            causes += self._check_drive(i, fb)
+            causes += self._check_drive(i, fb, now)
         if self.state in ("ENABLING", "RUNNING", "QUICK_STOP") and causes:
             self._latch(causes)
             self.counters.faults += 1
@@ -223,7 +225,8 @@ class Bridge:
             self._fire("watchdog", now, f"no command for {now - self._command[2]:.3f} s "
                                         f"(command_timeout_s {self.cfg.command_timeout_s:g}): quick stop")
         for i, fb in enumerate(feedback):
-            self._last_pos[i] = fb.position if fb.fresh else self._last_pos[i]
+            if fb.fresh:
+                self._last_pos[i], self._last_pos_t[i] = fb.position, now
             self._seen[i] = self._seen[i] or fb.fresh
         out = self._output(feedback)
         out.actions = [a if seen else "disable" for a, seen in zip(out.actions, self._seen)]
@@ -237,7 +240,7 @@ class Bridge:
                 self.faults.append(cause)
                 known.add(_kind(cause))
 
-    def _check_drive(self, i: int, fb: DriveFeedback) -> list[str]:
+    def _check_drive(self, i: int, fb: DriveFeedback, now: float) -> list[str]:
         name = f"drive {i + 1}"
         out = []
         if not fb.alive:
@@ -257,7 +260,7 @@ class Bridge:
         if not math.isfinite(fb.position):
             out.append(f"{name} non-finite position")
         elif prev is not None and abs(fb.position - prev) > self.cfg.implausible_factor * lim.qd_max * \
-                self.cfg.period_s * (1 + self._missed[i]) + 1e-4:
+                max(now - self._last_pos_t[i], self.cfg.period_s) + 1e-4:
             out.append(f"{name} implausible position jump {fb.position - prev:+.4f} rad")
         if self.state == "RUNNING" and self._targets is not None and math.isfinite(fb.position) and \
                 abs(self._targets[i] - fb.position) > self.cfg.following_error_rad:

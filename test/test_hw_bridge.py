@@ -129,6 +129,18 @@ def test_faults_latch_and_quick_stop_the_others(feedback, cause):
     assert b.reset(0.006)[0] and b.state == "ENABLING"
 
 
+def test_a_position_jump_is_judged_against_the_time_since_the_last_sample():
+    """qd_max 2 rad/s, factor 5: 0.05 rad in one period is a jump no joint makes (bound 0.0101
+    rad), the same 0.05 rad after a free-run cycle that came 10 periods late is not (0.1001);
+    seen once at 1 kHz on a loaded machine: a false 'implausible position jump' latched FAULT."""
+    b = running_bridge(1)
+    b.step(0.003, [fb(0.0)])
+    b.step(0.013, [fb(0.05)])                       # 10 ms since the last sample
+    assert b.state == "RUNNING", b.faults
+    b.step(0.014, [fb(0.10)])                       # 1 ms since the last sample
+    assert b.state == "FAULT" and "drive 1 implausible position jump +0.0500 rad" in b.faults[0]
+
+
 def test_missing_feedback_and_following_error():
     b = running_bridge(1, max_missed_cycles=3)
     for k in range(3):
