@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-import threading
 import time
 
 from avic_control.realtime import schedule_fifo
@@ -94,9 +93,12 @@ def main(argv=None) -> int:
     except ValueError as exc:
         sys.stderr.write(f"drive_emulator: error: {exc}\n")
         return 2
-    stop = threading.Event()
+    # The handler only records the signal, taking no lock: it runs in the main thread between two
+    # bytecodes, and an Event.set() there deadlocked on the Condition lock that the main thread's
+    # own Event.wait() held at that instant (seen: an emulator that never exited on SIGTERM).
+    stopping: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda signum, _: stopping.append(signum))
     ft = None
     if args.netft_port:
         ft = NetFtServer("127.0.0.1", args.netft_port, counts_per_force=args.counts_per_force,
@@ -116,7 +118,8 @@ def main(argv=None) -> int:
     t0 = None
     started = time.monotonic()
     try:
-        while not stop.wait(0.005):
+        while not stopping:
+            time.sleep(0.005)
             if t0 is None and emulator.arm.steps > 0:
                 t0 = time.monotonic()
             while pending and t0 is not None and time.monotonic() - t0 >= pending[0][1]:
