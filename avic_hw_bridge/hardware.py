@@ -18,9 +18,11 @@ from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.bridge import Bridge, BridgeConfig, BridgeLoop
 from avic_hw_bridge.drives.myrio import DEFAULT_BASE
 from avic_hw_bridge.drives.profiles import drive_bus_class
+from avic_hw_bridge.udp_can import UdpCanBus
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 INTERFACE_LOCAL = ipaddress.ip_network("ff11::/16")
+UDP_INTERFACES = ("avic_udp", "udp_multicast")
 
 
 @dataclass(frozen=True)
@@ -31,16 +33,19 @@ class BusConfig:
     udp_port: int = 43113
 
     def open(self) -> can.BusABC:
-        """The python-can bus. udp_multicast is held to an interface-local (ff11::/16) group."""
+        """The python-can bus. udp_multicast and avic_udp (udp_can.UdpCanBus, the same transport
+        with compact frames and no own echoes) are held to an interface-local (ff11::/16) group."""
         kwargs = {}
-        if self.interface == "udp_multicast":
+        if self.interface in UDP_INTERFACES:
             try:
                 group = ipaddress.ip_address(self.channel)
             except ValueError:
-                raise ValueError(f"udp_multicast channel must be an IPv6 group, got {self.channel!r}") from None
+                raise ValueError(f"{self.interface} channel must be an IPv6 group, got {self.channel!r}") from None
             if group not in INTERFACE_LOCAL:
-                raise ValueError(f"udp_multicast: use an interface-local group (ff11::/16) so frames never "
+                raise ValueError(f"{self.interface}: use an interface-local group (ff11::/16) so frames never "
                                  f"leave the host, got {self.channel}")
+            if self.interface == "avic_udp":
+                return UdpCanBus(self.channel, port=self.udp_port)
             kwargs["port"] = self.udp_port
         elif self.bitrate and self.interface not in ("virtual",):
             kwargs["bitrate"] = self.bitrate

@@ -19,7 +19,7 @@ CPU column, not in the floor's work.
 
 - hw:       the hardware chain on emulated drives, `scripts/run_hw.sh --emulate --composed
             --timing free-run`: ft_sensor_driver (Net F/T), impedance_controller, ik_resolver and
-            servo_bridge in one control_chain process, drive_emulator (3 EPOS4s on a udp_multicast
+            servo_bridge in one control_chain process, drive_emulator (3 EPOS4s on an avic_udp
             CAN bus, the Net F/T on 127.0.0.1) and the recorder (nice 10) in their own. A miss is
             a cycle of the period grid with no step (the loop ran late past it: `avic analyze`'s
             cycles_skipped); cycle is servo_bridge's SYNC k -> the command answering step k

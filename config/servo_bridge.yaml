@@ -8,7 +8,7 @@ servo_bridge:
     stop_after_s: 0.0          # 0: the scenario's duration; < 0: until stopped
     rate_hz: 0.0               # Hz; 0: the scenario's control_period_s
     set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
-    interface: socketcan       # python-can interface: socketcan, pcan, kvaser, slcan, virtual, udp_multicast
+    interface: socketcan       # python-can interface: socketcan, pcan, kvaser, slcan, virtual, udp_multicast, avic_udp
     channel: can0
     bitrate: 1000000           # bit/s; 0: leave the interface's
     profile: epos4             # epos4 (CiA 402 CSP) or myrio (docs/myrio_can_protocol.md)

@@ -8,8 +8,9 @@
 #                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
 # e.g. pcan PCAN_USBBUS1), --netft-host the sensor; timing free-run (wall clock).
-# --emulate also starts drive_emulator: emulated drives on a python-can udp_multicast bus in the
-# interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
+# --emulate also starts drive_emulator: emulated drives on an avic_udp bus (avic_hw_bridge.udp_can:
+# python-can's udp_multicast transport, compact frames, no own echoes; --interface udp_multicast
+# for python-can's own) in the interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
 # timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable) is passed
 # to it (a fault S seconds after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
 # runs the emulator's threads at SCHED_FIFO N (default 0: not; README "The hardware path" says why).
@@ -82,7 +83,7 @@ trap avic_stop_all EXIT
 can_port=$((44000 + ROS_DOMAIN_ID))
 netft_port=49152
 if [ "$emulate" = 1 ]; then
-  interface="${interface:-udp_multicast}"
+  interface="${interface:-avic_udp}"
   channel="${channel:-ff11:7079:7468:6f6e:6465:6d6f:6d63:6173}"
   netft_host=127.0.0.1
   netft_port="$("$AVIC_VENV/bin/python" -c 'import socket; s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

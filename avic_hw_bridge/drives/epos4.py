@@ -55,6 +55,7 @@ from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
+from avic_hw_bridge.udp_can import burst
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 log = logging.getLogger(__name__)
@@ -480,12 +481,16 @@ class Epos4Bus(DriveBus):
         with self._lock:
             self._cycle += 1
             self._fresh.clear()
-        for i in range(self.n):
-            cw = self.controlword(i, actions[i])
-            self._last_cw[i] = cw
-            self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
-            self._send_rpdo1(i, cw)
-        self._transmit(self.network.sync.transmit)
+        try:
+            with burst(self.network.bus):    # one datagram on the emulated bus (udp_can)
+                for i in range(self.n):
+                    cw = self.controlword(i, actions[i])
+                    self._last_cw[i] = cw
+                    self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
+                    self._send_rpdo1(i, cw)
+                self._transmit(self.network.sync.transmit)
+        except can.CanError:
+            self.counters.tx_errors += 1
 
     def _send_rpdo1(self, i: int, cw: int) -> None:
         """RPDO1 of drive i: controlword cw and its last target."""

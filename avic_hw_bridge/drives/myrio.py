@@ -31,6 +31,7 @@ import can
 
 from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
+from avic_hw_bridge.udp_can import burst
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 PROTOCOL_VERSION = 1
@@ -298,15 +299,19 @@ class MyRioBus(DriveBus):
             self.seq += 1
             self._fresh.clear()
             seq = self.seq
-        for i in range(self.n):
-            sc = self.scalings[i]
-            sp = Setpoint(i, seq & 0xFF, self.command_byte(i, actions[i]), sc.rad_to_inc(targets_rad[i]),
-                          _i16(sc.rad_s_to_inc_s(velocities_rad_s[i]) / VELOCITY_LSB))
-            can_id, data = encode_setpoint(sp, self.base)
-            try:
-                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-            except can.CanError:
-                self.tx_errors += 1
+        try:
+            with burst(self.bus):    # one datagram on the emulated bus (udp_can)
+                for i in range(self.n):
+                    sc = self.scalings[i]
+                    sp = Setpoint(i, seq & 0xFF, self.command_byte(i, actions[i]), sc.rad_to_inc(targets_rad[i]),
+                                  _i16(sc.rad_s_to_inc_s(velocities_rad_s[i]) / VELOCITY_LSB))
+                    can_id, data = encode_setpoint(sp, self.base)
+                    try:
+                        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+                    except can.CanError:
+                        self.tx_errors += 1
+        except can.CanError:
+            self.tx_errors += 1
 
     def wait_feedback(self, timeout_s: float) -> bool:
         ok = self.reception.wait(self._fresh, timeout_s)

@@ -36,6 +36,7 @@ from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
 from avic_hw_bridge.emulated.pdo import EMCY_PDO_LENGTH, TPDO_COMM, PdoSet
+from avic_hw_bridge.udp_can import burst
 from avic_hw_bridge.units import JointScaling
 
 # --- CiA 402 device side ------------------------------------------------------------------
@@ -69,8 +70,13 @@ STATUSWORD = {  # bit 4 voltage enabled, bit 5 quick stop (1 = not active), bit 
     "SWITCHED ON": 0x0233, "OPERATION ENABLED": 0x0237, "QUICK STOP ACTIVE": 0x0217,
     "FAULT REACTION ACTIVE": 0x021F, "FAULT": 0x0208,
 }
+LIVE_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x6061, 0x603F, 0x1001, 0x60F4)   # _EmulatedEpos4.on_read's
 SW_FOLLOWS_COMMAND = 0x1000   # CSP: drive follows the command value
 SW_FOLLOWING_ERROR = 0x2000
+
+
+def _controlword_last(write) -> bool:
+    return write[0] == 0x6040
 
 
 def device_command(controlword: int) -> str | None:
@@ -148,7 +154,8 @@ class _EmulatedEpos4:
         self.target = 0
         self.node.add_read_callback(self.on_read)
         self.node.add_write_callback(self.on_write)
-        self.fe_limits = self._fe_limits()    # 0x6065 window (inc), 0x6066 time-out (s): kept by on_write
+        self.fe_limits = self._fe_limits()    # 0x6065 window (inc), 0x6066 time-out (s): kept by apply
+        self._live = {i: od[i].encode_raw for i in LIVE_OBJECTS}     # read(): the objects on_read answers
 
     def _fe_limits(self, written: dict | None = None) -> tuple[int, float]:
         value = {i: (written or {}).get(i) or self.node.get_data(i, 0) for i in (0x6065, 0x6066)}
@@ -162,7 +169,7 @@ class _EmulatedEpos4:
         return self.scaling.rad_to_inc(float(self.em.arm.plant.q[self.joint]))
 
     def on_read(self, index, subindex, od):
-        """The drive's live objects; the actual values as sampled at the last SYNC."""
+        """The drive's live objects (LIVE_OBJECTS); the actual values as sampled at the last SYNC."""
         sc = self.scaling
         if index == 0x6041:
             return self.dev.statusword
@@ -184,7 +191,12 @@ class _EmulatedEpos4:
         return None
 
     def on_write(self, index, subindex, od, data):
+        """An SDO write (canopen LocalNode's write callback): refused as CiA 301 says, else applied."""
         self.pdos.check_write(self.node, index, subindex, data, self.node.nmt.state == "OPERATIONAL")
+        self.apply(index, subindex, data)
+
+    def apply(self, index, subindex, data) -> None:
+        """A written value taking effect (SDO or RPDO)."""
         if index == 0x6040:
             self.controlword(struct.unpack("<H", bytes(data))[0])
         elif index == 0x607A:
@@ -256,9 +268,21 @@ class _EmulatedEpos4:
 
     def write(self, writes) -> None:
         """RPDO data taking effect: into the object store, the controlword last (its transition
-        then sees the new target)."""
-        for index, subindex, data in sorted(writes, key=lambda w: w[0] == 0x6040):
-            self.node.set_data(index, subindex, data)
+        then sees the new target). Straight into LocalNode's store, not through its set_data:
+        a mapped object is writable and no PDO parameter (emulated.pdo checked the mapping),
+        so the SDO checks have nothing to refuse, and the lookup cost ~40 us a SYNC."""
+        store = self.node.data_store
+        for index, subindex, data in sorted(writes, key=_controlword_last):
+            store.setdefault(index, {})[subindex] = data
+            self.apply(index, subindex, data)
+
+    def read(self, index: int, subindex: int) -> bytes:
+        """A mapped object's bytes for a TPDO: the live ones (on_read) encoded at once, the rest
+        from the store (LocalNode.get_data)."""
+        encode = self._live.get(index)
+        if encode is None:
+            return self.node.get_data(index, subindex)
+        return encode(self.on_read(index, subindex, None))
 
     def send(self, cob_id: int, data: bytes) -> None:
         """A TPDO onto the bus (the injected faults cut or garble the first TPDO's)."""
@@ -279,7 +303,7 @@ class _EmulatedEpos4:
         """The event-driven TPDOs due now (emulated.pdo); the next instant one may fall due."""
         if self.silent or not self.operational:
             return None
-        return self.pdos.events(now, self.node.get_data, self.send)
+        return self.pdos.events(now, self.read, self.send)
 
     def check_following_error(self, now: float) -> None:
         if not self.dev.powered:
@@ -373,9 +397,13 @@ class Epos4Emulator:
             frames = []   # every drive's synchronous TPDOs, sent as CAN arbitration orders them: lowest COB-ID first
             for d in self.drives:
                 if d.operational and not d.silent:
-                    d.pdos.on_sync(now, d.node.get_data, lambda cob_id, data, d=d: frames.append((cob_id, d, data)))
-            for cob_id, d, data in sorted(frames, key=lambda f: f[0]):
-                d.send(cob_id, data)
+                    d.pdos.on_sync(now, d.read, lambda cob_id, data, d=d: frames.append((cob_id, d, data)))
+            try:
+                with burst(self.network.bus):    # one datagram on the emulated bus (udp_can)
+                    for cob_id, d, data in sorted(frames, key=lambda f: f[0]):
+                        d.send(cob_id, data)
+            except can.CanError:
+                pass
             for d in self.drives:
                 if d.operational and not d.silent:
                     d.write(d.pdos.synchronous_writes())

@@ -14,6 +14,7 @@ from avic_control.plant.motor import DcMotor
 from avic_hw_bridge.drives import myrio as mp
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
+from avic_hw_bridge.udp_can import burst
 from avic_hw_bridge.units import JointScaling
 
 
@@ -137,7 +138,11 @@ class MyRioEmulator:
             enabled.append(bool(st & mp.ST_ENABLED))
         self.arm.latch(targets, enabled)
         self.setpoints.clear()
-        self._reply(seq)
+        try:
+            with burst(self.bus):    # one datagram on the emulated bus (udp_can)
+                self._reply(seq)
+        except can.CanError:
+            pass
         self.arm.advance()   # to the next cycle's instant, after the reply (emulated.arm)
         self.arm.work_s.append(time.perf_counter() - t0)
 

@@ -1,6 +1,6 @@
 """drive_emulator: emulated joint drives on a CAN bus + an emulated ATI Net F/T (a plain process).
 
-    drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface udp_multicast]
+    drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface avic_udp]
                    [--channel ff11:...] [--port 43113] [--node-ids 1,2,3]
                    [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]... [--fifo-priority N]
 
@@ -66,9 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timing", choices=("free-run", "lockstep"), default="free-run",
                    help="the master's: free-run, the plant follows the wall clock as real drives do; "
                         "lockstep, one control period per SYNC")
-    p.add_argument("--interface", default="udp_multicast")
+    p.add_argument("--interface", default="avic_udp",
+                   help="python-can interface: avic_udp (avic_hw_bridge.udp_can) or udp_multicast, ...")
     p.add_argument("--channel", default=DEFAULT_GROUP)
-    p.add_argument("--port", type=int, default=43113, help="udp_multicast UDP port")
+    p.add_argument("--port", type=int, default=43113, help="avic_udp / udp_multicast UDP port")
     p.add_argument("--node-ids", default="", help="epos4 node ids, comma separated (default 1..n)")
     p.add_argument("--counts-per-rev", type=int, default=4096)
     p.add_argument("--velocity-unit", choices=("rpm", "inc/s"), default="rpm")

@@ -4,7 +4,8 @@ A thin node over avic_hw_bridge.bridge.BridgeLoop with a drive bus of a profile 
 avic_hw_bridge.drives.profiles: `epos4` (CiA 402 cyclic synchronous position,
 avic_hw_bridge.drives.epos4) or `myrio` (the myRIO PID protocol, docs/myrio_can_protocol.md,
 avic_hw_bridge.drives.myrio), on any python-can interface (socketcan, pcan,
-kvaser, slcan, virtual, udp_multicast, ...).
+kvaser, slcan, virtual, udp_multicast, ...), or avic_udp (avic_hw_bridge.udp_can: the emulated
+bus run_hw.sh --emulate uses).
 
 /joint_states: names joint1..jointn, frame base_link, position (rad), velocity (rad/s) and
 effort (joint N m) as the drives reported them at the SYNC of the step, exactly the fields
@@ -73,12 +74,12 @@ DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
 
 SPECS = [
     ParamSpec("interface", str, "virtual", "python-can interface (socketcan, pcan, kvaser, slcan, virtual, "
-              "udp_multicast, ...)", read_only=True),
+              "udp_multicast, avic_udp: avic_hw_bridge.udp_can, ...)", read_only=True),
     ParamSpec("channel", str, "avic", "python-can channel (can0, PCAN_USBBUS1, an ff11:: group for "
-              "udp_multicast, ...)", read_only=True),
+              "udp_multicast or avic_udp, ...)", read_only=True),
     ParamSpec("bitrate", int, 1000000, "CAN bit rate (bit/s); 0: leave the interface's", range=(0, 8000000),
               read_only=True),
-    ParamSpec("udp_port", int, 43113, "udp_multicast only: UDP port", range=(1024, 65535), read_only=True),
+    ParamSpec("udp_port", int, 43113, "udp_multicast and avic_udp only: UDP port", range=(1024, 65535), read_only=True),
     ParamSpec("profile", str, "epos4", "drive profile", choices=tuple(DRIVES), read_only=True),
     # The three arrays below are read at start only; not read_only because declare_parameters sets an
     # empty array's type after declaring it, which rclpy refuses for a read-only parameter.

@@ -1,0 +1,145 @@
+"""A CAN bus between processes of one host over UDP multicast that costs what a CAN adapter does:
+python-can's `udp_multicast` transport, with compact frames, no echo of a bus's own frames, and
+a burst sent as one datagram.
+
+python-can's UdpMulticastBus sends every frame as its own datagram, a msgpack map of eleven
+fields, and hands a bus its own frames back (the kernel loops multicast to every member, the
+sender included). With the emulated EPOS4s at 1 kHz the master and the emulator each read about
+eight datagrams a SYNC, four of them their own, one select, recvmsg and decode each, and every
+frame sent woke the other process once (bench/bench_emulator.py measures the two side by side).
+A real adapter (SocketCAN, PCAN) does not echo by default, and its frames cost a system call or
+less. Here:
+- a datagram is the sender's tag (4 random bytes per bus) and one or more frames, each
+  `arbitration id (u32 LE) | flags (u8) | dlc (u8) | data length (u8) | data`; flags: bit 0
+  extended id, 1 remote, 2 error frame, 3 CAN FD, 4 bit-rate switch, 5 error state indicator;
+- a bus drops the datagrams with its own tag unread;
+- the frames one thread sends inside `burst(bus)` go out together when the block ends, in
+  order, as one datagram: the cycle's RPDOs and SYNC, the drives' TPDOs for one SYNC (the
+  drive buses and the emulators mark their bursts; on any other bus `burst` does nothing);
+- the timestamp is the kernel's arrival time (SO_TIMESTAMPNS), the same for the frames of one
+  datagram.
+Group, port, socket options and hop limit are udp_multicast's (GeneralPurposeUdpMulticastBus);
+the wire is not: every end of a bus uses this interface (hardware.BusConfig `avic_udp`).
+"""
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import struct
+import threading
+import time
+
+import can
+from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus
+
+TAG_BYTES = 4
+FRAME = struct.Struct("<IBBB")
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI = (1 << i for i in range(6))
+MAX_DATAGRAM = 1400          # a burst longer than this goes out in more datagrams
+
+
+def encode(msg: can.Message) -> bytes:
+    """One frame of a datagram."""
+    flags = (msg.is_extended_id * EXTENDED | msg.is_remote_frame * REMOTE | msg.is_error_frame * ERROR
+             | msg.is_fd * FD | msg.bitrate_switch * BRS | msg.error_state_indicator * ESI)
+    data = bytes(msg.data)
+    return FRAME.pack(msg.arbitration_id, flags, msg.dlc, len(data)) + data
+
+
+def decode(datagram: bytes, timestamp: float) -> list[can.Message]:
+    """The frames of a datagram (after its tag); can.CanOperationError if it holds anything else."""
+    frames, at = [], TAG_BYTES
+    try:
+        while at < len(datagram):
+            arbitration_id, flags, dlc, n = FRAME.unpack_from(datagram, at)
+            at += FRAME.size
+            if at + n > len(datagram):
+                raise ValueError(f"{n} data bytes announced, {len(datagram) - at} left")
+            frames.append(can.Message(
+                timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXTENDED),
+                is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR), is_fd=bool(flags & FD),
+                bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI), dlc=dlc,
+                data=datagram[at:at + n], check=True))
+            at += n
+    except (struct.error, ValueError, TypeError) as exc:
+        raise can.CanOperationError(f"not an avic_udp datagram ({len(datagram)} bytes): {exc}") from exc
+    if not frames:
+        raise can.CanOperationError("not an avic_udp datagram: no frame")
+    return frames
+
+
+@contextlib.contextmanager
+def burst(bus: can.BusABC):
+    """The frames this thread sends on `bus` inside the block go out together at its end (one
+    datagram) if `bus` is an avic_udp bus; on any other bus each goes out as it is sent."""
+    if isinstance(bus, UdpCanBus):
+        with bus.burst():
+            yield
+    else:
+        yield
+
+
+class UdpCanBus(can.BusABC):
+    """python-can bus `avic_udp`: channel an IPv6 (or IPv4) multicast group, `port` its UDP port."""
+
+    def __init__(self, channel: str, port: int = 43113, hop_limit: int = 1, **kwargs):
+        super().__init__(channel, **kwargs)
+        self.channel_info = f"avic_udp {channel} port {port}"
+        self._multicast = GeneralPurposeUdpMulticastBus(channel, port, hop_limit)
+        self._tag = os.urandom(TAG_BYTES)
+        self._can_protocol = can.CanProtocol.CAN_FD
+        self._received: collections.deque = collections.deque()   # decoded, not yet returned
+        self._burst = threading.local()        # .frames: this thread's open burst (burst())
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._received:
+            return self._received.popleft(), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            got = self._multicast.recv(left)
+            if not got:
+                return None, False
+            datagram, _, timestamp = got
+            if datagram[:TAG_BYTES] != self._tag:
+                self._received.extend(decode(datagram, timestamp))
+                return self._received.popleft(), False
+
+    @contextlib.contextmanager
+    def burst(self):
+        """This thread's frames inside the block, as one datagram at its end (nested: the outer
+        block's end)."""
+        if getattr(self._burst, "frames", None) is not None:
+            yield
+            return
+        self._burst.frames = []
+        try:
+            yield
+        finally:
+            frames, self._burst.frames = self._burst.frames, None
+            if frames:
+                self._send(frames, None)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        held = getattr(self._burst, "frames", None)
+        if held is not None:
+            held.append(encode(msg))
+        else:
+            self._send([encode(msg)], timeout)
+
+    def _send(self, frames: list[bytes], timeout: float | None) -> None:
+        datagram = self._tag
+        for frame in frames:
+            if len(datagram) + len(frame) > MAX_DATAGRAM:
+                self._multicast.send(datagram, timeout)
+                datagram = self._tag
+            datagram += frame
+        self._multicast.send(datagram, timeout)
+
+    def fileno(self) -> int:
+        return self._multicast.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._multicast.shutdown()

@@ -1,0 +1,120 @@
+"""avic_udp (avic_hw_bridge.udp_can): the emulated bus between processes, frames round-trip,
+a bus never reads its own frames, and only interface-local groups are opened."""
+import socket
+import threading
+
+import can
+import pytest
+from avic_hw_bridge.hardware import BusConfig
+from avic_hw_bridge.udp_can import FRAME, TAG_BYTES, UdpCanBus, burst
+
+GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:7465"
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def pair():
+    port = _free_port()
+    a, b = UdpCanBus(GROUP, port=port), UdpCanBus(GROUP, port=port)
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+FRAMES = [
+    can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),                          # SYNC
+    can.Message(arbitration_id=0x201, data=bytes([0x0F, 0, 0x10, 0x27, 0, 0]), is_extended_id=False),
+    can.Message(arbitration_id=0x1ABCDE01, data=bytes(range(8)), is_extended_id=True),
+    can.Message(arbitration_id=0x601, is_remote_frame=True, dlc=8, is_extended_id=False),
+    can.Message(arbitration_id=0, is_error_frame=True, data=b"", is_extended_id=False),
+    can.Message(arbitration_id=0x181, data=bytes(range(64)), is_fd=True, bitrate_switch=True,
+                error_state_indicator=True, is_extended_id=False),
+]
+
+
+def test_frames_arrive_whole_and_in_order_at_the_other_bus_only(pair):
+    a, b = pair
+    for msg in FRAMES:
+        a.send(msg)
+    got = [b.recv(1.0) for _ in FRAMES]
+    assert all(m is not None for m in got)
+    for sent, m in zip(FRAMES, got):
+        assert sent.equals(m, timestamp_delta=None, check_channel=False, check_direction=False), (sent, m)
+        assert m.timestamp > 0
+    assert b.recv(0.05) is None
+    assert a.recv(0.05) is None            # its own six frames were on its socket and are dropped
+
+
+def test_a_poll_skips_own_frames_to_the_next_foreign_one(pair):
+    a, b = pair
+    for i in range(3):
+        a.send(can.Message(arbitration_id=0x200 + i, data=b"", is_extended_id=False))
+    b.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+    got = b.recv(1.0)                       # b's own frame is queued behind a's three on b's socket
+    assert [got.arbitration_id] == [0x200]
+    assert a.recv(1.0).arbitration_id == 0x181
+    for i in range(3):
+        a.send(can.Message(arbitration_id=0x300 + i, data=b"", is_extended_id=False))
+    assert b.recv(1.0).arbitration_id == 0x201     # b's queue: a's 0x201 and 0x202, its own 0x181, a's 0x300..
+    assert a.recv(0.0) is None              # three own frames queued, none foreign: nothing, at once
+
+
+def test_a_datagram_that_is_no_frame_is_an_operation_error(pair):
+    a, b = pair
+    tag = b"\x00" * TAG_BYTES
+    for datagram in (tag, tag + bytes(FRAME.size - 1), tag + FRAME.pack(0x181, 0, 2, 3) + b"\x01\x02",
+                     tag + FRAME.pack(0x181, 0, 9, 9) + bytes(9)):      # empty, cut, short data, dlc 9 without FD
+        a._multicast.send(datagram)
+        with pytest.raises(can.CanOperationError, match="not an avic_udp datagram"):
+            b.recv(1.0)
+
+
+def test_a_burst_goes_out_as_one_datagram_at_its_end_and_other_threads_frames_at_once(pair):
+    a, b = pair
+    frames = [can.Message(arbitration_id=0x201 + i, data=bytes([i] * 6), is_extended_id=False) for i in range(3)]
+    frames.append(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    with burst(a):
+        for msg in frames[:2]:
+            a.send(msg)
+        with burst(a):                           # nested: the outer block sends
+            a.send(frames[2])
+        assert b.recv(0.1) is None
+        other = threading.Thread(target=a.send, args=(can.Message(arbitration_id=0x77F, data=b"\x05",
+                                                                  is_extended_id=False),))
+        other.start()
+        other.join()
+        assert b.recv(1.0).arbitration_id == 0x77F     # another thread's frame is not held
+        a.send(frames[3])
+        assert b.recv(0.1) is None
+    got = [b.recv(1.0) for _ in frames]
+    assert [m.arbitration_id for m in got] == [0x201, 0x202, 0x203, 0x080]
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in frames]
+    assert len({m.timestamp for m in got}) == 1          # one datagram
+    assert b.recv(0.05) is None
+
+
+def test_burst_on_another_bus_sends_each_frame_as_it_comes():
+    with can.Bus(interface="virtual", channel="udp-can-burst") as tx, \
+            can.Bus(interface="virtual", channel="udp-can-burst") as rx:
+        with burst(tx):
+            tx.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+            assert rx.recv(1.0).arbitration_id == 0x80
+
+
+@pytest.mark.parametrize("interface", ["avic_udp", "udp_multicast"])
+def test_bus_config_opens_only_interface_local_groups(interface):
+    for channel in ("ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", "239.74.163.2"):
+        with pytest.raises(ValueError, match="interface-local"):
+            BusConfig(interface, channel).open()
+    with pytest.raises(ValueError, match="IPv6 group"):
+        BusConfig(interface, "can0").open()
+    bus = BusConfig(interface, GROUP, 0, _free_port()).open()
+    try:
+        assert isinstance(bus, UdpCanBus) == (interface == "avic_udp")
+    finally:
+        bus.shutdown()
