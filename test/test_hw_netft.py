@@ -167,3 +167,18 @@ def test_status_error_and_garbage(sensor):
         sensor.status = rdt.STATUS_ERROR | 0x10
         assert wait(lambda: polled(client).fault is not None)
         assert "status 0x80000010" in client.fault
+
+
+def test_a_record_is_as_old_as_its_arrival_not_its_poll(sensor):
+    """A record that waited in the socket (a stalled caller) is judged by when it came in."""
+    with client_for(sensor, dropout_timeout_s=0.2, fault_after_s=1.0) as client:
+        assert wait(lambda: sensor.clients)
+        sensor.update([1.0, 0, 0, 0, 0, 0])
+        came = time.monotonic()
+        sensor.pause(10.0)                         # no repeat after it
+        time.sleep(0.06)                           # no poll: the record waits in the socket
+        polled_at = time.monotonic()
+        assert client.latest(0.03) is None         # 60 ms old by its arrival, though the poll is new
+        s = client.latest()
+        assert s is not None and s.wrench[0] == pytest.approx(1.0)
+        assert came - 0.01 <= s.received <= polled_at - 0.03

@@ -23,7 +23,10 @@ the last call, on its caller's thread (the driver's, once a step). A receive thr
 woke at every record and took the interpreter lock from the control chain's cycle, which the
 hardware chain shares with it in one process (measured at 1 kHz, run_hw.sh --composed: 864
 and 1,268 cycles skipped of 5,000 with the thread, 524 and 960 without). A record counts as
-received when a poll took it, at most one step late.
+received when the kernel took it in (SO_TIMESTAMPNS, the wall clock, carried over to the
+client's clock at the poll), not when a poll took it: after a stall, the newest record queued
+may be old (the socket fills and drops what comes later), and it is judged by its age. Where
+the socket gives no timestamp, the poll's time stands in.
 
 `NetFtSource` is the ft_sensor_driver's `netft` backend over a NetFtClient. The sensor runs on
 its own clock, so the step stamped t_k (its /joint_states) takes the newest record not older
@@ -55,6 +58,8 @@ REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
 RECORD_SIZE = RECORD.size  # 36
 STATUS_ERROR = 0x80000000
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)   # Linux; Python 3.11 does not name it
+TIMESPEC = struct.Struct("@qq")                            # struct timespec (64-bit Linux)
 
 
 class RdtError(ValueError):
@@ -115,7 +120,7 @@ def wrench_to_counts(wrench, counts_per_force: float, counts_per_torque: float) 
 class Sample:
     wrench: np.ndarray
     record: RdtRecord
-    received: float          # time.monotonic() at reception
+    received: float          # the client's clock (time.monotonic()) when the kernel took it in
 
 
 class NetFtClient:
@@ -151,6 +156,11 @@ class NetFtClient:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._ancillary = socket.CMSG_SPACE(TIMESPEC.size)
+        except (OSError, AttributeError):   # no kernel receive time: the poll's
+            self._ancillary = 0
         self.sock.connect(self.address)
 
     def start(self) -> "NetFtClient":
@@ -180,17 +190,25 @@ class NetFtClient:
             self.stats["send_errors"] += 1
 
     def poll(self) -> None:
-        """Take every datagram queued since the last poll, then supervise the stream."""
+        """Take every datagram queued since the last poll, each received when the kernel took it
+        in, then supervise the stream."""
+        now, wall = self.clock(), time.time()
         while True:
             try:
-                data = self.sock.recv(1024)
+                data, ancillary, _, _ = self.sock.recvmsg(1024, self._ancillary)
             except OSError:   # nothing queued (BlockingIOError), or e.g. ECONNREFUSED: supervise retries
                 break
-            self.on_datagram(data)
+            received = now
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= TIMESPEC.size:
+                    sec, nsec = TIMESPEC.unpack_from(value)
+                    received = now - max(wall - (sec + nsec * 1e-9), 0.0)
+            self.on_datagram(data, received)
         self.supervise()
 
-    def on_datagram(self, data: bytes) -> None:
-        """One received datagram (public for tests and fuzzing)."""
+    def on_datagram(self, data: bytes, received: float | None = None) -> None:
+        """One received datagram, taken in at `received` (the client's clock; None: now).
+        Public for tests and fuzzing."""
         try:
             rec = decode_record(data)
         except RdtError:
@@ -208,7 +226,7 @@ class NetFtClient:
             self.stats["status_errors"] += 1
             self.fault = self.fault or f"sensor status 0x{rec.status:08X}"
             return
-        self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, self.clock())
+        self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, self.clock() if received is None else received)
         if self._in_dropout:
             self._in_dropout = False
             self._retry = self.retry_initial_s
