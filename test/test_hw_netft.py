@@ -182,3 +182,18 @@ def test_a_record_is_as_old_as_its_arrival_not_its_poll(sensor):
         s = client.latest()
         assert s is not None and s.wrench[0] == pytest.approx(1.0)
         assert came - 0.01 <= s.received <= polled_at - 0.03
+
+
+def test_a_backlog_left_unpolled_is_stale_data_not_a_dropout(sensor):
+    """Nobody polls before the first step: the socket fills (and drops what comes later). Its
+    newest record is then old, so no sample, but the stream is alive: no dropout, no fault."""
+    with client_for(sensor, dropout_timeout_s=0.05, fault_after_s=0.2) as client:
+        assert wait(lambda: sensor.clients)
+        sensor.update([2.0, 0, 0, 0, 0, 0])      # the sensor repeats it every 2 ms from here on
+        time.sleep(1.0)                          # > fault_after_s with no poll: ~500 records, the socket full
+        sensor.pause(10.0)                       # so that no fresh record comes in while the poll drains
+        client.poll()
+        assert client.latest(0.01) is None       # the newest queued record is old (a full socket keeps the oldest)
+        assert client.fault is None and not client.in_dropout and client.stats["dropouts"] == 0
+        sensor.pause(0.0)
+        assert wait(lambda: client.latest(0.01) is not None)     # fresh records follow

@@ -26,7 +26,10 @@ and 1,268 cycles skipped of 5,000 with the thread, 524 and 960 without). A recor
 received when the kernel took it in (SO_TIMESTAMPNS, the wall clock, carried over to the
 client's clock at the poll), not when a poll took it: after a stall, the newest record queued
 may be old (the socket fills and drops what comes later), and it is judged by its age. Where
-the socket gives no timestamp, the poll's time stands in.
+the socket gives no timestamp, the poll's time stands in. Dropouts and faults are judged by
+the stream, not the data: silence counts from the last poll that took a good record, so a
+backlog left while nobody polled (before the first step) is not a dropout; its stale records
+just give no sample.
 
 `NetFtSource` is the ft_sensor_driver's `netft` backend over a NetFtClient. The sensor runs on
 its own clock, so the step stamped t_k (its /joint_states) takes the newest record not older
@@ -152,6 +155,7 @@ class NetFtClient:
         self._next_retry = 0.0
         self._retry = self.retry_initial_s
         self._started = self.clock()
+        self._heard = self._started     # when a poll last took a good record: the stream's liveness
         self._open = False
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
@@ -226,7 +230,8 @@ class NetFtClient:
             self.stats["status_errors"] += 1
             self.fault = self.fault or f"sensor status 0x{rec.status:08X}"
             return
-        self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, self.clock() if received is None else received)
+        self._heard = self.clock()
+        self._latest = Sample(rec.wrench(self.cpf, self.cpt), rec, self._heard if received is None else received)
         if self._in_dropout:
             self._in_dropout = False
             self._retry = self.retry_initial_s
@@ -234,8 +239,7 @@ class NetFtClient:
     def supervise(self) -> None:
         """Dropout detection, back-off re-requests, fault latching (each poll)."""
         now = self.clock()
-        last = self._latest.received if self._latest is not None else self._started
-        silent = now - last
+        silent = now - self._heard
         if silent <= self.dropout_timeout_s:
             return
         if not self._in_dropout:
