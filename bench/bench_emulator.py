@@ -11,6 +11,7 @@ for `--seconds` once the drives are RUNNING. Per cycle of the master:
   master CPU     user + system time of this process (its cycle thread and bus reception)
   on_sync        the emulator's work per SYNC, p50 / p99 (its STOPPING line)
   held           plant periods the emulator held for SYNCs that came whole periods late
+  late           SYNCs it took a period or more after they came (EmulatedArm.count_late)
   cycles/s       the master's cycle rate (the target is --rate)
 avic_udp is avic_hw_bridge.udp_can (compact frames, no own echoes), udp_multicast python-can's.
 Prints the table; exit 0 whatever the numbers (2 on bad arguments).
@@ -82,11 +83,11 @@ def run(interface: str, seconds: float, rate: float) -> dict:
             emulator.kill()
             out = emulator.communicate()[0]
     cycles = max(n1 - n0, 1)
-    work = re.search(r"\((\d+) held.*p50 (\d+) us, p99 (\d+) us", out)
+    work = re.search(r"\((\d+) held for late SYNCs, (\d+) SYNCs.*p50 (\d+) us, p99 (\d+) us", out)
     return {"interface": interface, "state": state, "cycles_per_s": cycles / (t1 - t0),
             "emulator_us": (e1 - e0) / cycles * 1e6, "master_us": (m1 - m0) / cycles * 1e6,
-            "held": int(work.group(1)) if work else None,
-            "on_sync_p50_us": int(work.group(2)) if work else None, "on_sync_p99_us": int(work.group(3)) if work else None}
+            "held": int(work.group(1)) if work else None, "late": int(work.group(2)) if work else None,
+            "on_sync_p50_us": int(work.group(3)) if work else None, "on_sync_p99_us": int(work.group(4)) if work else None}
 
 
 def main(argv=None) -> int:
@@ -101,10 +102,10 @@ def main(argv=None) -> int:
         p.error("--seconds and --rate > 0, --repeat >= 1, --interfaces from avic_udp,udp_multicast")
     rows = [run(i, args.seconds, args.rate) for _ in range(args.repeat) for i in interfaces]
     print(f"3 emulated EPOS4s at {args.rate:g} Hz free-run, {args.seconds:g} s a run, master in this process (no ROS)")
-    print("  interface      cycles/s | CPU us/cycle: emulator  master | on_sync p50   p99 us | held | end state")
+    print("  interface      cycles/s | CPU us/cycle: emulator  master | on_sync p50   p99 us | held |  late | end state")
     for r in rows:
         print(f"  {r['interface']:14s} {r['cycles_per_s']:8.0f} | {r['emulator_us']:22.0f} {r['master_us']:7.0f} | "
-              f"{r['on_sync_p50_us']:11} {r['on_sync_p99_us']:5} | {r['held']:4} | {r['state']}")
+              f"{r['on_sync_p50_us']:11} {r['on_sync_p99_us']:5} | {r['held']:4} | {r['late']:5} | {r['state']}")
     return 0
 
 

@@ -289,3 +289,35 @@ def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
     full = [b for b in bursts if len(b) == 6]
     assert len(full) > 100, bursts[:5]
     assert all(b == [0x181, 0x182, 0x183, 0x281, 0x282, 0x283] for b in full), [b for b in full if b != sorted(b)][:3]
+
+
+def test_a_free_run_sync_taken_a_period_after_it_came_is_counted_late():
+    """An emulator that fell behind (its CPU taken) counts the SYNCs it takes a period or more
+    after they came (drive_emulator prints them); it still answers them. Lockstep counts none."""
+    import can
+
+    from avic_control.scenario import load_scenario
+    from avic_hw_bridge.emulated.arm import EmulatedArm
+
+    sc = load_scenario("flat")
+    free, lockstep = EmulatedArm(sc, realtime=True), EmulatedArm(sc)
+    free.count_late(time.time() + 0.5)               # came "0.5 s ahead": in time however late this runs
+    assert free.late_syncs == 0
+    free.count_late(time.time() - 2 * sc.period_s)
+    lockstep.count_late(time.time() - 1.0)
+    assert (free.late_syncs, lockstep.late_syncs) == (1, 0)
+
+    with EmulatedRig("epos4", start=False) as rig:   # configured, OPERATIONAL, no cycle running
+        em = rig.emulator
+        with can.Bus(interface="virtual", channel=rig.channel) as spy:
+            def tpdos_after(arrived):
+                em.on_sync(0x80, b"", arrived)
+                out, deadline = [], time.monotonic() + 0.2    # heartbeats keep coming: a window
+                while (left := deadline - time.monotonic()) > 0:
+                    msg = spy.recv(left)
+                    if msg is not None and msg.arbitration_id & 0x780 == 0x180:
+                        out.append(msg.arbitration_id)
+                return out
+            assert tpdos_after(time.time() + 0.5) == [0x181, 0x182, 0x183] and em.arm.late_syncs == 0
+            assert tpdos_after(time.time() - 2 * sc.period_s) == [0x181, 0x182, 0x183]
+            assert em.arm.late_syncs == 1

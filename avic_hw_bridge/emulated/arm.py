@@ -21,6 +21,7 @@ two SYNCs takes effect at the next one (a synchronous RPDO's CiA 301 timing).
 """
 from __future__ import annotations
 
+import time
 from collections import deque
 
 import numpy as np
@@ -47,9 +48,20 @@ class EmulatedArm:
         self._ref1 = self.plant.q.copy()          # ramp end (latched target)
         self.steps = 0
         self.held_periods = 0                     # free-run: periods held for late SYNCs (catch_up)
+        self.late_syncs = 0                       # free-run: SYNCs taken a period or more after they came (late)
         self.work_s = deque(maxlen=100_000)       # the emulator's work per SYNC (s), for work_summary
         self._t_first = None
         self.raw_wrench = self.measure()
+
+    def count_late(self, arrived: float) -> None:
+        """Free-run: count in `late_syncs` a SYNC that came in (`arrived`, the wall clock,
+        time.time()) a period or more before the emulator took it: the emulator fell behind (its
+        CPU taken), where real drives answer within microseconds. Its answer is then late too,
+        and a TPDO carries no cycle number: the master may take it for its next cycle's.
+        (Not answering such a SYNC was tried: the master then got no feedback for as long as the
+        emulator was behind, and the command watchdog tripped in one run of two.)"""
+        if self.realtime and time.time() - arrived >= self.period_s:
+            self.late_syncs += 1
 
     def catch_up(self, now: float) -> None:
         """At a SYNC, before sampling (free-run only): hold the last target for every whole

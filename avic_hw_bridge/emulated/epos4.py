@@ -381,10 +381,12 @@ class Epos4Emulator:
     def on_sync(self, can_id, data, timestamp) -> None:
         """SYNC k: sample (F/T, following error) and send the TPDOs first, then let the RPDOs
         received before it take effect (controlword, target), latch the targets and integrate
-        the plant to the next SYNC (emulated.arm). A drive samples at the SYNC and then acts on
+        the plant to the next SYNC (emulated.arm). A SYNC taken a period after it came is
+        counted (EmulatedArm.count_late). A drive samples at the SYNC and then acts on
         what it latched, so TPDO1 carries the state from before SYNC k's controlword: the master
         sees a transition one SYNC after it asked for it."""
         t0 = time.perf_counter()
+        self.arm.count_late(timestamp)
         with self._lock:
             now = time.monotonic()
             self.arm.catch_up(now)

@@ -131,7 +131,8 @@ def main(argv=None) -> int:
                 break
     finally:
         arm = emulator.arm
-        print(f"STOPPING after {arm.steps} plant steps ({arm.held_periods} held for late SYNCs); "
+        print(f"STOPPING after {arm.steps} plant steps ({arm.held_periods} held for late SYNCs, "
+              f"{arm.late_syncs} SYNCs taken a period or more late); "
               f"{arm.work_summary()}", flush=True)
         emulator.close()
         if ft is not None:
