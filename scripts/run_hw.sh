@@ -142,6 +142,7 @@ recorder:
     ik: "$ik"
     require: [$require]
     ready_on: $ready_on
+    step_bundle: $([ "$composed" = 1 ] && echo true || echo false)
 EOF
 ros_args=(--params-file "$params")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")

@@ -52,7 +52,8 @@ trap 'echo "run_sim.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
 common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
-avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik"
+avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik" \
+  -p "step_bundle:=$([ "$composed" = 1 ] && echo true || echo false)"   # composed: the chain's step bundle
 [ "$live" = 0 ] || avic_start live_view "${common[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${common[@]}"
 avic_node "$composed" impedance_controller "${common[@]}" -p "controller:=$controller"

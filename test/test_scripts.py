@@ -51,6 +51,8 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
     assert [name for name, _ in started] == (["recorder", "control_chain"] if composed else
                                              ["recorder", *(["live_view"] if live else []), "ft_sensor_driver",
                                               "impedance_controller", "ik_resolver", "plant_sim"])
+    bundle = "(from /control_chain/step_bundle)" in (out / "recorder.log").read_text()
+    assert bundle == composed    # composed: the recorder took the chain's per-step topics as its step bundle
     if live:   # it served the run and ended with it, on its own
         log = (out / "live_view.log").read_text()
         assert re.search(r"serving ws://127\.0\.0\.1:\d+", log) and "sent " in log, log[-2000:]

@@ -21,6 +21,13 @@ servo_bridge in free-run, once its next SYNC is out, in the wait for the drives'
 whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher
 with no subscriber in another process skips DDS altogether.
 
+The step bundle (avic_control.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
+process, the recorder of a composed graph, gets the held copies of the `bundled` topics (the
+graph's TOPICS) of one flush as one DDS sample, where it would otherwise take one per topic:
+each DDS sample to another process costs the publisher ~50 us of CPU and the subscriber as much
+(bench/pub_cost.py), nine a step about half of the chain's 1 ms period. A topic's own DDS
+subscribers (a live viewer, `ros2 topic echo`) still get its own samples, the same bytes.
+
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`
 (all nodes built, before the first spin) hands back those DDS subscriptions for removal; such
@@ -35,8 +42,12 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from rclpy.serialization import serialize_message
+from rclpy.node import Node
 from rclpy.task import Future
+from std_msgs.msg import UInt8MultiArray
+
+from avic_control.ros.messages import cdr
+from avic_control.topics import PUBLISH_DEPTH, STEP_BUNDLE, TOPICS, pack_bundle
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 
@@ -74,7 +85,7 @@ class LocalSubscription:
             return
         msg = self.queue.popleft()
         try:
-            self.callback(serialize_message(msg) if self.raw else msg)
+            self.callback(cdr(msg) if self.raw else msg)
         except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
             self.bus.failure.set_result((self.node.get_name(), exc))
             return
@@ -88,14 +99,15 @@ class LocalPublisher:
     def __init__(self, bus: "IntraProcessBus", dds_publisher):
         self.bus, self.dds = bus, dds_publisher
         self.topic_name = dds_publisher.topic_name
+        self.bundled = self.topic_name in bus.bundled
 
     def publish(self, msg) -> None:
         self.bus.publish(self, msg)
 
     def get_subscription_count(self) -> int:
-        """DDS subscribers (other processes once sealed) plus the composed ones."""
-        return self.dds.get_subscription_count() + sum(
-            s.active for s in self.bus.subscriptions.get(self.topic_name, ()))
+        """DDS subscribers (other processes once sealed), the step bundle's for a bundled topic,
+        and the composed ones."""
+        return self.dds.get_subscription_count() + self.bus.subscriber_count(self.topic_name)
 
     def __getattr__(self, name):
         return getattr(self.dds, name)
@@ -104,10 +116,13 @@ class LocalPublisher:
 class IntraProcessBus:
     """The composed nodes' topics in one process; see the module doc."""
 
-    def __init__(self, executor, flush_after: str | None = "/joint_command", outbox_limit: int = OUTBOX_LIMIT):
+    def __init__(self, executor, flush_after: str | None = "/joint_command", outbox_limit: int = OUTBOX_LIMIT,
+                 bundled=frozenset(TOPICS)):
         self.executor = executor
         self.flush_after = flush_after
         self.outbox_limit = outbox_limit
+        self.bundled = frozenset(bundled)
+        self.bundle = None               # attach_bundle: the STEP_BUNDLE DDS publisher
         self.publishers: dict[str, list[LocalPublisher]] = {}
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
@@ -139,15 +154,24 @@ class IntraProcessBus:
                     replaced.append((sub.dds, sub.node))
         return replaced
 
-    def local_subscriber_count(self, topic: str) -> int:
-        return sum(s.active for s in self.subscriptions.get(topic, ()))
+    def attach_bundle(self, node: Node) -> None:
+        """Publish the step bundle from `node` (rclpy's publisher: the bundle is no composed topic)."""
+        self.bundle = Node.create_publisher(node, UInt8MultiArray, STEP_BUNDLE, PUBLISH_DEPTH)
+
+    def _bundle_subscribers(self) -> int:
+        return 0 if self.bundle is None else self.bundle.get_subscription_count()
+
+    def subscriber_count(self, topic: str) -> int:
+        """The topic's composed subscribers, plus the step bundle's for a bundled topic."""
+        local = sum(s.active for s in self.subscriptions.get(topic, ()))
+        return local + (self._bundle_subscribers() if topic in self.bundled else 0)
 
     def publish(self, pub: LocalPublisher, msg) -> None:
         for sub in self.subscriptions.get(pub.topic_name, ()):
             if sub.active:
                 sub._offer(msg)
-        if pub.dds.get_subscription_count():
-            self.outbox.append((pub.dds, msg))
+        if (pub.bundled and self._bundle_subscribers()) or pub.dds.get_subscription_count():
+            self.outbox.append((pub, msg))
             if len(self.outbox) >= self.outbox_limit:
                 self.flush()
 
@@ -172,8 +196,18 @@ class IntraProcessBus:
             sub._deliver()
 
     def flush(self) -> None:
-        """Send the outbox over DDS, in publish order (from any thread)."""
+        """Send the outbox over DDS, in publish order (from any thread): a bundled topic's messages
+        as one step bundle when it has subscribers, and as their own samples to their topic's."""
         with self._flushing:
+            parts = [] if self._bundle_subscribers() else None
             while self.outbox:
-                dds, msg = self.outbox.popleft()
-                dds.publish(msg)
+                pub, msg = self.outbox.popleft()
+                if parts is None or not pub.bundled:
+                    pub.dds.publish(msg)
+                    continue
+                data = cdr(msg)
+                parts.append((pub.topic_name, data))
+                if pub.dds.get_subscription_count():
+                    pub.dds.publish(data)
+            if parts:
+                self.bundle.publish(pack_bundle(parts))

@@ -5,15 +5,18 @@ float time the pure modules take.
 """
 from __future__ import annotations
 
+import functools
 import importlib
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import ColorRGBA
+from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from avic_control.topics import BASE_FRAME, OPTIONAL_TOPICS, TOPICS, joint_names
@@ -88,6 +91,103 @@ def diagnostics(node_name: str, level: str, message: str, values: dict, ns: int)
     arr = DiagnosticArray(status=[status])
     arr.header.stamp = to_time(ns)
     return arr
+
+
+def cdr(msg) -> bytes:
+    """The CDR of msg as rclpy.serialization.serialize_message lays it out (plain little-endian
+    CDR, each field aligned on its size after the 4-byte header; the padding zeroed, where Fast
+    CDR leaves what its buffer held), in a fraction of its time for the graph's per-step types:
+    one cached struct.Struct per frame_id, joint names and sequence lengths. rclpy's for any
+    other type."""
+    encode = _ENCODERS.get(type(msg))
+    return serialize_message(msg) if encode is None else encode(msg)
+
+
+_CDR_LE = b"\x00\x01\x00\x00"
+
+
+def _text(value: str) -> bytes:
+    return value.encode() + b"\x00"
+
+
+def _pad(at: int, size: int) -> str:
+    """Pad bytes that align a field of `size` at byte `at` of the body (after the 4-byte header)."""
+    return "x" * ((-at) % size)
+
+
+@functools.lru_cache(maxsize=64)
+def _stamped(frame_id: str, n_doubles: int) -> struct.Struct:
+    """Header (stamp, frame_id) then n float64s: WrenchStamped, PoseStamped, Vector3Stamped."""
+    fid = _text(frame_id)
+    at = 12 + len(fid)
+    return struct.Struct(f"<4siII{len(fid)}s{_pad(at, 8)}{n_doubles}d")
+
+
+def _header_fields(header) -> tuple:
+    fid = _text(header.frame_id)
+    return (_CDR_LE, header.stamp.sec, header.stamp.nanosec, len(fid), fid)
+
+
+def _wrench_stamped(msg) -> bytes:
+    f, t = msg.wrench.force, msg.wrench.torque
+    return _stamped(msg.header.frame_id, 6).pack(*_header_fields(msg.header), f.x, f.y, f.z, t.x, t.y, t.z)
+
+
+def _pose_stamped(msg) -> bytes:
+    p, o = msg.pose.position, msg.pose.orientation
+    return _stamped(msg.header.frame_id, 7).pack(*_header_fields(msg.header), p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+
+
+def _vector3_stamped(msg) -> bytes:
+    v = msg.vector
+    return _stamped(msg.header.frame_id, 3).pack(*_header_fields(msg.header), v.x, v.y, v.z)
+
+
+@functools.lru_cache(maxsize=64)
+def _joint_state_layout(frame_id: str, names: tuple[str, ...], lengths: tuple[int, int, int]) -> tuple:
+    """(Struct, its constant middle: the names and the sequence counts interleaved) of a JointState."""
+    fid = _text(frame_id)
+    fmt, at, const = [f"<4siII{len(fid)}s"], 12 + len(fid), []
+    fmt.append(f"{_pad(at, 4)}I")
+    at += (-at) % 4 + 4
+    const.append(len(names))
+    for name in names:
+        data = _text(name)
+        fmt.append(f"{_pad(at, 4)}I{len(data)}s")
+        at += (-at) % 4 + 4 + len(data)
+        const += [len(data), data]
+    for n in lengths:
+        fmt.append(f"{_pad(at, 4)}I")
+        at += (-at) % 4 + 4
+        fmt.append(f"{_pad(at, 8)}{n}d")   # aligned even when empty, as Fast CDR does
+        at += (-at) % 8 + 8 * n
+        const.append(n)
+    return struct.Struct("".join(fmt)), tuple(const)
+
+
+def _joint_state(msg) -> bytes:
+    position, velocity, effort = msg.position, msg.velocity, msg.effort
+    layout, const = _joint_state_layout(msg.header.frame_id, tuple(msg.name),
+                                        (len(position), len(velocity), len(effort)))
+    n_names = 1 + 2 * len(msg.name)
+    return layout.pack(*_header_fields(msg.header), *const[:n_names], const[n_names], *position,
+                       const[n_names + 1], *velocity, const[n_names + 2], *effort)
+
+
+_FLOAT64 = struct.Struct("<4sd")
+_CLOCK = struct.Struct("<4siI")
+
+
+def _string(msg) -> bytes:
+    data = _text(msg.data)
+    return _CDR_LE + struct.pack("<I", len(data)) + data
+
+
+_ENCODERS = {
+    WrenchStamped: _wrench_stamped, PoseStamped: _pose_stamped, Vector3Stamped: _vector3_stamped,
+    JointState: _joint_state, Float64: lambda m: _FLOAT64.pack(_CDR_LE, m.data),
+    Clock: lambda m: _CLOCK.pack(_CDR_LE, m.clock.sec, m.clock.nanosec), String: _string,
+}
 
 
 def decode_topic(topic: str, data: bytes):

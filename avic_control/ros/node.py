@@ -130,10 +130,11 @@ class AvicNode(Node):
             self._bus.flush()
 
     def count_subscribers(self, topic_name: str) -> int:
-        """rclpy's count, plus the composed subscribers that in-process delivery serves."""
+        """rclpy's count, plus the composed subscribers that in-process delivery serves and, for
+        a bundled topic, the step bundle's (intra_process)."""
         count = super().count_subscribers(topic_name)
         bus = getattr(self, "_bus", None)
-        return count if bus is None else count + bus.local_subscriber_count(self.resolve_topic_name(topic_name))
+        return count if bus is None else count + bus.subscriber_count(self.resolve_topic_name(topic_name))
 
     def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
         """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);

@@ -12,6 +12,10 @@ time, the run's steps (duration / period) minus the stamps received; on the wall
 (servo_bridge timing free-run, whose loop skips cycles it cannot hold) the steps the owner
 published that the topic lacks, /joint_states also against the `published` counter of
 servo_bridge's last /diagnostics (steps_of_run "published").
+With `step_bundle` (a composed control_chain: run_sim.sh and run_hw.sh --composed) the
+graph's TOPICS come as the chain's step bundle (avic_control.topics.STEP_BUNDLE: one DDS
+sample per send of the chain instead of one per topic and step) and are recorded each under its
+own topic, exactly as if they had come one by one; the bundle itself is not recorded.
 SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
 the force, avic_sim.markers.StepMarkers as the live view draws them) are written at
 `markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording.
@@ -36,13 +40,14 @@ from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, UInt8MultiArray
 
 from avic_control.ros.messages import decode_topic, marker_array, message_class, to_ns
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
-from avic_control.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
+from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, STEP_BUNDLE, TOPICS,
+                                 stamp_ns, unpack_bundle)
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
@@ -68,6 +73,8 @@ SPECS = [
               "between the run's first step and its last", range=(0.1, 3600.0), read_only=True),
     ParamSpec("markers_hz", float, 50.0, "/markers (the arm, for Foxglove's 3D panel) written at this rate of "
               "the steps' stamps; 0: none", range=(0.0, 1e6), read_only=True),
+    ParamSpec("step_bundle", bool, False, "take the graph's TOPICS from a composed control_chain's step bundle "
+              f"({STEP_BUNDLE}, one DDS sample a step) instead of one subscription each", read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
               "or has a matched publisher (matched)", choices=("received", "matched"), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(TOPICS),
@@ -97,10 +104,17 @@ class Recorder(AvicNode):
         if self.params["markers_hz"] > 0:
             self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
             self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
+        bundled = set(TOPICS) if self.params["step_bundle"] else set()
+        self.on_topic = {}             # topic -> its callback (the step bundle's parts go to theirs)
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
-            self.subs[topic] = self.create_subscription(message_class(type_name), topic, self._callback(topic), qos,
-                                                        raw=True)
+            self.on_topic[topic] = self._callback(topic)
+            if topic not in bundled:
+                self.subs[topic] = self.create_subscription(message_class(type_name), topic, self.on_topic[topic],
+                                                            qos, raw=True)
+        if bundled:
+            bundle = self.create_subscription(UInt8MultiArray, STEP_BUNDLE, self.on_bundle, qos, raw=True)
+            self.subs.update(dict.fromkeys(bundled, bundle))
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
         self.published = None          # (servo_bridge's `published` counter, its stamp), last /diagnostics
@@ -142,6 +156,19 @@ class Recorder(AvicNode):
 
         return on_message
 
+    def on_bundle(self, data: bytes) -> None:
+        """A step bundle: each message to its topic's callback, in the order the chain published them
+        (a malformed one is logged and skipped: its steps count as missing)."""
+        try:
+            parts = unpack_bundle(data)
+        except ValueError as exc:
+            self.get_logger().error(f"{STEP_BUNDLE}: {exc}; skipped", throttle_duration_sec=1.0)
+            return
+        for topic, cdr in parts:
+            on_message = self.on_topic.get(topic)
+            if on_message is not None:
+                on_message(cdr)
+
     def note_published(self, data: bytes) -> None:
         """Keep servo_bridge's `published` counter (the /joint_states it sent) and the stamp of
         the /diagnostics that carries it, for the /joint_states missed in a wall-clock run."""
@@ -176,7 +203,8 @@ class Recorder(AvicNode):
         self.ready_sent = True
         self.ready_timer.cancel()
         self.pub_ready.publish(Bool(data=True))
-        self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}, parameters of "
+        source = f" (from {STEP_BUNDLE})" if self.params["step_bundle"] else ""
+        self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}{source}, parameters of "
                                f"{len(self.node_params)} nodes: ready")
 
     def check_idle(self) -> None:
