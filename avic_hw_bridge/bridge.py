@@ -448,6 +448,7 @@ class BridgeLoop:
             self._thread.start()
         else:
             self.bus.receive_on_cycle(True)
+            self._prepare()   # on the thread that ticks, before the first tick: its SYNC on the period grid
 
     def tick(self) -> None:
         """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
@@ -457,10 +458,7 @@ class BridgeLoop:
         if self._stop.is_set() or self.failed is not None:
             return
         try:
-            if self._collector is None:
-                self._prepare()
-            else:
-                self._collector.collect()    # after the last cycle's work and the chain's
+            self._collector.collect()    # after the last cycle's work and the chain's
             if self._t_last and time.monotonic() - self._t_last > 1.5 * self.period_s:
                 self.stats.overruns += 1
             self.stamp_ns = time.time_ns()

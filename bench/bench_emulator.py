@@ -83,7 +83,7 @@ def run(interface: str, seconds: float, rate: float) -> dict:
             emulator.kill()
             out = emulator.communicate()[0]
     cycles = max(n1 - n0, 1)
-    work = re.search(r"\((\d+) held for late SYNCs, (\d+) SYNCs.*p50 (\d+) us, p99 (\d+) us", out)
+    work = re.search(r"\((\d+) held for late SYNCs, \d+ SYNCs early, (\d+) SYNCs.*p50 (\d+) us, p99 (\d+) us", out)
     return {"interface": interface, "state": state, "cycles_per_s": cycles / (t1 - t0),
             "emulator_us": (e1 - e0) / cycles * 1e6, "master_us": (m1 - m0) / cycles * 1e6,
             "held": int(work.group(1)) if work else None, "late": int(work.group(2)) if work else None,

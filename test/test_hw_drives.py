@@ -227,6 +227,31 @@ def test_a_free_run_emulated_plant_follows_the_wall_clock():
     assert abs(free.demand(0) - target[0]) < 1e-15
 
 
+def test_a_free_run_emulated_plant_a_period_ahead_of_a_sync_waits_for_it():
+    """SYNCs bunched (the master's first ticks, one late and the next on time): the plant, a period
+    ahead of the SYNC's arrival, is not integrated on at it, and is on the arrivals' grid again at
+    the next."""
+    import numpy as np
+
+    from avic_control.build import build_plant
+    from avic_control.scenario import load_scenario
+    from avic_hw_bridge.emulated.arm import EmulatedArm
+
+    sc = load_scenario("flat")
+    period = sc.period_s
+    arm, twin = EmulatedArm(sc, realtime=True), build_plant(sc)
+    q0 = arm.plant.q.copy()
+    for at in (0.0, 2.0, 2.4, 3.0, 4.0):   # arrivals in periods: a late one, then one 0.4 period after it
+        arm.catch_up(100.0 + at * period)
+        arm.latch(q0, [True] * 3)
+        arm.advance()
+    # integrated after 0, 2 (one period held first), 3 and 4; not after 2.4 (the plant was at 3 already)
+    assert (arm.steps, arm.held_periods, arm.early_syncs) == (5, 1, 1)
+    for _ in range(5):
+        twin.step(q0)
+    np.testing.assert_allclose(arm.plant.q, twin.q, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("profile", PROFILES)
 def test_free_run_cycles_on_the_callers_thread_read_the_bus_there_and_hand_it_back(profile):
     """start(thread=False) + tick() (servo_bridge's free-run): the bus's receive thread stops and

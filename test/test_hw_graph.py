@@ -49,8 +49,9 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     bridge_log = (out / ("control_chain.log" if composed else "servo_bridge.log")).read_text()
     assert "drives enabled" in bridge_log and "'state': 'RUNNING'" in bridge_log, bridge_log[-2000:]
     # lockstep: one plant period per SYNC, never one held for a late SYNC, none counted late (free-run only)
-    assert re.search(r"^STOPPING after \d+ plant steps \(0 held for late SYNCs, 0 SYNCs taken a period or more "
-                     r"late\); work per SYNC p50 \d+ us, p99 \d+ us", (out / "drive_emulator.log").read_text(), re.M)
+    assert re.search(r"^STOPPING after \d+ plant steps \(0 held for late SYNCs, 0 SYNCs early, 0 SYNCs taken a "
+                     r"period or more late\); work per SYNC p50 \d+ us, p99 \d+ us",
+                     (out / "drive_emulator.log").read_text(), re.M)
 
     hw = run_log_from_mcap(out / "run.mcap")
     batch = run(load_scenario("flat"), "avic", "dls", duration=DURATION_S, progress=False)
@@ -154,8 +155,8 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     emulator = (out / "drive_emulator.log").read_text()
-    assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs, \d+ SYNCs taken a period or "
-                     r"more late\)", emulator, re.M), emulator
+    assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs, \d+ SYNCs early, \d+ SYNCs taken a "
+                     r"period or more late\)", emulator, re.M), emulator
     def stamps(topic):
         return sorted(to_ns(m.message.header.stamp) for m in iter_messages(out / "run.mcap", topics=[topic]))
 

@@ -9,9 +9,13 @@ loopback only), so the hardware graph runs exactly its real code paths.
 
 Time: in lockstep the plant advances one control period per SYNC, whatever the wall time
 between two SYNCs, so the emulation is as fast as the bridge drives it. In free-run
-(`realtime`) it follows the wall clock as real drives do: a SYNC that comes whole periods
-late finds the plant held at the last target for those periods (`catch_up`), so the plant's
-time stays the master's stamps' time even when the master misses a cycle.
+(`realtime`) it follows the SYNCs' arrival times as real drives follow the wall clock
+(`catch_up`): a SYNC that comes whole periods late finds the plant held at the last target
+for those periods, and one that comes a period early (the master's first, irregular ticks)
+finds the plant already there and not integrated on, so the plant's time stays the master's
+stamps' time when the master misses a cycle or bunches two. (Judged by the time the
+emulator took the SYNC, not its arrival, its own delays held periods it then could not give
+back: a 250 Hz run ended a period ahead of the master's stamps.)
 At SYNC k a drive samples the plant (its TPDOs), then `latch`es its targets and `advance`
 integrates the ramp to them over [t_k, t_k+1) at once: the plant then already holds the state
 SYNC k+1 samples, and its integration (~0.1 ms) is off the SYNC-to-feedback path, as a real
@@ -48,6 +52,8 @@ class EmulatedArm:
         self._ref1 = self.plant.q.copy()          # ramp end (latched target)
         self.steps = 0
         self.held_periods = 0                     # free-run: periods held for late SYNCs (catch_up)
+        self.early_syncs = 0                      # free-run: SYNCs a period early, not integrated on (catch_up)
+        self._ahead = False                       # this SYNC came a period early: advance() integrates nothing
         self.late_syncs = 0                       # free-run: SYNCs taken a period or more after they came (late)
         self.work_s = deque(maxlen=100_000)       # the emulator's work per SYNC (s), for work_summary
         self._t_first = None
@@ -63,16 +69,19 @@ class EmulatedArm:
         if self.realtime and time.time() - arrived >= self.period_s:
             self.late_syncs += 1
 
-    def catch_up(self, now: float) -> None:
-        """At a SYNC, before sampling (free-run only): hold the last target for every whole
-        period the wall clock (`now`, time.monotonic()) has run past the plant since the first
-        SYNC."""
+    def catch_up(self, arrived: float) -> None:
+        """At a SYNC, before sampling (free-run only), by its arrival time (`arrived`, the bus's
+        receive timestamp, s) since the first SYNC's, in whole periods: hold the last target for
+        every period the plant is behind it; a plant a period or more ahead of it is not
+        integrated on at this SYNC (`advance`)."""
         if not self.realtime:
             return
         if self._t_first is None:
-            self._t_first = now
+            self._t_first = arrived
             return
-        behind = round((now - self._t_first) / self.period_s) - self.steps
+        behind = round((arrived - self._t_first) / self.period_s) - self.steps
+        self._ahead = behind < 0
+        self.early_syncs += self._ahead
         if behind > 0:
             hold = self._ref1.copy()
             for _ in range(behind):
@@ -92,7 +101,11 @@ class EmulatedArm:
                 self._ref0[i] = self._ref1[i] = self.hold[i]
 
     def advance(self) -> None:
-        """Integrate the interval from this SYNC to the next with the latched ramp."""
+        """Integrate the interval from this SYNC to the next with the latched ramp (nothing at a
+        SYNC that came a period early: the plant is there already)."""
+        if self._ahead:
+            self._ahead = False
+            return
         self.plant.step(self._ref0.copy(), (self._ref1 - self._ref0) / self.period_s)
         self.steps += 1
         self.raw_wrench = self.measure()

@@ -389,7 +389,7 @@ class Epos4Emulator:
         self.arm.count_late(timestamp)
         with self._lock:
             now = time.monotonic()
-            self.arm.catch_up(now)
+            self.arm.catch_up(timestamp)
             p = self.arm.plant
             self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
             if self.ft is not None:

@@ -96,12 +96,12 @@ class MyRioEmulator:
                 return
             self.setpoints[sp.joint] = sp
             if len(self.setpoints) == self.n and len({s.seq for s in self.setpoints.values()}) == 1:
-                self._cycle(sp.seq)
+                self._cycle(sp.seq, msg.timestamp)
 
-    def _cycle(self, seq: int) -> None:
+    def _cycle(self, seq: int, arrived: float) -> None:
         t0 = time.perf_counter()
         now = time.monotonic()
-        self.arm.catch_up(now)
+        self.arm.catch_up(arrived)
         if self.last_seq is not None:
             self.steps += 1
             if self.ft is not None:

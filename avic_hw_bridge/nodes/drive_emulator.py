@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     finally:
         arm = emulator.arm
         print(f"STOPPING after {arm.steps} plant steps ({arm.held_periods} held for late SYNCs, "
+              f"{arm.early_syncs} SYNCs early, "
               f"{arm.late_syncs} SYNCs taken a period or more late); "
               f"{arm.work_summary()}", flush=True)
         emulator.close()
