@@ -103,6 +103,10 @@ ready_on=matched; [ "$timing" = lockstep ] && ready_on=received
 # longer heartbeat time-out there; real drives keep the node's 0.25 s.
 heartbeat_timeout=0.25; [ "$emulate" = 1 ] && heartbeat_timeout=1.0
 watchdog=0.05; [ "$timing" = lockstep ] && watchdog=5.0   # the emulated myRIO's setpoint watchdog (wall s)
+# A Net F/T record's age on the wall clock means nothing in lockstep, which runs slower than real time
+# (the emulator sends step k's record before the drives answer SYNC k): under load a step's /joint_states
+# reached the driver over the 10 ms default after its record, so the step went unanswered.
+sample_age=0.01; [ "$timing" = lockstep ] && sample_age=1.0
 
 params="$AVIC_RUN_DIR/params.yaml"
 cat > "$params" <<EOF
@@ -127,6 +131,7 @@ ft_sensor_driver:
   ros__parameters:
     autostart: false
     backend: netft
+    max_sample_age_s: $sample_age
     netft_host: "${netft_host:-192.168.1.1}"
     netft_port: $netft_port
 impedance_controller:
