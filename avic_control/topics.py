@@ -47,7 +47,6 @@ STEP_BUNDLE_TYPE = "std_msgs/msg/UInt8MultiArray"
 step for both processes instead of one per topic; it records each under its own topic, never
 the bundle. A subscriber of a topic itself still gets that topic's own samples."""
 _BUNDLE_HEAD = struct.Struct("<4sIII")   # CDR header; MultiArrayLayout: no dim, data_offset 0; len(data)
-_BUNDLE_CDR = b"\x00\x01\x00\x00"        # little-endian plain CDR
 _BUNDLE_ENTRY = struct.Struct("<HI")       # len(topic), len(cdr); then the topic (UTF-8), the CDR
 
 
@@ -55,7 +54,7 @@ def pack_bundle(parts) -> bytes:
     """[(topic, CDR), ...] -> the CDR of a STEP_BUNDLE_TYPE message carrying them in order."""
     body = b"".join(_BUNDLE_ENTRY.pack(len(name), len(data)) + name + data
                     for name, data in ((topic.encode(), data) for topic, data in parts))
-    return _BUNDLE_HEAD.pack(_BUNDLE_CDR, 0, 0, len(body)) + body
+    return _BUNDLE_HEAD.pack(CDR_HEADER, 0, 0, len(body)) + body
 
 
 def unpack_bundle(cdr: bytes) -> list[tuple[str, bytes]]:
@@ -64,7 +63,7 @@ def unpack_bundle(cdr: bytes) -> list[tuple[str, bytes]]:
         raise ValueError(f"a step bundle has at least {_BUNDLE_HEAD.size} bytes, got {len(cdr)}")
     head, dims, _, size = _BUNDLE_HEAD.unpack_from(cdr)
     # The header's options (its last two bytes) may count the padding a transport appended.
-    if head[:2] != _BUNDLE_CDR[:2] or dims or size > len(cdr) - _BUNDLE_HEAD.size:
+    if head[:2] != CDR_HEADER[:2] or dims or size > len(cdr) - _BUNDLE_HEAD.size:
         raise ValueError("not a step bundle (a little-endian UInt8MultiArray of pack_bundle)")
     parts, at, end = [], _BUNDLE_HEAD.size, _BUNDLE_HEAD.size + size
     while at < end:
@@ -94,6 +93,7 @@ PUBLISH_DEPTH = 1000
 writer overwrites samples a slow reader has not acknowledged yet, so this is how far the
 recorder may lag behind the loop without a drop: 1000 messages, 1 s at 1 kHz."""
 
+CDR_HEADER = b"\x00\x01\x00\x00"  # the 4-byte encapsulation header of little-endian plain CDR
 CDR_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time right after the 4-byte CDR header
 
 

@@ -46,13 +46,12 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 
-from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
+from avic_control.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
 from avic_sim.recording.reader import checked_records, is_complete, iter_raw_messages, stream_errors
 from avic_sim.recording.schemas import message_definition
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
-_CDR_LE = b"\x00\x01\x00\x00"
 _STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
                 "builtin_interfaces/msg/Time")
 _CONSTANT = re.compile(r"^\S+\s+\w+\s*=")
@@ -109,7 +108,7 @@ class Step(NamedTuple):
 
 def clock_cdr(ns: int) -> bytes:
     """rosgraph_msgs/msg/Clock(clock=ns) as CDR (what rclpy would serialise)."""
-    return _CDR_LE + CDR_STAMP.pack(int(ns // 1_000_000_000), int(ns % 1_000_000_000))
+    return CDR_HEADER + CDR_STAMP.pack(int(ns // 1_000_000_000), int(ns % 1_000_000_000))
 
 
 def is_stamped(schema_text: str) -> bool:

@@ -7,8 +7,9 @@ remaps), exactly what its own process would get, and none of the process's: rclp
 `cli_args` with `use_global_arguments=False`. AvicNode takes them from `node_options()` while
 the container builds it, so a node does not know how it was started. Every node then runs on
 one EventsExecutor (runtime.spin_nodes), its topics between composed nodes on an
-intra_process.IntraProcessBus, which also publishes the step bundle (from the first node). An invalid parameter exits 2, a node's failure or a callback
-that raises exits 1, each with one line naming the node.
+intra_process.IntraProcessBus, which also publishes the step bundle (from the first node).
+An invalid parameter exits 2, a node's failure or a callback that raises exits 1, each with
+one line naming the node.
 """
 from __future__ import annotations
 

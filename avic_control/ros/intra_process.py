@@ -44,10 +44,9 @@ from typing import Any
 
 from rclpy.node import Node
 from rclpy.task import Future
-from std_msgs.msg import UInt8MultiArray
 
-from avic_control.ros.messages import cdr
-from avic_control.topics import PUBLISH_DEPTH, STEP_BUNDLE, TOPICS, pack_bundle
+from avic_control.ros.messages import cdr, message_class
+from avic_control.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS, pack_bundle
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 
@@ -156,7 +155,7 @@ class IntraProcessBus:
 
     def attach_bundle(self, node: Node) -> None:
         """Publish the step bundle from `node` (rclpy's publisher: the bundle is no composed topic)."""
-        self.bundle = Node.create_publisher(node, UInt8MultiArray, STEP_BUNDLE, PUBLISH_DEPTH)
+        self.bundle = Node.create_publisher(node, message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
 
     def _bundle_subscribers(self) -> int:
         return 0 if self.bundle is None else self.bundle.get_subscription_count()

@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from avic_control.topics import BASE_FRAME, OPTIONAL_TOPICS, TOPICS, joint_names
+from avic_control.topics import BASE_FRAME, CDR_HEADER, OPTIONAL_TOPICS, TOPICS, joint_names
 
 MARKER_TYPES = {"line_strip": Marker.LINE_STRIP, "sphere_list": Marker.SPHERE_LIST, "sphere": Marker.SPHERE,
                 "cube": Marker.CUBE, "arrow": Marker.ARROW}
@@ -103,9 +103,6 @@ def cdr(msg) -> bytes:
     return serialize_message(msg) if encode is None else encode(msg)
 
 
-_CDR_LE = b"\x00\x01\x00\x00"
-
-
 def _text(value: str) -> bytes:
     return value.encode() + b"\x00"
 
@@ -125,7 +122,7 @@ def _stamped(frame_id: str, n_doubles: int) -> struct.Struct:
 
 def _header_fields(header) -> tuple:
     fid = _text(header.frame_id)
-    return (_CDR_LE, header.stamp.sec, header.stamp.nanosec, len(fid), fid)
+    return (CDR_HEADER, header.stamp.sec, header.stamp.nanosec, len(fid), fid)
 
 
 def _wrench_stamped(msg) -> bytes:
@@ -180,13 +177,13 @@ _CLOCK = struct.Struct("<4siI")
 
 def _string(msg) -> bytes:
     data = _text(msg.data)
-    return _CDR_LE + struct.pack("<I", len(data)) + data
+    return CDR_HEADER + struct.pack("<I", len(data)) + data
 
 
 _ENCODERS = {
     WrenchStamped: _wrench_stamped, PoseStamped: _pose_stamped, Vector3Stamped: _vector3_stamped,
-    JointState: _joint_state, Float64: lambda m: _FLOAT64.pack(_CDR_LE, m.data),
-    Clock: lambda m: _CLOCK.pack(_CDR_LE, m.clock.sec, m.clock.nanosec), String: _string,
+    JointState: _joint_state, Float64: lambda m: _FLOAT64.pack(CDR_HEADER, m.data),
+    Clock: lambda m: _CLOCK.pack(CDR_HEADER, m.clock.sec, m.clock.nanosec), String: _string,
 }
 
 

@@ -40,14 +40,14 @@ from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
-from std_msgs.msg import Bool, UInt8MultiArray
+from std_msgs.msg import Bool
 
 from avic_control.ros.messages import decode_topic, marker_array, message_class, to_ns
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
-from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, STEP_BUNDLE, TOPICS,
-                                 stamp_ns, unpack_bundle)
+from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, STEP_BUNDLE,
+                                 STEP_BUNDLE_TYPE, TOPICS, stamp_ns, unpack_bundle)
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
@@ -113,7 +113,8 @@ class Recorder(AvicNode):
                 self.subs[topic] = self.create_subscription(message_class(type_name), topic, self.on_topic[topic],
                                                             qos, raw=True)
         if bundled:
-            bundle = self.create_subscription(UInt8MultiArray, STEP_BUNDLE, self.on_bundle, qos, raw=True)
+            bundle = self.create_subscription(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, self.on_bundle, qos,
+                                            raw=True)
             self.subs.update(dict.fromkeys(bundled, bundle))
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
