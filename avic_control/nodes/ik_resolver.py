@@ -9,6 +9,7 @@ relative to the pose.
 """
 from __future__ import annotations
 
+import math
 import sys
 
 import numpy as np
@@ -57,7 +58,7 @@ class IkResolverNode(AvicNode):
     def on_joints(self, msg: JointState) -> None:
         ns = to_ns(msg.header.stamp)
         q = np.array(msg.position)
-        self.js_ok = q.size == self.ik.arm.n and bool(np.all(np.isfinite(q)))
+        self.js_ok = q.size == self.ik.arm.n and all(map(math.isfinite, msg.position))
         self.js_ns = ns if self.js_ns is None else max(ns, self.js_ns)
         if not self.initialised and self.js_ok:
             self.js[ns] = q
@@ -75,9 +76,10 @@ class IkResolverNode(AvicNode):
             self.ik.reset(self.js.pop(ns))
             self.initialised = True
             self.js.clear()
-        x_c = np.array([msg.pose.position.x, msg.pose.position.y])
+        x, y = msg.pose.position.x, msg.pose.position.y
+        x_c = np.array([x, y])
         problem = None
-        if not np.all(np.isfinite(x_c)):
+        if not (math.isfinite(x) and math.isfinite(y)):
             problem = "non-finite commanded pose"
         elif not self.js_ok:
             problem = "non-finite or malformed joint state"

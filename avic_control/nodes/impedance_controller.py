@@ -85,7 +85,7 @@ class ImpedanceController(AvicNode):
 
     def on_wrench(self, msg: WrenchStamped) -> None:
         ns = to_ns(msg.header.stamp)
-        now = self.get_clock().now().nanoseconds
+        now = self.now_ns()
         if not self.new_step("/wrench", ns, self.reply, now):
             return
         if self.ns0 is None:

@@ -42,23 +42,40 @@ def message_class(type_name: str):
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
+# The per-step builders below run ~9 times a control step: they fill the fields the message's
+# constructor made (no second Time, no generator) and take floats from numpy by tolist().
+
+def _stamp(header, ns: int, frame: str) -> None:
+    stamp = header.stamp
+    stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
+    header.frame_id = frame
+
+
+@functools.lru_cache(maxsize=8)
+def _names(n: int) -> tuple[str, ...]:
+    return tuple(joint_names(n))
+
+
+def _floats(values) -> list[float]:
+    return np.asarray(values, dtype=float).tolist()
+
+
 def joint_state(ns: int, q, qd=None, effort=None) -> JointState:
     msg = JointState()
-    msg.header.stamp = to_time(ns)
-    msg.header.frame_id = BASE_FRAME
-    msg.name = joint_names(len(q))
-    msg.position = [float(v) for v in q]
-    msg.velocity = [] if qd is None else [float(v) for v in qd]
-    msg.effort = [] if effort is None else [float(v) for v in effort]
+    _stamp(msg.header, ns, BASE_FRAME)
+    position = _floats(q)
+    msg.name = list(_names(len(position)))
+    msg.position = position
+    msg.velocity = [] if qd is None else _floats(qd)
+    msg.effort = [] if effort is None else _floats(effort)
     return msg
 
 
 def wrench_stamped(ns: int, w, frame: str = BASE_FRAME) -> WrenchStamped:
     msg = WrenchStamped()
-    msg.header.stamp = to_time(ns)
-    msg.header.frame_id = frame
+    _stamp(msg.header, ns, frame)
     f, t = msg.wrench.force, msg.wrench.torque
-    f.x, f.y, f.z, t.x, t.y, t.z = (float(v) for v in w)
+    f.x, f.y, f.z, t.x, t.y, t.z = _floats(w)
     return msg
 
 
@@ -69,18 +86,16 @@ def wrench_array(msg: WrenchStamped) -> np.ndarray:
 
 def pose_stamped(ns: int, xy) -> PoseStamped:
     msg = PoseStamped()
-    msg.header.stamp = to_time(ns)
-    msg.header.frame_id = BASE_FRAME
-    msg.pose.position.x, msg.pose.position.y = float(xy[0]), float(xy[1])
+    _stamp(msg.header, ns, BASE_FRAME)
+    msg.pose.position.x, msg.pose.position.y = _floats(xy)[:2]
     msg.pose.orientation.w = 1.0
     return msg
 
 
 def vector3_stamped(ns: int, v) -> Vector3Stamped:
     msg = Vector3Stamped()
-    msg.header.stamp = to_time(ns)
-    msg.header.frame_id = BASE_FRAME
-    msg.vector.x, msg.vector.y = float(v[0]), float(v[1])
+    _stamp(msg.header, ns, BASE_FRAME)
+    msg.vector.x, msg.vector.y = _floats(v)[:2]
     return msg
 
 

@@ -136,10 +136,17 @@ class AvicNode(Node):
         bus = getattr(self, "_bus", None)
         return count if bus is None else count + bus.subscriber_count(self.resolve_topic_name(topic_name))
 
+    def now_ns(self) -> int:
+        """This node's clock in ns (ROS time: /clock's under use_sim_time), as
+        get_clock().now().nanoseconds without building an rclpy Time (~2 us, at every message)."""
+        clock = self.get_clock()
+        with clock.handle:
+            return clock.handle.get_now().nanoseconds
+
     def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
         """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);
         a stale one is logged (info), one ahead of the clock warned about, both throttled."""
-        clock_ns = self.get_clock().now().nanoseconds if clock_ns is None else clock_ns
+        clock_ns = self.now_ns() if clock_ns is None else clock_ns
         verdict = classify(ns, answered_ns, clock_ns)
         if verdict in (STALE, AHEAD):
             self.dropped += 1
@@ -187,12 +194,12 @@ class AvicNode(Node):
         return answers
 
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:
-        ns = self.get_clock().now().nanoseconds if ns is None else ns
+        ns = self.now_ns() if ns is None else ns
         self._diag.publish(diagnostics(self.get_name(), level, message, values, ns))
 
     def announce_end(self, message: str, failed: bool, ns: int | None = None) -> None:
         """The run's owner: /run_end (RUN_END) says the run is over, and if it failed, why."""
-        ns = self.get_clock().now().nanoseconds if ns is None else ns
+        ns = self.now_ns() if ns is None else ns
         self._pub_run_end.publish(diagnostics(self.get_name(), "error" if failed else "ok", message, {}, ns))
 
     def fail_run(self, reason: str, failure: BaseException | None = None) -> None:
