@@ -222,6 +222,36 @@ def test_another_processs_subscriber_gets_the_dds_copy_once_the_flush_topic_is_d
     assert remote == list(range(10))
 
 
+def test_the_bus_counts_dds_subscribers_every_recount_s_and_a_late_one_gets_the_copies_after(composed, ros_client):
+    """Not one rmw count a message: at most one a publisher every RECOUNT_S (plus one per live
+    count a node asks for). A subscriber in another process that matches mid-run gets the copies
+    once a recount has seen it, with nobody asking for a count."""
+    from avic_control.ros.intra_process import RECOUNT_S
+
+    bus, (talker, listener), executor = composed
+    bus.flush_after = None
+    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
+    count = pub.dds.get_subscription_count
+    calls = []
+    pub.dds.get_subscription_count = lambda: (calls.append(1), count())[1]
+    _seal(bus)
+    t0 = time.monotonic()
+    for k in range(500):
+        pub.publish(Int32(data=k))
+    elapsed = time.monotonic() - t0
+    assert not bus.outbox and 1 <= len(calls) <= 1 + elapsed / RECOUNT_S
+    remote = []
+    ros_client.node.create_subscription(Int32, "/numbers", lambda m: remote.append(m.data), 100)
+    _spin(executor, lambda: count() == 1)      # matched; the bus has not counted it yet
+    k, deadline = 1000, time.monotonic() + 5
+    while not remote and time.monotonic() < deadline:
+        pub.publish(Int32(data=k))
+        bus.flush()
+        k += 1
+        ros_client.executor.spin_once(timeout_sec=0.002)
+    assert remote and 1000 <= remote[0] and remote == list(range(remote[0], remote[0] + len(remote)))
+
+
 def test_with_no_flush_topic_the_dds_copies_wait_for_flush_from_a_cycle_thread_in_order(composed, ros_client):
     """flush_after None (servo_bridge's chain): delivering any topic sends nothing over DDS; the
     owner's flush() does, from its cycle thread (BridgeLoop.on_sent), in publish order."""

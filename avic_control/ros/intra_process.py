@@ -19,7 +19,10 @@ delivered a message on `flush_after` (the chain's /joint_command: the cycle's co
 or, with flush_after None, when a node calls `flush()` (AvicNode.hold_deferred, send_deferred:
 servo_bridge in free-run, once its next SYNC is out, in the wait for the drives' answer), and
 whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher
-with no subscriber in another process skips DDS altogether.
+with no subscriber in another process skips DDS altogether. Whether one has is counted again
+every RECOUNT_S (and whenever a node asks for a live count), not at each message: a count is a
+call into the rmw (~1 us), and a step asked for ~25. A subscriber that joins misses at most
+that much of a run, as a late DDS match may.
 
 The step bundle (avic_control.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
 process, the recorder of a composed graph, gets the held copies of the `bundled` topics (the
@@ -38,6 +41,7 @@ with (node name, exception) and the container ends the run.
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -49,6 +53,7 @@ from avic_control.ros.messages import cdr, message_class
 from avic_control.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS, pack_bundle
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
+RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
 
 
 class LocalSubscription:
@@ -99,6 +104,7 @@ class LocalPublisher:
         self.bus, self.dds = bus, dds_publisher
         self.topic_name = dds_publisher.topic_name
         self.bundled = self.topic_name in bus.bundled
+        self.remote = 0          # DDS subscribers (other processes), as last counted
 
     def publish(self, msg) -> None:
         self.bus.publish(self, msg)
@@ -106,7 +112,8 @@ class LocalPublisher:
     def get_subscription_count(self) -> int:
         """DDS subscribers (other processes once sealed), the step bundle's for a bundled topic,
         and the composed ones."""
-        return self.dds.get_subscription_count() + self.bus.subscriber_count(self.topic_name)
+        self.remote = self.dds.get_subscription_count()
+        return self.remote + self.bus.subscriber_count(self.topic_name)
 
     def __getattr__(self, name):
         return getattr(self.dds, name)
@@ -126,6 +133,8 @@ class IntraProcessBus:
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
         self.failure = Future()
+        self._bundle_n = 0               # the step bundle's DDS subscribers, as last counted
+        self._recount_at = 0.0           # monotonic time of the next recount
         self._turns: deque = deque()     # one entry per offered message, in publish order
         self._pumping = False            # a pump task is posted or running
         self._lock = threading.Lock()
@@ -158,7 +167,16 @@ class IntraProcessBus:
         self.bundle = Node.create_publisher(node, message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
 
     def _bundle_subscribers(self) -> int:
-        return 0 if self.bundle is None else self.bundle.get_subscription_count()
+        self._bundle_n = 0 if self.bundle is None else self.bundle.get_subscription_count()
+        return self._bundle_n
+
+    def _recount(self) -> None:
+        """Count every publisher's DDS subscribers and the bundle's again (RECOUNT_S)."""
+        self._recount_at = time.monotonic() + RECOUNT_S
+        self._bundle_subscribers()
+        for pubs in self.publishers.values():
+            for pub in pubs:
+                pub.remote = pub.dds.get_subscription_count()
 
     def subscriber_count(self, topic: str) -> int:
         """The topic's composed subscribers, plus the step bundle's for a bundled topic."""
@@ -169,7 +187,9 @@ class IntraProcessBus:
         for sub in self.subscriptions.get(pub.topic_name, ()):
             if sub.active:
                 sub._offer(msg)
-        if (pub.bundled and self._bundle_subscribers()) or pub.dds.get_subscription_count():
+        if time.monotonic() >= self._recount_at:
+            self._recount()
+        if (pub.bundled and self._bundle_n) or pub.remote:
             self.outbox.append((pub, msg))
             if len(self.outbox) >= self.outbox_limit:
                 self.flush()
@@ -198,7 +218,7 @@ class IntraProcessBus:
         """Send the outbox over DDS, in publish order (from any thread): a bundled topic's messages
         as one step bundle when it has subscribers, and as their own samples to their topic's."""
         with self._flushing:
-            parts = [] if self._bundle_subscribers() else None
+            parts = [] if self._bundle_n else None
             while self.outbox:
                 pub, msg = self.outbox.popleft()
                 if parts is None or not pub.bundled:
@@ -206,7 +226,7 @@ class IntraProcessBus:
                     continue
                 data = cdr(msg)
                 parts.append((pub.topic_name, data))
-                if pub.dds.get_subscription_count():
+                if pub.remote:
                     pub.dds.publish(data)
             if parts:
                 self.bundle.publish(pack_bundle(parts))
