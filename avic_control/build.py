@@ -36,6 +36,7 @@ def build_ik(scenario: Scenario, method: str) -> IkResolver:
                           lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
     warm_up(resolver, "step", resolver.arm.fk(resolver.q))
     joint_rate(resolver.q, resolver.q, resolver.period_s)   # its kernel too: sent with every command
+    resolver.arm.manipulability(resolver.q)   # and ik_resolver's ~/manipulability (6 ms at a cold first call)
     return resolver
 
 

@@ -48,3 +48,26 @@ def test_read_only_inputs_compile_nothing_new():
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_the_ik_resolvers_per_step_kernels_are_warm_once_it_is_built():
+    """ik_resolver answers each pose with the IK step, the joint rate and the manipulability of its
+    command: none of their kernels compiles (or loads from the cache: 6 ms) at the first pose."""
+    code = textwrap.dedent("""
+        import numpy as np
+        from avic_control import redundancy, robot_model
+        from avic_control.build import build_ik
+        from avic_control.scenario import load_scenario
+
+        ik = build_ik(load_scenario("flat"), "dls")
+        kernels = (redundancy.clik_step, redundancy.joint_rate, robot_model.manipulability_index)
+        built = [list(k.signatures) for k in kernels]
+        assert all(len(s) == 1 for s in built), built
+        q_prev = ik.q.copy()
+        q = ik.step(ik.arm.fk(ik.q) + np.array([1e-4, 0.0])).copy()
+        redundancy.joint_rate(q, q_prev, ik.period_s)
+        ik.arm.manipulability(q)
+        assert [list(k.signatures) for k in kernels] == built
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
