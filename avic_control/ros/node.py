@@ -93,7 +93,7 @@ class AvicNode(Node):
         self._origin_ns = None         # run_ns: the first stamp this node saw
         self._ending = False           # winding down (done_at, /run_end): one linger timer
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
-        self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)   # for timers on the wall clock under sim time too
         self.dropped = 0               # messages refused by stamp_verdict
         if owns_run:
             self._pub_run_end = self.create_publisher(DiagnosticArray, RUN_END, LATCHED)
@@ -223,7 +223,7 @@ class AvicNode(Node):
             return
         self.get_logger().error(f"the run failed ({status.hardware_id}: {status.message}): stopping")
         self.on_run_failed(f"{status.hardware_id}: {status.message}")
-        self.create_timer(FAILED_LINGER_S, self._finish, clock=self._wall)
+        self.create_timer(FAILED_LINGER_S, self._finish, clock=self.wall)
 
     def on_run_failed(self, reason: str) -> None:
         """Hook: the run's owner said on /run_end that the run failed (the node stops next)."""
@@ -252,7 +252,7 @@ class AvicNode(Node):
     def _wind_down(self) -> None:
         if not self._ending:
             self._ending = True
-            self.create_timer(LINGER_S, self._finish, clock=self._wall)
+            self.create_timer(LINGER_S, self._finish, clock=self.wall)
 
     def _finish(self) -> None:
         if not self.finished.done():

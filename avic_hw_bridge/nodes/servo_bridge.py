@@ -49,7 +49,6 @@ import json
 import sys
 import time
 
-from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -164,7 +163,6 @@ class ServoBridge(AvicLifecycleNode):
         self.ending = False
         self.latest_ns = None
         self.published = 0
-        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._t_start = time.monotonic()
         self.ready = self.watch_ready()
         self.create_timer(1.0, self.report_status, clock=self.wall)
