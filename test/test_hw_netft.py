@@ -197,3 +197,27 @@ def test_a_backlog_left_unpolled_is_stale_data_not_a_dropout(sensor):
         assert client.fault is None and not client.in_dropout and client.stats["dropouts"] == 0
         sensor.pause(0.0)
         assert wait(lambda: client.latest(0.01) is not None)     # fresh records follow
+
+
+def test_drained_between_steps_a_step_decodes_only_the_records_since(sensor):
+    """ft_sensor_driver drains its source every IDLE_S while no step comes: the first step of a
+    run then decodes the records of one IDLE_S, not all those queued since configure (~3 ms of
+    decoding at a 1 kHz free-run run's first step, which held its cycle)."""
+    from avic_hw_bridge.ft_sources.netft import NetFtSource
+    from avic_hw_bridge.nodes.ft_sensor_driver import IDLE_S
+
+    with client_for(sensor, dropout_timeout_s=0.5, fault_after_s=5.0) as client:
+        source = NetFtSource(client, {"max_sample_age_s": 0.01})
+        assert wait(lambda: sensor.clients)
+        sensor.update([3.0, 0, 0, 0, 0, 0])      # repeated every 2 ms from here on
+        time.sleep(0.3)                          # undrained: ~150 records queue up
+        before = client.stats["records"]
+        assert source.sample(0)[0] == pytest.approx(3.0)
+        assert client.stats["records"] - before > 50
+        for _ in range(int(0.3 / IDLE_S)):       # as long again, drained as the node's idle timer does
+            time.sleep(IDLE_S)
+            source.drain()
+        before = client.stats["records"]
+        assert before > 100
+        assert source.sample(1)[0] == pytest.approx(3.0)
+        assert client.stats["records"] - before <= IDLE_S / 0.002 + 5

@@ -303,6 +303,9 @@ class NetFtSource(FtSource):
                              retry_max_s=p["retry_max_s"]).start()
         return cls(client, params)
 
+    def drain(self) -> None:
+        self.client.poll()
+
     def sample(self, ns: int) -> np.ndarray | None:
         client = self.client
         s = client.latest(self.params["max_sample_age_s"])   # polls the socket first

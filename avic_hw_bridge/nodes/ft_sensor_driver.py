@@ -18,6 +18,9 @@ for, or one with a latched fault (a dropout longer than `fault_after_s`, a non-z
 status), gets no /wrench (the controller then holds and the servo bridge's watchdog stops
 the arm); the source's state changes go to /diagnostics, a latched fault stays until ~/reset
 (std_srvs/Trigger) finds the stream healthy again, and the state is reported every second.
+While no step comes (before the first, or IDLE_S after the last, active or not) the source is
+drained every IDLE_S: the first step of a run reads the records of one IDLE_S, not all those
+queued since configure (~3 ms of decoding at a 1 kHz run's first step, which held its cycle).
 
 A managed node (avic_control.ros.lifecycle; /ft_sensor_driver/change_state, get_state):
 configure opens the source (netft: the UDP socket, the RDT stream requested), activate starts
@@ -27,6 +30,7 @@ source. `autostart` (default true) steps it to active when it starts.
 from __future__ import annotations
 
 import sys
+import time
 from collections import OrderedDict, deque
 
 import numpy as np
@@ -64,6 +68,7 @@ SPECS = [
     ParamSpec("retry_max_s", float, 2.0, "netft: longest re-request delay", range=(1e-3, 60.0), read_only=True),
 ]
 PENDING = 64  # joint-state stamps kept while waiting for the matching raw sample
+IDLE_S = 0.02  # no step for this long: the source is drained (its records taken in) every IDLE_S
 
 
 class FtSensorDriver(AvicLifecycleNode):
@@ -79,6 +84,8 @@ class FtSensorDriver(AvicLifecycleNode):
         if self.kind.latches_faults:
             self.create_service(Trigger, "~/reset", self.on_reset)
             self.create_timer(1.0, self.report_source)
+        self._stepped_at = 0.0  # time.monotonic() of the last /joint_states while active
+        self.create_timer(IDLE_S, self.drain_idle, clock=self.wall)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
         self.create_service(Trigger, "~/tare", self.on_tare)
         self.create_service(Trigger, "~/reset_tare", self.on_reset_tare)
@@ -107,6 +114,7 @@ class FtSensorDriver(AvicLifecycleNode):
     def on_joints(self, msg: JointState) -> None:
         if not self.active:
             return
+        self._stepped_at = time.monotonic()
         ns = to_ns(msg.header.stamp)
         # a source with its own stream steps on /joint_states (no raw topic): it answers a resent one
         if not self.new_step("/joint_states", ns, self.reply, resend=self.kind.raw_topic is None):
@@ -159,6 +167,10 @@ class FtSensorDriver(AvicLifecycleNode):
         return response
 
     # --- the source's state -------------------------------------------------------------
+    def drain_idle(self) -> None:
+        if self.source is not None and time.monotonic() - self._stepped_at >= IDLE_S:
+            self.source.drain()
+
     def report_source_events(self, ns: int) -> None:
         for level, message, values in self.source.pop_events():
             (self.get_logger().error if level == "error" else self.get_logger().info)(message)
