@@ -13,7 +13,8 @@
 # for python-can's own) in the interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
 # timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable) is passed
 # to it (a fault S seconds after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
-# runs the emulator's threads at SCHED_FIFO N (default 0: not; README "The hardware path" says why).
+# runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
+# 50, as real drives answer on processors of their own; 0 in lockstep; README "The hardware path").
 # Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g.
 # servo_bridge on a latched drive fault) ends the run at once, exit 1, naming it. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
@@ -156,7 +157,8 @@ echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on $
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
 if [ "$emulate" = 1 ]; then
   emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
-  emulator_fifo="${AVIC_EMULATOR_FIFO:-0}"   # SCHED_FIFO for the emulated drives (drive_emulator --fifo-priority)
+  default_fifo=0; [ "$timing" = free-run ] && default_fifo=40
+  emulator_fifo="${AVIC_EMULATOR_FIFO:-$default_fifo}"   # SCHED_FIFO for the emulated drives (drive_emulator --fifo-priority)
   avic_spawn drive_emulator --scenario "$scenario" --rate "$rate" --profile "$profile" --timing "$timing" --interface "$interface" \
     --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" --fifo-priority "$emulator_fifo" \
     ${emulator_sets[@]+"${emulator_sets[@]}"} ${inject[@]+"${inject[@]}"}

@@ -155,6 +155,9 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     emulator = (out / "drive_emulator.log").read_text()
+    # the emulated drives at SCHED_FIFO 40 in free-run (run_hw.sh), below the cycle's 50
+    emulated = "SCHED_FIFO 40" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
+    assert re.search(rf"^READY drive_emulator .*; scheduler {re.escape(emulated)}", emulator, re.M), emulator
     assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs, \d+ SYNCs early, \d+ SYNCs taken a "
                      r"period or more late\)", emulator, re.M), emulator
     def stamps(topic):

@@ -14,11 +14,14 @@ printing its plant steps and its work per SYNC (p50, p99, max).
 `--fifo-priority N` runs every thread of the emulator at SCHED_FIFO N where the OS permits it
 (set once its plant is built and compiled, before any thread starts: they inherit it), so the
 emulated drives answer a SYNC in bounded time, as real drives on their own processors do;
-every thread sleeps between frames. Off by default (run_hw.sh: AVIC_EMULATOR_FIFO). Measured at
-1 kHz, composed, 5 s: 1,128 and 824 cycles skipped of 5,000 without it, 137 and 59 with it (SYNC
-to the emulator's handler p50 189 -> 67-76 us). But on two cores the emulator and servo_bridge's
-cycle (SCHED_FIFO 50) then ask ~1.5 CPUs of real-time time: in ~10 runs of 10 s one tripped the
-command watchdog (a 0.1 s stall) and two lost the recorder more than its 1 s of queue.
+every thread sleeps between frames. run_hw.sh passes 40 in free-run (below servo_bridge's
+cycle, 50) and 0 in lockstep; AVIC_EMULATOR_FIFO overrides it. Measured at 1 kHz, composed,
+10 s, after the step bundle had cut the recorder's load, cycles skipped of 10,000 in three
+interleaved pairs: 184, 456, 1,874 with it, 1,776, 2,884, 2,992 without; SYNCs it took a
+period or more late 0-1 against 697-781. 21 runs with it (60-3,187 skipped: the machine's
+speed varied 2x within the hour): no watchdog trip, no step missing in a recording. (Before
+the bundle, in ~10 runs with it, one tripped the command watchdog and two lost the recorder
+more than its 1 s of queue: it was off by default then.)
 """
 from __future__ import annotations
 
