@@ -161,9 +161,16 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
         assert plant.wait(30) == 1, plant.stderr()[-2000:]
     finally:
         os.kill(ctrl.pid, signal.SIGCONT)
-    assert re.search(r"plant_sim: error: StepUnanswered: step \d+ \([\d.]+ s\) unanswered after 5 resends \(1 s\): "
-                     r"no /commanded_pose stamped [\d.]+ s after the /wrench \(newest [\d.]+ s\): "
-                     r"impedance_controller went silent$", plant.stderr(), re.M), plant.stderr()[-2000:]
+    # The stop may catch the controller inside one publication's DDS deliveries (seen once, in a
+    # fresh-clone CI run): plant_sim got that /commanded_pose, ik_resolver never did (the writer
+    # stopped before its sample reached that reader, and a stopped writer repairs nothing), and
+    # plant_sim rightly names the first answer it did not see: ik_resolver's /joint_command.
+    silent = (r"no /commanded_pose stamped [\d.]+ s after the /wrench \(newest [\d.]+ s\): impedance_controller",
+              r"no /joint_command stamped [\d.]+ s after the /commanded_pose \(newest [\d.]+ s\): ik_resolver")
+    found = re.search(r"plant_sim: error: StepUnanswered: step \d+ \([\d.]+ s\) unanswered after 5 resends \(1 s\): "
+                      rf"({silent[0]}|{silent[1]}) went silent$", plant.stderr(), re.M)
+    assert found, plant.stderr()[-2000:]
+    named = found.group(1).rsplit(": ", 1)[1]
     # /run_end: the other nodes stop on their own (exit 0), the recorder with the reason in the file
     # (not the stopped controller: it was not running when /run_end came, and plant_sim is gone)
     from avic_sim.recording.reader import read_metadata
@@ -172,7 +179,7 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
         if p is not ctrl:
             assert p.wait(10) == 0, f"{p.name}:\n{p.stderr()[-2000:]}"
     reason = read_metadata(tmp_path / "run.mcap")["avic_run_end"]["run_failed"]
-    assert reason.startswith("plant_sim: step ") and reason.endswith("impedance_controller went silent"), reason
+    assert reason.startswith("plant_sim: step ") and reason.endswith(f"{named} went silent"), reason
 
 
 def _client_pubsub(ros_client):
