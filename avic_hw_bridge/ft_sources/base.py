@@ -53,8 +53,9 @@ class FtSource(ABC):
         raise TypeError(f"the {self.backend} F/T source reads no raw topic")
 
     def drain(self) -> None:
-        """While no step comes (the node's idle timer): take in what the source streamed, so that
-        the next step finds only fresh data to read. Default: nothing to take."""
+        """While no step comes (the node's idle timer, for a source with no raw_topic): take in
+        what the source streamed, so that the next step finds only fresh data to read. Default:
+        nothing to take."""
 
     def pop_events(self) -> list[tuple[str, str, dict]]:
         """(level, message, values) of each state change since the last call."""

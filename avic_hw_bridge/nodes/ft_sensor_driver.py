@@ -85,7 +85,8 @@ class FtSensorDriver(AvicLifecycleNode):
             self.create_service(Trigger, "~/reset", self.on_reset)
             self.create_timer(1.0, self.report_source)
         self._stepped_at = 0.0  # time.monotonic() of the last /joint_states while active
-        self.create_timer(IDLE_S, self.drain_idle, clock=self.wall)
+        if self.kind.raw_topic is None:   # a source that streams on its own queues records between steps
+            self.create_timer(IDLE_S, self.drain_idle, clock=self.wall)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
         self.create_service(Trigger, "~/tare", self.on_tare)
         self.create_service(Trigger, "~/reset_tare", self.on_reset_tare)
