@@ -16,6 +16,8 @@ less. Here:
 - the frames one thread sends inside `burst(bus)` go out together when the block ends, in
   order, as one datagram: the cycle's RPDOs and SYNC, the drives' TPDOs for one SYNC (the
   drive buses and the emulators mark their bursts; on any other bus `burst` does nothing);
+- `prepared(bus, frames)` encodes a burst now and sends it later in one call (the emulated
+  drives answer a SYNC with the TPDOs they sampled after the last one);
 - the timestamp is the kernel's arrival time (SO_TIMESTAMPNS), the same for the frames of one
   datagram.
 Group, port, socket options and hop limit are udp_multicast's (GeneralPurposeUdpMulticastBus);
@@ -25,10 +27,12 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import os
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import can
 from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus
@@ -80,6 +84,20 @@ def burst(bus: can.BusABC):
         yield
 
 
+def prepared(bus: can.BusABC, frames: list[tuple[int, bytes]]) -> Callable[[], None]:
+    """Data frames with standard ids, (id, data), encoded now; the call returned sends them in
+    order: as one burst on an avic_udp bus, one by one on any other."""
+    if isinstance(bus, UdpCanBus):
+        return functools.partial(bus.send_datagrams, bus.datagrams([FRAME.pack(i, 0, len(d), len(d)) + d
+                                                                    for i, d in frames]))
+    messages = [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in frames]
+
+    def send() -> None:
+        for msg in messages:
+            bus.send(msg)
+    return send
+
+
 class UdpCanBus(can.BusABC):
     """python-can bus `avic_udp`: channel an IPv6 (or IPv4) multicast group, `port` its UDP port."""
 
@@ -129,13 +147,21 @@ class UdpCanBus(can.BusABC):
             self._send([encode(msg)], timeout)
 
     def _send(self, frames: list[bytes], timeout: float | None) -> None:
-        datagram = self._tag
+        self.send_datagrams(self.datagrams(frames), timeout)
+
+    def datagrams(self, frames: list[bytes]) -> list[bytes]:
+        """Encoded frames as this bus's datagrams (MAX_DATAGRAM bytes at most each)."""
+        out, datagram = [], self._tag
         for frame in frames:
             if len(datagram) + len(frame) > MAX_DATAGRAM:
-                self._multicast.send(datagram, timeout)
+                out.append(datagram)
                 datagram = self._tag
             datagram += frame
-        self._multicast.send(datagram, timeout)
+        return out + [datagram] if frames else out
+
+    def send_datagrams(self, datagrams: list[bytes], timeout: float | None = None) -> None:
+        for datagram in datagrams:
+            self._multicast.send(datagram, timeout)
 
     def fileno(self) -> int:
         return self._multicast.fileno()

@@ -77,3 +77,18 @@ def test_rpdos_take_effect_at_the_next_sync_or_at_once():
     event = Drive(tpdo_type=1, rpdo_type=255)
     assert event.pdos.receive(0x207, frame) == [(0x6040, 0, frame[:2]), (0x607A, 0, frame[2:])]
     assert event.pdos.receive(0x207, frame[:5]) is None        # too short: not processed (EMCY 0x8210)
+
+
+def test_the_tpdos_of_the_next_sync_sampled_ahead_change_nothing_until_it_sends_them():
+    """emulated.epos4 samples a SYNC's answer ahead (sync_frames) and hands it to on_sync: the
+    same transmissions as sampling at the SYNC, counters untouched in between."""
+    ahead, now = Drive(tpdo_type=3), Drive(tpdo_type=3)
+    for k in range(9):
+        for d in (ahead, now):
+            d.t = k * 0.001
+            d.values[(0x6064, 0)] += 1
+        due = ahead.pdos.sync_frames(ahead.read)
+        assert ahead.pdos.sync_frames(ahead.read) == due        # asking twice changes nothing
+        ahead.pdos.on_sync(ahead.t, ahead.read, ahead.send, due)
+        now.pdos.on_sync(now.t, now.read, now.send)
+    assert ahead.sent == now.sent == [(0.002, 3), (0.005, 6), (0.008, 9)]

@@ -6,7 +6,7 @@ import threading
 import can
 import pytest
 from avic_hw_bridge.hardware import BusConfig
-from avic_hw_bridge.udp_can import FRAME, TAG_BYTES, UdpCanBus, burst
+from avic_hw_bridge.udp_can import FRAME, TAG_BYTES, UdpCanBus, burst, prepared
 
 GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:7465"
 
@@ -104,6 +104,24 @@ def test_burst_on_another_bus_sends_each_frame_as_it_comes():
         with burst(tx):
             tx.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
             assert rx.recv(1.0).arbitration_id == 0x80
+
+
+def test_a_prepared_burst_goes_out_whole_at_each_call_on_avic_udp_and_frame_by_frame_elsewhere(pair):
+    a, b = pair
+    frames = [(0x181, bytes([0x37, 0x02, 1, 2, 3, 4])), (0x182, bytes(6)), (0x77F, b"\x05")]
+    send = prepared(a, frames)
+    assert b.recv(0.05) is None                     # encoded, not sent
+    for _ in range(2):
+        send()
+        got = [b.recv(1.0) for _ in frames]
+        assert [(m.arbitration_id, bytes(m.data), m.dlc, m.is_extended_id) for m in got] == \
+            [(i, d, len(d), False) for i, d in frames]
+        assert len({m.timestamp for m in got}) == 1     # one datagram
+    assert b.recv(0.05) is None
+    with can.Bus(interface="virtual", channel="udp-can-prepared") as tx, \
+            can.Bus(interface="virtual", channel="udp-can-prepared") as rx:
+        prepared(tx, frames)()
+        assert [(m.arbitration_id, bytes(m.data)) for m in (rx.recv(1.0) for _ in frames)] == frames
 
 
 @pytest.mark.parametrize("interface", ["avic_udp", "udp_multicast"])

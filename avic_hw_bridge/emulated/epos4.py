@@ -24,10 +24,13 @@ for both sides. Fault injection: emulated.profiles.
 """
 from __future__ import annotations
 
+import functools
 import random
 import struct
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import can
 import canopen
@@ -36,7 +39,7 @@ from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
 from avic_hw_bridge.emulated.pdo import EMCY_PDO_LENGTH, TPDO_COMM, PdoSet
-from avic_hw_bridge.udp_can import burst
+from avic_hw_bridge.udp_can import burst, prepared
 from avic_hw_bridge.units import JointScaling
 
 # --- CiA 402 device side ------------------------------------------------------------------
@@ -168,17 +171,19 @@ class _EmulatedEpos4:
     def actual_inc(self) -> int:
         return self.scaling.rad_to_inc(float(self.em.arm.plant.q[self.joint]))
 
-    def on_read(self, index, subindex, od):
-        """The drive's live objects (LIVE_OBJECTS); the actual values as sampled at the last SYNC."""
+    def on_read(self, index, subindex, od, sampled=None):
+        """The drive's live objects (LIVE_OBJECTS); the actual values as sampled at the last SYNC
+        (or in `sampled`, (q, qd, effort))."""
         sc = self.scaling
+        q, qd, effort = self.em.sampled if sampled is None else sampled
         if index == 0x6041:
             return self.dev.statusword
         if index == 0x6064:
-            return sc.rad_to_inc(float(self.em.sampled[0][self.joint]))
+            return sc.rad_to_inc(float(q[self.joint]))
         if index == 0x606C:
-            return sc.velocity_to_raw(float(self.em.sampled[1][self.joint]))
+            return sc.velocity_to_raw(float(qd[self.joint]))
         if index == 0x6077:
-            effort = float(self.em.sampled[2][self.joint])
+            effort = float(effort[self.joint])
             return max(-32768, min(32767, sc.nm_to_permille(effort) if abs(effort) < 1e4 else 0))
         if index == 0x6061:
             return self.node.data_store.get(0x6060, {}).get(0, b"\0")[0] if 0x6060 in self.node.data_store else 0
@@ -197,6 +202,7 @@ class _EmulatedEpos4:
 
     def apply(self, index, subindex, data) -> None:
         """A written value taking effect (SDO or RPDO)."""
+        self.em.revision += 1
         if index == 0x6040:
             self.controlword(struct.unpack("<H", bytes(data))[0])
         elif index == 0x607A:
@@ -227,6 +233,7 @@ class _EmulatedEpos4:
     def fault(self, code: int, register: int) -> None:
         was_powered = self.dev.powered
         if self.dev.fault(code, register):
+            self.em.revision += 1
             if was_powered:
                 self.em.arm.freeze(self.joint)
             self.send_emcy(code, register | 0x01)
@@ -243,6 +250,7 @@ class _EmulatedEpos4:
             self._follow_nmt()
 
     def _follow_nmt(self) -> None:
+        self.em.revision += 1
         net = self.em.network
         if self.node.nmt.state == "OPERATIONAL" and not self.operational:
             for cob_id in self.pdos.start(self.node.get_data):
@@ -276,13 +284,13 @@ class _EmulatedEpos4:
             store.setdefault(index, {})[subindex] = data
             self.apply(index, subindex, data)
 
-    def read(self, index: int, subindex: int) -> bytes:
-        """A mapped object's bytes for a TPDO: the live ones (on_read) encoded at once, the rest
-        from the store (LocalNode.get_data)."""
+    def read(self, index: int, subindex: int, sampled=None) -> bytes:
+        """A mapped object's bytes for a TPDO: the live ones (on_read, `sampled` its actual values)
+        encoded at once, the rest from the store (LocalNode.get_data)."""
         encode = self._live.get(index)
         if encode is None:
             return self.node.get_data(index, subindex)
-        return encode(self.on_read(index, subindex, None))
+        return encode(self.on_read(index, subindex, None, sampled))
 
     def send(self, cob_id: int, data: bytes) -> None:
         """A TPDO onto the bus (the injected faults cut or garble the first TPDO's)."""
@@ -308,10 +316,13 @@ class _EmulatedEpos4:
     def check_following_error(self, now: float) -> None:
         if not self.dev.powered:
             self.fe_since = None
+            self.em.revision += self.dev.following_error
             self.dev.following_error = False
             return
         window, timeout = self.fe_limits
         error = self.scaling.rad_to_inc(self.em.arm.demand(self.joint)) - self.actual_inc() + self.fe_offset_inc
+        if (abs(error) > window) != self.dev.following_error:
+            self.em.revision += 1     # the statusword's bit 13
         if abs(error) > window:
             self.dev.following_error = True
             self.fe_since = now if self.fe_since is None else self.fe_since
@@ -320,6 +331,23 @@ class _EmulatedEpos4:
         else:
             self.dev.following_error = False
             self.fe_since = None
+
+
+@dataclass
+class _Answer:
+    """An answer to a SYNC sampled ahead (Epos4Emulator._sample)."""
+
+    revision: int                 # the emulator's revision it was sampled at
+    steps: int                    # the plant's steps then
+    sampled: tuple                # the drives' actual values (q, qd, effort)
+    frames: list                  # (drive, its due synchronous TPDOs as (Pdo, data))
+    count: int                    # frames in all
+    send: Callable[[], None]      # sends them, encoded, lowest COB-ID first
+
+    def holds(self, em: "Epos4Emulator") -> bool:
+        """Nothing changed since: no revision, no plant step, no fault to inject into a frame."""
+        return (self.revision == em.revision and self.steps == em.arm.steps
+                and not any(d.truncate or d.corrupt for d in em.drives))
 
 
 class Epos4Emulator:
@@ -352,6 +380,8 @@ class Epos4Emulator:
             self.network.add_node(d.node)
             self.network.subscribe(0, d.on_nmt)
         self.network.subscribe(0x80, self.on_sync)
+        self.revision = 0             # bumped by what may change a TPDO between two SYNCs (on_sync)
+        self._answer: _Answer | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._supervisor = threading.Thread(target=self._supervise, name="emulator-supervisor", daemon=True)
@@ -384,26 +414,37 @@ class Epos4Emulator:
         the plant to the next SYNC (emulated.arm). A SYNC taken a period after it came is
         counted (EmulatedArm.count_late). A drive samples at the SYNC and then acts on
         what it latched, so TPDO1 carries the state from before SYNC k's controlword: the master
-        sees a transition one SYNC after it asked for it."""
+        sees a transition one SYNC after it asked for it.
+
+        The answer to SYNC k is sampled and encoded at the end of SYNC k-1's work, once the plant
+        holds SYNC k's state (`_sample`), and sent as it is unless something changed it since (a
+        write taking effect, a fault, the following-error bit, NMT, an injected fault:
+        `revision`; a plant held for a late SYNC): a real drive answers within microseconds, and
+        sampling at the SYNC put ~0.15 ms of Python between it and the feedback."""
         t0 = time.perf_counter()
         self.arm.count_late(timestamp)
         with self._lock:
             now = time.monotonic()
             self.arm.catch_up(timestamp)
-            p = self.arm.plant
-            self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
-            if self.ft is not None:
-                self.ft.update(self.arm.raw_wrench)
             for d in self.drives:
                 d.check_following_error(now)
-            frames = []   # every drive's synchronous TPDOs, sent as CAN arbitration orders them: lowest COB-ID first
-            for d in self.drives:
-                if d.operational and not d.silent:
-                    d.pdos.on_sync(now, d.read, lambda cob_id, data, d=d: frames.append((cob_id, d, data)))
+            answer, self._answer = self._answer, None
+            ready = answer is not None and answer.holds(self)
+            if not ready:
+                answer = self._sample()
+            self.sampled = answer.sampled
+            frames = []   # every drive's TPDOs, sent as CAN arbitration orders them: lowest COB-ID first
+            for d, due in answer.frames:
+                d.pdos.on_sync(now, d.read, lambda cob_id, data, d=d: frames.append((cob_id, d, data)), due)
+            if self.ft is not None:
+                self.ft.update()
             try:
-                with burst(self.network.bus):    # one datagram on the emulated bus (udp_can)
-                    for cob_id, d, data in sorted(frames, key=lambda f: f[0]):
-                        d.send(cob_id, data)
+                if ready and len(frames) == answer.count:
+                    answer.send()
+                else:       # fresh, faults injected into a frame, or event-driven TPDOs too
+                    with burst(self.network.bus):    # one datagram on the emulated bus (udp_can)
+                        for cob_id, d, data in sorted(frames, key=lambda f: f[0]):
+                            d.send(cob_id, data)
             except can.CanError:
                 pass
             for d in self.drives:
@@ -413,7 +454,20 @@ class Epos4Emulator:
             enabled = [d.dev.powered and d.mode() == 8 and not d.silent for d in self.drives]
             self.arm.latch(targets, enabled)
             self.arm.advance()
+            self._answer = self._sample()
         self.arm.work_s.append(time.perf_counter() - t0)
+
+    def _sample(self) -> "_Answer":
+        """The answer to the next SYNC as the plant's state now gives it: actual values, the F/T
+        sample (staged), each drive's synchronous TPDOs and their datagram."""
+        p = self.arm.plant
+        sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
+        if self.ft is not None:
+            self.ft.stage(self.arm.raw_wrench)
+        frames = [(d, d.pdos.sync_frames(functools.partial(d.read, sampled=sampled)))
+                  for d in self.drives if d.operational and not d.silent]
+        wire = sorted((pdo.cob_id, data) for _, due in frames for pdo, data in due)
+        return _Answer(self.revision, self.arm.steps, sampled, frames, len(wire), prepared(self.network.bus, wire))
 
     def _supervise(self) -> None:
         """The master's heartbeat (0x1016) and the event-driven TPDOs' timers (inhibit time,
@@ -450,6 +504,7 @@ class Epos4Emulator:
     def inject(self, kind: str, joint: int = 0, **kw) -> None:
         d = self.drives[joint]
         with self._lock:
+            self.revision += 1
             if kind == "emcy":
                 d.fault(int(kw.get("code", 0x2310)), int(kw.get("register", 0x02)))
             elif kind == "heartbeat_loss":

@@ -29,7 +29,8 @@ class NetFtServer:
     """An emulated Net F/T on a loopback address: answers RDT requests with streamed records.
 
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
-    streaming client at once (the emulator calls it at each SYNC); while no update comes,
+    streaming client at once (the emulator calls it at each SYNC; `stage(wrench)` converts the
+    next one ahead, off the SYNC's path, and `update()` sends it); while no update comes,
     records repeat every 2 `period_s`, as a free-running sensor streams (not every period: with
     SYNCs about a period apart, that repeat could fall due between two and send a record twice,
     and its thread woke, taking the interpreter lock, every period). Fault injection:
@@ -54,6 +55,7 @@ class NetFtServer:
         self.ft_sequence = 0
         self.requests = 0
         self._counts = [0] * 6
+        self._staged = self._counts          # stage(): the counts the next update() sends
         self._silent_until = 0.0
         self._garbage = 0
         self._lock = threading.Lock()
@@ -81,9 +83,15 @@ class NetFtServer:
     def send_garbage(self, n: int = 1) -> None:
         self._garbage += n
 
-    def update(self, wrench) -> None:
+    def stage(self, wrench) -> None:
+        """The wrench the next update() without one sends, in counts now."""
+        self._staged = wrench_to_counts(wrench, self.cpf, self.cpt)
+
+    def update(self, wrench=None) -> None:
+        """A new sample (None: the staged one) to every streaming client."""
+        counts = self._staged if wrench is None else wrench_to_counts(wrench, self.cpf, self.cpt)
         with self._lock:
-            self._counts = wrench_to_counts(wrench, self.cpf, self.cpt)
+            self._counts = counts
             self.ft_sequence += 1
         self._send()
 

@@ -172,21 +172,28 @@ class PdoSet:
     def _data(self, pdo: Pdo, read) -> bytes:
         return b"".join(read(index, subindex) for index, subindex, _ in pdo.mapped)
 
-    def on_sync(self, now: float, read, send) -> None:
-        """At a SYNC, after its writes and the sampling: the synchronous TPDOs (types 0..240),
-        then the events the new sample raised."""
+    def sync_frames(self, read) -> list[tuple[Pdo, bytes]]:
+        """The synchronous TPDOs (types 0..240) the next SYNC sends and their data, sampled with
+        `read` now; nothing changes (on_sync sends them)."""
+        out = []
         for pdo in self.tpdos:
-            if pdo.trans_type in EVENT_TYPES:
+            kind = pdo.trans_type
+            if kind in EVENT_TYPES or (kind and pdo.syncs + 1 < kind):
                 continue
-            if pdo.trans_type == 0:
-                data = self._data(pdo, read)
-                if data != pdo.last:
-                    self._send(pdo, data, now, send)
-                continue
-            pdo.syncs += 1
-            if pdo.syncs >= pdo.trans_type:
-                pdo.syncs = 0
-                self._send(pdo, self._data(pdo, read), now, send)   # sampled only when sent
+            data = self._data(pdo, read)              # a cyclic one sampled only when sent
+            if kind or data != pdo.last:
+                out.append((pdo, data))
+        return out
+
+    def on_sync(self, now: float, read, send, frames: list[tuple[Pdo, bytes]] | None = None) -> None:
+        """At a SYNC, after its writes and the sampling: the synchronous TPDOs (`frames`, from
+        sync_frames before this SYNC with nothing changed since; None: sampled now), then the
+        events the new sample raised."""
+        for pdo, data in self.sync_frames(read) if frames is None else frames:
+            self._send(pdo, data, now, send)
+        for pdo in self.tpdos:
+            if pdo.trans_type and pdo.trans_type not in EVENT_TYPES:
+                pdo.syncs = (pdo.syncs + 1) % pdo.trans_type
         self.events(now, read, send)
 
     def events(self, now: float, read, send) -> float | None:
