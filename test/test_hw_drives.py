@@ -316,6 +316,84 @@ def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
     assert all(b == [0x181, 0x182, 0x183, 0x281, 0x282, 0x283] for b in full), [b for b in full if b != sorted(b)][:3]
 
 
+def test_the_emulated_epos4s_answer_a_sync_with_what_they_sampled_after_the_last_unless_it_changed():
+    """The answer to a SYNC is sampled and encoded at the end of the last SYNC's work (the plant
+    already holds the state it samples) and sent as it is; a change in between (here a fault)
+    has it sampled again at the SYNC."""
+    import struct
+    from unittest import mock
+
+    import can
+
+    with EmulatedRig("epos4", start=False) as rig:   # configured, OPERATIONAL, no cycle running
+        em = rig.emulator
+        with can.Bus(interface="virtual", channel=rig.channel) as spy:
+            def tpdo1s():
+                ahead = em._answer
+                ahead.send = mock.Mock(wraps=ahead.send)
+                while spy.recv(0) is not None:      # the virtual bus queues a frame as it is sent
+                    pass
+                em.on_sync(0x80, b"", time.time())
+                out = {}
+                while (msg := spy.recv(0)) is not None:
+                    if msg.arbitration_id & 0x780 == 0x180:
+                        out[msg.arbitration_id] = struct.unpack("<Hi", msg.data)
+                return out, ahead.send.call_count
+
+            em.on_sync(0x80, b"", time.time())
+            first, sent_ahead = tpdo1s()
+            assert sent_ahead == 1
+            positions = [d.scaling.rad_to_inc(float(em.sampled[0][d.joint])) for d in em.drives]
+            assert [first[0x181 + j][1] for j in range(3)] == positions
+            em.inject("emcy", joint=1)
+            second, sent_ahead = tpdo1s()
+            assert sent_ahead == 0                              # sampled again at the SYNC
+            assert second[0x182][0] & 0x004F == 0x0008          # drive 2 in FAULT
+            assert second[0x181][0] == first[0x181][0] == 0x0240   # SWITCH ON DISABLED, as before
+
+
+def test_on_the_cycle_the_master_heartbeat_goes_with_the_cycles_frames():
+    """Free-run cycles on the caller's thread (servo_bridge's ticks): the master's heartbeat goes
+    out after the SYNC of a cycle every heartbeat_ms, from no thread of its own; stop() gives it
+    its periodic task back."""
+    import threading
+
+    import can
+
+    with EmulatedRig("epos4", start=False) as rig:
+        bus = rig.hw.bus
+        with can.Bus(interface="virtual", channel=rig.channel) as spy:
+            rig.loop.start(thread=False)
+            assert bus._hb_task is None
+
+            def own_thread():
+                return [t for t in threading.enumerate() if t.name == "Cyclic send task for 0x77F"]
+            deadline = time.monotonic() + 1.0
+            while own_thread() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert not own_thread()
+            start = time.monotonic()
+            while time.monotonic() - start < 0.5:
+                rig.loop.tick()
+                time.sleep(rig.loop.period_s)
+            frames = []
+            while (msg := spy.recv(0)) is not None:
+                frames.append(msg.arbitration_id)
+            rig.loop.stop()
+            beats = [i for i, cob_id in enumerate(frames) if cob_id == 0x77F and i > frames.index(0x80)]
+            assert 10 <= len(beats) <= 0.5 / (bus.heartbeat_ms / 1000) + 1, frames[:40]
+            # with a cycle's frames: the master's last frame before each is that cycle's SYNC
+            master = (0x80, 0x201, 0x202, 0x203)
+            assert all([f for f in frames[:i] if f in master][-1] == 0x80 for i in beats), frames[:40]
+            assert bus._hb_task is not None                             # its thread again
+            quiet = time.monotonic()
+            got = 0
+            while time.monotonic() - quiet < 0.2:
+                msg = spy.recv(0.05)
+                got += msg is not None and msg.arbitration_id == 0x77F
+            assert got >= 5
+
+
 def test_a_free_run_sync_taken_a_period_after_it_came_is_counted_late():
     """An emulator that fell behind (its CPU taken) counts the SYNCs it takes a period or more
     after they came (drive_emulator prints them); it still answers them. Lockstep counts none."""

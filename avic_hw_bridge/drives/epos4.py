@@ -55,7 +55,7 @@ from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
-from avic_hw_bridge.udp_can import burst
+from avic_hw_bridge.udp_can import prepared
 from avic_hw_bridge.units import JointLimits, JointScaling
 
 log = logging.getLogger(__name__)
@@ -65,6 +65,7 @@ MAXON_VENDOR_ID = 0x000000FB
 CSP = OperationMode.CYCLIC_SYNCHRONOUS_POSITION
 QUICK_STOP_OPTION_STAY = 6          # ramp with the quick-stop deceleration, stay in QUICK STOP ACTIVE
 CW_FAULT_RESET = 0x0080
+HEARTBEAT_OPERATIONAL = b"\x05"     # the master's heartbeat frame: its NMT state, 5 = OPERATIONAL (CiA 301)
 
 # EMCY error codes (CiA 301 / 402 and the EPOS4 firmware manual); the first match wins.
 EMCY_CODES = [
@@ -333,7 +334,8 @@ class Epos4Bus(DriveBus):
         self._last_cw = [0] * self.n
         self._last_target = [0] * self.n
         self._rpdo1: list[CyclicPdo] = []
-        self._hb_task = None
+        self._hb_task = None            # canopen's periodic heartbeat task; None while on the cycle
+        self._hb_due = None             # on the cycle: when _exchange next adds the heartbeat
         self._configured = False
         self.network.listeners.append(_ErrorFrameListener(self.counters))
 
@@ -372,7 +374,7 @@ class Epos4Bus(DriveBus):
             logging.getLogger("canopen.profiles.p402").setLevel(logging.ERROR)
             node.setup_402_state_machine(read_pdos=False)
             self._wire(i, node)
-        self._hb_task = self.network.send_periodic(0x700 + self.master_node_id, [0x05], self.heartbeat_ms / 1000.0)
+        self._start_heartbeat()
         for node in self.nodes:
             node.nmt.state = "OPERATIONAL"
         deadline = time.monotonic() + max(1.0, 5 * self.heartbeat_timeout_s)
@@ -382,6 +384,25 @@ class Epos4Bus(DriveBus):
         if silent:
             raise RuntimeError(f"no heartbeat from node(s) {silent} after configuring them")
         self._configured = True
+
+    def _start_heartbeat(self) -> None:
+        self._hb_task = self.network.send_periodic(0x700 + self.master_node_id, HEARTBEAT_OPERATIONAL,
+                                                   self.heartbeat_ms / 1000.0)
+
+    def receive_on_cycle(self, on: bool) -> None:
+        """As DriveBus's; and while on, the master's heartbeat goes out with the cycle's frames
+        (`_exchange`), not from canopen's periodic task: that thread took the interpreter lock 50
+        times a second, and the cycle on the other core waited for it, its SYNC or its next tick
+        up to ~1.5 ms late. A cycle that stops then silences the heartbeat too, as the drives'
+        consumers (0x1016) should see."""
+        super().receive_on_cycle(on)
+        if on and self._hb_task is not None:
+            self._hb_task.stop()
+            self._hb_task, self._hb_due = None, 0.0
+        elif not on and self._hb_due is not None:
+            self._hb_due = None
+            if self._configured:
+                self._start_heartbeat()
 
     def _map_pdos(self, node: BaseNode402) -> None:
         node.rpdo.read()
@@ -481,25 +502,24 @@ class Epos4Bus(DriveBus):
         with self._lock:
             self._cycle += 1
             self._fresh.clear()
-        try:
-            with burst(self.network.bus):    # one datagram on the emulated bus (udp_can)
-                for i in range(self.n):
-                    cw = self.controlword(i, actions[i])
-                    self._last_cw[i] = cw
-                    self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
-                    self._send_rpdo1(i, cw)
-                self._transmit(self.network.sync.transmit)
-        except can.CanError:
-            self.counters.tx_errors += 1
+        for i in range(self.n):
+            self._last_cw[i] = self.controlword(i, actions[i])
+            self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
+        self._exchange(self._last_cw)
 
-    def _send_rpdo1(self, i: int, cw: int) -> None:
-        """RPDO1 of drive i: controlword cw and its last target."""
-        rpdo = self._rpdo1[i]
-        self._transmit(self.network.send_message, rpdo.cob_id, rpdo.pack(cw, self._last_target[i]))
-
-    def _transmit(self, fn, *args) -> None:
+    def _exchange(self, controlwords) -> None:
+        """RPDO1 of every drive (its controlword, its last target), then SYNC, as one burst
+        encoded here (udp_can.prepared: canopen's send_message built a can.Message and took a lock
+        for each frame, ~60 us of a 1 kHz cycle's time to its SYNC)."""
+        frames = [(pdo.cob_id, pdo.pack(cw, target))
+                  for pdo, cw, target in zip(self._rpdo1, controlwords, self._last_target)]
+        frames.append((self.network.sync.cob_id, b""))
+        now = time.monotonic()
+        if self._hb_due is not None and now >= self._hb_due:
+            frames.append((0x700 + self.master_node_id, HEARTBEAT_OPERATIONAL))
+            self._hb_due = now + self.heartbeat_ms / 1000.0
         try:
-            fn(*args)
+            prepared(self.network.bus, frames)()
         except can.CanError:
             self.counters.tx_errors += 1
 
@@ -544,9 +564,7 @@ class Epos4Bus(DriveBus):
         """Quick stop, then power off (shutdown) and back to PRE-OPERATIONAL; master heartbeat off."""
         if self._configured:
             for state_cw in (State402.CW_QUICK_STOP, State402.CW_SHUTDOWN):
-                for i in range(self.n):
-                    self._send_rpdo1(i, state_cw)
-                self._transmit(self.network.sync.transmit)
+                self._exchange([state_cw] * self.n)
                 time.sleep(2 * self.period_s)
             for node in self.nodes:
                 try:
@@ -555,7 +573,7 @@ class Epos4Bus(DriveBus):
                     pass
         if self._hb_task is not None:
             self._hb_task.stop()
-            self._hb_task = None
+        self._hb_task, self._hb_due = None, None
         self._configured = False
 
     def shutdown(self) -> None:
