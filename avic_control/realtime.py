@@ -10,7 +10,10 @@ before its first cycle:
   thread that also runs what the cycle feeds: a cycle thread beside the executor that runs
   the chain preempted the interpreter lock's holder only to wait for it, and got worse; the
   executor's own thread (servo_bridge's free-run ticks) skipped 3-4x fewer cycles at 500 Hz
-  (README "The hardware path");
+  (README "The hardware path"). The threads registered with `register_wakers` get the same
+  priority: the events executor's timer thread, which wakes those ticks (at SCHED_OTHER it
+  waited for a core behind the recorder: a 10 s run at 1 kHz had 44-63 ticks a period or more
+  late after an idle executor, 1-2 with it at the cycle's priority);
 - mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page fault to disk in the cycle
   (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);
 - CPU affinity only to an isolated CPU (/sys/devices/system/cpu/isolated, the isolcpus=
@@ -31,6 +34,7 @@ from dataclasses import dataclass
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 ISOLATED_CPUS = "/sys/devices/system/cpu/isolated"
+_WAKERS: set[int] = set()   # register_wakers
 
 
 @dataclass
@@ -81,6 +85,28 @@ def schedule_fifo(priority: int) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+def thread_ids() -> set[int]:
+    """This process's threads (Linux thread ids)."""
+    return {int(tid) for tid in os.listdir("/proc/self/task")}
+
+
+def register_wakers(tids) -> None:
+    """Threads (Linux thread ids) that wake a cycle thread: prepare_cycle_thread gives them its
+    SCHED_FIFO priority too (runtime.spin_nodes registers the executor's timer thread)."""
+    _WAKERS.update(tids)
+
+
+def _schedule_wakers(priority: int) -> str:
+    done = 0
+    for tid in sorted(_WAKERS):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except OSError:        # ended, or refused as the cycle thread was not
+            _WAKERS.discard(tid)
+    return f" (and the {done} thread(s) waking it)" if done else ""
+
+
 def _affinity() -> str:
     cpus = sorted(set(isolated_cpus()) & os.sched_getaffinity(0))
     if not cpus:
@@ -122,6 +148,9 @@ def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCy
     """Apply what the OS permits to the calling thread and process (module docstring); the
     caller collects between its cycles with the GcBetweenCycles and closes it when it ends."""
     gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
-    report = RealtimeReport(scheduler=schedule_fifo(priority), memory=_lock_memory(), affinity=_affinity(),
+    scheduler = schedule_fifo(priority)
+    if scheduler.startswith("SCHED_FIFO"):
+        scheduler += _schedule_wakers(priority)
+    report = RealtimeReport(scheduler=scheduler, memory=_lock_memory(), affinity=_affinity(),
                             gc="frozen heap, collector off, due generations collected between cycles")
     return report, GcBetweenCycles()

@@ -154,6 +154,8 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     assert "(from /control_chain/step_bundle)" in (out / "recorder.log").read_text()   # one DDS sample a step
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
+    if os.geteuid() == 0:   # the events executor's timer thread at the cycle's priority too (realtime.register_wakers)
+        assert re.search(r"real time: scheduler SCHED_FIFO 50 \(and the [1-9]\d* thread\(s\) waking it\);", chain_log)
     emulator = (out / "drive_emulator.log").read_text()
     # the emulated drives at SCHED_FIFO 40 in free-run (run_hw.sh), below the cycle's 50
     emulated = "SCHED_FIFO 40" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"

@@ -11,16 +11,21 @@ from avic_control.realtime import GcBetweenCycles, isolated_cpus, parse_cpu_list
 
 PROBE = r"""
 import gc, os, threading
-from avic_control.realtime import prepare_cycle_thread
+from avic_control.realtime import prepare_cycle_thread, register_wakers
 out = {}
+stop = threading.Event()
+waker = threading.Thread(target=stop.wait); waker.start()
+register_wakers({waker.native_id})          # as runtime.spin_nodes registers the executor's timer thread
 def cycle_thread():
     report, collector = prepare_cycle_thread(int(os.environ["PRIORITY"]))
     out["line"] = report.line()
     out["policy"] = os.sched_getscheduler(threading.get_native_id())
+    out["waker_policy"] = os.sched_getscheduler(waker.native_id)
     out["gc_on_in_cycle"] = gc.isenabled()
     out["frozen"] = gc.get_freeze_count()
     collector.close()
 t = threading.Thread(target=cycle_thread); t.start(); t.join()
+stop.set(); waker.join()
 locked = [l for l in open("/proc/self/status") if l.startswith("VmLck")][0].split()[1]
 print(repr({**out, "gc_on_after": gc.isenabled(), "main_policy": os.sched_getscheduler(0), "vmlck_kb": int(locked)}))
 """
@@ -41,7 +46,7 @@ def test_the_cycle_thread_gets_locked_memory_and_the_collector_off_and_says_so()
     if root:
         assert got["vmlck_kb"] > 0       # pages touched since are locked
     assert "affinity not set (no isolated CPU)" in got["line"] or "(isolated)" in got["line"]
-    assert got["policy"] == os.SCHED_OTHER
+    assert got["policy"] == got["waker_policy"] == os.SCHED_OTHER
     assert not got["gc_on_in_cycle"] and got["frozen"] > 0
     assert got["gc_on_after"]            # close() gave the process its collector back
 
@@ -51,8 +56,8 @@ def test_sched_fifo_for_the_cycle_thread_only_when_asked():
     if os.geteuid() != 0:
         assert "SCHED_FIFO refused" in got["line"], got["line"]
         return
-    assert got["line"].startswith("real time: scheduler SCHED_FIFO 20;"), got["line"]
-    assert got["policy"] == os.SCHED_FIFO
+    assert got["line"].startswith("real time: scheduler SCHED_FIFO 20 (and the 1 thread(s) waking it);"), got["line"]
+    assert got["policy"] == got["waker_policy"] == os.SCHED_FIFO     # and the thread registered as its waker
     assert got["main_policy"] == os.SCHED_OTHER      # the thread, not the process
 
 

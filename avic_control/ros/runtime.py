@@ -73,6 +73,8 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from avic_control import realtime
+
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_PARAMETER = 2
@@ -490,6 +492,9 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
         failure = bus.failure if bus is not None else Future()
         name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
         try:
+            before = realtime.thread_ids()
+            executor.spin_once(timeout_sec=0)     # the events executor starts its timer thread here
+            realtime.register_wakers(realtime.thread_ids() - before)
             while (stop.signum is None and not waiter.done() and not is_set() and not failure.done()
                    and context.ok()):
                 executor.spin_until_future_complete(waiter, timeout_sec=poll_s)
