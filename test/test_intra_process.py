@@ -115,6 +115,41 @@ def test_one_pump_task_delivers_a_burst_across_topics_in_publish_order_answers_l
     assert posted == [bus._pump]
 
 
+def test_work_deferred_for_observers_runs_after_the_answer_is_delivered_and_before_its_flush(composed):
+    """AvicNode.after_answer: the deferred work (and what it publishes) comes after the delivery
+    of the answer topic (here the flush topic, as the container's /joint_command) and before
+    that answer's flush; in a burst with no answer, once nothing else is left; in order; a raise
+    ends the deliveries naming the node."""
+    bus, (talker, listener), executor = composed
+    step, answer = (bus.publisher(talker.create_publisher(Int32, t, 10)) for t in ("/step", "/flush"))
+    observed = bus.publisher(talker.create_publisher(Int32, "/observed", 10))
+    log = []
+    flush = bus.flush
+    bus.flush = lambda: (log.append("flush"), flush())[1]
+
+    def on_step(m):
+        log.append(("step", m.data))
+        bus.defer(talker, lambda: (log.append(("later", m.data)), observed.publish(Int32(data=m.data))))
+        if m.data == 0:
+            answer.publish(Int32(data=m.data))
+
+    for topic, cb in (("/step", on_step), ("/flush", lambda m: log.append(("answer", m.data))),
+                      ("/observed", lambda m: log.append(("observed", m.data)))):
+        bus.subscription(listener, listener.create_subscription(Int32, topic, cb, 10), cb, 10)
+    _seal(bus)
+    executor.create_task(lambda: step.publish(Int32(data=0)))
+    _spin(executor, lambda: ("observed", 0) in log)
+    assert log == [("step", 0), ("answer", 0), ("later", 0), "flush", ("observed", 0)]
+    del log[:]
+    executor.create_task(lambda: step.publish(Int32(data=1)))      # no answer this time
+    _spin(executor, lambda: ("observed", 1) in log)
+    assert log == [("step", 1), ("later", 1), ("observed", 1)]
+    bus.defer(talker, lambda: 1 / 0)
+    _spin(executor, bus.failure.done)
+    node, exc = bus.failure.result()
+    assert node == "talker" and isinstance(exc, ZeroDivisionError)
+
+
 def test_a_thread_publishing_while_the_executor_delivers_strands_nothing(composed):
     """servo_bridge's cycle thread publishes while the pump runs in the executor: every message
     arrives in order or is counted as dropped by depth, and the last one always arrives (the turns

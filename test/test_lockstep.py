@@ -70,3 +70,25 @@ def test_a_resent_step_is_answered_again_with_the_same_messages():
     reply.resend()
     assert reply.ns == 4 * MS
     assert sent == [("/commanded_pose", "pose k=4"), ("/impedance_controller/mode", "mode k=4")] * 2
+
+
+def test_the_observers_messages_of_a_step_are_built_later_and_resent_with_its_answer():
+    """StepReply.send(ns, answer, observed): the answer goes now, observed() is built and sent
+    through `later` (AvicNode.after_answer), and a resend repeats both."""
+    from avic_control.ros.node import StepReply
+
+    sent, queued = [], []
+
+    class Publisher:
+        def __init__(self, topic):
+            self.topic = topic
+
+        def publish(self, msg):
+            sent.append((self.topic, msg))
+
+    reply = StepReply(Publisher("/commanded_pose"), Publisher("/impedance_controller/mode"), later=queued.append)
+    reply.send(4 * MS, ("pose k=4",), lambda: ("mode k=4",))
+    assert sent == [("/commanded_pose", "pose k=4")] and len(queued) == 1
+    queued.pop()()
+    reply.resend()
+    assert sent == [("/commanded_pose", "pose k=4"), ("/impedance_controller/mode", "mode k=4")] * 2

@@ -48,7 +48,7 @@ class IkResolverNode(AvicNode):
         self.js_ok = True
         self.initialised = False
         self.pending = {}       # poses waiting for the joint state of their stamp (start-up only)
-        self.reply = StepReply(self.pub, self.pub_w)
+        self.reply = StepReply(self.pub, self.pub_w, later=self.after_answer)
         self.holding = False
 
     def on_change(self, changed: dict):
@@ -97,8 +97,8 @@ class IkResolverNode(AvicNode):
                 self.get_logger().warn(f"holding: {problem}")
                 self.report("warn", f"hold: {problem}", {"stamp_ns": ns}, ns)
             self.holding = True
-        self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s)),
-                             Float64(data=self.ik.arm.manipulability(q_cmd))))
+        self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s)),),
+                        lambda: (Float64(data=self.ik.arm.manipulability(q_cmd)),))
         self.done_at(self.run_ns(ns))
 
 

@@ -80,7 +80,8 @@ class ImpedanceController(AvicNode):
         self.create_subscription(WrenchStamped, "/wrench", self.on_wrench, 10)
         self.create_subscription(WrenchStamped, "/desired_wrench", self.on_desired, 10)
         self.ns0 = None
-        self.reply = StepReply(self.pub_pose, self.pub_fd, self.pub_err, self.pub_psi, self.pub_mode)
+        self.reply = StepReply(self.pub_pose, self.pub_fd, self.pub_err, self.pub_psi, self.pub_mode,
+                               later=self.after_answer)
         self.mode = None
 
     def on_wrench(self, msg: WrenchStamped) -> None:
@@ -98,9 +99,9 @@ class ImpedanceController(AvicNode):
         elif out.mode != self.mode and self.mode in ("hold", "retract"):
             self.report("ok", f"resumed ({out.mode})", {"stamp_ns": ns}, ns)
         self.mode = out.mode
-        self.reply.send(ns, (pose_stamped(ns, out.x_c), wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]),
-                             vector3_stamped(ns, out.force_error), vector3_stamped(ns, out.psi),
-                             String(data=out.mode)))
+        self.reply.send(ns, (pose_stamped(ns, out.x_c),),
+                        lambda: (wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]), vector3_stamped(ns, out.force_error),
+                                 vector3_stamped(ns, out.psi), String(data=out.mode)))
         self.done_at(self.run_ns(ns))
 
     def on_desired(self, msg: WrenchStamped) -> None:

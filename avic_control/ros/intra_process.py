@@ -31,6 +31,12 @@ each DDS sample to another process costs the publisher ~50 us of CPU and the sub
 (bench/pub_cost.py), nine a step about half of the chain's 1 ms period. A topic's own DDS
 subscribers (a live viewer, `ros2 topic echo`) still get its own samples, the same bytes.
 
+Work for observers only (the controller's desired wrench, force error, psi and mode, the IK's
+manipulability: built and published by AvicNode.after_answer) waits in `later` until the chain's
+answer, the first delivery on `answer_topic` (/joint_command), is done, and runs before that
+answer's flush; a burst with no answer runs it once nothing is left to deliver. So it costs the
+period, not the loop (at 1 kHz ~0.1 ms of the chain's ~0.4 ms from feedback to command).
+
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`
 (all nodes built, before the first spin) hands back those DDS subscriptions for removal; such
@@ -93,6 +99,8 @@ class LocalSubscription:
         except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
             self.bus.failure.set_result((self.node.get_name(), exc))
             return
+        if self.topic_name == self.bus.answer_topic:
+            self.bus.run_later()
         if self.topic_name == self.bus.flush_after:
             self.bus.flush()
 
@@ -126,6 +134,7 @@ class IntraProcessBus:
                  bundled=frozenset(TOPICS)):
         self.executor = executor
         self.flush_after = flush_after
+        self.answer_topic = flush_after      # the chain's answer: `later` runs once it is delivered
         self.outbox_limit = outbox_limit
         self.bundled = frozenset(bundled)
         self.bundle = None               # attach_bundle: the STEP_BUNDLE DDS publisher
@@ -136,6 +145,7 @@ class IntraProcessBus:
         self._bundle_n = 0               # the step bundle's DDS subscribers, as last counted
         self._recount_at = 0.0           # monotonic time of the next recount
         self._turns: deque = deque()     # one entry per offered message, in publish order
+        self._later: deque = deque()     # (node, work) for observers, in order (defer)
         self._pumping = False            # a pump task is posted or running
         self._lock = threading.Lock()
         self._flushing = threading.Lock()   # flush() from a node's cycle thread and from the executor
@@ -197,22 +207,43 @@ class IntraProcessBus:
     def _pending(self, sub: LocalSubscription) -> None:
         """sub has a new message: its turn goes last; post the pump unless it is posted or running
         (from any thread: the turns and the pump's flag change under one lock)."""
+        self._post(self._turns, sub)
+
+    def defer(self, node, work: Callable[[], None]) -> None:
+        """Run work() for `node` once the chain's answer is delivered (module doc), in order."""
+        self._post(self._later, (node, work))
+
+    def _post(self, queue: deque, item) -> None:
         with self._lock:
-            self._turns.append(sub)
+            queue.append(item)
             if self._pumping:
                 return
             self._pumping = True
         self.executor.create_task(self._pump)
 
+    def run_later(self) -> None:
+        """The deferred work, in order (what it publishes is delivered after it); a raise ends the
+        deliveries as a subscriber's does."""
+        while self._later and not self.failure.done():
+            node, work = self._later.popleft()
+            try:
+                work()
+            except BaseException as exc:  # noqa: BLE001 - ends the run, named
+                self.failure.set_result((node.get_name(), exc))
+
     def _pump(self) -> None:
-        """Deliver every turn, those the deliveries add included, in order; stop at a failure."""
+        """Deliver every turn, those the deliveries add included, in order, then any work still
+        deferred (and what it publishes); stop at a failure."""
         while True:
             with self._lock:
-                if not self._turns or self.failure.done():
+                if self.failure.done() or not (self._turns or self._later):
                     self._pumping = False
                     return
-                sub = self._turns.popleft()
-            sub._deliver()
+                sub = self._turns.popleft() if self._turns else None
+            if sub is None:
+                self.run_later()
+            else:
+                sub._deliver()
 
     def flush(self) -> None:
         """Send the outbox over DDS, in publish order (from any thread): a bundled topic's messages

@@ -45,17 +45,30 @@ WAIT_READY = ParamSpec(
 
 class StepReply:
     """What a node published for the step it answered last, on which publishers: a resent step
-    (lockstep REPEAT) is answered again with these very messages, never recomputed."""
+    (lockstep REPEAT) is answered again with these very messages, never recomputed. `later`
+    runs the building of the observers' messages (AvicNode.after_answer; default: at once)."""
 
-    def __init__(self, *publishers):
+    def __init__(self, *publishers, later=None):
         self.publishers = publishers
+        self.later = later or (lambda work: work())
         self.ns = -1
         self.messages = ()
 
-    def send(self, ns: int, messages) -> None:
-        """Answer the step stamped ns with `messages` (one per publisher) and keep them."""
+    def send(self, ns: int, messages, observed=None) -> None:
+        """Answer the step stamped ns with `messages` (one per publisher, in order) and keep them;
+        observed(): the messages of the publishers left, for observers only, built and published
+        through `later`."""
         self.ns, self.messages = ns, tuple(messages)
         self.resend()
+        if observed is not None:
+            first = len(self.messages)
+            self.later(lambda: self._observe(ns, first, tuple(observed())))
+
+    def _observe(self, ns: int, first: int, extra: tuple) -> None:
+        if ns == self.ns:
+            self.messages += extra
+        for pub, msg in zip(self.publishers[first:], extra):
+            pub.publish(msg)
 
     def resend(self) -> None:
         for pub, msg in zip(self.publishers, self.messages):
@@ -114,6 +127,14 @@ class AvicNode(Node):
             return sub
         depth = qos_profile if isinstance(qos_profile, int) else qos_profile.depth
         return bus.subscription(self, sub, callback, depth, raw=kw.get("raw", False))
+
+    def after_answer(self, work) -> None:
+        """work() once the chain's command for this step is out (in a container: intra_process,
+        `defer`), or at once outside one: building and publishing what only observers read."""
+        if self._bus is None:
+            work()
+        else:
+            self._bus.defer(self, work)
 
     def hold_deferred(self) -> None:
         """In a container: the publications held back for other processes (intra_process) go out
