@@ -319,13 +319,14 @@ def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
 def test_the_emulated_epos4s_answer_a_sync_with_what_they_sampled_after_the_last_unless_it_changed():
     """The answer to a SYNC is sampled and encoded at the end of the last SYNC's work (the plant
     already holds the state it samples) and sent as it is; a change in between (here a fault)
-    has it sampled again at the SYNC."""
+    has it sampled again at the SYNC. Lockstep: in free-run the SYNCs of this test, a few ms
+    apart, would find the plant held for the periods between them (a change too)."""
     import struct
     from unittest import mock
 
     import can
 
-    with EmulatedRig("epos4", start=False) as rig:   # configured, OPERATIONAL, no cycle running
+    with EmulatedRig("epos4", timing="lockstep", start=False) as rig:   # configured, OPERATIONAL, no cycle
         em = rig.emulator
         with can.Bus(interface="virtual", channel=rig.channel) as spy:
             def tpdo1s():
