@@ -35,7 +35,7 @@ Work for observers only (the controller's desired wrench, force error, psi and m
 manipulability: built and published by AvicNode.after_answer) waits in `later` until the chain's
 answer, the first delivery on `answer_topic` (/joint_command), is done, and runs before that
 answer's flush; a burst with no answer runs it once nothing is left to deliver. So it costs the
-period, not the loop (at 1 kHz ~0.1 ms of the chain's ~0.4 ms from feedback to command).
+period, not the loop (at 1 kHz ~0.05 ms of the chain's ~0.4 ms from feedback to command).
 
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`
