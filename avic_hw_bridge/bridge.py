@@ -461,7 +461,6 @@ class BridgeLoop:
             self._collector.collect()    # after the last cycle's work and the chain's
             if self._t_last and time.monotonic() - self._t_last > 1.5 * self.period_s:
                 self.stats.overruns += 1
-            self.stamp_ns = time.time_ns()
             self.cycle()
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc
@@ -496,7 +495,8 @@ class BridgeLoop:
             if time.monotonic() > deadline:
                 states = ", ".join(f"{i + 1}: {f.detail or f.state}" for i, f in enumerate(fb))
                 return False, f"drives not disabled after {timeout_s:g} s (bridge {self.bridge.state}; {states})"
-            self.stamp_ns = time.time_ns() if self.timing == "free-run" else self.k * self.period_ns
+            if self.timing == "lockstep":
+                self.stamp_ns = self.k * self.period_ns
             self.cycle()
             time.sleep(self.period_s)
 
@@ -549,7 +549,6 @@ class BridgeLoop:
                         self.stats.overruns += 1
                         next_t = now
                     next_t += self.period_s
-                    self.stamp_ns = time.time_ns()
                 else:
                     self._wait_lockstep()
                     if self.steps is not None and self.k >= self.steps:
@@ -616,12 +615,17 @@ class BridgeLoop:
             if self.bus.bus_off():
                 drive_faults.append("CAN bus off")
             out = b.step(now, feedback, drive_faults)
-        for level, message, state in b.pop_events():
-            self.on_event(level, message, {**b.status(), **self.bus.diagnostics()})
+        if self.timing == "free-run":   # the SYNC's instant, where the drives sample
+            self.stamp_ns = time.time_ns()
         self.bus.send(out.targets, out.velocities, out.actions)
         t_sync = time.monotonic()
         self._sync_at = {self.stamp_ns: t_sync}   # the previous step's command, if it has not come, is late
         self.on_clock(self.stamp_ns)
+        # after the SYNC: a run's first cycle reports ~0.6 ms of transitions, which held its SYNC
+        # that long after the stamp (then taken at the tick): the emulated drives, counting
+        # their plant's periods from the first SYNC, ran a period behind the stamps all run
+        for level, message, state in b.pop_events():
+            self.on_event(level, message, {**b.status(), **self.bus.diagnostics()})
         self.on_sent()
         # latched: no step to wait for, and stop() must not wait for a silent drive's time-out
         ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period_s)

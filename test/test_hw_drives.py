@@ -288,6 +288,28 @@ def test_free_run_cycles_on_the_callers_thread_read_the_bus_there_and_hand_it_ba
         assert rig.wait_for(lambda: len(rig.states) > before + 20, 2.0)
 
 
+def test_a_free_run_cycle_is_stamped_at_its_sync_and_reports_its_transitions_after_it():
+    """Observed at 1 kHz: a run's first cycle reported its transitions (~0.6 ms) before its SYNC,
+    and was stamped at its tick: its SYNC came 0.8 ms after the stamp. The emulated drives count
+    their plant's periods from the first SYNC, so the plant ran a period behind the stamps all
+    run (2 N off the batch run at each stiffness step). Now the stamp is taken after the bridge's
+    step, at the send, and the transitions are reported after the SYNC, before its answer."""
+    order = []
+    with EmulatedRig("epos4", start=False, loop_kw={"on_sent": lambda: order.append("sent")}) as rig:
+        bus, loop = rig.hw.bus, rig.loop
+        send, step, on_event = bus.send, loop.bridge.step, loop.on_event
+        bus.send = lambda *a: (order.append("send"), send(*a))[1]
+        loop.bridge.step = lambda *a: (order.append(("step", time.time_ns())), step(*a))[1]
+        loop.on_event = lambda *a: (order.append("event"), on_event(*a))[1]
+        loop.start(thread=False)
+        order.clear()                                  # start's own report (avic_control.realtime)
+        loop.tick()
+        stamp = loop.stamp_ns
+    first = order[:order.index("sent")]
+    assert first[0][0] == "step" and first[1] == "send" and first.count("event") >= 1, order
+    assert stamp >= first[0][1]                       # at the send, after the bridge's step
+
+
 def test_the_emulated_epos4s_answer_a_sync_lowest_cob_id_first():
     """All drives' TPDOs of one SYNC in CAN arbitration order: every TPDO1 (0x181..) before any
     TPDO2 (0x281..), so the bridge's feedback (the TPDO1s) is complete as early as it can be."""
