@@ -252,6 +252,35 @@ def test_a_free_run_emulated_plant_a_period_ahead_of_a_sync_waits_for_it():
     np.testing.assert_allclose(arm.plant.q, twin.q, rtol=0, atol=1e-12)
 
 
+def test_a_free_run_emulated_plant_samples_a_sync_at_its_time_since_the_first_not_the_nearest_period():
+    """Observed at 1 kHz: the master's first SYNC came 0.4 ms off the grid the rest kept. Counted
+    in whole periods from it, every SYNC sampled the plant at the nearest period, 0.4 ms from
+    its own time since the first (1.0 N off the batch run at a stiffness step). After
+    GRID_SYNCS the plant steps on the SYNCs' grid, its clock shifted by as much: a SYNC samples
+    it at its own time since the first, the plant's time 0, to within the jitter."""
+    import numpy as np
+
+    from avic_control.scenario import load_scenario
+    from avic_hw_bridge.emulated.arm import GRID_SYNCS, EmulatedArm
+
+    sc = load_scenario("flat")
+    period = sc.period_s
+    rng = np.random.default_rng(1)
+    arm = EmulatedArm(sc, realtime=True)
+    q0 = arm.plant.q.copy()
+    late = []
+    for k in range(GRID_SYNCS[1] + 30):
+        since_first = 0.0 if k == 0 else (k - 0.4 + rng.uniform(0.0, 0.05)) * period
+        arm.catch_up(100.0 + since_first)
+        late.append(since_first - arm.plant.t)    # the SYNC's time less the plant's it samples
+        arm.latch(q0, [True] * 3)
+        arm.advance()
+    late = np.asarray(late) / period
+    assert np.all(np.abs(late[GRID_SYNCS[1] + 1:]) < 0.05)          # rounded to whole periods: -0.4
+    assert np.allclose(late[1:GRID_SYNCS[1]], -0.4, atol=0.05)
+    assert arm.held_periods + arm.early_syncs <= 1
+
+
 @pytest.mark.parametrize("profile", PROFILES)
 def test_free_run_cycles_on_the_callers_thread_read_the_bus_there_and_hand_it_back(profile):
     """start(thread=False) + tick() (servo_bridge's free-run): the bus's receive thread stops and

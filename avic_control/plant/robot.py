@@ -123,6 +123,7 @@ class Plant:
         self.substeps = int(substeps)
         self.h = self.period_s / self.substeps
         self.step_index = 0
+        self.time_offset_s = 0.0   # t at step 0: 0 but for the emulated drives' plant (emulated.arm)
 
         self._state = np.zeros(5 * n)
         self._q = self._state[:n]
@@ -204,8 +205,9 @@ class Plant:
 
     @property
     def t(self) -> float:
-        """step_index * period_s (s), not an accumulated sum."""
-        return self.step_index * self.period_s
+        """time_offset_s + step_index * period_s (s), not an accumulated sum. loop.run_steps
+        counts from step_index alone: a plant it runs keeps time_offset_s at 0."""
+        return self.time_offset_s + self.step_index * self.period_s
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels now, by stepping a copy once: a

@@ -15,7 +15,14 @@ for those periods, and one that comes a period early (the master's first, irregu
 finds the plant already there and not integrated on, so the plant's time stays the master's
 stamps' time when the master misses a cycle or bunches two. (Judged by the time the
 emulator took the SYNC, not its arrival, its own delays held periods it then could not give
-back: a 250 Hz run ended a period ahead of the master's stamps.)
+back: a 250 Hz run ended a period ahead of the master's stamps.) The plant's time 0 is the
+first SYNC's arrival, as the master's is its first stamp; its periods are then moved onto the
+grid the SYNCs keep (`GRID_SYNCS`: the master's first ticks are irregular, and its first may
+come up to a period off the grid of the rest), with the plant's clock shifted by as much
+(Plant.time_offset_s). A real drive samples when the SYNC comes; counted in whole periods from
+the first SYNC, a run whose first tick was 0.4 ms late sampled every later SYNC 0.4 ms after
+its stamp: 1.0 N off the batch run at a stiffness step, where the filtered force falls 2.5 N
+in a period, and 0.43 N at the sample before it.
 At SYNC k a drive samples the plant (its TPDOs), then `latch`es its targets and `advance`
 integrates the ramp to them over [t_k, t_k+1) at once: the plant then already holds the state
 SYNC k+1 samples, and its integration (~0.1 ms) is off the SYNC-to-feedback path, as a real
@@ -34,6 +41,10 @@ from avic_control.build import build_plant, build_sensor
 from avic_control.robot_model import tool_angle
 from avic_hw_bridge.hardware import DriveConfig
 from avic_hw_bridge.units import JointScaling
+
+GRID_SYNCS = (20, 120)
+"""Free-run: the SYNCs (counted from the first, 0) whose arrival phases place the plant's periods
+on the master's grid, at the last of them: after the first, irregular ticks."""
 
 
 class EmulatedArm:
@@ -56,7 +67,10 @@ class EmulatedArm:
         self._ahead = False                       # this SYNC came a period early: advance() integrates nothing
         self.late_syncs = 0                       # free-run: SYNCs taken a period or more after they came (late)
         self.work_s = deque(maxlen=100_000)       # the emulator's work per SYNC (s), for work_summary
-        self._t_first = None
+        self._t_first = None                      # free-run: the first SYNC's arrival, the plant's time 0
+        self._origin = None                       # free-run: a SYNC instant of the grid the plant steps on
+        self._phases = []                         # free-run: arrival phases of GRID_SYNCS (periods)
+        self._syncs = 0                           # free-run: SYNCs since the first
         self.raw_wrench = self.measure()
 
     def count_late(self, arrived: float) -> None:
@@ -77,9 +91,10 @@ class EmulatedArm:
         if not self.realtime:
             return
         if self._t_first is None:
-            self._t_first = arrived
+            self._t_first = self._origin = arrived
             return
-        behind = round((arrived - self._t_first) / self.period_s) - self.steps
+        self._place_on_grid(arrived)
+        behind = round((arrived - self._origin) / self.period_s) - self.steps
         self._ahead = behind < 0
         self.early_syncs += self._ahead
         if behind > 0:
@@ -90,6 +105,27 @@ class EmulatedArm:
             self.held_periods += behind
             self._ref0[:] = hold
             self.raw_wrench = self.measure()
+
+    def _place_on_grid(self, arrived: float) -> None:
+        """Collect the phases of GRID_SYNCS' arrivals against the first's; at the last, move the
+        plant's periods onto their grid (the median phase), its clock shifted by as much: the
+        SYNCs then sample the plant at their own time since the first SYNC, to within the
+        master's jitter, not at the nearest whole period (module docstring)."""
+        first, last = GRID_SYNCS
+        self._syncs += 1                          # this SYNC's number
+        if not first <= self._syncs <= last:
+            return
+        phase = (arrived - self._t_first) / self.period_s
+        phase -= round(phase)
+        self._phases.append(phase)
+        if self._syncs < last:
+            return
+        phases = np.asarray(self._phases)
+        around = np.angle(np.mean(np.exp(2j * np.pi * phases))) / (2 * np.pi)
+        shift = around + float(np.median((phases - around + 0.5) % 1.0 - 0.5))
+        shift = (shift + 0.5) % 1.0 - 0.5
+        self._origin = self._t_first + shift * self.period_s
+        self.plant.time_offset_s = shift * self.period_s
 
     def latch(self, targets, enabled) -> None:
         """At a SYNC: the next interval ramps from the last target to `targets` (rad)."""
