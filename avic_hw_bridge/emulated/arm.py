@@ -68,7 +68,6 @@ class EmulatedArm:
         self.late_syncs = 0                       # free-run: SYNCs taken a period or more after they came (late)
         self.work_s = deque(maxlen=100_000)       # the emulator's work per SYNC (s), for work_summary
         self._t_first = None                      # free-run: the first SYNC's arrival, the plant's time 0
-        self._origin = None                       # free-run: a SYNC instant of the grid the plant steps on
         self._phases = []                         # free-run: arrival phases of GRID_SYNCS (periods)
         self._syncs = 0                           # free-run: SYNCs since the first
         self.raw_wrench = self.measure()
@@ -91,10 +90,11 @@ class EmulatedArm:
         if not self.realtime:
             return
         if self._t_first is None:
-            self._t_first = self._origin = arrived
+            self._t_first = arrived
             return
         self._place_on_grid(arrived)
-        behind = round((arrived - self._origin) / self.period_s) - self.steps
+        on_grid = self._t_first + self.plant.time_offset_s    # a SYNC instant of the grid the plant steps on
+        behind = round((arrived - on_grid) / self.period_s) - self.steps
         self._ahead = behind < 0
         self.early_syncs += self._ahead
         if behind > 0:
@@ -123,9 +123,7 @@ class EmulatedArm:
         phases = np.asarray(self._phases)
         around = np.angle(np.mean(np.exp(2j * np.pi * phases))) / (2 * np.pi)
         shift = around + float(np.median((phases - around + 0.5) % 1.0 - 0.5))
-        shift = (shift + 0.5) % 1.0 - 0.5
-        self._origin = self._t_first + shift * self.period_s
-        self.plant.time_offset_s = shift * self.period_s
+        self.plant.time_offset_s = ((shift + 0.5) % 1.0 - 0.5) * self.period_s
 
     def latch(self, targets, enabled) -> None:
         """At a SYNC: the next interval ramps from the last target to `targets` (rad)."""
