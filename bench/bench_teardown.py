@@ -1,16 +1,15 @@
-"""Node exits that hang in their clean-up: the free-run graph started over and over, with run()'s
-tear-down as it is and without runtime.yielding_teardown, side by side in one run.
+"""Node exits whose DDS tear-down hangs: the free-run graph started over and over, with run()'s
+tear-down as it is and without teardown.pinned_to_one_cpu, side by side in one run.
 
     .venv/bin/python bench/bench_teardown.py [--runs 40] [--groups 2] [--keep DIR]
 
 Each run starts recorder, ft_sensor_driver, impedance_controller, ik_resolver and plant_sim
 (flat, 0.5 s, free-run) as separate processes, `--groups` graphs at once on domains of their
 own (the load under which the hang shows), and waits for all five to end. An exit "hung" when
-its stderr holds faulthandler's "Timeout" line: the clean-up outlived cleanup_timeout_s (10 s)
-and the process ended with exit code 1. The "plain" arm runs every node through
-bench/teardown_plain.py, which replaces yielding_teardown with a no-op (the tear-down before
-the work-around); the arms alternate run by run, so both see the same machine. Seen here
-before the work-around: 2 hung exits in ~780. Prints the counts and exits 0 whatever they are.
+its DDS tear-down outlived teardown.DDS_TEARDOWN_S (its stderr says so; the exit code is still
+the run's). The "plain" arm runs every node through bench/teardown_plain.py, which replaces
+pinned_to_one_cpu with a no-op; the arms alternate run by run, so both see the same machine.
+Prints the counts and exits 0 whatever they are (bench/RESULTS.md has the history).
 """
 from __future__ import annotations
 
@@ -30,7 +29,7 @@ from avic_control.ros.env import free_domain_id  # noqa: E402
 from ros_processes import NODE_MODULES, RosProcessGroup  # noqa: E402
 
 PLAIN = ROOT / "bench" / "teardown_plain.py"
-ARMS = ("yielding", "plain")
+ARMS = ("pinned", "plain")
 
 
 def run_graph(out: Path, plain: bool) -> list[tuple[str, int, bool]]:
@@ -50,7 +49,7 @@ def run_graph(out: Path, plain: bool) -> list[tuple[str, int, bool]]:
     while any(p.running() for p in procs) and time.monotonic() < deadline:
         time.sleep(0.1)
     codes = group.stop_all()
-    return [(p.name, codes[p.name], "Timeout (" in p.stderr()) for p in procs]
+    return [(p.name, codes[p.name], "DDS tear-down outlived" in p.stderr()) for p in procs]
 
 
 def main(argv: list[str] | None = None) -> int:

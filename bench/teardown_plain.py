@@ -1,5 +1,5 @@
-"""Run a node module with run()'s tear-down as it was before runtime.yielding_teardown (for
-bench_teardown.py's comparison):
+"""Run a node module with run()'s DDS tear-down not pinned to one CPU (teardown.pinned_to_one_cpu a
+no-op, for bench_teardown.py's comparison):
 
     python bench/teardown_plain.py avic_sim.nodes.plant_sim --ros-args ...
 """
@@ -10,8 +10,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avic_control.ros import runtime  # noqa: E402
+from avic_control.ros import teardown  # noqa: E402
 
-runtime.yielding_teardown = contextlib.nullcontext
+teardown.pinned_to_one_cpu = contextlib.nullcontext
 module = sys.argv.pop(1)
 runpy.run_module(module, run_name="__main__", alter_sys=True)

@@ -12,11 +12,15 @@ listener has no timer (only a subscription, so EventsExecutor has nothing to wak
 prints one line `RECEIVED <data>` per message on stdout, and stops on its own (exit 0) after
 `max_messages` messages when that is > 0, and raises RuntimeError on message `raise_at` (> 0).
 `chain` runs both in one process (composition.run_composed, each with its own command line, as
-control_chain does). Its destroy_node prints `DESTROYING sched_idle=<bool>
-cpus=<n>` (how run() schedules the tear-down) and then takes `stuck_in_destroy_s`.
+control_chain does). The listener's release() (teardown.Releasing) takes `stuck_in_release_s`;
+its destroy_node prints `DESTROYING cpus=<n>` (how run() schedules the DDS tear-down) and then
+holds the GIL for `gil_held_in_destroy_s` (a tear-down stuck in native code).
+DEMO_CLEANUP_TIMEOUT_S and DEMO_DDS_TEARDOWN_S shorten run()'s two bounds.
 """
 from __future__ import annotations
 
+import ctypes
+import math
 import os
 import sys
 import time
@@ -26,6 +30,7 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from avic_control.ros.composition import node_options, run_composed
+from avic_control.ros import teardown
 from avic_control.ros.runtime import CLEANUP_TIMEOUT_S, ParamSpec, declare_parameters, run, wait_for_subscribers
 
 TALKER_PARAMS = (
@@ -38,7 +43,8 @@ TALKER_PARAMS = (
 )
 LISTENER_PARAMS = (
     ParamSpec("max_messages", int, 0, "stop after this many messages (0: never)", range=(0, 1_000_000)),
-    ParamSpec("stuck_in_destroy_s", float, 0.0, "destroy_node takes this long (a stuck clean-up)",
+    ParamSpec("stuck_in_release_s", float, 0.0, "release takes this long (a stuck release)", range=(0.0, 600.0)),
+    ParamSpec("gil_held_in_destroy_s", float, 0.0, "destroy_node holds the GIL this long (a stuck DDS tear-down)",
               range=(0.0, 600.0)),
     ParamSpec("depth", int, 10, "subscription history depth (reliable, keep last)", range=(1, 100000)),
     ParamSpec("raise_at", int, 0, "raise RuntimeError on this message (0: never)", range=(0, 1_000_000)),
@@ -90,10 +96,14 @@ class Listener(Node):
         self.create_subscription(String, "chatter", self._on_message, self.params["depth"])
         print("READY listener", flush=True)
 
+    def release(self) -> None:
+        time.sleep(self.params["stuck_in_release_s"])
+
     def destroy_node(self) -> None:
-        idle = os.sched_getscheduler(0) == os.SCHED_IDLE
-        print(f"DESTROYING sched_idle={idle} cpus={len(os.sched_getaffinity(0))}", flush=True)
-        time.sleep(self.params["stuck_in_destroy_s"])
+        print(f"DESTROYING cpus={len(os.sched_getaffinity(0))}", flush=True)
+        held = self.params["gil_held_in_destroy_s"]
+        if held:
+            ctypes.PyDLL(None).sleep(math.ceil(held))   # libc's sleep, called with the GIL held
         super().destroy_node()
 
     def _on_message(self, msg: String) -> None:
@@ -120,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"usage: {argv[0]} {{{'|'.join(NODES)}|chain}} [--ros-args ...]\n")
         return 2
     cleanup = float(os.environ.get("DEMO_CLEANUP_TIMEOUT_S", CLEANUP_TIMEOUT_S))
+    teardown.DDS_TEARDOWN_S = float(os.environ.get("DEMO_DDS_TEARDOWN_S", teardown.DDS_TEARDOWN_S))
     return run(NODES[argv[1]], argv, prog=f"demo_{argv[1]}", cleanup_timeout_s=cleanup)
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import shlex
 import signal
 import socket
 import time
@@ -186,45 +187,94 @@ def test_sigusr1_prints_every_threads_stack_and_the_node_goes_on(ros_processes):
     assert listener.wait(2.0) == 0, listener.stderr()
 
 
-def test_a_clean_up_stuck_past_its_timeout_ends_the_process_with_every_threads_stack(ros_processes):
-    """Seen: a node whose run was over hung in its clean-up, in native code with the GIL held,
-    deaf to SIGTERM, until SIGKILL (plant_sim, 1 exit in ~40 under load). run() now gives the
-    clean-up cleanup_timeout_s; here destroy_node is stuck for 60 s and the timeout is 1 s."""
-    listener = ros_processes.start_script("listener", DEMO, "listener", "--ros-args", "-p", "stuck_in_destroy_s:=60.0",
+def test_a_release_stuck_past_its_timeout_ends_the_process_with_every_threads_stack(ros_processes):
+    """A node's own clean-up (teardown.Releasing: the recording, the drives) is the run's business:
+    stuck past delivery_timeout_s + cleanup_timeout_s (2 + 1 s here), the process ends with exit
+    code 1 and every thread's stack, not a hang and not a success."""
+    listener = ros_processes.start_script("listener", DEMO, "listener", "--ros-args", "-p", "stuck_in_release_s:=60.0",
                                           extra_env={"DEMO_CLEANUP_TIMEOUT_S": "1.0"})
     listener.wait_for_output(r"^READY listener", START_TIMEOUT_S)
     time.sleep(0.3)
     t0 = time.monotonic()
     listener.signal(signal.SIGTERM)
-    assert listener.wait(10.0) == 1, listener.stderr()
-    assert time.monotonic() - t0 < 5.0
+    assert listener.wait(15.0) == 1, listener.stderr()
+    assert time.monotonic() - t0 < 10.0
     err = listener.stderr()
-    assert "Timeout (0:00:01)!" in err and "in destroy_node" in err, err
-    assert "DESTROYING sched_idle=True cpus=1" in listener.stdout()   # inside run()'s yielding_teardown
+    assert "Timeout (0:00:03)!" in err and "in release" in err, err
+    assert "DESTROYING" not in listener.stdout()   # the DDS tear-down never began
 
+
+@pytest.mark.parametrize("stop, code", [("sigterm", 0), ("raise", 1)])
+def test_a_dds_tear_down_stuck_with_the_gil_held_ends_with_the_runs_exit_code(ros_processes, stop, code):
+    """Seen: under load Fast DDS's participant deletion hung with the GIL held, and the exit
+    code was faulthandler's 1 whatever the run's (teardown.py). Here destroy_node holds the GIL
+    for 60 s: the process ends DDS_TEARDOWN_S (1 s here) later with the run's own exit code
+    (0 after SIGTERM, 1 after a callback raised) and one line saying so."""
+    params = ["-p", "gil_held_in_destroy_s:=60.0"] + (["-p", "raise_at:=1"] if stop == "raise" else [])
+    listener = ros_processes.start_script("listener", DEMO, "listener", "--ros-args", *params,
+                                          extra_env={"DEMO_DDS_TEARDOWN_S": "1.0"})
+    listener.wait_for_output(r"^READY listener", START_TIMEOUT_S)
+    if stop == "raise":
+        _start(ros_processes, "talker", "rate_hz:=50.0")
+    else:
+        time.sleep(0.3)
+        listener.signal(signal.SIGTERM)
+    listener.wait_for_output(r"^DESTROYING cpus=1$", 30.0)   # pinned_to_one_cpu
+    t0 = time.monotonic()
+    assert listener.wait(15.0) == code, listener.stderr()
+    assert time.monotonic() - t0 < 10.0
+    lines = listener.stderr().splitlines()
+    assert f"demo_listener: the DDS tear-down outlived 1 s; ending with the run's exit code {code}" in lines, lines
+    assert not any("Timeout (" in line for line in lines), lines
+
+
+EXIT_DEADLINE_PROBE = """
+import ctypes, sys, time
+from avic_control.ros.teardown import ExitDeadline
+with ExitDeadline(0.2, 9, "probe", "cancelled in time: never printed"):
+    pass
+time.sleep(0.5)
+print("went on", flush=True)
+with ExitDeadline(0.3, int(sys.argv[1]), "probe", "100% stuck"):
+    ctypes.PyDLL(None).sleep(30)   # libc's sleep with the GIL held
+print("not reached", flush=True)
+"""
+
+
+@pytest.mark.parametrize("code", [0, 3])
+def test_an_exit_deadline_ends_a_process_whose_gil_is_held_with_its_code(code):
+    import subprocess
+    import sys
+
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", EXIT_DEADLINE_PROBE, str(code)], capture_output=True, text=True,
+                          timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)))
+    assert done.returncode == code, done.stderr
+    assert done.stdout == "went on\n"
+    assert done.stderr == "probe: 100% stuck\n"
+    assert time.monotonic() - t0 < 20.0   # 30 s of sleep cut short
 
 
 TEARDOWN_PROBE = """
 import json, os, threading
-from avic_control.ros.runtime import _thread_ids, yielding_teardown
+from avic_control.ros.teardown import _thread_ids, pinned_to_one_cpu
 release = threading.Event()
 threading.Thread(target=release.wait).start()                   # a thread started before, as DDS's are
 affinity = lambda: {t: sorted(os.sched_getaffinity(t)) for t in _thread_ids()}
 before = (os.sched_getscheduler(0), affinity())
-with yielding_teardown():
+with pinned_to_one_cpu():
     inside = (os.sched_getscheduler(0), affinity())
 after = (os.sched_getscheduler(0), affinity())
 release.set()
-print(json.dumps({"idle": os.SCHED_IDLE, "before": before, "inside": inside, "after": after}))
+print(json.dumps({"before": before, "inside": inside, "after": after}))
 """
 
 
-@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux scheduling calls and two CPUs")
-def test_the_dds_tear_down_runs_on_one_cpu_with_the_caller_at_sched_idle_then_both_are_restored():
-    """The work-around for Fast DDS 2.14's set_listener spin at participant deletion (runtime.
-    yielding_teardown): inside, every thread is on the same single CPU and the caller is
-    SCHED_IDLE; after, both are as before. In a process of its own: its scheduling changes."""
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_the_dds_tear_down_runs_on_one_cpu_at_its_own_priority_then_the_cpus_are_restored():
+    """The work-around for Fast DDS 2.14's set_listener spin at participant deletion (teardown.
+    pinned_to_one_cpu): inside, every thread is on the same single CPU and the scheduling
+    policy is unchanged (SCHED_IDLE starved beside a busy process); after, as before."""
     import json
     import subprocess
     import sys
@@ -234,10 +284,39 @@ def test_the_dds_tear_down_runs_on_one_cpu_with_the_caller_at_sched_idle_then_bo
     probe = json.loads(out)
     (policy, before), (inside_policy, inside), (after_policy, after) = probe["before"], probe["inside"], probe["after"]
     assert len(before) >= 2 and any(len(cpus) >= 2 for cpus in before.values()), before
-    assert inside_policy == probe["idle"] != policy
+    assert inside_policy == policy == after_policy
     assert set(inside) == set(before) and len({tuple(c) for c in inside.values()}) == 1, inside
     assert len(next(iter(inside.values()))) == 1, inside
-    assert after_policy == policy and after == before
+    assert after == before
+
+
+def test_node_exits_beside_two_busy_loops_end_in_bounded_time_with_their_own_exit_code(ros_processes):
+    """Seen with the tear-down's caller at SCHED_IDLE: beside two busy loops of its own session
+    (a terminal's, one autogroup of the scheduler) a node whose run was fine took 5-13 s in its
+    DDS tear-down, and some exits outlived the clean-up time-out and ended with faulthandler's
+    exit code 1. Six listener exits, each with two busy loops in its session: each ends 0 within
+    DDS_TEARDOWN_S (5 s) and a margin of its DDS tear-down's start."""
+    import sys
+
+    busy = f"{shlex.quote(sys.executable)} -c 'while 1: pass'"
+    took = []
+    for i in range(6):
+        talker = _start(ros_processes, "talker", "rate_hz:=500.0")
+        listener = ros_processes.start(f"listener{i}", ["bash", "-c", f"{busy} & {busy} & exec "
+                                       f"{shlex.quote(sys.executable)} {shlex.quote(str(DEMO))} listener "
+                                       "--ros-args -p max_messages:=200"])
+        try:
+            listener.wait_for_output(r"^DESTROYING", 90.0)
+            t0 = time.monotonic()
+            code = listener.wait(60.0)
+            took.append(round(time.monotonic() - t0, 2))
+        finally:
+            os.killpg(listener.pid, signal.SIGKILL)   # the busy loops, in the listener's process group
+        assert code == 0, (took, listener.stderr())
+        talker.signal(signal.SIGTERM)
+        talker.wait(30.0)
+    assert max(took) < 8.0, took
+
 
 @pytest.mark.parametrize("override, name, value", [
     ("rate_hz:=-1.0", "rate_hz", "-1.0"),

@@ -78,6 +78,10 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
     def cleanup(self) -> None:
         """-> unconfigured: close the device, whatever state it is in."""
 
+    def release(self) -> None:
+        """cleanup(): the device stopped and closed at the end of the process, in any state."""
+        self.cleanup()
+
     # --- rclpy.lifecycle's callbacks ------------------------------------------------------
     def on_configure(self, state):
         if self._call("configure", self.configure) == SUCCESS:

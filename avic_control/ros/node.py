@@ -282,3 +282,11 @@ class AvicNode(Node):
 
     def on_finish(self) -> None:
         """Hook: last words before the node stops (e.g. a final diagnostics report)."""
+
+    def release(self) -> None:
+        """Close what the node holds outside ROS (teardown.Releasing): run() calls it after the
+        spin, before the DDS tear-down, and destroy_node() too. Idempotent; default: nothing."""
+
+    def destroy_node(self):
+        self.release()
+        return super().destroy_node()

@@ -29,16 +29,18 @@ returns 2 for an invalid parameter (`ParameterError`), 1 for any other error.
 
 SIGUSR1 prints the Python stack of every thread on stderr (faulthandler) and the node goes on:
 what a supervisor sends before SIGKILL to a node that did not stop, so its log says where it
-was stuck (scripts/graph.sh and the tests' RosProcessGroup do). Before the clean-up the node's
-publishers wait, `delivery_timeout_s` in all, until every reliable subscriber acknowledged what
-they sent: a subscriber that stalled (a loaded recorder) gets the transport's repairs (Fast DDS
-heartbeats every 50 ms, config/fastdds_localhost.xml) before the writers are gone with what it
-never received. The clean-up after the spin (executor, node, context) runs inside
-`yielding_teardown` (every thread on one CPU, the caller at SCHED_IDLE), the work-around for
-a livelock in Fast DDS's participant deletion (see there). It has `cleanup_timeout_s`: a
-clean-up stuck longer - native code with the GIL held, deaf to SIGTERM - ends the process
-with exit code 1 and every thread's stack on stderr (faulthandler's watchdog thread needs no
-GIL), instead of a hang.
+was stuck (scripts/graph.sh and the tests' RosProcessGroup do).
+
+The end of a process, after the spin (teardown.py): the node's publishers wait,
+`delivery_timeout_s` in all, until every reliable subscriber acknowledged what they sent (a
+subscriber that stalled, a loaded recorder, gets the transport's repairs before the writers are
+gone); then every node releases what it holds outside ROS (`teardown.Releasing`: the recording
+closed, the drives stopped, the bus closed), within `cleanup_timeout_s` - a release stuck longer
+(native code with the GIL held, deaf to SIGTERM) ends the process with exit code 1 and every
+thread's stack on stderr (faulthandler's watchdog thread needs no GIL). The exit code is then
+final: the DDS tear-down (executor, nodes, context) runs under a deadline of
+`teardown.DDS_TEARDOWN_S` that ends the process with that same code, so a run's result never
+depends on Fast DDS's exit.
 
 Parameters: `declare_parameters(node, specs, on_change=...)` declares typed parameters whose
 descriptor carries the description and, for numbers, the FloatingPointRange/IntegerRange
@@ -48,16 +50,14 @@ the reason in SetParametersResult.
 """
 from __future__ import annotations
 
-import contextlib
 import faulthandler
 import math
-import os
 import signal
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,12 +74,13 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from avic_control import realtime
+from avic_control.ros import teardown
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_PARAMETER = 2
 DELIVERY_TIMEOUT_S = 2.0  # the publishers' wait for acknowledgements at the end (run); ~0.05 s when all is well
-CLEANUP_TIMEOUT_S = 10.0  # the clean-up after the spin takes < 0.5 s; past this the process ends (run)
+CLEANUP_TIMEOUT_S = 10.0  # the nodes' release after the spin takes < 0.5 s; past this the process ends (run)
 
 _PYTHON_TYPES = {
     bool: Parameter.Type.BOOL,
@@ -354,63 +355,6 @@ def _program_name() -> str:
     return Path(argv0).stem or "avic"
 
 
-@contextlib.contextmanager
-def yielding_teardown() -> Iterator[None]:
-    """Run the block with every thread of the process on one CPU and the calling thread at
-    SCHED_IDLE, then restore both (Linux; where the OS refuses either, without it).
-
-    For the DDS tear-down. When the last node goes, rmw_fastrtps calls Fast DDS 2.14's
-    DomainParticipant::set_listener(nullptr), which waits for running discovery callbacks
-    until steady_clock::max(). The libstdc++ of this build converts that deadline to
-    system_clock and overflows: each wait returns at once, and the thread spins on the
-    participant's mutex, letting go of it for an instant per turn. A callback that needs the
-    mutex to finish (a peer's reader or writer just left) starves, and the exit hangs with the
-    GIL held: 2 node exits in ~780 under load (gdb: set_listener against onReaderDiscovery in
-    the callback's Sentry). On one CPU, the callback thread that the spinner's unlock wakes
-    preempts a SCHED_IDLE spinner at once and takes the free mutex.
-    """
-    saved = {}
-    for tid in _thread_ids():
-        try:
-            saved[tid] = os.sched_getaffinity(tid)
-        except OSError:  # the thread ended meanwhile
-            continue
-    policy = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "SCHED_IDLE") else None
-    try:
-        if saved:
-            cpu = {min(os.sched_getaffinity(0))}
-            for tid in saved:
-                try:
-                    os.sched_setaffinity(tid, cpu)
-                except OSError:
-                    pass
-        if policy is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-            except OSError:
-                policy = None
-        yield
-    finally:
-        if policy is not None:
-            try:
-                os.sched_setscheduler(0, *policy)
-            except OSError:  # leaving SCHED_IDLE may need RLIMIT_NICE headroom that an unprivileged user lacks
-                pass
-        for tid, cpus in saved.items():
-            try:
-                os.sched_setaffinity(tid, cpus)
-            except OSError:
-                pass
-
-
-def _thread_ids() -> list[int]:
-    """The kernel ids of this process's threads (none where /proc/self/task is missing)."""
-    try:
-        return [int(name) for name in os.listdir("/proc/self/task")]
-    except OSError:
-        return []
-
-
 def _deliver(node: Node, timeout_s: float) -> None:
     """Wait until every subscriber of the node's reliable publishers acknowledged all they were
     sent, timeout_s at most in all; a warning names the topics still unacknowledged."""
@@ -460,93 +404,102 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     context = rclpy.get_default_context()
     nodes: list[Node] = []
     executor = None
+    code = EXIT_FAILURE
+    try:
+        nodes, code = _start(build, args, context, prog)
+        if nodes:
+            executor = EventsExecutor(context=context)
+            code = _spin(executor, nodes, bus, stop, context, poll_s, prog)
+    finally:
+        code = _end(executor, nodes, bus, context, code, prog, cleanup_timeout_s, delivery_timeout_s)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return code
+
+
+def _start(build: Callable[[], list[Node]], args, context, prog: str) -> tuple[list[Node], int]:
+    """rclpy initialised and the nodes built: (nodes, EXIT_OK), or ([], the exit code) with one
+    line on stderr saying why not."""
+    try:
+        rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # malformed --ros-args, bad domain id, ...
+        _print_error(prog, f"cannot initialise ROS: {exc}")
+        return [], EXIT_FAILURE
+    try:
+        return build(), EXIT_OK
+    except ParameterError as exc:
+        _print_error(prog, str(exc))
+        return [], EXIT_BAD_PARAMETER
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return [], EXIT_OK
+    except NodeError as exc:
+        _print_error(prog, str(exc))
+    except Exception as exc:
+        _print_error(prog, f"{type(exc).__name__}: {exc}")
+    return [], EXIT_FAILURE
+
+
+def _spin(executor, nodes: list[Node], bus, stop: _StopRequest, context, poll_s: float, prog: str) -> int:
+    """Spin until a stop condition (module doc); the run's exit code."""
+    for node in nodes:
+        executor.add_node(node)
+    if bus is not None:
+        bus.executor = executor
+        for dds_subscription, node in bus.seal():
+            node.destroy_subscription(dds_subscription)
+    waiter, is_set = _all_finished(nodes)
+    failure = bus.failure if bus is not None else Future()
+    name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
     code = EXIT_OK
     try:
-        try:
-            rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
-        except Exception as exc:  # malformed --ros-args, bad domain id, ...
-            _print_error(prog, f"cannot initialise ROS: {exc}")
-            return EXIT_FAILURE
-        try:
-            nodes = build()
-        except ParameterError as exc:
-            _print_error(prog, str(exc))
-            return EXIT_BAD_PARAMETER
-        except (KeyboardInterrupt, ExternalShutdownException):
-            return EXIT_OK
-        except NodeError as exc:
-            _print_error(prog, str(exc))
-            return EXIT_FAILURE
-        except Exception as exc:
-            _print_error(prog, f"{type(exc).__name__}: {exc}")
-            return EXIT_FAILURE
+        before = realtime.thread_ids()
+        executor.spin_once(timeout_sec=0)     # the events executor starts its timer thread here
+        realtime.register_wakers(realtime.thread_ids() - before)
+        while (stop.signum is None and not waiter.done() and not is_set() and not failure.done()
+               and context.ok()):
+            executor.spin_until_future_complete(waiter, timeout_sec=poll_s)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception as exc:  # a callback raised
+        traceback.print_exc()
+        culprit = _node_of(exc, nodes)
+        _print_error(prog, f"{name(culprit) if culprit else ''}a callback raised ({type(exc).__name__}: {exc}); "
+                           "stopping")
+        code = EXIT_FAILURE
+    if failure.done():
+        node_name, exc = failure.result()
+        traceback.print_exception(exc)
+        _print_error(prog, f"{node_name}: a callback raised ({type(exc).__name__}: {exc}); stopping")
+        code = EXIT_FAILURE
+    elif waiter.done():
+        node, exc, result = waiter.result()
+        if exc is not None:
+            _print_error(prog, f"{name(node)}{type(exc).__name__}: {exc}")
+            code = EXIT_FAILURE
+        elif isinstance(result, int) and not isinstance(result, bool):
+            code = result
+    if stop.signum is not None:
+        nodes[0].get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
+    return code
 
-        executor = EventsExecutor(context=context)
-        for node in nodes:
-            executor.add_node(node)
-        if bus is not None:
-            bus.executor = executor
-            for dds_subscription, node in bus.seal():
-                node.destroy_subscription(dds_subscription)
-        waiter, is_set = _all_finished(nodes)
-        failure = bus.failure if bus is not None else Future()
-        name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
-        try:
-            before = realtime.thread_ids()
-            executor.spin_once(timeout_sec=0)     # the events executor starts its timer thread here
-            realtime.register_wakers(realtime.thread_ids() - before)
-            while (stop.signum is None and not waiter.done() and not is_set() and not failure.done()
-                   and context.ok()):
-                executor.spin_until_future_complete(waiter, timeout_sec=poll_s)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except Exception as exc:  # a callback raised
-            traceback.print_exc()
-            culprit = _node_of(exc, nodes)
-            _print_error(prog, f"{name(culprit) if culprit else ''}a callback raised ({type(exc).__name__}: {exc}); "
-                               "stopping")
-            code = EXIT_FAILURE
-        if failure.done():
-            node_name, exc = failure.result()
-            traceback.print_exception(exc)
-            _print_error(prog, f"{node_name}: a callback raised ({type(exc).__name__}: {exc}); stopping")
-            code = EXIT_FAILURE
-        elif waiter.done():
-            node, exc, result = waiter.result()
-            if exc is not None:
-                _print_error(prog, f"{name(node)}{type(exc).__name__}: {exc}")
-                code = EXIT_FAILURE
-            elif isinstance(result, int) and not isinstance(result, bool):
-                code = result
-        if stop.signum is not None:
-            nodes[0].get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
-        return code
-    finally:
-        faulthandler.dump_traceback_later(cleanup_timeout_s + delivery_timeout_s, exit=True)
+
+def _end(executor, nodes: list[Node], bus, context, code: int, prog: str, cleanup_timeout_s: float,
+         delivery_timeout_s: float) -> int:
+    """After the spin (module doc, teardown.py): deliver, release, then the DDS tear-down under
+    the settled exit code; returns that code."""
+    faulthandler.dump_traceback_later(cleanup_timeout_s + delivery_timeout_s, exit=True)
+    try:
         if bus is not None and context.ok():
             bus.flush()
         deadline = time.monotonic() + delivery_timeout_s
         for node in nodes:
             if context.ok():
                 _deliver(node, max(deadline - time.monotonic(), 0.0))
-        faulthandler.dump_traceback_later(cleanup_timeout_s, exit=True)   # re-armed for the clean-up
-        with yielding_teardown():
-            if executor is not None:
-                # First, while the node and the context are alive: shutdown() detaches the executor's
-                # callbacks from every rcl entity (remove_node only queues that for a next spin). Left
-                # to the executor's destructor, it ran after context.try_shutdown(), when run() had
-                # returned, and about one node exit in 40 hung there for good: busy inside Fast DDS
-                # in EventHandler.__exit__ with the GIL held, deaf to SIGTERM (py-spy).
-                executor.shutdown()
-            for node in nodes:
-                node.destroy_node()
-            try:
-                context.try_shutdown()
-            except Exception:  # noqa: BLE001 - not initialised
-                pass
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        code = teardown.release(nodes, code, prog, EXIT_FAILURE)
+    finally:
         faulthandler.cancel_dump_traceback_later()
+    teardown.dds_teardown(executor, nodes, context, code, prog)
+    return code
 
 
 def _all_finished(nodes: list[Node]) -> tuple[Future, Callable[[], bool]]:

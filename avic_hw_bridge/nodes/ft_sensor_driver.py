@@ -189,12 +189,6 @@ class FtSensorDriver(AvicLifecycleNode):
         self.report_source_events(self.reply.ns)
         return response
 
-    def destroy_node(self):
-        try:
-            self.cleanup()
-        finally:
-            super().destroy_node()
-
 
 def main(args=None):
     return run(FtSensorDriver, args)

@@ -308,12 +308,6 @@ class ServoBridge(AvicLifecycleNode):
         if self.loop is not None:
             self.get_logger().info(f"timing of the run: {json.dumps(self.hw.timing(self.loop, last=None))}")
 
-    def destroy_node(self):
-        try:
-            self.cleanup()
-        finally:
-            super().destroy_node()
-
 
 def main(args=None):
     return run(ServoBridge, args)

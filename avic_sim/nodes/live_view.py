@@ -82,11 +82,10 @@ class LiveView(AvicNode):
     def on_finish(self) -> None:
         self.get_logger().info(f"sent {sum(self.sent.values())} messages: {self.sent}")
 
-    def destroy_node(self):
+    def release(self) -> None:
         if self.server is not None:
             self.server.stop()
             self.server = None
-        return super().destroy_node()
 
 
 def main(args=None):

@@ -262,9 +262,8 @@ class Recorder(AvicNode):
         self.report("warn" if dropped else "ok", f"steps missing {dropped}" if dropped else "no step missing",
                     {"steps_missing": self.missing, "messages": self.total})
 
-    def destroy_node(self):
-        self.close()  # SIGINT/SIGTERM: run() destroys the node, the file gets its summary
-        return super().destroy_node()
+    def release(self) -> None:
+        self.close()  # SIGINT/SIGTERM too: the file gets its summary
 
 
 def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str,

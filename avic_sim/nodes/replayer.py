@@ -258,13 +258,13 @@ class Replayer(Node):
                 self.stats["steps"] += 1
                 bar.update(1)
 
-    def destroy_node(self):
+    def release(self) -> None:
+        """Stop the worker thread (teardown.Releasing; run() calls it before the DDS tear-down)."""
         self._stop.set()
         with self.cond:
             self.cond.notify_all()
         if self._worker.is_alive() and self._worker is not threading.current_thread():
             self._worker.join(timeout=5.0)
-        return super().destroy_node()
 
 
 def replay(plan: ReplayPlan, progress: bool = True, args=None) -> tuple[int, dict]:
