@@ -33,8 +33,11 @@ SPECS = [
 
 
 class IkResolverNode(AvicNode):
+    NAME = "ik_resolver"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("ik_resolver", SPECS, on_change=self.on_change)
+        super().__init__(on_change=self.on_change)
         self.ik = build_ik(self.scenario, self.params["ik"])
         if self.params["k1"] >= 0:
             self.ik.k1 = self.params["k1"]

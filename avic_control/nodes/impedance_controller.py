@@ -53,8 +53,11 @@ GAIN_KEYS = {"avic": {"M": "avic.M", "B": "avic.B", "gamma": "avic.gamma", "K": 
 
 
 class ImpedanceController(AvicNode):
+    NAME = "impedance_controller"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("impedance_controller", SPECS, on_change=self.on_change)
+        super().__init__(on_change=self.on_change)
         p = self.params
         self.kind = p["controller"]
         overrides = {key: [float(v) for v in p[name]] for name, key in GAIN_KEYS[self.kind].items() if p[name]}

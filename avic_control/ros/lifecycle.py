@@ -55,8 +55,13 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
     """An AvicNode with managed states; a subclass implements configure/activate/deactivate/cleanup
     and calls autostart() at the end of its __init__."""
 
-    def __init__(self, name: str, specs, **kw):
-        super().__init__(name, list(specs) + [AUTOSTART], **kw)
+    @classmethod
+    def param_specs(cls) -> list[ParamSpec]:
+        """AvicNode's, then AUTOSTART."""
+        return super().param_specs() + [AUTOSTART]
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
         self.failure: str | None = None   # why the last transition failed
 
     def autostart(self) -> None:

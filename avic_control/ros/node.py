@@ -1,6 +1,8 @@
 """What every avic node shares: the scenario parameter, stopping on its own, diagnostics."""
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
@@ -76,13 +78,25 @@ class StepReply:
 
 
 class AvicNode(Node):
-    """A node built from a scenario; `finished` completes when it has done its part of a run."""
+    """A node built from a scenario; `finished` completes when it has done its part of a run.
 
-    def __init__(self, name: str, specs, on_change=None, owns_run: bool = False):
+    A subclass names itself and its parameters as class data, so that they are known without
+    building the node (runtime.node_help: `--help`): NAME, the node's default name, and PARAMS,
+    its own ParamSpecs; param_specs() adds COMMON. on_change: see runtime.declare_parameters."""
+
+    NAME: str = ""
+    PARAMS: Sequence[ParamSpec] = ()
+
+    @classmethod
+    def param_specs(cls) -> list[ParamSpec]:
+        """Every parameter the node declares and validates: COMMON, then PARAMS."""
+        return COMMON + list(cls.PARAMS)
+
+    def __init__(self, on_change=None, owns_run: bool = False):
         settings = composed()
         self._bus = None if settings is None else settings.bus   # in a container: in-process delivery
-        super().__init__(name, **node_options())
-        self.params = declare_parameters(self, COMMON + list(specs), on_change=on_change)
+        super().__init__(self.NAME, **node_options())
+        self.params = declare_parameters(self, self.param_specs(), on_change=on_change)
         self.scenario_overrides = {}   # `set`, then `rate_hz`: a node that reloads the scenario applies them too
         for name, parse in (("set", lambda v: parse_overrides(item for item in v if item)),
                             ("rate_hz", lambda v: rate_override(v) if v else {})):

@@ -72,8 +72,11 @@ IDLE_S = 0.02  # no step for this long: the source is drained (its records taken
 
 
 class FtSensorDriver(AvicLifecycleNode):
+    NAME = "ft_sensor_driver"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("ft_sensor_driver", SPECS)
+        super().__init__()
         self.processor = build_processor(self.scenario)
         self.pub = self.create_publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
         self.kind = FT_SOURCES[self.params["backend"]]

@@ -126,8 +126,11 @@ SPECS = [
 
 
 class ServoBridge(AvicLifecycleNode):
+    NAME = "servo_bridge"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("servo_bridge", SPECS, owns_run=True)
+        super().__init__(owns_run=True)
         p = self.params
         sc = self.scenario
         n = len(sc.robot["arm"]["lengths_m"])

@@ -45,8 +45,11 @@ SPECS = [
 
 
 class LiveView(AvicNode):
+    NAME = "live_view"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("live_view", SPECS)
+        super().__init__()
         host, rate = self.params["host"], self.params["publish_hz"]
         self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate, decode_topic)
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])

@@ -58,8 +58,11 @@ SPECS = [
 
 
 class PlantSim(AvicNode):
+    NAME = "plant_sim"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("plant_sim", SPECS, owns_run=True)
+        super().__init__(owns_run=True)
         sc = self.scenario
         self.plant = build_plant(sc)
         self.plant.warm_up()

@@ -85,8 +85,11 @@ SPECS = [
 
 
 class Recorder(AvicNode):
+    NAME = "recorder"
+    PARAMS = SPECS
+
     def __init__(self):
-        super().__init__("recorder", SPECS)
+        super().__init__()
         out = self.params["output"] or f"runs/{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}/run.mcap"
         self.path = Path(out)
         self.path.parent.mkdir(parents=True, exist_ok=True)
