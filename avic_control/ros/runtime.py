@@ -44,11 +44,18 @@ Parameters: `declare_parameters(node, specs, on_change=...)` declares typed para
 descriptor carries the description and, for numbers, the FloatingPointRange/IntegerRange
 (so `ros2 param describe` shows them), validates every start value (raises ParameterError,
 a ValueError naming the parameter and the value) and refuses invalid runtime changes with
-the reason in SetParametersResult.
+the reason in SetParametersResult. A start value for a parameter the node does not declare
+is refused too (ParameterError, with the closest declared name): every parameter a params file
+(or `-p`) addresses to the node, in a section of its name or in a wildcard one (`/**:`, `/*:`),
+must be one of its specs or one of ROS's own (UNDECLARED_ALLOWED: what rclpy declares by itself,
+use_sim_time and start_type_description_service, and `qos_overrides.*`). A wildcard section
+therefore holds what every node declares (AvicNode's COMMON: scenario, rate_hz, set,
+stop_after_s; use_sim_time), and a node's own parameters go in its own section.
 """
 from __future__ import annotations
 
 import contextlib
+import difflib
 import faulthandler
 import math
 import os
@@ -104,6 +111,10 @@ _TYPE_WORDS = {
     Parameter.Type.STRING_ARRAY: "a list of strings",
 }
 _REL_TOL = 1e-6  # rclpy's Node.PARAM_REL_TOL: range edges within it are accepted
+UNDECLARED_ALLOWED = ("qos_overrides.",)
+"""Name prefixes of ROS's own parameters that a node may get without declaring them (rclpy declares
+qos_overrides.* only for the publishers and subscriptions created with QoSOverridingOptions);
+what rclpy declares in Node.__init__ (use_sim_time, start_type_description_service) is allowed too."""
 
 
 class ParameterError(ValueError):
@@ -252,8 +263,9 @@ def declare_parameters(node: Node, specs: Iterable[ParamSpec],
     """Declare, validate and watch the parameters of `node`; return their values.
 
     Every start value (default or `--ros-args -p name:=value` override) is checked against
-    its spec; the first invalid one raises ParameterError. The returned dict is kept up to
-    date after each accepted runtime change.
+    its spec; the first invalid one raises ParameterError. So does an override of a parameter
+    that is neither in `specs` nor ROS's own (UNDECLARED_ALLOWED, module doc): `specs` are all the
+    node's parameters. The returned dict is kept up to date after each accepted runtime change.
 
     Runtime changes (`ros2 param set`, a parameter client) of these parameters are checked
     against their specs and refused with the reason; then `on_change({name: new_value})` is
@@ -265,9 +277,11 @@ def declare_parameters(node: Node, specs: Iterable[ParamSpec],
     by_name = {spec.name: spec for spec in specs}
     if len(by_name) != len(specs):
         raise ValueError("duplicate parameter names in specs")
-    # rclpy keeps the command-line overrides in this (private) dict; it is read only to
-    # report the offending value in our own words, rclpy's own check still runs below.
+    # rclpy keeps the command-line overrides in this (private) dict: every parameter addressed to
+    # this node, by its name or by a wildcard; read to refuse the undeclared ones and to report an
+    # offending value in our own words (rclpy's own check still runs below).
     overrides: Mapping[str, Parameter] = getattr(node, "_parameter_overrides", {})
+    _refuse_undeclared(node, overrides, by_name)
     values: dict[str, Any] = {}
     for spec in specs:
         start = overrides[spec.name].value if spec.name in overrides else spec.default
@@ -315,6 +329,24 @@ def declare_parameters(node: Node, specs: Iterable[ParamSpec],
     node.add_on_set_parameters_callback(validate)
     node.add_post_set_parameters_callback(remember)
     return values
+
+
+def _refuse_undeclared(node: Node, overrides: Mapping[str, Parameter], by_name: Mapping[str, ParamSpec]) -> None:
+    """ParameterError for the first override that is neither in `by_name` nor ROS's own (declared
+    by rclpy already, or under UNDECLARED_ALLOWED), with the closest declared name; the others named too."""
+    unknown = [name for name in overrides
+               if name not in by_name and not node.has_parameter(name) and not name.startswith(UNDECLARED_ALLOWED)]
+    if not unknown:
+        return
+
+    def guess(name: str) -> str:
+        close = difflib.get_close_matches(name, list(by_name), n=1)
+        return f" (did you mean '{close[0]}'?)" if close else ""
+
+    first = unknown[0]
+    reason = "not a parameter of this node" + guess(first)
+    reason += "".join(f"; nor is '{name}'{guess(name)}" for name in unknown[1:])
+    raise ParameterError(first, _plain(overrides[first].value), reason + "; --help lists them", node=node.get_name())
 
 
 def wait_for_subscribers(node: Node, publisher, count: int = 1, timeout_s: float = 5.0,
