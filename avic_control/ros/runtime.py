@@ -25,7 +25,8 @@ A node stops:
   queued may still run);
 - on an exception raised by a callback (printed, exit code 1).
 If the node cannot be built, `run` prints one line `<prog>: error: <reason>` on stderr and
-returns 2 for an invalid parameter (`ParameterError`), 1 for any other error.
+returns 2 for an invalid parameter (`ParameterError`) or an unknown ROS argument, 1 for any
+other error.
 
 SIGUSR1 prints the Python stack of every thread on stderr (faulthandler) and the node goes on:
 what a supervisor sends before SIGKILL to a node that did not stop, so its log says where it
@@ -51,16 +52,25 @@ must be one of its specs or one of ROS's own (UNDECLARED_ALLOWED: what rclpy dec
 use_sim_time and start_type_description_service, and `qos_overrides.*`). A wildcard section
 therefore holds what every node declares (AvicNode's COMMON: scenario, rate_hz, set,
 stop_after_s; use_sim_time), and a node's own parameters go in its own section.
+
+Command line: ros2 run's convention. The arguments before `--ros-args` (and after a `--` that
+ends the ROS ones) are the program's, the rest rcl's. `-h`/`--help` among the program's makes
+`run` print `node_help` (the usage, the node's module docstring's first paragraph, its
+parameters from the specs it validates with) and return 0 before rclpy is initialised: no
+participant, no device, no file. `--ros-args --help` is rcl's to judge, and rcl has no such
+argument: an unknown ROS argument, refused with one line and exit code 2 like any other.
 """
 from __future__ import annotations
 
 import contextlib
 import difflib
 import faulthandler
+import inspect
 import math
 import os
 import signal
 import sys
+import textwrap
 import threading
 import time
 import traceback
@@ -75,6 +85,7 @@ from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -111,6 +122,7 @@ _TYPE_WORDS = {
     Parameter.Type.STRING_ARRAY: "a list of strings",
 }
 _REL_TOL = 1e-6  # rclpy's Node.PARAM_REL_TOL: range edges within it are accepted
+HELP_FLAGS = ("-h", "--help")
 UNDECLARED_ALLOWED = ("qos_overrides.",)
 """Name prefixes of ROS's own parameters that a node may get without declaring them (rclpy declares
 qos_overrides.* only for the publishers and subscriptions created with QoSOverridingOptions);
@@ -178,23 +190,43 @@ class ParamSpec:
     def descriptor(self) -> ParameterDescriptor:
         d = ParameterDescriptor(name=self.name, type=self.ptype.value,
                                 description=self.description, read_only=self.read_only)
-        constraints = []
+        constraints = self.constraints()
         if self.range is not None:
             lo, hi = self.range
             if self.ptype == Parameter.Type.DOUBLE:
                 d.floating_point_range = [FloatingPointRange(
                     from_value=float(lo), to_value=float(hi), step=float(self.step))]
+                constraints = constraints[1:]   # the range, said by the descriptor's field
             elif self.ptype == Parameter.Type.INTEGER:
                 d.integer_range = [IntegerRange(
                     from_value=int(lo), to_value=int(hi), step=int(self.step))]
-            else:
-                constraints.append(f"every element in [{lo}, {hi}]")
-        if self.choices is not None:
-            constraints.append("one of " + ", ".join(repr(c) for c in self.choices))
-        if self.validator is not None and self.validator.__doc__:
-            constraints.append(self.validator.__doc__.strip().splitlines()[0])
+                constraints = constraints[1:]
         d.additional_constraints = "; ".join(constraints)
         return d
+
+    def constraints(self) -> list[str]:
+        """What a value must be beyond its type, in words: the range first (if any), the choices,
+        the first line of the validator's docstring."""
+        texts = []
+        if self.range is not None:
+            lo, hi = self.range
+            where = "every element in" if self.ptype in _ARRAY_TYPES else "in"
+            texts.append(f"{where} [{lo}, {hi}]" + (f" in steps of {self.step}" if self.step else ""))
+        if self.choices is not None:
+            texts.append("one of " + ", ".join(repr(c) for c in self.choices))
+        if self.validator is not None and self.validator.__doc__:
+            texts.append(self.validator.__doc__.strip().splitlines()[0])
+        return texts
+
+    def help(self) -> str:
+        """Two lines for --help: name, type, default (as a params file writes it), constraints,
+        read-only; then the description."""
+        head = [f"{self.ptype.name.lower()}", f"default {_yaml_value(self.default)}", *self.constraints()]
+        if self.read_only:
+            head.append("read-only")
+        body = textwrap.fill(" ".join(self.description.split()), width=100, initial_indent=" " * 6,
+                             subsequent_indent=" " * 6)
+        return f"  {self.name}: {', '.join(head)}\n{body}"
 
     def check(self, value: Any) -> str | None:
         """None if `value` is valid for this parameter, else the reason."""
@@ -248,6 +280,17 @@ def _check_range(value: float, bounds: tuple[float, float], step: float) -> str 
         if not math.isclose(lo + n * step, value, rel_tol=_REL_TOL):
             return f"must be {lo} + k * {step}"
     return None
+
+
+def _yaml_value(value: Any) -> str:
+    """A parameter value as a params file (YAML flow style) or `-p NAME:=VALUE` writes it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_value(item) for item in value) + "]"
+    return repr(value)
 
 
 def _plain(value: Any) -> Any:
@@ -386,6 +429,52 @@ def _program_name() -> str:
     return Path(argv0).stem or "avic"
 
 
+def program_arguments(argv: Sequence[str]) -> list[str]:
+    """The program's own arguments in `argv`: all but the ROS ones, from each `--ros-args` up to
+    the next `--` or the end (rcl's and ros2 run's convention)."""
+    own, in_ros = [], False
+    for arg in argv:
+        if arg == "--ros-args":
+            in_ros = True
+        elif in_ros and arg == "--":
+            in_ros = False
+        elif not in_ros:
+            own.append(arg)
+    return own
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """True if `-h` or `--help` is among the program's own arguments of `argv` (program_arguments)."""
+    return any(arg in HELP_FLAGS for arg in program_arguments(argv))
+
+
+def node_about(node_class: Callable[[], Node]) -> str:
+    """What a node is in one paragraph: the first of its class's module docstring."""
+    module = inspect.getmodule(node_class)
+    return (module.__doc__ or "").strip().split("\n\n")[0] if module is not None else ""
+
+
+def node_help(node_class: Callable[[], Node], prog: str, usage: str | None = None) -> str:
+    """The --help text of a node class: the usage, the first paragraph of the class's module
+    docstring, how a params file addresses the node, and each parameter of `node_class.param_specs()`
+    (ParamSpec.help), the very specs it validates with; NAME: the node's name (default `prog`).
+    usage: the usage line (default: `ros2 run avic PROG [--ros-args ...]`)."""
+    specs = list(node_class.param_specs()) if hasattr(node_class, "param_specs") else []
+    name = getattr(node_class, "NAME", prog)
+    usage = usage or f"ros2 run avic {prog} [--ros-args -p NAME:=VALUE ... --params-file FILE]"
+    arguments = ("Arguments before --ros-args are the program's (-h, --help: this text); from --ros-args on "
+                 "they are rcl's (-p, --params-file, -r, --log-level), where --help is unknown and refused.")
+    rules = (f"Parameters: by -p, or in a params file under `{name}:` (the node's name) or a wildcard section "
+             "(`/**:`, read by every node), in `ros__parameters:`. A name addressed to the node that is neither "
+             "below nor ROS's own (use_sim_time, qos_overrides.*, ...) is refused at start (exit 2): a wildcard "
+             "section holds only what every node it reaches declares.")
+    lines = [f"usage: {usage}", "", node_about(node_class), "", textwrap.fill(arguments, width=100), "",
+             textwrap.fill(rules, width=100), "",
+             f"parameters of node {name} (name: type, default, constraints; description):"]
+    lines += [spec.help() for spec in specs] if specs else ["  (none of its own)"]
+    return "\n".join(lines) + "\n"
+
+
 @contextlib.contextmanager
 def yielding_teardown() -> Iterator[None]:
     """Run the block with every thread of the process on one CPU and the calling thread at
@@ -470,7 +559,12 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
     cleanup_timeout_s: the longest the clean-up may take before the process ends (module doc).
     delivery_timeout_s: the longest the publishers wait for acknowledgements at the end (module doc).
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
+    With -h/--help among the program's arguments (wants_help), prints node_help(node_factory) and
+    returns 0 before anything else (node_factory: a node class with `param_specs()` and `NAME`).
     """
+    if wants_help(sys.argv if args is None else args):
+        sys.stdout.write(node_help(node_factory, prog or _program_name()))
+        return EXIT_OK
     return spin_nodes(lambda: [node_factory()], args, prog=prog, poll_s=poll_s,
                       cleanup_timeout_s=cleanup_timeout_s, delivery_timeout_s=delivery_timeout_s)
 
@@ -496,6 +590,10 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     try:
         try:
             rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+        except _rclpy.UnknownROSArgsError as exc:   # e.g. `--ros-args --help`: rcl has no --help
+            _print_error(prog, f"unknown ROS arguments after --ros-args: {exc} (the program's own, "
+                               "e.g. --help, go before --ros-args)")
+            return EXIT_BAD_PARAMETER
         except Exception as exc:  # malformed --ros-args, bad domain id, ...
             _print_error(prog, f"cannot initialise ROS: {exc}")
             return EXIT_FAILURE

@@ -12,14 +12,17 @@ recorder, viewers) once the cycle's /joint_command is out: when it is delivered,
 servo_bridge in free-run once the next SYNC is sent, in the wait for the drives' answer
 (AvicNode.hold_deferred, send_deferred). scripts/run_sim.sh and run_hw.sh
 start it with `--composed`. Exit codes: 0 when every node ended its run, 2 on an invalid
-parameter, 1 when a node failed or raised; the error line names the node.
+parameter, 1 when a node failed or raised; the error line names the node. `control_chain
+--help` lists the nodes it can hold, `control_chain --node NAME --help` NAME's parameters
+(composition.container_help, runtime.node_help), both before anything is built.
 """
 from __future__ import annotations
 
 import importlib
 import sys
 
-from avic_control.ros.composition import run_composed
+from avic_control.ros.composition import container_help, run_composed
+from avic_control.ros.runtime import wants_help
 
 COMPONENTS = {
     "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver:FtSensorDriver",
@@ -60,6 +63,10 @@ def load(name: str):
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if wants_help(argv[:argv.index("--node")] if "--node" in argv else argv):
+        sys.stdout.write(container_help("control_chain", __doc__.split("\n\n")[0],
+                                        {name: load(name) for name in COMPONENTS}))
+        return 0
     try:
         groups = parse(argv)
     except ValueError as exc:
