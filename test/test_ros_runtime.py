@@ -228,6 +228,37 @@ def test_a_dds_tear_down_stuck_with_the_gil_held_ends_with_the_runs_exit_code(ro
     assert not any("Timeout (" in line for line in lines), lines
 
 
+SIGNAL_AFTER_RUN_PROBE = """
+import os, signal, sys, time
+from rclpy.node import Node
+from rclpy.task import Future
+from avic_control.ros.runtime import run
+
+class Done(Node):
+    def __init__(self):
+        super().__init__("done")
+        self.finished = Future()
+        self.finished.set_result(int(sys.argv[1]))
+
+code = run(Done, ["done"], prog="done")
+os.kill(os.getpid(), signal.SIGTERM)   # as a script's SIGTERM that comes while the interpreter exits
+time.sleep(0.5)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("code", [0, 1])
+def test_a_sigterm_after_the_run_leaves_the_exit_code_as_it_is(ros_domain, code):
+    """Seen: a recorder whose file was written, SIGTERMed by run_hw.sh while its process exited,
+    was reported `killed by SIGTERM`. run() leaves its handlers installed: the run's code stands."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", SIGNAL_AFTER_RUN_PROBE, str(code)], capture_output=True, text=True,
+                          timeout=60, env=dict(ros_env.ros_environment(ros_domain), PYTHONPATH=str(REPO_ROOT)))
+    assert done.returncode == code, done.stderr
+
+
 EXIT_DEADLINE_PROBE = """
 import ctypes, sys, time
 from avic_control.ros.teardown import ExitDeadline

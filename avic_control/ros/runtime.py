@@ -522,11 +522,15 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     request, or when a callback raises; an error line names the node when there are several.
     bus: an intra_process.IntraProcessBus the nodes were built on: sealed before the first spin,
     its first subscriber failure ends the run, its outbox is sent before the clean-up.
+    The SIGINT and SIGTERM handlers stay installed when it returns: a node process's exit code is
+    settled, and a signal during the interpreter's own exit (seen: the script's SIGTERM to a
+    recorder past its grace time) must not end it as killed. A caller that goes on restores them.
     """
     prog = prog or _program_name()
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = _StopRequest()
-    previous = {sig: signal.signal(sig, stop.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop.handler)
     context = rclpy.get_default_context()
     nodes: list[Node] = []
     executor = None
@@ -538,8 +542,6 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
             code = _spin(executor, nodes, bus, stop, context, poll_s, prog)
     finally:
         code = _end(executor, nodes, bus, context, code, prog, cleanup_timeout_s, delivery_timeout_s)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return code
 
 

@@ -20,6 +20,7 @@ still unanswered after max_resends resends.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import threading
 import time
@@ -277,5 +278,10 @@ def replay(plan: ReplayPlan, progress: bool = True, args=None) -> tuple[int, dic
         made.append(Replayer(plan, progress))
         return made[0]
 
-    code = run(factory, args=args if args is not None else [], prog=PROG)
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        code = run(factory, args=args if args is not None else [], prog=PROG)
+    finally:
+        for sig, handler in previous.items():   # run() leaves its own installed
+            signal.signal(sig, handler)
     return code, (made[0].stats if made else {})
