@@ -26,8 +26,9 @@ from avic_sim.recording.batch import write_run_mcap
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.reader import iter_raw_messages
 from avic_sim.recording.series import recording_status, run_log_from_mcap, series_from_mcap
-from avic_sim.recording.steps import (PUBLISHED, cycles_skipped, recorded_steps_missing, run_steps, steps_missing,
-                                      unreceived, wall_clock_stamps)
+from avic_sim.recording.steps import (PUBLISHED, RECORDED_STRAY, cycles_skipped, recorded_steps_missing, recorded_stray,
+                                      run_steps, sim_time_steps, steps_missing, stray_note, unreceived,
+                                      wall_clock_stamps)
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.simulator import metrics_context, run, run_metrics
 
@@ -252,13 +253,15 @@ def test_which_runs_are_stamped_on_the_wall_clock():
     assert not wall_clock_stamps({"avic_sim.simulator": {}}, off, PERIOD)
     assert wall_clock_stamps({}, off, PERIOD) and wall_clock_stamps(None, set(off), PERIOD)
     assert not wall_clock_stamps({}, on, PERIOD) and not wall_clock_stamps({}, off, None)
+    assert not wall_clock_stamps({}, on + [2_500_000], PERIOD)   # one stray stamp off the grid: still sim time
 
 
 def test_run_steps_cycles_skipped_and_unreceived():
-    stamps = {"/joint_states": STAMPS[STAMPS != STAMPS[5]], "/wrench": set(STAMPS[:-3].tolist())}
+    stamps = {"/joint_states": STAMPS[STAMPS != STAMPS[5]], "/wrench": set(STAMPS[:-3].tolist()),
+              "/joint_command": STAMPS[:10]}
     steps = run_steps(stamps, 1000 * PERIOD)
-    assert len(steps) == STEPS and steps[-1] == STAMPS[IN_RUN][-1]   # /joint_states' lost one: from /wrench
-    assert steps_missing(steps, stamps) == {"/joint_states": 1, "/wrench": 0}
+    assert len(steps) == STEPS and steps[-1] == STAMPS[IN_RUN][-1]   # /joint_states' lost one: from its answers
+    assert steps_missing(steps, stamps)["/joint_states"] == 1 and steps_missing(steps, stamps)["/wrench"] == 0
     assert len(run_steps(stamps, None)) == len(STAMPS) and cycles_skipped(steps, PERIOD) == SKIPPED
     assert cycles_skipped(np.zeros(0, dtype=np.int64), PERIOD) == 0 and len(run_steps({}, 0)) == 0
     assert unreceived(10, int(STAMPS[20]), STAMPS[:8]) == 2 and unreceived(10, int(STAMPS[20]), STAMPS) == 0
@@ -267,10 +270,12 @@ def test_run_steps_cycles_skipped_and_unreceived():
 def test_the_recorders_steps_missing():
     """On sim time: the run's steps minus the stamps received, as before. On the wall clock:
     the published steps each topic lacks; /joint_states also against servo_bridge's counter."""
-    grid = {"/joint_states": set(range(0, 998 * PERIOD, PERIOD)), "/wrench": set(range(0, 1001 * PERIOD, PERIOD))}
+    every = set(range(0, 1001 * PERIOD, PERIOD))
+    grid = {"/joint_states": set(range(0, 998 * PERIOD, PERIOD)), "/wrench": every, "/joint_command": every}
     assert recorded_steps_missing(grid, {"plant_sim": {}}, PERIOD, 1001, 1000 * PERIOD) == \
-        ({"/joint_states": 3, "/wrench": 0}, "")
-    assert recorded_steps_missing(grid, {}, PERIOD, None, None) == ({"/joint_states": None, "/wrench": None}, "")
+        ({"/joint_states": 3, "/wrench": 0, "/joint_command": 0}, "")
+    assert recorded_steps_missing(grid, {}, PERIOD, None, None) == \
+        ({"/joint_states": None, "/wrench": None, "/joint_command": None}, "")
 
     lost = STAMPS[KS != 702]   # step 702 lost on every topic: only servo_bridge's counter shows it
     wall = {"/joint_states": set(lost[:-5].tolist()), "/wrench": set(lost.tolist()),
@@ -289,3 +294,37 @@ def test_recording_status_takes_the_stamps_of_a_wall_clock_run(batch):
     run_md = {"nodes": NODES, "steps_missing": json.dumps({"/wrench": 360})}
     status = recording_status(None, run_md, sc, False, None, stamps=stamps)
     assert status["complete"] and (status["steps"], status["cycles_skipped"]) == (STEPS, SKIPPED)
+
+
+def test_the_recorder_counts_no_stray_stamp_and_names_them():
+    """A stamp that is no step of the run is no step received: never a negative miss on sim
+    time, never a step the other topics lack on the wall clock; recorded_stray names them."""
+    every = set(range(0, 1001 * PERIOD, PERIOD))
+    stray = [10**18, 500 * PERIOD + PERIOD // 2, 1003 * PERIOD, -PERIOD]
+    grid = {"/joint_states": every, "/wrench": every | set(stray), "/joint_command": every - {700 * PERIOD}}
+    assert recorded_steps_missing(grid, {"plant_sim": {}}, PERIOD, 1001, 1000 * PERIOD) == \
+        ({"/joint_states": 0, "/wrench": 0, "/joint_command": 1}, "")
+    assert {t: s.tolist() for t, s in recorded_stray(grid, {"plant_sim": {}}, PERIOD, 1001).items()} == \
+        {"/wrench": sorted(stray)}
+    assert {t: s.tolist() for t, s in recorded_stray(grid, {}, PERIOD, None).items()} == {"/wrench": sorted(stray)}
+    assert stray_note(recorded_stray(grid, {}, PERIOD, None), RECORDED_STRAY) == (
+        "stray messages recorded as they came, counted as no step (stamped for no step of the run): "
+        "/wrench 4 (stamped -0.001000, 0.500500, 1.003000, ... s)")
+
+    run = set(STAMPS[IN_RUN].tolist())
+    wall = {"/joint_states": run, "/wrench": run | {10**18, int(STAMPS[0]) - 10**9, int(STAMPS[400]) + 3 * PERIOD},
+            "/joint_command": run}
+    assert recorded_steps_missing(wall, NODES, PERIOD, 1001, 1000 * PERIOD) == \
+        ({"/joint_states": 0, "/wrench": 0, "/joint_command": 0}, PUBLISHED)
+    assert len(recorded_stray(wall, NODES, PERIOD, 1001)["/wrench"]) == 3
+
+
+def test_the_steps_of_a_sim_time_run_end_where_the_recording_shows_them():
+    """Up to the last step two topics carry, then the owner's unanswered steps one by one (the
+    chain went silent at 0.301 s), at most the run's end; a stamp beyond: none of them."""
+    js = list(range(0, 302 * PERIOD, PERIOD)) + [305 * PERIOD, 10**15]
+    wrench = list(range(0, 301 * PERIOD, PERIOD)) + [310 * PERIOD, 2 * 10**15]
+    steps = sim_time_steps({"/joint_states": js, "/wrench": wrench}, PERIOD, 1000 * PERIOD)
+    assert steps.tolist() == list(range(0, 302 * PERIOD, PERIOD))
+    assert sim_time_steps({"/joint_states": js, "/wrench": wrench}, PERIOD, 200 * PERIOD)[-1] == 200 * PERIOD
+    assert sim_time_steps({"/wrench": wrench}, PERIOD, None).tolist() == wrench   # one topic: its stamps

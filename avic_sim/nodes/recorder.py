@@ -8,10 +8,12 @@ small chunks flushed at least every 100 ms). The `avic_run` metadata record hold
 scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
 that is never closed); at the end an `avic_run_end` record adds every node's parameters, the
 per-topic message counts and the steps each topic missed (avic_sim.recording.steps): on sim
-time, the run's steps (duration / period) minus the stamps received; on the wall clock
+time, the run's steps (duration / period) minus those received; on the wall clock
 (servo_bridge timing free-run, whose loop skips cycles it cannot hold) the steps the owner
 published that the topic lacks, /joint_states also against the `published` counter of
-servo_bridge's last /diagnostics (steps_of_run "published").
+servo_bridge's last /diagnostics (steps_of_run "published"). A stamp that is no step of the
+run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
+it came, but counts as no step received; the recorder names the stray stamps in one line.
 With `step_bundle` (a composed control_chain: run_sim.sh and run_hw.sh --composed) the
 graph's TOPICS come as the chain's step bundle (avic_control.topics.STEP_BUNDLE: one DDS
 sample per send of the chain instead of one per topic and step) and are recorded each under its
@@ -51,7 +53,7 @@ from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
-from avic_sim.recording.steps import recorded_steps_missing
+from avic_sim.recording.steps import RECORDED_STRAY, recorded_steps_missing, recorded_stray, stray_note
 from avic_sim.recording.writer import McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
@@ -243,10 +245,14 @@ class Recorder(AvicNode):
             return
         missing, steps_of_run = recorded_steps_missing(self.stamps, self.node_params, self.scenario.period_ns,
                                                        self.steps, self.stop_ns, self.published)
+        stray = recorded_stray(self.stamps, self.node_params, self.scenario.period_ns, self.steps)
         counts = self.writer.close(run_metadata_end(self.node_params, self.writer.counts(), missing,
                                                     time.monotonic() - self._started, self.run_failed, steps_of_run))
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
+        if stray:
+            self.get_logger().warn(f"{self.path}: {stray_note(stray, RECORDED_STRAY)}")
         self.missing, self.total = missing, sum(counts.values())
+        self.stray = {topic: len(s) for topic, s in stray.items()}
         self.writer = None
 
     def on_run_complete(self) -> None:
@@ -260,7 +266,7 @@ class Recorder(AvicNode):
         self.close()
         dropped = {t: m for t, m in self.missing.items() if m}
         self.report("warn" if dropped else "ok", f"steps missing {dropped}" if dropped else "no step missing",
-                    {"steps_missing": self.missing, "messages": self.total})
+                    {"steps_missing": self.missing, "messages": self.total, "stray_messages": self.stray})
 
     def destroy_node(self):
         self.close()  # SIGINT/SIGTERM: run() destroys the node, the file gets its summary

@@ -5,17 +5,28 @@ Every message of a step is stamped with the step's time (avic_control.topics), o
 time bases:
 - sim time: step k is stamped k x period_ns from 0 (plant_sim, lockstep or free-run;
   servo_bridge with timing lockstep; the batch). The run's steps are 0..n-1 (Scenario.steps),
-  whether or not they arrived, and a step missing from the file is a recording loss.
+  whether or not they arrived, up to the last the recording shows (sim_time_steps), and a step
+  missing from the file is a recording loss.
 - the wall clock (servo_bridge with timing free-run): each step is stamped with the wall clock
   (ns since the epoch) at its SYNC, and a cycle the loop did not make (a deadline miss) has no
   step at all. The steps of the run are then the stamps the owner published, as far as the
-  recording shows them (run_steps): the union of the stamps on /joint_states and on the chain's
-  topics (each answers a /joint_states stamp, so a /joint_states message the recorder lost
-  still shows), counted from the first (the origin every node counts from, AvicNode.run_ns).
+  recording shows them (run_steps): the stamps on /joint_states and those at least two of the
+  chain's topics carry (each answers a /joint_states stamp, so a /joint_states message the
+  recorder lost still shows; owned_stamps), counted from the first (the origin every node
+  counts from, AvicNode.run_ns).
   The cycles of the period grid without a step (cycles_skipped) are the loop's deadline misses,
   not losses of the recording; so are the steps the chain answered on none of its topics
   (unanswered: a node skipped them, e.g. ft_sensor_driver on an F/T dropout). A loss of the
   recording is a step one topic lacks where another answer topic has it (steps_missing).
+
+A message stamped for no step of the run is stray (another publisher, a replay, a clock gone
+wrong): on sim time, one off the period grid, before step 0 or after the run's last step; on
+the wall clock, one whose stamp a single answer topic alone carries (the owner published no such
+step, owned_stamps). It is left out of the run's steps: it never extends the run, never counts
+as a missed step, and the analysis leaves it out of the series (stray_stamps, stray_note).
+A second message of a step on one topic is a resend when it repeats the first (the owner
+resends an unanswered step, the chain answers a resend again from its cache) and stray when
+it differs; step_messages says which message of a step counts.
 """
 from __future__ import annotations
 
@@ -40,31 +51,187 @@ def wall_clock_stamps(nodes: dict | None, stamps: Iterable[int] = (), period_ns:
     """Whether a run's steps are stamped on the wall clock: servo_bridge's `timing` parameter
     is free-run (in `nodes`, {node: {parameter: value}}, as avic_run_end holds them); plant_sim
     and the batch always stamp sim time. Without the owner's parameters (a file that was never
-    closed, an owner that did not answer the recorder's request), whether any of `stamps` is
-    off the k x period_ns grid."""
+    closed, an owner that did not answer the recorder's request), whether most of `stamps` are
+    off the k x period_ns grid (a wall-clock stamp is on it one time in period_ns; a stray one
+    does not make a sim-time run wall-clock)."""
     nodes = nodes or {}
     bridge = nodes.get("servo_bridge") or {}
     if "timing" in bridge:
         return bridge["timing"] == "free-run"
     if any(name in nodes for name in SIM_TIME_OWNERS) or not period_ns:
         return False
-    return bool(np.any(_array(stamps) % period_ns))
+    stamps = _array(stamps)
+    return 2 * int(np.count_nonzero(stamps % period_ns)) > len(stamps)
+
+
+OWNER_TOPIC = "/joint_states"
+"""The owner's topic: every other stamped topic answers one of its steps."""
+NO_STAMP = np.iinfo(np.int64).min
+"""When the owner reached a step it has no message of: before any log time."""
+STRAY_LISTED = 3
+"""The stamps of each topic's first stray messages a stray_note names."""
+
+
+def _unique(stamps: Iterable[int]) -> np.ndarray:
+    """The stamps sorted and unique (as they are when already increasing: a recording's usually
+    are; numpy's unique hashes even these)."""
+    a = _array(stamps)
+    if len(a) < 2 or bool(np.all(a[1:] > a[:-1])):
+        return a
+    a = np.sort(a)
+    return a[np.r_[True, a[1:] != a[:-1]]]
+
+
+def in_steps(steps: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Which of `stamps` are in `steps` (sorted, unique), by binary search."""
+    if not len(steps):
+        return np.zeros(len(stamps), dtype=bool)
+    i = np.minimum(np.searchsorted(steps, stamps), len(steps) - 1)
+    return steps[i] == stamps
+
+
+def _same(parts: list[np.ndarray]) -> bool:
+    """Whether `parts` are one (or none), or all equal: every topic has every step."""
+    return len(parts) < 2 or all(np.array_equal(parts[0], p) for p in parts[1:])
+
+
+def _shared(parts: list[np.ndarray]) -> np.ndarray:
+    """The stamps (sorted) that at least two of `parts` (each unique) carry; with one part, its."""
+    if _same(parts):
+        return parts[0] if parts else np.zeros(0, dtype=np.int64)
+    every = np.sort(np.concatenate(parts))
+    return _unique(every[1:][every[1:] == every[:-1]])
+
+
+def owned_stamps(stamps: dict) -> np.ndarray:
+    """The stamps (sorted, unique) of a wall-clock run's steps, from the stamps of its stamped
+    topics ({topic: stamps}): those of the owner's topic (OWNER_TOPIC: the steps it published,
+    answered or not), and those at least two topics carry (a step whose /joint_states the
+    recorder lost still shows in its answers). A stamp one answer topic alone carries answers
+    no step of the owner: a stray message. With one topic only, its stamps."""
+    parts = {t: _unique(s) for t, s in stamps.items()}
+    shared = _shared(list(parts.values()))
+    return shared if OWNER_TOPIC not in parts else _unique(np.concatenate([parts[OWNER_TOPIC], shared]))
+
+
+def sim_time_steps(stamps: dict, period_ns: int, last_ns: int | None) -> np.ndarray:
+    """The steps (sorted ns stamps k x period_ns, k = 0, 1, ...) of a sim-time run that its
+    stamped topics carry ({topic: stamps}; a step no topic has is a step of the run too, missing
+    everywhere), up to its last step as the recording shows it: the last stamp on the grid at
+    least two topics carry (every step has the owner's message and its answers: a message on one
+    topic alone does not extend the run), then the owner's steps that follow it one by one
+    (steps it published that the chain left unanswered), at most last_ns (the step on which the
+    owner ends the run; None: no end)."""
+    parts = {}
+    for topic, s in stamps.items():
+        s = _unique(s)
+        parts[topic] = s[(s >= 0) & (s % period_ns == 0) & ((s <= last_ns) if last_ns is not None else True)]
+    if not parts:
+        return np.zeros(0, dtype=np.int64)
+    shared = _shared(list(parts.values()))
+    last = int(shared[-1]) if len(shared) else -period_ns
+    owner = parts.get(OWNER_TOPIC, shared[:0])
+    after = owner[owner > last]   # sorted on the grid: after the first gap, none follows one by one
+    last += period_ns * int(np.count_nonzero(after == last + period_ns * np.arange(1, len(after) + 1)))
+    every = list(parts.values())
+    every = every[0] if _same(every) else _unique(np.concatenate(every))
+    return every[:np.searchsorted(every, last, side="right")]
 
 
 def run_steps(stamps: dict, stop_ns: int | None) -> np.ndarray:
     """The steps (sorted ns stamps) of a wall-clock run from the stamps of its stamped topics
-    ({topic: stamps}): their union, from the first up to and including the first step at or
+    ({topic: stamps}): owned_stamps, from the first up to and including the first step at or
     after stop_ns from it, the step on which the owner ended the run (later ones are the
     nodes' linger after their end, LINGER_S); None: every step."""
-    parts = [_array(s) for s in stamps.values()]
-    steps = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+    steps = owned_stamps(stamps)
     if stop_ns is not None and len(steps):
         steps = steps[:np.searchsorted(steps, steps[0] + stop_ns, side="left") + 1]
     return steps
 
 
-OWNER_TOPIC = "/joint_states"
-"""The owner's topic: every other stamped topic answers one of its steps."""
+def steps_of_run(stamps: dict, wall_clock: bool, period_ns: int | None, last_ns: int | None) -> np.ndarray:
+    """Every step (sorted ns stamps) of a run from the stamps of its stamped topics: on the
+    wall clock (or without a period) owned_stamps, the steps after the run's end (the nodes'
+    linger) included; on sim time sim_time_steps up to last_ns."""
+    if wall_clock or not period_ns:
+        return owned_stamps(stamps)
+    return sim_time_steps(stamps, period_ns, last_ns)
+
+
+def stray_stamps(stamps: dict, steps: np.ndarray) -> dict[str, np.ndarray]:
+    """{topic: its stamps that are no step of the run (`steps`, sorted), in their order} for
+    each topic of `stamps` that has any."""
+    out = {}
+    for topic, s in stamps.items():
+        s = _array(s)
+        off = s[~in_steps(steps, s)]
+        if len(off):
+            out[topic] = off
+    return out
+
+
+STRAY_LEFT_OUT = "stray messages left out (stamped for no step of the run, or a step's second message that differs)"
+"""How the analysis names the messages it left out (stray_note's lead)."""
+
+
+def stray_note(stray: dict, lead: str = STRAY_LEFT_OUT) -> str:
+    """One line naming the stray messages ({topic: their stamps (ns), in their order}) after
+    `lead`: how many on each topic and the stamps of the first STRAY_LISTED; "" without any."""
+    parts = []
+    for topic, s in sorted(stray.items()):
+        listed = ", ".join(f"{int(ns) / 1e9:.6f}" for ns in list(s)[:STRAY_LISTED])
+        more = ", ..." if len(s) > STRAY_LISTED else ""
+        parts.append(f"{topic} {len(s)} (stamped {listed}{more} s)")
+    return f"{lead}: " + ", ".join(parts) if parts else ""
+
+
+def _owner_reached(owner_stamps: np.ndarray, owner_log: np.ndarray, stamps: np.ndarray,
+                   previous: bool) -> np.ndarray:
+    """For each of `stamps`, the log time (ns) of the owner's first message of that step (previous:
+    of the owner's step before it); NO_STAMP where the owner has none."""
+    out = np.full(len(stamps), NO_STAMP, dtype=np.int64)
+    if not len(owner_stamps):
+        return out
+    s, log = owner_stamps, owner_log
+    if len(s) > 1 and not np.all(s[1:] > s[:-1]):
+        order = np.lexsort((log, s))
+        s, log = s[order], log[order]
+        first = np.r_[True, s[1:] != s[:-1]]
+        s, log = s[first], log[first]
+    i = np.searchsorted(s, stamps) - 1 if previous else np.minimum(np.searchsorted(s, stamps), len(s) - 1)
+    hit = i >= 0 if previous else s[i] == stamps
+    out[hit] = log[i[hit]]
+    return out
+
+
+def step_messages(stamps: np.ndarray, log_ns: np.ndarray, steps: np.ndarray, owner: tuple | None = None,
+                  own: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which of a topic's messages (their stamps and log times, in file order) hold the run's
+    steps (`steps`, sorted): (kept, extra, off) indices.
+
+    kept, sorted by stamp: one message per step the topic has, the first (in file order)
+    recorded once the owner was at that step, else the first: a message stamped a few steps
+    ahead of the owner, recorded before the step's own, is not the step's (the loop drops it
+    too, avic_control.ros.lockstep). The owner is at a step from its first message of it
+    (owner: the stamps and log times of the owner's kept messages; None: not known, the first
+    is kept), for the owner's own messages (own) from its first message of the step before.
+    extra: the other messages of a step (a resend, or a stray message with a step's stamp).
+    off: the messages stamped for no step of the run."""
+    stamps, log_ns = _array(stamps), _array(log_ns)
+    n, none = len(stamps), np.zeros(0, dtype=np.int64)
+    if n == len(steps) and np.array_equal(stamps, steps):   # every step once, in order
+        return np.arange(n), none, none
+    in_run = in_steps(steps, stamps)
+    if (n < 2 or bool(np.all(stamps[1:] > stamps[:-1]))) and in_run.all():
+        return np.arange(n), none, none
+    inside = np.flatnonzero(in_run)
+    s, log = stamps[inside], log_ns[inside]
+    if own:
+        owner = (s, log)
+    ahead = log < _owner_reached(*owner, s, previous=own) if owner is not None else np.zeros(len(s), dtype=bool)
+    order = np.lexsort((np.arange(len(s)), ahead, s))   # by stamp, then the owner's step reached, then file order
+    first = np.r_[True, s[order][1:] != s[order][:-1]] if len(s) else np.zeros(0, dtype=bool)
+    return inside[order[first]], np.sort(inside[order[~first]]), np.flatnonzero(~in_run)
 
 
 def unanswered(steps: np.ndarray, stamps: dict) -> np.ndarray:
@@ -103,19 +270,40 @@ def unreceived(published: int, at_ns: int, stamps: Iterable[int]) -> int:
     return max(int(published) - int(np.count_nonzero(_array(stamps) <= at_ns)), 0)
 
 
+def _recorded_steps(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None) -> tuple[bool, np.ndarray]:
+    """Whether a recorder's run is on the wall clock, and its steps (steps_of_run: on sim time
+    up to step `steps` - 1, None: no end)."""
+    wall = wall_clock_stamps(nodes, stamps.get(OWNER_TOPIC, ()), period_ns)
+    return wall, steps_of_run(stamps, wall, period_ns, None if wall or not steps else (steps - 1) * period_ns)
+
+
 def recorded_steps_missing(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None,
                            stop_ns: int | None, published: tuple[int, int] | None = None) -> tuple[dict, str]:
     """What the recorder writes as avic_run_end steps_missing and steps_of_run, from the stamps
     it received on each stamped topic ({topic: stamps}) at the end of the run.
 
     On sim time: per topic, the run's `steps` (Scenario.steps; None: no end, and None per topic)
-    minus the stamps received; steps_of_run "". On the wall clock (wall_clock_stamps): per
-    topic, the steps of the run (run_steps up to stop_ns) it lacks, /joint_states also at
-    least the owner's unreceived messages (published: servo_bridge's last (`published`
-    counter, stamp) in /diagnostics, if any); steps_of_run PUBLISHED."""
-    if not wall_clock_stamps(nodes, stamps.get("/joint_states", ()), period_ns):
-        return {t: (steps - len(s)) if steps else None for t, s in stamps.items()}, ""
+    minus the steps of the run received (a stray stamp is none: recorded_stray); steps_of_run
+    "". On the wall clock (wall_clock_stamps): per topic, the steps of the run (run_steps up to
+    stop_ns) it lacks, /joint_states also at least the owner's unreceived messages (published:
+    servo_bridge's last (`published` counter, stamp) in /diagnostics, if any); steps_of_run
+    PUBLISHED."""
+    wall, every = _recorded_steps(stamps, nodes, period_ns, steps)
+    if not wall:
+        return {t: (steps - int(np.count_nonzero(in_steps(every, _unique(s))))) if steps else None
+                for t, s in stamps.items()}, ""
     missing = steps_missing(run_steps(stamps, stop_ns), stamps)
     if published is not None and "/joint_states" in missing:
         missing["/joint_states"] = max(missing["/joint_states"], unreceived(*published, stamps["/joint_states"]))
     return missing, PUBLISHED
+
+
+RECORDED_STRAY = "stray messages recorded as they came, counted as no step (stamped for no step of the run)"
+"""How the recorder names the stray stamps it received (stray_note's lead)."""
+
+
+def recorded_stray(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None) -> dict[str, np.ndarray]:
+    """The recorder's stray stamps ({topic: sorted stamps received that are no step of the run},
+    stray_stamps) at the end of the run, on the steps recorded_steps_missing counts against."""
+    _, every = _recorded_steps(stamps, nodes, period_ns, steps)
+    return stray_stamps({t: _unique(s) for t, s in stamps.items()}, every)
