@@ -335,7 +335,8 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
         run, extra = log.extra.get("run", {}), log.extra
         status = extra["recording"]
         state = "complete" if status["complete"] else "**incomplete**: " + "; ".join(status["notes"])
-        lines += [f"**{label}**: `{path}` ({state}, {sum(extra.get('counts', {}).values())} messages)", ""]
+        stray = f"; {status['stray_note']}" if status["stray_note"] else ""
+        lines += [f"**{label}**: `{path}` ({state}, {sum(extra.get('counts', {}).values())} messages{stray})", ""]
         lines += ["| | |", "|---|---|"]
         for key in ("source", "scenario", "controller", "ik", "start_time", "git_commit", "git_dirty",
                     "package_version", "wall_time_s"):
@@ -372,7 +373,7 @@ def cmd_analyze(args) -> int:
     labels = [f"{name} ({log.controller}+{log.ik})" for name, (_, log) in zip(names, runs)]
     statuses = [log.extra["recording"] for _, log in runs]
     for (p, _), status in zip(runs, statuses):
-        for note in status["notes"]:
+        for note in status["notes"] + [status["stray_note"]] * bool(status["stray_note"]):
             print(f"avic analyze: {p}: {note}", file=sys.stderr)
     code = 0 if all(s["complete"] for s in statuses) else 3
     if args.plot:
@@ -592,6 +593,8 @@ def build_parser() -> argparse.ArgumentParser:
         "A run the file does not hold whole (not closed, a corrupt chunk, ended before its last step,\n"
         "steps missing) is analysed up to where its data ends or stops being valid, and said so on\n"
         "stderr, in report.md and in --json (\"recording\": {\"complete\": false, ...}).\n"
+        "Stray messages (stamped for no step of the run, or a step's second, different message) are\n"
+        "left out of the analysis and named the same way (\"stray_messages\"); they leave a run complete.\n"
         "Exit codes: 0 a complete run, 3 an incomplete one (the metrics cover only part of it),\n"
         "2 bad input (no such file, a directory, not MCAP, no /wrench).",
         formatter_class=argparse.RawDescriptionHelpFormatter)

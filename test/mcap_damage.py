@@ -1,8 +1,14 @@
 """Damage a real recording the way a bad disk or a bad copy does, for the readers' tests. The
-chunk is located through mcap's own chunk indexes (the file's summary)."""
+chunk is located through mcap's own chunk indexes (the file's summary). with_strays adds the
+messages of another publisher, as a recorder would have recorded them."""
 from __future__ import annotations
 
 from pathlib import Path
+
+from avic_control.topics import CDR_STAMP, stamp_ns
+from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
+from avic_sim.recording.reader import iter_raw_messages, read_metadata
+from avic_sim.recording.writer import McapRunWriter
 
 
 def chunk_indexes(path) -> list:
@@ -37,3 +43,36 @@ def set_chunk_crc(path, out, k: int, crc: int):
     data[_crc_at(index):_crc_at(index) + 4] = crc.to_bytes(4, "little")
     Path(out).write_bytes(bytes(data))
     return index
+
+
+def with_strays(path, out, strays=(), drop=()):
+    """Copy recording `path` to `out` (its metadata, its messages in file order) with stray
+    messages written in, as another publisher's would be recorded: strays, (after_ns, topic,
+    stamp_ns, like_ns) each, a copy of the `topic` message stamped like_ns (its values) stamped
+    stamp_ns, written after the messages logged at or before after_ns with log time after_ns.
+    drop: (topic, stamp_ns) messages left out (a step lost). Returns `out`."""
+    wanted, drop, drop_topics = {(topic, like) for _, topic, _, like in strays}, set(drop), {t for t, _ in drop}
+    stamped = {}
+    for _, channel, msg in iter_raw_messages(path, topics={t for t, _ in wanted}):
+        if (channel.topic, stamp_ns(msg.data)) in wanted:
+            stamped.setdefault((channel.topic, stamp_ns(msg.data)), msg.data)
+    metadata = read_metadata(path)
+    writer = McapRunWriter(out, flush_wall_s=None, metadata=metadata[RUN_METADATA])
+    pending = sorted(strays, key=lambda s: s[0])
+
+    def write_strays(before_ns):
+        while pending and pending[0][0] < before_ns:
+            after, topic, ns, like = pending.pop(0)
+            data = bytearray(stamped[(topic, like)])
+            CDR_STAMP.pack_into(data, 4, ns // 10**9, ns % 10**9)
+            writer.write_serialized(topic, bytes(data), after)
+
+    for schema, channel, msg in iter_raw_messages(path):
+        write_strays(msg.log_time)
+        writer.add_channel(channel.topic, schema.name)
+        if channel.topic in drop_topics and (channel.topic, stamp_ns(msg.data)) in drop:
+            continue
+        writer.write_serialized(channel.topic, msg.data, msg.log_time, msg.publish_time)
+    write_strays(float("inf"))
+    writer.close(metadata.get(RUN_END_METADATA))
+    return Path(out)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from mcap_damage import with_strays
 
 from avic_control.scenario import build_arm, load_scenario
 from avic_control.topics import FRAMES, TOPICS
@@ -197,7 +198,8 @@ def test_tool_kinematics_equals_the_arm_row_by_row():
 
 def test_fast_reader_without_message_index_other_frames_and_republished_steps(tmp_path):
     """The fallbacks of series_from_mcap: chunks without message index (walked), a frame_id the
-    fixed layout does not expect (decoded one by one), a stamp sent twice (the last one kept)."""
+    fixed layout does not expect (decoded one by one), a stamp sent twice with other values (the
+    first kept, the loop's; the second stray)."""
     from mcap.writer import IndexType, Writer
 
     path = tmp_path / "variants.mcap"
@@ -211,7 +213,7 @@ def test_fast_reader_without_message_index_other_frames_and_republished_steps(tm
             ids[topic] = writer.register_channel(topic, "cdr", sid)
         writer.add_metadata("avic_run", run_metadata(load_scenario("flat"), "avic", "dls"))
         expected = []
-        steps = list(range(300)) + [150]  # step 150 republished with other values
+        steps = list(range(300)) + [150]  # step 150 sent again with other values
         for i, k in enumerate(steps):
             ns = k * 1_000_000
             stamp = {"sec": ns // 10**9, "nanosec": ns % 10**9}
@@ -226,10 +228,11 @@ def test_fast_reader_without_message_index_other_frames_and_republished_steps(tm
             expected.append((k, fx))
         writer.finish()
     s = series_from_mcap(path)
-    last = dict(expected)  # the republished step's last values
+    first = dict(expected[:300])  # each step's first values
     assert s["stamp_ns"].tolist() == [k * 1_000_000 for k in range(300)]
-    assert s["wrench"][:, 0].tolist() == [last[k] for k in range(300)]
-    assert s["q"][:, 1].tolist() == [-last[k] for k in range(300)]
+    assert s["wrench"][:, 0].tolist() == [first[k] for k in range(300)]
+    assert s["q"][:, 1].tolist() == [-first[k] for k in range(300)]
+    assert {t: v.tolist() for t, v in s["stray"].items()} == {"/wrench": [150_000_000], "/joint_states": [150_000_000]}
     assert s["effort"][0].tolist() == [1.0, 2.0]
     assert s["counts"] == {t: len(steps) for t in types}
     assert s["mode"][:3].tolist() == ["contact", "hold", "contact"]
@@ -642,3 +645,84 @@ def test_the_recorder_hands_a_step_bundles_messages_to_their_topics_and_skips_a_
     assert got == [("/wrench", b"\x00\x01\x00\x00w1"), ("/clock", b"c"), ("/wrench", b"w2")] and not errors
     Recorder.on_bundle(fake, pack_bundle(parts)[:-1])
     assert len(got) == 3 and len(errors) == 1 and "/control_chain/step_bundle" in errors[0]
+
+
+# --- stray messages ----------------------------------------------------------------------------
+
+MS = 1_000_000
+STRAYS = {  # stray messages, each (after, topic, stamp, like): values of the step `like`, written after step `after`
+    "one /wrench stamped 1e9 s": ([(100 * MS, "/wrench", 10**18, 0)], {"/wrench": [10**18]}),
+    "near-future stamps": ([(100 * MS, "/wrench", 103 * MS, 0), (100 * MS, "/wrench", 102 * MS + MS // 2, 0),
+                            (599 * MS, "/wrench", 602 * MS, 0)], {"/wrench": [103 * MS, 102 * MS + MS // 2, 602 * MS]}),
+    "a stamp before the first step": ([(100 * MS, "/wrench", -MS, 0)], {"/wrench": [-MS]}),
+    "a duplicate": ([(200 * MS, "/wrench", 200 * MS, 0), (200 * MS, "/commanded_pose", 200 * MS, 0)],
+                    {"/wrench": [200 * MS], "/commanded_pose": [200 * MS]}),
+    "on the owner's topic": ([(100 * MS, "/joint_states", 104 * MS, 0), (300 * MS, "/joint_states", 10**15, 0)],
+                             {"/joint_states": [104 * MS, 10**15]}),
+}
+
+
+def _metrics_close(a, b, tol=1e-12):
+    """The same metrics, every number to tol (NaN and None equal)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_metrics_close(a[k], b[k], tol) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_metrics_close(x, y, tol) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return (np.isnan(a) and np.isnan(b)) or abs(a - b) <= tol * max(1.0, abs(a))
+    return a == b
+
+
+@pytest.mark.parametrize("case", list(STRAYS))
+def test_stray_messages_leave_a_lockstep_run_and_its_metrics_as_they_are(case, batch, tmp_path, capsys):
+    """A recording holds what was on the wire: a message stamped for no step of the run (ahead of
+    the owner, past its last step, off the grid, before step 0) or a step's second message with
+    other values is left out of the analysis and named, on stderr and in --json. The run stays
+    complete, its 601 steps, and its metrics are those of the same recording without them."""
+    _, metrics, _, clean = batch
+    strays, stamps = STRAYS[case]
+    path = with_strays(clean, tmp_path / "stray.mcap", strays)
+    assert cli.main(["analyze", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    recording = printed.pop("recording")
+    assert _metrics_close(printed, json.loads(json.dumps(metrics))), case
+    assert recording["complete"] and recording["notes"] == [] and recording["steps"] == 601
+    assert recording["end_s"] == DURATION and recording["steps_missing"] == 0
+    assert recording["stray_messages"] == {t: len(s) for t, s in stamps.items()}
+    listed = ", ".join(f"{t} {len(s)} (stamped {', '.join(f'{ns / 1e9:.6f}' for ns in s)} s)"
+                       for t, s in sorted(stamps.items()))
+    note = ("stray messages left out (stamped for no step of the run, or a step's second message that differs): "
+            + listed)
+    assert recording["stray_note"] == note and err == f"avic analyze: {path}: {note}\n"
+
+
+def test_a_resent_step_is_no_stray_and_a_missing_step_still_missing(batch, tmp_path, capsys):
+    """A step sent again as it was (the owner's resend, the chain's answer from its cache) is no
+    stray; a step lost is still missing, beside a stray message, and the report says both."""
+    _, metrics, _, clean = batch
+    resent = with_strays(clean, tmp_path / "resent.mcap", [(0, t, 0, 0) for t in ("/joint_states", "/wrench")]
+                         + [(300 * MS, "/wrench", 300 * MS, 300 * MS)])
+    assert cli.main(["analyze", str(resent), "--json"]) == 0
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    assert printed.pop("recording")["stray_messages"] == {} and err == ""
+    assert _metrics_close(printed, json.loads(json.dumps(metrics)))
+
+    lost = with_strays(clean, tmp_path / "lost.mcap", [(100 * MS, "/wrench", 10**18, 0)], drop=[("/wrench", 300 * MS)])
+    plots = tmp_path / "plots"
+    assert cli.main(["analyze", str(lost), "--plot", str(plots)]) == 3
+    err = capsys.readouterr().err
+    missing = "1 of the 601 steps up to 0.600 s are missing from /wrench"
+    stray = ("stray messages left out (stamped for no step of the run, or a step's second message that differs): "
+             "/wrench 1 (stamped 1000000000.000000 s)")
+    assert err == f"avic analyze: {lost}: {missing}\navic analyze: {lost}: {stray}\n"
+    assert f"(**incomplete**: {missing}, " in (plots / "report.md").read_text()
+    assert f" messages; {stray})" in (plots / "report.md").read_text()
+
+
+def test_a_recorder_that_counted_a_stray_stamp_as_a_negative_miss_missed_nothing(batch, tmp_path, capsys):
+    path = tmp_path / "old.mcap"
+    write_run_mcap(batch[0], path, metadata={"steps_missing": {"/wrench": -1, "/clock": 0}})
+    assert cli.main(["analyze", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["recording"]["recorder_steps_missing"] == {}

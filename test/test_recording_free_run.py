@@ -17,6 +17,7 @@ import json
 
 import numpy as np
 import pytest
+from mcap_damage import with_strays
 
 from avic_control.scenario import load_scenario
 from avic_control.topics import CDR_STAMP, TOPICS
@@ -207,6 +208,51 @@ def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp
     assert cli.main(["analyze", str(path)]) == 0
     assert capsys.readouterr().out.splitlines()[-1].endswith(f"{SKIPPED} cycles of the period skipped, "
                                                              "2 steps unanswered (deadline misses)")
+
+
+def _at(k):
+    """The stamp of the loop's step k (a kept one) and the log time after its messages."""
+    ns = int(STAMPS[KS == k][0])
+    return ns, ns + 300_000
+
+
+NEAR = _at(500)[0] + 3 * PERIOD     # 3 cycles after step 500: no step's stamp (the jitter)
+STRAYS = {  # (after step k, topic, stamp, like step k) each
+    "one /wrench stamped 1e9 s": ([(500, "/wrench", 10**18, 0)], {"/wrench": [10**18]}),
+    "far-future stamps": ([(500, "/wrench", EPOCH + 10**17, 0), (900, "/joint_command", EPOCH + 5 * 10**9, 0)],
+                          {"/wrench": [EPOCH + 10**17], "/joint_command": [EPOCH + 5 * 10**9]}),
+    "near-future stamps": ([(500, "/wrench", NEAR, 0), (500, "/commanded_pose", _at(504)[0], 0)],
+                           {"/wrench": [NEAR], "/commanded_pose": [_at(504)[0]]}),
+    "a stamp before the first step": ([(500, "/wrench", STAMPS[0] - 10**9, 0)], {"/wrench": [STAMPS[0] - 10**9]}),
+    "a duplicate": ([(600, "/wrench", _at(600)[0], 0)], {"/wrench": [_at(600)[0]]}),
+}
+
+
+@pytest.mark.parametrize("case", list(STRAYS))
+def test_stray_messages_leave_a_free_run_and_its_metrics_as_they_are(case, free_run, tmp_path, capsys):
+    """On the wall clock a step is the owner's (its /joint_states, or a stamp several answer topics
+    carry): a stamp one answer topic alone carries, before the first step, far ahead or a few
+    cycles ahead, is stray, and so is a step's second message with other values (one recorded
+    ahead of the owner's step is not the step's). Left out and named; the run, its steps, its
+    skipped cycles and its metrics are the clean recording's."""
+    assert cli.main(["analyze", str(free_run), "--json"]) == 0
+    clean = json.loads(capsys.readouterr().out)
+    clean_status = clean.pop("recording")
+    strays, stamps = STRAYS[case]
+    path = with_strays(free_run, tmp_path / "stray.mcap", [(_at(k)[1], t, ns, _at(like or KS[0])[0])
+                                                           for k, t, ns, like in strays])
+    assert cli.main(["analyze", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    status = printed.pop("recording")
+    assert json.dumps(printed, sort_keys=True) == json.dumps(clean, sort_keys=True)
+    for key in ("complete", "steps", "end_s", "origin_ns", "cycles_skipped", "steps_unanswered", "steps_after_end",
+                "steps_missing_by_topic"):
+        assert status[key] == clean_status[key], key
+    assert status["stray_messages"] == {t: len(s) for t, s in stamps.items()}
+    note = stray_note(stamps)
+    assert note.endswith(", ".join(f"{t} 1 (stamped {s[0] / 1e9:.6f} s)" for t, s in sorted(stamps.items())))
+    assert status["stray_note"] == note and err == f"avic analyze: {path}: {note}\n"
 
 
 def test_a_truncated_free_run_file_is_known_by_its_stamps(free_run, tmp_path):

@@ -19,7 +19,8 @@ from avic_control.scenario import build_arm
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
-from avic_sim.recording.steps import PUBLISHED, cycles_skipped, run_steps, steps_missing, unanswered, wall_clock_stamps
+from avic_sim.recording.steps import (OWNER_TOPIC, PUBLISHED, cycles_skipped, run_steps, step_messages, steps_missing,
+                                     steps_of_run, stray_note, unanswered, wall_clock_stamps)
 from avic_sim.run_log import RunLog
 
 
@@ -35,18 +36,49 @@ ROW_KEYS = ("t", "stamp_ns", "log_time_ns", "wrench", "raw_wrench", "f_d", "psi"
 """The keys of series_from_mcap with one row per step."""
 
 
-def _keep_last(stamps: np.ndarray) -> np.ndarray:
-    """Indices that sort by stamp and keep the last message of each stamp (republished steps)."""
-    if len(stamps) < 2 or np.all(stamps[1:] > stamps[:-1]):
-        return np.arange(len(stamps))
-    order = np.argsort(stamps, kind="stable")
-    s = stamps[order]
-    last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, dtype=bool)
-    return order[last]
+def _same_rows(cols: dict, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether message a[i] of a topic's columns carries the same values as message b[i] (its
+    stamp and log time aside; NaN equals NaN)."""
+    same = np.ones(len(a), dtype=bool)
+    for key, values in cols.items():
+        if key in ("log_ns", "stamp_ns"):
+            continue
+        x, y = values[a].reshape(len(a), -1), values[b].reshape(len(b), -1)
+        eq = x == y
+        if x.dtype.kind == "f":
+            eq |= np.isnan(x) & np.isnan(y)
+        same &= eq.all(axis=1)
+    return same
+
+
+def _steps_only(by_topic: dict, steps: np.ndarray) -> dict:
+    """Each stamped topic's columns reduced to one message per step of the run (`steps`), sorted
+    by stamp (steps.step_messages, the owner's topic first: it tells when the owner reached each
+    step); returns the stray messages' stamps ({topic: stamps, in file order}): those stamped
+    for no step, and a step's other messages that differ from the one kept (not a resend)."""
+    stray = {}
+    owner = None
+    for topic in sorted(by_topic, key=lambda t: t != OWNER_TOPIC):
+        cols = by_topic[topic]
+        s, log = cols.get("stamp_ns"), cols["log_ns"]
+        if s is None:
+            continue
+        kept, extra, off = step_messages(s, log, steps, owner, own=topic == OWNER_TOPIC)
+        if len(extra):
+            of = kept[np.searchsorted(s[kept], s[extra])]
+            off = np.sort(np.r_[off, extra[~_same_rows(cols, extra, of)]])
+        if len(off):
+            stray[topic] = s[off]
+        if len(kept) != len(s) or np.any(kept != np.arange(len(s))):
+            by_topic[topic] = {key: values[kept] for key, values in cols.items()}
+        if topic == OWNER_TOPIC:
+            owner = (by_topic[topic]["stamp_ns"], by_topic[topic]["log_ns"])
+    return stray
 
 
 def _align_stamped(ref_ns: np.ndarray, cols: dict, key: str, width: int) -> np.ndarray:
-    """Rows of cols[key] whose stamp equals each reference stamp (NaN where missing)."""
+    """Rows of cols[key] (one message per stamp, sorted: _steps_only) whose stamp equals each
+    reference stamp (NaN where missing)."""
     out = np.full((len(ref_ns), width), np.nan)
     if key not in cols or not len(cols.get("stamp_ns", ())):
         return out
@@ -55,19 +87,25 @@ def _align_stamped(ref_ns: np.ndarray, cols: dict, key: str, width: int) -> np.n
     cols_n = min(width, values.shape[1])
     if cols_n == 0:
         return out
-    if len(cols["stamp_ns"]) == len(ref_ns) and np.array_equal(cols["stamp_ns"], ref_ns):
+    stamps = cols["stamp_ns"]
+    if len(stamps) == len(ref_ns) and np.array_equal(stamps, ref_ns):
         out[:, :cols_n] = values[:, :cols_n]  # one message per step, as the batch writes
         return out
-    keep = _keep_last(cols["stamp_ns"])
-    stamps, values = cols["stamp_ns"][keep], values[keep]
     i = np.minimum(np.searchsorted(stamps, ref_ns), len(stamps) - 1)
     hit = stamps[i] == ref_ns
     out[hit, :cols_n] = values[i[hit], :cols_n]
     return out
 
 
+def _last_step_ns(run: dict, scenario) -> int | None:
+    """The stamp of a sim-time run's last step (expected_end_s); None: no end, or no scenario."""
+    expected = None if scenario is None else expected_end_s(run, scenario)
+    return None if expected is None else (scenario.steps_in(expected) - 1) * scenario.period_ns
+
+
 def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
-    """The time series of a recorded run, one row per /wrench stamp (one streaming pass).
+    """The time series of a recorded run, one row per step of the run /wrench has (one
+    streaming pass).
 
     t (N,) s from the /wrench stamps: t = seconds(stamp) on sim time; on the wall clock
     (steps.wall_clock_stamps: servo_bridge's timing free-run) t = seconds(stamp - origin_ns),
@@ -78,14 +116,20 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     it skipped cycles. wrench (N, 6) /wrench;
     raw_wrench (N, 6) /ft_sensor/raw; f_d (N, 2) /impedance_controller/desired_wrench; q, qd, effort
     (N, n) /joint_states; q_cmd (N, n) /joint_command; x_c (N, 2) /commanded_pose; psi (N, 2);
-    all matched to the /wrench stamp (NaN where a step is missing; a republished stamp keeps
-    its last message). mode (N,) str: /impedance_controller/mode carries no stamp, so each
-    step takes the first mode logged at or after its /wrench message. Also stamp_ns,
-    log_time_ns, metadata {name: {key: value}}, run (parse_run_metadata), counts (messages per
-    topic in the file), truncated (no summary: the file was not closed) and corrupt (the first
-    chunk that failed its CRC, a CorruptChunk, or None): the series stop before it. origin_ns
-    (0 on sim time) and stamps: on the wall clock {topic: sorted stamps} of STEP_TOPICS, the
-    run's steps for recording_status; None on sim time.
+    all matched to the /wrench stamp (NaN where a step is missing). mode (N,) str:
+    /impedance_controller/mode carries no stamp, so each step takes the first mode logged at or
+    after its /wrench message. Also stamp_ns, log_time_ns, metadata {name: {key: value}}, run
+    (parse_run_metadata), scenario (scenario_from_metadata; None without avic_run), counts
+    (messages per topic in the file), truncated (no summary: the file was not closed) and
+    corrupt (the first chunk that failed its CRC, a CorruptChunk, or None): the series stop
+    before it. origin_ns (0 on sim time) and stamps: on the wall clock {topic: sorted stamps}
+    of STEP_TOPICS, the run's steps for recording_status; None on sim time.
+
+    Only the run's steps count (steps.steps_of_run: on sim time up to its last step,
+    expected_end_s; on the wall clock the owner's): stray (steps.stray_note) holds {topic:
+    stamps, in file order} of the messages of each stamped topic left out, stamped for no step
+    of the run or a step's second message that differs from the one kept (steps.step_messages:
+    the first recorded once the owner was at that step); a step resent as it was is no stray.
     """
     topics = tuple(topics)
     scan = FastScan(topics).scan(path)
@@ -97,24 +141,32 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     if wrench is None or not len(wrench.get("stamp_ns", ())):
         before = f" before its {scan.corrupt}" if scan.corrupt else ""
         raise ValueError(f"{path}: no /wrench messages{before}; cannot build the run's time series")
-    keep = _keep_last(wrench["stamp_ns"])
-    ref = wrench["stamp_ns"][keep]
+    run = parse_run_metadata(scan.metadata)
+    scenario = scenario_from_metadata(run) if run.get("scenario_raw") or run.get("scenario") else None
+    period = scenario.period_ns if scenario is not None else \
+        round(run["control_period_s"] * 1e9) if run.get("control_period_s") else None
+    owner = by_topic.get(OWNER_TOPIC, {}).get("stamp_ns", wrench["stamp_ns"])
+    wall = wall_clock_stamps(run.get("nodes"), owner, period)
+    stamped = {t: c["stamp_ns"] for t, c in by_topic.items() if "stamp_ns" in c and (t in STEP_TOPICS or not wall)}
+    stray = _steps_only(by_topic, steps_of_run(stamped, wall, period, None if wall else _last_step_ns(run, scenario)))
+    wrench = by_topic["/wrench"]
+    if not len(wrench["stamp_ns"]):
+        raise ValueError(f"{path}: no /wrench message is stamped for a step of the run; cannot build its time series")
+    ref = wrench["stamp_ns"]
     n_joints = 0
     js = by_topic.get("/joint_states", {})
     if "position" in js:
         n_joints = js["position"].reshape(len(js["log_ns"]), -1).shape[1]
-    run = parse_run_metadata(scan.metadata)
-    period = run.get("control_period_s")
     stamps, origin = None, 0
-    if wall_clock_stamps(run.get("nodes"), js.get("stamp_ns", ref), round(period * 1e9) if period else None):
+    if wall:
         none = np.zeros(0, dtype=np.int64)
-        stamps = {t: np.unique(by_topic.get(t, {}).get("stamp_ns", none)) for t in STEP_TOPICS if t in topics}
+        stamps = {t: by_topic.get(t, {}).get("stamp_ns", none) for t in STEP_TOPICS if t in topics}
         origin = int(run_steps(stamps, None)[0])
     out = {
         "t": ref / 1e9 if stamps is None else (ref - origin) / 1e9,  # avic_control.loop.seconds()
         "stamp_ns": ref,
-        "log_time_ns": wrench["log_ns"][keep],
-        "wrench": np.asarray(wrench["w"], dtype=float)[keep],
+        "log_time_ns": wrench["log_ns"],
+        "wrench": np.asarray(wrench["w"], dtype=float),
     }
     empty = {}
     out["raw_wrench"] = _align_stamped(ref, by_topic.pop("/ft_sensor/raw", empty), "w", 6)
@@ -133,7 +185,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     else:
         out["mode"] = np.full(len(ref), "", dtype=str)
     out["metadata"] = scan.metadata
-    out["run"] = run
+    out["run"], out["scenario"], out["stray"] = run, scenario, stray
     out["origin_ns"], out["stamps"] = origin, stamps
     out["counts"] = dict(scan.counts)
     out["truncated"] = scan.truncated
@@ -172,8 +224,14 @@ def _end_notes(run: dict, corrupt: CorruptChunk | None, truncated: bool, end_s: 
     return notes
 
 
+def _recorder_missing(run: dict) -> dict:
+    """avic_run_end steps_missing, the topics that missed steps (a recorder before stray stamps
+    were told apart counted one as a negative miss: none)."""
+    return {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v and v > 0}
+
+
 def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None,
-                     stamps: dict | None = None) -> dict:
+                     stamps: dict | None = None, stray: dict | None = None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
@@ -182,16 +240,21 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     steps_missing) missed no step on any topic.
 
     stamps: a wall-clock run's {topic: stamps} (series_from_mcap's `stamps`; None on sim time,
-    where step k is k x period): see wall_clock_status."""
+    where step k is k x period): see wall_clock_status. stray: series_from_mcap's `stray`
+    ({topic: stamps} of the messages left out as no step of the run, avic_sim.recording.steps),
+    reported as stray_messages ({topic: count}) and stray_note (one line; "" without any),
+    never as incomplete."""
+    stray = stray or {}
+    found = {"stray_messages": {k: len(v) for k, v in sorted(stray.items())}, "stray_note": stray_note(stray)}
     if stamps is not None:
-        return wall_clock_status(run, scenario, truncated, corrupt, stamps)
+        return {**wall_clock_status(run, scenario, truncated, corrupt, stamps), **found}
     period = scenario.period_ns
     end_ns = round(float(t[-1]) * 1e9)
     steps, expected = len(t), expected_end_s(run, scenario)
     expected_steps = None if expected is None else scenario.steps_in(expected)
     upto = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
     gap = max(upto - steps, 0)
-    recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
+    recorder = _recorder_missing(run)
     early = expected_steps is not None and upto < expected_steps
     notes = _end_notes(run, corrupt, truncated, end_ns / 1e9, expected,
                        f"({upto} of {expected_steps} steps)" if early else None)
@@ -201,7 +264,8 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
         notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
     return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
             "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
-            "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes}
+            "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
+            **found}
 
 
 def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None, stamps: dict) -> dict:
@@ -235,7 +299,7 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
     lacking = {k: v for k, v in missing.items() if v}
     recorder = {}
     if run.get("steps_of_run") == PUBLISHED:
-        recorder = {k: v for k, v in json.loads(run.get("steps_missing") or "{}").items() if v}
+        recorder = _recorder_missing(run)
     early = expected is not None and not after and end_s < (expected_steps - 1) * period / 1e9
     notes = _end_notes(run, corrupt, truncated, end_s, expected, f"({len(steps)} steps)" if early else None)
     if lacking:
@@ -264,8 +328,8 @@ def run_log_from_mcap(path):
     does not have."""
     s = series_from_mcap(path)
     run = s["run"]
-    scenario = scenario_from_metadata(run)
-    status = recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"], stamps=s["stamps"])
+    scenario = s["scenario"] or scenario_from_metadata(run)
+    status = recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"], stamps=s["stamps"], stray=s["stray"])
     if s["stamps"] is not None:
         n = int(np.searchsorted(s["t"], status["end_s"], side="right"))
         s.update({key: s[key][:n] for key in ROW_KEYS})
