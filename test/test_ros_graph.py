@@ -97,7 +97,9 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
     published while the graph ran, froze it for good (the controller stepped on it, then took
     the real step as old; plant_sim resent forever). Now it is logged and dropped. Stamped 20
     steps ahead here, the same case: this test sees /clock late when the host is loaded, and one
-    step ahead of a late clock can be the current step."""
+    step ahead of a late clock can be the current step. A second one stamped 1e9 s goes the same
+    way. The recorder keeps both, as they came, and names the one that is no step of the run;
+    the analysis leaves both out and names them: the run is complete, its metrics the batch's."""
     from geometry_msgs.msg import WrenchStamped
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import String
@@ -114,6 +116,7 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
         ns = to_ns(msg.clock)
         if not sent and ns >= 200_000_000:
             intruder.publish(wrench_stamped(ns + ahead_ns, [0.0] * 6))
+            intruder.publish(wrench_stamped(10**18, [0.0] * 6))
             sent.append(ns)
 
     ros_client.node.create_subscription(Clock, "/clock", on_clock, 1)  # the newest only
@@ -137,7 +140,14 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
         assert p.wait(60) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}"
     assert f"dropped /wrench stamped {(sent[0] + ahead_ns) / 1e9:.6f} s: ahead of this node's clock" \
         in procs[2].stderr(), procs[2].stderr()[-2000:]
-    assert_batch_metrics(mcap, "flat", "avic", "dls", duration)  # the real step was taken, the intruder's not
+    assert f"{mcap}: stray messages recorded as they came, counted as no step (stamped for no step of the run): " \
+        "/wrench 1 (stamped 1000000000.000000 s)" in procs[0].stderr(), procs[0].stderr()[-2000:]
+    assert_batch_metrics(mcap, "flat", "avic", "dls", duration)  # the real step was taken, the intruders' not
+
+    from avic_sim.recording.series import run_log_from_mcap
+    status = run_log_from_mcap(mcap).extra["recording"]
+    assert status["stray_messages"] == {"/wrench": 2} and status["stray_note"].endswith(
+        f"/wrench 2 (stamped {(sent[0] + ahead_ns) / 1e9:.6f}, 1000000000.000000 s)"), status
 
 
 def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
