@@ -17,6 +17,7 @@ import json
 
 import numpy as np
 import pytest
+from mcap_damage import with_strays
 
 from avic_control.scenario import load_scenario
 from avic_control.topics import CDR_STAMP, TOPICS
@@ -26,8 +27,9 @@ from avic_sim.recording.batch import write_run_mcap
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.reader import iter_raw_messages
 from avic_sim.recording.series import recording_status, run_log_from_mcap, series_from_mcap
-from avic_sim.recording.steps import (PUBLISHED, cycles_skipped, recorded_steps_missing, run_steps, steps_missing,
-                                      unreceived, wall_clock_stamps)
+from avic_sim.recording.steps import (PUBLISHED, RECORDED_STRAY, cycles_skipped, recorded_steps_missing, recorded_stray,
+                                      run_steps, sim_time_steps, steps_missing, stray_note, unreceived,
+                                      wall_clock_stamps)
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.simulator import metrics_context, run, run_metrics
 
@@ -208,6 +210,51 @@ def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp
                                                              "2 steps unanswered (deadline misses)")
 
 
+def _at(k):
+    """The stamp of the loop's step k (a kept one) and the log time after its messages."""
+    ns = int(STAMPS[KS == k][0])
+    return ns, ns + 300_000
+
+
+NEAR = _at(500)[0] + 3 * PERIOD     # 3 cycles after step 500: no step's stamp (the jitter)
+STRAYS = {  # (after step k, topic, stamp, like step k) each
+    "one /wrench stamped 1e9 s": ([(500, "/wrench", 10**18, 0)], {"/wrench": [10**18]}),
+    "far-future stamps": ([(500, "/wrench", EPOCH + 10**17, 0), (900, "/joint_command", EPOCH + 5 * 10**9, 0)],
+                          {"/wrench": [EPOCH + 10**17], "/joint_command": [EPOCH + 5 * 10**9]}),
+    "near-future stamps": ([(500, "/wrench", NEAR, 0), (500, "/commanded_pose", _at(504)[0], 0)],
+                           {"/wrench": [NEAR], "/commanded_pose": [_at(504)[0]]}),
+    "a stamp before the first step": ([(500, "/wrench", STAMPS[0] - 10**9, 0)], {"/wrench": [STAMPS[0] - 10**9]}),
+    "a duplicate": ([(600, "/wrench", _at(600)[0], 0)], {"/wrench": [_at(600)[0]]}),
+}
+
+
+@pytest.mark.parametrize("case", list(STRAYS))
+def test_stray_messages_leave_a_free_run_and_its_metrics_as_they_are(case, free_run, tmp_path, capsys):
+    """On the wall clock a step is the owner's (its /joint_states, or a stamp several answer topics
+    carry): a stamp one answer topic alone carries, before the first step, far ahead or a few
+    cycles ahead, is stray, and so is a step's second message with other values (one recorded
+    ahead of the owner's step is not the step's). Left out and named; the run, its steps, its
+    skipped cycles and its metrics are the clean recording's."""
+    assert cli.main(["analyze", str(free_run), "--json"]) == 0
+    clean = json.loads(capsys.readouterr().out)
+    clean_status = clean.pop("recording")
+    strays, stamps = STRAYS[case]
+    path = with_strays(free_run, tmp_path / "stray.mcap", [(_at(k)[1], t, ns, _at(like or KS[0])[0])
+                                                           for k, t, ns, like in strays])
+    assert cli.main(["analyze", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    status = printed.pop("recording")
+    assert json.dumps(printed, sort_keys=True) == json.dumps(clean, sort_keys=True)
+    for key in ("complete", "steps", "end_s", "origin_ns", "cycles_skipped", "steps_unanswered", "steps_after_end",
+                "steps_missing_by_topic"):
+        assert status[key] == clean_status[key], key
+    assert status["stray_messages"] == {t: len(s) for t, s in stamps.items()}
+    note = stray_note(stamps)
+    assert note.endswith(", ".join(f"{t} 1 (stamped {s[0] / 1e9:.6f} s)" for t, s in sorted(stamps.items())))
+    assert status["stray_note"] == note and err == f"avic analyze: {path}: {note}\n"
+
+
 def test_a_truncated_free_run_file_is_known_by_its_stamps(free_run, tmp_path):
     """No avic_run_end (the file was never closed), so no servo_bridge parameters: the stamps
     off the 1 ms grid tell the wall clock."""
@@ -252,13 +299,15 @@ def test_which_runs_are_stamped_on_the_wall_clock():
     assert not wall_clock_stamps({"avic_sim.simulator": {}}, off, PERIOD)
     assert wall_clock_stamps({}, off, PERIOD) and wall_clock_stamps(None, set(off), PERIOD)
     assert not wall_clock_stamps({}, on, PERIOD) and not wall_clock_stamps({}, off, None)
+    assert not wall_clock_stamps({}, on + [2_500_000], PERIOD)   # one stray stamp off the grid: still sim time
 
 
 def test_run_steps_cycles_skipped_and_unreceived():
-    stamps = {"/joint_states": STAMPS[STAMPS != STAMPS[5]], "/wrench": set(STAMPS[:-3].tolist())}
+    stamps = {"/joint_states": STAMPS[STAMPS != STAMPS[5]], "/wrench": set(STAMPS[:-3].tolist()),
+              "/joint_command": STAMPS[:10]}
     steps = run_steps(stamps, 1000 * PERIOD)
-    assert len(steps) == STEPS and steps[-1] == STAMPS[IN_RUN][-1]   # /joint_states' lost one: from /wrench
-    assert steps_missing(steps, stamps) == {"/joint_states": 1, "/wrench": 0}
+    assert len(steps) == STEPS and steps[-1] == STAMPS[IN_RUN][-1]   # /joint_states' lost one: from its answers
+    assert steps_missing(steps, stamps)["/joint_states"] == 1 and steps_missing(steps, stamps)["/wrench"] == 0
     assert len(run_steps(stamps, None)) == len(STAMPS) and cycles_skipped(steps, PERIOD) == SKIPPED
     assert cycles_skipped(np.zeros(0, dtype=np.int64), PERIOD) == 0 and len(run_steps({}, 0)) == 0
     assert unreceived(10, int(STAMPS[20]), STAMPS[:8]) == 2 and unreceived(10, int(STAMPS[20]), STAMPS) == 0
@@ -267,10 +316,12 @@ def test_run_steps_cycles_skipped_and_unreceived():
 def test_the_recorders_steps_missing():
     """On sim time: the run's steps minus the stamps received, as before. On the wall clock:
     the published steps each topic lacks; /joint_states also against servo_bridge's counter."""
-    grid = {"/joint_states": set(range(0, 998 * PERIOD, PERIOD)), "/wrench": set(range(0, 1001 * PERIOD, PERIOD))}
+    every = set(range(0, 1001 * PERIOD, PERIOD))
+    grid = {"/joint_states": set(range(0, 998 * PERIOD, PERIOD)), "/wrench": every, "/joint_command": every}
     assert recorded_steps_missing(grid, {"plant_sim": {}}, PERIOD, 1001, 1000 * PERIOD) == \
-        ({"/joint_states": 3, "/wrench": 0}, "")
-    assert recorded_steps_missing(grid, {}, PERIOD, None, None) == ({"/joint_states": None, "/wrench": None}, "")
+        ({"/joint_states": 3, "/wrench": 0, "/joint_command": 0}, "")
+    assert recorded_steps_missing(grid, {}, PERIOD, None, None) == \
+        ({"/joint_states": None, "/wrench": None, "/joint_command": None}, "")
 
     lost = STAMPS[KS != 702]   # step 702 lost on every topic: only servo_bridge's counter shows it
     wall = {"/joint_states": set(lost[:-5].tolist()), "/wrench": set(lost.tolist()),
@@ -289,3 +340,37 @@ def test_recording_status_takes_the_stamps_of_a_wall_clock_run(batch):
     run_md = {"nodes": NODES, "steps_missing": json.dumps({"/wrench": 360})}
     status = recording_status(None, run_md, sc, False, None, stamps=stamps)
     assert status["complete"] and (status["steps"], status["cycles_skipped"]) == (STEPS, SKIPPED)
+
+
+def test_the_recorder_counts_no_stray_stamp_and_names_them():
+    """A stamp that is no step of the run is no step received: never a negative miss on sim
+    time, never a step the other topics lack on the wall clock; recorded_stray names them."""
+    every = set(range(0, 1001 * PERIOD, PERIOD))
+    stray = [10**18, 500 * PERIOD + PERIOD // 2, 1003 * PERIOD, -PERIOD]
+    grid = {"/joint_states": every, "/wrench": every | set(stray), "/joint_command": every - {700 * PERIOD}}
+    assert recorded_steps_missing(grid, {"plant_sim": {}}, PERIOD, 1001, 1000 * PERIOD) == \
+        ({"/joint_states": 0, "/wrench": 0, "/joint_command": 1}, "")
+    assert {t: s.tolist() for t, s in recorded_stray(grid, {"plant_sim": {}}, PERIOD, 1001).items()} == \
+        {"/wrench": sorted(stray)}
+    assert {t: s.tolist() for t, s in recorded_stray(grid, {}, PERIOD, None).items()} == {"/wrench": sorted(stray)}
+    assert stray_note(recorded_stray(grid, {}, PERIOD, None), RECORDED_STRAY) == (
+        "stray messages recorded as they came, counted as no step (stamped for no step of the run): "
+        "/wrench 4 (stamped -0.001000, 0.500500, 1.003000, ... s)")
+
+    run = set(STAMPS[IN_RUN].tolist())
+    wall = {"/joint_states": run, "/wrench": run | {10**18, int(STAMPS[0]) - 10**9, int(STAMPS[400]) + 3 * PERIOD},
+            "/joint_command": run}
+    assert recorded_steps_missing(wall, NODES, PERIOD, 1001, 1000 * PERIOD) == \
+        ({"/joint_states": 0, "/wrench": 0, "/joint_command": 0}, PUBLISHED)
+    assert len(recorded_stray(wall, NODES, PERIOD, 1001)["/wrench"]) == 3
+
+
+def test_the_steps_of_a_sim_time_run_end_where_the_recording_shows_them():
+    """Up to the last step two topics carry, then the owner's unanswered steps one by one (the
+    chain went silent at 0.301 s), at most the run's end; a stamp beyond: none of them."""
+    js = list(range(0, 302 * PERIOD, PERIOD)) + [305 * PERIOD, 10**15]
+    wrench = list(range(0, 301 * PERIOD, PERIOD)) + [310 * PERIOD, 2 * 10**15]
+    steps = sim_time_steps({"/joint_states": js, "/wrench": wrench}, PERIOD, 1000 * PERIOD)
+    assert steps.tolist() == list(range(0, 302 * PERIOD, PERIOD))
+    assert sim_time_steps({"/joint_states": js, "/wrench": wrench}, PERIOD, 200 * PERIOD)[-1] == 200 * PERIOD
+    assert sim_time_steps({"/wrench": wrench}, PERIOD, None).tolist() == wrench   # one topic: its stamps
