@@ -5,17 +5,24 @@ process, as `ros2 lifecycle set` would.
 servo_bridge runs against a real drive_emulator process; the drives' states are read off the
 emulated CAN bus (each TPDO1's statusword, the bridge's heartbeat 0x77F, SYNC 0x080), not from
 the bridge. ft_sensor_driver talks to a UDP socket of this test standing in for the Net F/T.
+
+A transition the node's state lacks is refused with the reason, the node unharmed (TABLE: every
+labelled transition out of every primary state, on both nodes; finalized with the process alive
+on lifecycle_probe, whose cleanup can be made to fail).
 """
+import json
 import socket
 import struct
 import threading
 import time
+from pathlib import Path
 
 import can
 import pytest
 from avic_hw_bridge.drives.epos4 import decode_state
 from avic_hw_bridge.ft_sources.netft import CMD_START_REALTIME, CMD_STOP, decode_request, encode_record
 from avic_hw_bridge.nodes.drive_emulator import DEFAULT_GROUP
+from test_hw_graph import RUN_HW
 from test_hw_heartbeat import _bridge, _emulator, _free_udp_port
 
 MASTER_HEARTBEAT = 0x700 + 127
@@ -227,3 +234,176 @@ def test_ft_sensor_driver_opens_its_socket_at_configure_and_closes_it_at_cleanup
             if command == CMD_STOP:
                 break
         assert set(requests) <= {CMD_START_REALTIME, CMD_STOP}, requests
+
+
+TABLE = {
+    "unconfigured": {"configure": "inactive", "shutdown": "finalized"},
+    "inactive": {"cleanup": "unconfigured", "activate": "active", "shutdown": "finalized"},
+    "active": {"deactivate": "inactive", "shutdown": "finalized"},
+    "finalized": {},
+}
+"""Every primary state's transitions, in rcl's order, and the state each leads to."""
+LABELS = ("configure", "activate", "deactivate", "cleanup", "shutdown")
+UNDO = {"configure": "cleanup", "cleanup": "configure", "activate": "deactivate", "deactivate": "activate"}
+PATH = {"unconfigured": (), "inactive": ("configure",), "active": ("configure", "activate")}
+PROBE = str(Path(__file__).with_name("lifecycle_probe.py"))
+
+
+def refused(label: str, state: str) -> str:
+    return f"{label} refused: not a transition from {state} (valid: {', '.join(TABLE[state]) or 'none'})"
+
+
+def _lines(text: str, prefix: str) -> list[str]:
+    """The lines of `text` that start with `prefix` (Fast DDS may write its own to stdout)."""
+    return [line for line in text.splitlines() if line.startswith(prefix)]
+
+
+def _managed(ros_processes, name: str):
+    """`name` started unconfigured (autostart false), on what it needs (servo_bridge: the drive
+    emulator; ft_sensor_driver: the sim backend, no device)."""
+    if name == "servo_bridge":
+        port = _free_udp_port()
+        _emulator(ros_processes, port)
+        return _bridge(ros_processes, port, "autostart:=false", "command_timeout_s:=10.0", "stop_after_s:=-1.0")
+    return ros_processes.start_module("ft_sensor_driver", "avic_hw_bridge.nodes.ft_sensor_driver", "--ros-args",
+                                      "-p", "autostart:=false", "-p", "use_sim_time:=false", "-p", "stop_after_s:=-1.0")
+
+
+@pytest.mark.parametrize("state", ["unconfigured", "inactive", "active"])
+@pytest.mark.parametrize("name", ["servo_bridge", "ft_sensor_driver"])
+def test_every_transition_out_of_a_state_is_refused_with_the_reason_or_done(ros_processes, lifecycle, name,
+                                                                            state):
+    """From `state`: each label it lacks answers success=false with the node's reason, the state
+    and the process unchanged, one line in its log; each it has is done (and undone); shutdown
+    last: finalized, the process ends 0."""
+    node = _managed(ros_processes, name)
+    assert lifecycle.get(name, 30.0) == "unconfigured"
+    for label in PATH[state]:
+        assert lifecycle.set(name, label) == (True, "")
+    assert lifecycle.get(name) == state
+    lacks = [label for label in LABELS if label not in TABLE[state]]
+    for label in lacks:
+        assert lifecycle.set(name, label) == (False, refused(label, state))
+        assert lifecycle.get(name) == state and node.running(), node.stderr()[-3000:]
+    for label, goal in TABLE[state].items():
+        if label != "shutdown":
+            assert lifecycle.set(name, label) == (True, "")
+            assert lifecycle.get(name) == goal
+            assert lifecycle.set(name, UNDO[label]) == (True, "")
+            assert lifecycle.get(name) == state
+    assert lifecycle.set(name, "shutdown") == (True, "")
+    assert node.wait(30) == 0, node.stderr()[-3000:]
+    log = node.stderr()
+    assert [line.split("]: ")[-1] for line in log.splitlines() if "refused" in line] == \
+        [refused(label, state) for label in lacks], log[-3000:]
+    assert "Traceback" not in log and "not registered" not in log, log[-3000:]
+
+
+def test_a_finalized_node_refuses_every_transition_and_stays(ros_processes, lifecycle):
+    """A deactivate that raises, then a cleanup (error processing) that raises: finalized with
+    the process alive; every label then answers success=false, `valid: none`."""
+    probe = ros_processes.start_script("lifecycle_probe", PROBE, "--ros-args", "-p", "autostart:=false",
+                                       "-p", "fail:=[deactivate, cleanup]", "-p", "stop_after_s:=-1.0")
+    assert lifecycle.get("lifecycle_probe", 30.0) == "unconfigured"
+    assert lifecycle.set("lifecycle_probe", "configure") == (True, "")
+    assert lifecycle.set("lifecycle_probe", "activate") == (True, "")
+    ok, why = lifecycle.set("lifecycle_probe", "deactivate")   # the first or the second of the node's reasons
+    assert not ok and why in ("deactivate failed: RuntimeError: deactivate fails as asked",
+                              "error processing (cleanup) failed: RuntimeError: cleanup fails as asked"), why
+    assert lifecycle.get("lifecycle_probe") == "finalized"
+    for label in LABELS:
+        assert lifecycle.set("lifecycle_probe", label) == (False, refused(label, "finalized"))
+        assert lifecycle.get("lifecycle_probe") == "finalized" and probe.running(), probe.stderr()[-3000:]
+    log = probe.stderr()
+    assert "Traceback" not in log and "not registered" not in log, log[-3000:]
+
+
+def test_avic_lifecycle_prints_the_nodes_line_once(ros_processes, lifecycle):
+    """avic_lifecycle: a failed transition in the node's own line, `configure failed: ...` once
+    (the line is the node's: `... refused: ...` for a refusal), exit 1."""
+    ros_processes.start_script("lifecycle_probe", PROBE, "--ros-args", "-p", "autostart:=false",
+                               "-p", "fail:=[configure]", "-p", "stop_after_s:=-1.0")
+    assert lifecycle.get("lifecycle_probe", 30.0) == "unconfigured"
+    step = ros_processes.start_module("configure", "avic_control.ros.lifecycle", "set", "lifecycle_probe",
+                                      "configure")
+    assert step.wait(90) == 1, step.stderr()
+    assert "avic_lifecycle: lifecycle_probe: configure failed: RuntimeError: configure fails as asked" \
+        in step.stderr().splitlines(), step.stderr()
+
+
+def test_the_nodes_own_triggers_are_refused_too(ros_client, ros_domain):
+    """trigger_*() of a transition the state lacks (what autostart calls): FAILURE, the reason in
+    `failure`, the state unchanged; from finalized every one of them (rclpy's trigger_shutdown
+    raises there)."""
+    import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.signals import SignalHandlerOptions
+
+    from lifecycle_probe import LifecycleProbe
+
+    ok, no = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+    rclpy.init(args=["lifecycle_probe", "--ros-args", "-p", "autostart:=false"], domain_id=ros_domain,
+               signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = LifecycleProbe()
+        state = lambda: node._state_machine.current_state[1]  # noqa: E731
+        try:
+            assert node.trigger_activate() == no and state() == "unconfigured"
+            assert node.failure == refused("activate", "unconfigured")
+            assert node.trigger_configure() == ok and state() == "inactive"
+            assert node.trigger_configure() == no and node.failure == refused("configure", "inactive")
+            assert node.trigger_activate() == ok and node.trigger_cleanup() == no and state() == "active"
+            assert node.failure == refused("cleanup", "active")
+            assert node.trigger_shutdown() == ok and state() == "finalized"
+            for label in LABELS:
+                assert getattr(node, f"trigger_{label}")() == no and state() == "finalized"
+                assert node.failure == refused(label, "finalized")
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_rclpy_still_raises_on_a_transition_the_state_lacks(ros_client):
+    """Why AvicLifecycleNode asks `lifecycle.refusal` first (the work-around there): rclpy's own
+    lifecycle node raises RCLError instead of refusing. When this fails, rclpy refuses by itself
+    and the work-around can go."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    from rclpy.lifecycle import LifecycleNode
+
+    node = LifecycleNode("plain_lifecycle", context=ros_client.context)
+    try:
+        with pytest.raises(rclpy_implementation.RCLError, match="Transition is not registered"):
+            node.trigger_activate()
+    finally:
+        node.destroy_node()
+
+
+def test_a_running_hardware_graph_survives_a_transition_its_bridge_lacks(ros_processes, tmp_path):
+    """run_hw.sh --emulate (lockstep): `avic_lifecycle set servo_bridge deactivate activate
+    activate`, the last while active (right after the first two, which hold the lockstep graph
+    for a while: the run cannot end before it): the client stops there, exit 1, the node's reason
+    in one line at once (not after its --timeout); the node logs it once, and the run ends
+    complete, the drives in RUNNING."""
+    out = tmp_path / "run"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "2.0", "--json",
+                                            "--out", str(out)])
+    log = out / "servo_bridge.log"
+    deadline = time.monotonic() + 120
+    while not (log.exists() and "running (lockstep)" in log.read_text()):
+        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
+        time.sleep(0.1)
+    step = ros_processes.start_module("lifecycle", "avic_control.ros.lifecycle", "set", "servo_bridge",
+                                      "deactivate", "activate", "activate", "--timeout", "300")
+    assert step.wait(90) == 1, step.stderr()
+    assert _lines(step.stdout(), "servo_bridge: ") == ["servo_bridge: deactivate: now inactive",
+                                                       "servo_bridge: activate: now active"], step.stdout()
+    assert "avic_lifecycle: servo_bridge: activate refused: not a transition from active " \
+           "(valid: deactivate, shutdown)" in step.stderr().splitlines(), step.stderr()
+    assert script.wait(180) == 0, script.stderr()[-3000:]
+    assert json.loads(script.stdout())["recording"]["complete"]
+    text = log.read_text()
+    assert [line.split("]: ")[-1] for line in text.splitlines() if "refused" in line] == \
+        [refused("activate", "active")], text[-3000:]
+    assert text.count("drives enabled") == 2 and "callback raised" not in text, text[-3000:]
+    assert "'state': 'RUNNING'" in text.split("done: ")[-1], text[-3000:]

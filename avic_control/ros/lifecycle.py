@@ -9,9 +9,13 @@ transitions as plain methods that raise on failure:
   activate()    inactive -> active
   deactivate()  active -> inactive
   cleanup()     inactive -> unconfigured: close the device. Safe in any state (on_error).
-Shutdown from any state deactivates and cleans up as needed, then the node ends (`finished`,
-exit code 0). Any other failing transition goes to ErrorProcessing: cleanup() (the device
-stopped and closed), then unconfigured; finalized only if that fails too.
+Shutdown from unconfigured, inactive or active deactivates and cleans up as needed, then the
+node ends (`finished`, exit code 0). Any other failing transition goes to ErrorProcessing:
+cleanup() (the device stopped and closed), then unconfigured; finalized only if that fails too.
+A transition the current state does not have (activate while active, anything once finalized)
+is refused, as rclcpp does: ChangeState answers success=false, trigger_*() returns FAILURE, the
+node logs and reports on /diagnostics one line `activate refused: not a transition from active
+(valid: deactivate, shutdown)` and stays where it is (`refusal`, a work-around of rclpy's).
 
 `autostart` (default true): the node configures and activates itself when built, so a plain
 `ros2 run` runs it as before and a failed configure ends the process with the reason. The
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -45,10 +50,55 @@ AUTOSTART = ParamSpec("autostart", bool, True, "configure and activate at start;
 TRANSITIONS = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
                "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
                "shutdown": None}
-"""The transitions `avic_lifecycle set` takes by label (shutdown: the one of the current state)."""
+"""The transitions `avic_lifecycle set` takes, and their ids (each is sent by its label: the
+node takes the one of its state, for shutdown one per state, SHUTDOWN)."""
 SHUTDOWN = {"unconfigured": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,
             "inactive": Transition.TRANSITION_INACTIVE_SHUTDOWN,
             "active": Transition.TRANSITION_ACTIVE_SHUTDOWN}
+"""The id of the shutdown transition out of each primary state."""
+REASON_S = 5.0
+"""How long LifecycleClient waits for a node's reason on /diagnostics after success=false."""
+
+
+# --- work-around: rclpy 7.1.6 (Jazzy) does not refuse a transition the current state lacks ------
+# rclpy's LifecycleNodeMixin.__change_state, behind the ChangeState service and every trigger_*,
+# hands the transition to rcl unchecked: one not registered in the current state raises RCLError
+# ("Transition is not registered") out of the service callback, run() ends the node with it ("a
+# callback raised") and the client never gets an answer; trigger_shutdown() from finalized
+# raises too. rclcpp answers success=false and stays. So AvicLifecycleNode asks `refusal` first,
+# in its trigger_*() and, through `answer_refusals_first`, in its ChangeState service. Still
+# needed while test_hw_lifecycle.py::test_rclpy_still_raises_on_a_transition_the_state_lacks passes.
+def refusal(state: str, available, transition: int | str) -> str | None:
+    """None if `transition` (an id, or a label as ChangeState may carry one) leaves `state` by
+    one of `available` (rcl's available_transitions rows: id, label, ...); else why not."""
+    rows = [(row[0], row[1]) for row in available]
+    if any(transition == (label if isinstance(transition, str) else tid) for tid, label in rows):
+        return None
+    valid = ", ".join(dict.fromkeys(label for _, label in rows)) or "none"
+    return f"not a transition from {state} (valid: {valid})"
+
+
+def transition_name(transition: int | str) -> str:
+    """A transition as a line names it: its label, the primary ones' ids by theirs."""
+    if isinstance(transition, str):
+        return transition
+    names = {tid: label for label, tid in TRANSITIONS.items() if tid is not None}
+    names.update({tid: f"shutdown (from {state})" for state, tid in SHUTDOWN.items()})
+    return names.get(transition, f"transition {transition}")
+
+
+def answer_refusals_first(service, refused) -> None:
+    """Make rclpy's ChangeState server (`service`) answer success=false, without calling its own
+    handler, to a request for which refused(label or id) is true."""
+    answer = service.callback
+
+    def change_state(request: ChangeState.Request, response: ChangeState.Response):
+        if refused(request.transition.label or request.transition.id):
+            response.success = False
+            return response
+        return answer(request, response)
+
+    service.callback = change_state
 
 
 class AvicLifecycleNode(AvicNode, LifecycleNode):
@@ -62,7 +112,8 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.failure: str | None = None   # why the last transition failed
+        self.failure: str | None = None   # why the last transition failed or was refused
+        answer_refusals_first(self._service_change_state, self._refused)
 
     def autostart(self) -> None:
         """Configure and activate now if `autostart`; NodeError with the reason if either fails."""
@@ -86,6 +137,38 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
     def release(self) -> None:
         """cleanup(): the device stopped and closed at the end of the process, in any state."""
         self.cleanup()
+
+    # --- rclpy.lifecycle's triggers, each refused if the current state lacks it (`refusal`) ---
+    def trigger_configure(self):
+        return self._trigger("configure", super().trigger_configure)
+
+    def trigger_activate(self):
+        return self._trigger("activate", super().trigger_activate)
+
+    def trigger_deactivate(self):
+        return self._trigger("deactivate", super().trigger_deactivate)
+
+    def trigger_cleanup(self):
+        return self._trigger("cleanup", super().trigger_cleanup)
+
+    def trigger_shutdown(self):
+        return self._trigger("shutdown", super().trigger_shutdown)
+
+    def _trigger(self, transition: str, trigger) -> TransitionCallbackReturn:
+        return FAILURE if self._refused(transition) else trigger()
+
+    def _refused(self, transition: int | str) -> bool:
+        """True if the current state lacks `transition` (an id or a label): refused, the reason
+        logged, reported on /diagnostics and kept in `failure`; the state unchanged."""
+        state = self._state_machine.current_state[1]
+        why = refusal(state, self._state_machine.available_transitions, transition)
+        if why is None:
+            return False
+        name = transition_name(transition)
+        self.failure = f"{name} refused: {why}"
+        self.get_logger().warn(self.failure)
+        self.report("warn", self.failure, {"transition": name, "refused": why, "state": state})
+        return True
 
     # --- rclpy.lifecycle's callbacks ------------------------------------------------------
     def on_configure(self, state):
@@ -131,7 +214,7 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
 
 class LifecycleClient:
     """Steps managed nodes through their lifecycle services from `node` (what `ros2 lifecycle`
-    does); the reason of a failed transition comes from the node's /diagnostics."""
+    does); the reason of a failed or refused transition comes from the node's /diagnostics."""
 
     def __init__(self, node: Node, executor=None):
         self.node = node
@@ -143,9 +226,20 @@ class LifecycleClient:
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, PUBLISH_DEPTH)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.level == DiagnosticStatus.ERROR:
+        for status in msg.status:   # AvicLifecycleNode's reports of a transition carry its name
+            if status.level != DiagnosticStatus.OK and any(kv.key == "transition" for kv in status.values):
                 self._errors[status.hardware_id] = status.message
+
+    def _spin_until(self, done, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        return done()
+
+    def _reports_seen(self, target: str) -> bool:
+        """True once the target's /diagnostics publisher is discovered (the reason's way here)."""
+        return any(f"{info.node_namespace.rstrip('/')}/{info.node_name}".lstrip("/") == target
+                   for info in self.node.get_publishers_info_by_topic("/diagnostics"))
 
     def _call(self, target: str, srv_type, service: str, request, timeout_s: float):
         key = (target, service)
@@ -165,22 +259,20 @@ class LifecycleClient:
         return self._call(target, GetState, "get_state", GetState.Request(), timeout_s).current_state.label
 
     def set(self, target: str, transition: str, timeout_s: float = 60.0) -> tuple[bool, str]:
-        """Trigger `transition` (a TRANSITIONS label); (success, the node's reason if it failed)."""
+        """Trigger `transition` (a TRANSITIONS label); (True, "") if done, else (False, the node's
+        line on why: `activate refused: not a transition from active (...)`, `configure failed: ...`)."""
         if transition not in TRANSITIONS:
             raise ValueError(f"unknown transition {transition!r} (one of {', '.join(TRANSITIONS)})")
-        tid = TRANSITIONS[transition]
-        if tid is None:
-            state = self.get(target, timeout_s)
-            if state not in SHUTDOWN:
-                return False, f"no shutdown from {state}"
-            tid = SHUTDOWN[state]
+        self._spin_until(lambda: self._reports_seen(target), REASON_S)
         self._errors.pop(target, None)
-        request = ChangeState.Request(transition=Transition(id=tid))
-        ok = self._call(target, ChangeState, "change_state", request, timeout_s).success
-        if ok:
+        request = ChangeState.Request(transition=Transition(label=transition))
+        if self._call(target, ChangeState, "change_state", request, timeout_s).success:
             return True, ""
-        self.executor.spin_once(timeout_sec=0.2)   # the node's report of why, published before its answer
-        return False, self._errors.get(target, f"not possible from {self.get(target, timeout_s)}")
+        # the node's report of why, published before its answer, may come after it
+        if self._spin_until(lambda: target in self._errors, REASON_S):
+            return False, self._errors[target]
+        return False, (f"{transition} not done (now {self.get(target, timeout_s)}); "
+                       f"no reason on /diagnostics within {REASON_S:g} s")
 
 
 def main(argv=None) -> int:
@@ -207,7 +299,7 @@ def main(argv=None) -> int:
         for transition in args.transitions:
             ok, why = client.set(target, transition, args.timeout)
             if not ok:
-                sys.stderr.write(f"avic_lifecycle: {target}: {transition} failed: {why}\n")
+                sys.stderr.write(f"avic_lifecycle: {target}: {why}\n")
                 return 1
             print(f"{target}: {transition}: now {client.get(target, args.timeout)}")
         return 0
