@@ -331,6 +331,20 @@ def test_avic_lifecycle_prints_the_nodes_line_once(ros_processes, lifecycle):
         in step.stderr().splitlines(), step.stderr()
 
 
+def test_avic_lifecycle_ends_at_once_after_a_shutdown(ros_processes, lifecycle):
+    """`avic_lifecycle set NODE ... shutdown`: the node ends after its shutdown, so the client
+    says `now finalized` without asking it (get_state would wait its --timeout), exit 0."""
+    probe = ros_processes.start_script("lifecycle_probe", PROBE, "--ros-args", "-p", "autostart:=false",
+                                       "-p", "stop_after_s:=-1.0")
+    assert lifecycle.get("lifecycle_probe", 30.0) == "unconfigured"
+    step = ros_processes.start_module("shutdown", "avic_control.ros.lifecycle", "set", "lifecycle_probe",
+                                      "configure", "shutdown", "--timeout", "300")
+    assert step.wait(90) == 0, step.stderr()
+    assert _lines(step.stdout(), "lifecycle_probe: ") == ["lifecycle_probe: configure: now inactive",
+                                                          "lifecycle_probe: shutdown: now finalized"]
+    assert probe.wait(30) == 0, probe.stderr()[-3000:]
+
+
 def test_the_nodes_own_triggers_are_refused_too(ros_client, ros_domain):
     """trigger_*() of a transition the state lacks (what autostart calls): FAILURE, the reason in
     `failure`, the state unchanged; from finalized every one of them (rclpy's trigger_shutdown

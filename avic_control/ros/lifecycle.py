@@ -301,7 +301,8 @@ def main(argv=None) -> int:
             if not ok:
                 sys.stderr.write(f"avic_lifecycle: {target}: {why}\n")
                 return 1
-            print(f"{target}: {transition}: now {client.get(target, args.timeout)}")
+            state = "finalized" if transition == "shutdown" else client.get(target, args.timeout)  # it has ended
+            print(f"{target}: {transition}: now {state}")
         return 0
     except TimeoutError as exc:
         sys.stderr.write(f"avic_lifecycle: {exc}\n")
