@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
-import yaml
 
+from avic_control import yaml_loader
 from avic_control.plant.environment import FEATURE_KEYS, PROFILES, Environment, StiffnessSchedule, Surface
 from avic_control.robot_model import PlanarArm
 
@@ -80,17 +80,17 @@ def list_scenarios() -> list[tuple[str, str]]:
 
 
 def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
-    """`["avic.gamma=[0.1,0.1]", ...]` (the CLI's --set) -> {dotted key: yaml.safe_load(value)}."""
+    """`["avic.gamma=[0.1,1e-2]", ...]` (the CLI's --set, the nodes' `set`) -> {dotted key: value},
+    each value read by yaml_loader (YAML 1.2 scalars: 1e-2 a number, 4:20 a string)."""
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
             raise ScenarioError(f"--set {pair!r}: expected KEY=VALUE")
         try:
-            out[key.strip()] = yaml.safe_load(value)
-        except yaml.YAMLError as exc:
-            raise ScenarioError(f"--set {pair!r}: the value is not YAML: "
-                                f"{getattr(exc, 'problem', None) or exc}") from None
+            out[key.strip()] = yaml_loader.load(value, f"--set {pair!r}")
+        except yaml_loader.YamlError as exc:
+            raise ScenarioError(f"--set {pair!r}: the value is not YAML: {exc.problem}") from None
     return out
 
 
@@ -237,12 +237,12 @@ def _scenario_path(name_or_path) -> Path:
 
 
 def _read_yaml(path: Path) -> dict:
-    """The file's mapping; parsed by libyaml where PyYAML has it (~10x faster: a sweep loads
-    one scenario per point), by the pure-Python parser otherwise (the same safe subset)."""
+    """The file's mapping (yaml_loader: a key twice is refused, naming it and its lines)."""
     try:
-        data = yaml.load(path.read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
-    except yaml.YAMLError as exc:
-        raise ScenarioError(f"{path}: invalid YAML: {exc}") from exc
+        data = yaml_loader.read(path)
+    except yaml_loader.YamlError as exc:
+        raise ScenarioError(f"{path}{'' if exc.line is None else f', line {exc.line}'}: "
+                            f"invalid YAML: {exc.problem}") from None
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: expected a mapping at the top level")
     return data

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from avic_control import yaml_loader
 from avic_control.ros.env import ros_environment
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides, rate_override
 from avic_control.stability import analyse
@@ -200,7 +201,7 @@ def cmd_tune_pid(args) -> int:
     from avic_sim.pid_tuning import tune_pid, tuning_summary, write_gains
 
     robot_path = Path(args.robot) if args.robot else config_dir() / "robot.yaml"
-    robot_cfg = yaml.safe_load(robot_path.read_text())
+    robot_cfg = yaml_loader.read(robot_path)
     gains = tune_pid(robot_cfg)
     out = Path(args.out) if args.out else robot_path
     write_gains(out, gains, tuning_summary(robot_cfg, gains))

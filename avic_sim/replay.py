@@ -41,11 +41,11 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
-import yaml
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 
+from avic_control import yaml_loader
 from avic_control.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
 from avic_sim.recording.reader import checked_records, is_complete, iter_raw_messages, stream_errors
 from avic_sim.recording.schemas import message_definition
@@ -133,8 +133,8 @@ def parse_qos(metadata_yaml: str | None) -> Qos:
         return Qos()
 
     try:
-        profiles = yaml.safe_load(metadata_yaml)
-    except yaml.YAMLError:
+        profiles = yaml_loader.load(metadata_yaml, "offered_qos_profiles")
+    except yaml_loader.YamlError:
         return Qos()
     first = profiles[0] if isinstance(profiles, list) and profiles and isinstance(profiles[0], dict) else {}
     # rosbag2 writes words (Jazzy) or the enum numbers (older): reliability 1 reliable, 2 best

@@ -91,3 +91,25 @@ def test_kinematics_of_table_1_row_1(capsys):
 ])
 def test_usage_errors_exit_2_with_one_line(capsys, argv, message):
     assert message in usage_error(capsys, argv)
+
+
+def test_set_numbers_are_read_as_typed_and_no_base_60(capsys):
+    """YAML 1.1 read `2.6e2` as a string and `4:20` as 260 (base 60)."""
+    assert cli.main(["stability", "flat", "--set", "avic.B=2.6e2", "--set", "avic.M=[.5, 1]", "--json"]) == 0
+    rep = strict_loads(capsys.readouterr().out)
+    assert (rep["B"], rep["M"]) == ([260.0, 260.0], [0.5, 1.0])
+    err = usage_error(capsys, ["stability", "flat", "--set", "force.desired_N=4:20"])
+    assert err.startswith("avic stability: error: ") and err.endswith(
+        "flat.yaml: force.desired_N: expected a number, got '4:20'\n"), err
+
+
+def test_a_scenario_file_with_a_key_twice_is_refused_naming_it(capsys, tmp_path):
+    from avic_control.scenario import config_dir
+
+    lines = (config_dir() / "scenarios" / "flat.yaml").read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("  gamma:"))
+    path = tmp_path / "twice.yaml"
+    path.write_text("\n".join(lines[:at] + ["  gamma: [0.3, 0.3]"] + lines[at:]) + "\n")
+    err = usage_error(capsys, ["sim", str(path), "--duration", "0.1"])
+    assert err == f"avic sim: error: {path}, line {at + 2}: invalid YAML: duplicate key avic.gamma " \
+                  f"(first at line {at + 1})\n", err

@@ -220,6 +220,39 @@ def test_parse_overrides_needs_key_equals_value():
         parse_overrides(["avic.B=[1,"])
 
 
+def test_set_values_are_numbers_as_typed_and_no_base_60():
+    """The CLI's --set and the nodes' `set` (parse_overrides): YAML 1.1 read 1e-2 as a string and
+    4:20 as 260 (base 60)."""
+    parsed = parse_overrides(["avic.gamma=[1e-2, .5e-1]", "force.desired_N=2e1", "surface.origin_m=[-3, 0.5]",
+                              "force.contact_threshold_N=4:20", "description=inf"])
+    assert parsed == {"avic.gamma": [0.01, 0.05], "force.desired_N": 20.0, "surface.origin_m": [-3, 0.5],
+                      "force.contact_threshold_N": "4:20", "description": float("inf")}
+    sc = load_scenario("flat", {k: parsed[k] for k in ("avic.gamma", "force.desired_N")})
+    np.testing.assert_array_equal(sc.avic["gamma"], [0.01, 0.05])
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("flat", parse_overrides(["force.contact_threshold_N=4:20"]))
+    assert str(err.value).endswith("flat.yaml: force.contact_threshold_N: expected a number, got '4:20'")
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("flat", parse_overrides(["force.desired_N=inf"]))
+    assert str(err.value).endswith("flat.yaml: force.desired_N: must be finite, got inf")
+    with pytest.raises(ScenarioError) as err:
+        parse_overrides(["avic.gamma={x: 1, x: 2}"])
+    assert str(err.value) == "--set 'avic.gamma={x: 1, x: 2}': the value is not YAML: duplicate key x (first at line 1)"
+
+
+def test_a_scenario_file_reads_1e_2_as_a_number_and_refuses_a_duplicate_key(tmp_path):
+    text = (config_dir() / "scenarios" / "flat.yaml").read_text()
+    path = tmp_path / "user.yaml"
+    path.write_text(text.replace("delta_x_e_m: 0.002 ", "delta_x_e_m: 2e-3 "))
+    assert load_scenario(path).avic["delta_x_e_m"] == 0.002 and "2e-3" in path.read_text()
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("  gamma:"))
+    path.write_text("\n".join(lines[:at + 1] + ["  gamma: [0.2, 0.2]"] + lines[at + 1:]) + "\n")
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert str(err.value) == f"{path}, line {at + 2}: invalid YAML: duplicate key avic.gamma (first at line {at + 1})"
+
+
 def test_a_4r_user_scenario_loads(tmp_path):
     defaults = load_scenario("flat").robot
 
