@@ -161,10 +161,11 @@ def cmd_stability(args) -> int:
 
 def _stability_map(args) -> int:
     from avic_sim.stability_map import stability_map
-    from avic_sim.sweep import SweepError, parse_axis
+    from avic_sim.sweep import SweepError, parse_values
 
     try:
-        gammas, bs = parse_axis(f"gamma={args.map_gamma}").values, parse_axis(f"B={args.map_b}").values
+        gammas = parse_values(args.map_gamma, f"--map-gamma {args.map_gamma!r}")
+        bs = parse_values(args.map_b, f"--map-b {args.map_b!r}")
         out = Path(args.out or f"runs/stability-map-{Path(args.scenario).stem}")
         result = stability_map(args.scenario, gammas, bs, out, _overrides(args), workers=args.workers,
                                progress=False if args.json else None)
@@ -548,7 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--map-b", default="100,180,260,340,420", metavar="START:STOP:N|V1,V2,...", help="--map: B values")
     st.add_argument("--out", metavar="DIR", help="--map: where the table and the figure go "
                     "(default runs/stability-map-SCENARIO)")
-    st.add_argument("--workers", type=int, metavar="N", help="--map: local cluster size (default: one per core)")
+    st.add_argument("--workers", type=int, metavar="N", help="--map: local cluster size, >= 1 (omitted or 0: one "
+                    "per core)")
     st.set_defaults(func=cmd_stability)
 
     t = sub.add_parser("tune-pid", help="tune the joint PID gains by SQP (SLSQP) and write them")
@@ -580,9 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--ik", choices=("dls", "dls-sa"), default="dls")
     w.add_argument("--set", action="append", metavar="KEY=VALUE", help="a scenario override for every point")
     w.add_argument("--out", required=True, metavar="DIR", help="where the table and the figures go")
-    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler (default: a local "
-                   "cluster on 127.0.0.1)")
-    w.add_argument("--workers", type=int, metavar="N", help="local cluster size (default: one per core)")
+    w.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler (refused if it does not "
+                   "answer as one; default: a local cluster on 127.0.0.1)")
+    w.add_argument("--workers", type=int, metavar="N", help="local cluster size, >= 1 (omitted or 0: one per core; "
+                   "not with --scheduler)")
     w.add_argument("--only-stable", action="store_true", help="refuse a grid with a gamma the loop check finds "
                    "unstable (default: run them too, marked)")
     w.add_argument("--json", action="store_true", help="a summary on stdout, no progress bar")

@@ -16,26 +16,37 @@ a pool of worker processes is what they need; distributed gives that on this mac
 set-up (an embedded LocalCluster, one single-threaded worker per core, everything on
 127.0.0.1, its dashboard on a free port), and the same code on a cluster (`--scheduler tcp://HOST:PORT`), with futures
 completed in any order for the progress bar.
+
+Bad input (a grid, --workers, --scheduler, --out) is refused before any run (SweepError). A
+--scheduler must answer Dask's identity request as a scheduler within SCHEDULER_TIMEOUT_S:
+distributed bounds the TCP connect but not the handshake after it, so a port that accepts and
+stays silent would hang a Client forever.
 """
 from __future__ import annotations
 
+import asyncio
 import itertools
 import json
 import math
 import os
+import socket
+import tempfile
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
-import yaml
 from dask.distributed import Client, LocalCluster, as_completed
+from distributed.comm import connect
+from distributed.core import send_recv
 from tqdm import tqdm
 
+from avic_control import yaml_loader
 from avic_control.scenario import ScenarioError, load_scenario
 from avic_control.stability import UnstableGammaError, check_gamma
 from avic_sim.simulator import run, run_metrics
@@ -45,8 +56,14 @@ ALIASES = {"gamma": "avic.gamma", "B": "avic.B", "M": "avic.M", "transition_s": 
 TABLE, CSV, META_KEY = "sweep.parquet", "sweep.csv", b"avic_sweep"
 
 
+SCHEDULER_TIMEOUT_S = 10.0
+"""The longest a --scheduler gets to connect and answer Dask's identity request (a scheduler on
+a loaded machine answers in milliseconds)."""
+
+
 class SweepError(ValueError):
-    """A grid, a resume or a scheduler that cannot be used: a usage error (exit code 2)."""
+    """A grid, a resume, an output directory or a scheduler that cannot be used: a usage error
+    (exit code 2), raised before any run."""
 
 
 @dataclass(frozen=True)
@@ -56,32 +73,110 @@ class Axis:
 
 
 def parse_axis(text: str) -> Axis:
-    """`KEY=START:STOP:N` (N values, both ends included) or `KEY=V1,V2,...` (YAML values)."""
+    """`KEY=START:STOP:N` or `KEY=V1,V2,...` (parse_values), KEY a dotted scenario key or an ALIASES name."""
     name, sep, spec = text.partition("=")
     name = name.strip()
     if not sep or not name or not spec.strip():
         raise SweepError(f"--grid {text!r}: expected KEY=START:STOP:N or KEY=V1,V2,...")
-    key = ALIASES.get(name, name)
-    if spec.count(":") == 2:
+    return Axis(ALIASES.get(name, name), parse_values(spec, f"--grid {text!r}"))
+
+
+def parse_values(spec: str, what: str) -> tuple:
+    """`START:STOP:N` (N values, both ends included) or `V1,V2,...`, each value read by
+    yaml_loader (YAML 1.2 scalars: 1e-2 a number); any other use of `:` is refused. `what`
+    (e.g. `--grid 'gamma=...'`) starts each SweepError's message."""
+    def value(item: str):
         try:
-            start, stop, count = (yaml.safe_load(v) for v in spec.split(":"))
-        except yaml.YAMLError:
-            raise SweepError(f"--grid {text!r}: START:STOP:N must be numbers") from None
+            return yaml_loader.load(item, what)
+        except yaml_loader.YamlError as exc:
+            raise SweepError(f"{what}: {item.strip()!r} is not a value: {exc.problem}") from None
+
+    if not spec.strip():
+        raise SweepError(f"{what}: expected START:STOP:N or V1,V2,...")
+    if spec.count(":") == 2:
+        start, stop, count = (value(v) for v in spec.split(":"))
         if not (all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (start, stop))
                 and isinstance(count, int) and not isinstance(count, bool) and count >= 1
                 and math.isfinite(start) and math.isfinite(stop)):
-            raise SweepError(f"--grid {text!r}: START and STOP finite numbers, N an integer >= 1")
+            raise SweepError(f"{what}: START and STOP finite numbers, N an integer >= 1")
         values = tuple(round(float(v), 12) for v in np.linspace(start, stop, count))   # 0.18, not 0.18000000000000002
+    elif ":" in spec:
+        raise SweepError(f"{what}: {spec.strip()!r} is no range (START:STOP:N) and no list of values (V1,V2,...)")
     else:
-        try:
-            values = tuple(yaml.safe_load(v) for v in spec.split(","))
-        except yaml.YAMLError:
-            raise SweepError(f"--grid {text!r}: a value is not YAML") from None
+        values = tuple(value(v) for v in spec.split(","))
     if any(isinstance(v, float) for v in values):   # one column type: 1,2.5 -> 1.0, 2.5
         values = tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in values)
     if len(set(map(repr, values))) != len(values):
-        raise SweepError(f"--grid {text!r}: a value repeats")
-    return Axis(key, values)
+        raise SweepError(f"{what}: a value repeats")
+    return values
+
+
+def check_workers(workers: int | None, scheduler: str | None) -> int:
+    """The local cluster's size: `workers` >= 1, or one per core for None or 0; SweepError for
+    a negative count, or a count beside a --scheduler (whose workers are its own)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise SweepError(f"--workers {workers}: expected the number of local workers, >= 1 (0: one per core)")
+    if workers and scheduler:
+        raise SweepError(f"--workers {workers}: sizes the local cluster; the workers of --scheduler {scheduler} "
+                         "are its own")
+    return workers or os.cpu_count() or 1
+
+
+def check_scheduler(address: str) -> str:
+    """`tcp://HOST:PORT`, HOST an IP address or a name that resolves, PORT 1..65535; SweepError
+    naming what is wrong otherwise."""
+    parts = urlsplit(address)
+    usage = f"--scheduler {address}: expected tcp://HOST:PORT, a Dask scheduler's address"
+    if parts.scheme != "tcp" or not parts.netloc:
+        raise SweepError(f"{usage} ({f'not {parts.scheme}://' if parts.scheme else 'no scheme'})")
+    try:
+        port = parts.port
+    except ValueError:
+        port = 0
+    if port == 0:
+        raise SweepError(f"{usage} (PORT 1..65535)")
+    if not parts.hostname or port is None or parts.path or parts.query or parts.fragment or parts.username:
+        raise SweepError(usage)
+    try:
+        socket.getaddrinfo(parts.hostname, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise SweepError(f"--scheduler {address}: cannot resolve {parts.hostname}: "
+                         f"{getattr(exc, 'strerror', None) or exc}") from None
+    return address
+
+
+async def _identity(address: str, timeout_s: float) -> dict:
+    comm = await connect(address, timeout=timeout_s)
+    try:
+        return await send_recv(comm, op="identity")
+    finally:
+        comm.abort()
+
+
+def connect_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Client:
+    """A Client of the Dask scheduler at `address` (check_scheduler), once it has answered Dask's
+    identity request as a scheduler; SweepError naming the address if nothing accepts there,
+    the peer does not speak the Dask protocol (silent, HTTP, ...) or is no scheduler, within
+    timeout_s in all."""
+    start = time.monotonic()
+    try:
+        identity = asyncio.run(asyncio.wait_for(_identity(address, timeout_s), timeout_s))
+    except asyncio.TimeoutError:
+        raise SweepError(f"--scheduler {address}: no answer in the Dask protocol within {timeout_s:g} s (is it a "
+                         "Dask scheduler's port?)") from None
+    except OSError as exc:   # refused until the time-out, or closed by the peer (CommClosedError)
+        raise SweepError(f"--scheduler {address}: cannot connect: {' '.join(str(exc).split())}") from None
+    except Exception:  # noqa: BLE001 - what a peer that is not Dask sends fails to decode, in any way
+        raise SweepError(f"--scheduler {address}: it answered, but not in the Dask protocol (an HTTP or another "
+                         "server?)") from None
+    kind = identity.get("type") if isinstance(identity, dict) else None
+    if kind != "Scheduler":
+        raise SweepError(f"--scheduler {address}: a Dask {kind or 'peer'} answered, not a scheduler")
+    left = max(1.0, timeout_s - (time.monotonic() - start))
+    try:
+        return Client(address, timeout=f"{left}s")
+    except (OSError, TimeoutError) as exc:
+        raise SweepError(f"--scheduler {address}: cannot connect: {exc}") from None
 
 
 def grid(axes: list[Axis]) -> list[dict]:
@@ -197,11 +292,28 @@ def write_table(out: Path, rows: list[dict], sweep: Sweep) -> None:
         os.replace(tmp, out / name)
 
 
+def prepare_out(out: Path) -> None:
+    """Create the directory `out` and check that a file can be written in it; SweepError naming
+    it otherwise (a file, a read-only or virtual file system, no permission)."""
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise SweepError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+
+
 def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: int | None = None,
             only_stable: bool = False, progress: bool | None = None) -> list[dict]:
-    """Run the points not yet in out's table; return every row (old and new)."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Run the points not yet in out's table; return every row (old and new). SweepError for bad
+    input (before any run)."""
+    n_workers = check_workers(workers, scheduler)
+    if scheduler:
+        check_scheduler(scheduler)
     points = check(sweep, only_stable)
+    prepare_out(out)
     rows = read_table(out, sweep)
     done = {r["point"] for r in rows}
     todo = [p for p in points if point_id(p) not in done]
@@ -210,12 +322,9 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
     cluster = None
     try:
         if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
-                raise SweepError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+            client = connect_scheduler(scheduler)
         else:
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address="127.0.0.1:0")
             client = Client(cluster)
         with client:

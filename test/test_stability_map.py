@@ -30,10 +30,27 @@ def test_the_map_classes_each_run(tmp_path):
 
 
 def test_the_cli_draws_the_map(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "avic_sim.cli", "stability", "flat", "--map", "--map-gamma", "0.05",
-                           "--map-b", "260", "--set", "duration_s=1.5", "--workers", "1", "--out", str(tmp_path),
+    """The values as typed: 5e-2 and 2.6e2 are numbers (YAML 1.1 read both as strings)."""
+    proc = subprocess.run([sys.executable, "-m", "avic_sim.cli", "stability", "flat", "--map", "--map-gamma", "5e-2",
+                           "--map-b", "2.6e2", "--set", "duration_s=1.5", "--workers", "1", "--out", str(tmp_path),
                            "--json"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout)
     assert out["outcome"] == [{"gamma": 0.05, "B": 260, "outcome": SETTLED}]
     assert (tmp_path / "stability_map.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--workers", "-1"], "--workers -1: expected the number of local workers, >= 1 (0: one per core)"),
+    (["--map-b", "4:20"], "--map-b '4:20': '4:20' is no range (START:STOP:N) and no list of values (V1,V2,...)"),
+    (["--map-gamma", "1e-2:nan:3"], "--map-gamma '1e-2:nan:3': START and STOP finite numbers, N an integer >= 1"),
+], ids=["workers", "base-60", "nan"])
+def test_bad_map_arguments_exit_2_with_one_line(tmp_path, args, message):
+    """--workers -1 hung; YAML 1.1 read --map-b 4:20 as 260 (base 60) and ran it."""
+    out = tmp_path / "map"
+    proc = subprocess.run([sys.executable, "-m", "avic_sim.cli", "stability", "flat", "--map", "--map-gamma", "0.05",
+                           "--map-b", "260", "--set", "duration_s=0.2", "--out", str(out), *args],
+                          capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"avic stability: error: {message}\n")
+    assert not out.exists()
+

@@ -1,9 +1,11 @@
 """avic sweep: the grid, the table (local cluster and a real scheduler with two workers give the
 same rows, point for point), resuming, unstable points marked or refused, the CLI."""
 import json
+import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -151,3 +153,123 @@ def test_the_cli_writes_the_table_and_a_figure(tmp_path):
     bad = subprocess.run(cmd[:-3] + ["--grid", "gamma=x:1:2", "--out", str(tmp_path / "bad")], capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2 and "avic sweep: error: --grid" in bad.stderr
+
+
+# --- bad input and run-time failures: one line, no traceback ------------------------------------
+
+def test_grid_values_are_numbers_as_typed_and_a_lone_colon_is_refused():
+    """YAML 1.1 read `1e-2` as a string and `4:20` as 260 (base 60)."""
+    assert parse_axis("gamma=1e-2,2e-2") == Axis("avic.gamma", (0.01, 0.02))
+    assert parse_axis("gamma=1e-2:3e-2:3") == Axis("avic.gamma", (0.01, 0.02, 0.03))
+    assert parse_axis("B=.5,-3,inf") == Axis("avic.B", (0.5, -3.0, float("inf")))
+    for text, message in (("B=4:20", "--grid 'B=4:20': '4:20' is no range (START:STOP:N) and no list of values "
+                                     "(V1,V2,...)"),
+                          ("B=1:2:3:4", "--grid 'B=1:2:3:4': '1:2:3:4' is no range (START:STOP:N) and no list of "
+                                        "values (V1,V2,...)"),
+                          ("gamma=1e-2:nan:3", "--grid 'gamma=1e-2:nan:3': START and STOP finite numbers, N an "
+                                               "integer >= 1")):
+        with pytest.raises(SweepError) as err:
+            parse_axis(text)
+        assert str(err.value) == message
+
+
+def _cli(*args, timeout=120):
+    """`avic sweep flat ARGS` in its own process: (exit code, stderr, wall seconds)."""
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "avic_sim.cli", "sweep", "flat", *args], capture_output=True,
+                          text=True, timeout=timeout)
+    return proc.returncode, proc.stderr, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--workers", "-1"], "--workers -1: expected the number of local workers, >= 1 (0: one per core)"),
+    (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"],
+     "--workers 2: sizes the local cluster; the workers of --scheduler tcp://127.0.0.1:8786 are its own"),
+    (["--scheduler", "http://127.0.0.1:8786"],
+     "--scheduler http://127.0.0.1:8786: expected tcp://HOST:PORT, a Dask scheduler's address (not http://)"),
+    (["--scheduler", "ucx://127.0.0.1:8786"],
+     "--scheduler ucx://127.0.0.1:8786: expected tcp://HOST:PORT, a Dask scheduler's address (not ucx://)"),
+    (["--scheduler", "127.0.0.1:8786"],
+     "--scheduler 127.0.0.1:8786: expected tcp://HOST:PORT, a Dask scheduler's address (no scheme)"),
+    (["--scheduler", "tcp://127.0.0.1:99999"],
+     "--scheduler tcp://127.0.0.1:99999: expected tcp://HOST:PORT, a Dask scheduler's address (PORT 1..65535)"),
+    (["--scheduler", "tcp://127.0.0.1"], "--scheduler tcp://127.0.0.1: expected tcp://HOST:PORT, a Dask scheduler's "
+                                         "address"),
+], ids=["workers-negative", "workers-and-scheduler", "http", "ucx", "no-scheme", "port", "no-port"])
+def test_bad_workers_or_scheduler_exit_2_with_one_line_before_anything(tmp_path, args, message):
+    """--workers -1 hung (LocalCluster of -1 workers); another scheme gave distributed's error."""
+    out = tmp_path / "out"
+    code, err, _ = _cli("--grid", "gamma=0.05", "--out", str(out), *args, timeout=60)
+    assert (code, err) == (2, f"avic sweep: error: {message}\n")
+    assert not out.exists()     # refused before the output directory was made
+
+
+class _Listener:
+    """A TCP port on 127.0.0.1 that accepts and then says nothing, or `reply` (after reading
+    what came), and keeps each connection open."""
+
+    def __init__(self, reply: bytes | None = None):
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.address = f"tcp://127.0.0.1:{self.server.getsockname()[1]}"
+        self.reply, self.accepted = reply, []
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except OSError:   # closed
+                return
+            self.accepted.append(conn)
+            if self.reply is not None:
+                conn.settimeout(5.0)
+                try:
+                    conn.recv(65536)
+                    conn.sendall(self.reply)
+                except OSError:
+                    pass
+
+    def close(self):
+        self.server.close()
+        for conn in self.accepted:
+            conn.close()
+
+
+HTTP_REPLY = (b"HTTP/1.1 400 Bad Request\r\nContent-Type: text/plain\r\nContent-Length: 11\r\n\r\nBad Request")
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("reply, message", [
+    (None, "no answer in the Dask protocol within 10 s (is it a Dask scheduler's port?)"),
+    (HTTP_REPLY, "it answered, but not in the Dask protocol (an HTTP or another server?)"),
+], ids=["silent", "http"])
+def test_a_scheduler_that_does_not_speak_dask_fails_within_15_s(tmp_path, reply, message):
+    """A port that accepted and stayed silent hung the sweep (no output for 600 s): distributed
+    bounds the connect, not the handshake. An HTTP server's answer read as a frame length gave
+    'Unable to allocate 3.01 EiB' in a traceback."""
+    listener = _Listener(reply)
+    try:
+        code, err, wall_s = _cli("--grid", "gamma=0.05", "--set", "duration_s=0.2", "--out", str(tmp_path),
+                                 "--scheduler", listener.address, timeout=90)
+        assert listener.accepted, "the sweep never connected"
+    finally:
+        listener.close()
+    assert (code, err) == (2, f"avic sweep: error: --scheduler {listener.address}: {message}\n")
+    assert wall_s < 20.0, wall_s     # SCHEDULER_TIMEOUT_S (10 s) and the start-up of the command
+
+
+def test_out_a_file_or_an_unwritable_path_exits_2_before_any_run(tmp_path, capsys):
+    from avic_sim import cli
+
+    (tmp_path / "file").write_text("")
+    cases = [(tmp_path / "file", "exists and is not a directory"), (tmp_path / "file" / "sub", "Not a directory")]
+    if os.geteuid() == 0:     # root writes anywhere but in a virtual file system
+        cases.append((Path("/sys/avic-test/out"), "Operation not permitted"))
+    else:
+        cases.append((Path("/sys/avic-test/out"), "Permission denied"))
+    for out, reason in cases:
+        assert cli.main(["sweep", "flat", "--grid", "gamma=0.05", "--out", str(out)]) == 2
+        captured = capsys.readouterr()
+        what = reason if reason.startswith("exists") else f"cannot write there: {reason}"
+        assert (captured.out, captured.err) == ("", f"avic sweep: error: --out {out}: {what}\n")
+
