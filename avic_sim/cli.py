@@ -161,7 +161,7 @@ def cmd_stability(args) -> int:
 
 def _stability_map(args) -> int:
     from avic_sim.stability_map import stability_map
-    from avic_sim.sweep import SweepError, parse_values
+    from avic_sim.sweep import SweepError, SweepFailure, parse_values
 
     try:
         gammas = parse_values(args.map_gamma, f"--map-gamma {args.map_gamma!r}")
@@ -169,10 +169,15 @@ def _stability_map(args) -> int:
         out = Path(args.out or f"runs/stability-map-{Path(args.scenario).stem}")
         result = stability_map(args.scenario, gammas, bs, out, _overrides(args), workers=args.workers,
                                progress=False if args.json else None)
-    except SweepError as exc:
+    except (SweepError, SweepFailure) as exc:
         print(f"avic stability: error: {exc}", file=sys.stderr)
-        return 2
-    path = stability_map_figure(result, out / "stability_map.png", f"{args.scenario}: measured outcome of each run")
+        return 2 if isinstance(exc, SweepError) else 1
+    try:
+        path = stability_map_figure(result, out / "stability_map.png", f"{args.scenario}: measured outcome of each run")
+    except OSError as exc:   # e.g. a full disk: the table is whole
+        print(f"avic stability: error: {exc.filename or out}: {exc.strerror or exc}: no figure; the table holds "
+              f"every point", file=sys.stderr)
+        return 1
     if args.json:
         _print_json({"gammas": result["gammas"], "bs": result["bs"], "figure": str(path),
                      "outcome": [{"gamma": g, "B": b, "outcome": c} for (g, b), c in result["outcome"].items()],
@@ -271,7 +276,7 @@ def cmd_compare(args) -> int:
 # --- sweep -----------------------------------------------------------------------------------
 
 def cmd_sweep(args) -> int:
-    from avic_sim.sweep import Sweep, SweepError, execute, parse_axis
+    from avic_sim.sweep import Sweep, SweepError, SweepFailure, execute, parse_axis
 
     try:
         axes = tuple(parse_axis(text) for text in args.grid)
@@ -279,10 +284,15 @@ def cmd_sweep(args) -> int:
         out = Path(args.out)
         rows = execute(sweep, out, scheduler=args.scheduler, workers=args.workers, only_stable=args.only_stable,
                        progress=False if args.json else None)
-    except SweepError as exc:
+    except (SweepError, SweepFailure) as exc:
         print(f"avic sweep: error: {exc}", file=sys.stderr)
-        return 2
-    figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
+        return 2 if isinstance(exc, SweepError) else 1
+    try:
+        figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
+    except OSError as exc:   # e.g. a full disk: the table is whole
+        print(f"avic sweep: error: {exc.filename or out}: {exc.strerror or exc}: no figures; the table holds "
+              f"all {len(rows)} points", file=sys.stderr)
+        return 1
     failed = [r for r in rows if r.get("status") != "ok"]
     summary = {"points": len(rows), "failed": len(failed), "unstable": sum(r.get("stable") is False for r in rows),
                "table": str(out / "sweep.parquet"), "csv": str(out / "sweep.csv"),

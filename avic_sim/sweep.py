@@ -20,13 +20,18 @@ completed in any order for the progress bar.
 Bad input (a grid, --workers, --scheduler, --out) is refused before any run (SweepError). A
 --scheduler must answer Dask's identity request as a scheduler within SCHEDULER_TIMEOUT_S:
 distributed bounds the TCP connect but not the handshake after it, so a port that accepts and
-stays silent would hang a Client forever.
+stays silent would hang a Client forever. A table that cannot be written (a full disk) stops the
+sweep (SweepFailure) with the table as it was last written. The local cluster logs nothing: a
+point's failure is in its row, the cluster's own in an exception here, and what it logs as a
+stopped sweep closes it (the workers it kills, their heartbeats to the closed scheduler) is not
+the user's to act on.
 """
 from __future__ import annotations
 
 import asyncio
 import itertools
 import json
+import logging
 import math
 import os
 import socket
@@ -64,6 +69,11 @@ a loaded machine answers in milliseconds)."""
 class SweepError(ValueError):
     """A grid, a resume, an output directory or a scheduler that cannot be used: a usage error
     (exit code 2), raised before any run."""
+
+
+class SweepFailure(RuntimeError):
+    """The sweep stopped while it ran (its table could not be written); the message names the
+    file and the points the table keeps (exit code 1)."""
 
 
 @dataclass(frozen=True)
@@ -282,14 +292,27 @@ and at its end or interruption."""
 
 
 def write_table(out: Path, rows: list[dict], sweep: Sweep) -> None:
-    """out/sweep.parquet and out/sweep.csv, each written to a temporary file and renamed."""
+    """out/sweep.parquet and out/sweep.csv, both written to temporary files, then renamed. If a
+    write fails (OSError, e.g. a full disk) neither file is replaced, the temporary ones are
+    removed and the OSError names the file (its `filename`)."""
     table = pa.Table.from_pylist(sorted(rows, key=lambda r: r["point"]))
     table = table.replace_schema_metadata({META_KEY: json.dumps(sweep.describe()).encode()})
-    for name, write in ((TABLE, pq.write_table), (CSV, pa_csv.write_csv)):
-        tmp = out / f".{name}.tmp"
-        write(table.drop_columns([c for c in ("traceback",) if c in table.column_names]) if name == CSV else table,
-              tmp)
-        os.replace(tmp, out / name)
+    csv = table.drop_columns([c for c in ("traceback",) if c in table.column_names])
+    files = [(out / f".{name}.tmp", out / name, write, data)
+             for name, write, data in ((TABLE, pq.write_table, table), (CSV, pa_csv.write_csv, csv))]
+    try:
+        for tmp, path, write, data in files:
+            try:
+                write(data, tmp)
+            except OSError as exc:
+                reason = os.strerror(exc.errno) if exc.errno else " ".join(str(exc).split())
+                raise OSError(exc.errno, reason, str(path)) from exc
+        for tmp, path, _, _ in files:
+            os.replace(tmp, path)
+    except OSError:
+        for tmp, _, _, _ in files:
+            tmp.unlink(missing_ok=True)
+        raise
 
 
 def prepare_out(out: Path) -> None:
@@ -305,10 +328,21 @@ def prepare_out(out: Path) -> None:
         raise SweepError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
 
+def _save(out: Path, rows: list[dict], sweep: Sweep, kept: int, total: int) -> int:
+    """write_table; the rows it holds now, or SweepFailure naming the file and the `kept` rows of
+    the table as last written."""
+    try:
+        write_table(out, rows, sweep)
+    except OSError as exc:
+        raise SweepFailure(f"{exc.filename}: {exc.strerror}: the sweep stopped; the table keeps {kept} of its "
+                           f"{total} points (a rerun runs the other {total - kept})") from None
+    return len(rows)
+
+
 def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: int | None = None,
             only_stable: bool = False, progress: bool | None = None) -> list[dict]:
     """Run the points not yet in out's table; return every row (old and new). SweepError for bad
-    input (before any run)."""
+    input (before any run), SweepFailure if the table cannot be written."""
     n_workers = check_workers(workers, scheduler)
     if scheduler:
         check_scheduler(scheduler)
@@ -324,13 +358,13 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
         if scheduler:
             client = connect_scheduler(scheduler)
         else:
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address="127.0.0.1:0")
+            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
         with client:
             futures = [client.submit(run_point, sweep.scenario, sweep.sets or {}, p, sweep.controller, sweep.ik,
                                      pure=False) for p in todo]
-            written = len(rows)
+            written, failed = len(rows), False
             try:
                 with tqdm(total=len(points), initial=len(points) - len(todo), unit="point", desc="sweep",
                           disable=(progress is False) or None) as bar:
@@ -339,11 +373,12 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
                         rows.append(future.result())
                         bar.update(1)
                         if time.monotonic() - last >= WRITE_EVERY_S:
-                            write_table(out, rows, sweep)
-                            written, last = len(rows), time.monotonic()
+                            failed = True   # until _save returns: a write that failed is not tried again below
+                            written, failed = _save(out, rows, sweep, written, len(points)), False
+                            last = time.monotonic()
             finally:   # at the end, and on an interrupt: what was run is kept
-                if len(rows) > written:
-                    write_table(out, rows, sweep)
+                if len(rows) > written and not failed:
+                    _save(out, rows, sweep, written, len(points))
     finally:
         if cluster is not None:
             cluster.close()

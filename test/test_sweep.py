@@ -273,3 +273,46 @@ def test_out_a_file_or_an_unwritable_path_exits_2_before_any_run(tmp_path, capsy
         what = reason if reason.startswith("exists") else f"cannot write there: {reason}"
         assert (captured.out, captured.err) == ("", f"avic sweep: error: --out {out}: {what}\n")
 
+
+def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypatch, capsys):
+    """The table's writer raises ENOSPC from its third write on (as pyarrow does on a full disk):
+    the table keeps the two points of the last good write, the sweep ends with one line, exit 1;
+    a rerun with room runs the rest. A full disk at the figures: one line, exit 1, the table whole."""
+    import errno
+
+    import avic_sim.sweep as sweep_module
+    from avic_sim import cli
+
+    real, writes = pq.write_table, []
+
+    def fills_up(table, where, **kw):
+        writes.append(where)
+        if len(writes) > 2:
+            raise OSError(errno.ENOSPC, "Error writing bytes to file. Detail: [errno 28] No space left on device")
+        return real(table, where, **kw)
+
+    monkeypatch.setattr(sweep_module, "WRITE_EVERY_S", 0.0)   # a write after each point
+    monkeypatch.setattr(sweep_module.pq, "write_table", fills_up)
+    argv = ["sweep", "flat", "--grid", "gamma=0.05,0.06,0.07,0.08", "--set", "duration_s=0.2", "--workers", "1",
+            "--out", str(tmp_path)]
+    assert cli.main(argv) == 1
+    captured = capsys.readouterr()
+    assert captured.err == (f"avic sweep: error: {tmp_path / 'sweep.parquet'}: No space left on device: the sweep "
+                            "stopped; the table keeps 2 of its 4 points (a rerun runs the other 2)\n"), captured.err
+    assert len(_rows(tmp_path / "sweep.parquet")) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.csv", "sweep.parquet"]   # no temporary file left
+
+    monkeypatch.setattr(sweep_module.pq, "write_table", real)
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    assert len(_rows(tmp_path / "sweep.parquet")) == 4
+
+    def full(*_, **__):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    from matplotlib.figure import Figure
+    monkeypatch.setattr(Figure, "savefig", full)
+    assert cli.main(argv) == 1        # all 4 points in the table: no run, the figures only
+    captured = capsys.readouterr()
+    assert captured.err == f"avic sweep: error: {tmp_path}: No space left on device: no figures; the table holds " \
+                           "all 4 points\n", captured.err
