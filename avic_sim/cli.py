@@ -639,7 +639,8 @@ def build_parser() -> argparse.ArgumentParser:
         "  timed (default): each message at its recorded time / RATE;\n"
         "  lockstep (--wait-for): step by step in stamp order, each step sent once the consumer\n"
         "  answered the one before, resent on a timeout: deterministic.\n"
-        "Exit codes: 0 done, 1 the consumer did not answer, 2 bad input.",
+        "Exit codes: 0 done, 1 the consumer did not answer, 2 bad input (a corrupt chunk too, where\n"
+        "the replay meets it: it stops there).",
         epilog="examples:\n"
         "  avic replay run.mcap --topics /wrench --clock --wait-for /commanded_pose   # lockstep into a controller\n"
         "  avic replay run.mcap --topics /wrench /joint_states --rate 0.5           # half speed\n"

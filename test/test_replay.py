@@ -202,6 +202,27 @@ def test_a_corrupt_chunk_stops_the_replay_naming_it(tmp_path):
     assert stamps == [k * MS for k in range(102)]
 
 
+def test_a_corrupt_chunk_met_by_avic_replay_is_its_one_line_exit_2(tmp_path, ros_processes):
+    """The message was right, inside a 14-line traceback, exit 1."""
+    from mcap_damage import chunk_indexes, corrupt_chunk
+
+    from avic_sim.recording.reader import CorruptChunkError
+
+    path = _write(tmp_path / "good.mcap", [("/wrench", k * MS, _wrench(k * MS, float(k))) for k in range(400)],
+                  flush_period_ns=50 * MS, flush_wall_s=None, compression="none")
+    k = next(i for i, c in enumerate(chunk_indexes(path)) if c.message_start_time == 102 * MS)
+    bad = tmp_path / "bad.mcap"
+    corrupt_chunk(path, bad, k)
+    with pytest.raises(CorruptChunkError) as err:
+        list(iter_records(bad, ["/wrench"], read_channels(bad)))
+    replay = ros_processes.start_module("replay", "avic_sim.cli", "replay", str(bad), "--topics", "/wrench", "--rate",
+                                        "0", "--discovery-timeout", "0.5", "--no-progress")
+    assert replay.wait(60) == 2, replay.stderr()[-3000:]
+    lines = replay.stderr().splitlines()
+    assert lines[-1] == f"avic replay: error: {err.value}" and "Traceback" not in replay.stderr(), lines
+    assert replay.stdout().startswith("replayed 102 messages in ") and "(failed): /wrench 102" in replay.stdout()
+
+
 # --- live: replay into a fresh impedance_controller --------------------------------------------
 
 DURATION = 0.5

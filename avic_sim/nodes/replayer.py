@@ -15,7 +15,8 @@ changed for settle_s (the consumer's side of the matches, which the replayer can
 completes meanwhile): start the consumer first. A replayed topic nobody subscribes to is a
 warning; timed, a graph where nobody subscribes to anything is a warning too (replayed
 anyway). A --wait-for topic nobody publishes is an error (exit code 1), as is a step
-still unanswered after max_resends resends.
+still unanswered after max_resends resends. A corrupt chunk met on the way stops the replay
+there, named (CorruptChunkError; exit code 2, bad input).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ from avic_control.ros.lockstep import Resends, StepUnanswered
 from avic_control.ros.messages import message_class
 from avic_control.ros.runtime import run
 from avic_control.topics import PUBLISH_DEPTH, stamp_ns
+from avic_sim.recording.reader import CorruptChunkError
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
@@ -133,9 +135,9 @@ class Replayer(Node):
             self.stats["complete"] = True
         except _Stopped:
             self.stats["stopped"] = True
-        except (ReplayFailure, StepUnanswered) as exc:
+        except (ReplayFailure, StepUnanswered, CorruptChunkError) as exc:
             sys.stderr.write(f"{PROG}: error: {exc}\n")
-            code = 1
+            code = 2 if isinstance(exc, CorruptChunkError) else 1
         except Exception:  # noqa: BLE001 - reported, exit code 1
             traceback.print_exc()
             code = 1
