@@ -63,6 +63,44 @@ FAULTS = [("emcy", {}), ("heartbeat_loss", {}), ("truncated", {"count": 30}), ("
           ("following_error", {"offset_rad": 0.5}), ("bus_error", {"count": 5})]
 
 
+BAD_INJECTS = [
+    ("epos4", "emcy@nan", "SECONDS must be a finite number >= 0 before the end of the run at 10 s, got 'nan'"),
+    ("epos4", "emcy@12", "SECONDS must be a finite number >= 0 before the end of the run at 10 s, got '12'"),
+    ("epos4", "emcy", "expected KIND@SECONDS[:joint=J,key=value,...]"),
+    ("epos4", "emcy@1:joint=0", "joint must be 1..3, one of the 3 drives, got 0"),
+    ("epos4", "emcy@1:joint=9", "joint must be 1..3, one of the 3 drives, got 9"),
+    ("epos4", "emcy@1:bogus=1", "emcy (epos4) takes joint, code, register, not bogus"),
+    ("epos4", "truncated@1:count=1.5", "count must be an integer >= 1, got 1.5"),
+    ("epos4", "ft_status@1:status=0", "status must be a status word 0x00000001..0xFFFFFFFF, got 0"),
+    ("myrio", "emcy@1:code=0x2310", "emcy (myrio) takes joint, fault_code, not code"),
+    ("epos4", "jam@1", "unknown fault 'jam': one of emcy, heartbeat_loss, bus_error, truncated, corrupt, "
+                       "following_error, ft_dropout, ft_status, ft_garbage"),
+]
+
+
+@pytest.mark.parametrize("profile, inject, message", BAD_INJECTS, ids=[b[1] for b in BAD_INJECTS])
+def test_drive_emulator_refuses_a_bad_inject_before_it_starts(capsys, profile, inject, message):
+    """`@nan` never injected (exit 0), joint=0 faulted drive 3, joint=9 raised mid-run, unknown keys
+    were ignored. Now: one line, exit 2, before the bus is opened (nothing on stdout: no READY)."""
+    from avic_hw_bridge.nodes import drive_emulator
+
+    argv = ["--profile", profile, "--inject", inject, "--netft-port", "0", "--port", "0", "--duration", "0.5"]
+    assert drive_emulator.main(argv) == 2
+    captured = capsys.readouterr()
+    assert (captured.out, captured.err) == ("", f"drive_emulator: error: --inject {inject!r}: {message}\n")
+
+
+def test_inject_values_are_numbers_as_typed_and_check_inject_starts_nothing(capsys):
+    from avic_hw_bridge.nodes.drive_emulator import main, parse_inject
+
+    assert parse_inject("ft_dropout@.5:seconds=2e-1", "epos4", 3, 10.0) == ("ft_dropout", 0.5, 0, {"seconds": 0.2})
+    assert parse_inject("emcy@1e-2:joint=3,code=0x8611", "epos4", 3, 10.0) == ("emcy", 0.01, 2, {"code": 0x8611})
+    assert parse_inject("emcy@0:fault_code=3", "myrio", 3, 10.0) == ("emcy", 0.0, 0, {"fault_code": 3})
+    # a run longer than the scenario's duration_s (run_hw.sh --duration) takes a later fault
+    assert main(["--check-inject", "--run-duration", "12", "--inject", "heartbeat_loss@11:joint=2"]) == 0
+    assert capsys.readouterr() == ("", "")
+
+
 @pytest.mark.parametrize("kind, kw", FAULTS, ids=[f[0] for f in FAULTS])
 def test_injected_fault_ends_safe_and_reported(rig, kind, kw):
     rig.follow(lambda t, q0: q0)

@@ -357,6 +357,9 @@ class Epos4Emulator:
     """
 
     profile = "epos4"
+    FAULTS = {"emcy": ("code", "register"), "heartbeat_loss": (), "bus_error": ("count",), "truncated": ("count",),
+              "corrupt": ("count",), "following_error": ("offset_rad",)}
+    """The drive faults inject takes and the keys of each (emulated.profiles)."""
 
     @classmethod
     def build(cls, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling], ft: NetFtServer | None = None,

@@ -14,9 +14,9 @@ import time
 from avic_hw_bridge.ft_sources.netft import (CMD_START_BUFFERED, CMD_START_REALTIME, CMD_STOP, DEFAULT_PORT,
                                              RdtError, decode_request, encode_record, wrench_to_counts)
 
-FT_FAULTS = ("ft_dropout", "ft_status", "ft_garbage")
-"""The faults inject_ft injects: silence for `seconds`, status word `status`, `count` datagrams
-of a wrong size."""
+FT_FAULTS = {"ft_dropout": ("seconds",), "ft_status": ("status",), "ft_garbage": ("count",)}
+"""The faults inject_ft injects and the keys each takes: silence for `seconds`, status word
+`status`, `count` datagrams of a wrong size."""
 
 
 def check_loopback(host: str) -> None:

@@ -2,15 +2,16 @@
 fault injection (pure, no ROS).
 
 A new emulated drive is one module with a class like emulated.epos4.Epos4Emulator (`profile`,
-`build`, `start`, `close`, `inject`, `arm`) and one entry in EMULATORS.
+`FAULTS`, `build`, `start`, `close`, `inject`, `arm`) and one entry in EMULATORS.
 
 Fault injection (`inject(kind, joint, **kw)` of every emulator), for tests and for the
-drive_emulator executable's `--inject`:
-  emcy              the drive faults with an EMCY (code, register)
+drive_emulator executable's `--inject`; the keys each kind takes are the emulator's FAULTS and
+netft.FT_FAULTS (fault_keys), their values FAULT_VALUES (check_fault):
+  emcy              the drive faults with an EMCY (code, register; myRIO: fault_code)
   heartbeat_loss    the drive goes silent: no heartbeat, no PDO, no SDO answer (myRIO: no feedback)
   bus_error         `count` CAN error frames on the bus
   truncated         the next `count` feedback frames of the drive are cut short
-  corrupt           the next feedback frame carries random bytes (right length; myRIO: bad CRC)
+  corrupt           the next `count` feedback frames carry random bytes (right length; myRIO: bad CRC)
   following_error   the drive's position loop sees an extra `offset_rad` of error (a jammed
                     axis): EPOS4 faults with EMCY 0x8611 after the following-error time-out
   ft_dropout        the F/T sensor is silent for `seconds`
@@ -18,6 +19,9 @@ drive_emulator executable's `--inject`:
   ft_garbage        the next `count` F/T datagrams have a wrong size
 """
 from __future__ import annotations
+
+import math
+import numbers
 
 import can
 
@@ -28,8 +32,48 @@ from avic_hw_bridge.emulated.netft import FT_FAULTS
 
 EMULATORS = {emulator.profile: emulator for emulator in (Epos4Emulator, MyRioEmulator)}
 
-DRIVE_FAULTS = ("emcy", "heartbeat_loss", "bus_error", "truncated", "corrupt", "following_error")
-FAULT_KINDS = DRIVE_FAULTS + FT_FAULTS
+
+def _integer(low: int, high: int | None = None):
+    return lambda v: (isinstance(v, numbers.Integral) and not isinstance(v, bool) and low <= v
+                      and (high is None or v <= high))
+
+
+def _finite(positive: bool):
+    return lambda v: (isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+                      and (v > 0 if positive else v != 0))
+
+
+FAULT_VALUES = {
+    "code": ("an EMCY error code 0x0001..0xFFFF", _integer(1, 0xFFFF)),
+    "register": ("an error register 0x00..0xFF", _integer(0, 0xFF)),
+    "fault_code": ("a myRIO fault code 1..255", _integer(1, 0xFF)),
+    "count": ("an integer >= 1", _integer(1)),
+    "offset_rad": ("a finite angle in rad, not 0", _finite(positive=False)),
+    "seconds": ("a finite number of seconds > 0", _finite(positive=True)),
+    "status": ("a status word 0x00000001..0xFFFFFFFF", _integer(1, 0xFFFFFFFF)),
+}
+"""What each key of a fault may be: (what, check)."""
+
+
+def fault_keys(profile: str) -> dict[str, tuple[str, ...]]:
+    """The faults an emulator of `profile` injects, each with the keys it takes (beside the joint)."""
+    return {**EMULATORS[profile].FAULTS, **FT_FAULTS}
+
+
+def check_fault(profile: str, kind: str, kw: dict) -> None:
+    """ValueError saying what is wrong if an emulator of `profile` would not take
+    inject(kind, joint, **kw): an unknown kind, a key the kind does not take, a value outside
+    FAULT_VALUES."""
+    faults = fault_keys(profile)
+    if kind not in faults:
+        raise ValueError(f"unknown fault {kind!r}: one of {', '.join(faults)}")
+    unknown = [key for key in kw if key not in faults[kind]]
+    if unknown:
+        raise ValueError(f"{kind} ({profile}) takes {', '.join(('joint',) + faults[kind])}, not {', '.join(unknown)}")
+    for key, value in kw.items():
+        what, ok = FAULT_VALUES[key]
+        if not ok(value):
+            raise ValueError(f"{key} must be {what}, got {value!r}")
 
 
 def build_emulator(profile: str, bus: can.BusABC, scenario, *, node_ids=None, scalings=None, ft=None,

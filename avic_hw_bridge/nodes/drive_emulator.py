@@ -2,14 +2,20 @@
 
     drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface avic_udp]
                    [--channel ff11:...] [--port 43113] [--node-ids 1,2,3]
-                   [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]... [--fifo-priority N]
+                   [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]... [--run-duration S]
+                   [--fifo-priority N] [--check-inject]
 
 No ROS: it speaks CAN (python-can) and UDP only, like the hardware it replaces. The drives
 (avic_hw_bridge.emulated.profiles) move the scenario's simulated robot (emulated.arm); the F/T
 sensor (emulated.netft) streams on 127.0.0.1 only. `--inject` schedules a fault (see
-avic_hw_bridge.emulated.profiles for the kinds) SECONDS after the first SYNC/setpoint, joint J
-counted from 1. Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0),
-printing its plant steps and its work per SYNC (p50, p99, max).
+avic_hw_bridge.emulated.profiles for the kinds and their keys) SECONDS of wall time after the
+first SYNC/setpoint, joint J counted from 1 (default 1). Each is checked before anything starts
+(one line, exit 2): a known kind, SECONDS a finite number >= 0 before the end of the run
+(--run-duration, 0: the scenario's duration_s; a lockstep run takes longer on the wall clock),
+J one of the arm's joints, the kind's own keys with values it takes (profiles.check_fault).
+`--check-inject` stops there (exit 0): run_hw.sh checks its --inject so before it starts the graph.
+Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0), printing its plant
+steps and its work per SYNC (p50, p99, max).
 
 `--fifo-priority N` runs every thread of the emulator at SCHED_FIFO N where the OS permits it
 (set once its plant is built and compiled, before any thread starts: they inherit it), so the
@@ -26,37 +32,57 @@ more than its 1 s of queue: it was off by default then.)
 from __future__ import annotations
 
 import argparse
+import math
+import numbers
 import signal
 import sys
 import time
 
+from avic_control import yaml_loader
 from avic_control.realtime import schedule_fifo
-from avic_control.scenario import load_scenario, parse_overrides, rate_override
+from avic_control.scenario import build_arm, load_scenario, parse_overrides, rate_override
 from avic_hw_bridge.emulated.arm import scalings_from_scenario
 from avic_hw_bridge.emulated.netft import NetFtServer
-from avic_hw_bridge.emulated.profiles import EMULATORS, FAULT_KINDS, build_emulator
+from avic_hw_bridge.emulated.profiles import EMULATORS, build_emulator, check_fault
 from avic_hw_bridge.ft_sources.netft import DEFAULT_PORT
 from avic_hw_bridge.hardware import BusConfig
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"   # interface-local: never leaves the host
 
 
-def parse_inject(text: str) -> tuple[str, float, int, dict]:
-    """'emcy@1.5:joint=2,code=0x2310' -> ('emcy', 1.5, 1, {'code': 8976})."""
+def parse_inject(text: str, profile: str, joints: int, run_s: float) -> tuple[str, float, int, dict]:
+    """'emcy@1.5:joint=2,code=0x2310' -> ('emcy', 1.5, 1, {'code': 8976}) for an emulator of
+    `profile` with `joints` drives in a run of run_s seconds; values are read by yaml_loader
+    (1e-2 a number). ValueError naming the text and what is wrong (the module's docstring)."""
+    where = f"--inject {text!r}"
     head, _, tail = text.partition(":")
-    kind, _, at = head.partition("@")
-    if kind not in FAULT_KINDS:
-        raise argparse.ArgumentTypeError(f"unknown fault {kind!r}: one of {', '.join(FAULT_KINDS)}")
+    kind, sep, at = head.partition("@")
+    if not sep:
+        raise ValueError(f"{where}: expected KIND@SECONDS[:joint=J,key=value,...]")
     try:
-        t = float(at or 0.0)
+        t = yaml_loader.load(at, where)
         kw = {}
-        for item in filter(None, tail.split(",")):
-            key, _, value = item.partition("=")
-            kw[key.strip()] = float(value) if "." in value else int(value, 0)
+        for item in tail.split(",") if tail else ():
+            key, eq, value = item.partition("=")
+            key = key.strip()
+            if not eq or not key:
+                raise ValueError(f"{where}: expected key=value after the ':', got {item!r}")
+            if key in kw:
+                raise ValueError(f"{where}: {key} given twice")
+            kw[key] = yaml_loader.load(value, where)
+    except yaml_loader.YamlError as exc:
+        raise ValueError(f"{where}: {exc.problem}") from None
+    if not (isinstance(t, numbers.Real) and not isinstance(t, bool) and math.isfinite(t) and 0 <= t < run_s):
+        raise ValueError(f"{where}: SECONDS must be a finite number >= 0 before the end of the run at "
+                         f"{run_s:g} s, got {at!r}")
+    joint = kw.pop("joint", 1)
+    if isinstance(joint, bool) or not isinstance(joint, int) or not 1 <= joint <= joints:
+        raise ValueError(f"{where}: joint must be 1..{joints}, one of the {joints} drives, got {joint!r}")
+    try:
+        check_fault(profile, kind, kw)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"bad --inject {text!r}: {exc}") from None
-    joint = int(kw.pop("joint", 1)) - 1
-    return kind, t, joint, kw
+        raise ValueError(f"{where}: {exc}") from None
+    return kind, float(t), joint - 1, kw
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -81,7 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--counts-per-torque", type=float, default=1e6)
     p.add_argument("--watchdog-s", type=float, default=0.05,
                    help="myrio: setpoint watchdog (wall time); lockstep runs need more")
-    p.add_argument("--inject", type=parse_inject, action="append", default=[], metavar="KIND@T[:k=v,...]")
+    p.add_argument("--inject", action="append", default=[], metavar="KIND@T[:k=v,...]",
+                   help="a fault T s after the first SYNC (repeatable; the module's docstring)")
+    p.add_argument("--run-duration", type=float, default=0.0, metavar="S",
+                   help="the run's duration, s, every --inject must come before (0: the scenario's duration_s)")
+    p.add_argument("--check-inject", action="store_true",
+                   help="check the scenario and every --inject, then exit (0: all good) without starting")
     p.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: never)")
     p.add_argument("--fifo-priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
                    help="SCHED_FIFO priority of every emulator thread where the OS permits it (0: not)")
@@ -94,9 +125,16 @@ def main(argv=None) -> int:
     try:
         overrides = {**parse_overrides(args.set), **(rate_override(args.rate) if args.rate else {})}
         scenario = load_scenario(args.scenario, overrides)
+        try:
+            run_s = scenario.run_duration(args.run_duration)
+        except ValueError as exc:
+            raise ValueError(f"--run-duration: {exc}") from None
+        injects = [parse_inject(text, args.profile, build_arm(scenario).n, run_s) for text in args.inject]
     except ValueError as exc:
         sys.stderr.write(f"drive_emulator: error: {exc}\n")
         return 2
+    if args.check_inject:
+        return 0
     # The handler only records the signal, taking no lock: it runs in the main thread between two
     # bytecodes, and an Event.set() there deadlocked on the Condition lock that the main thread's
     # own Event.wait() held at that instant (seen: an emulator that never exited on SIGTERM).
@@ -118,7 +156,7 @@ def main(argv=None) -> int:
     emulator.start()
     print(f"READY drive_emulator {args.profile} x{emulator.arm.n} on {args.interface}:{args.channel}"
           + (f", Net F/T on 127.0.0.1:{ft.port}" if ft else "") + f"; scheduler {scheduler}", flush=True)
-    pending = sorted(args.inject, key=lambda item: item[1])
+    pending = sorted(injects, key=lambda item: item[1])
     t0 = None
     started = time.monotonic()
     try:
