@@ -11,8 +11,8 @@
 # --emulate also starts drive_emulator: emulated drives on an avic_udp bus (avic_hw_bridge.udp_can:
 # python-can's udp_multicast transport, compact frames, no own echoes; --interface udp_multicast
 # for python-can's own) in the interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
-# timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable) is passed
-# to it (a fault S seconds after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
+# timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable, checked first:
+# drive_emulator --check-inject) is passed to it (a fault S s after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
 # runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
 # 50, as real drives answer on processors of their own; 0 in lockstep; README "The hardware path").
 # Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g.
@@ -70,6 +70,11 @@ if [ "${#inject[@]}" -gt 0 ] && [ "$emulate" = 0 ]; then
 fi
 if [ "$timing" = lockstep ] && [ "$emulate" = 0 ]; then
   echo "run_hw.sh: lockstep needs emulated drives (--emulate); real drives run free-run" >&2; exit 2
+fi
+emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
+if [ "${#inject[@]}" -gt 0 ]; then   # each fault checked against this run before anything starts
+  "$AVIC_VENV/bin/python" -m avic_hw_bridge.nodes.drive_emulator --check-inject --scenario "$scenario" --rate "$rate" \
+    --profile "$profile" --run-duration "${duration:-0}" ${emulator_sets[@]+"${emulator_sets[@]}"} "${inject[@]}" || exit 2
 fi
 
 export AVIC_RUN_DIR="${out:-$AVIC_ROOT/runs/hw-$scenario-$controller-$ik-$(date -u +%Y%m%dT%H%M%SZ)}"
@@ -156,11 +161,11 @@ ros_args=(--params-file "$params")
 echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on ${interface:-socketcan}:${channel:-can0}," \
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
 if [ "$emulate" = 1 ]; then
-  emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
   default_fifo=0; [ "$timing" = free-run ] && default_fifo=40
   emulator_fifo="${AVIC_EMULATOR_FIFO:-$default_fifo}"   # SCHED_FIFO for the emulated drives (drive_emulator --fifo-priority)
   avic_spawn drive_emulator --scenario "$scenario" --rate "$rate" --profile "$profile" --timing "$timing" --interface "$interface" \
     --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" --fifo-priority "$emulator_fifo" \
+    --run-duration "${duration:-0}" \
     ${emulator_sets[@]+"${emulator_sets[@]}"} ${inject[@]+"${inject[@]}"}
   for _ in $(seq 400); do grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break; sleep 0.05; done
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;

@@ -84,6 +84,26 @@ def _log_time(log: str, pattern: str) -> float:
     return float(re.search(r"^\[\w+\] \[(\d+\.\d+)\] " + pattern, log, re.M).group(1))
 
 
+@pytest.mark.parametrize("inject, message", [
+    ("emcy@nan", "SECONDS must be a finite number >= 0 before the end of the run at 5 s, got 'nan'"),
+    ("heartbeat_loss@6", "SECONDS must be a finite number >= 0 before the end of the run at 5 s, got '6'"),
+    ("emcy@1:joint=0", "joint must be 1..3, one of the 3 drives, got 0"),
+    ("emcy@1:joint=9", "joint must be 1..3, one of the 3 drives, got 9"),
+    ("following_error@1:offset=0.5", "following_error (epos4) takes joint, offset_rad, not offset"),
+], ids=["nan", "after-the-run", "joint-0", "joint-9", "unknown-key"])
+def test_run_hw_refuses_a_bad_inject_before_it_starts_anything(tmp_path, inject, message):
+    """run_hw.sh started drive_emulator first, which took `@nan` (never injected, exit 0), joint=0
+    (drive 3 faulted), joint=9 (raised mid-run) and unknown keys. Now drive_emulator --check-inject
+    refuses each, with the run's duration, before the run directory, the ROS environment or any process."""
+    import subprocess
+
+    out = tmp_path / "run"
+    done = subprocess.run(["bash", RUN_HW, "flat", "--emulate", "--duration", "5", "--inject", "heartbeat_loss@1",
+                           "--inject", inject, "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert (done.returncode, done.stderr) == (2, f"drive_emulator: error: --inject {inject!r}: {message}\n")
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("joint", [1, 2])
 def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_path, joint):
     """Observed: `drive_emulator --inject heartbeat_loss@3:joint=1` (or joint=2) under `run_hw.sh
