@@ -22,7 +22,8 @@ later start enables the drives again and re-arms the watchdog on the first new c
 
 Faults latch: FAULT and QUICK_STOP are left only by `reset()` (the node's ~/reset); a cause
 still present after a reset (a silent drive) faults again on the next cycle. In FAULT every
-drive that still answers is quick-stopped (a silent drive stops the others).
+drive that still answers is quick-stopped (a silent drive stops the others); `stopped()` says
+when each drive that is alive has reported, since the latch, that it is.
 
 Per cycle (`step`):
 - a fault is any of: a drive not alive (heartbeat / feedback stream lost), feedback missing
@@ -133,6 +134,8 @@ class Bridge:
         self._last_pos_t = [0.0] * self.n    # `now` of the cycle that brought _last_pos
         self._seen = [False] * self.n        # a drive is told nothing but 'disable' before its first feedback
         self._halted = [False] * self.n      # DISABLING: reported quick-stopped at a standstill
+        self._stopped = [False] * self.n     # latched: reported quick-stopped, faulted or disabled since
+        self._alive = [True] * self.n
 
     # --- inputs ------------------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -228,6 +231,9 @@ class Bridge:
             if fb.fresh:
                 self._last_pos[i], self._last_pos_t[i] = fb.position, now
             self._seen[i] = self._seen[i] or fb.fresh
+            if self.state in LATCHED_STATES:
+                self._stopped[i] = self._stopped[i] or (fb.fresh and fb.state in SAFE_DRIVE_STATES)
+            self._alive[i] = fb.alive
         out = self._output(feedback)
         out.actions = [a if seen else "disable" for a, seen in zip(out.actions, self._seen)]
         return out
@@ -301,6 +307,8 @@ class Bridge:
         if nxt is None:
             return
         level = {"FAULT": "error", "QUICK_STOP": "error", "STOPPED": "warn"}.get(nxt, "ok")
+        if nxt in LATCHED_STATES and self.state not in LATCHED_STATES:
+            self._stopped = [False] * self.n
         self.state = nxt
         self._entered = now
         self.events.append((level, message, nxt))
@@ -310,6 +318,16 @@ class Bridge:
         if self.state not in LATCHED_STATES:
             return None
         return f"{self.state}: {'; '.join(self.faults) or 'command watchdog'}"
+
+    def stopped(self) -> bool:
+        """Latched (LATCHED_STATES), and every drive that is alive has reported in a fresh
+        feedback since the latch that it is quick-stopped, faulted or disabled (SAFE_DRIVE_STATES):
+        the quick stop has reached the drives (a silent drive cannot report it)."""
+        return self.state in LATCHED_STATES and not self.unstopped()
+
+    def unstopped(self) -> list[int]:
+        """The drives (from 1) that are alive and have not reported a safe state since the latch."""
+        return [i + 1 for i, (s, alive) in enumerate(zip(self._stopped, self._alive)) if alive and not s]
 
     def pop_events(self) -> list[tuple[str, str, str]]:
         out, self.events = self.events, []

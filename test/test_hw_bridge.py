@@ -129,6 +129,23 @@ def test_faults_latch_and_quick_stop_the_others(feedback, cause):
     assert b.reset(0.006)[0] and b.state == "ENABLING"
 
 
+def test_stopped_is_every_live_drives_fresh_report_of_a_safe_state_since_the_latch():
+    """servo_bridge ends a faulted run saying `drives quick-stopped` once Bridge.stopped(): the
+    claim was made at the latch, before any drive had been told to stop."""
+    b = running_bridge(3)
+    assert not b.stopped()                                            # not latched
+    b.step(0.003, [fb(), fb(state="fault"), fb()])
+    assert b.state == "FAULT" and not b.stopped() and b.unstopped() == [1, 3]   # drive 2 faulted: safe
+    b.step(0.004, [fb(state="quick_stop"), fb(state="fault"), fb(state="quick_stop", fresh=False)])
+    assert b.unstopped() == [3]                                       # a late feedback is no report
+    b.step(0.005, [fb(state="enabled"), fb(state="fault"), fb(state="enabled", alive=False)])
+    assert b.stopped() and b.unstopped() == []                        # reported once; a lost drive says nothing
+    assert b.reset(0.006)[0] and not b.stopped()
+    b.step(0.007, [fb()] * 3)
+    b.step(0.008, [fb(), fb(alive=False), fb()])                      # latched again: the reports start over
+    assert b.state == "FAULT" and b.unstopped() == [1, 3]
+
+
 def test_a_position_jump_is_judged_against_the_time_since_the_last_sample():
     """qd_max 2 rad/s, factor 5: 0.05 rad in one period is a jump no joint makes (bound 0.0101
     rad), the same 0.05 rad after a free-run cycle that came 10 periods late is not (0.1001);

@@ -37,11 +37,13 @@ A managed node (avic_control.ros.lifecycle; /servo_bridge/change_state, get_stat
 `autostart` (default true) steps it to active when it starts; the scripts step it themselves.
 
 A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives are
-quick-stopped, the fault goes to /diagnostics, and the node exits 1 FAULT_LINGER_S later with
-the cause (the scripts then stop the other nodes; the recorder closes its file). With
-`end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which clears latched
-faults and re-enables. Transitions, EMCYs (code, register, text) and faults go to
-/diagnostics at once, a status summary every second.
+quick-stopped, the fault goes to /diagnostics, and once every drive that is alive has reported
+the quick stop (Bridge.stopped; at most STOP_WAIT_S) /run_end says `<the latched causes>;
+drives quick-stopped` (the other nodes stop, the recorder closes its file with it) and the node
+exits 1 FAULT_LINGER_S later with the same line. With `end_on_fault` false it stays latched
+until ~/reset (std_srvs/Trigger), which clears latched faults and re-enables. Transitions,
+EMCYs (code, register, text) and faults go to /diagnostics at once, a status summary every
+second.
 """
 from __future__ import annotations
 
@@ -65,8 +67,11 @@ from avic_hw_bridge.drives.profiles import DRIVES
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
 
 FAULT_LINGER_S = 0.2
-"""Wall time between a latched fault and the node's end: its /diagnostics, published at the
-latch, reach the recorder (the run must end within 1 s of the fault)."""
+"""Wall time between the end of a faulted run (/run_end) and the node's end: its /diagnostics,
+published at the latch, reach the recorder (the run must end within 1 s of the fault)."""
+STOP_WAIT_S = 1.0
+"""Wall time a faulted run waits for every drive that is alive to report its quick stop
+(Bridge.stopped) before it ends saying which did not."""
 
 INT_ARRAY = Parameter.Type.INTEGER_ARRAY
 DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
@@ -164,6 +169,7 @@ class ServoBridge(AvicLifecycleNode):
         self.ns0 = None
         self.started = False
         self.ending = False
+        self.latched = None     # (the latched fault, when): the run ends once the drives report the stop
         self.latest_ns = None
         self.published = 0
         self._t_start = time.monotonic()
@@ -262,11 +268,23 @@ class ServoBridge(AvicLifecycleNode):
             return
         if self.ending:
             return
-        fault = self.loop.bridge.latched()
-        if fault is not None and self.params["end_on_fault"]:
+        bridge = self.loop.bridge
+        fault = bridge.latched()
+        if fault is None:
+            self.latched = None
+        elif self.params["end_on_fault"]:
+            if self.latched is None:
+                self.latched = (fault, time.monotonic())
+                self.get_logger().error(f"ending the run: {fault}: quick-stopping the drives")
+            fault, since = self.latched
+            waited = time.monotonic() - since
+            if not bridge.stopped() and waited < STOP_WAIT_S:
+                return
             self.ending = True
-            self.get_logger().error(f"ending the run: {fault}")
-            failure = HardwareFault(f"{fault}; drives quick-stopped")
+            unstopped = ", ".join(map(str, bridge.unstopped()))
+            stopped = (f"drives told to quick-stop, drive(s) {unstopped} not reporting it after {STOP_WAIT_S:g} s"
+                       if unstopped else "drives quick-stopped")
+            failure = HardwareFault(f"{fault}; {stopped}")
             self.announce_end(str(failure), failed=True)   # the other nodes and the recorder end now
             self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(failure),
                               clock=self.wall)
