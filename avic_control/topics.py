@@ -25,7 +25,8 @@ TOPICS: dict[str, str] = {
 """Every topic a run records, in the order of one control step, and its type."""
 OPTIONAL_TOPICS: dict[str, str] = {"/desired_wrench": "geometry_msgs/msg/WrenchStamped",
                                    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                                   "/run_end": "diagnostic_msgs/msg/DiagnosticArray"}
+                                   "/run_end": "diagnostic_msgs/msg/DiagnosticArray",
+                                   "/run_fault": "diagnostic_msgs/msg/DiagnosticArray"}
 """Topics the recorder also records when they are published (the batch has none)."""
 MARKERS = "/markers"
 MARKERS_TYPE = "visualization_msgs/msg/MarkerArray"
@@ -38,6 +39,12 @@ DiagnosticArray status, OK "run complete" or ERROR with why it failed (a latched
 a step left unanswered, a graph that did not come up). On a failed end every other node stops
 at once (exit 0: the owner is the one that failed) and the recorder closes its file with the
 reason, without waiting for a step that will not come."""
+RUN_FAULT = "/run_fault"
+"""A node that is not the run's owner says here, latched, that it latched a fault the run cannot
+go on with (ft_sensor_driver: a sensor status, a dropout longer than fault_after_s): one
+DiagnosticArray status, ERROR, the cause. The owner, the one node that ends runs (RUN_END),
+fails the run naming that node and cause at once (servo_bridge quick-stops the drives first),
+instead of waiting for the step the faulted node no longer answers."""
 
 STEP_BUNDLE = "/control_chain/step_bundle"
 STEP_BUNDLE_TYPE = "std_msgs/msg/UInt8MultiArray"

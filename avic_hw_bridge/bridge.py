@@ -406,6 +406,8 @@ class BridgeLoop:
     stamped t_{steps-1} has arrived and sets `completed`; None: until stopped.
     gate (lockstep): the loop holds at step 0, resending it, until gate() is true (the recorder
     has received step 0 on every topic, as plant_sim's wait_ready).
+    fault(cause): a fault from outside the drives, latched in the next cycle (a lockstep wait
+    for the step it leaves unanswered ends at once).
     Free-run: the thread the cycles run on is prepared by avic_control.realtime (SCHED_FIFO at
     fifo_priority if > 0, memory locked, garbage collected between cycles), which reports
     which of these took effect through on_event.
@@ -443,6 +445,7 @@ class BridgeLoop:
         self._cmd = threading.Condition(self._lock)
         self._cmd_stamp = -1
         self._pending_reset = None
+        self._faults: list[str] = []               # fault()s: the next cycle latches them
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
         self._feedback = None
@@ -541,6 +544,13 @@ class BridgeLoop:
             self._cmd_stamp = max(self._cmd_stamp, stamp_ns)
             self._cmd.notify_all()
 
+    def fault(self, cause: str) -> None:
+        """A fault from outside the drives (servo_bridge: a node's latched fault, /run_fault): the
+        next cycle latches it as the bridge latches a drive's (FAULT, the drives quick-stopped)."""
+        with self._cmd:
+            self._faults.append(cause)
+            self._cmd.notify_all()
+
     def reset(self, timeout_s: float = 1.0) -> tuple[bool, str]:
         """Done in the loop thread between two cycles; waits for its answer."""
         done = threading.Event()
@@ -599,7 +609,8 @@ class BridgeLoop:
         resends.sent()
         with self._cmd:
             # ENABLING too: the graph answers those steps as well, so every stamp gets its command
-            while not self._stop.is_set() and self.bridge.state in LOCKSTEP_STATES and self._pending_reset is None:
+            while (not self._stop.is_set() and self.bridge.state in LOCKSTEP_STATES and self._pending_reset is None
+                   and not self._faults):
                 held = self.k == 1 and not self.gate()
                 if self._cmd_stamp >= want and not held:
                     break
@@ -626,7 +637,7 @@ class BridgeLoop:
                 pending[0].set()
             self.bus.poll()
             feedback = self._feedback or self._blank()
-            drive_faults = []
+            drive_faults, self._faults = self._faults, []
             for level, text in self.bus.pop_events():
                 self.on_event(level, text, {})
             # EMCYs: a drive fault shows in the statusword too; the EMCY adds the cause text.

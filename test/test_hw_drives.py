@@ -233,6 +233,39 @@ def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_sil
         assert loop.k == 51 and not loop.completed.is_set()
 
 
+def _answer_every_step(rig, until_ns=None) -> None:
+    """The graph for a lockstep rig: every joint state answered by its command (up to until_ns)."""
+    loop = rig.loop
+
+    def upstream(ns, q, qd, effort):
+        rig.states.append((ns, q, qd, effort))
+        if ns > loop.command_ns and (until_ns is None or ns < until_ns):
+            loop.set_command(ns, q, None)
+
+    loop.on_state = upstream
+
+
+def test_a_fault_from_another_node_ends_a_lockstep_wait_at_once_and_latches_like_a_drives():
+    """Observed: ft_sensor_driver latched `sensor status 0x80000000` and answered no more steps;
+    servo_bridge resent the step for 5 s and failed the run with `ft_sensor_driver went silent`.
+    BridgeLoop.fault (servo_bridge: /run_fault) ends the wait for that step at once and the bridge
+    latches the cause as it does a drive's: FAULT, the drives quick-stopped, no StepUnanswered."""
+    ms = 1_000_000
+    cause = "ft_sensor_driver: F/T fault latched: sensor status 0x80000000"
+    with EmulatedRig("epos4", timing="lockstep", start=False) as rig:
+        loop = rig.loop
+        _answer_every_step(rig, until_ns=50 * ms)
+        loop.start()
+        assert rig.wait_for(lambda: loop.published_ns == 50 * ms, 5.0), (loop.k, rig.bridge.status())
+        loop.fault(cause)
+        assert rig.wait_state("FAULT", 1.0), rig.bridge.status()
+        assert rig.bridge.faults == [cause] and rig.bridge.latched() == f"FAULT: {cause}"
+        assert ("error", cause) in rig.events
+        assert loop.resends.count < loop.resends.limit and loop.failed is None
+        assert rig.wait_for(rig.bridge.stopped, 1.0), (rig.bridge.unstopped(), rig.feedback())
+        assert all(f.state == "quick_stop" for f in rig.feedback()), rig.feedback()
+
+
 def test_a_free_run_emulated_plant_follows_the_wall_clock():
     """Real drives run on the wall clock: a SYNC 3 periods after the last finds the plant moved
     through the ramp to the latched target, then held there for the 2 periods it missed, as a

@@ -17,7 +17,7 @@ from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnsw
 from avic_control.ros.messages import diagnostics, to_ns
 from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
-from avic_control.topics import PUBLISH_DEPTH, RUN_END, stamp_ns
+from avic_control.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
 FAILED_LINGER_S = 0.1  # after a failed run's /run_end: for the messages still in flight
@@ -82,7 +82,11 @@ class AvicNode(Node):
 
     A subclass names itself and its parameters as class data, so that they are known without
     building the node (runtime.node_help: `--help`): NAME, the node's default name, and PARAMS,
-    its own ParamSpecs; param_specs() adds COMMON. on_change: see runtime.declare_parameters."""
+    its own ParamSpecs; param_specs() adds COMMON. on_change: see runtime.declare_parameters.
+    owns_run: the run's owner (plant_sim, servo_bridge), the one node that ends runs (/run_end,
+    announce_end) and hears the faults the others latch (/run_fault, on_node_fault); the others
+    stop on its /run_end. reports_faults: a node that latches faults of its own says so on
+    /run_fault (report_fault)."""
 
     NAME: str = ""
     PARAMS: Sequence[ParamSpec] = ()
@@ -92,7 +96,7 @@ class AvicNode(Node):
         """Every parameter the node declares and validates: COMMON, then PARAMS."""
         return COMMON + list(cls.PARAMS)
 
-    def __init__(self, on_change=None, owns_run: bool = False):
+    def __init__(self, on_change=None, owns_run: bool = False, reports_faults: bool = False):
         settings = composed()
         self._bus = None if settings is None else settings.bus   # in a container: in-process delivery
         super().__init__(self.NAME, **node_options())
@@ -122,10 +126,14 @@ class AvicNode(Node):
         self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)   # for timers on the wall clock under sim time too
         self.dropped = 0               # messages refused by stamp_verdict
+        self._pub_run_fault = None
         if owns_run:
             self._pub_run_end = self.create_publisher(DiagnosticArray, RUN_END, LATCHED)
+            self.create_subscription(DiagnosticArray, RUN_FAULT, self._on_run_fault, LATCHED)
         else:
             self.create_subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
+            if reports_faults:
+                self._pub_run_fault = self.create_publisher(DiagnosticArray, RUN_FAULT, LATCHED)
 
     def create_publisher(self, msg_type, topic, qos_profile, **kw):
         """rclpy's; in a container, wrapped for in-process delivery (intra_process)."""
@@ -248,6 +256,22 @@ class AvicNode(Node):
             self.finished.set_result(1)
         else:
             self.finished.set_exception(failure)
+
+    def report_fault(self, cause: str, ns: int | None = None) -> None:
+        """A node that is not the run's owner (reports_faults) latched a fault the run cannot go
+        on with: /run_fault (RUN_FAULT) tells the owner, which fails the run naming it."""
+        ns = self.now_ns() if ns is None else ns
+        self._pub_run_fault.publish(diagnostics(self.get_name(), "error", cause, {}, ns))
+
+    def _on_run_fault(self, msg: DiagnosticArray) -> None:
+        status = msg.status[0]
+        if not self.finished.done():
+            self.on_node_fault(status.hardware_id, status.message)
+
+    def on_node_fault(self, node: str, cause: str) -> None:
+        """The run's owner: `node` latched a fault (/run_fault). Default: the run fails at once,
+        naming it (servo_bridge first latches it in the bridge, which quick-stops the drives)."""
+        self.fail_run(f"{node}: {cause}")
 
     def _on_run_end(self, msg: DiagnosticArray) -> None:
         status = msg.status[0]

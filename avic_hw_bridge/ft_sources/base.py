@@ -14,7 +14,9 @@ says which raw wrench a step gets. The calls:
   put(ns, raw)          a raw sample from `raw_topic`, whose joint state has not come yet
   sample(ns)            at the joint state stamped ns: the step's raw wrench, or None
   pop_events()          after each sample() and reset(): state changes for /diagnostics
-  status(), reset()     sources that latch faults (`latches_faults`): every second, ~/reset
+  fault()               sources that latch faults (`latches_faults`): the latched cause, after
+                        each sample() and drain() (the node tells the run's owner: /run_fault)
+  status(), reset()     sources that latch faults: every second, ~/reset
   close()               when the node ends
 """
 from __future__ import annotations
@@ -60,6 +62,10 @@ class FtSource(ABC):
     def pop_events(self) -> list[tuple[str, str, dict]]:
         """(level, message, values) of each state change since the last call."""
         return []
+
+    def fault(self) -> str | None:
+        """The cause of the fault latched now (latches_faults), None while there is none."""
+        return None
 
     def status(self) -> tuple[str, str, dict]:
         """(level, message, values): the source's state, for the node's report every second."""

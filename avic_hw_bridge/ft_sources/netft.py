@@ -332,6 +332,9 @@ class NetFtSource(FtSource):
         out, self._events = self._events, []
         return out
 
+    def fault(self) -> str | None:
+        return self.client.fault
+
     def status(self) -> tuple[str, str, dict]:
         return STATE_LEVELS[self.state], f"netft {self.state}", self.values()
 

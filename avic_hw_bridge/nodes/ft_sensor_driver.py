@@ -18,6 +18,9 @@ for, or one with a latched fault (a dropout longer than `fault_after_s`, a non-z
 status), gets no /wrench (the controller then holds and the servo bridge's watchdog stops
 the arm); the source's state changes go to /diagnostics, a latched fault stays until ~/reset
 (std_srvs/Trigger) finds the stream healthy again, and the state is reported every second.
+While active, a latched fault goes to the run's owner at once, once per fault (/run_fault,
+`F/T fault latched: <cause>`): servo_bridge quick-stops the drives and fails the run naming
+it, where it would otherwise wait for the step this node no longer answers.
 While no step comes (before the first, or IDLE_S after the last, active or not) the source is
 drained every IDLE_S: the first step of a run reads the records of one IDLE_S, not all those
 queued since configure (~3 ms of decoding at a 1 kHz run's first step, which held its cycle).
@@ -76,7 +79,7 @@ class FtSensorDriver(AvicLifecycleNode):
     PARAMS = SPECS
 
     def __init__(self):
-        super().__init__()
+        super().__init__(reports_faults=True)
         self.processor = build_processor(self.scenario)
         self.pub = self.create_publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
         self.kind = FT_SOURCES[self.params["backend"]]
@@ -97,6 +100,7 @@ class FtSensorDriver(AvicLifecycleNode):
         self.recent = deque(maxlen=self.params["tare_samples"])
         self.reply = StepReply(self.pub)
         self.flags = {"saturated": 0, "dropout": 0}
+        self.told = None        # the latched source fault the run's owner has been told of
         self.autostart()
 
     # --- lifecycle (avic_control.ros.lifecycle) -------------------------------------
@@ -128,6 +132,7 @@ class FtSensorDriver(AvicLifecycleNode):
             self.angles.popitem(last=False)
         raw = self.source.sample(ns)
         self.report_source_events(ns)
+        self.tell_fault(ns)
         if raw is not None:
             self.process(ns, raw)
 
@@ -174,6 +179,17 @@ class FtSensorDriver(AvicLifecycleNode):
     def drain_idle(self) -> None:
         if self.source is not None and time.monotonic() - self._stepped_at >= IDLE_S:
             self.source.drain()
+            self.tell_fault()
+
+    def tell_fault(self, ns: int | None = None) -> None:
+        """While active, a fault the source latched goes to the run's owner (/run_fault), once;
+        told again if it latches again after a ~/reset."""
+        fault = self.source.fault()
+        if fault is None:
+            self.told = None
+        elif fault != self.told and self.active:
+            self.told = fault
+            self.report_fault(f"F/T fault latched: {fault}", ns)
 
     def report_source_events(self, ns: int) -> None:
         for level, message, values in self.source.pop_events():

@@ -40,10 +40,11 @@ A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives 
 quick-stopped, the fault goes to /diagnostics, and once every drive that is alive has reported
 the quick stop (Bridge.stopped; at most STOP_WAIT_S) /run_end says `<the latched causes>;
 drives quick-stopped` (the other nodes stop, the recorder closes its file with it) and the node
-exits 1 FAULT_LINGER_S later with the same line. With `end_on_fault` false it stays latched
-until ~/reset (std_srvs/Trigger), which clears latched faults and re-enables. Transitions,
-EMCYs (code, register, text) and faults go to /diagnostics at once, a status summary every
-second.
+exits 1 FAULT_LINGER_S later with the same line. Besides the drives' own faults, a fault
+another node latched latches too (/run_fault, AvicNode.on_node_fault: ft_sensor_driver's `F/T
+fault latched: ...`), named by its node. With `end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which
+clears latched faults and re-enables. Transitions, EMCYs (code, register, text) and faults
+go to /diagnostics at once, a status summary every second.
 """
 from __future__ import annotations
 
@@ -295,6 +296,18 @@ class ServoBridge(AvicLifecycleNode):
             self.ending = self.latest_ns is not None and self.done_at(self.latest_ns)
         if self.ending:
             self.announce_end("run complete", failed=False)
+
+    def on_node_fault(self, node: str, cause: str) -> None:
+        """Another node latched a fault (/run_fault): the bridge latches it as a drive's (FAULT,
+        the drives quick-stopped) and check_end ends the run naming it; with the loop not
+        cycling the run fails at once."""
+        cause = f"{node}: {cause}"
+        if self.ending:
+            return
+        if self.loop is None or not self.started:
+            self.fail_run(cause)
+            return
+        self.loop.fault(cause)   # the bridge's FAULT event logs it and puts it on /diagnostics
 
     def on_command(self, msg: JointState) -> None:
         if self.loop is None:
