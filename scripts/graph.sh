@@ -2,7 +2,7 @@
 # Each node runs `ros2 run avic <exe>` when a ros2 CLI exists (a Jazzy install after colcon
 # build), else the entry point installed in the venv. Logs go to $AVIC_RUN_DIR/<exe>.log.
 # A run ends when its owner (plant_sim or servo_bridge) ends, or as soon as any node fails: the
-# node that failed first is named once (pid, exit status or signal, the end of its log) and
+# node that failed first is named once (pid, its cause, exit status or signal, the end of its log) and
 # the others, stopped by the script, are reported as stopped.
 
 AVIC_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -136,12 +136,14 @@ avic_status_text() {  # avic_status_text RC: "exit status RC" or "killed by SIGN
   fi
 }
 
-avic_fail() {  # avic_fail PID REASON: name the first node that failed, with the end of its log
+avic_fail() {  # avic_fail PID REASON: name the first node that failed, with its cause (the last
+  # `NAME: error: ...` line of its log, the one line an avic executable fails with) and the end of its log
   [ -z "$AVIC_FAILURE" ] || return 0
-  local name log
+  local name log cause=""
   name="$(avic_name "$1")"
   log="$AVIC_RUN_DIR/$name.log"
-  AVIC_FAILURE="$name (pid $1): $2"
+  [ ! -s "$log" ] || cause="$(sed -n "s/^$name: error: //p" "$log" | tail -n 1)"
+  AVIC_FAILURE="$name (pid $1): ${cause:+$cause (}$2${cause:+)}"
   if [ -s "$log" ]; then
     echo "graph: $name (pid $1) failed first: $2; the end of $log:" >&2
     tail -n 5 "$log" | sed 's/^/graph:   | /' >&2

@@ -15,8 +15,8 @@
 # drive_emulator --check-inject) is passed to it (a fault S s after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
 # runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
 # 50, as real drives answer on processors of their own; 0 in lockstep; README "The hardware path").
-# Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g.
-# servo_bridge on a latched drive fault) ends the run at once, exit 1, naming it. Node parameters:
+# Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g. servo_bridge
+# on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 # --composed: ft_sensor_driver, impedance_controller, ik_resolver and servo_bridge in one process

@@ -172,6 +172,34 @@ def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_proce
     assert not any(map(_alive, pids.values()))
 
 
+def test_the_failed_node_is_named_with_the_cause_its_error_line_gives(tmp_path):
+    """Observed: `run_hw.sh: the run failed: servo_bridge (pid N): exit status 1; logs in DIR`
+    whatever the fault, the cause only in the node's log. The failure names the cause from the
+    node's own last `NAME: error: ...` line (a composed container's names the node); a node
+    that wrote none (killed) is named with its exit status alone."""
+    import subprocess
+
+    (tmp_path / "servo_bridge.log").write_text(
+        "[ERROR] [1.0] [servo_bridge]: ending the run: FAULT: drive 1 FAULT\n"
+        "servo_bridge: error: an older line\n"
+        "servo_bridge: error: HardwareFault: FAULT: drive 1 FAULT; drives quick-stopped\n")
+    (tmp_path / "control_chain.log").write_text("control_chain: error: servo_bridge: HardwareFault: FAULT: x\n")
+    (tmp_path / "ik_resolver.log").write_text("[INFO] [1.0] [ik_resolver]: running\n")
+
+    def failure(pid, reason):
+        shell = (f'source {REPO_ROOT}/scripts/graph.sh; AVIC_RUN_DIR={tmp_path}; AVIC_PIDS=(11 12 13); '
+                 f'AVIC_NAMES=(servo_bridge control_chain ik_resolver); avic_fail {pid} "{reason}" 2>/dev/null; '
+                 'echo "$AVIC_FAILURE"')
+        done = subprocess.run(["bash", "-c", shell], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    assert failure(11, "exit status 1") == \
+        "servo_bridge (pid 11): HardwareFault: FAULT: drive 1 FAULT; drives quick-stopped (exit status 1)"
+    assert failure(12, "exit status 1") == "control_chain (pid 12): servo_bridge: HardwareFault: FAULT: x (exit status 1)"
+    assert failure(13, "killed by SIGKILL") == "ik_resolver (pid 13): killed by SIGKILL"
+
+
 def test_the_deadline_comes_from_the_duration(ros_processes, tmp_path):
     """The run's deadline was a fixed 3600 s. It is the start-up allowance plus the duration at
     the slowest measured lockstep rate with margin; a plant past it fails the run, named."""
