@@ -31,7 +31,9 @@ Per cycle (`step`):
   state, a drive that leaves `enabled` on its own while RUNNING, a new EMCY / drive error,
   a following error above `following_error_rad`, a position jump no joint can make
   (`implausible_factor` x qd_max x the time since the last sample, at least a period: a
-  free-run cycle that comes late finds the arm moved on for as long), bus off;
+  free-run cycle that comes late finds the arm moved on for as long), bus off; and the
+  causes BridgeLoop hands in: a lockstep step whose feedback was lost (it cannot be sampled
+  again: the emulated plant stepped on the SYNC), a fault another node latched (`fault`);
 - the command watchdog: RUNNING with no valid command for `command_timeout_s` -> QUICK_STOP.
   It is armed by the first command after the drives are enabled (before it, the bridge holds
   the position where they were enabled);
@@ -408,6 +410,10 @@ class BridgeLoop:
     has received step 0 on every topic, as plant_sim's wait_ready).
     fault(cause): a fault from outside the drives, latched in the next cycle (a lockstep wait
     for the step it leaves unanswered ends at once).
+    A lockstep step whose feedback is lost (a frame rejected, a drive silent: wait_feedback
+    false) is a fault of the next cycle naming the step, the drive and why (DriveBus.unanswered):
+    the drives sampled it and the plant stepped on, so it cannot be asked for again, and a run
+    that went on without it would leave a step no topic has.
     Free-run: the thread the cycles run on is prepared by avic_control.realtime (SCHED_FIFO at
     fifo_priority if > 0, memory locked, garbage collected between cycles), which reports
     which of these took effect through on_event.
@@ -445,7 +451,7 @@ class BridgeLoop:
         self._cmd = threading.Condition(self._lock)
         self._cmd_stamp = -1
         self._pending_reset = None
-        self._faults: list[str] = []               # fault()s: the next cycle latches them
+        self._faults: list[str] = []               # fault()s and lost lockstep steps: the next cycle latches them
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
         self._feedback = None
@@ -657,7 +663,8 @@ class BridgeLoop:
             self.on_event(level, message, {**b.status(), **self.bus.diagnostics()})
         self.on_sent()
         # latched: no step to wait for, and stop() must not wait for a silent drive's time-out
-        ok = self.bus.wait_feedback(self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period_s)
+        timeout_s = self.feedback_timeout_s if b.state not in LATCHED_STATES else 0.8 * self.period_s
+        ok = self.bus.wait_feedback(timeout_s)
         t_fb = time.monotonic()
         self._feedback = self.bus.feedback(t_fb)
         if ok:
@@ -668,8 +675,19 @@ class BridgeLoop:
             self.on_state(*self._last_state)
             self.k += 1
         elif self.timing == "lockstep" and self.k > 0:
+            if out.state in LOCKSTEP_STATES:   # a step of the run: never left out unnamed
+                with self._lock:
+                    self._faults += self._lost(timeout_s)
             self.k += 1   # the plant stepped on the SYNC even if its answer was lost
         self.stats.add("cycle", time.monotonic() - t0)
+
+    def _lost(self, timeout_s: float) -> list[str]:
+        """The causes of the lockstep step k whose feedback did not come: each drive that did
+        not answer its SYNC, and why, as the drive bus saw it (DriveBus.unanswered)."""
+        step = f"step {self.k} ({self.stamp_ns / 1e9:.6f} s)"
+        return [f"drive {i + 1} {why}: no feedback of {step}" if why else
+                f"drive {i + 1} no feedback of {step} within {timeout_s:g} s"
+                for i, why in ((i, self.bus.unanswered(i)) for i, fb in enumerate(self._feedback) if not fb.fresh)]
 
     def _blank(self) -> list[DriveFeedback]:
         return [DriveFeedback(0.0, 0.0, 0.0, "unknown", False, True) for _ in range(self.bridge.n)]

@@ -245,6 +245,40 @@ def _answer_every_step(rig, until_ns=None) -> None:
     loop.on_state = upstream
 
 
+LOST = [("epos4", "truncated", r"drive 2 TPDO1 0x182 of 3 bytes rejected \(6 expected\)"),
+        ("myrio", "truncated", r"drive 2 feedback frame rejected \(id 0x131: 5 bytes, need 8\)"),
+        ("myrio", "corrupt", r"drive 2 feedback frame rejected \(id 0x131: bad CRC\)"),
+        ("epos4", "heartbeat_loss", r"drive 2 silent \(nothing from node 2 for 0\.\d\d s\)"),
+        ("myrio", "heartbeat_loss", r"drive 2 silent \(nothing from joint 2 for 0\.\d\d s\)")]
+
+
+@pytest.mark.parametrize("profile, kind, why", LOST, ids=[f"{p}-{k}" for p, k, _ in LOST])
+def test_a_lockstep_step_whose_feedback_is_lost_faults_at_once_naming_the_step_the_drive_and_why(profile, kind, why):
+    """Observed: `run_hw.sh flat --emulate --inject truncated@1` ran to its end with step 0.178 s
+    missing on every topic (the plant had stepped on the SYNC, so the loop went on without the
+    step) and `avic analyze` blamed the recorder. A lockstep step whose feedback is lost now
+    latches FAULT in the next cycle, naming that step, the drive and what the bus saw; the drives
+    are quick-stopped."""
+    import re
+
+    ms = 1_000_000
+    with EmulatedRig(profile, timing="lockstep", start=False) as rig:
+        _answer_every_step(rig)
+        rig.loop.start()
+        assert rig.wait_for(lambda: rig.bridge.state == "RUNNING" and len(rig.states) > 20, 5.0), rig.bridge.status()
+        rig.emulator.inject(kind, 1)
+        assert rig.wait_state("FAULT", 3.0), (rig.bridge.status(), rig.events[-5:])
+        cause = rig.bridge.faults[0]
+        named = re.fullmatch(why + r": no feedback of step (\d+) \((\d+\.\d{6}) s\)", cause)
+        assert named, cause
+        k = int(named.group(1))
+        assert named.group(2) == f"{k / 1000:.6f}"
+        stamps = [ns for ns, *_ in rig.states]
+        assert (k - 1) * ms in stamps and k * ms not in stamps, (k, stamps[-5:])   # the step named is the hole
+        assert rig.wait_for(rig.bridge.stopped, 1.0), (rig.bridge.unstopped(), rig.feedback())
+        assert rig.loop.failed is None
+
+
 def test_a_fault_from_another_node_ends_a_lockstep_wait_at_once_and_latches_like_a_drives():
     """Observed: ft_sensor_driver latched `sensor status 0x80000000` and answered no more steps;
     servo_bridge resent the step for 5 s and failed the run with `ft_sensor_driver went silent`.

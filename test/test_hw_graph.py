@@ -118,9 +118,13 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     assert script.wait(120) == 1, script.stderr()[-3000:]
     err = script.stderr()
     pids = dict(re.findall(r"started (\w+) \(pid (\d+)\)", err))
-    cause = f"FAULT: drive {joint} silent (heartbeat lost)"
+    # lockstep: the step the silent drive did not answer latches at once (BridgeLoop), before the
+    # heartbeat consumer's time-out (1 s in emulation) says it too
+    silent = rf"drive {joint} silent \(nothing from node {joint} for 0\.\d\d s\)"
+    cause = re.search(rf"FAULT: {silent}: no feedback of step \d+ \(\d+\.\d{{6}} s\)", err).group(0)
     assert err.splitlines()[-1] == f"run_hw.sh: the run failed: servo_bridge (pid {pids['servo_bridge']}): " \
-                                   f"exit status 1; logs in {out}", err[-3000:]
+                                   f"HardwareFault: {cause}; drives quick-stopped (exit status 1); logs in {out}", \
+        err[-3000:]
     assert f"servo_bridge: error: HardwareFault: {cause}; drives quick-stopped" in err
     # /run_end ends the other nodes on their own (exit 0); the script stops the emulator and any
     # node still up: none is reported as failed
@@ -131,7 +135,7 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     assert "failed first: exit status 1" in err and err.count("failed first") == 1, err[-3000:]
     assert f"[recorder]: the run failed (servo_bridge: {cause}; drives quick-stopped): stopping" in \
         (out / "recorder.log").read_text()
-    latched = _log_time((out / "servo_bridge.log").read_text(), rf"\[servo_bridge\]: drive {joint} silent")
+    latched = _log_time((out / "servo_bridge.log").read_text(), rf"\[servo_bridge\]: {silent}")
     closed = _log_time((out / "recorder.log").read_text(), r"\[recorder\]: wrote ")
     assert 0 < closed - latched < 1.0, closed - latched
     end = read_metadata(out / "run.mcap")["avic_run_end"]
@@ -142,7 +146,7 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     status = run_log_from_mcap(out / "run.mcap").extra["recording"]       # what `avic analyze` says
     assert not status["complete"] and status["notes"][0] == f"the run failed: {end['run_failed']}", status
     recorded = [s.message for m in iter_messages(out / "run.mcap", topics=["/diagnostics"]) for s in m.message.status]
-    assert f"drive {joint} silent (heartbeat lost)" in recorded, recorded[-10:]
+    assert cause.removeprefix("FAULT: ") in recorded, recorded[-10:]
 
 
 def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, tmp_path):

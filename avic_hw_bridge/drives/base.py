@@ -10,7 +10,8 @@ The calls, in order:
   open(cfg, can_bus)            hardware.Hardware, from its DriveConfig and python-can bus
   configure()                   once, before the loop (blocking set-up of the drives)
   per cycle (BridgeLoop.cycle): poll(), pop_events(), bus_off(), [Bridge.step], send(...),
-                                wait_feedback(timeout), feedback(now)
+                                wait_feedback(timeout), feedback(now); after a lockstep
+                                wait_feedback that failed, unanswered(i) of each drive
   receive_on_cycle(on)          BridgeLoop, around free-run cycling on its caller's thread
   diagnostics()                 with every bridge event and servo_bridge's status report
   close(), then shutdown()      Hardware.close: stop the drives, then release the bus
@@ -128,6 +129,13 @@ class DriveBus(ABC):
     @abstractmethod
     def feedback(self, now: float) -> list[DriveFeedback]:
         """Each drive's newest feedback; `now` (time.monotonic()) judges whether it is alive."""
+
+    def unanswered(self, i: int) -> str:
+        """After wait_feedback() returned False: why drive i's answer to the last send() is
+        missing, as the bus saw it: its frames rejected since (what and why, e.g. 'TPDO1 0x181 of
+        3 bytes rejected (6 expected)'), or 'silent (...)' when nothing at all came from it since;
+        '' when the bus cannot tell (this default)."""
+        return ""
 
     @abstractmethod
     def pop_events(self) -> list[tuple[str, str]]:

@@ -34,8 +34,9 @@ canopen's PdoMap variables: those cost ~20 us a frame, several times a cycle.
 Supervision: heartbeat consumer per drive (a drive silent for `heartbeat_timeout_s` is
 reported `alive = False`: the bridge then quick-stops the others), EMCY decoded (error code,
 error register, text) and logged, TPDOs and EMCYs of the wrong length rejected and counted
-(canopen itself would raise inside its receive thread), CAN error frames and a bus-off state
-counted. The master hears its own frames on buses that echo them (python-can
+(canopen itself would raise inside its receive thread) and kept, with what was wrong, until
+the next send (`unanswered`: why a drive's answer is missing), CAN error frames and a bus-off
+state counted. The master hears its own frames on buses that echo them (python-can
 `udp_multicast`): it unsubscribes its own RPDO ids, or canopen would take the RPDO as
 periodic and stop sending the controlword.
 """
@@ -330,6 +331,9 @@ class Epos4Bus(DriveBus):
         self._fresh = threading.Event()
         self._cycle = 0
         self._rx_cycle = [-1] * self.n
+        self._heard = [None] * self.n            # when a valid frame of each drive last came
+        self._rejected = [[] for _ in self.ids]  # each drive's frames rejected since the last send
+        self._sent_at = time.monotonic()
         self._heartbeat_t = [None] * self.n
         self._last_cw = [0] * self.n
         self._last_target = [0] * self.n
@@ -432,24 +436,30 @@ class Epos4Bus(DriveBus):
         # TPDOs: length-checked, then unpacked into the node's tpdo_values (as canopen's
         # BaseNode402 would); RPDO1 packed by send()
         self._rpdo1.append(CyclicPdo(node.rpdo[1]))
-        for pdo in (node.tpdo[1], node.tpdo[2]):
+        for n, pdo in enumerate((node.tpdo[1], node.tpdo[2]), start=1):
             net.unsubscribe(pdo.cob_id, pdo.on_message)
-            net.subscribe(pdo.cob_id, self._checked(self._on_tpdo(i, CyclicPdo(pdo), pdo is node.tpdo[1]),
+            net.subscribe(pdo.cob_id, self._checked(i, f"TPDO{n}", self._on_tpdo(i, CyclicPdo(pdo), n == 1),
                                                     len(pdo.data)))
         net.unsubscribe(0x80 + node.id, node.emcy.on_emcy)
-        net.subscribe(0x80 + node.id, self._checked(node.emcy.on_emcy, 8))
+        net.subscribe(0x80 + node.id, self._checked(i, "EMCY", node.emcy.on_emcy, 8))
         node.emcy.add_callback(lambda e, nid=node.id: self._on_emcy(nid, e))
         net.unsubscribe(0x700 + node.id, node.nmt.on_heartbeat)
         # a heartbeat state canopen does not know would break its NMT logging later
-        net.subscribe(0x700 + node.id, self._checked(node.nmt.on_heartbeat, 1,
+        net.subscribe(0x700 + node.id, self._checked(i, "heartbeat", node.nmt.on_heartbeat, 1,
                                                       lambda d: d[0] & 0x7F in NMT_STATES))
         node.nmt.add_heartbeat_callback(lambda _state, i=i: self._on_heartbeat(i))
 
-    def _checked(self, handler, length: int, valid=None):
+    def _checked(self, i: int, what: str, handler, length: int, valid=None):
+        """handler for drive i's `what` frames of `length` bytes (and valid(data), if given); any
+        other is counted and kept for unanswered()."""
         def on_frame(can_id, data, timestamp):
             if len(data) != length or (valid is not None and not valid(data)):
                 self.counters.rx_invalid += 1
+                self._rejected[i].append(f"{what} 0x{can_id:03X} of {len(data)} bytes rejected ({length} expected)"
+                                         if len(data) != length else
+                                         f"{what} 0x{can_id:03X} rejected (data {bytes(data).hex()})")
                 return
+            self._heard[i] = time.monotonic()
             handler(can_id, data, timestamp)
         return on_frame
 
@@ -502,6 +512,8 @@ class Epos4Bus(DriveBus):
         with self._lock:
             self._cycle += 1
             self._fresh.clear()
+            self._sent_at = time.monotonic()
+            self._rejected = [[] for _ in self.ids]
         for i in range(self.n):
             self._last_cw[i] = self.controlword(i, actions[i])
             self._last_target[i] = self.scalings[i].rad_to_inc(targets_rad[i])
@@ -544,6 +556,16 @@ class Epos4Bus(DriveBus):
                 fresh=self._rx_cycle[i] == self._cycle, alive=alive,
                 detail=f"{state} sw=0x{sw:04X}" + (f", last {last.text}" if last else "")))
         return out
+
+    def unanswered(self, i: int) -> str:
+        """As DriveBus's: drive i's frames rejected since the last send, else 'silent (...)' when
+        no valid frame of it (TPDO, EMCY, heartbeat) came since, else ''."""
+        if self._rejected[i]:
+            return "; ".join(dict.fromkeys(self._rejected[i]))
+        heard = self._heard[i]
+        if heard is None or heard < self._sent_at:
+            return f"silent (nothing from node {self.ids[i]} for {time.monotonic() - (heard or self._sent_at):.2f} s)"
+        return ""
 
     def pop_events(self) -> list[tuple[str, str]]:
         """EMCYs since the last call, decoded ('node 2: EMCY 0x8611 following error ...'): level

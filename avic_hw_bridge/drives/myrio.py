@@ -18,7 +18,8 @@ Frames (j = joint index 0..N-1, ids relative to `base`, default 0x100):
 
 Every decoder validates the id, the length (8), the CRC and the version nibble, and raises
 `FrameError` with a `reason` (`id`, `length`, `crc`, `version`, `stale`); `MyRioBus` counts
-rejections by reason. A feedback whose seq is not the seq of the last setpoint is `stale`.
+rejections by reason, and keeps each joint's since the last setpoints (`unanswered`). A
+feedback whose seq is not the seq of the last setpoint is `stale`.
 """
 from __future__ import annotations
 
@@ -236,6 +237,9 @@ class MyRioBus(DriveBus):
         self._fb: list[Feedback | None] = [None] * self.n
         self._rx_seq = [-1] * self.n
         self._rx_t = [None] * self.n
+        self._heard = [None] * self.n               # when a valid frame of each joint last came
+        self._rejected: list[list[str]] = [[] for _ in range(self.n)]   # since the last setpoints
+        self._sent_at = time.monotonic()
         self._effort = [0.0] * self.n
         self._fault_code = [0] * self.n
         self._events: list[str] = []
@@ -261,6 +265,7 @@ class MyRioBus(DriveBus):
         try:
             if FEEDBACK <= rel < FEEDBACK + self.n:
                 fb = decode_feedback(cid, msg.data, self.base, self.n)
+                self._heard[fb.joint] = time.monotonic()
                 with self._lock:
                     if fb.seq != self.seq & 0xFF:
                         raise FrameError("stale", f"joint {fb.joint + 1}: seq {fb.seq}, expected {self.seq & 0xFF}")
@@ -274,6 +279,7 @@ class MyRioBus(DriveBus):
                         self._fresh.set()
             elif TELEMETRY <= rel < TELEMETRY + self.n:
                 t = decode_telemetry(cid, msg.data, self.base, self.n)
+                self._heard[t.joint] = time.monotonic()
                 sc = self.scalings[t.joint]
                 self._effort[t.joint] = t.current_mA * 1e-3 * self.kt * sc.gear_ratio * sc.gear_efficiency * sc.direction
                 if t.fault_code != self._fault_code[t.joint]:
@@ -283,6 +289,9 @@ class MyRioBus(DriveBus):
                                             f"({FAULT_CODES.get(t.fault_code, 'unknown')})")
         except FrameError as exc:
             self.rejected[exc.reason] += 1
+            for kind, first in (("feedback", FEEDBACK), ("telemetry", TELEMETRY)):
+                if first <= rel < first + self.n:
+                    self._rejected[rel - first].append(f"{kind} frame rejected ({exc})")
 
     def command_byte(self, i: int, action: str) -> int:
         status = self._last_status[i]
@@ -299,6 +308,8 @@ class MyRioBus(DriveBus):
             self.seq += 1
             self._fresh.clear()
             seq = self.seq
+            self._sent_at = time.monotonic()
+            self._rejected = [[] for _ in range(self.n)]
         try:
             with burst(self.bus):    # one datagram on the emulated bus (udp_can)
                 for i in range(self.n):
@@ -332,6 +343,16 @@ class MyRioBus(DriveBus):
                                          self._effort[i], status_state(fb.status), self._rx_seq[i] == self.seq, alive,
                                          describe_status(fb.status)))
         return out
+
+    def unanswered(self, i: int) -> str:
+        """As DriveBus's: joint i's frames rejected since the last setpoints, else 'silent (...)'
+        when no valid frame of it came since, else ''."""
+        if self._rejected[i]:
+            return "; ".join(dict.fromkeys(self._rejected[i]))
+        heard = self._heard[i]
+        if heard is None or heard < self._sent_at:
+            return f"silent (nothing from joint {i + 1} for {time.monotonic() - (heard or self._sent_at):.2f} s)"
+        return ""
 
     def pop_events(self) -> list[tuple[str, str]]:
         """Fault flags and fault codes as they appear ('joint 2: status 0x0A (fault, following

@@ -40,9 +40,10 @@ A latched fault (FAULT, or QUICK_STOP by the watchdog) ends the run: the drives 
 quick-stopped, the fault goes to /diagnostics, and once every drive that is alive has reported
 the quick stop (Bridge.stopped; at most STOP_WAIT_S) /run_end says `<the latched causes>;
 drives quick-stopped` (the other nodes stop, the recorder closes its file with it) and the node
-exits 1 FAULT_LINGER_S later with the same line. Besides the drives' own faults, a fault
-another node latched latches too (/run_fault, AvicNode.on_node_fault: ft_sensor_driver's `F/T
-fault latched: ...`), named by its node. With `end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which
+exits 1 FAULT_LINGER_S later with the same line. Besides the drives' own faults, a lockstep
+step whose feedback was lost latches (BridgeLoop), and so does a fault another node latched
+(/run_fault, AvicNode.on_node_fault: ft_sensor_driver's `F/T fault latched: ...`), named by
+its node. With `end_on_fault` false it stays latched until ~/reset (std_srvs/Trigger), which
 clears latched faults and re-enables. Transitions, EMCYs (code, register, text) and faults
 go to /diagnostics at once, a status summary every second.
 """
