@@ -12,11 +12,16 @@ import threading
 import time
 
 from avic_hw_bridge.ft_sources.netft import (CMD_START_BUFFERED, CMD_START_REALTIME, CMD_STOP, DEFAULT_PORT,
-                                             RdtError, decode_request, encode_record, wrench_to_counts)
+                                             STATUS_ERROR, RdtError, decode_request, encode_record,
+                                             wrench_to_counts)
 
 FT_FAULTS = {"ft_dropout": ("seconds",), "ft_status": ("status",), "ft_garbage": ("count",)}
-"""The faults inject_ft injects and the keys each takes: silence for `seconds`, status word
-`status`, `count` datagrams of a wrong size."""
+"""The faults inject_ft injects and the keys each takes: silence for `seconds` (default
+DROPOUT_S), status word `status` (default STATUS_ERROR), `count` datagrams of a wrong size
+(default 1)."""
+DROPOUT_S = 1.0
+"""ft_dropout's default silence: twice ft_sensor_driver's default fault_after_s (0.5 s), so the
+dropout latches its fault. At 0.5 s, the driver's limit itself, it latched or not by a few ms."""
 
 
 def check_loopback(host: str) -> None:
@@ -151,9 +156,9 @@ def inject_ft(ft: NetFtServer | None, kind: str, kw: dict) -> None:
     """Fault `kind` (FT_FAULTS) on the emulated sensor `ft`, for the drive emulators' inject();
     ValueError for any other kind, or with no sensor."""
     if kind == "ft_dropout" and ft is not None:
-        ft.pause(float(kw.get("seconds", 0.5)))
+        ft.pause(float(kw.get("seconds", DROPOUT_S)))
     elif kind == "ft_status" and ft is not None:
-        ft.status = int(kw.get("status", 0x80000000))
+        ft.status = int(kw.get("status", STATUS_ERROR))
     elif kind == "ft_garbage" and ft is not None:
         ft.send_garbage(int(kw.get("count", 1)))
     else:
