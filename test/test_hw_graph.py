@@ -149,6 +149,54 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
     assert cause.removeprefix("FAULT: ") in recorded, recorded[-10:]
 
 
+LATCHED = [("ft_status", r"ft_sensor_driver: F/T fault latched: sensor status 0x80000000"),
+           ("ft_dropout", r"ft_sensor_driver: F/T fault latched: no RDT record for 0\.\d{3} s \(fault_after_s 0\.5\)"),
+           ("truncated", r"drive 1 TPDO1 0x181 of 3 bytes rejected \(6 expected\): no feedback of step \d+ "
+                         r"\(\d+\.\d{6} s\)")]
+
+
+@pytest.mark.parametrize("kind, cause", LATCHED, ids=[kind for kind, _ in LATCHED])
+def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_processes, tmp_path, capsys, kind,
+                                                                            cause):
+    """Observed: `run_hw.sh flat --emulate --inject ft_status@1` (or ft_dropout): ft_sensor_driver
+    latched `sensor status 0x80000000`, then the run ended 5 s later with `no /wrench ...:
+    ft_sensor_driver went silent`; `--inject truncated@1` ran to the end with one step missing on
+    every topic and `avic analyze` blamed the recorder. Now each ends within a fraction of the
+    5 s of resends, as a drive fault does: the drives quick-stopped (servo_bridge says so once
+    they reported it), its own cause on the script's failure line, in /run_end and the file's
+    avic_run_end, and first in `avic analyze`."""
+    from avic_sim import cli
+    from avic_sim.recording.reader import iter_messages, read_metadata
+
+    out = tmp_path / "run"
+    mcap = out / "run.mcap"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "5", "--inject",
+                                            f"{kind}@3", "--out", str(out)])
+    assert script.wait(150) == 1, script.stderr()[-3000:]
+    err = script.stderr()
+    pids = dict(re.findall(r"started (\w+) \(pid (\d+)\)", err))
+    fault = rf"FAULT: {cause}; drives quick-stopped"
+    assert re.fullmatch(rf"run_hw\.sh: the run failed: servo_bridge \(pid {pids['servo_bridge']}\): HardwareFault: "
+                        rf"{fault} \(exit status 1\); logs in {re.escape(str(out))}", err.splitlines()[-1]), err[-3000:]
+    assert "failed first: exit status 1" in err and err.count("failed first") == 1, err[-3000:]
+    end = read_metadata(mcap)["avic_run_end"]
+    assert re.fullmatch(f"servo_bridge: {fault}", end["run_failed"]), end["run_failed"]
+    [run_end] = [m for m in iter_messages(mcap, topics=["/run_end"])]
+    assert run_end.message.status[0].message == end["run_failed"].removeprefix("servo_bridge: ")
+    # at once: from the fault's injection to the recorder's receipt of /run_end, far below the
+    # 5 s of resends that ended it before (the F/T dropout itself takes fault_after_s, 0.5 s)
+    injected = float(re.search(r"^INJECTED .*, wall clock (\d+\.\d+) s$",
+                               (out / "drive_emulator.log").read_text(), re.M).group(1))
+    assert 0 < run_end.log_time_ns / 1e9 - injected < 3.0, run_end.log_time_ns / 1e9 - injected
+    # the bridge latched the cause itself (its FAULT event), then ended: the drives quick-stopped
+    bridge = [s for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status
+              if s.hardware_id == "servo_bridge" and re.fullmatch(cause, s.message)]
+    assert bridge, [s.message for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status][-10:]
+    capsys.readouterr()
+    assert cli.main(["analyze", str(mcap)]) == 3
+    assert capsys.readouterr().err.splitlines()[0] == f"avic analyze: {mcap}: the run failed: {end['run_failed']}"
+
+
 def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, tmp_path):
     """run_hw.sh --emulate --composed --timing free-run: the drives stay RUNNING; /joint_states is
     stamped with the wall clock and every node counts from the first step; the cycle runs on the

@@ -14,8 +14,9 @@ first SYNC/setpoint, joint J counted from 1 (default 1). Each is checked before 
 (--run-duration, 0: the scenario's duration_s; a lockstep run takes longer on the wall clock),
 J one of the arm's joints, the kind's own keys with values it takes (profiles.check_fault).
 `--check-inject` stops there (exit 0): run_hw.sh checks its --inject so before it starts the graph.
-Prints `READY` on stdout when it listens; stops on SIGINT/SIGTERM (exit 0), printing its plant
-steps and its work per SYNC (p50, p99, max).
+Prints `READY` on stdout when it listens, `INJECTED ...` with the plant step and the wall clock
+(s since the epoch) of each fault it injects; stops on SIGINT/SIGTERM (exit 0), printing its
+plant steps and its work per SYNC (p50, p99, max).
 
 `--fifo-priority N` runs every thread of the emulator at SCHED_FIFO N where the OS permits it
 (set once its plant is built and compiled, before any thread starts: they inherit it), so the
@@ -167,7 +168,8 @@ def main(argv=None) -> int:
             while pending and t0 is not None and time.monotonic() - t0 >= pending[0][1]:
                 kind, _, joint, kw = pending.pop(0)
                 emulator.inject(kind, joint, **kw)
-                print(f"INJECTED {kind} joint {joint + 1} {kw} at step {emulator.arm.steps}", flush=True)
+                print(f"INJECTED {kind} joint {joint + 1} {kw} at step {emulator.arm.steps}, "
+                      f"wall clock {time.time():.6f} s", flush=True)
             if args.duration and time.monotonic() - started > args.duration:
                 break
     finally:
