@@ -34,9 +34,11 @@ Per cycle (`step`):
   free-run cycle that comes late finds the arm moved on for as long), bus off; and the
   causes BridgeLoop hands in: a lockstep step whose feedback was lost (it cannot be sampled
   again: the emulated plant stepped on the SYNC), a fault another node latched (`fault`);
-- the command watchdog: RUNNING with no valid command for `command_timeout_s` -> QUICK_STOP.
-  It is armed by the first command after the drives are enabled (before it, the bridge holds
-  the position where they were enabled);
+- the command watchdog: RUNNING with no valid command for `command_timeout_s` -> QUICK_STOP,
+  latched as `command watchdog: no command for ...` and why, if `step` is told (`silent`:
+  BridgeLoop asks the chain's stamps which node stopped answering). It is armed by the first
+  command after the drives are enabled (before it, the bridge holds the position where they
+  were enabled);
 - targets: a command is refused whole if it has the wrong length or a non-finite value;
   each joint is clamped to [q_min, q_max] and rate-limited to qd_max (so a command far from
   the arm, e.g. after a quick stop, is approached at qd_max, never jumped to). Outside
@@ -48,6 +50,7 @@ import math
 import re
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from avic_control.realtime import prepare_cycle_thread
@@ -194,8 +197,10 @@ class Bridge:
         return cleared
 
     # --- the cycle ---------------------------------------------------------------------
-    def step(self, now: float, feedback: list[DriveFeedback], drive_faults: list[str] = ()) -> CycleOutput:
-        """One cycle: supervise `feedback` (this cycle's), then the drive targets and actions."""
+    def step(self, now: float, feedback: list[DriveFeedback], drive_faults: list[str] = (),
+             silent: Callable[[], str] | None = None) -> CycleOutput:
+        """One cycle: supervise `feedback` (this cycle's), then the drive targets and actions.
+        silent(): why no command came (asked when the watchdog fires; '' if it cannot tell)."""
         self.counters.cycles += 1
         causes = list(drive_faults)
         for i, fb in enumerate(feedback):
@@ -227,8 +232,10 @@ class Bridge:
                 self._fire("stopped", now, "drives quick-stopped: disabling")
         if self.state == "RUNNING" and self._armed and now - self._command[2] > self.cfg.command_timeout_s:
             self.counters.watchdog += 1
-            self._fire("watchdog", now, f"no command for {now - self._command[2]:.3f} s "
-                                        f"(command_timeout_s {self.cfg.command_timeout_s:g}): quick stop")
+            why = silent() if silent is not None else ""
+            self._latch([f"command watchdog: no command for {now - self._command[2]:.3f} s "
+                         f"(command_timeout_s {self.cfg.command_timeout_s:g})" + (f": {why}" if why else "")])
+            self._fire("watchdog", now, f"{self.faults[-1]}: quick stop")
         for i, fb in enumerate(feedback):
             if fb.fresh:
                 self._last_pos[i], self._last_pos_t[i] = fb.position, now
@@ -456,6 +463,7 @@ class BridgeLoop:
         self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
         self._feedback = None
         self._last_state = None
+        self._origin_ns = None                     # the stamp of the first joint state (0 in lockstep)
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
@@ -649,7 +657,7 @@ class BridgeLoop:
             # EMCYs: a drive fault shows in the statusword too; the EMCY adds the cause text.
             if self.bus.bus_off():
                 drive_faults.append("CAN bus off")
-            out = b.step(now, feedback, drive_faults)
+            out = b.step(now, feedback, drive_faults, self._silent)
         if self.timing == "free-run":   # the SYNC's instant, where the drives sample
             self.stamp_ns = time.time_ns()
         self.bus.send(out.targets, out.velocities, out.actions)
@@ -672,6 +680,8 @@ class BridgeLoop:
             fb = self._feedback
             self._last_state = (self.stamp_ns, [f.position for f in fb], [f.velocity for f in fb],
                                 [f.effort for f in fb])
+            if self._origin_ns is None:
+                self._origin_ns = self.stamp_ns
             self.on_state(*self._last_state)
             self.k += 1
         elif self.timing == "lockstep" and self.k > 0:
@@ -680,6 +690,13 @@ class BridgeLoop:
                     self._faults += self._lost(timeout_s)
             self.k += 1   # the plant stepped on the SYNC even if its answer was lost
         self.stats.add("cycle", time.monotonic() - t0)
+
+    def _silent(self) -> str:
+        """For the command watchdog: the node of the chain that stopped answering after the
+        newest command (StepAnswers.quiet_after, from the run's first stamp)."""
+        if self._cmd_stamp < 0:
+            return ""
+        return self.answers.quiet_after(self._cmd_stamp, self._origin_ns or 0)
 
     def _lost(self, timeout_s: float) -> list[str]:
         """The causes of the lockstep step k whose feedback did not come: each drive that did

@@ -73,6 +73,24 @@ def test_watchdog_quick_stop_latches_until_reset():
     assert b.state == "RUNNING"
 
 
+def test_the_watchdog_latches_its_cause_with_why_no_command_came():
+    """`QUICK_STOP: command watchdog` was all a run said when an F/T dropout left the chain
+    without /wrench; the watchdog's cause is latched, with why when the loop can tell."""
+    why = "nothing on /wrench after 2.160000 s: ft_sensor_driver went silent"
+    asked = []
+    b = running_bridge()
+    b.set_command([0.0, 0.0], None, 0.003)
+    b.step(0.004, [fb(), fb()], silent=lambda: asked.append(1) or why)
+    b.step(0.0535, [fb(), fb()], silent=lambda: asked.append(1) or why)
+    assert b.state == "QUICK_STOP" and len(asked) == 1           # asked when it fires only
+    assert b.latched() == f"QUICK_STOP: command watchdog: no command for 0.050 s (command_timeout_s 0.05): {why}"
+    b = running_bridge()
+    b.set_command([0.0, 0.0], None, 0.003)
+    b.step(0.004, [fb(), fb()])
+    b.step(0.0535, [fb(), fb()])
+    assert b.latched() == "QUICK_STOP: command watchdog: no command for 0.050 s (command_timeout_s 0.05)"
+
+
 def test_deactivate_quick_stops_to_a_standstill_then_disables_and_a_start_enables_again():
     b = running_bridge()
     b.set_command([0.0, 0.0], None, 0.003)

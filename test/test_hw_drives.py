@@ -300,6 +300,36 @@ def test_a_fault_from_another_node_ends_a_lockstep_wait_at_once_and_latches_like
         assert all(f.state == "quick_stop" for f in rig.feedback()), rig.feedback()
 
 
+def test_the_free_run_watchdog_names_the_node_that_stopped_answering():
+    """Observed: run_hw.sh --emulate --composed --timing free-run --inject ft_dropout@2 ended with
+    `QUICK_STOP: command watchdog`: the dropout left the steps without /wrench, the watchdog
+    fired 50 ms later, before the F/T fault latched. The watchdog's cause now names the first
+    answer of the chain that stopped after the last command, and its node."""
+    import re
+    import threading
+
+    with EmulatedRig("epos4") as rig:
+        loop, quiet = rig.loop, threading.Event()
+        assert rig.wait_running(2.0), rig.bridge.status()
+
+        def chain(ns, q, qd, effort):   # the graph: every step answered until the F/T source goes quiet
+            rig.states.append((ns, q, qd, effort))
+            if not quiet.is_set():
+                for topic in ("/wrench", "/commanded_pose", "/joint_command"):
+                    loop.answers.saw(topic, ns)
+                loop.set_command(ns, q, None)
+
+        loop.on_state = chain
+        assert rig.wait_for(lambda: loop.command_ns > rig.states[0][0], 1.0)
+        time.sleep(0.05)
+        quiet.set()
+        assert rig.wait_state("QUICK_STOP", 2.0), rig.bridge.status()
+        last = (loop.command_ns - rig.states[0][0]) / 1e9           # from the run's first stamp
+        cause = rig.bridge.faults[0]
+        assert re.fullmatch(r"command watchdog: no command for 0\.\d{3} s \(command_timeout_s 0\.05\): "
+                            rf"nothing on /wrench after {last:.6f} s: ft_sensor_driver went silent", cause), cause
+
+
 def test_a_free_run_emulated_plant_follows_the_wall_clock():
     """Real drives run on the wall clock: a SYNC 3 periods after the last finds the plant moved
     through the ramp to the latched target, then held there for the 2 periods it missed, as a

@@ -33,6 +33,21 @@ def test_step_answers_name_the_first_silent_node_of_the_chain():
         "/commanded_pose (newest 0.002000 s): ik_resolver went silent")
 
 
+def test_step_answers_name_the_node_that_answered_nothing_after_the_last_command():
+    """For servo_bridge's free-run watchdog, which said only `QUICK_STOP: command watchdog` when
+    an F/T dropout left the steps without /wrench: stamps on the wall clock, counted from the
+    run's first."""
+    t0 = 1_798_000_000 * 10**9
+    answers = StepAnswers()
+    assert answers.quiet_after(t0) == ""                    # nothing seen: nothing to tell by
+    for topic in ("/wrench", "/commanded_pose", "/joint_command"):
+        answers.saw(topic, t0 + 2 * MS)
+    assert answers.quiet_after(t0 + 2 * MS, t0) == "nothing on /wrench after 0.002000 s: ft_sensor_driver went silent"
+    answers.saw("/wrench", t0 + 5 * MS)
+    answers.saw("/commanded_pose", t0 + 5 * MS)
+    assert answers.quiet_after(t0 + 2 * MS, t0) == "nothing on /joint_command after 0.002000 s: ik_resolver went silent"
+
+
 def test_resends_fall_due_after_the_timeout_are_free_while_held_and_end_at_the_limit():
     resends = Resends(timeout_s=60.0, limit=2)
     assert 59.0 < resends.left_s() <= 60.0                 # just sent: none due for a minute

@@ -8,7 +8,8 @@ never takes the place of the step the plant waits for.
 
 `StepAnswers` keeps the newest stamp seen on each topic of the chain that answers a step, so
 the owner of the steps (plant_sim, servo_bridge) can name the node that went silent when a
-step stays unanswered after `max_resends` resends (StepUnanswered: the run fails).
+step stays unanswered after `max_resends` resends (StepUnanswered: the run fails), or, in
+free-run, when servo_bridge's command watchdog fires (quiet_after).
 
 `Resends` is when the owner of a step (plant_sim, servo_bridge's BridgeLoop, the replayer)
 sends it again and when it gives up: one policy, whether the owner waits on a timer or a
@@ -64,6 +65,15 @@ class StepAnswers:
         seen = f"newest {newest / 1e9:.6f} s" if newest >= 0 else "none yet"
         after = f" after the {CHAIN[i - 1][0]}" if i else ""
         return f"no {topic} stamped {ns / 1e9:.6f} s{after} ({seen}): {node} went silent"
+
+    def quiet_after(self, ns: int, origin_ns: int = 0) -> str:
+        """Why no command came after the one for the step stamped ns: the first CHAIN topic with
+        nothing stamped later, and whose it is (stamps counted from origin_ns, the run's first:
+        the wall clock in free-run); '' while no topic was seen, with nothing to tell it by."""
+        if all(newest < 0 for newest in self.newest.values()):
+            return ""
+        topic, node = next(((t, n) for t, n in CHAIN if self.newest[t] <= ns), CHAIN[-1])
+        return f"nothing on {topic} after {(ns - origin_ns) / 1e9:.6f} s: {node} went silent"
 
 
 class StepUnanswered(RuntimeError):
