@@ -11,8 +11,10 @@ per-topic message counts and the steps each topic missed (avic_sim.recording.ste
 time, the run's steps (duration / period) minus those received; on the wall clock
 (servo_bridge timing free-run, whose loop skips cycles it cannot hold) the steps the owner
 published that the topic lacks, /joint_states also against the `published` counter of
-servo_bridge's last /diagnostics (steps_of_run "published"). A stamp that is no step of the
-run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
+servo_bridge's last /diagnostics (steps_of_run "published"). A failed run (its owner's /run_end
+at level error) counts up to the stamp of that /run_end only (run_end_ns), the answer topics up to
+the last step the chain answered (avic_sim.recording.steps.failed_end). A stamp that is no step of
+the run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
 it came, but counts as no step received; the recorder names the stray stamps in one line.
 With `step_bundle` (a composed control_chain: run_sim.sh and run_hw.sh --composed) the
 graph's TOPICS come as the chain's step bundle (avic_control.topics.STEP_BUNDLE: one DDS
@@ -48,12 +50,12 @@ from avic_control.ros.messages import decode_topic, marker_array, message_class,
 from avic_control.ros.node import LATCHED, AvicNode
 from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
-from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, STEP_BUNDLE,
+from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, STEP_BUNDLE,
                                  STEP_BUNDLE_TYPE, TOPICS, stamp_ns, unpack_bundle)
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.schemas import qos_yaml
-from avic_sim.recording.steps import RECORDED_STRAY, recorded_steps_missing, recorded_stray, stray_note
+from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
 from avic_sim.recording.writer import McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
@@ -123,6 +125,7 @@ class Recorder(AvicNode):
             self.subs.update(dict.fromkeys(bundled, bundle))
         self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
+        self.run_end_ns = None         # the stamp of the first /run_end (the owner's clock)
         self.published = None          # (servo_bridge's `published` counter, its stamp), last /diagnostics
         self.node_params: dict = {}    # {node: {parameter: value}}
         self._param_clients: dict = {}        # {node: (list_parameters, get_parameters) clients}
@@ -139,6 +142,7 @@ class Recorder(AvicNode):
         step_topic = topic in self.last_stamp
         stamps = self.stamps.get(topic)
         diagnostics = topic == "/diagnostics"
+        run_end = topic == RUN_END
         markers = self.markers if topic in MARKER_TOPICS else None
 
         def on_message(data: bytes) -> None:
@@ -150,6 +154,8 @@ class Recorder(AvicNode):
                 self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
+            if run_end and self.run_end_ns is None:
+                self.run_end_ns = stamp_ns(data)
             if self.last_rx is not None or (step_topic and self.ready_sent):
                 self.last_rx = time.monotonic()   # the idle clock runs from the run's first step
             if stamps is not None:
@@ -177,13 +183,17 @@ class Recorder(AvicNode):
 
     def note_published(self, data: bytes) -> None:
         """Keep servo_bridge's `published` counter (the /joint_states it sent) and the stamp of
-        the /diagnostics that carries it, for the /joint_states missed in a wall-clock run."""
+        the /diagnostics that carries it, for the /joint_states missed in a wall-clock run: the
+        last one stamped at or before the run's /run_end, once that has come."""
         msg = deserialize_message(data, DiagnosticArray)
+        at = to_ns(msg.header.stamp)
+        if self.run_end_ns is not None and at > self.run_end_ns:
+            return
         for status in msg.status:
             if status.hardware_id == "servo_bridge":
                 value = next((kv.value for kv in status.values if kv.key == "published"), None)
                 if value is not None and value.isdigit():
-                    self.published = (int(value), to_ns(msg.header.stamp))
+                    self.published = (int(value), at)
 
     def check_ready(self) -> None:
         """Ready once every `require` topic is received (or matched) and the parameters of every
@@ -246,11 +256,13 @@ class Recorder(AvicNode):
     def close(self) -> None:
         if self.writer is None:
             return
+        end_ns = self.run_end_ns if self.run_failed else None   # a failed run counts up to its end
         missing, steps_of_run = recorded_steps_missing(self.stamps, self.node_params, self.scenario.period_ns,
-                                                       self.steps, self.stop_ns, self.published)
-        stray = recorded_stray(self.stamps, self.node_params, self.scenario.period_ns, self.steps)
+                                                       self.steps, self.stop_ns, self.published, end_ns)
+        stray = recorded_stray(self.stamps, self.node_params, self.scenario.period_ns, self.steps, end_ns)
         counts = self.writer.close(run_metadata_end(self.node_params, self.writer.counts(), missing,
-                                                    time.monotonic() - self._started, self.run_failed, steps_of_run))
+                                                    time.monotonic() - self._started, self.run_failed, steps_of_run,
+                                                    end_ns))
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
         if stray:
             self.get_logger().warn(f"{self.path}: {stray_note(stray, RECORDED_STRAY)}")
@@ -276,15 +288,18 @@ class Recorder(AvicNode):
 
 
 def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str,
-                     steps_of_run: str = "") -> dict:
+                     steps_of_run: str = "", run_end_ns: int | None = None) -> dict:
     """The avic_run_end record; steps_of_run only for a wall-clock run (what steps_missing counts
-    against, avic_sim.recording.steps.PUBLISHED)."""
+    against, avic_sim.recording.steps.PUBLISHED); run_end_ns (RUN_END_NS) only for a failed run
+    whose /run_end came, the stamp steps_missing counts up to."""
     end = {"nodes": json.dumps(node_params, sort_keys=True, default=str),
            "message_counts": json.dumps(counts, sort_keys=True),
            "steps_missing": json.dumps(missing, sort_keys=True), "wall_time_s": repr(wall_s),
            "run_failed": run_failed}
     if steps_of_run:
         end["steps_of_run"] = steps_of_run
+    if run_end_ns is not None:
+        end[RUN_END_NS] = str(run_end_ns)
     return end
 
 

@@ -21,9 +21,10 @@ This package holds no names: import each from the module that defines it.
   `TruncatedRecordingWarning`
 - `recover`: `recover`, a truncated or damaged file rewritten complete
 - `scan`: `FastScan`, the fast binary scanner of topics into numpy columns
-- `steps`: the steps of a run, on sim time or the wall clock (free-run hardware), which of
-  them each topic lacks, and the stray messages, stamped for no step (`wall_clock_stamps`,
-  `steps_of_run`, `run_steps`, `steps_missing`, `cycles_skipped`, `step_messages`, `stray_note`)
+- `steps`: the steps of a run, on sim time or the wall clock (free-run hardware), where a
+  failed run ended, which of them each topic lacks, and the stray messages, stamped for no step
+  (`wall_clock_stamps`, `steps_of_run`, `run_steps`, `failed_end`, `steps_missing`,
+  `cycles_skipped`, `step_messages`, `stray_note`)
 - `series`: analysis of a recorded run (`series_from_mcap`, `run_log_from_mcap`,
   `recording_status`, `expected_end_s`)
 

@@ -27,10 +27,24 @@ as a missed step, and the analysis leaves it out of the series (stray_stamps, st
 A second message of a step on one topic is a resend when it repeats the first (the owner
 resends an unanswered step, the chain answers a resend again from its cache) and stray when
 it differs; step_messages says which message of a step counts.
+
+A failed run (its owner ended it on /run_end at level error: a latched fault, a node gone
+silent) ends where its owner says, at the stamp of its /run_end, on the owner's own clock (sim
+time in lockstep, the wall clock in free-run; AvicNode.announce_end). Its steps are the owner's
+up to that end (failed_end): after a latched fault the owner goes on cycling (servo_bridge's
+quick stop) and publishes those steps with no answer, and it goes on for a moment after its
+/run_end (FAULT_LINGER_S); the steps after the end (RunEnd.after) are neither the run's nor
+stray. On sim time the owner's steps are those its topics carry, /joint_states and /clock
+(SIM_OWNER_TOPICS: a /joint_states the recorder lost still shows on /clock), or at least two
+topics; after the end, the ones that follow it one by one. A step is missing up to the run's
+end on the owner's topics, and on the answer topics up to the last step the chain answered
+(RunEnd.answered_ns: after a fault the chain is not expected to answer). A complete run ends
+where it was started to end (its /run_end stamp, the owner node's clock reading, may lag the
+steps its loop made).
 """
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 import numpy as np
 
@@ -66,6 +80,13 @@ def wall_clock_stamps(nodes: dict | None, stamps: Iterable[int] = (), period_ns:
 
 OWNER_TOPIC = "/joint_states"
 """The owner's topic: every other stamped topic answers one of its steps."""
+CLOCK_TOPIC = "/clock"
+SIM_OWNER_TOPICS = (OWNER_TOPIC, CLOCK_TOPIC)
+"""The topics the owner of a sim-time run publishes at each of its steps, answered or not
+(plant_sim, servo_bridge in lockstep); every other stamped topic is an answer of the chain's."""
+RUN_END_NS = "run_end_ns"
+"""avic_run_end key: the /run_end stamp (ns) of a failed run up to which the recorder counted
+steps_missing (absent: counted as for a complete run, duration / period)."""
 NO_STAMP = np.iinfo(np.int64).min
 """When the owner reached a step it has no message of: before any log time."""
 STRAY_LISTED = 3
@@ -158,6 +179,69 @@ def steps_of_run(stamps: dict, wall_clock: bool, period_ns: int | None, last_ns:
     return sim_time_steps(stamps, period_ns, last_ns)
 
 
+class RunEnd(NamedTuple):
+    """Where a failed run ended (failed_end), from the stamps of its stamped topics: stamp_ns,
+    its /run_end stamp on the owner's clock; last_ns, its last step (on sim time the step of
+    stamp_ns, at most the run's last; on the wall clock the last step at or before it);
+    answered_ns, the last step the chain answered (last_answered; None: none); steps, the run's
+    steps (sorted ns stamps) up to last_ns; after, the owner's steps after it (its cycles after
+    /run_end)."""
+
+    stamp_ns: int
+    last_ns: int
+    answered_ns: int | None
+    steps: np.ndarray
+    after: np.ndarray
+
+
+def last_answered(steps: np.ndarray, stamps: dict) -> int | None:
+    """The last of `steps` (sorted) the chain answered: the last that at least two answer topics
+    (not SIM_OWNER_TOPICS) carry (one answer topic alone does not extend it; with one answer
+    topic, its last); None without an answer."""
+    answers = []
+    for topic, s in stamps.items():
+        if topic not in SIM_OWNER_TOPICS:
+            s = _unique(s)
+            answers.append(s[in_steps(steps, s)])
+    shared = _shared(answers)
+    return int(shared[-1]) if len(shared) else None
+
+
+def failed_end(stamps: dict, wall_clock: bool, period_ns: int | None, end_ns: int, stop_ns: int | None) -> RunEnd:
+    """The steps of a failed run whose owner stamped its /run_end end_ns, from the stamps of its
+    stamped topics ({topic: stamps}); stop_ns: its last step as started (from its first, as
+    run_steps takes it; None: no end).
+
+    On the wall clock (or without a period): owned_stamps from the first up to end_ns (at least
+    the first), at most run_steps up to stop_ns; after: the later owned stamps. On sim time: the
+    step of end_ns on the period grid (at most stop_ns), and the grid stamps up to it that an
+    owner's topic (SIM_OWNER_TOPICS) or at least two topics carry; after: those after it that
+    follow it one by one (a stamp further on is stray)."""
+    if wall_clock or not period_ns:
+        every = owned_stamps(stamps)
+        steps = run_steps(stamps, stop_ns)
+        steps = steps[:max(int(np.searchsorted(steps, end_ns, side="right")), min(len(steps), 1))]
+        return RunEnd(int(end_ns), int(steps[-1]) if len(steps) else int(end_ns), last_answered(steps, stamps),
+                      steps, every[len(steps):])
+    last = max(int(end_ns), 0) // period_ns * period_ns
+    last = last if stop_ns is None else min(last, stop_ns)
+    parts = {}
+    for topic, s in stamps.items():
+        s = _unique(s)
+        parts[topic] = s[(s >= 0) & (s % period_ns == 0)]
+    known = [p for t, p in parts.items() if t in SIM_OWNER_TOPICS] + [_shared(list(parts.values()))]
+    known = _unique(np.concatenate(known))
+    cut = int(np.searchsorted(known, last, side="right"))
+    steps, later = known[:cut], known[cut:]
+    follow = int(np.count_nonzero(later == last + period_ns * np.arange(1, len(later) + 1)))
+    return RunEnd(int(end_ns), last, last_answered(steps, stamps), steps, later[:follow])
+
+
+def known_steps(end: RunEnd) -> np.ndarray:
+    """The stamps (sorted) of a failed run's steps and of its owner's after the end: no stray."""
+    return np.concatenate([end.steps, end.after])
+
+
 def stray_stamps(stamps: dict, steps: np.ndarray) -> dict[str, np.ndarray]:
     """{topic: its stamps that are no step of the run (`steps`, sorted), in their order} for
     each topic of `stamps` that has any."""
@@ -245,10 +329,13 @@ def unanswered(steps: np.ndarray, stamps: dict) -> np.ndarray:
     return steps[~np.isin(steps, np.concatenate(answers))]
 
 
-def steps_missing(steps: np.ndarray, stamps: dict) -> dict[str, int]:
+def steps_missing(steps: np.ndarray, stamps: dict, answered_ns: int | None = None) -> dict[str, int]:
     """{topic: how many of `steps` the topic's stamps lack}: the owner's topic against every
-    step, the others against the steps the chain answered (not the unanswered ones)."""
+    step, the others against the steps the chain answered (not the unanswered ones; with
+    answered_ns, a failed run's RunEnd.answered_ns, none after it)."""
     answered = steps[~np.isin(steps, unanswered(steps, stamps))]
+    if answered_ns is not None:
+        answered = answered[answered <= answered_ns]
     return {topic: int(np.count_nonzero(~np.isin(steps if topic == OWNER_TOPIC else answered, _array(s))))
             for topic, s in stamps.items()}
 
@@ -277,8 +364,16 @@ def _recorded_steps(stamps: dict, nodes: dict | None, period_ns: int, steps: int
     return wall, steps_of_run(stamps, wall, period_ns, None if wall or not steps else (steps - 1) * period_ns)
 
 
+def _recorded_end(stamps: dict, wall: bool, period_ns: int, steps: int | None, stop_ns: int | None,
+                  run_end_ns: int) -> RunEnd:
+    """failed_end of a recorder's failed run (on sim time up to step `steps` - 1 at most)."""
+    return failed_end(stamps, wall, period_ns, run_end_ns, stop_ns if wall else (steps - 1) * period_ns if steps
+                      else None)
+
+
 def recorded_steps_missing(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None,
-                           stop_ns: int | None, published: tuple[int, int] | None = None) -> tuple[dict, str]:
+                           stop_ns: int | None, published: tuple[int, int] | None = None,
+                           run_end_ns: int | None = None) -> tuple[dict, str]:
     """What the recorder writes as avic_run_end steps_missing and steps_of_run, from the stamps
     it received on each stamped topic ({topic: stamps}) at the end of the run.
 
@@ -287,12 +382,33 @@ def recorded_steps_missing(stamps: dict, nodes: dict | None, period_ns: int, ste
     "". On the wall clock (wall_clock_stamps): per topic, the steps of the run (run_steps up to
     stop_ns) it lacks, /joint_states also at least the owner's unreceived messages (published:
     servo_bridge's last (`published` counter, stamp) in /diagnostics, if any); steps_of_run
-    PUBLISHED."""
-    wall, every = _recorded_steps(stamps, nodes, period_ns, steps)
-    if not wall:
+    PUBLISHED.
+    A failed run (run_end_ns: the stamp of the owner's /run_end) counts up to its end only
+    (failed_end): on sim time per topic the grid steps up to RunEnd.last_ns (the owner's topics,
+    SIM_OWNER_TOPICS) or RunEnd.answered_ns (the answer topics; none without an answer) minus
+    those received; on the wall clock the steps up to the end, the answer topics' up to
+    RunEnd.answered_ns, and `published` only if stamped at or before the end."""
+    wall = wall_clock_stamps(nodes, stamps.get(OWNER_TOPIC, ()), period_ns)
+    if run_end_ns is not None:
+        end = _recorded_end(stamps, wall, period_ns, steps, stop_ns, run_end_ns)
+        if wall:
+            missing = steps_missing(end.steps, stamps, end.answered_ns)
+            if published is not None and published[1] > run_end_ns:
+                published = None
+        else:
+            missing = {}
+            for topic, s in stamps.items():
+                upto = end.last_ns if topic in SIM_OWNER_TOPICS else end.answered_ns
+                s = _unique(s)
+                missing[topic] = 0 if upto is None else \
+                    upto // period_ns + 1 - int(np.count_nonzero(in_steps(end.steps, s) & (s <= upto)))
+            return missing, ""
+    elif not wall:
+        every = _recorded_steps(stamps, nodes, period_ns, steps)[1]
         return {t: (steps - int(np.count_nonzero(in_steps(every, _unique(s))))) if steps else None
                 for t, s in stamps.items()}, ""
-    missing = steps_missing(run_steps(stamps, stop_ns), stamps)
+    else:
+        missing = steps_missing(run_steps(stamps, stop_ns), stamps)
     if published is not None and "/joint_states" in missing:
         missing["/joint_states"] = max(missing["/joint_states"], unreceived(*published, stamps["/joint_states"]))
     return missing, PUBLISHED
@@ -302,8 +418,12 @@ RECORDED_STRAY = "stray messages recorded as they came, counted as no step (stam
 """How the recorder names the stray stamps it received (stray_note's lead)."""
 
 
-def recorded_stray(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None) -> dict[str, np.ndarray]:
+def recorded_stray(stamps: dict, nodes: dict | None, period_ns: int, steps: int | None,
+                   run_end_ns: int | None = None) -> dict[str, np.ndarray]:
     """The recorder's stray stamps ({topic: sorted stamps received that are no step of the run},
-    stray_stamps) at the end of the run, on the steps recorded_steps_missing counts against."""
-    _, every = _recorded_steps(stamps, nodes, period_ns, steps)
+    stray_stamps) at the end of the run, on the steps recorded_steps_missing counts against (a
+    failed run's: its steps and its owner's after the end, known_steps)."""
+    wall, every = _recorded_steps(stamps, nodes, period_ns, steps)
+    if run_end_ns is not None:
+        every = known_steps(_recorded_end(stamps, wall, period_ns, steps, None, run_end_ns))
     return stray_stamps({t: _unique(s) for t, s in stamps.items()}, every)
