@@ -1,11 +1,12 @@
 """Damage a real recording the way a bad disk or a bad copy does, for the readers' tests. The
 chunk is located through mcap's own chunk indexes (the file's summary). with_strays adds the
-messages of another publisher, as a recorder would have recorded them."""
+messages of another publisher, as a recorder would have recorded them, and the /run_end of a
+failed run."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from avic_control.topics import CDR_STAMP, stamp_ns
+from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, RUN_END, stamp_ns
 from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
 from avic_sim.recording.reader import iter_raw_messages, read_metadata
 from avic_sim.recording.writer import McapRunWriter
@@ -45,12 +46,15 @@ def set_chunk_crc(path, out, k: int, crc: int):
     return index
 
 
-def with_strays(path, out, strays=(), drop=()):
+def with_strays(path, out, strays=(), drop=(), run_end=None, end=None):
     """Copy recording `path` to `out` (its metadata, its messages in file order) with stray
     messages written in, as another publisher's would be recorded: strays, (after_ns, topic,
     stamp_ns, like_ns) each, a copy of the `topic` message stamped like_ns (its values) stamped
     stamp_ns, written after the messages logged at or before after_ns with log time after_ns.
-    drop: (topic, stamp_ns) messages left out (a step lost). Returns `out`."""
+    drop: (topic, stamp_ns) messages left out (a step lost). run_end: (after_ns, stamp_ns,
+    cause), servo_bridge's /run_end of a failed run (level ERROR, `cause`, stamped stamp_ns),
+    written as the strays are; end: the avic_run_end record instead of the file's. Returns
+    `out`."""
     wanted, drop, drop_topics = {(topic, like) for _, topic, _, like in strays}, set(drop), {t for t, _ in drop}
     stamped = {}
     for _, channel, msg in iter_raw_messages(path, topics={t for t, _ in wanted}):
@@ -58,11 +62,20 @@ def with_strays(path, out, strays=(), drop=()):
             stamped.setdefault((channel.topic, stamp_ns(msg.data)), msg.data)
     metadata = read_metadata(path)
     writer = McapRunWriter(out, flush_wall_s=None, metadata=metadata[RUN_METADATA])
-    pending = sorted(strays, key=lambda s: s[0])
+    pending = sorted(list(strays) + ([(run_end[0], RUN_END, run_end[1], run_end[2])] if run_end else []),
+                     key=lambda s: s[0])
+    if run_end:
+        writer.add_channel(RUN_END, OPTIONAL_TOPICS[RUN_END])
 
     def write_strays(before_ns):
         while pending and pending[0][0] < before_ns:
             after, topic, ns, like = pending.pop(0)
+            if topic == RUN_END:
+                writer.write_message(RUN_END, {
+                    "header": {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": ""},
+                    "status": [{"level": 2, "name": "avic/servo_bridge", "message": like,
+                                "hardware_id": "servo_bridge", "values": []}]}, after)
+                continue
             data = bytearray(stamped[(topic, like)])
             CDR_STAMP.pack_into(data, 4, ns // 10**9, ns % 10**9)
             writer.write_serialized(topic, bytes(data), after)
@@ -74,5 +87,5 @@ def with_strays(path, out, strays=(), drop=()):
             continue
         writer.write_serialized(channel.topic, msg.data, msg.log_time, msg.publish_time)
     write_strays(float("inf"))
-    writer.close(metadata.get(RUN_END_METADATA))
+    writer.close(metadata.get(RUN_END_METADATA) if end is None else end)
     return Path(out)

@@ -726,3 +726,67 @@ def test_a_recorder_that_counted_a_stray_stamp_as_a_negative_miss_missed_nothing
     write_run_mcap(batch[0], path, metadata={"steps_missing": {"/wrench": -1, "/clock": 0}})
     assert cli.main(["analyze", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["recording"]["recorder_steps_missing"] == {}
+
+
+# --- a failed run ------------------------------------------------------------------------------
+
+CAUSE = "FAULT: ft_sensor_driver: F/T fault latched: sensor status 0x80000000; drives quick-stopped"
+OWN = ("/joint_states", "/clock")
+RECORDED = [t for t in TOPICS if t not in ("/impedance_controller/mode", "/ik_resolver/manipulability")]
+
+
+def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capsys):
+    """Observed: `run_hw.sh flat --emulate --inject ft_status@1` (lockstep): the F/T fault latched,
+    servo_bridge ran its quick stop, publishing /joint_states and /clock with no answer, the
+    loaded recorder lost some /joint_states, then /run_end; `avic analyze` named the quick
+    stop's /joint_states stray and the recorder "missed" 2900 steps of a run that had ended.
+    Here: the chain answers steps 0..100 (/wrench 50 lost), the owner cycles on to 162
+    (/joint_states 120, 121, 140 lost) and stamps its /run_end 0.150 s (written once it is at
+    0.152 s: its clock lags its loop); one /wrench of another publisher is stamped 0.400 s. The
+    run's last step is 0.150 s; /joint_states misses 3 steps up to it, /wrench 1 up to the last
+    step the chain answered; the owner's cycles after its /run_end (151..162, /joint_states 155
+    lost: /clock shows the step) are no stray, the /wrench at 0.400 s is."""
+    _, _, _, clean = batch
+    answers = [t for t in RECORDED if t not in OWN]
+    drop = {(t, k * MS) for t in answers for k in range(101, 601)} | {(t, k * MS) for t in OWN for k in range(163, 601)}
+    drop |= {("/joint_states", k * MS) for k in (120, 121, 140, 155)} | {("/wrench", 50 * MS)}
+    nodes = {"servo_bridge": {"timing": "lockstep", "stop_after_s": DURATION}}
+    missing = {**{t: 0 for t in RECORDED}, "/joint_states": 3, "/wrench": 1}   # the recorder's: below
+    end = {"nodes": json.dumps(nodes), "message_counts": "{}", "wall_time_s": "1.0",
+           "run_failed": f"servo_bridge: {CAUSE}", "steps_missing": json.dumps(missing), "run_end_ns": str(150 * MS)}
+    path = with_strays(clean, tmp_path / "failed.mcap", [(130 * MS, "/wrench", 400 * MS, 0)], drop,
+                       run_end=(152 * MS, 150 * MS, CAUSE), end=end)
+    assert cli.main(["analyze", str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    notes = [f"the run failed: servo_bridge: {CAUSE}",
+             "the run ended early: its last step is at 0.150 s of 0.600 s (151 of 601 steps)",
+             "1 of the 101 steps up to 0.100 s are missing from /wrench",
+             "the recorder missed steps: /joint_states 3, /wrench 1"]
+    stray = ("stray messages left out (stamped for no step of the run, or a step's second message that differs): "
+             "/wrench 1 (stamped 0.400000 s)")
+    assert recording["notes"] == notes and recording["stray_note"] == stray
+    assert err == "".join(f"avic analyze: {path}: {line}\n" for line in notes + [stray])
+    assert (recording["end_s"], recording["steps"], recording["steps_after_end"]) == (0.15, 100, 12)
+    log = run_log_from_mcap(path)
+    assert log.t[-1] == 0.1 and len(log.t) == 100   # the steps /wrench has, up to the run's end
+
+    # a recorder that counted the whole duration (no run_end_ns): its count is not taken
+    old = with_strays(path, tmp_path / "old.mcap", end={**{k: v for k, v in end.items() if k != "run_end_ns"},
+                                                       "steps_missing": json.dumps({"/wrench": 501})})
+    assert cli.main(["analyze", str(old), "--json"]) == 3
+    assert json.loads(capsys.readouterr().out)["recording"]["notes"] == notes[:3]
+
+    # the recorder, from the stamps it received, the stray one included: the same count
+    from avic_sim.recording.steps import RUN_END_NS, recorded_steps_missing, recorded_stray
+
+    stamps = {t: [k * MS for k in range(601) if (t, k * MS) not in drop] for t in RECORDED}
+    stamps["/wrench"].append(400 * MS)
+    assert recorded_steps_missing(stamps, nodes, MS, 601, 600 * MS, None, 150 * MS) == (missing, "")
+    assert {t: s.tolist() for t, s in recorded_stray(stamps, nodes, MS, 601, 150 * MS).items()} == \
+        {"/wrench": [400 * MS]} and RUN_END_NS == "run_end_ns"
+    assert recorded_steps_missing(stamps, nodes, MS, 601, 600 * MS)[0]["/wrench"] == 601 - 100   # as if complete
+    from avic_sim.nodes.recorder import run_metadata_end
+
+    record = run_metadata_end(nodes, {}, missing, 1.0, f"servo_bridge: {CAUSE}", "", 150 * MS)
+    assert record["run_end_ns"] == "150000000" and "run_end_ns" not in run_metadata_end(nodes, {}, missing, 1.0, "")

@@ -374,3 +374,57 @@ def test_the_steps_of_a_sim_time_run_end_where_the_recording_shows_them():
     assert steps.tolist() == list(range(0, 302 * PERIOD, PERIOD))
     assert sim_time_steps({"/joint_states": js, "/wrench": wrench}, PERIOD, 200 * PERIOD)[-1] == 200 * PERIOD
     assert sim_time_steps({"/wrench": wrench}, PERIOD, None).tolist() == wrench   # one topic: its stamps
+
+
+CAUSE = "FAULT: drive 2: EMCY 0x8611 following error; drives quick-stopped"
+FAULT_K, END_K = 600, 800   # the chain answers up to step 600; servo_bridge's /run_end 0.5 ms after step 800's SYNC
+
+
+def test_a_failed_free_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capsys):
+    """A drive fault latched after step 600: servo_bridge quick-stops, publishing /joint_states
+    with no answer, says /run_end 0.5 ms after step 800's SYNC and cycles on (its linger).
+    /joint_states 500 is lost (its answers show it), 650 and 651 too (no answer shows them:
+    servo_bridge's `published` counter does), 900 after the end; /wrench 551 lost; one /wrench
+    of another publisher far ahead. The run's last step is 800; /joint_states misses 1 step
+    that the file shows, the recorder 3 by the counter; the answer topics are counted up to
+    step 600; the cycles after the end are neither steps nor stray."""
+    answers = [t for t in HW_TOPICS if t != "/joint_states"]
+    drop = {(t, k) for t in answers for k in KS[KS > FAULT_K].tolist()}
+    drop |= {("/joint_states", k) for k in (500, 650, 651, 900)} | {("/wrench", 551)}
+    got = {t: STAMPS[~np.isin(KS, [k for topic, k in drop if topic == t])] for t in HW_TOPICS if t not in UNSTAMPED}
+    end_ns = _at(END_K)[0] + 500_000
+    at = _at(750)[0] + 100_000                          # servo_bridge's /diagnostics before the end
+    published = (int(np.count_nonzero(STAMPS <= at)), at)
+    missing = {**{t: 0 for t in got}, "/joint_states": 3, "/wrench": 1}   # the recorder's: below
+    path = write_free_run(batch, tmp_path / "plain.mcap", drop)
+    path = with_strays(path, tmp_path / "failed.mcap", [(_at(702)[1], "/wrench", EPOCH + 10**17, STAMPS[0])],
+                       run_end=(end_ns + 300_000, end_ns, CAUSE),
+                       end=end_metadata(steps_missing=missing, steps_of_run=PUBLISHED, run_end_ns=str(end_ns),
+                                        run_failed=f"servo_bridge: {CAUSE}"))
+    assert cli.main(["analyze", str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    status = json.loads(out)["recording"]
+    steps = int(np.count_nonzero(KS <= END_K)) - 2      # less 650 and 651, which no topic has
+    end_s = (int(_at(END_K)[0]) - int(STAMPS[0])) / 1e9
+    notes = [f"the run failed: servo_bridge: {CAUSE}",
+             f"the run ended early: its last step is at {end_s:.3f} s of 1.000 s ({steps} steps)",
+             f"steps of the run are missing (of its {steps} steps, the stamps the owner published, up to "
+             f"{end_s:.3f} s): /joint_states 1, /wrench 1",
+             "the recorder missed steps: /joint_states 3, /wrench 1"]
+    stray = stray_note({"/wrench": [EPOCH + 10**17]})
+    assert status["notes"] == notes and status["stray_note"] == stray
+    assert err == "".join(f"avic analyze: {path}: {line}\n" for line in notes + [stray])
+    assert (status["steps"], status["end_s"]) == (steps, end_s)
+    assert status["steps_after_end"] == np.count_nonzero(KS > END_K) - 1   # less 900
+    assert status["steps_unanswered"] == np.count_nonzero((KS > FAULT_K) & (KS <= END_K)) - 2
+    assert len(run_log_from_mcap(path).t) == np.count_nonzero(KS <= FAULT_K) - 1   # less /wrench 551
+
+    # the recorder, from the stamps it received (the stray one included): the same count; a
+    # `published` counter read after the end counts the linger's losses too: not taken
+    got["/wrench"] = np.r_[got["/wrench"], EPOCH + 10**17]
+    assert recorded_steps_missing(got, NODES, PERIOD, 1001, 1000 * PERIOD, published, end_ns) == (missing, PUBLISHED)
+    late = _at(1100)[0]
+    assert recorded_steps_missing(got, NODES, PERIOD, 1001, 1000 * PERIOD, (np.count_nonzero(STAMPS <= late), late),
+                                  end_ns)[0]["/joint_states"] == 1
+    assert {t: s.tolist() for t, s in recorded_stray(got, NODES, PERIOD, 1001, end_ns).items()} == \
+        {"/wrench": [EPOCH + 10**17]}

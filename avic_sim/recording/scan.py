@@ -64,6 +64,8 @@ def _msg_values(type_name: str, m) -> dict:
         return {"position": list(m.position), "velocity": list(m.velocity), "effort": list(m.effort)}
     if type_name == "std_msgs/msg/Float64":
         return {"data": m.data}
+    if type_name == "diagnostic_msgs/msg/DiagnosticArray":   # /run_end: one status, its level
+        return {"level": int(m.status[0].level) if m.status else -1}
     return {}
 
 

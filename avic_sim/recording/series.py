@@ -6,7 +6,9 @@ run_metrics() and the figures, as for a batch run), and whether the file holds t
 Sim-time stamps (lockstep, plant_sim, the batch) are times from the run's start as they are. A
 free-run hardware run (servo_bridge timing free-run) is stamped on the wall clock (ns since the
 epoch, avic_sim.recording.steps): its times count from its first step, its steps are the ones
-the owner published, and the cycles its loop skipped are reported apart, as deadline misses."""
+the owner published, and the cycles its loop skipped are reported apart, as deadline misses.
+A failed run (its owner's /run_end at level ERROR) ends at that /run_end, its steps the owner's
+up to it (steps.failed_end)."""
 from __future__ import annotations
 
 import dataclasses
@@ -16,11 +18,13 @@ from typing import Iterable
 import numpy as np
 
 from avic_control.scenario import build_arm
+from avic_control.topics import RUN_END
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
-from avic_sim.recording.steps import (OWNER_TOPIC, PUBLISHED, cycles_skipped, run_steps, step_messages, steps_missing,
-                                     steps_of_run, stray_note, unanswered, wall_clock_stamps)
+from avic_sim.recording.steps import (CLOCK_TOPIC, OWNER_TOPIC, PUBLISHED, RUN_END_NS, RunEnd, cycles_skipped,
+                                     failed_end, known_steps, run_steps, step_messages, steps_missing, steps_of_run,
+                                     stray_note, unanswered, wall_clock_stamps)
 from avic_sim.run_log import RunLog
 
 
@@ -31,6 +35,8 @@ STEP_TOPICS = ("/joint_states", "/wrench", "/impedance_controller/desired_wrench
 """The stamped topics of SERIES_TOPICS that carry every step of a run on hardware too: the steps
 of a wall-clock run are their stamps (steps.run_steps). Not /ft_sensor/raw: only the simulated
 sensor publishes it."""
+ERROR_LEVEL = 2
+"""diagnostic_msgs/DiagnosticStatus ERROR: the level of a failed run's /run_end."""
 ROW_KEYS = ("t", "stamp_ns", "log_time_ns", "wrench", "raw_wrench", "f_d", "psi", "x_c", "q", "qd", "effort", "q_cmd",
             "mode")
 """The keys of series_from_mcap with one row per step."""
@@ -97,6 +103,15 @@ def _align_stamped(ref_ns: np.ndarray, cols: dict, key: str, width: int) -> np.n
     return out
 
 
+def _failed_end_ns(cols: dict | None) -> int | None:
+    """The stamp of a failed run's /run_end (the first at level ERROR, in file order; its
+    owner's clock) from its columns; None: the file has none."""
+    if cols is None or "level" not in cols or "stamp_ns" not in cols:
+        return None
+    error = np.flatnonzero(cols["level"] == ERROR_LEVEL)
+    return int(cols["stamp_ns"][error[0]]) if len(error) else None
+
+
 def _last_step_ns(run: dict, scenario) -> int | None:
     """The stamp of a sim-time run's last step (expected_end_s); None: no end, or no scenario."""
     expected = None if scenario is None else expected_end_s(run, scenario)
@@ -130,13 +145,21 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     stamps, in file order} of the messages of each stamped topic left out, stamped for no step
     of the run or a step's second message that differs from the one kept (steps.step_messages:
     the first recorded once the owner was at that step); a step resent as it was is no stray.
+    run_end: of a failed run whose file has its /run_end (at level ERROR), steps.failed_end
+    (its steps end there; on sim time /clock shows the owner's steps too, those whose
+    /joint_states the recorder lost: after a fault no answer does); None otherwise. The rows
+    of a failed run's steps after its end (its owner's cycles after /run_end) are kept, as on
+    the wall clock; run_log_from_mcap leaves them out.
     """
     topics = tuple(topics)
-    scan = FastScan(topics).scan(path)
+    scan = FastScan(topics + (RUN_END, CLOCK_TOPIC)).scan(path)
     by_topic = {}
     for cid in list(scan.columns):
         col = scan.columns.pop(cid)
         by_topic[col.topic] = col.columns()
+    end_ns = _failed_end_ns(by_topic.get(RUN_END))
+    apart = {t: by_topic.pop(t, {}) for t in (RUN_END, CLOCK_TOPIC) if t not in topics}   # not series topics
+    clock = {CLOCK_TOPIC: apart[CLOCK_TOPIC]["stamp_ns"]} if "stamp_ns" in apart.get(CLOCK_TOPIC, {}) else {}
     wrench = by_topic.get("/wrench")
     if wrench is None or not len(wrench.get("stamp_ns", ())):
         before = f" before its {scan.corrupt}" if scan.corrupt else ""
@@ -148,7 +171,13 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     owner = by_topic.get(OWNER_TOPIC, {}).get("stamp_ns", wrench["stamp_ns"])
     wall = wall_clock_stamps(run.get("nodes"), owner, period)
     stamped = {t: c["stamp_ns"] for t, c in by_topic.items() if "stamp_ns" in c and (t in STEP_TOPICS or not wall)}
-    stray = _steps_only(by_topic, steps_of_run(stamped, wall, period, None if wall else _last_step_ns(run, scenario)))
+    last_ns = _last_step_ns(run, scenario)
+    end = None
+    if end_ns is None or wall:
+        stray = _steps_only(by_topic, steps_of_run(stamped, wall, period, None if wall else last_ns))
+    else:
+        end = failed_end({**stamped, **clock}, False, period, end_ns, last_ns)
+        stray = _steps_only(by_topic, known_steps(end))
     wrench = by_topic["/wrench"]
     if not len(wrench["stamp_ns"]):
         raise ValueError(f"{path}: no /wrench message is stamped for a step of the run; cannot build its time series")
@@ -162,6 +191,8 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
         none = np.zeros(0, dtype=np.int64)
         stamps = {t: by_topic.get(t, {}).get("stamp_ns", none) for t in STEP_TOPICS if t in topics}
         origin = int(run_steps(stamps, None)[0])
+        if end_ns is not None:
+            end = failed_end(stamps, True, period, end_ns, last_ns)
     out = {
         "t": ref / 1e9 if stamps is None else (ref - origin) / 1e9,  # avic_control.loop.seconds()
         "stamp_ns": ref,
@@ -185,7 +216,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     else:
         out["mode"] = np.full(len(ref), "", dtype=str)
     out["metadata"] = scan.metadata
-    out["run"], out["scenario"], out["stray"] = run, scenario, stray
+    out["run"], out["scenario"], out["stray"], out["run_end"] = run, scenario, stray, end
     out["origin_ns"], out["stamps"] = origin, stamps
     out["counts"] = dict(scan.counts)
     out["truncated"] = scan.truncated
@@ -231,7 +262,7 @@ def _recorder_missing(run: dict) -> dict:
 
 
 def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None,
-                     stamps: dict | None = None, stray: dict | None = None) -> dict:
+                     stamps: dict | None = None, stray: dict | None = None, run_end: RunEnd | None = None) -> dict:
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
@@ -243,32 +274,48 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     where step k is k x period): see wall_clock_status. stray: series_from_mcap's `stray`
     ({topic: stamps} of the messages left out as no step of the run, avic_sim.recording.steps),
     reported as stray_messages ({topic: count}) and stray_note (one line; "" without any),
-    never as incomplete."""
+    never as incomplete.
+    run_end: a failed run's end (series_from_mcap's `run_end`, steps.failed_end): the run's last
+    step is RunEnd.last_ns, not its last /wrench (end_s, and `steps` the /wrench rows up to it),
+    /wrench misses a step only up to the last one the chain answered, the steps after the end
+    (its owner's cycles after /run_end) are counted (steps_after_end), not incomplete, and the
+    recorder's steps_missing is taken only if it counted up to the end too (steps.RUN_END_NS; a
+    recorder before that counted the whole duration)."""
     stray = stray or {}
     found = {"stray_messages": {k: len(v) for k, v in sorted(stray.items())}, "stray_note": stray_note(stray)}
     if stamps is not None:
-        return {**wall_clock_status(run, scenario, truncated, corrupt, stamps), **found}
+        return {**wall_clock_status(run, scenario, truncated, corrupt, stamps, run_end), **found}
     period = scenario.period_ns
-    end_ns = round(float(t[-1]) * 1e9)
-    steps, expected = len(t), expected_end_s(run, scenario)
+    expected = expected_end_s(run, scenario)
     expected_steps = None if expected is None else scenario.steps_in(expected)
-    upto = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
-    gap = max(upto - steps, 0)
-    recorder = _recorder_missing(run)
+    if run_end is None:
+        end_ns = answered_ns = round(float(t[-1]) * 1e9)
+        steps = len(t)
+        upto = answered = round(end_ns / period) + 1  # steps 0..upto-1 end at the last recorded one
+        gap = max(upto - steps, 0)
+        recorder, after = _recorder_missing(run), 0
+    else:   # a failed run
+        ns = np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
+        end_ns, answered_ns = run_end.last_ns, run_end.answered_ns
+        steps, upto = int(np.count_nonzero(ns <= end_ns)), end_ns // period + 1
+        answered = 0 if answered_ns is None else answered_ns // period + 1
+        gap = 0 if answered_ns is None else max(answered - int(np.count_nonzero(ns <= answered_ns)), 0)
+        recorder, after = _recorder_missing(run) if RUN_END_NS in run else {}, len(run_end.after)
     early = expected_steps is not None and upto < expected_steps
     notes = _end_notes(run, corrupt, truncated, end_ns / 1e9, expected,
                        f"({upto} of {expected_steps} steps)" if early else None)
     if gap:
-        notes.append(f"{gap} of the {upto} steps up to {end_ns / 1e9:.3f} s are missing from /wrench")
+        notes.append(f"{gap} of the {answered} steps up to {answered_ns / 1e9:.3f} s are missing from /wrench")
     if recorder:
         notes.append("the recorder missed steps: " + ", ".join(f"{k} {v}" for k, v in sorted(recorder.items())))
     return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
             "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
             "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
-            **found}
+            "steps_after_end": after, **found}
 
 
-def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None, stamps: dict) -> dict:
+def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None, stamps: dict,
+                      run_end: RunEnd | None = None) -> dict:
     """recording_status of a run stamped on the wall clock (servo_bridge timing free-run).
 
     Its steps are the stamps the owner published (steps.run_steps over `stamps`, {topic:
@@ -283,24 +330,29 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
     the chain answered on none of its topics (steps_unanswered: its misses, e.g. an F/T
     dropout; steps.unanswered) and the steps after the end (steps_after_end: the nodes'
     linger) are reported, not incomplete.
+    run_end: a failed run's end (steps.failed_end over the same stamps): its steps are
+    RunEnd.steps, up to its /run_end; the answer topics miss a step only up to the last one the
+    chain answered; the recorder's count is taken only if it counted so too (steps.RUN_END_NS).
     expected_steps is the number of cycles a loop holding every deadline runs (Scenario.steps_in).
     """
     period = scenario.period_ns
     expected = expected_end_s(run, scenario)
     expected_steps = None if expected is None else scenario.steps_in(expected)
     every = run_steps(stamps, None)
-    steps = run_steps(stamps, None if expected is None else (expected_steps - 1) * period)
+    steps = run_steps(stamps, None if expected is None else (expected_steps - 1) * period) if run_end is None \
+        else run_end.steps
     after = len(every) - len(steps)
     if truncated or corrupt is not None:   # the file ends within a step: up to the last one every topic has
         steps = steps[steps <= min(int(s[-1]) for s in stamps.values() if len(s))]
     origin = int(steps[0])
     end_s = (int(steps[-1]) - origin) / 1e9
-    missing = steps_missing(steps, stamps)
+    missing = steps_missing(steps, stamps, None if run_end is None else run_end.answered_ns)
     lacking = {k: v for k, v in missing.items() if v}
     recorder = {}
-    if run.get("steps_of_run") == PUBLISHED:
+    if run.get("steps_of_run") == PUBLISHED and (run_end is None or RUN_END_NS in run):
         recorder = _recorder_missing(run)
-    early = expected is not None and not after and end_s < (expected_steps - 1) * period / 1e9
+    early = expected is not None and (not after or run_end is not None) and \
+        end_s < (expected_steps - 1) * period / 1e9
     notes = _end_notes(run, corrupt, truncated, end_s, expected, f"({len(steps)} steps)" if early else None)
     if lacking:
         notes.append(f"steps of the run are missing (of its {len(steps)} steps, the stamps the owner published, "
@@ -323,14 +375,15 @@ def run_log_from_mcap(path):
     x and manipulability come from q through the scenario's arm (PlanarArm.tool_kinematics, the
     batch's own); columns a recording does not carry (f_tool_true, k_e, and any
     RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown).
-    A wall-clock run (free-run hardware) keeps its rows up to the run's last step
-    (wall_clock_status end_s): the ones after it are the nodes' linger, which a sim-time run
-    does not have."""
+    A wall-clock run (free-run hardware) and a failed run keep their rows up to the run's last
+    step (recording_status end_s): the ones after it are the nodes' linger, which a complete
+    sim-time run does not have."""
     s = series_from_mcap(path)
     run = s["run"]
     scenario = s["scenario"] or scenario_from_metadata(run)
-    status = recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"], stamps=s["stamps"], stray=s["stray"])
-    if s["stamps"] is not None:
+    status = recording_status(s["t"], run, scenario, s["truncated"], s["corrupt"], stamps=s["stamps"], stray=s["stray"],
+                              run_end=s["run_end"])
+    if s["stamps"] is not None or s["run_end"] is not None:
         n = int(np.searchsorted(s["t"], status["end_s"], side="right"))
         s.update({key: s[key][:n] for key in ROW_KEYS})
     x, w = build_arm(scenario).tool_kinematics(s["q"])
