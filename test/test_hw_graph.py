@@ -164,7 +164,8 @@ def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_
     every topic and `avic analyze` blamed the recorder. Now each ends within a fraction of the
     5 s of resends, as a drive fault does: the drives quick-stopped (servo_bridge says so once
     they reported it), its own cause on the script's failure line, in /run_end and the file's
-    avic_run_end, and first in `avic analyze`."""
+    avic_run_end, and first in `avic analyze`, which then ends the run at its /run_end's step:
+    the quick stop's /joint_states are not stray, and no step after the end counts as missed."""
     from avic_sim import cli
     from avic_sim.recording.reader import iter_messages, read_metadata
 
@@ -194,7 +195,18 @@ def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_
     assert bridge, [s.message for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status][-10:]
     capsys.readouterr()
     assert cli.main(["analyze", str(mcap)]) == 3
-    assert capsys.readouterr().err.splitlines()[0] == f"avic analyze: {mcap}: the run failed: {end['run_failed']}"
+    said = capsys.readouterr().err.splitlines()
+    assert said[0] == f"avic analyze: {mcap}: the run failed: {end['run_failed']}"
+    # judged by the owner's steps up to its /run_end (sim time: its step): the quick stop's
+    # cycles, answered or not, are no stray, and no step after the end is missing
+    stamp = run_end.message.header.stamp
+    last_ms = (stamp.sec * 10**9 + stamp.nanosec) // 10**6
+    assert said[1] == (f"avic analyze: {mcap}: the run ended early: its last step is at {last_ms / 1000:.3f} s of "
+                       f"5.000 s ({last_ms + 1} of 5001 steps)"), said
+    assert not any("stray" in line and "/joint_states" in line for line in said), said
+    missing = json.loads(end["steps_missing"])
+    assert end["run_end_ns"] == str(stamp.sec * 10**9 + stamp.nanosec), end
+    assert all(0 <= n <= last_ms + 1 for n in missing.values()), (missing, last_ms)
 
 
 def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, tmp_path):
