@@ -3,12 +3,14 @@
 # build), else the entry point installed in the venv. Logs go to $AVIC_RUN_DIR/<exe>.log.
 # A run ends when its owner (plant_sim or servo_bridge) ends, or as soon as any node fails: the
 # node that failed first is named once (pid, its cause, exit status or signal, the end of its log) and
-# the others, stopped by the script, are reported as stopped.
+# the others, stopped by the script, are reported as stopped. avic_traps: on SIGINT (a terminal's
+# Ctrl-C, which reaches every process of its group) or SIGTERM a script stops every node it started
+# and exits 130 (avic_interrupted).
 
 AVIC_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 AVIC_VENV="${AVIC_VENV:-$AVIC_ROOT/.venv}"
 AVIC_PIDS=()
-AVIC_NAMES=()
+declare -A AVIC_EXE=()      # pid -> the executable started as it
 AVIC_FAILURE=""           # "NAME (pid PID): REASON" of the node that failed first
 declare -A AVIC_STATUS=()   # pid -> exit status, once reaped
 declare -A AVIC_STOPPED=()  # pid -> 1 if the script stopped it
@@ -20,6 +22,11 @@ declare -A AVIC_STOPPED=()  # pid -> 1 if the script stopped it
 AVIC_SLOWEST_RTF="${AVIC_SLOWEST_RTF:-0.17}"
 AVIC_RATE_MARGIN="${AVIC_RATE_MARGIN:-4}"
 AVIC_STARTUP_S="${AVIC_STARTUP_S:-90}"
+# A node asked to stop (SIGTERM) has released what it holds (the recorder: its recording closed)
+# within DELIVERY_TIMEOUT_S + CLEANUP_TIMEOUT_S of avic_control.ros.runtime (12 s), its exit code
+# settled; what may follow is only the DDS tear-down (avic_control.ros.teardown). The script's
+# SIGKILL comes AVIC_STOP_GRACE_S after its SIGTERM.
+AVIC_STOP_GRACE_S="${AVIC_STOP_GRACE_S:-15}"
 
 avic_ros_environment() {  # avic_ros_environment [--new]: loopback Fast DDS profile, LOCALHOST discovery
   # (avic_control.ros.env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
@@ -73,9 +80,10 @@ avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the 
     cmd=("$AVIC_VENV/bin/$exe")
   fi
   [ -z "${AVIC_NICE:-}" ] || cmd=(nice -n "$AVIC_NICE" "${cmd[@]}")
+  AVIC_SPAWNING="$exe"   # for a signal between the start and the next line (avic_interrupted)
   "${cmd[@]}" "$@" >"$AVIC_RUN_DIR/$exe.log" 2>&1 </dev/null &
   AVIC_PIDS+=("$!")
-  AVIC_NAMES+=("$exe")
+  AVIC_EXE[$!]="$exe"
   echo "graph: started $exe (pid $!)" >&2
 }
 
@@ -114,11 +122,6 @@ avic_lifecycle_up() {  # avic_lifecycle_up NODE...: step each managed node (auto
   done
 }
 
-avic_name() {  # avic_name PID: the executable started as PID
-  local i
-  for i in "${!AVIC_PIDS[@]}"; do [ "${AVIC_PIDS[$i]}" = "$1" ] && { echo "${AVIC_NAMES[$i]}"; return; }; done
-}
-
 avic_reap() {  # avic_reap PID: wait for it once, remember its exit status
   if [ -z "${AVIC_STATUS[$1]+x}" ]; then
     local rc=0
@@ -139,8 +142,7 @@ avic_status_text() {  # avic_status_text RC: "exit status RC" or "killed by SIGN
 avic_fail() {  # avic_fail PID REASON: name the first node that failed, with its cause (the last
   # `NAME: error: ...` line of its log, the one line an avic executable fails with) and the end of its log
   [ -z "$AVIC_FAILURE" ] || return 0
-  local name log cause=""
-  name="$(avic_name "$1")"
+  local name="${AVIC_EXE[$1]}" log cause=""
   log="$AVIC_RUN_DIR/$name.log"
   [ ! -s "$log" ] || cause="$(sed -n "s/^$name: error: //p" "$log" | tail -n 1)"
   AVIC_FAILURE="$name (pid $1): ${cause:+$cause (}$2${cause:+)}"
@@ -179,28 +181,72 @@ factor of $AVIC_SLOWEST_RTF / $AVIC_RATE_MARGIN, plus $AVIC_STARTUP_S s of start
   [ "$rc" = 0 ]
 }
 
-avic_stop_all() {  # SIGTERM our own PIDs still running, then SIGKILL what is left after 5 s
-  local pid stopped=""
+avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one still running, named on one
+  # line (`graph: stopped NAME (pid PID), ...`; also one already marked stopped, AVIC_STOPPED, that
+  # ended before it got the SIGTERM: on a terminal's SIGINT), then AVIC_STOP_GRACE_S for them to end,
+  # then SIGUSR1 (an avic node writes its threads' stacks into its log: where it hung) and SIGKILL
+  # for what is left; every one reaped. It runs in the signal trap too (avic_interrupted): no command
+  # substitution, every return explicit (a bare `return` there gives the status before the trap).
+  local pid stopped="" alive deadline
   for pid in "${AVIC_PIDS[@]}"; do
-    if [ -z "${AVIC_STATUS[$pid]+x}" ] && kill -0 "$pid" 2>/dev/null; then
-      AVIC_STOPPED[$pid]=1
-      stopped+="${stopped:+, }$(avic_name "$pid") (pid $pid)"
+    [ -z "${AVIC_STATUS[$pid]+x}" ] || continue        # reaped: it had ended
+    if kill -0 "$pid" 2>/dev/null; then
       kill -TERM "$pid" 2>/dev/null || true
+    elif [ -z "${AVIC_STOPPED[$pid]+x}" ]; then
+      avic_reap "$pid" || true                          # it ended on its own
+      continue
     fi
+    AVIC_STOPPED[$pid]=1
+    stopped+="${stopped:+, }${AVIC_EXE[$pid]} (pid $pid)"
   done
   [ -n "$stopped" ] || return 0
   echo "graph: stopped $stopped" >&2
-  for _ in $(seq 50); do
-    local alive=0
-    for pid in "${!AVIC_STOPPED[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
-    [ "$alive" = 0 ] && return 0
+  deadline=$((SECONDS + AVIC_STOP_GRACE_S))
+  while :; do
+    alive=()
+    for pid in "${!AVIC_STOPPED[@]}"; do
+      [ -z "${AVIC_STATUS[$pid]+x}" ] && kill -0 "$pid" 2>/dev/null && alive+=("$pid")
+    done
+    [ "${#alive[@]}" -gt 0 ] && [ "$SECONDS" -lt "$deadline" ] || break
     sleep 0.1
   done
-  for pid in "${!AVIC_STOPPED[@]}"; do
-    kill -0 "$pid" 2>/dev/null && { echo "graph: $(avic_name "$pid") (pid $pid) ignored SIGTERM for 5 s: SIGKILL" >&2;
-                                    kill -KILL "$pid" 2>/dev/null || true; }
-  done
+  if [ "${#alive[@]}" -gt 0 ]; then
+    for pid in "${alive[@]}"; do
+      echo "graph: ${AVIC_EXE[$pid]} (pid $pid) still running $AVIC_STOP_GRACE_S s after SIGTERM: SIGKILL" >&2
+      kill -USR1 "$pid" 2>/dev/null || true
+    done
+    sleep 0.5
+    for pid in "${alive[@]}"; do kill -KILL "$pid" 2>/dev/null || true; done
+  fi
+  for pid in "${!AVIC_STOPPED[@]}"; do avic_reap "$pid" || true; done
   return 0
+}
+
+avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM trap (avic_traps). Every node
+  # that had not ended counts as stopped (with a terminal's Ctrl-C each got the SIGINT too, and may
+  # have ended already) and is stopped by PID (avic_stop_all); then exit 130. It runs to its end:
+  # errexit off, and SIGINT and SIGTERM ignored from here on (a second Ctrl-C changes nothing, the
+  # grace is kept: the recorder gets its time to close the recording). The script's own, not its
+  # nodes': each of those got the terminal's second SIGINT too, a stop request it already has.
+  trap '' INT TERM
+  set +e
+  local pid last="${!:-}"
+  if [ -n "$last" ] && [ -z "${AVIC_EXE[$last]+x}" ]; then   # started, not yet listed (avic_spawn)
+    AVIC_PIDS+=("$last")
+    AVIC_EXE[$last]="$AVIC_SPAWNING"
+  fi
+  echo "${0##*/}: SIG$1: stopping the nodes (SIGKILL for any left $AVIC_STOP_GRACE_S s after its SIGTERM;" \
+       "another Ctrl-C is ignored)" >&2
+  for pid in "${AVIC_PIDS[@]}"; do [ -n "${AVIC_STATUS[$pid]+x}" ] || AVIC_STOPPED[$pid]=1; done
+  avic_stop_all
+  exit 130
+}
+
+avic_traps() {  # the scripts' traps, set before their first node: SIGINT, SIGTERM -> avic_interrupted;
+  # EXIT (any other way out) -> avic_stop_all
+  trap 'avic_interrupted INT' INT
+  trap 'avic_interrupted TERM' TERM
+  trap avic_stop_all EXIT
 }
 
 avic_needs_value() {  # avic_needs_value OPTION ARGS_LEFT: a usage error (exit 2) if OPTION is the last argument
@@ -258,13 +304,12 @@ avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owne
   # gets TIMEOUT_S to end on its own (it does when the last step reached it); one that has not
   # (a free-run node whose last step was lost) is stopped with SIGTERM, which ends it cleanly.
   # Returns 1 if a node failed (named by avic_fail).
-  local timeout="$1" i pid rc; shift
-  for i in "${!AVIC_PIDS[@]}"; do
-    pid="${AVIC_PIDS[$i]}"
+  local timeout="$1" pid rc; shift
+  for pid in "${AVIC_PIDS[@]}"; do
     [[ " $* " == *" $pid "* ]] && continue
     rc=0; avic_wait_pid "$pid" "$timeout" || rc=$?
     if [ "$rc" = 124 ]; then
-      echo "graph: ${AVIC_NAMES[$i]} had not ended ${timeout} s after the run; stopping it" >&2
+      echo "graph: ${AVIC_EXE[$pid]} had not ended ${timeout} s after the run; stopping it" >&2
       AVIC_STOPPED[$pid]=1
       kill -TERM "$pid" 2>/dev/null || true
       rc=0; avic_wait_pid "$pid" 10 || rc=$?

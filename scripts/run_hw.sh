@@ -82,8 +82,7 @@ mkdir -p "$AVIC_RUN_DIR"
 AVIC_RUN_DIR="$(cd "$AVIC_RUN_DIR" && pwd)"
 avic_ros_environment --new || exit 2
 deadline="$(avic_deadline "$scenario" "$duration")" || exit 2
-trap 'echo "run_hw.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
-trap avic_stop_all EXIT
+avic_traps
 
 # Free ports of this run: the emulated bus (one per domain id) and the emulated sensor.
 can_port=$((44000 + ROS_DOMAIN_ID))
@@ -192,7 +191,7 @@ if [ "$status" != 0 ]; then
   echo "run_hw.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
-bridge_log="$AVIC_RUN_DIR/$(avic_name "$bridge_pid").log"   # servo_bridge.log, or control_chain.log
+bridge_log="$AVIC_RUN_DIR/${AVIC_EXE[$bridge_pid]}.log"   # servo_bridge.log, or control_chain.log
 done_line="$(grep -h "\[servo_bridge\]: done: " "$bridge_log" | tail -n 1 | sed 's/^.*done: //')"
 echo "run_hw.sh: servo_bridge $done_line" >&2
 if [ "$json" = 1 ]; then

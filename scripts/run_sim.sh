@@ -47,7 +47,7 @@ mkdir -p "$AVIC_RUN_DIR"
 AVIC_RUN_DIR="$(cd "$AVIC_RUN_DIR" && pwd)"
 avic_ros_environment --new || exit 2
 deadline="$(avic_deadline "$scenario" "$duration")" || exit 2
-trap 'echo "run_sim.sh: stopping" >&2; avic_stop_all; exit 130' INT TERM
+avic_traps
 
 common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")

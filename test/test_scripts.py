@@ -6,6 +6,7 @@ import re
 import signal
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from ros_processes import REPO_ROOT
@@ -78,15 +79,106 @@ def test_run_sim_at_250_hz_is_the_batch_run_at_250_hz(ros_processes, tmp_path):
         assert math.isclose(metrics[section][key], batch[section][key], rel_tol=1e-9), (section, key)
 
 
-def test_ctrl_c_stops_every_process_the_script_started(ros_processes, tmp_path):
-    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--out", str(tmp_path / "run")])
-    script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
-    time.sleep(2.0)  # running
-    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", script.stderr())]
-    assert len(pids) == 5 and all(map(_alive, pids))
-    script.signal(signal.SIGINT)
-    assert script.wait(30) == 130, script.stderr()[-2000:]
-    assert not any(map(_alive, pids)), [p for p in pids if _alive(p)]
+def _started(script) -> dict:
+    return {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())}
+
+
+RUNNING = {SCRIPT: ("recorder.log", "ready"), HW_SCRIPT: ("servo_bridge.log", "running (lockstep)")}
+"""The line in a node's log that says the script's graph is running: the recorder has had every
+topic (run_sim.sh), the bridge steps the drives (run_hw.sh --emulate: lockstep)."""
+OWNER = {SCRIPT: "plant_sim", HW_SCRIPT: "servo_bridge"}
+
+
+def _running(ros_processes, out, script, *args):
+    """The script started on scenario flat in its own session, as a terminal starts it (RosProcessGroup:
+    start_new_session), once its graph runs: every node is spinning, its signal handlers set."""
+    argv = ["bash", script, "flat", *args, "--out", str(out)]
+    process = ros_processes.start(Path(script).stem, argv)
+    log, line = RUNNING[script]
+    deadline = time.monotonic() + 180
+    while not ((out / log).exists() and line in (out / log).read_text()):
+        assert time.monotonic() < deadline and process.running(), process.stderr()[-3000:]
+        time.sleep(0.1)
+    time.sleep(1.0)
+    return process
+
+
+def _stopped(err: str) -> list[str]:
+    """The nodes of the `graph: stopped ...` line, without the avic_lifecycle clients (the second may
+    still be waiting for its answer when the graph runs)."""
+    line = re.search(r"^graph: stopped (.*)$", err, re.M)
+    assert line, err[-3000:]
+    return [node for node in line.group(1).split(", ") if not node.startswith("avic_lifecycle ")]
+
+
+def _assert_the_recording_closed(mcap):
+    from avic_sim.recording.reader import is_complete, iter_raw_messages, read_metadata
+
+    assert is_complete(mcap)   # its footer: the recorder closed it
+    assert {"avic_run", "avic_run_end"} <= read_metadata(mcap).keys()
+    assert any(channel.topic == "/joint_states" for _, channel, _ in iter_raw_messages(mcap))
+
+
+@pytest.mark.parametrize("script", [[SCRIPT], [HW_SCRIPT, "--emulate"]], ids=["run_sim", "run_hw"])
+def test_a_terminals_ctrl_c_stops_every_node_by_pid_and_closes_the_recording(ros_processes, tmp_path, script):
+    """Observed: a terminal's Ctrl-C (SIGINT to the whole foreground process group) made run_sim.sh
+    and run_hw.sh exit 130 at once: no `graph: stopped`, no SIGKILL fallback, the nodes still running
+    after the script had returned. Its trap ended at its first command substitution (a bare `return`
+    inside a trap gives the status from before it: 130, the `sleep` the SIGINT had killed; with
+    errexit). Now every node is named as stopped, ended by PID, and the recording is closed."""
+    out = tmp_path / "run"
+    process = _running(ros_processes, out, *script)
+    started = _started(process)
+    assert OWNER[script[0]] in started
+    os.killpg(os.getpgid(process.pid), signal.SIGINT)   # what the terminal sends: the script and every node
+    assert process.wait(120) == 130, process.stderr()[-3000:]
+    err = process.stderr()
+    pids = [int(pid) for pid in re.findall(r"started \w+ \(pid (\d+)\)", err)]
+    assert not [pid for pid in pids if _alive(pid)], err[-3000:]
+    assert _stopped(err) == [f"{name} (pid {pid})" for name, pid in started.items() if name != "avic_lifecycle"]
+    assert f"{Path(script[0]).name}: SIGINT: stopping" in err
+    _assert_the_recording_closed(out / "run.mcap")
+
+
+def test_a_second_ctrl_c_during_the_clean_up_does_not_cut_it_short(ros_processes, tmp_path):
+    """A node that does not end on SIGTERM (ik_resolver, SIGSTOPped here) keeps the clean-up waiting
+    its grace, AVIC_STOP_GRACE_S; a second Ctrl-C meanwhile changes nothing: the node gets SIGKILL
+    after the grace, the others end on their SIGTERM, the recording is closed, exit 130."""
+    out = tmp_path / "run"
+    process = _running(ros_processes, out, SCRIPT)
+    started = _started(process)
+    os.kill(started["ik_resolver"], signal.SIGSTOP)
+    try:
+        os.killpg(os.getpgid(process.pid), signal.SIGINT)
+        process.wait_for_output(r"^graph: stopped ", 60.0, stream="stderr")
+        assert "still running" not in process.stderr()   # within the grace: the SIGKILL is still to come
+        os.killpg(os.getpgid(process.pid), signal.SIGINT)
+        assert process.wait(120) == 130, process.stderr()[-3000:]
+        left = [pid for pid in started.values() if _alive(pid)]
+    finally:   # if the script did not end it, it is not left stopped on the host
+        if _alive(started["ik_resolver"]):
+            os.kill(started["ik_resolver"], signal.SIGKILL)
+    assert not left
+    err = process.stderr()
+    assert "run_sim.sh: SIGINT: stopping the nodes (SIGKILL for any left 15 s after its SIGTERM; another Ctrl-C " \
+           "is ignored)" in err
+    assert _stopped(err) == [f"{name} (pid {pid})" for name, pid in started.items()]
+    assert f"graph: ik_resolver (pid {started['ik_resolver']}) still running 15 s after SIGTERM: SIGKILL" in err
+    assert err.count("SIGINT") == 1   # the second one was not acted on
+    _assert_the_recording_closed(out / "run.mcap")
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_to_the_script_alone_stops_every_node(ros_processes, tmp_path, signum):
+    out = tmp_path / "run"
+    process = _running(ros_processes, out, SCRIPT)
+    started = _started(process)
+    assert len(started) == 5 and all(map(_alive, started.values()))
+    process.signal(signum)
+    assert process.wait(120) == 130, process.stderr()[-2000:]
+    assert _stopped(process.stderr()) == [f"{name} (pid {pid})" for name, pid in started.items()]
+    assert not [pid for pid in started.values() if _alive(pid)]
+    _assert_the_recording_closed(out / "run.mcap")
 
 
 def test_bad_arguments_exit_2_with_the_reason():
@@ -140,10 +232,6 @@ def test_duration_zero_is_the_scenario_duration_in_the_scripts():
     assert done.stdout.split() == ["10.000000000", "10.000000000", "14.375000000", "1.000000000"]
 
 
-def _started(script) -> dict:
-    return {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())}
-
-
 def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_processes, tmp_path):
     """Observed: kill -9 of ik_resolver during run_sim.sh made the script print `recorder failed`,
     `ft_sensor_driver failed` and `impedance_controller failed` for nodes that were alive until it
@@ -188,7 +276,7 @@ def test_the_failed_node_is_named_with_the_cause_its_error_line_gives(tmp_path):
 
     def failure(pid, reason):
         shell = (f'source {REPO_ROOT}/scripts/graph.sh; AVIC_RUN_DIR={tmp_path}; AVIC_PIDS=(11 12 13); '
-                 f'AVIC_NAMES=(servo_bridge control_chain ik_resolver); avic_fail {pid} "{reason}" 2>/dev/null; '
+                 f'AVIC_EXE=([11]=servo_bridge [12]=control_chain [13]=ik_resolver); avic_fail {pid} "{reason}" 2>/dev/null; '
                  'echo "$AVIC_FAILURE"')
         done = subprocess.run(["bash", "-c", shell], capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
