@@ -253,6 +253,17 @@ avic_needs_value() {  # avic_needs_value OPTION ARGS_LEFT: a usage error (exit 2
   [ "$2" -ge 2 ] || { echo "$(basename "$0"): $1 needs a value" >&2; exit 2; }
 }
 
+avic_readable_file() {  # avic_readable_file OPTION PATH: PATH made absolute if it is a file that can be read;
+  # else one line naming it and what is wrong, status 2 (the script exits 2 before anything starts)
+  local problem=""
+  if [ ! -e "$2" ]; then problem="no such file"
+  elif [ -d "$2" ]; then problem="a directory, not a file"
+  elif [ ! -r "$2" ]; then problem="cannot read it (permission denied)"
+  fi
+  [ -z "$problem" ] || { echo "${0##*/}: $1 $2: $problem" >&2; return 2; }
+  echo "$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"
+}
+
 avic_duration() {  # avic_duration SCENARIO DURATION RATE [KEY=VALUE...]: check the scenario with the nodes'
   # overrides (set:=[KEY=VALUE...], rate_hz:=RATE; RATE "" or 0: the scenario's) and print DURATION as a ROS
   # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s; "" stays "");

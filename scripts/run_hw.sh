@@ -49,7 +49,7 @@ while [ $# -gt 0 ]; do
     --channel) channel="$2"; shift 2 ;;
     --netft-host) netft_host="$2"; shift 2 ;;
     --inject) inject+=(--inject "$2"); shift 2 ;;
-    --params-file) extra_params="$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"; shift 2 ;;
+    --params-file) extra_params="$(avic_readable_file --params-file "$2")" || exit 2; shift 2 ;;
     --composed) composed=1; shift ;;
     --live) live=1; shift ;;
     -h|--help) sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;

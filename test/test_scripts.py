@@ -181,6 +181,26 @@ def test_a_signal_to_the_script_alone_stops_every_node(ros_processes, tmp_path, 
     _assert_the_recording_closed(out / "run.mcap")
 
 
+@pytest.mark.parametrize("kind", ["missing", "missing directory", "directory", "unreadable"])
+def test_a_params_file_that_cannot_be_read_exits_2_before_anything_starts(ros_processes, tmp_path, kind):
+    """Observed: `run_hw.sh --params-file MISSING.yaml` started the graph, which then failed blaming
+    a node. The file is checked with the arguments: one line naming it, exit 2, nothing started."""
+    path, reason = {"missing": (tmp_path / "MISSING.yaml", "no such file"),
+                    "missing directory": (tmp_path / "nowhere" / "extra.yaml", "no such file"),
+                    "directory": (tmp_path, "a directory, not a file"),
+                    "unreadable": (tmp_path / "locked.yaml", "cannot read it (permission denied)")}[kind]
+    if kind == "unreadable":
+        if os.geteuid() == 0:
+            pytest.skip("root reads every file")
+        path.write_text("{}\n")
+        path.chmod(0)
+    process = ros_processes.start("run_hw", ["bash", HW_SCRIPT, "flat", "--emulate", "--params-file", str(path),
+                                             "--out", str(tmp_path / "run")])
+    assert process.wait(120) == 2, process.stderr()[-3000:]
+    assert process.stderr() == f"run_hw.sh: --params-file {path}: {reason}\n"
+    assert not (tmp_path / "run").exists()
+
+
 def test_bad_arguments_exit_2_with_the_reason():
     import subprocess
 
