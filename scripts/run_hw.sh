@@ -15,7 +15,8 @@
 # drive_emulator --check-inject) is passed to it (a fault S s after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
 # runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
 # 50, as real drives answer on processors of their own; 0 in lockstep; README "The hardware path").
-# Stops every process it started (by PID) at the end or on Ctrl-C; a node that fails (e.g. servo_bridge
+# Stops every process it started (by PID) at the end or on Ctrl-C (as run_sim.sh: SIGTERM, SIGKILL after
+# AVIC_STOP_GRACE_S, exit 130); a --params-file that cannot be read is refused first. A node that fails (e.g. servo_bridge
 # on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
@@ -52,7 +53,7 @@ while [ $# -gt 0 ]; do
     --params-file) extra_params="$(avic_readable_file --params-file "$2")" || exit 2; shift 2 ;;
     --composed) composed=1; shift ;;
     --live) live=1; shift ;;
-    -h|--help) sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,/^set -euo/{/^#/p}' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_hw.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac

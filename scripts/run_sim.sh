@@ -3,7 +3,9 @@
 #   scripts/run_sim.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
 #                      [--rate HZ] [--set KEY=VALUE]... [--composed] [--live] [--out DIR] [--json]
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
-# its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C.
+# its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C (the
+# terminal's, to the whole group, or a SIGINT/SIGTERM to the script): SIGTERM to every node, SIGKILL
+# to what is left AVIC_STOP_GRACE_S (15 s) later, a second Ctrl-C ignored meanwhile; exit 130.
 # The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
 # from the duration (graph.sh avic_deadline); the line before the exit names the node that
 # failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.
@@ -31,7 +33,7 @@ while [ $# -gt 0 ]; do
     --json) json=1; shift ;;
     --composed) composed=1; shift ;;
     --live) live=1; shift ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,/^set -euo/{/^#/p}' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "run_sim.sh: unknown option $1" >&2; exit 2 ;;
     *) scenario="$1"; shift ;;
   esac
