@@ -54,7 +54,10 @@ def test_profile_is_loopback_only():
     assert "<address>127.0.0.1</address>" in text and "<type>SHM</type>" in text
 
 
-def test_free_domain_id_skips_a_domain_in_use():
+def test_free_domain_id_skips_a_domain_in_use(monkeypatch):
+    # a fresh record of issued ids: the suite's earlier tests may have drawn all 118 already, and
+    # then a draw repeats one (issued ids only come last)
+    monkeypatch.setattr(ros_env, "_issued", set())
     ids = {free_domain_id() for _ in range(20)}
     assert len(ids) == 20 and all(is_safe_domain_id(d) and d != 0 for d in ids)
     # occupy the discovery port of participant 0 of one domain: it must not be handed out
