@@ -28,6 +28,20 @@ from ros_processes import REPO_ROOT
 
 RUN_HW = str(REPO_ROOT / "scripts" / "run_hw.sh")
 
+
+def start_lockstep_run(ros_processes, out, duration_s: float = 2.0):
+    """`run_hw.sh flat --emulate --json` (lockstep) into `out`, returned once servo_bridge is
+    running its cycle (its log says so), the script still alive (120 s at most)."""
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", str(duration_s),
+                                            "--json", "--out", str(out)])
+    log = out / "servo_bridge.log"
+    deadline = time.monotonic() + 120
+    while not (log.exists() and "running (lockstep)" in log.read_text()):
+        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
+        time.sleep(0.1)
+    return script
+
+
 DURATION_S = 1.0
 
 
@@ -264,13 +278,8 @@ def test_a_running_hardware_graph_is_deactivated_and_reactivated_through_the_lif
     in the middle of the run, nothing restarted: the drives quick-stopped and disabled, enabled
     again, and the run ends complete in RUNNING."""
     out = tmp_path / "run"
-    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "2.0", "--json",
-                                            "--out", str(out)])
+    script = start_lockstep_run(ros_processes, out)
     log = out / "servo_bridge.log"
-    deadline = time.monotonic() + 120
-    while not (log.exists() and "running (lockstep)" in log.read_text()):
-        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
-        time.sleep(0.1)
     time.sleep(1.0)
     for transition, state in (("deactivate", "inactive"), ("activate", "active")):
         step = ros_processes.start_module(f"lifecycle_{transition}", "avic_control.ros.lifecycle",

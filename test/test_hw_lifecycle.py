@@ -22,7 +22,7 @@ import pytest
 from avic_hw_bridge.drives.epos4 import decode_state
 from avic_hw_bridge.ft_sources.netft import CMD_START_REALTIME, CMD_STOP, decode_request, encode_record
 from avic_hw_bridge.nodes.drive_emulator import DEFAULT_GROUP
-from test_hw_graph import RUN_HW
+from test_hw_graph import start_lockstep_run
 from test_hw_heartbeat import _bridge, _emulator, _free_udp_port
 
 MASTER_HEARTBEAT = 0x700 + 127
@@ -400,13 +400,8 @@ def test_a_running_hardware_graph_survives_a_transition_its_bridge_lacks(ros_pro
     in one line at once (not after its --timeout); the node logs it once, and the run ends
     complete, the drives in RUNNING."""
     out = tmp_path / "run"
-    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--duration", "2.0", "--json",
-                                            "--out", str(out)])
+    script = start_lockstep_run(ros_processes, out)
     log = out / "servo_bridge.log"
-    deadline = time.monotonic() + 120
-    while not (log.exists() and "running (lockstep)" in log.read_text()):
-        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
-        time.sleep(0.1)
     step = ros_processes.start_module("lifecycle", "avic_control.ros.lifecycle", "set", "servo_bridge",
                                       "deactivate", "activate", "activate", "--timeout", "300")
     assert step.wait(90) == 1, step.stderr()

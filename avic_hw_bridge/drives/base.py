@@ -137,6 +137,18 @@ class DriveBus(ABC):
         '' when the bus cannot tell (this default)."""
         return ""
 
+    @staticmethod
+    def why_unanswered(rejected: list[str], heard: float | None, sent_at: float, who: str) -> str:
+        """unanswered()'s text for a bus that keeps, per drive, the frames it rejected since the
+        last send (`rejected`) and when a valid frame of it last came (`heard`, time.monotonic();
+        None: never): those frames, else 'silent (nothing from WHO for ... s)' when none came
+        since `sent_at`, else ''."""
+        if rejected:
+            return "; ".join(dict.fromkeys(rejected))
+        if heard is None or heard < sent_at:
+            return f"silent (nothing from {who} for {time.monotonic() - (heard or sent_at):.2f} s)"
+        return ""
+
     @abstractmethod
     def pop_events(self) -> list[tuple[str, str]]:
         """(level, text) of each drive report since the last call (EMCYs, fault flags and

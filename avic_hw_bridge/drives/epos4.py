@@ -560,12 +560,7 @@ class Epos4Bus(DriveBus):
     def unanswered(self, i: int) -> str:
         """As DriveBus's: drive i's frames rejected since the last send, else 'silent (...)' when
         no valid frame of it (TPDO, EMCY, heartbeat) came since, else ''."""
-        if self._rejected[i]:
-            return "; ".join(dict.fromkeys(self._rejected[i]))
-        heard = self._heard[i]
-        if heard is None or heard < self._sent_at:
-            return f"silent (nothing from node {self.ids[i]} for {time.monotonic() - (heard or self._sent_at):.2f} s)"
-        return ""
+        return self.why_unanswered(self._rejected[i], self._heard[i], self._sent_at, f"node {self.ids[i]}")
 
     def pop_events(self) -> list[tuple[str, str]]:
         """EMCYs since the last call, decoded ('node 2: EMCY 0x8611 following error ...'): level

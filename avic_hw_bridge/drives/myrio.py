@@ -347,12 +347,7 @@ class MyRioBus(DriveBus):
     def unanswered(self, i: int) -> str:
         """As DriveBus's: joint i's frames rejected since the last setpoints, else 'silent (...)'
         when no valid frame of it came since, else ''."""
-        if self._rejected[i]:
-            return "; ".join(dict.fromkeys(self._rejected[i]))
-        heard = self._heard[i]
-        if heard is None or heard < self._sent_at:
-            return f"silent (nothing from joint {i + 1} for {time.monotonic() - (heard or self._sent_at):.2f} s)"
-        return ""
+        return self.why_unanswered(self._rejected[i], self._heard[i], self._sent_at, f"joint {i + 1}")
 
     def pop_events(self) -> list[tuple[str, str]]:
         """Fault flags and fault codes as they appear ('joint 2: status 0x0A (fault, following
