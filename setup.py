@@ -31,7 +31,7 @@ INSTALL_REQUIRES = [
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["avic_control*", "avic_sim*", "avic_hw_bridge*"]),
+    packages=find_packages(include=["avic_control*", "avic_ros*", "avic_sim*", "avic_hw_bridge*", "avic_bringup*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -50,14 +50,14 @@ setup(
             "avic = avic_sim.cli:main",
             "plant_sim = avic_sim.nodes.plant_sim:main",
             "ft_sensor_driver = avic_hw_bridge.nodes.ft_sensor_driver:main",
-            "impedance_controller = avic_control.nodes.impedance_controller:main",
-            "ik_resolver = avic_control.nodes.ik_resolver:main",
+            "impedance_controller = avic_ros.nodes.impedance_controller:main",
+            "ik_resolver = avic_ros.nodes.ik_resolver:main",
             "servo_bridge = avic_hw_bridge.nodes.servo_bridge:main",
             "drive_emulator = avic_hw_bridge.nodes.drive_emulator:main",
             "recorder = avic_sim.nodes.recorder:main",
             "live_view = avic_sim.nodes.live_view:main",
-            "control_chain = avic_hw_bridge.nodes.control_chain:main",
-            "avic_lifecycle = avic_control.ros.lifecycle:main",
+            "control_chain = avic_bringup.control_chain:main",
+            "avic_lifecycle = avic_ros.lifecycle:main",
         ],
     },
 )

@@ -1,3 +1,3 @@
-"""The model and the controller: arm kinematics, the simulated plant, the control laws, the IK,
-the scenario and one closed loop; the node kit (ros/) and the control nodes (nodes/). The bottom
-layer (docs/architecture.md): no ROS import outside ros/ and nodes/."""
+"""The paper's model and controller and the simulated plant: arm kinematics, the control laws,
+the IK, the scenario and one closed loop. The bottom layer (docs/architecture.md): numbers
+only, no ROS import."""

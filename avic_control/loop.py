@@ -36,8 +36,8 @@ from avic_control.plant.sensor import sensor_sample
 from avic_control.redundancy import clik_step, joint_rate
 from avic_control.robot_model import angle_sum, tip, tool_angle
 from avic_control.scenario import Scenario
+from avic_control.timebase import seconds
 from avic_control.tool_load import tool_weight
-from avic_control.topics import seconds
 
 DONE, NEEDS_STEP, PLANT_FAILED = 0, 1, 2
 """run_steps' outcome: every step taken; step k needs ClosedLoop.step; the plant failed at k."""

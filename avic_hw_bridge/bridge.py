@@ -54,9 +54,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from avic_control.realtime import prepare_cycle_thread
-from avic_control.ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
+from avic_ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
 
 STATES = ("INIT", "ENABLING", "RUNNING", "QUICK_STOP", "FAULT", "DISABLING", "STOPPED")
 TRANSITIONS = {

@@ -12,9 +12,9 @@ import numpy as np
 import yaml
 
 from avic_control import yaml_loader
-from avic_control.ros.env import ros_environment
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides, rate_override
 from avic_control.stability import analyse
+from avic_ros.env import ros_environment
 from avic_sim import strict_json
 from avic_sim import paper_figures
 from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
@@ -447,7 +447,7 @@ def cmd_recover(args) -> int:
 
 def _ros_environment(domain_id: int | None) -> int:
     """Set this process's ROS environment as every avic ROS process has it (loopback-only Fast
-    DDS, LOCALHOST discovery; avic_control.ros.env), before rclpy loads. The domain is the
+    DDS, LOCALHOST discovery; avic_ros.env), before rclpy loads. The domain is the
     live graph's: --domain-id, else ROS_DOMAIN_ID (scripts/run_sim.sh prints the one it drew)."""
     if domain_id is None:
         inherited = os.environ.get("ROS_DOMAIN_ID", "").strip()

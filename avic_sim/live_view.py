@@ -25,7 +25,7 @@ DEFAULT_RATE_HZ = 100.0
 @functools.lru_cache(maxsize=None)
 def is_stamped(type_name: str) -> bool:
     """True if the type's first field is a std_msgs/Header or a builtin_interfaces/Time (Clock):
-    its CDR carries the stamp right after the encapsulation header (avic_control.topics.stamp_ns)."""
+    its CDR carries the stamp right after the encapsulation header (avic_ros.topics.stamp_ns)."""
     for line in message_definition(type_name).splitlines():
         line = line.split("#", 1)[0].strip()
         if line:

@@ -1,6 +1,6 @@
 """The /markers of a run, from the graph's own messages: what the live view serves to Foxglove and
 the recorder writes into the MCAP, one implementation (no ROS import: the nodes decode the raw
-messages, and turn the primitives into a MarkerArray with avic_control.ros.messages.marker_array).
+messages, and turn the primitives into a MarkerArray with avic_ros.messages.marker_array).
 
 `StepMarkers` is offered every /joint_states, /wrench and /commanded_pose message as it comes; for
 each /commanded_pose that its `Decimator` lets through it gives the scene (avic_control.scene) of
@@ -14,7 +14,7 @@ again) starts a new slot at once.
 from __future__ import annotations
 
 from avic_control.scene import Scene
-from avic_control.topics import stamp_ns
+from avic_ros.topics import stamp_ns
 
 MARKER_TOPICS = ("/joint_states", "/wrench", "/commanded_pose")
 """What StepMarkers is offered: the step's joint angles, force and commanded point."""

@@ -46,7 +46,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Schema
 
 from avic_control import yaml_loader
-from avic_control.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
+from avic_ros.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
 from avic_sim.recording.reader import checked_records, is_complete, iter_raw_messages, stream_errors
 from avic_sim.recording.schemas import message_definition
 

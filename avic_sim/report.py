@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from avic_sim import strict_json
-from avic_sim.figures import write_figures
 from avic_sim import paper_figures
+from avic_sim.figures import write_figures
 from avic_sim.paper_figures import normal_forces
 from avic_sim.recording.batch import write_run_mcap
 from avic_sim.run_log import RunLog

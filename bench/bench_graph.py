@@ -57,7 +57,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "test"))
 
-from avic_control.ros.env import ros_environment  # noqa: E402
+from avic_ros.env import ros_environment  # noqa: E402
 from procstat import CpuSampler  # noqa: E402
 from ros_processes import NODE_MODULES  # noqa: E402
 

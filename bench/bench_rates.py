@@ -53,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "test"))
 
-from avic_control.ros.env import ros_environment  # noqa: E402
+from avic_ros.env import ros_environment  # noqa: E402
 from procstat import CpuSampler  # noqa: E402
 from ros_processes import NODE_MODULES  # noqa: E402
 
@@ -96,7 +96,7 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
     env = ros_environment(None)
     py = sys.executable
     if mode == "composed":
-        chain = [py, "-m", "avic_hw_bridge.nodes.control_chain"]
+        chain = [py, "-m", "avic_bringup.control_chain"]
         for exe in CHAIN:
             chain += ["--node", exe] + node_args(exe, scenario, duration, rate, out, tag)
         cmds = {"control_chain": chain}

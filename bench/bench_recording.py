@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avic_control.topics import TOPICS  # noqa: E402
+from avic_ros.topics import TOPICS  # noqa: E402
 from avic_sim.recording.batch import write_run_mcap  # noqa: E402
 from avic_sim.recording.reader import iter_messages  # noqa: E402
 from avic_sim.recording.recover import recover  # noqa: E402

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "test"))
 
-from avic_control.ros.env import free_domain_id  # noqa: E402
+from avic_ros.env import free_domain_id  # noqa: E402
 from ros_processes import NODE_MODULES, RosProcessGroup  # noqa: E402
 
 PLAIN = ROOT / "bench" / "teardown_plain.py"

@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import rclpy.node  # noqa: E402
 import rclpy.publisher  # noqa: E402
 
-from avic_control.topics import stamp_ns  # noqa: E402
+from avic_ros.topics import stamp_ns  # noqa: E402
 
 _now = time.monotonic_ns
 _cpu = time.thread_time_ns

@@ -26,7 +26,7 @@ def _msg(kind: str):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
-    from avic_control.ros.messages import joint_state
+    from avic_ros.messages import joint_state
 
     if kind == "JointState":
         return JointState, joint_state(0, [0.1, 0.2, 0.3], [0.1, 0.2, 0.3], [0.1, 0.2, 0.3])
@@ -91,7 +91,7 @@ def main() -> int:
     args = ap.parse_args()
     import os
 
-    from avic_control.ros.env import ros_environment
+    from avic_ros.env import ros_environment
 
     if args.role is None:
         os.environ.update(ros_environment(None))

@@ -66,7 +66,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.role == "sub":
         return subscriber(args.raw)
-    from avic_control.ros.env import ros_environment
+    from avic_ros.env import ros_environment
     import os
 
     env = ros_environment(None)
@@ -76,7 +76,7 @@ def main() -> int:
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
-    from avic_control.ros.messages import joint_state
+    from avic_ros.messages import joint_state
 
     rclpy.init()
     node = rclpy.create_node("pub_cost_pub")

@@ -34,7 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from avic_control.topics import stamp_ns  # noqa: E402
+from avic_ros.topics import stamp_ns  # noqa: E402
 
 ROLES = ("driver", "ft", "imp", "ik")
 IMP_TOPICS = ("/commanded_pose", "/impedance_controller/desired_wrench", "/impedance_controller/force_error",
@@ -46,8 +46,8 @@ def _msgs():
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Float64, String
 
-    from avic_control.ros.messages import joint_state, pose_stamped, vector3_stamped, wrench_stamped
-    from avic_control.topics import SENSOR_FRAME
+    from avic_ros.messages import joint_state, pose_stamped, vector3_stamped, wrench_stamped
+    from avic_ros.topics import SENSOR_FRAME
     from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
     from sensor_msgs.msg import JointState
 
@@ -254,7 +254,7 @@ def run_ring(steps: int = 2000, raw: bool = False, recorder: bool = False, group
              gc_freeze: bool = False) -> dict:
     """Start the ring's processes (groups: roles per process, '|' between processes; the one with
     the driver is started last); return the driver's result."""
-    from avic_control.ros.env import ros_environment
+    from avic_ros.env import ros_environment
 
     env = ros_environment(None)
     procs_roles = [g for g in groups.split("|") if g]

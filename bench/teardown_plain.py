@@ -10,7 +10,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avic_control.ros import teardown  # noqa: E402
+from avic_ros import teardown  # noqa: E402
 
 teardown.pinned_to_one_cpu = contextlib.nullcontext
 module = sys.argv.pop(1)

@@ -4,7 +4,7 @@
 
 plant_sim's free-run mode steps from such a timer (create_timer(control_period_s, tick,
 clock=STEADY)). This runs one node with that timer and nothing else, spinning as
-avic_control.ros.runtime.run does (spin_until_future_complete in 0.1 s slices), with
+avic_ros.runtime.run does (spin_until_future_complete in 0.1 s slices), with
 --work-us of busy CPU inside each tick (plant_sim's tick callback is ~0.8 ms in the graph), and
 prints the tick intervals (p50, p99, max, share > 1.5 ms) and ticks per wall second. Exits 0.
 """
@@ -24,7 +24,7 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--work-us", type=float, default=0.0, help="busy CPU per tick")
     args = ap.parse_args()
-    from avic_control.ros.env import ros_environment
+    from avic_ros.env import ros_environment
 
     os.environ.update(ros_environment(None))
     import numpy as np

@@ -23,18 +23,18 @@ AVIC_SLOWEST_RTF="${AVIC_SLOWEST_RTF:-0.17}"
 AVIC_RATE_MARGIN="${AVIC_RATE_MARGIN:-4}"
 AVIC_STARTUP_S="${AVIC_STARTUP_S:-90}"
 # A node asked to stop (SIGTERM) has released what it holds (the recorder: its recording closed)
-# within DELIVERY_TIMEOUT_S + CLEANUP_TIMEOUT_S of avic_control.ros.runtime (12 s), its exit code
-# settled; what may follow is only the DDS tear-down (avic_control.ros.teardown). The script's
+# within DELIVERY_TIMEOUT_S + CLEANUP_TIMEOUT_S of avic_ros.runtime (12 s), its exit code
+# settled; what may follow is only the DDS tear-down (avic_ros.teardown). The script's
 # SIGKILL comes AVIC_STOP_GRACE_S after its SIGTERM.
 AVIC_STOP_GRACE_S="${AVIC_STOP_GRACE_S:-15}"
 
 avic_ros_environment() {  # avic_ros_environment [--new]: loopback Fast DDS profile, LOCALHOST discovery
-  # (avic_control.ros.env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
+  # (avic_ros.env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
   # free one. --new (the scripts: a graph of their own) refuses a set domain that is in use.
   local out
   out="$("$AVIC_VENV/bin/python" - "$@" <<'EOF'
 import os, shlex, sys
-from avic_control.ros.env import domain_in_use, ros_environment
+from avic_ros.env import domain_in_use, ros_environment
 given = os.environ.get("ROS_DOMAIN_ID", "").strip()
 try:
     env = ros_environment(None, os.environ)

@@ -16,7 +16,7 @@ from ros_processes import RosProcessGroup
 
 @pytest.fixture
 def ros_domain() -> int:
-    from avic_control.ros.env import free_domain_id
+    from avic_ros.env import free_domain_id
 
     return free_domain_id()
 
@@ -51,7 +51,7 @@ def ros_client(ros_domain, tmp_path, monkeypatch):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from avic_control.ros.env import ros_environment
+    from avic_ros.env import ros_environment
 
     # Fast DDS and rcl read these from this process's environment (the XML only once per
     # process, at the first participant: it is the same file for every test).

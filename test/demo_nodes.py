@@ -29,9 +29,9 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from avic_control.ros.composition import node_options, run_composed
-from avic_control.ros import teardown
-from avic_control.ros.runtime import CLEANUP_TIMEOUT_S, ParamSpec, declare_parameters, run, wait_for_subscribers
+from avic_ros import teardown
+from avic_ros.composition import node_options, run_composed
+from avic_ros.runtime import CLEANUP_TIMEOUT_S, ParamSpec, declare_parameters, run, wait_for_subscribers
 
 TALKER_PARAMS = (
     ParamSpec("rate_hz", float, 20.0, "publish rate (Hz)", range=(0.1, 1000.0)),

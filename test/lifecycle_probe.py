@@ -9,8 +9,8 @@ import sys
 
 from rclpy.parameter import Parameter
 
-from avic_control.ros.lifecycle import AvicLifecycleNode
-from avic_control.ros.runtime import ParamSpec, run
+from avic_ros.lifecycle import AvicLifecycleNode
+from avic_ros.runtime import ParamSpec, run
 
 FAIL = ParamSpec("fail", Parameter.Type.STRING_ARRAY, [""], "the transitions that raise (configure, activate, "
                  "deactivate, cleanup)", read_only=True)

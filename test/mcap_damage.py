@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from avic_control.topics import CDR_STAMP, OPTIONAL_TOPICS, RUN_END, stamp_ns
+from avic_ros.topics import CDR_STAMP, OPTIONAL_TOPICS, RUN_END, stamp_ns
 from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
 from avic_sim.recording.reader import iter_raw_messages, read_metadata
 from avic_sim.recording.writer import McapRunWriter

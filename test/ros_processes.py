@@ -22,14 +22,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from avic_control.ros.env import ros_environment
+from avic_ros.env import ros_environment
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 NODE_MODULES = {
     "recorder": "avic_sim.nodes.recorder",
     "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver",
-    "impedance_controller": "avic_control.nodes.impedance_controller",
-    "ik_resolver": "avic_control.nodes.ik_resolver",
+    "impedance_controller": "avic_ros.nodes.impedance_controller",
+    "ik_resolver": "avic_ros.nodes.ik_resolver",
     "plant_sim": "avic_sim.nodes.plant_sim",
 }
 """The simulated graph's executables and their modules (`python -m MODULE`), in start order."""

@@ -96,7 +96,7 @@ def test_fastdds_profile_installed_and_found(colcon_install):
     probe = subprocess.run(
         [sys.executable, "-I", "-c",
          f"import sys; sys.path.insert(0, {str(site)!r}); "
-         "from avic_control.ros.env import profile_path; print(profile_path())"],
+         "from avic_ros.env import profile_path; print(profile_path())"],
         capture_output=True, text=True, timeout=60)
     assert probe.returncode == 0, probe.stderr
     assert Path(probe.stdout.strip()) == profile

@@ -1,4 +1,4 @@
-"""Composition (avic_control.ros.composition, the control_chain container): each node with its own
+"""Composition (avic_ros.composition, the control_chain container): each node with its own
 command line, failures named; the argument grammar of control_chain. The chain itself runs in
 test_scripts.py (run_sim.sh --composed against the batch run) and test_hw_graph.py."""
 from __future__ import annotations
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from avic_hw_bridge.nodes.control_chain import COMPONENTS, main, parse
+from avic_bringup.control_chain import COMPONENTS, main, parse
 
 DEMO = Path(__file__).with_name("demo_nodes.py")
 START_TIMEOUT_S = 30.0

@@ -318,7 +318,7 @@ def test_avic_sim_and_the_nodes_do_not_import_scipy_signal():
     subpackage but the two numba imports itself: the bare `scipy` (its version check, with
     scipy.version) and scipy.linalg (its BLAS check, when the first compiled function loads).
     The paths: `avic sim flat` (a short run, with the command's lazy imports), two nodes' modules."""
-    code = ("import sys, avic_control.nodes.impedance_controller, avic_hw_bridge.nodes.ft_sensor_driver\n"
+    code = ("import sys, avic_ros.nodes.impedance_controller, avic_hw_bridge.nodes.ft_sensor_driver\n"
             "from avic_sim.cli import main\n"
             "assert main(['sim', 'flat', '--duration', '0.005', '--json']) == 0\n"
             "print(sorted({'.'.join(m.split('.')[:2]) for m in sys.modules if m.startswith('scipy.') "

@@ -29,7 +29,7 @@ def bus(tmp_path_factory):
     """A canopen Network on the bus of one drive_emulator process (3 drives), for the module; the
     emulated arm moves one period per SYNC (lockstep), so that a SYNC the loaded machine delays
     delays the plant with it."""
-    from avic_control.ros.env import free_domain_id
+    from avic_ros.env import free_domain_id
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -208,7 +208,7 @@ def test_lockstep_step_unanswered_after_max_resends_ends_the_loop_naming_the_sil
     """Observed: a lockstep step that is never answered did not end servo_bridge's loop (it went
     on without the command after a few resends). Now the loop ends after max_resends resends
     with the reason: here the controller answers no more from 50 ms on."""
-    from avic_control.ros.lockstep import StepUnanswered
+    from avic_ros.lockstep import StepUnanswered
 
     ms = 1_000_000
     with EmulatedRig("epos4", timing="lockstep", start=False, loop_kw={"resend_timeout_s": 0.02, "max_resends": 5}) as rig:

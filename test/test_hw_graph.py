@@ -230,7 +230,7 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     root); the emulated plant follows the wall clock; `avic analyze` reads the recording as a
     complete free-run run. Function only: how many cycles this machine skips is bench_rates'.
     The watchdog gets 0.5 s (a loaded CI machine stalls a process for tens of ms)."""
-    from avic_control.ros.messages import to_ns
+    from avic_ros.messages import to_ns
     from avic_sim.recording.reader import iter_messages
     from avic_sim.recording.series import run_log_from_mcap
 
@@ -282,7 +282,7 @@ def test_a_running_hardware_graph_is_deactivated_and_reactivated_through_the_lif
     log = out / "servo_bridge.log"
     time.sleep(1.0)
     for transition, state in (("deactivate", "inactive"), ("activate", "active")):
-        step = ros_processes.start_module(f"lifecycle_{transition}", "avic_control.ros.lifecycle",
+        step = ros_processes.start_module(f"lifecycle_{transition}", "avic_ros.lifecycle",
                                           "set", "servo_bridge", transition)
         assert step.wait(60) == 0, step.stderr()
         assert step.stdout().strip() == f"servo_bridge: {transition}: now {state}"

@@ -45,7 +45,7 @@ def _bridge(ros_processes, port, *params, composed=False):
     for p in params:
         args += ["-p", p]
     if composed:
-        return ros_processes.start_module("control_chain", "avic_hw_bridge.nodes.control_chain",
+        return ros_processes.start_module("control_chain", "avic_bringup.control_chain",
                                           "--node", "servo_bridge", *args)
     return ros_processes.start_module("servo_bridge", "avic_hw_bridge.nodes.servo_bridge", *args)
 

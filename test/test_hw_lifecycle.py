@@ -1,5 +1,5 @@
 """servo_bridge and ft_sensor_driver as managed nodes, stepped through their lifecycle services
-(lifecycle_msgs ChangeState / GetState, avic_control.ros.lifecycle.LifecycleClient) from this
+(lifecycle_msgs ChangeState / GetState, avic_ros.lifecycle.LifecycleClient) from this
 process, as `ros2 lifecycle set` would.
 
 servo_bridge runs against a real drive_emulator process; the drives' states are read off the
@@ -73,7 +73,7 @@ class BusLog:
 
 @pytest.fixture
 def lifecycle(ros_client):
-    from avic_control.ros.lifecycle import LifecycleClient
+    from avic_ros.lifecycle import LifecycleClient
 
     return LifecycleClient(ros_client.node, ros_client.executor)
 
@@ -169,7 +169,7 @@ def test_ft_sensor_driver_opens_its_socket_at_configure_and_closes_it_at_cleanup
     from rclpy.task import Future
     from sensor_msgs.msg import JointState
 
-    from avic_control.ros.messages import to_ns, to_time
+    from avic_ros.messages import to_ns, to_time
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sensor:
         sensor.bind(("127.0.0.1", 0))
@@ -324,7 +324,7 @@ def test_avic_lifecycle_prints_the_nodes_line_once(ros_processes, lifecycle):
     ros_processes.start_script("lifecycle_probe", PROBE, "--ros-args", "-p", "autostart:=false",
                                "-p", "fail:=[configure]", "-p", "stop_after_s:=-1.0")
     assert lifecycle.get("lifecycle_probe", 30.0) == "unconfigured"
-    step = ros_processes.start_module("configure", "avic_control.ros.lifecycle", "set", "lifecycle_probe",
+    step = ros_processes.start_module("configure", "avic_ros.lifecycle", "set", "lifecycle_probe",
                                       "configure")
     assert step.wait(90) == 1, step.stderr()
     assert "avic_lifecycle: lifecycle_probe: configure failed: RuntimeError: configure fails as asked" \
@@ -337,7 +337,7 @@ def test_avic_lifecycle_ends_at_once_after_a_shutdown(ros_processes, lifecycle):
     probe = ros_processes.start_script("lifecycle_probe", PROBE, "--ros-args", "-p", "autostart:=false",
                                        "-p", "stop_after_s:=-1.0")
     assert lifecycle.get("lifecycle_probe", 30.0) == "unconfigured"
-    step = ros_processes.start_module("shutdown", "avic_control.ros.lifecycle", "set", "lifecycle_probe",
+    step = ros_processes.start_module("shutdown", "avic_ros.lifecycle", "set", "lifecycle_probe",
                                       "configure", "shutdown", "--timeout", "300")
     assert step.wait(90) == 0, step.stderr()
     assert _lines(step.stdout(), "lifecycle_probe: ") == ["lifecycle_probe: configure: now inactive",
@@ -402,7 +402,7 @@ def test_a_running_hardware_graph_survives_a_transition_its_bridge_lacks(ros_pro
     out = tmp_path / "run"
     script = start_lockstep_run(ros_processes, out)
     log = out / "servo_bridge.log"
-    step = ros_processes.start_module("lifecycle", "avic_control.ros.lifecycle", "set", "servo_bridge",
+    step = ros_processes.start_module("lifecycle", "avic_ros.lifecycle", "set", "servo_bridge",
                                       "deactivate", "activate", "activate", "--timeout", "300")
     assert step.wait(90) == 1, step.stderr()
     assert _lines(step.stdout(), "servo_bridge: ") == ["servo_bridge: deactivate: now inactive",

@@ -1,4 +1,4 @@
-"""avic_control.ros.intra_process on its own: order, depth, reliability, raw bytes, a subscriber
+"""avic_ros.intra_process on its own: order, depth, reliability, raw bytes, a subscriber
 that raises, and the DDS copies for another process's subscriber (here: another context, its own
 participant), which go out only once the flush topic was delivered. The bus runs here on rclpy's
 SingleThreadedExecutor (its task queue is the same contract as EventsExecutor's, which the
@@ -13,7 +13,7 @@ import pytest
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from std_msgs.msg import Int32, String
 
-from avic_control.ros.intra_process import IntraProcessBus
+from avic_ros.intra_process import IntraProcessBus
 
 
 @pytest.fixture
@@ -261,7 +261,7 @@ def test_the_bus_counts_dds_subscribers_every_recount_s_and_a_late_one_gets_the_
     """Not one rmw count a message: at most one a publisher every RECOUNT_S (plus one per live
     count a node asks for). A subscriber in another process that matches mid-run gets the copies
     once a recount has seen it, with nobody asking for a count."""
-    from avic_control.ros.intra_process import RECOUNT_S
+    from avic_ros.intra_process import RECOUNT_S
 
     bus, (talker, listener), executor = composed
     bus.flush_after = None
@@ -322,7 +322,7 @@ def _per_step_messages():
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
-    from avic_control.ros.messages import joint_state, pose_stamped, to_time, vector3_stamped, wrench_stamped
+    from avic_ros.messages import joint_state, pose_stamped, to_time, vector3_stamped, wrench_stamped
 
     odd = JointState()
     odd.header.frame_id, odd.name, odd.position = "x", ["a", "bb", "ccc", "dddd", "eeeee"], [1.5] * 5
@@ -335,11 +335,11 @@ def _per_step_messages():
 
 @pytest.mark.parametrize("index", range(13))
 def test_cdr_lays_each_per_step_message_out_as_rclpy_does(index):
-    """avic_control.ros.messages.cdr against rclpy: the same length, read back as the same message
+    """avic_ros.messages.cdr against rclpy: the same length, read back as the same message
     (Fast CDR leaves its padding bytes as its buffer held them, cdr zeroes them)."""
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from avic_control.ros.messages import cdr
+    from avic_ros.messages import cdr
 
     msg = _per_step_messages()[index]
     data = cdr(msg)
@@ -351,7 +351,7 @@ def test_a_step_bundle_is_a_uint8multiarray_of_its_messages_in_order():
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import UInt8MultiArray
 
-    from avic_control.topics import pack_bundle, unpack_bundle
+    from avic_ros.topics import pack_bundle, unpack_bundle
 
     parts = [("/wrench", b"\x00\x01\x00\x00abc"), ("/joint_states", bytes(range(40))), ("/ü", b"")]
     data = pack_bundle(parts)
@@ -371,8 +371,8 @@ def test_the_step_bundle_carries_a_flushs_bundled_copies_as_one_sample(composed,
     topic not bundled goes on its own; the bundle's subscriber counts for every bundled topic."""
     from std_msgs.msg import UInt8MultiArray
 
-    from avic_control.ros.messages import cdr
-    from avic_control.topics import STEP_BUNDLE, unpack_bundle
+    from avic_ros.messages import cdr
+    from avic_ros.topics import STEP_BUNDLE, unpack_bundle
 
     bus, (talker, listener), executor = composed
     bus.bundled = frozenset({"/numbers", "/text"})

@@ -6,9 +6,9 @@ import configparser
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("avic_control", "avic_sim", "avic_hw_bridge")
-NODE_KIT = {"avic_control.ros.node", "avic_control.ros.runtime", "avic_control.ros.messages",
-            "avic_control.ros.composition", "avic_control.ros.intra_process", "avic_control.ros.lifecycle"}
+PACKAGES = ("avic_control", "avic_ros", "avic_sim", "avic_hw_bridge", "avic_bringup")
+NODE_KIT = {"avic_ros.node", "avic_ros.runtime", "avic_ros.messages",
+            "avic_ros.composition", "avic_ros.intra_process", "avic_ros.lifecycle"}
 
 LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",
@@ -44,7 +44,8 @@ def test_every_pure_module_is_under_the_no_ros_contract():
     config.read(ROOT / ".importlinter")
     pure = set(config["importlinter:contract:pure"]["source_modules"].split())
     expected = {name for name, path in modules()
-                if path.name != "__init__.py" and ".nodes." not in name and name not in NODE_KIT}
+                if path.name != "__init__.py" and ".nodes." not in name and name not in NODE_KIT
+                and not name.startswith("avic_bringup.")}
     assert pure == expected
 
 
@@ -54,3 +55,28 @@ def test_readme_what_is_where_names_every_module():
     missing = [name for name, path in modules() if path.name != "__init__.py" and f"`{path.stem}" not in table
                and f" {path.stem}" not in table]
     assert not missing, "README 'What is where' does not name these modules"
+
+
+def table_rows(text: str, start: str) -> list[list[str]]:
+    """The cells of the markdown table right after the heading `start`."""
+    section = text[text.index(start):].split("\n\n")
+    table = next(part for part in section[1:] if part.startswith("|"))
+    return [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines()[2:]]
+
+
+def test_readme_what_is_where_rows_are_the_trees_packages_and_folders():
+    rows = table_rows((ROOT / "README.md").read_text(), "## What is where")
+    paths = [row[0].strip("`") for row in rows]
+    assert [p.rstrip("/") for p in paths if p.startswith("avic_")] == list(PACKAGES)
+    assert all((ROOT / p).is_dir() for p in paths), [p for p in paths if not (ROOT / p).is_dir()]
+
+
+def test_architecture_names_each_local_import_and_each_package_in_its_picture():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    documented = set()
+    for where, what, _ in table_rows(text, "## Imports inside functions"):
+        module = where.strip("`").removesuffix(".py").replace("/", ".")
+        documented |= {(module, t.strip(" `")) for t in what.split(",")}
+    assert documented == LOCAL_IMPORTS.keys()
+    picture = text[text.index("```"):text.index("```", text.index("```") + 3)]
+    assert all(package in picture for package in PACKAGES)

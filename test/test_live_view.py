@@ -90,7 +90,7 @@ def test_the_scene_draws_the_surface_with_its_crack_or_burr_along_the_path():
 def test_marker_array_carries_the_primitives():
     from visualization_msgs.msg import Marker
 
-    from avic_control.ros.messages import marker_array
+    from avic_ros.messages import marker_array
 
     scene = Scene.from_scenario(load_scenario("crack"))
     prims = scene.primitives([0.3, 1.1, -0.7], x_c=(0.16, 0.05), f_tool=(-20.0, 0.0))
@@ -116,7 +116,7 @@ def start(group, exe, *params):
 
 def recorded(mcap, topics):
     """{topic: {stamp ns: (set of raw CDR payloads, decoded message)}} of a recording."""
-    from avic_control.topics import stamp_ns
+    from avic_ros.topics import stamp_ns
     from avic_sim.recording.reader import iter_messages, iter_raw_messages
 
     out = {t: {} for t in topics}
@@ -138,7 +138,7 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
     from foxglove_ws_client import FoxgloveClient
     from test_ros_graph import assert_batch_metrics
 
-    from avic_control.topics import MARKERS, OPTIONAL_TOPICS, TOPICS, stamp_ns
+    from avic_ros.topics import MARKERS, OPTIONAL_TOPICS, TOPICS, stamp_ns
     from avic_sim.recording.schemas import cdr_decoder, message_definition
 
     duration, scenario = 2.0, "crack"
@@ -254,8 +254,8 @@ def test_the_foxglove_layout_shows_the_graphs_topics():
     import json
     import re
 
-    from avic_control.ros.messages import message_class
-    from avic_control.topics import MARKERS, OPTIONAL_TOPICS, TOPICS
+    from avic_ros.messages import message_class
+    from avic_ros.topics import MARKERS, OPTIONAL_TOPICS, TOPICS
 
     doc = json.loads((REPO_ROOT / "config" / "foxglove_layout.json").read_text())
 

@@ -1,7 +1,7 @@
-"""avic_control.ros.lockstep: the stamp guard of every node and who went silent."""
+"""avic_ros.lockstep: the stamp guard of every node and who went silent."""
 import pytest
 
-from avic_control.ros.lockstep import (AHEAD, NEW, REPEAT, STALE, Resends, StepAnswers, StepUnanswered, classify,
+from avic_ros.lockstep import (AHEAD, NEW, REPEAT, STALE, Resends, StepAnswers, StepUnanswered, classify,
                                        drop_reason, unanswered)
 
 MS = 1_000_000
@@ -67,7 +67,7 @@ def test_resends_fall_due_after_the_timeout_are_free_while_held_and_end_at_the_l
 
 
 def test_a_resent_step_is_answered_again_with_the_same_messages():
-    from avic_control.ros.node import StepReply
+    from avic_ros.node import StepReply
 
     sent = []
 
@@ -90,7 +90,7 @@ def test_a_resent_step_is_answered_again_with_the_same_messages():
 def test_the_observers_messages_of_a_step_are_built_later_and_resent_with_its_answer():
     """StepReply.send(ns, answer, observed): the answer goes now, observed() is built and sent
     through `later` (AvicNode.after_answer), and a resend repeats both."""
-    from avic_control.ros.node import StepReply
+    from avic_ros.node import StepReply
 
     sent, queued = [], []
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from avic_control.ros.env import free_domain_id, ros_environment
+from avic_ros.env import free_domain_id, ros_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 GUARD_EXIT = 97
@@ -54,7 +54,7 @@ def test_setup_py_lists_the_console_scripts():
 
 def node_class(module_name: str):
     """The node class (an AvicNode with a NAME) a node module defines; None for other scripts."""
-    from avic_control.ros.node import AvicNode
+    from avic_ros.node import AvicNode
 
     module = importlib.import_module(module_name)
     found = [v for v in vars(module).values()
@@ -96,7 +96,7 @@ def test_help_exits_0_with_the_usage_and_every_parameter_before_any_ros_bus_or_f
             assert spec.constraints() == [] or ", ".join(spec.constraints()) in line, line
             assert line.endswith(", read-only") == spec.read_only, line
     elif script == "control_chain":
-        from avic_hw_bridge.nodes.control_chain import COMPONENTS
+        from avic_bringup.control_chain import COMPONENTS
 
         assert out.startswith("usage: ros2 run avic control_chain --node NODE ")
         assert re.findall(r"^  (\w+) ", out, re.MULTILINE) == list(COMPONENTS)

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from avic_control.nodes.ik_resolver import IkResolverNode
-from avic_control.nodes.impedance_controller import ImpedanceController
 from avic_hw_bridge.nodes.ft_sensor_driver import FtSensorDriver
 from avic_hw_bridge.nodes.servo_bridge import ServoBridge
+from avic_ros.nodes.ik_resolver import IkResolverNode
+from avic_ros.nodes.impedance_controller import ImpedanceController
 from avic_sim.nodes.live_view import LiveView
 from avic_sim.nodes.plant_sim import PlantSim
 from avic_sim.nodes.recorder import Recorder
@@ -35,7 +35,7 @@ def declare(ros_client, node_class, params_file: Path):
     with `--ros-args --params-file params_file`; the values."""
     from rclpy.node import Node
 
-    from avic_control.ros.runtime import declare_parameters
+    from avic_ros.runtime import declare_parameters
 
     node = Node(node_class.NAME, context=ros_client.context, use_global_arguments=False,
                 cli_args=["--ros-args", "--params-file", str(params_file)])
@@ -78,7 +78,7 @@ def test_a_wildcard_section_of_what_every_node_declares_passes_every_node(ros_cl
 
 
 def test_a_wildcard_key_a_node_does_not_declare_is_refused_by_that_node(ros_client, tmp_path):
-    from avic_control.ros.runtime import ParameterError
+    from avic_ros.runtime import ParameterError
 
     path = params_file(tmp_path, {"/**": dict(WILDCARD, command_timeout_s=0.5)})
     assert declare(ros_client, ServoBridge, path)["command_timeout_s"] == 0.5
@@ -90,7 +90,7 @@ def test_a_wildcard_key_a_node_does_not_declare_is_refused_by_that_node(ros_clie
 
 
 def test_every_undeclared_name_is_named_each_with_its_closest_declared_one(ros_client, tmp_path):
-    from avic_control.ros.runtime import ParameterError
+    from avic_ros.runtime import ParameterError
 
     path = params_file(tmp_path, {"ik_resolver": {"stop_after": 1.0, "k1": 0.5, "zzz": 1}})
     with pytest.raises(ParameterError) as refused:

@@ -13,10 +13,10 @@ import pytest
 CASES = {
     "servo_bridge": """
         import can
+        from avic_control.scenario import load_scenario
         from avic_hw_bridge.emulated.profiles import build_emulator
         from avic_hw_bridge.hardware import DriveConfig
         from avic_hw_bridge.nodes.servo_bridge import ServoBridge
-        from avic_control.scenario import load_scenario
 
         sc = load_scenario("flat")
         emulator = build_emulator("epos4", can.Bus(interface="virtual", channel="start-twice"), sc,

@@ -15,7 +15,7 @@ import pytest
 from packaging.requirements import Requirement
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("avic_control", "avic_sim", "avic_hw_bridge")
+PACKAGES = ("avic_control", "avic_ros", "avic_sim", "avic_hw_bridge", "avic_bringup")
 
 
 def canonical(name: str) -> str:

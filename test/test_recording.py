@@ -21,7 +21,7 @@ import yaml
 from mcap_damage import with_strays
 
 from avic_control.scenario import build_arm, load_scenario
-from avic_control.topics import FRAMES, TOPICS
+from avic_ros.topics import FRAMES, TOPICS
 from avic_sim import cli
 from avic_sim.metrics import compute_metrics
 from avic_sim.recording.batch import write_run_mcap
@@ -242,7 +242,7 @@ def test_fast_reader_without_message_index_other_frames_and_republished_steps(tm
 
 WRITER_CHILD = textwrap.dedent("""
     import mmap, struct, sys, time
-    from avic_control.topics import TOPICS
+    from avic_ros.topics import TOPICS
     from avic_sim.recording.metadata import run_metadata
     from avic_sim.recording.schemas import cdr_encoder
     from avic_sim.recording.writer import McapRunWriter
@@ -633,7 +633,7 @@ def test_the_recorder_hands_a_step_bundles_messages_to_their_topics_and_skips_a_
     does not record ignored; a malformed bundle logged once and skipped, nothing delivered."""
     import types
 
-    from avic_control.topics import pack_bundle
+    from avic_ros.topics import pack_bundle
     from avic_sim.nodes.recorder import Recorder
 
     got, errors = [], []

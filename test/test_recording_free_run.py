@@ -20,7 +20,7 @@ import pytest
 from mcap_damage import with_strays
 
 from avic_control.scenario import load_scenario
-from avic_control.topics import CDR_STAMP, TOPICS
+from avic_ros.topics import CDR_STAMP, TOPICS
 from avic_sim import cli
 from avic_sim.metrics import compute_metrics
 from avic_sim.recording.batch import write_run_mcap

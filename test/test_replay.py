@@ -14,7 +14,7 @@ import warnings
 import pytest
 from ros_processes import NODE_MODULES, REPO_ROOT
 
-from avic_control.topics import stamp_ns
+from avic_ros.topics import stamp_ns
 from avic_sim import cli
 from avic_sim.recording.reader import TruncatedRecordingWarning
 from avic_sim.recording.schemas import message_definition
@@ -149,7 +149,7 @@ def test_bad_input_is_refused_with_what_the_file_has(small, tmp_path, capsys):
 
 
 def test_stamp_detection_and_recorded_qos():
-    from avic_control.topics import OPTIONAL_TOPICS, TOPICS
+    from avic_ros.topics import OPTIONAL_TOPICS, TOPICS
 
     stamped = {t: is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
     unstamped = {t for t, s in stamped.items() if not s}
@@ -244,7 +244,7 @@ def recorded(tmp_path_factory):
     its MCAP, and the controller's recorded answers {topic: {stamp: CDR bytes}}."""
     from ros_processes import RosProcessGroup
 
-    from avic_control.ros.env import free_domain_id
+    from avic_ros.env import free_domain_id
 
     tmp = tmp_path_factory.mktemp("recorded")
     mcap = tmp / "run.mcap"
@@ -275,8 +275,8 @@ def _collect(ros_client, topics):
     """Raw subscriptions of the test node: {topic: [(receive time, CDR bytes)]}."""
     from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 
-    from avic_control.ros.messages import message_class
-    from avic_control.topics import TOPICS
+    from avic_ros.messages import message_class
+    from avic_ros.topics import TOPICS
 
     got = {t: [] for t in topics}
     qos = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.RELIABLE)
@@ -375,7 +375,7 @@ def test_timed_replay_keeps_the_recorded_order_and_its_rate(recorded, ros_proces
 def test_an_unanswered_step_is_resent_then_the_replay_fails(recorded, ros_processes, ros_client):
     from geometry_msgs.msg import PoseStamped
 
-    from avic_control.ros.env import free_domain_id
+    from avic_ros.env import free_domain_id
 
     mcap, _ = recorded
     args = ["replay", str(mcap), "--topics", "/wrench", "--wait-for", "/commanded_pose"]

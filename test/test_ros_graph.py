@@ -104,7 +104,7 @@ def test_a_wrench_stamped_ahead_of_the_clock_is_dropped_and_the_run_goes_on(ros_
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import String
 
-    from avic_control.ros.messages import to_ns, wrench_stamped
+    from avic_ros.messages import to_ns, wrench_stamped
 
     duration, ahead_ns = 0.5, 20_000_000
     mcap = tmp_path / "run.mcap"
@@ -224,7 +224,7 @@ def _delivered(publisher) -> None:
 def test_controller_holds_on_nan_and_stale_wrench_and_resumes(ros_processes, ros_client):
     from rosgraph_msgs.msg import Clock
 
-    from avic_control.ros.messages import to_time, wrench_stamped
+    from avic_ros.messages import to_time, wrench_stamped
 
     ctrl = start(ros_processes, "impedance_controller", "stop_after_s:=-1.0")
     pub, clock, got = _client_pubsub(ros_client)
@@ -314,7 +314,7 @@ def test_ik_holds_on_stale_joint_states(ros_processes, ros_client):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from avic_control.ros.messages import joint_state, pose_stamped, to_time
+    from avic_ros.messages import joint_state, pose_stamped, to_time
 
     start(ros_processes, "ik_resolver", "stop_after_s:=-1.0")
     node = ros_client.node
@@ -383,8 +383,8 @@ def test_the_recorders_idle_clock_starts_at_the_runs_first_step(ros_processes, r
     from rclpy.qos import QoSDurabilityPolicy, QoSProfile
     from std_msgs.msg import Bool
 
-    from avic_control.ros.messages import joint_state, message_class, pose_stamped, wrench_stamped
-    from avic_control.topics import TOPICS
+    from avic_ros.messages import joint_state, message_class, pose_stamped, wrench_stamped
+    from avic_ros.topics import TOPICS
     from avic_sim.recording.reader import read_metadata
 
     mcap = tmp_path / "run.mcap"

@@ -1,4 +1,4 @@
-"""avic_control.ros.runtime and avic_control.ros.env, with real node processes.
+"""avic_ros.runtime and avic_ros.env, with real node processes.
 
 The nodes are test/demo_nodes.py (a timer-driven talker, a timer-free listener), each run as
 its own OS process on the loopback Fast DDS profile and a domain of its own per test.
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from avic_control.ros import env as ros_env
-from avic_control.ros.env import (free_domain_id, is_safe_domain_id, metatraffic_unicast_port, profile_path,
+from avic_ros import env as ros_env
+from avic_ros.env import (free_domain_id, is_safe_domain_id, metatraffic_unicast_port, profile_path,
                                   ros_environment)
 
 DEMO = Path(__file__).with_name("demo_nodes.py")
@@ -80,7 +80,7 @@ def test_free_domain_id_skips_a_domain_in_use(monkeypatch):
 def test_param_spec_checks():
     from rclpy.parameter import Parameter
 
-    from avic_control.ros.runtime import ParamSpec
+    from avic_ros.runtime import ParamSpec
 
     rate = ParamSpec("rate_hz", float, 1000.0, "rate", range=(1.0, 1000.0))
     assert rate.check(1000.0) is None and rate.check(1.0) is None
@@ -235,7 +235,7 @@ SIGNAL_AFTER_RUN_PROBE = """
 import os, signal, sys, time
 from rclpy.node import Node
 from rclpy.task import Future
-from avic_control.ros.runtime import run
+from avic_ros.runtime import run
 
 class Done(Node):
     def __init__(self):
@@ -264,7 +264,7 @@ def test_a_sigterm_after_the_run_leaves_the_exit_code_as_it_is(ros_domain, code)
 
 EXIT_DEADLINE_PROBE = """
 import ctypes, sys, time
-from avic_control.ros.teardown import ExitDeadline
+from avic_ros.teardown import ExitDeadline
 with ExitDeadline(0.2, 9, "probe", "cancelled in time: never printed"):
     pass
 time.sleep(0.5)
@@ -291,7 +291,7 @@ def test_an_exit_deadline_ends_a_process_whose_gil_is_held_with_its_code(code):
 
 TEARDOWN_PROBE = """
 import json, os, threading
-from avic_control.ros.teardown import _thread_ids, pinned_to_one_cpu
+from avic_ros.teardown import _thread_ids, pinned_to_one_cpu
 release = threading.Event()
 threading.Thread(target=release.wait).start()                   # a thread started before, as DDS's are
 affinity = lambda: {t: sorted(os.sched_getaffinity(t)) for t in _thread_ids()}

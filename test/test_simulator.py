@@ -77,7 +77,7 @@ def test_a_node_stops_on_the_batch_runs_last_step(ros_processes):
     with stop_ns at the duration, 1.5 ms, a node waited for a stamp past the last step's (1 ms)."""
     code = textwrap.dedent("""
         import rclpy
-        from avic_control.nodes.impedance_controller import ImpedanceController
+        from avic_ros.nodes.impedance_controller import ImpedanceController
 
         rclpy.init(args=["--ros-args", "-p", "stop_after_s:=0.0015"])
         node = ImpedanceController()

@@ -280,8 +280,8 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
     a rerun with room runs the rest. A full disk at the figures: one line, exit 1, the table whole."""
     import errno
 
-    import avic_sim.sweep as sweep_module
     from avic_sim import cli
+    import avic_sim.sweep as sweep_module
 
     real, writes = pq.write_table, []
 

@@ -109,8 +109,8 @@ def test_the_driver_tares_with_the_weight_at_the_tare_pose(ros_processes, tmp_pa
             import rclpy
             from std_srvs.srv import Trigger
             from avic_control.build import build_sensor
-            from avic_control.ros.messages import joint_state, wrench_array, wrench_stamped
             from avic_hw_bridge.nodes.ft_sensor_driver import FtSensorDriver
+            from avic_ros.messages import joint_state, wrench_array, wrench_stamped
 
             rclpy.init(args=["--ros-args", "-p", "scenario:={path}", "-p", "use_sim_time:=false",
                              "-p", "tare_samples:=10"])

@@ -25,7 +25,7 @@ While no step comes (before the first, or IDLE_S after the last, active or not) 
 drained every IDLE_S: the first step of a run reads the records of one IDLE_S, not all those
 queued since configure (~3 ms of decoding at a 1 kHz run's first step, which held its cycle).
 
-A managed node (avic_control.ros.lifecycle; /ft_sensor_driver/change_state, get_state):
+A managed node (avic_ros.lifecycle; /ft_sensor_driver/change_state, get_state):
 configure opens the source (netft: the UDP socket, the RDT stream requested), activate starts
 answering steps with /wrench, deactivate stops that (the source kept), cleanup closes the
 source. `autostart` (default true) steps it to active when it starts.
@@ -43,12 +43,13 @@ from std_srvs.srv import Trigger
 
 from avic_control.build import build_processor
 from avic_control.robot_model import tool_angle
-from avic_control.ros.messages import to_ns, wrench_array, wrench_stamped
-from avic_control.ros.lifecycle import AvicLifecycleNode
-from avic_control.ros.node import StepReply
-from avic_control.ros.runtime import ParamSpec, run
-from avic_control.topics import PUBLISH_DEPTH, seconds
+from avic_control.timebase import seconds
 from avic_hw_bridge.ft_sources.backends import FT_SOURCES, open_ft_source
+from avic_ros.lifecycle import AvicLifecycleNode
+from avic_ros.messages import to_ns, wrench_array, wrench_stamped
+from avic_ros.node import StepReply
+from avic_ros.runtime import ParamSpec, run
+from avic_ros.topics import PUBLISH_DEPTH
 
 SPECS = [
     ParamSpec("backend", str, "sim", "where samples come from: sim (/ft_sensor/raw) or netft (ATI Net F/T, UDP)",
@@ -103,7 +104,7 @@ class FtSensorDriver(AvicLifecycleNode):
         self.told = None        # the latched source fault the run's owner has been told of
         self.autostart()
 
-    # --- lifecycle (avic_control.ros.lifecycle) -------------------------------------
+    # --- lifecycle (avic_ros.lifecycle) -------------------------------------
     def configure(self) -> None:
         self.source = open_ft_source(self.params["backend"], self.params)
 

@@ -20,13 +20,13 @@ plant_sim publishes. Stamps:
   1) naming the node that went silent (the bridge watches the stamps of /wrench and
   /commanded_pose, as plant_sim does).
 A /joint_command stamped ahead of the newest joint state, or older than the newest command,
-is logged and dropped (avic_control.ros.lockstep).
+is logged and dropped (avic_ros.lockstep).
 The bridge itself never waits on ROS in free-run: a steady timer of the node's executor runs
 one cycle a period (BridgeLoop.tick: SYNC, feedback, /joint_states) and uses the newest
 command; in a composed process the chain then answers on that same thread. Lockstep cycles
 in a thread of the loop's own.
 
-A managed node (avic_control.ros.lifecycle; /servo_bridge/change_state, get_state):
+A managed node (avic_ros.lifecycle; /servo_bridge/change_state, get_state):
 - configure: open the bus, SDO set-up, PDO mapping, NMT, heartbeat checks (a drive that does
   not answer: back to unconfigured, the reason logged and on /diagnostics);
 - activate: the cycle starts once the graph is up (expected_subscribers, wait_ready) and the
@@ -58,15 +58,15 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from avic_control.ros.lockstep import NEW, REPEAT
-from avic_control.ros.messages import joint_state, to_ns, to_time
-from avic_control.ros.lifecycle import AvicLifecycleNode
-from avic_control.ros.node import WAIT_READY
-from avic_control.ros.runtime import ParameterError, ParamSpec, run
-from avic_control.topics import PUBLISH_DEPTH, joint_names
 from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.drives.profiles import DRIVES
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
+from avic_ros.lifecycle import AvicLifecycleNode
+from avic_ros.lockstep import NEW, REPEAT
+from avic_ros.messages import joint_state, to_ns, to_time
+from avic_ros.node import WAIT_READY
+from avic_ros.runtime import ParameterError, ParamSpec, run
+from avic_ros.topics import PUBLISH_DEPTH, joint_names
 
 FAULT_LINGER_S = 0.2
 """Wall time between the end of a faulted run (/run_end) and the node's end: its /diagnostics,
@@ -180,7 +180,7 @@ class ServoBridge(AvicLifecycleNode):
         self.create_timer(0.02, self.check_end, clock=self.wall)
         self.autostart()
 
-    # --- lifecycle (avic_control.ros.lifecycle) -------------------------------------
+    # --- lifecycle (avic_ros.lifecycle) -------------------------------------
     def configure(self) -> None:
         p = self.params
         self.hw = open_drive_bus(self.bus_cfg, self.drive)          # configures the drives (SDO, PDO, NMT)

@@ -20,11 +20,11 @@ import time
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import serialize_message
 
-from avic_control.ros.messages import decode_topic, marker_array, message_class
-from avic_control.ros.node import AvicNode
-from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
-from avic_control.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
+from avic_ros.messages import decode_topic, marker_array, message_class
+from avic_ros.node import AvicNode
+from avic_ros.runtime import ParamSpec, run
+from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
 from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback, \
     is_stamped
 from avic_sim.markers import MARKER_TOPICS, Decimator, StepMarkers

@@ -24,11 +24,12 @@ from sensor_msgs.msg import JointState
 
 from avic_control.build import build_plant, build_sensor
 from avic_control.robot_model import tool_angle
-from avic_control.ros.lockstep import NEW, Resends, StepUnanswered, unanswered
-from avic_control.ros.messages import joint_state, to_ns, to_time, wrench_stamped
-from avic_control.ros.node import WAIT_READY, AvicNode
-from avic_control.ros.runtime import ParamSpec, run
-from avic_control.topics import PUBLISH_DEPTH, SENSOR_FRAME, seconds
+from avic_control.timebase import seconds
+from avic_ros.lockstep import NEW, Resends, StepUnanswered, unanswered
+from avic_ros.messages import joint_state, to_ns, to_time, wrench_stamped
+from avic_ros.node import WAIT_READY, AvicNode
+from avic_ros.runtime import ParamSpec, run
+from avic_ros.topics import PUBLISH_DEPTH, SENSOR_FRAME
 
 
 def _wait_for_ok(items):

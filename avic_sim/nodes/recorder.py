@@ -17,7 +17,7 @@ the last step the chain answered (avic_sim.recording.steps.failed_end). A stamp 
 the run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
 it came, but counts as no step received; the recorder names the stray stamps in one line.
 With `step_bundle` (a composed control_chain: run_sim.sh and run_hw.sh --composed) the
-graph's TOPICS come as the chain's step bundle (avic_control.topics.STEP_BUNDLE: one DDS
+graph's TOPICS come as the chain's step bundle (avic_ros.topics.STEP_BUNDLE: one DDS
 sample per send of the chain instead of one per topic and step) and are recorded each under its
 own topic, exactly as if they had come one by one; the bundle itself is not recorded.
 SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
@@ -46,11 +46,11 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Bool
 
-from avic_control.ros.messages import decode_topic, marker_array, message_class, to_ns
-from avic_control.ros.node import LATCHED, AvicNode
-from avic_control.ros.runtime import ParamSpec, run
 from avic_control.scene import Scene
-from avic_control.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, STEP_BUNDLE,
+from avic_ros.messages import decode_topic, marker_array, message_class, to_ns
+from avic_ros.node import LATCHED, AvicNode
+from avic_ros.runtime import ParamSpec, run
+from avic_ros.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, STEP_BUNDLE,
                                  STEP_BUNDLE_TYPE, TOPICS, stamp_ns, unpack_bundle)
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.metadata import run_metadata

@@ -5,7 +5,7 @@ type and the reliability and durability it was recorded with (volatile keep-last
 depth 1000, so a burst at --rate 0 stays available for retransmission). The schedule runs in
 a worker thread: it sleeps to each message's wall time (timed) or waits on a condition that
 the raw subscriptions of the --wait-for topics notify from the executor (lockstep); the main
-thread spins the node with avic_control.ros.runtime.run (SIGINT/SIGTERM stop it cleanly:
+thread spins the node with avic_ros.runtime.run (SIGINT/SIGTERM stop it cleanly:
 the worker sees the stop at once, wherever it waits). --out: an MCAP of what was published
 and of the --wait-for answers as received (McapRunWriter, the recorder's layout).
 
@@ -33,10 +33,10 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.task import Future
 from tqdm import tqdm
 
-from avic_control.ros.lockstep import Resends, StepUnanswered
-from avic_control.ros.messages import message_class
-from avic_control.ros.runtime import run
-from avic_control.topics import PUBLISH_DEPTH, stamp_ns
+from avic_ros.lockstep import Resends, StepUnanswered
+from avic_ros.messages import message_class
+from avic_ros.runtime import run
+from avic_ros.topics import PUBLISH_DEPTH, stamp_ns
 from avic_sim.recording.reader import CorruptChunkError
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.writer import McapRunWriter
@@ -273,7 +273,7 @@ class Replayer(Node):
 def replay(plan: ReplayPlan, progress: bool = True, args=None) -> tuple[int, dict]:
     """Run a replay in this process (rclpy initialised and shut down here): (exit code, stats).
 
-    The ROS environment (domain id, loopback profile) must be set before: avic_control.ros.env."""
+    The ROS environment (domain id, loopback profile) must be set before: avic_ros.env."""
     made: list[Replayer] = []
 
     def factory() -> Replayer:

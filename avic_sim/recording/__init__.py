@@ -1,6 +1,6 @@
 """Run recordings in MCAP (ROS 2 profile), written by the batch simulator and the ROS recorder.
 
-A recording holds the topics of docs/topics.md (the contract: avic_control.topics) exactly as
+A recording holds the topics of docs/topics.md (the contract: avic_ros.topics) exactly as
 the ROS graph carries them: schema encoding `ros2msg` (the concatenated .msg text rosbag2
 stores), message encoding `cdr`, channel metadata `offered_qos_profiles` (rosbag2's YAML), and
 one metadata record `avic_run` (scenario, node parameters, package version, git commit, start

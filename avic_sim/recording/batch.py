@@ -11,7 +11,7 @@ import numpy as np
 
 from avic_control.redundancy import joint_rate
 from avic_control.scenario import build_arm
-from avic_control.topics import BASE_FRAME, FRAMES, TOPICS, joint_names
+from avic_ros.topics import BASE_FRAME, FRAMES, TOPICS, joint_names
 from avic_sim.recording.cdr_layout import layout_clock, layout_float64, layout_joint_state, layout_stamped
 from avic_sim.recording.metadata import metadata_json, run_metadata
 from avic_sim.recording.writer import McapRunWriter

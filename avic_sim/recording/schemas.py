@@ -99,7 +99,7 @@ def qos_yaml(reliability: str = "reliable", durability: str = "volatile", histor
              depth: int = 1000, publishers: int = 1) -> str:
     """`offered_qos_profiles` as rosbag2 (metadata version 9, Jazzy) writes it: one entry per
     publisher, policy names as strings, infinite deadline/lifespan/lease. The default depth is
-    the nodes' (avic_control.ros.messages.PUBLISH_DEPTH)."""
+    the nodes' (avic_ros.messages.PUBLISH_DEPTH)."""
     inf = "\n    sec: 9223372036\n    nsec: 854775807"
     entry = (f"- history: {history}\n  depth: {int(depth)}\n  reliability: {reliability}\n"
              f"  durability: {durability}\n  deadline:{inf}\n  lifespan:{inf}\n  liveliness: automatic\n"

@@ -18,7 +18,7 @@ from typing import Iterable
 import numpy as np
 
 from avic_control.scenario import build_arm
-from avic_control.topics import RUN_END
+from avic_ros.topics import RUN_END
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan

@@ -1,7 +1,7 @@
 """The steps of a recorded run and which of them each topic lacks: one definition for the
 recorder (its avic_run_end steps_missing) and the analysis (series.recording_status).
 
-Every message of a step is stamped with the step's time (avic_control.topics), on one of two
+Every message of a step is stamped with the step's time (avic_ros.topics), on one of two
 time bases:
 - sim time: step k is stamped k x period_ns from 0 (plant_sim, lockstep or free-run;
   servo_bridge with timing lockstep; the batch). The run's steps are 0..n-1 (Scenario.steps),
@@ -296,7 +296,7 @@ def step_messages(stamps: np.ndarray, log_ns: np.ndarray, steps: np.ndarray, own
     kept, sorted by stamp: one message per step the topic has, the first (in file order)
     recorded once the owner was at that step, else the first: a message stamped a few steps
     ahead of the owner, recorded before the step's own, is not the step's (the loop drops it
-    too, avic_control.ros.lockstep). The owner is at a step from its first message of it
+    too, avic_ros.lockstep). The owner is at a step from its first message of it
     (owner: the stamps and log times of the owner's kept messages; None: not known, the first
     is kept), for the owner's own messages (own) from its first message of the step before.
     extra: the other messages of a step (a resend, or a stray message with a step's stamp).

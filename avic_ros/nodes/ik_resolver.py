@@ -19,10 +19,10 @@ from std_msgs.msg import Float64
 
 from avic_control.build import IK_METHODS, build_ik
 from avic_control.redundancy import joint_rate
-from avic_control.ros.messages import joint_state, to_ns
-from avic_control.ros.node import AvicNode, StepReply
-from avic_control.ros.runtime import ParamSpec, run
-from avic_control.topics import PUBLISH_DEPTH
+from avic_ros.messages import joint_state, to_ns
+from avic_ros.node import AvicNode, StepReply
+from avic_ros.runtime import ParamSpec, run
+from avic_ros.topics import PUBLISH_DEPTH
 
 SPECS = [
     ParamSpec("ik", str, "dls", "dls, or dls-sa (with singularity avoidance, eq. 11)", choices=IK_METHODS,

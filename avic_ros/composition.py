@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 from rclpy.node import Node
 
-from avic_control.ros.intra_process import IntraProcessBus
-from avic_control.ros.runtime import (EXIT_OK, NodeError, ParameterError, node_about, node_help, spin_nodes,
+from avic_ros.intra_process import IntraProcessBus
+from avic_ros.runtime import (EXIT_OK, NodeError, ParameterError, node_about, node_help, spin_nodes,
                                       wants_help)
 
 NODE_ARGS = "[--ros-args -p NAME:=VALUE ... --params-file FILE]"

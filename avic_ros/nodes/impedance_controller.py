@@ -20,12 +20,13 @@ from std_msgs.msg import String
 from avic_control.build import CONTROLLERS, build_controller
 from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
-from avic_control.ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
-from avic_control.ros.node import AvicNode, StepReply
-from avic_control.ros.runtime import ParameterError, ParamSpec, run
 from avic_control.scenario import load_scenario
 from avic_control.stability import check_gamma
-from avic_control.topics import PUBLISH_DEPTH, seconds
+from avic_control.timebase import seconds
+from avic_ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
+from avic_ros.node import AvicNode, StepReply
+from avic_ros.runtime import ParameterError, ParamSpec, run
+from avic_ros.topics import PUBLISH_DEPTH
 
 ARRAY = Parameter.Type.DOUBLE_ARRAY
 

@@ -7,7 +7,7 @@
 Each `--node NAME` is one of the executables below; the arguments up to the next `--node` are
 its command line, the same as its own process would get (parameters files, `-p`, `-r`).
 The nodes are built in order and spin together on one executor; the chain's messages between
-them go in-process (avic_control.ros.intra_process) and over DDS to the other processes (the
+them go in-process (avic_ros.intra_process) and over DDS to the other processes (the
 recorder, viewers) once the cycle's /joint_command is out: when it is delivered, or with
 servo_bridge in free-run once the next SYNC is sent, in the wait for the drives' answer
 (AvicNode.hold_deferred, send_deferred). scripts/run_sim.sh and run_hw.sh
@@ -18,20 +18,24 @@ parameter, 1 when a node failed or raised; the error line names the node. `contr
 """
 from __future__ import annotations
 
-import importlib
 import sys
 
-from avic_control.ros.composition import container_help, run_composed
-from avic_control.ros.runtime import wants_help
+from avic_hw_bridge.nodes.ft_sensor_driver import FtSensorDriver
+from avic_hw_bridge.nodes.servo_bridge import ServoBridge
+from avic_ros.composition import container_help, run_composed
+from avic_ros.nodes.ik_resolver import IkResolverNode
+from avic_ros.nodes.impedance_controller import ImpedanceController
+from avic_ros.runtime import wants_help
+from avic_sim.nodes.plant_sim import PlantSim
 
 COMPONENTS = {
-    "ft_sensor_driver": "avic_hw_bridge.nodes.ft_sensor_driver:FtSensorDriver",
-    "impedance_controller": "avic_control.nodes.impedance_controller:ImpedanceController",
-    "ik_resolver": "avic_control.nodes.ik_resolver:IkResolverNode",
-    "plant_sim": "avic_sim.nodes.plant_sim:PlantSim",
-    "servo_bridge": "avic_hw_bridge.nodes.servo_bridge:ServoBridge",
+    "ft_sensor_driver": FtSensorDriver,
+    "impedance_controller": ImpedanceController,
+    "ik_resolver": IkResolverNode,
+    "plant_sim": PlantSim,
+    "servo_bridge": ServoBridge,
 }
-"""The nodes a container can hold: executable name -> module:class (imported only when asked for)."""
+"""The nodes a container can hold: executable name -> node class."""
 
 
 def parse(argv: list[str]) -> list[tuple[str, list[str]]]:
@@ -56,23 +60,18 @@ def parse(argv: list[str]) -> list[tuple[str, list[str]]]:
     return groups
 
 
-def load(name: str):
-    module, _, cls = COMPONENTS[name].partition(":")
-    return getattr(importlib.import_module(module), cls)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if wants_help(argv[:argv.index("--node")] if "--node" in argv else argv):
         sys.stdout.write(container_help("control_chain", __doc__.split("\n\n")[0],
-                                        {name: load(name) for name in COMPONENTS}))
+                                        COMPONENTS))
         return 0
     try:
         groups = parse(argv)
     except ValueError as exc:
         sys.stderr.write(f"control_chain: error: {exc}\n")
         return 2
-    return run_composed([(name, load(name), args) for name, args in groups], prog="control_chain")
+    return run_composed([(name, COMPONENTS[name], args) for name, args in groups], prog="control_chain")
 
 
 if __name__ == "__main__":

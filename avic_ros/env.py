@@ -60,10 +60,10 @@ def profile_path() -> Path:
 
     Order: the repository's `config/` (source tree or `pip install -e`), then
     `<prefix>/share/avic/config/` for an installed package (colcon's
-    `install/avic/lib/pythonX.Y/site-packages/avic_control/` -> `install/avic/share/...`),
+    `install/avic/lib/pythonX.Y/site-packages/avic_ros/` -> `install/avic/share/...`),
     then `sys.prefix/share/avic/config/`. The ament index is not used: it is unset in a venv.
     """
-    here = Path(__file__).resolve().parents[1]  # .../avic_control
+    here = Path(__file__).resolve().parent  # .../avic_ros
     candidates = [here.parent / "config" / PROFILE_FILE]
     parents = here.parents  # site-packages, pythonX.Y, lib, <prefix>, ...
     if len(parents) > 3:

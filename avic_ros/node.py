@@ -12,12 +12,12 @@ from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import Bool
 
-from avic_control.ros.composition import composed, node_options
-from avic_control.ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
-from avic_control.ros.messages import diagnostics, to_ns
-from avic_control.ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
-from avic_control.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
+from avic_ros.composition import composed, node_options
+from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
+from avic_ros.messages import diagnostics, to_ns
+from avic_ros.runtime import ParameterError, ParamSpec, declare_parameters
+from avic_ros.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
 
 LINGER_S = 0.5  # wall time a finished node stays up so its last messages are delivered
 FAILED_LINGER_S = 0.1  # after a failed run's /run_end: for the messages still in flight

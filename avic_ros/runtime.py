@@ -92,7 +92,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from avic_control import realtime
-from avic_control.ros import teardown
+from avic_ros import teardown
 
 EXIT_OK = 0
 EXIT_FAILURE = 1

@@ -1,6 +1,6 @@
 """Message conversions shared by every avic node (docs/topics.md): numpy <-> ROS messages.
 
-Stamps are integer nanoseconds end to end; `avic_control.topics.seconds` turns them into the
+Stamps are integer nanoseconds end to end; `avic_control.timebase.seconds` turns them into the
 float time the pure modules take.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from avic_control.topics import BASE_FRAME, CDR_HEADER, OPTIONAL_TOPICS, TOPICS, joint_names
+from avic_ros.topics import BASE_FRAME, CDR_HEADER, OPTIONAL_TOPICS, TOPICS, joint_names
 
 MARKER_TYPES = {"line_strip": Marker.LINE_STRIP, "sphere_list": Marker.SPHERE_LIST, "sphere": Marker.SPHERE,
                 "cube": Marker.CUBE, "arrow": Marker.ARROW}
@@ -203,7 +203,7 @@ _ENCODERS = {
 
 
 def decode_topic(topic: str, data: bytes):
-    """The message of a graph topic (avic_control.topics) from its CDR, e.g. for
+    """The message of a graph topic (avic_ros.topics) from its CDR, e.g. for
     avic_sim.markers.StepMarkers."""
     return deserialize_message(data, message_class({**TOPICS, **OPTIONAL_TOPICS}[topic]))
 

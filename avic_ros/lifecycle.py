@@ -36,9 +36,9 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 
-from avic_control.ros.node import AvicNode
-from avic_control.ros.runtime import NodeError, ParamSpec
-from avic_control.topics import PUBLISH_DEPTH
+from avic_ros.node import AvicNode
+from avic_ros.runtime import NodeError, ParamSpec
+from avic_ros.topics import PUBLISH_DEPTH
 
 SUCCESS, FAILURE, ERROR = (TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE,
                            TransitionCallbackReturn.ERROR)

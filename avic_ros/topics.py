@@ -2,8 +2,7 @@
 and the batch writer alike: topic names and types, frames, publisher depth, and the time base.
 No ROS import: the batch simulator writes the same contract without rclpy.
 
-Stamps are integer nanoseconds end to end (docs/conventions.md); `seconds` is the one
-conversion to the float time the pure modules take, so a node and the batch compute the same t.
+Stamps are integer nanoseconds end to end (docs/conventions.md, avic_control.timebase).
 """
 from __future__ import annotations
 
@@ -49,7 +48,7 @@ instead of waiting for the step the faulted node no longer answers."""
 STEP_BUNDLE = "/control_chain/step_bundle"
 STEP_BUNDLE_TYPE = "std_msgs/msg/UInt8MultiArray"
 """A composed control chain's DDS copies of its TOPICS messages of one send as one sample
-(avic_control.ros.intra_process): per message the topic and its CDR, `pack_bundle` /
+(avic_ros.intra_process): per message the topic and its CDR, `pack_bundle` /
 `unpack_bundle`. The recorder of a composed graph (`step_bundle`) takes them so, one DDS sample a
 step for both processes instead of one per topic; it records each under its own topic, never
 the bundle. A subscriber of a topic itself still gets that topic's own samples."""
@@ -102,11 +101,6 @@ recorder may lag behind the loop without a drop: 1000 messages, 1 s at 1 kHz."""
 
 CDR_HEADER = b"\x00\x01\x00\x00"  # the 4-byte encapsulation header of little-endian plain CDR
 CDR_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time right after the 4-byte CDR header
-
-
-def seconds(stamp_ns: int) -> float:
-    """Time in s from integer nanoseconds; the one conversion every node and the batch use."""
-    return stamp_ns / 1e9
 
 
 def stamp_ns(data: bytes) -> int:

@@ -24,7 +24,7 @@ every RECOUNT_S (and whenever a node asks for a live count), not at each message
 call into the rmw (~1 us), and a step asked for ~25. A subscriber that joins misses at most
 that much of a run, as a late DDS match may.
 
-The step bundle (avic_control.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
+The step bundle (avic_ros.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
 process, the recorder of a composed graph, gets the held copies of the `bundled` topics (the
 graph's TOPICS) of one flush as one DDS sample, where it would otherwise take one per topic:
 each DDS sample to another process costs the publisher ~50 us of CPU and the subscriber as much
@@ -55,8 +55,8 @@ from typing import Any
 from rclpy.node import Node
 from rclpy.task import Future
 
-from avic_control.ros.messages import cdr, message_class
-from avic_control.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS, pack_bundle
+from avic_ros.messages import cdr, message_class
+from avic_ros.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS, pack_bundle
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old

@@ -1,0 +1,1 @@
+"""The bringup level: what composes nodes of several packages (control_chain)."""

@@ -1,1 +1,0 @@
-"""rclpy nodes of avic_control: thin wrappers over the pure modules."""
