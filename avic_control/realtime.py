@@ -6,14 +6,13 @@ before its first cycle:
 - SCHED_FIFO at `priority` for that thread when asked (priority > 0) and the OS permits it
   (root or CAP_SYS_NICE). The thread sleeps to each deadline and never busy-waits: a busy
   SCHED_FIFO thread is stalled ~50 ms a second by Linux's RT throttling
-  (sched_rt_runtime_us). Threads it starts later inherit the policy. It pays only for the
-  thread that also runs what the cycle feeds: a cycle thread beside the executor that runs
-  the chain preempted the interpreter lock's holder only to wait for it, and got worse; the
-  executor's own thread (servo_bridge's free-run ticks) skipped 3-4x fewer cycles at 500 Hz
-  (README "The hardware path"). The threads registered with `register_wakers` get the same
-  priority: the events executor's timer thread, which wakes those ticks (at SCHED_OTHER it
-  waited for a core behind the recorder: a 10 s run at 1 kHz had 44-63 ticks a period or more
-  late after an idle executor, 1-2 with it at the cycle's priority);
+  (sched_rt_runtime_us). Threads it starts later inherit the policy. Give it to the thread
+  that also runs what the cycle feeds (servo_bridge's free-run ticks on the executor's
+  thread): a cycle thread of its own beside the executor that runs the chain preempts the
+  interpreter lock's holder only to wait for it. The threads registered with
+  `register_wakers` get the same priority: the events executor's timer thread, which wakes
+  those ticks and would otherwise wait for a core behind the observers (bench/RESULTS.md,
+  "Cycle thread at SCHED_FIFO");
 - mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page fault to disk in the cycle
   (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);
 - CPU affinity only to an isolated CPU (/sys/devices/system/cpu/isolated, the isolcpus=

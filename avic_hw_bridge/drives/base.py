@@ -45,8 +45,8 @@ class Reception:
     python-can Notifier thread (set-up, between runs), or the cycle's own thread (after
     `stop_thread`: free-run cycling, where `poll` and `wait` read the bus). Then one thread does
     all of a cycle's CAN I/O: a receive thread of its own would take the interpreter lock at
-    every frame, so every send and the wake-up for the feedback would wait for it (measured with
-    the emulated EPOS4s at 1 kHz: the last TPDO to the bridge's feedback p50 126 -> 31 us).
+    every frame, so every send and the wake-up for the feedback would wait for it
+    (bench/RESULTS.md, "CAN reception on the cycle's thread").
     Frames that come while the cycle does other work wait in the interface's queue for the next
     poll.
 

@@ -19,10 +19,10 @@ stream silent for `dropout_timeout_s` as a dropout: it then re-sends the start r
 exponential back-off (`retry_initial_s` doubling up to `retry_max_s`). A dropout longer than
 `fault_after_s`, or a record with a non-zero status, latches a fault until `reset()`.
 It has no thread: `poll()` (which `latest()` calls first) takes every datagram queued since
-the last call, on its caller's thread (the driver's, once a step). A receive thread of its own
-woke at every record and took the interpreter lock from the control chain's cycle, which the
-hardware chain shares with it in one process (measured at 1 kHz, run_hw.sh --composed: 864
-and 1,268 cycles skipped of 5,000 with the thread, 524 and 960 without). A record counts as
+the last call, on its caller's thread (the driver's, once a step): a receive thread of its own
+would wake at every record and take the interpreter lock from the control chain's cycle, which
+shares the process in a composed hardware chain (bench/RESULTS.md, "Net F/T client without a
+receive thread"). A record counts as
 received when the kernel took it in (SO_TIMESTAMPNS, the wall clock, carried over to the
 client's clock at the poll), not when a poll took it: after a stall, the newest record queued
 may be old (the socket fills and drops what comes later), and it is judged by its age. Where

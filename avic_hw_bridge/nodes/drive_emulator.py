@@ -22,13 +22,8 @@ plant steps and its work per SYNC (p50, p99, max).
 (set once its plant is built and compiled, before any thread starts: they inherit it), so the
 emulated drives answer a SYNC in bounded time, as real drives on their own processors do;
 every thread sleeps between frames. run_hw.sh passes 40 in free-run (below servo_bridge's
-cycle, 50) and 0 in lockstep; AVIC_EMULATOR_FIFO overrides it. Measured at 1 kHz, composed,
-10 s, after the step bundle had cut the recorder's load, cycles skipped of 10,000 in three
-interleaved pairs: 184, 456, 1,874 with it, 1,776, 2,884, 2,992 without; SYNCs it took a
-period or more late 0-1 against 697-781. 21 runs with it (60-3,187 skipped: the machine's
-speed varied 2x within the hour): no watchdog trip, no step missing in a recording. (Before
-the bundle, in ~10 runs with it, one tripped the command watchdog and two lost the recorder
-more than its 1 s of queue: it was off by default then.)
+cycle, 50) and 0 in lockstep; AVIC_EMULATOR_FIFO overrides it. The evidence for 40 in
+free-run: bench/RESULTS.md, "Emulated drives at SCHED_FIFO".
 """
 from __future__ import annotations
 
