@@ -359,9 +359,9 @@ def safe(bridge: Bridge, feedback: list[DriveFeedback]) -> bool:
 
 def disabled(bridge: Bridge, feedback: list[DriveFeedback]) -> bool:
     """The end of a deactivate: the bridge back in INIT and every drive that is alive reporting,
-    in this cycle's feedback, that it is disabled. A late feedback is no report: with every
-    feedback of a cycle late, the check used to pass on nobody's word, and the run ended with the
-    drives' last statusword on the bus still QUICK STOP ACTIVE."""
+    in this cycle's feedback, that it is disabled. A late feedback is no report, so a cycle whose
+    feedback is all late never passes the check on nobody's word (the drives may still be in
+    QUICK STOP ACTIVE)."""
     return bridge.state == "INIT" and all(fb.fresh and fb.state == "disabled" for fb in feedback if fb.alive)
 
 
@@ -384,8 +384,8 @@ class LoopStats:
     keep: int = 100_000
 
     def add(self, name: str, value: float) -> None:
-        """Append; the oldest go in chunks of keep/10 (a del from the front per add moved the
-        whole list in every cycle once it was full)."""
+        """Append; the oldest go in chunks of keep/10 (a del from the front per add would move
+        the whole list in every cycle once it is full)."""
         values = getattr(self, name)
         values.append(value)
         if len(values) > self.keep + self.keep // 10:
@@ -664,9 +664,8 @@ class BridgeLoop:
         t_sync = time.monotonic()
         self._sync_at = {self.stamp_ns: t_sync}   # the previous step's command, if it has not come, is late
         self.on_clock(self.stamp_ns)
-        # after the SYNC: a run's first cycle reports ~0.6 ms of transitions, which held its SYNC
-        # that long after the stamp (then taken at the tick): the emulated drives, counting
-        # their plant's periods from the first SYNC, ran a period behind the stamps all run
+        # after the SYNC: reported before it, the first cycle's transitions would hold its SYNC
+        # after its stamp (bench/RESULTS.md, "Emulated arm: the time of a SYNC")
         for level, message, state in b.pop_events():
             self.on_event(level, message, {**b.status(), **self.bus.diagnostics()})
         self.on_sent()

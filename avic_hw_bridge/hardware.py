@@ -93,12 +93,11 @@ class Hardware:
 
     def __init__(self, cfg: DriveConfig, can_bus: can.BusABC):
         """Open the drive bus on a collected and frozen heap. A full collection scans every
-        object of the process under the GIL: one that came due in the 1 kHz loop (the garbage of
-        a rig closed just before, in the test process) took 142 ms and tripped the 50 ms command
-        watchdog; done when the loop started, the heartbeats it held back looked 0.1 s old to the
-        first cycle (drive silent). Done here, before the bus listens, where a pause costs
-        nothing, and frozen (gc.freeze) until close(): later collections see only what the loop
-        allocates."""
+        object of the process under the GIL, long enough to trip the command watchdog if it comes
+        due in the loop, and to make the heartbeats it holds back look stale to the first cycle if
+        run when the loop starts (bench/RESULTS.md, "A full garbage collection beside the loop").
+        So it is done here, before the bus listens, where a pause costs nothing, and the heap is
+        frozen (gc.freeze) until close(): later collections see only what the loop allocates."""
         gc.collect()
         gc.freeze()
         self.cfg = cfg

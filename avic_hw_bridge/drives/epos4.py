@@ -29,7 +29,8 @@ the actual values at the SYNC and answer with their TPDOs; `wait_feedback` retur
 TPDO1 of every drive for this SYNC is in (in free-run reading the bus on the cycle's own
 thread: drives.base.Reception). The cyclic PDOs are packed and unpacked with one
 struct.Struct each, made from the mapping `_map_pdos` writes (`CyclicPdo`), not through
-canopen's PdoMap variables: those cost ~20 us a frame, several times a cycle.
+canopen's PdoMap variables, whose cost per frame, several frames a cycle, counts at 1 kHz
+(bench/RESULTS.md, "Per-frame costs of the EPOS4 master and emulator").
 
 Supervision: heartbeat consumer per drive (a drive silent for `heartbeat_timeout_s` is
 reported `alive = False`: the bridge then quick-stops the others), EMCY decoded (error code,
@@ -395,10 +396,10 @@ class Epos4Bus(DriveBus):
 
     def receive_on_cycle(self, on: bool) -> None:
         """As DriveBus's; and while on, the master's heartbeat goes out with the cycle's frames
-        (`_exchange`), not from canopen's periodic task: that thread took the interpreter lock 50
-        times a second, and the cycle on the other core waited for it, its SYNC or its next tick
-        up to ~1.5 ms late. A cycle that stops then silences the heartbeat too, as the drives'
-        consumers (0x1016) should see."""
+        (`_exchange`), not from canopen's periodic task: that thread would take the interpreter
+        lock 50 times a second while the cycle on the other core waits for it (bench/RESULTS.md,
+        "Per-frame costs of the EPOS4 master and emulator"). A cycle that stops then silences the
+        heartbeat too, as the drives' consumers (0x1016) should see."""
         super().receive_on_cycle(on)
         if on and self._hb_task is not None:
             self._hb_task.stop()
@@ -521,8 +522,9 @@ class Epos4Bus(DriveBus):
 
     def _exchange(self, controlwords) -> None:
         """RPDO1 of every drive (its controlword, its last target), then SYNC, as one burst
-        encoded here (udp_can.prepared: canopen's send_message built a can.Message and took a lock
-        for each frame, ~60 us of a 1 kHz cycle's time to its SYNC)."""
+        encoded here (udp_can.prepared: canopen's send_message builds a can.Message and takes a
+        lock for each frame; bench/RESULTS.md, "Per-frame costs of the EPOS4 master and
+        emulator")."""
         frames = [(pdo.cob_id, pdo.pack(cw, target))
                   for pdo, cw, target in zip(self._rpdo1, controlwords, self._last_target)]
         frames.append((self.network.sync.cob_id, b""))

@@ -13,19 +13,18 @@ between two SYNCs, so the emulation is as fast as the bridge drives it. In free-
 (`catch_up`): a SYNC that comes whole periods late finds the plant held at the last target
 for those periods, and one that comes a period early (the master's first, irregular ticks)
 finds the plant already there and not integrated on, so the plant's time stays the master's
-stamps' time when the master misses a cycle or bunches two. (Judged by the time the
-emulator took the SYNC, not its arrival, its own delays held periods it then could not give
-back: a 250 Hz run ended a period ahead of the master's stamps.) The plant's time 0 is the
+stamps' time when the master misses a cycle or bunches two. A SYNC is judged by its arrival
+time, not by when the emulator took it, so the emulator's own delays hold no period it could
+not give back. The plant's time 0 is the
 first SYNC's arrival, as the master's is its first stamp; its periods are then moved onto the
 grid the SYNCs keep (`GRID_SYNCS`: the master's first ticks are irregular, and its first may
 come up to a period off the grid of the rest), with the plant's clock shifted by as much
 (Plant.time_offset_s). A real drive samples when the SYNC comes; counted in whole periods from
-the first SYNC, a run whose first tick was 0.4 ms late sampled every later SYNC 0.4 ms after
-its stamp: 1.0 N off the batch run at a stiffness step, where the filtered force falls 2.5 N
-in a period, and 0.43 N at the sample before it.
+the first SYNC alone, a first tick off the grid would shift every later sample by as much
+(bench/RESULTS.md, "Emulated arm: the time of a SYNC").
 At SYNC k a drive samples the plant (its TPDOs), then `latch`es its targets and `advance`
 integrates the ramp to them over [t_k, t_k+1) at once: the plant then already holds the state
-SYNC k+1 samples, and its integration (~0.1 ms) is off the SYNC-to-feedback path, as a real
+SYNC k+1 samples, and its integration is off the SYNC-to-feedback path, as a real
 drive's sampling is. A joint whose drive is not powered is held where it was (`freeze`: the
 holding brake of a real axis, emulated by the servo holding that position); a freeze between
 two SYNCs takes effect at the next one (a synchronous RPDO's CiA 301 timing).
@@ -76,9 +75,9 @@ class EmulatedArm:
         """Free-run: count in `late_syncs` a SYNC that came in (`arrived`, the wall clock,
         time.time()) a period or more before the emulator took it: the emulator fell behind (its
         CPU taken), where real drives answer within microseconds. Its answer is then late too,
-        and a TPDO carries no cycle number: the master may take it for its next cycle's.
-        (Not answering such a SYNC was tried: the master then got no feedback for as long as the
-        emulator was behind, and the command watchdog tripped in one run of two.)"""
+        and a TPDO carries no cycle number: the master may take it for its next cycle's. Such a
+        SYNC is answered all the same: unanswered, the master would get no feedback for as long
+        as the emulator is behind (bench/RESULTS.md, "Emulated arm: the time of a SYNC")."""
         if self.realtime and time.time() - arrived >= self.period_s:
             self.late_syncs += 1
 

@@ -278,7 +278,8 @@ class _EmulatedEpos4:
         """RPDO data taking effect: into the object store, the controlword last (its transition
         then sees the new target). Straight into LocalNode's store, not through its set_data:
         a mapped object is writable and no PDO parameter (emulated.pdo checked the mapping),
-        so the SDO checks have nothing to refuse, and the lookup cost ~40 us a SYNC."""
+        so the SDO checks have nothing to refuse, and their lookup would cost a SYNC its time
+        (bench/RESULTS.md, "Per-frame costs of the EPOS4 master and emulator")."""
         store = self.node.data_store
         for index, subindex, data in sorted(writes, key=_controlword_last):
             store.setdefault(index, {})[subindex] = data
@@ -423,7 +424,8 @@ class Epos4Emulator:
         holds SYNC k's state (`_sample`), and sent as it is unless something changed it since (a
         write taking effect, a fault, the following-error bit, NMT, an injected fault:
         `revision`; a plant held for a late SYNC): a real drive answers within microseconds, and
-        sampling at the SYNC put ~0.15 ms of Python between it and the feedback."""
+        sampling at the SYNC would put the sampling's Python between it and the feedback
+        (bench/RESULTS.md, "Per-frame costs of the EPOS4 master and emulator")."""
         t0 = time.perf_counter()
         self.arm.count_late(timestamp)
         with self._lock:

@@ -23,7 +23,7 @@ While active, a latched fault goes to the run's owner at once, once per fault (/
 it, where it would otherwise wait for the step this node no longer answers.
 While no step comes (before the first, or IDLE_S after the last, active or not) the source is
 drained every IDLE_S: the first step of a run reads the records of one IDLE_S, not all those
-queued since configure (~3 ms of decoding at a 1 kHz run's first step, which held its cycle).
+queued since configure (bench/RESULTS.md, "Start-up stalls of a free-run run").
 
 A managed node (avic_ros.lifecycle; /ft_sensor_driver/change_state, get_state):
 configure opens the source (netft: the UDP socket, the RDT stream requested), activate starts
