@@ -15,7 +15,8 @@ against a reference written the plain way (numpy matrix forms, scipy's sosfilt).
 Options, each on purpose:
 - cache=True: compiled once per machine into __pycache__ (or numba's user cache dir where the
   package directory is read-only, e.g. a colcon install) and loaded from there afterwards:
-  ~2-3 s of compilation the first time, ~0.3 s (numba's import and the cache) later.
+  seconds of compilation the first time, a fraction of a second (numba's import and the cache)
+  later (bench/RESULTS.md, "Compiled kernels: compilation and cache").
 - no fastmath: IEEE arithmetic, no reassociation or FMA contraction, so the kernels compute
   the same equations as the numpy forms to rounding (and are deterministic run to run).
 - error_model="numpy": a division by zero gives inf/nan as numpy does, not an exception.
@@ -36,5 +37,6 @@ def kernel(func):
 def warm_up(piece, method: str, *args) -> None:
     """piece.method(*args) on a deep copy of piece: its kernels are compiled (or loaded from the
     cache) now, for the argument types of a real call, and not at the first message of a node
-    that must answer within a control period (~0.2 s with a warm cache, seconds without)."""
+    that must answer within a control period (bench/RESULTS.md, "Start-up stalls of a free-run
+    run")."""
     getattr(copy.deepcopy(piece), method)(*args)

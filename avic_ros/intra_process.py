@@ -21,21 +21,22 @@ servo_bridge in free-run, once its next SYNC is out, in the wait for the drives'
 whenever the outbox reaches `outbox_limit`; so an observer never delays the loop. A publisher
 with no subscriber in another process skips DDS altogether. Whether one has is counted again
 every RECOUNT_S (and whenever a node asks for a live count), not at each message: a count is a
-call into the rmw (~1 us), and a step asked for ~25. A subscriber that joins misses at most
+call into the rmw, and a step would ask for dozens. A subscriber that joins misses at most
 that much of a run, as a late DDS match may.
 
 The step bundle (avic_ros.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
 process, the recorder of a composed graph, gets the held copies of the `bundled` topics (the
 graph's TOPICS) of one flush as one DDS sample, where it would otherwise take one per topic:
-each DDS sample to another process costs the publisher ~50 us of CPU and the subscriber as much
-(bench/pub_cost.py), nine a step about half of the chain's 1 ms period. A topic's own DDS
+each DDS sample to another process costs the publisher and the subscriber CPU time that, nine
+samples a step, is a large share of the chain's period (bench/RESULTS.md, "Costs per message
+in a composed chain"). A topic's own DDS
 subscribers (a live viewer, `ros2 topic echo`) still get its own samples, the same bytes.
 
 Work for observers only (the controller's desired wrench, force error, psi and mode, the IK's
 manipulability: built and published by AvicNode.after_answer) waits in `later` until the chain's
 answer, the first delivery on `answer_topic` (/joint_command), is done, and runs before that
 answer's flush; a burst with no answer runs it once nothing is left to deliver. So it costs the
-period, not the loop (at 1 kHz ~0.05 ms of the chain's ~0.4 ms from feedback to command).
+period, not the loop (bench/RESULTS.md, "Costs per message in a composed chain").
 
 A composed subscription whose topic has a composed publisher takes no DDS copy: rclpy has
 neither ignore_local_publications nor the publisher's GID to tell the copies apart, so `seal()`

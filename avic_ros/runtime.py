@@ -5,8 +5,8 @@ A node module's `main()` is one line::
     def main(args=None):
         return run(ImpedanceControllerNode, args)
 
-`run` spins the node on `rclpy.experimental.EventsExecutor` (about 1.1 ms round trip for a
-5-process ring at 1 kHz, against 4-8 ms for SingleThreadedExecutor). That executor spins in
+`run` spins the node on `rclpy.experimental.EventsExecutor` (several times faster round trips
+than SingleThreadedExecutor's: bench/RESULTS.md, "Executor round trip"). That executor spins in
 C++ and wakes only for its own events: rclpy's SIGINT/SIGTERM handlers shut the context down
 but do not wake it, so a node with no pending work would spin forever. `run` therefore
 installs its own Python handlers for SIGINT and SIGTERM (rclpy's are not installed), and

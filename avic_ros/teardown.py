@@ -162,10 +162,11 @@ def pinned_to_one_cpu() -> Iterator[None]:
     overflows: each wait returns at once, and the thread spins on the participant's mutex,
     letting go of it for an instant per turn. A callback that needs the mutex to finish (a peer's
     reader or writer just left), running on the other CPU, starves, and the exit hangs with the
-    GIL held: 2 node exits in ~780 under load (gdb: set_listener against onReaderDiscovery in the
-    callback's Sentry). On one CPU the callback thread that the spinner's unlock wakes can take
-    the free mutex before the spinner runs again. The threads keep their priority: the spinner at
-    SCHED_IDLE (the earlier form of this work-around) starved beside any busy process on its CPU.
+    GIL held (gdb: set_listener against onReaderDiscovery in the callback's Sentry; how often:
+    bench/RESULTS.md, "DDS tear-down livelock"). On one CPU the callback thread that the
+    spinner's unlock wakes can take the free mutex before the spinner runs again. The threads
+    keep their priority: a spinner at SCHED_IDLE starves beside any busy process on its CPU
+    (bench/RESULTS.md, "2026-12-24: a node's exit beside two busy loops").
     """
     saved = {}
     for tid in _thread_ids():

@@ -16,10 +16,9 @@ has h omega ~ 0.03.
 
 Cost: the substeps of one control period run in one compiled call, `integrate` (see
 avic_control.jit.py), built from the models' own kernels (servo.pid_update, dynamics.link_angles
-and .accelerations, environment.contact_force): for a 3R arm at 10 substeps, ~3 us of
-arithmetic per control period plus ~2 us for numba to type-check the call's arguments, against
-~25 us per substep as numpy calls on 3-vectors (their per-call overhead, not the arithmetic,
-was the limit) and ~12 us per substep as plain-Python floats. An environment other than
+and .accelerations, environment.contact_force): on 3-vectors the per-call overhead of numpy
+or of plain-Python floats, not the arithmetic, would be the cost (bench/RESULTS.md, "Cost of
+the plant's substeps"). An environment other than
 avic_control.plant.environment's (any object with force_on_tool) is called from Python once per
 substep, between one-substep calls of the same kernel.
 """
