@@ -74,7 +74,13 @@ def _lock_memory() -> str:
 
 def schedule_fifo(priority: int) -> str:
     """SCHED_FIFO at `priority` for the calling thread (and the threads it starts later) when
-    priority > 0 and the OS permits it; says which ("SCHED_FIFO 50" or why not)."""
+    priority > 0 and the OS permits it.
+
+    :param priority: 1..99 asks for SCHED_FIFO at that priority; 0 or less leaves the thread
+        at SCHED_OTHER.
+    :returns: which took effect, for the log: "SCHED_FIFO 50", or "SCHED_OTHER (...)" with why.
+        A refusal by the OS is reported here, never raised.
+    """
     if priority <= 0:
         return "SCHED_OTHER (SCHED_FIFO not asked for)"
     try:
@@ -144,8 +150,15 @@ class GcBetweenCycles:
 
 
 def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCycles]:
-    """Apply what the OS permits to the calling thread and process (module docstring); the
-    caller collects between its cycles with the GcBetweenCycles and closes it when it ends."""
+    """Apply what the OS permits to the calling thread and process (module docstring): call it
+    once, on the cycle's thread, before the first cycle.
+
+    :param priority: the SCHED_FIFO priority of the thread and of the `register_wakers`
+        threads (0: none), as for schedule_fifo.
+    :returns: the report of what took effect (its `line()` for the log), and the collector the
+        caller runs between its cycles and closes when it ends. SCHED_FIFO or the memory lock
+        refused by the OS is in the report, not raised.
+    """
     gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
     scheduler = schedule_fifo(priority)
     if scheduler.startswith("SCHED_FIFO"):
