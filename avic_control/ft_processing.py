@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avic_control.jit import kernel
-from avic_control.tool_load import ToolLoad, weight_at
+from avic_control.tool_load import NO_TOOL, ToolLoad, weight_at
 
 SATURATION_FRACTION = 0.98  # |raw force| at or above this fraction of the rated range is flagged
 
@@ -249,3 +249,24 @@ class WrenchProcessor:
         self.state = z
         self._output = y
         return y.copy()
+
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of the chain: (bias, sos, zi, state, rated_force_N, tool
+        parameters, has tool, restart, last sample time, dropout_timeout_s), the arguments of
+        sample_check, filter_step and the dropout test. state by reference (the run writes it in
+        place); NO_TOOL's parameters without a tool; the last time inf before a first sample
+        (no gap to measure)."""
+        tool = NO_TOOL if self.tool is None else self.tool.parameters
+        last_t = math.inf if self._last_t is None else self._last_t
+        return (self.bias, self.sos, self._zi, self.state, self.rated_force_N, tool, self.tool is not None,
+                self._restart, last_t, self.dropout_timeout_s)
+
+    def absorb_compiled(self, samples: int, t: float, saturated: bool, output) -> None:
+        """After loop.run_steps took `samples` samples, each finite and without a gap, the last at
+        t (s) with the saturation flag `saturated` and the output `output` (6,): the status, the
+        time and the held output that as many process() calls would have left."""
+        status = self.status
+        status.samples += samples
+        status.dropout, status.saturated = False, bool(saturated)
+        self._last_t, self._restart = float(t), False
+        self._output = np.array(output, dtype=float)

@@ -41,7 +41,6 @@ from avic_control.tool_load import tool_weight
 
 DONE, NEEDS_STEP, PLANT_FAILED = 0, 1, 2
 """run_steps' outcome: every step taken; step k needs ClosedLoop.step; the plant failed at k."""
-NO_WEIGHT = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -132,15 +131,9 @@ class ClosedLoop:
         task = ctrl.task
         codes = np.empty(stop - start, dtype=np.int64)
         force_error, q_ik, flags = np.empty(2), ik.state.copy(), np.zeros(2)
-        status = proc.status
-        last_t = math.inf if proc._last_t is None else proc._last_t     # None: no gap to measure
         k, noise_next, outcome = run_steps(
             start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
-            (sensor.bias, sensor._noise, sensor._next, sensor.rated_force_N,
-             NO_WEIGHT if sensor.tool is None else sensor.tool.parameters, sensor.tool is not None),
-            (proc.bias, proc.sos, proc._zi, proc.state, proc.rated_force_N,
-             NO_WEIGHT[:5] if proc.tool is None else proc.tool.parameters, proc.tool is not None,
-             proc._restart, last_t, proc.dropout_timeout_s),
+            sensor.compiled_args(), proc.compiled_args(),
             (adaptive, ctrl.state, ctrl.M, ctrl.B, ctrl.K_free if adaptive else ctrl.K,
              ctrl.gamma if adaptive else ctrl.M, ctrl.contact_threshold if adaptive else 1.0,
              ctrl.delta_x_e if adaptive else ctrl.k_e_nominal, ctrl.period_s, task.start, task.velocity,
@@ -154,11 +147,8 @@ class ClosedLoop:
         done = k - start
         if done:
             cols["mode"][start:k] = np.array(MODES)[codes[:done]]
-            sensor._next = noise_next
-            status.samples += done
-            status.dropout, status.saturated = False, bool(flags[0])
-            proc._last_t, proc._restart = float(cols["t"][k - 1]), False
-            proc._output = cols["wrench"][k - 1].copy()
+            sensor.absorb_compiled(noise_next)
+            proc.absorb_compiled(done, cols["t"][k - 1], flags[0], cols["wrench"][k - 1])
             loop.t, loop.mode, loop.x_c = float(cols["t"][k - 1]), MODES[codes[done - 1]], cols["x_c"][k - 1].copy()
             ctrl.force_error = force_error
             if adaptive:

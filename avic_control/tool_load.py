@@ -19,6 +19,10 @@ from functools import cached_property
 
 from avic_control.jit import kernel
 
+NO_TOOL = (0.0, 0.0, 0.0, 0.0, 0.0)
+"""tool_weight's parameters (m, c_x, c_y, g_x, g_y) where a piece has no tool: a massless one. A
+compiled caller passes them with has_tool False, so the tuple has the type of a real tool's."""
+
 
 @dataclass(frozen=True)
 class ToolLoad:

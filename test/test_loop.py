@@ -5,6 +5,7 @@ import pytest
 
 from avic_control.loop import ClosedLoop
 from avic_control.scenario import load_scenario
+from avic_control.tool_load import NO_TOOL
 from avic_sim.simulator import MODE_DTYPE
 
 STEPS = 4000          # past a stiffness switch (flat: 3.5 s) and a few noise blocks (1024 steps each)
@@ -19,12 +20,15 @@ def columns(loop: ClosedLoop, steps: int) -> dict:
     return cols
 
 
-def stepped_and_filled(scenario: str, controller: str, ik: str, force_limit_N: float | None = None):
+def stepped_and_filled(scenario: str, controller: str, ik: str, force_limit_N: float | None = None,
+                       tool: bool = True):
     sc = load_scenario(scenario)
     loops = ClosedLoop(sc, controller, ik), ClosedLoop(sc, controller, ik)
-    if force_limit_N is not None:
-        for loop in loops:
+    for loop in loops:
+        if force_limit_N is not None:
             loop.force_loop.force_limit_N = force_limit_N
+        if not tool:
+            loop.sensor.tool = loop.processor.tool = None
     stepped, filled = (columns(loop, STEPS) for loop in loops)
     for k in range(1, STEPS):
         for name, v in vars(loops[0].step()).items():
@@ -66,4 +70,12 @@ def test_fill_hands_the_steps_it_cannot_take_to_step(controller):
     loops, stepped, filled = stepped_and_filled("flat", controller, "dls", force_limit_N=21.0)
     modes = set(stepped["mode"].tolist())
     assert "retract" in modes and "contact" in modes
+    assert_same(loops, stepped, filled)
+
+
+def test_fill_equals_step_without_a_tool():
+    """No tool on the sensor nor in the chain: run_steps gets NO_TOOL for both (a tuple of a
+    tool's type), and the samples carry no weight."""
+    loops, stepped, filled = stepped_and_filled("flat", "avic", "dls", tool=False)
+    assert loops[0].sensor.compiled_args()[4:] == loops[0].processor.compiled_args()[5:7] == (NO_TOOL, False)
     assert_same(loops, stepped, filled)

@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from avic_control.jit import kernel
-from avic_control.tool_load import ToolLoad, weight_at
+from avic_control.tool_load import NO_TOOL, ToolLoad, weight_at
 
 NOISE_BLOCK = 1024  # samples' worth of noise drawn per generator call (the same stream, fewer calls)
 
@@ -84,3 +84,15 @@ class FtSensorModel:
         sensor_sample(np.asarray(f_tool, dtype=float), float(tool_angle), self.bias, weight, self._noise, i,
                       self.rated_force_N, raw)
         return raw
+
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of the sensor: (bias, noise block, next index, rated_force_N,
+        tool parameters, has tool), sensor_sample's arguments, the block by reference (NO_TOOL's
+        parameters without a tool). The run draws no noise: it stops where the block ends."""
+        tool = NO_TOOL if self.tool is None else self.tool.parameters
+        return self.bias, self._noise, self._next, self.rated_force_N, tool, self.tool is not None
+
+    def absorb_compiled(self, next_index: int) -> None:
+        """After loop.run_steps: its samples took the block's draws up to next_index (the index it
+        returned), as that many measure() calls would have."""
+        self._next = next_index
