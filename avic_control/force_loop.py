@@ -80,6 +80,16 @@ class ForceLoop:
         return StepResult(self.x_c, self.mode, "", self.f_d.copy(), self.controller.force_error,
                           self._psi())
 
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of the loop around the controller: (f_d, force_limit_N,
+        paused). It runs step()'s normal path only: it stops at a paused loop or |f| above the
+        limit."""
+        return self.f_d, self.force_limit_N, self._paused
+
+    def absorb_compiled(self, t: float, mode: str, x_c) -> None:
+        """After loop.run_steps: its last step at t (s) left the mode and the command x_c (copied)."""
+        self.t, self.mode, self.x_c = float(t), mode, np.array(x_c, dtype=float)
+
     def _pause(self, mode: str, reason: str) -> StepResult:
         self._paused = True
         self.mode = mode

@@ -13,6 +13,16 @@ Each step is one compiled kernel (avic_control.jit), `pbic_step` and `avic_step`
 axis after the other as the equations below; the classes hold the validated gains and the state
 and are what the batch simulator, the ROS node and the stability analysis call. The gains
 M, B, K (K_free), gamma are (2,) arrays, one entry per task axis.
+
+Both classes hand the batch step (loop.run_steps) one tuple layout, `compiled_args()`, with a
+slot of its own for every gain of either law:
+
+    (adaptive, state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, contact_threshold,
+     period_s, start, velocity, normal)
+
+pbic_step reads K and k_e_nominal, avic_step K_free, gamma, delta_x_e and contact_threshold;
+both read M, B, period_s and the task's path (start, velocity, normal). The slots of the other
+law hold NOT_A_GAIN (a scalar, or both axes of an array), which that law's kernel never reads.
 """
 from __future__ import annotations
 
@@ -23,6 +33,10 @@ import numpy as np
 
 from avic_control.jit import kernel
 from avic_control.trajectory import SurfaceTask, surface_point_at
+
+NOT_A_GAIN = math.nan
+"""What compiled_args() puts in the other law's slots: NaN, so a kernel that read one would
+give NaN, not a plausible number."""
 
 
 def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.ndarray:
@@ -137,6 +151,18 @@ class ClassicalImpedance:
         """Make the next output continue from x_c (bumpless): E = x_r(t) - x_c, E' kept."""
         self.state[:2] = self.reference(t, f_d) - np.asarray(x_c)
 
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of PBIC, in the module docstring's layout: pbic_step's
+        arguments, the state by reference (the run updates it in place), NOT_A_GAIN in AVIC's
+        K_free, gamma, delta_x_e and contact_threshold."""
+        return (False, self.state, self.M, self.B, self.K, float(self.k_e_nominal), np.full(2, NOT_A_GAIN),
+                np.full(2, NOT_A_GAIN), NOT_A_GAIN, NOT_A_GAIN, self.period_s, *self.task.path)
+
+    def absorb_compiled(self, force_error: np.ndarray, in_contact: bool) -> None:
+        """After loop.run_steps: its last step's f_e - f_d (taken, not copied). in_contact is
+        AVIC's; PBIC keeps no contact state (ForceLoop tells it from |f| >= 1 N)."""
+        self.force_error = force_error
+
     def set_gains(self, t: float, f_d, M=None, B=None, K=None, k_e_nominal=None, f_d_new=None):
         """Change gains or f_d without a jump in x_c: E absorbs any jump of x_r (bumpless)."""
         x_c = self.reference(t, f_d) - self.state[:2]
@@ -204,6 +230,19 @@ class AdaptiveImpedance:
     def rebase(self, t: float, x_c, f_d=None) -> None:
         """Make the next output continue from x_c (bumpless): e = x_e'(t) - x_c; e', psi kept."""
         self.state[:2] = self.estimated_surface(t) - np.asarray(x_c)
+
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of AVIC, in the module docstring's layout: avic_step's
+        arguments, the state by reference (the run updates it in place), NOT_A_GAIN in PBIC's K
+        and k_e_nominal."""
+        return (True, self.state, self.M, self.B, np.full(2, NOT_A_GAIN), NOT_A_GAIN, self.K_free, self.gamma,
+                float(self.delta_x_e), float(self.contact_threshold), self.period_s, *self.task.path)
+
+    def absorb_compiled(self, force_error: np.ndarray, in_contact: bool) -> None:
+        """After loop.run_steps: its last step's f_e - f_d (taken, not copied) and whether that
+        step was in contact (|f_e| >= contact_threshold)."""
+        self.force_error = force_error
+        self.in_contact = bool(in_contact)
 
     def set_gains(self, M=None, B=None, K_free=None, gamma=None):
         """Change gains without a jump: b psi (the adapted force) is kept when B changes."""

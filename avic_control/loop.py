@@ -28,7 +28,7 @@ from avic_control.build import (IK_METHODS, build_controller, build_ik, build_pl
                                 build_sensor)
 from avic_control.force_loop import MODES, ForceLoop
 from avic_control.ft_processing import filter_step, sample_check
-from avic_control.impedance import AdaptiveImpedance, avic_step, pbic_step
+from avic_control.impedance import avic_step, pbic_step
 from avic_control.jit import kernel
 from avic_control.plant.environment import contact_force
 from avic_control.plant.robot import integrate
@@ -127,17 +127,11 @@ class ClosedLoop:
         """run_steps from start to at most stop, each piece's state written back; where it stopped."""
         plant, sensor, proc, loop, ctrl, ik = (self.plant, self.sensor, self.processor, self.force_loop,
                                                self.controller, self.ik)
-        adaptive = isinstance(ctrl, AdaptiveImpedance)
-        task = ctrl.task
         codes = np.empty(stop - start, dtype=np.int64)
         force_error, q_ik, flags = np.empty(2), ik.state.copy(), np.zeros(2)
         k, noise_next, outcome = run_steps(
             start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
-            sensor.compiled_args(), proc.compiled_args(),
-            (adaptive, ctrl.state, ctrl.M, ctrl.B, ctrl.K_free if adaptive else ctrl.K,
-             ctrl.gamma if adaptive else ctrl.M, ctrl.contact_threshold if adaptive else 1.0,
-             ctrl.delta_x_e if adaptive else ctrl.k_e_nominal, ctrl.period_s, task.start, task.velocity,
-             task.normal, loop.f_d, loop.force_limit_N, loop._paused),
+            sensor.compiled_args(), proc.compiled_args(), loop.compiled_args(), ctrl.compiled_args(),
             (q_ik, ik.arm.lengths, ik.arm.joint_limits, ik.kappa, ik.lambda_max,
              ik.k1 if ik.method == "dls-sa" else 0.0, ik.period_s),
             self._plant_args,
@@ -149,10 +143,8 @@ class ClosedLoop:
             cols["mode"][start:k] = np.array(MODES)[codes[:done]]
             sensor.absorb_compiled(noise_next)
             proc.absorb_compiled(done, cols["t"][k - 1], flags[0], cols["wrench"][k - 1])
-            loop.t, loop.mode, loop.x_c = float(cols["t"][k - 1]), MODES[codes[done - 1]], cols["x_c"][k - 1].copy()
-            ctrl.force_error = force_error
-            if adaptive:
-                ctrl.in_contact = bool(codes[done - 1] == 0)
+            loop.absorb_compiled(cols["t"][k - 1], MODES[codes[done - 1]], cols["x_c"][k - 1])
+            ctrl.absorb_compiled(force_error, codes[done - 1] == 0)
             ik.state = cols["q_cmd"][k - 1].copy()
             plant.step_index += done
         if outcome == PLANT_FAILED:
@@ -161,8 +153,8 @@ class ClosedLoop:
 
 
 @kernel
-def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, controller, ik, plant, cols,
-              force_error, flags):
+def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_loop, controller, ik, plant,
+              cols, force_error, flags):
     """ClosedLoop.step for steps start..stop-1 (rows of cols; plant step step0 at start), the
     pieces' kernels called in step()'s order with step()'s arguments. Stops before a step that
     is not the normal path (NEEDS_STEP: a new noise block, a non-finite sample, a dropout, a
@@ -173,8 +165,9 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
     """
     s_bias, noise, i_noise, s_rated, s_tool, s_has_tool = sensor
     (p_bias, sos, zi, z, p_rated, p_tool, p_has_tool, restart, last_t, dropout_s) = processor
-    (adaptive, c_state, M, B, K, gamma, threshold, depth_or_k_e, c_period, start_xy, velocity, normal,
-     f_d, force_limit, paused) = controller
+    f_d, force_limit, paused = force_loop
+    (adaptive, c_state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, threshold, c_period, start_xy, velocity,
+     normal) = controller
     q_ik, lengths, limits, kappa, lambda_max, k1, ik_period = ik
     (p_state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work, kt, arm_lengths,
      plant_period) = plant
@@ -227,11 +220,11 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         f_d_col[k] = f_d
         x_c = x_c_col[k]
         if adaptive:
-            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
-                                    M, B, K, gamma, threshold, c_period, x_c, f_e)
+            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, delta_x_e,
+                                    M, B, K_free, gamma, threshold, c_period, x_c, f_e)
             psi_col[k, 0], psi_col[k, 1] = c_state[4], c_state[5]
         else:
-            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
+            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, k_e_nominal,
                       M, B, K, c_period, x_c, f_e)
             contact_now = force >= 1.0
             psi_col[k, 0], psi_col[k, 1] = 0.0, 0.0

@@ -138,3 +138,30 @@ def test_the_compiled_steps_equal_the_equations_in_vector_form_on_random_states(
                                    rtol=0, atol=1e-14)
         contacts += contact
     assert 50 < contacts < 250
+
+
+SLOTS = ("adaptive", "state", "M", "B", "K", "k_e_nominal", "K_free", "gamma", "delta_x_e", "contact_threshold",
+         "period_s", "start", "velocity", "normal")   # compiled_args' layout (the module docstring)
+
+
+def test_compiled_args_give_every_gain_a_slot_of_its_own():
+    """A different value for every gain: each law's in its own slot, the state by reference,
+    NaN in the other law's slots (PBIC's M is not in gamma's slot, nor its k_e_nominal in
+    delta_x_e's)."""
+    pbic = ClassicalImpedance(TASK, M=[1.5, 1.25], B=[260, 250], K=[400, 300], k_e_nominal=9000.0, period_s=2e-3)
+    avic_ = AdaptiveImpedance(TASK, M=[1.5, 1.25], B=[260, 250], K_free=[40, 30], gamma=[0.1, 0.2],
+                              delta_x_e=0.002, contact_threshold=2.0, period_s=2e-3)
+    p, a = (dict(zip(SLOTS, ctrl.compiled_args(), strict=True)) for ctrl in (pbic, avic_))
+    assert (p["adaptive"], a["adaptive"]) == (False, True)
+    assert p["state"] is pbic.state and a["state"] is avic_.state
+    for ctrl, slots, own, other in ((pbic, p, ("M", "B", "K", "k_e_nominal"),
+                                     ("K_free", "gamma", "delta_x_e", "contact_threshold")),
+                                    (avic_, a, ("M", "B", "K_free", "gamma", "delta_x_e", "contact_threshold"),
+                                     ("K", "k_e_nominal"))):
+        for name in own:
+            np.testing.assert_array_equal(slots[name], getattr(ctrl, name), err_msg=name)
+        for name in other:
+            assert np.all(np.isnan(slots[name])), name
+        assert slots["period_s"] == 2e-3
+        for name, value in zip(("start", "velocity", "normal"), TASK.path):
+            assert slots[name] is value, name
