@@ -111,8 +111,8 @@ class ClosedLoop:
     def fill(self, cols: dict, start: int, stop: int) -> None:
         """Steps start..stop-1 into rows start..stop-1 of `cols` (a preallocated column per Sample
         field, the mode as its string): by run_steps while the steps take the normal path,
-        by step() for any that does not (module docstring). The loop owns its pieces: it hands
-        their states to run_steps and writes back what step() would have left in them."""
+        by step() for any that does not (module docstring). Each piece hands run_steps its state
+        (compiled_args) and takes back what step() would have left in it (absorb_compiled)."""
         k = start
         fields, columns = attrgetter(*cols), list(cols.values())
         while k < stop:
@@ -124,17 +124,15 @@ class ClosedLoop:
                 k += 1
 
     def _run_compiled(self, cols: dict, start: int, stop: int) -> int:
-        """run_steps from start to at most stop, each piece's state written back; where it stopped."""
+        """run_steps from start to at most stop, each piece's state taken back; where it stopped."""
         plant, sensor, proc, loop, ctrl, ik = (self.plant, self.sensor, self.processor, self.force_loop,
                                                self.controller, self.ik)
         codes = np.empty(stop - start, dtype=np.int64)
-        force_error, q_ik, flags = np.empty(2), ik.state.copy(), np.zeros(2)
+        force_error, flags = np.empty(2), np.zeros(2)
         k, noise_next, outcome = run_steps(
             start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
             sensor.compiled_args(), proc.compiled_args(), loop.compiled_args(), ctrl.compiled_args(),
-            (q_ik, ik.arm.lengths, ik.arm.joint_limits, ik.kappa, ik.lambda_max,
-             ik.k1 if ik.method == "dls-sa" else 0.0, ik.period_s),
-            self._plant_args,
+            ik.compiled_args(), self._plant_args,
             (cols["t"], cols["q"], cols["qd"], cols["effort"], cols["f_tool_true"], cols["raw_wrench"],
              cols["wrench"], cols["f_d"], cols["x_c"], cols["q_cmd"], cols["psi"], codes),
             force_error, flags)
@@ -145,8 +143,8 @@ class ClosedLoop:
             proc.absorb_compiled(done, cols["t"][k - 1], flags[0], cols["wrench"][k - 1])
             loop.absorb_compiled(cols["t"][k - 1], MODES[codes[done - 1]], cols["x_c"][k - 1])
             ctrl.absorb_compiled(force_error, codes[done - 1] == 0)
-            ik.state = cols["q_cmd"][k - 1].copy()
-            plant.step_index += done
+            ik.absorb_compiled(cols["q_cmd"][k - 1])
+            plant.absorb_compiled(done)
         if outcome == PLANT_FAILED:
             raise np.linalg.LinAlgError(f"mass matrix not positive definite at substep {int(flags[1]) - 1}")
         return k
@@ -160,8 +158,11 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_
     is not the normal path (NEEDS_STEP: a new noise block, a non-finite sample, a dropout, a
     non-finite wrench, |f| above the force limit, a paused loop) or after a plant failure
     (PLANT_FAILED, the substep + 1 in flags[1]); returns (the next row, the sensor's next noise
-    index, the outcome). The pieces' states are updated in place (the IK's in ik[0]); flags[0]
-    is the last sample's saturation flag, force_error the last step's f_e - f_d.
+    index, the outcome). sensor, processor, force_loop, controller, ik and plant are the
+    pieces' compiled_args() (FtSensorModel, WrenchProcessor, ForceLoop, the impedance law,
+    IkResolver, Plant), in the order their docstrings give; the states in them are updated in
+    place (the IK's in ik[0], a copy). flags[0] is the last sample's saturation flag,
+    force_error the last step's f_e - f_d.
     """
     s_bias, noise, i_noise, s_rated, s_tool, s_has_tool = sensor
     (p_bias, sos, zi, z, p_rated, p_tool, p_has_tool, restart, last_t, dropout_s) = processor

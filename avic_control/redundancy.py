@@ -180,6 +180,18 @@ class IkResolver:
         self.state = q
         return q
 
+    def compiled_args(self) -> tuple:
+        """What loop.run_steps takes of the resolver: (q, lengths, joint limits, kappa, lambda_max,
+        k1, period_s), clik_step's arguments as step() passes them (k1 = 0 for 'dls'). q is a
+        copy of the state for the run to write in place: step() replaces the state and never
+        writes into it, so a caller may hold an earlier command."""
+        return (self.state.copy(), self.arm.lengths, self.arm.joint_limits, self.kappa, self.lambda_max,
+                self.k1 if self.method == "dls-sa" else 0.0, self.period_s)
+
+    def absorb_compiled(self, q) -> None:
+        """After loop.run_steps: its last joint command q becomes the state (copied, as reset)."""
+        self.reset(q)
+
     def solve(self, x, q_seed, iterations: int = 200, tol: float = 1e-10) -> np.ndarray:
         """Static IK: iterate DLS (no null-space motion) from q_seed to fk(q) = x."""
         q = np.array(q_seed, dtype=float)   # own, writable copies: clik_step's one specialisation

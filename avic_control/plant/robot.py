@@ -226,6 +226,11 @@ class Plant:
         return (self._state, self.servo.voltage, self.h, self.substeps, *self._kernel_args, self._work,
                 self._kt, self.arm.lengths, self.period_s)
 
+    def absorb_compiled(self, steps: int) -> None:
+        """After loop.run_steps took `steps` control steps on the arrays compiled_args() handed
+        out (updated in place): the step count, and so t, that as many step() calls leave."""
+        self.step_index += steps
+
     def reset(self, q0, step_index: int = 0) -> None:
         """At rest at q0, currents and PID integrators pre-loaded to hold the static load.
 
