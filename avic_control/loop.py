@@ -28,7 +28,7 @@ from avic_control.build import (IK_METHODS, build_controller, build_ik, build_pl
                                 build_sensor)
 from avic_control.force_loop import MODES, ForceLoop
 from avic_control.ft_processing import filter_step, sample_check
-from avic_control.impedance import AdaptiveImpedance, avic_step, pbic_step
+from avic_control.impedance import avic_step, pbic_step
 from avic_control.jit import kernel
 from avic_control.plant.environment import contact_force
 from avic_control.plant.robot import integrate
@@ -41,7 +41,6 @@ from avic_control.tool_load import tool_weight
 
 DONE, NEEDS_STEP, PLANT_FAILED = 0, 1, 2
 """run_steps' outcome: every step taken; step k needs ClosedLoop.step; the plant failed at k."""
-NO_WEIGHT = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -112,8 +111,8 @@ class ClosedLoop:
     def fill(self, cols: dict, start: int, stop: int) -> None:
         """Steps start..stop-1 into rows start..stop-1 of `cols` (a preallocated column per Sample
         field, the mode as its string): by run_steps while the steps take the normal path,
-        by step() for any that does not (module docstring). The loop owns its pieces: it hands
-        their states to run_steps and writes back what step() would have left in them."""
+        by step() for any that does not (module docstring). Each piece hands run_steps its state
+        (compiled_args) and takes back what step() would have left in it (absorb_compiled)."""
         k = start
         fields, columns = attrgetter(*cols), list(cols.values())
         while k < stop:
@@ -125,66 +124,51 @@ class ClosedLoop:
                 k += 1
 
     def _run_compiled(self, cols: dict, start: int, stop: int) -> int:
-        """run_steps from start to at most stop, each piece's state written back; where it stopped."""
+        """run_steps from start to at most stop, each piece's state taken back; where it stopped."""
         plant, sensor, proc, loop, ctrl, ik = (self.plant, self.sensor, self.processor, self.force_loop,
                                                self.controller, self.ik)
-        adaptive = isinstance(ctrl, AdaptiveImpedance)
-        task = ctrl.task
         codes = np.empty(stop - start, dtype=np.int64)
-        force_error, q_ik, flags = np.empty(2), ik.state.copy(), np.zeros(2)
-        status = proc.status
-        last_t = math.inf if proc._last_t is None else proc._last_t     # None: no gap to measure
+        force_error, flags = np.empty(2), np.zeros(2)
         k, noise_next, outcome = run_steps(
             start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
-            (sensor.bias, sensor._noise, sensor._next, sensor.rated_force_N,
-             NO_WEIGHT if sensor.tool is None else sensor.tool.parameters, sensor.tool is not None),
-            (proc.bias, proc.sos, proc._zi, proc.state, proc.rated_force_N,
-             NO_WEIGHT[:5] if proc.tool is None else proc.tool.parameters, proc.tool is not None,
-             proc._restart, last_t, proc.dropout_timeout_s),
-            (adaptive, ctrl.state, ctrl.M, ctrl.B, ctrl.K_free if adaptive else ctrl.K,
-             ctrl.gamma if adaptive else ctrl.M, ctrl.contact_threshold if adaptive else 1.0,
-             ctrl.delta_x_e if adaptive else ctrl.k_e_nominal, ctrl.period_s, task.start, task.velocity,
-             task.normal, loop.f_d, loop.force_limit_N, loop._paused),
-            (q_ik, ik.arm.lengths, ik.arm.joint_limits, ik.kappa, ik.lambda_max,
-             ik.k1 if ik.method == "dls-sa" else 0.0, ik.period_s),
-            self._plant_args,
+            sensor.compiled_args(), proc.compiled_args(), loop.compiled_args(), ctrl.compiled_args(),
+            ik.compiled_args(), self._plant_args,
             (cols["t"], cols["q"], cols["qd"], cols["effort"], cols["f_tool_true"], cols["raw_wrench"],
              cols["wrench"], cols["f_d"], cols["x_c"], cols["q_cmd"], cols["psi"], codes),
             force_error, flags)
         done = k - start
         if done:
             cols["mode"][start:k] = np.array(MODES)[codes[:done]]
-            sensor._next = noise_next
-            status.samples += done
-            status.dropout, status.saturated = False, bool(flags[0])
-            proc._last_t, proc._restart = float(cols["t"][k - 1]), False
-            proc._output = cols["wrench"][k - 1].copy()
-            loop.t, loop.mode, loop.x_c = float(cols["t"][k - 1]), MODES[codes[done - 1]], cols["x_c"][k - 1].copy()
-            ctrl.force_error = force_error
-            if adaptive:
-                ctrl.in_contact = bool(codes[done - 1] == 0)
-            ik.state = cols["q_cmd"][k - 1].copy()
-            plant.step_index += done
+            sensor.absorb_compiled(noise_next)
+            proc.absorb_compiled(done, cols["t"][k - 1], flags[0], cols["wrench"][k - 1])
+            loop.absorb_compiled(cols["t"][k - 1], MODES[codes[done - 1]], cols["x_c"][k - 1])
+            ctrl.absorb_compiled(force_error, codes[done - 1] == 0)
+            ik.absorb_compiled(cols["q_cmd"][k - 1])
+            plant.absorb_compiled(done)
         if outcome == PLANT_FAILED:
             raise np.linalg.LinAlgError(f"mass matrix not positive definite at substep {int(flags[1]) - 1}")
         return k
 
 
 @kernel
-def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, controller, ik, plant, cols,
-              force_error, flags):
+def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_loop, controller, ik, plant,
+              cols, force_error, flags):
     """ClosedLoop.step for steps start..stop-1 (rows of cols; plant step step0 at start), the
     pieces' kernels called in step()'s order with step()'s arguments. Stops before a step that
     is not the normal path (NEEDS_STEP: a new noise block, a non-finite sample, a dropout, a
     non-finite wrench, |f| above the force limit, a paused loop) or after a plant failure
     (PLANT_FAILED, the substep + 1 in flags[1]); returns (the next row, the sensor's next noise
-    index, the outcome). The pieces' states are updated in place (the IK's in ik[0]); flags[0]
-    is the last sample's saturation flag, force_error the last step's f_e - f_d.
+    index, the outcome). sensor, processor, force_loop, controller, ik and plant are the
+    pieces' compiled_args() (FtSensorModel, WrenchProcessor, ForceLoop, the impedance law,
+    IkResolver, Plant), in the order their docstrings give; the states in them are updated in
+    place (the IK's in ik[0], a copy). flags[0] is the last sample's saturation flag,
+    force_error the last step's f_e - f_d.
     """
     s_bias, noise, i_noise, s_rated, s_tool, s_has_tool = sensor
     (p_bias, sos, zi, z, p_rated, p_tool, p_has_tool, restart, last_t, dropout_s) = processor
-    (adaptive, c_state, M, B, K, gamma, threshold, depth_or_k_e, c_period, start_xy, velocity, normal,
-     f_d, force_limit, paused) = controller
+    f_d, force_limit, paused = force_loop
+    (adaptive, c_state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, threshold, c_period, start_xy, velocity,
+     normal) = controller
     q_ik, lengths, limits, kappa, lambda_max, k1, ik_period = ik
     (p_state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work, kt, arm_lengths,
      plant_period) = plant
@@ -237,11 +221,11 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, contro
         f_d_col[k] = f_d
         x_c = x_c_col[k]
         if adaptive:
-            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
-                                    M, B, K, gamma, threshold, c_period, x_c, f_e)
+            contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, delta_x_e,
+                                    M, B, K_free, gamma, threshold, c_period, x_c, f_e)
             psi_col[k, 0], psi_col[k, 1] = c_state[4], c_state[5]
         else:
-            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, depth_or_k_e,
+            pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, k_e_nominal,
                       M, B, K, c_period, x_c, f_e)
             contact_now = force >= 1.0
             psi_col[k, 0], psi_col[k, 1] = 0.0, 0.0
