@@ -20,6 +20,7 @@ import numpy as np
 from avic_control import yaml_loader
 from avic_control.plant.environment import FEATURE_KEYS, PROFILES, Environment, StiffnessSchedule, Surface
 from avic_control.robot_model import PlanarArm
+from avic_control.timebase import period_ns_at, period_ns_of, seconds
 
 # Keys of every section; None marks a top-level scalar. `robot` is checked against robot.yaml.
 SCHEMA: dict[str, tuple[str, ...] | None] = {
@@ -96,14 +97,11 @@ def parse_overrides(pairs: Iterable[str]) -> dict[str, Any]:
 
 def rate_override(rate_hz: float) -> dict[str, float]:
     """The override that runs a scenario at rate_hz: {"control_period_s": 1 / rate_hz}, for
-    a rate whose period is a whole number of ns (1000, 500, 250, 200 Hz, ...)."""
-    if not (isinstance(rate_hz, numbers.Real) and math.isfinite(rate_hz) and rate_hz > 0):
-        raise ScenarioError(f"rate: expected a rate > 0 Hz, got {rate_hz!r}")
-    period_ns = 1e9 / rate_hz
-    if abs(period_ns - round(period_ns)) > 1e-3:
-        raise ScenarioError(f"rate {rate_hz:g} Hz: its period {period_ns:,.3f} ns is not a whole number of ns "
-                            "(a rate that divides 1e9: 1000, 500, 250, 200, ...)")
-    return {"control_period_s": round(period_ns) / 1e9}
+    a rate whose period is a whole number of ns (1000, 500, 250, 200 Hz, ...; timebase.period_ns_at)."""
+    try:
+        return {"control_period_s": seconds(period_ns_at(rate_hz))}
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -121,14 +119,14 @@ class Scenario:
     ik: kappa_m, lambda_max_m, k1, mu                (eq. 7, 11, 8)
     sensor: noise_std_N, bias (6,), seed, rated_force_N, cutoff_hz
 
-    period_s is the control period (the file's control_period_s), period_ns the same in integer
-    ns: the one name of the period everywhere in the code.
+    period_ns is the control period in integer ns (the file's control_period_s, a whole number
+    of ns: timebase.period_ns_of), the one name of the period everywhere in the code.
     """
 
     name: str
     description: str
     duration_s: float
-    period_s: float
+    period_ns: int
     surface: dict
     stiffness: StiffnessSchedule
     trajectory: dict
@@ -159,10 +157,9 @@ class Scenario:
         return min(_reach_end_s(self), (MAX_STEPS - 1) * self.period_s)
 
     @property
-    def period_ns(self) -> int:
-        """The control period in integer ns, the time base of every stamp (a whole number of ns,
-        checked at load)."""
-        return round(self.period_s * 1e9)
+    def period_s(self) -> float:
+        """The control period in s, seconds(period_ns), for the equations written in seconds."""
+        return seconds(self.period_ns)
 
     def steps(self, requested: float | None = None) -> int:
         """The number of steps of a run asked for `requested` (run_duration, validated)."""
@@ -426,9 +423,10 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
     raw = copy.deepcopy(data)
     top = _Section(path, data, "")
     duration = top.num("duration_s", low=0.0)
-    period = top.num("control_period_s", low=0.0, high=duration)
-    if abs(round(period * 1e9) - period * 1e9) > 1e-3:
-        raise ScenarioError(f"{path}: control_period_s: must be a whole number of ns, got {period!r}")
+    try:
+        period_ns = period_ns_of(top.num("control_period_s", low=0.0, high=duration))
+    except ValueError as exc:
+        raise ScenarioError(f"{path}: control_period_s: {exc}") from None
     description = data.get("description", "")
     if not isinstance(description, str):
         raise ScenarioError(f"{path}: description: expected a string")
@@ -481,7 +479,7 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
     seed = sec.raw("seed")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise sec.error("seed", f"expected an integer >= 0, got {seed!r}")
-    nyquist = 0.5 / period
+    nyquist = 0.5 / seconds(period_ns)
     cutoff = sec.num("cutoff_hz", low=0.0)
     if cutoff >= nyquist:
         raise sec.error("cutoff_hz",
@@ -494,7 +492,7 @@ def _validate(data: dict, path: Path, robot_path: Path) -> Scenario:
               "rated_force_N": sec.num("rated_force_N", low=0.0), "cutoff_hz": cutoff,
               "gravity_compensation": compensation}
 
-    scenario = Scenario(path.stem, description, duration, period, surface, stiffness, trajectory,
+    scenario = Scenario(path.stem, description, duration, period_ns, surface, stiffness, trajectory,
                         force, classical, avic, ik, sensor, robot, path, raw)
     try:
         scenario.run_duration(duration)
