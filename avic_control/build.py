@@ -33,9 +33,9 @@ def build_task(scenario: Scenario) -> SurfaceTask:
 def build_ik(scenario: Scenario, method: str) -> IkResolver:
     ik = scenario.ik
     resolver = IkResolver(build_arm(scenario), method=method, kappa=ik["kappa_m"],
-                          lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_s=scenario.period_s)
+                          lambda_max=ik["lambda_max_m"], k1=ik["k1"], period_ns=scenario.period_ns)
     warm_up(resolver, "step", resolver.arm.fk(resolver.q))
-    joint_rate(resolver.q, resolver.q, resolver.period_s)   # its kernel too: sent with every command
+    joint_rate(resolver.q, resolver.q, resolver.xi)   # its kernel too: sent with every command
     resolver.arm.manipulability(resolver.q)   # and ik_resolver's ~/manipulability (6 ms at a cold first call)
     return resolver
 
@@ -49,7 +49,7 @@ def initial_configuration(scenario: Scenario) -> np.ndarray:
 def build_plant(scenario: Scenario, environment=None) -> Plant:
     env = build_environment(scenario) if environment is None else environment
     return Plant.from_config(scenario.robot, build_arm(scenario), env, initial_configuration(scenario),
-                             period_s=scenario.period_s)
+                             period_ns=scenario.period_ns)
 
 
 def build_tool_load(scenario: Scenario) -> ToolLoad:
@@ -80,14 +80,14 @@ def build_processor(scenario: Scenario) -> WrenchProcessor:
 def build_controller(scenario: Scenario, kind: str):
     """The outer loop (impedance.py); gamma unchecked (stability.check_gamma)."""
     task = build_task(scenario)
-    period_s = scenario.period_s
+    period_ns = scenario.period_ns
     if kind == "classical":
         c = scenario.classical
-        controller = ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_s=period_s)
+        controller = ClassicalImpedance(task, c["M"], c["B"], c["K"], c["k_e_nominal"], period_ns=period_ns)
     elif kind == "avic":
         a = scenario.avic
         controller = AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], a["gamma"], a["delta_x_e_m"],
-                                       contact_threshold=scenario.force["contact_threshold_N"], period_s=period_s)
+                                       contact_threshold=scenario.force["contact_threshold_N"], period_ns=period_ns)
     else:
         raise ValueError(f"unknown controller {kind!r}: use one of {', '.join(CONTROLLERS)}")
     warm_up(controller, "step", 0.0, (0.0, 0.0), task.desired_wrench())

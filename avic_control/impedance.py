@@ -2,8 +2,8 @@
 
 Both work per task axis (x, y) with diagonal M, B, K, on the force the tool exerts,
 f_e = -f_tool, and the desired force f_d (docs/conventions.md). Both are discretised with
-semi-implicit Euler at the control period xi = period_s (velocity first, then position), which is the
-update the batch simulator, the ROS node and the stability analysis all use.
+semi-implicit Euler at the sampling period xi = seconds(period_ns) (velocity first, then position), which is
+the update the batch simulator, the ROS node and the stability analysis all use.
 
 Sign convention: eq. 37's f_e = k_e (x - x_e) along the inward normal, so the consistent
 error is eq. 29's e = x_e' - x_c (x_c = x_e' - e). The paper's eq. 18-19 use the opposite
@@ -18,20 +18,22 @@ Both classes hand the batch step (loop.run_steps) one tuple layout, `compiled_ar
 slot of its own for every gain of either law:
 
     (adaptive, state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, contact_threshold,
-     period_s, start, velocity, normal)
+     xi, start, velocity, normal)
 
 pbic_step reads K and k_e_nominal, avic_step K_free, gamma, delta_x_e and contact_threshold;
-both read M, B, period_s and the task's path (start, velocity, normal). The slots of the other
+both read M, B, the sampling period xi = seconds(period_ns) and the task's path (start,
+velocity, normal). The slots of the other
 law hold NOT_A_GAIN (a scalar, or both axes of an array), which that law's kernel never reads.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from avic_control.jit import kernel
+from avic_control.timebase import seconds
 from avic_control.trajectory import SurfaceTask, surface_point_at
 
 NOT_A_GAIN = math.nan
@@ -53,9 +55,9 @@ def _axes(value, name: str, positive: bool = False, nonneg: bool = False) -> np.
 @kernel
 def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, start: np.ndarray,
               velocity: np.ndarray, normal: np.ndarray, t: float, k_e_nominal: float, M: np.ndarray,
-              B: np.ndarray, K: np.ndarray, period_s: float, x_c: np.ndarray, force_error: np.ndarray) -> None:
+              B: np.ndarray, K: np.ndarray, xi: float, x_c: np.ndarray, force_error: np.ndarray) -> None:
     """ClassicalImpedance's step (eq. 20-21) at t: state [E, E'] updated in place, x_c and
-    force_error = f_e - f_d written.
+    force_error = f_e - f_d written; xi the sampling period (s).
 
     Per axis: E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M, E'_k = E'_{k-1} + xi E''_k,
     E_k = E_{k-1} + xi E'_k, x_c = x_r - E; df = f_e - f_d, x_r = x_e(t) + f_d / k_e_nominal
@@ -65,9 +67,9 @@ def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
     x_r0, x_r1 = x_e0 + f_d0 / k_e_nominal, x_e1 + f_d1 / k_e_nominal
     E0, E1, Ed0, Ed1 = state[0], state[1], state[2], state[3]
     df0, df1 = f_e0 - f_d0, f_e1 - f_d1
-    Ed0 = Ed0 + period_s * ((df0 - B[0] * Ed0 - K[0] * E0) / M[0])
-    Ed1 = Ed1 + period_s * ((df1 - B[1] * Ed1 - K[1] * E1) / M[1])
-    E0, E1 = E0 + period_s * Ed0, E1 + period_s * Ed1
+    Ed0 = Ed0 + xi * ((df0 - B[0] * Ed0 - K[0] * E0) / M[0])
+    Ed1 = Ed1 + xi * ((df1 - B[1] * Ed1 - K[1] * E1) / M[1])
+    E0, E1 = E0 + xi * Ed0, E1 + xi * Ed1
     state[0], state[1], state[2], state[3] = E0, E1, Ed0, Ed1
     x_c[0], x_c[1] = x_r0 - E0, x_r1 - E1
     force_error[0], force_error[1] = df0, df1
@@ -76,10 +78,10 @@ def pbic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
 @kernel
 def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: float, start: np.ndarray,
               velocity: np.ndarray, normal: np.ndarray, t: float, delta_x_e: float, M: np.ndarray, B: np.ndarray,
-              K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float, period_s: float, x_c: np.ndarray,
+              K_free: np.ndarray, gamma: np.ndarray, contact_threshold: float, xi: float, x_c: np.ndarray,
               force_error: np.ndarray) -> bool:
     """AdaptiveImpedance's step (eq. 32-35) at t: state updated in place, x_c and force_error =
-    f_e - f_d written; returns whether in contact.
+    f_e - f_d written; returns whether in contact. xi is the sampling period (s, eq. 34-35).
 
     state = [e (2), e' (2), psi (2), (f_d - f_e)_{k-1} (2)], df = f_e - f_d, x_e' = x_e(t) +
     delta_x_e n the estimated surface point (eq. 31) on the task's path (start, velocity, normal).
@@ -99,8 +101,8 @@ def avic_step(state: np.ndarray, f_e0: float, f_e1: float, f_d0: float, f_d1: fl
         edd0, edd1 = (df0 - b0 * (ed0 + psi0)) / m0, (df1 - b1 * (ed1 + psi1)) / m1      # eq. 34
     else:
         edd0, edd1 = (df0 - b0 * ed0 - K_free[0] * e0) / m0, (df1 - b1 * ed1 - K_free[1] * e1) / m1
-    ed0, ed1 = ed0 + period_s * edd0, ed1 + period_s * edd1
-    e0, e1 = e0 + period_s * ed0, e1 + period_s * ed1
+    ed0, ed1 = ed0 + xi * edd0, ed1 + xi * edd1
+    e0, e1 = e0 + xi * ed0, e1 + xi * ed1
     state[0], state[1], state[2], state[3] = e0, e1, ed0, ed1
     state[4], state[5], state[6], state[7] = psi0, psi1, f_d0 - f_e0, f_d1 - f_e1
     x_c[0], x_c[1] = x_e0 - e0, x_e1 - e1
@@ -117,7 +119,8 @@ class ClassicalImpedance:
         E''_k = (df_k - B E'_{k-1} - K E_{k-1}) / M,  E'_k = E'_{k-1} + xi E''_k,
         E_k = E_{k-1} + xi E'_k.
     With k_e != k_e_nominal the steady-state force error is eq. 25's
-    K/(K + k_e) [k_e (x_r - x_e) - f_d].  `state` = [E (2), E' (2)].
+    K/(K + k_e) [k_e (x_r - x_e) - f_d].  `state` = [E (2), E' (2)]. period_ns is the control
+    period (integer ns), xi = seconds(period_ns).
     """
 
     task: SurfaceTask
@@ -125,9 +128,10 @@ class ClassicalImpedance:
     B: np.ndarray
     K: np.ndarray
     k_e_nominal: float
-    period_s: float = 1e-3
+    period_ns: int = field(kw_only=True)
 
     def __post_init__(self):
+        self.xi = seconds(self.period_ns)
         self.M = _axes(self.M, "M", positive=True)
         self.B = _axes(self.B, "B", positive=True)
         self.K = _axes(self.K, "K", nonneg=True)
@@ -144,7 +148,7 @@ class ClassicalImpedance:
         """x_c for the force f_e the tool exerts and the desired f_d (N, (2,) each) at t (`pbic_step`)."""
         x_c, self.force_error = np.empty(2), np.empty(2)
         pbic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]), *self.task.path,
-                  float(t), float(self.k_e_nominal), self.M, self.B, self.K, self.period_s, x_c, self.force_error)
+                  float(t), float(self.k_e_nominal), self.M, self.B, self.K, self.xi, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d) -> None:
@@ -156,7 +160,7 @@ class ClassicalImpedance:
         arguments, the state by reference (the run updates it in place), NOT_A_GAIN in AVIC's
         K_free, gamma, delta_x_e and contact_threshold."""
         return (False, self.state, self.M, self.B, self.K, float(self.k_e_nominal), np.full(2, NOT_A_GAIN),
-                np.full(2, NOT_A_GAIN), NOT_A_GAIN, NOT_A_GAIN, self.period_s, *self.task.path)
+                np.full(2, NOT_A_GAIN), NOT_A_GAIN, NOT_A_GAIN, self.xi, *self.task.path)
 
     def absorb_compiled(self, force_error: np.ndarray, in_contact: bool) -> None:
         """After loop.run_steps: its last step's f_e - f_d (taken, not copied). in_contact is
@@ -181,7 +185,8 @@ class AdaptiveImpedance:
     """AVIC (eq. 34-35): m e'' + b (e' + psi) = f_e - f_d in contact, psi adapted online.
 
     x_e' = x_e + delta_x_e n over-estimates the environment position (into the material,
-    delta_x_e > 0, sec. 3.2) and x_c = x_e' - e. Discrete update at step k (xi = period_s):
+    delta_x_e > 0, sec. 3.2) and x_c = x_e' - e. Discrete update at step k (xi = seconds(period_ns),
+    the sampling period; period_ns the control period in integer ns):
       contact (|f_e| >= contact_threshold, K = 0):
         psi_k = psi_{k-1} + gamma (f_d - f_e)_{k-1} / b            (eq. 35)
         e''_k = (df_k - b (e'_{k-1} + psi_k)) / m                  (eq. 34)
@@ -198,9 +203,10 @@ class AdaptiveImpedance:
     gamma: np.ndarray
     delta_x_e: float
     contact_threshold: float = 1.0
-    period_s: float = 1e-3
+    period_ns: int = field(kw_only=True)
 
     def __post_init__(self):
+        self.xi = seconds(self.period_ns)
         self.M = _axes(self.M, "M", positive=True)
         self.B = _axes(self.B, "B", positive=True)
         self.K_free = _axes(self.K_free, "K_free", nonneg=True)
@@ -224,7 +230,7 @@ class AdaptiveImpedance:
         x_c, self.force_error = np.empty(2), np.empty(2)
         self.in_contact = avic_step(self.state, float(f_e[0]), float(f_e[1]), float(f_d[0]), float(f_d[1]),
                                     *self.task.path, float(t), float(self.delta_x_e), self.M, self.B, self.K_free,
-                                    self.gamma, float(self.contact_threshold), self.period_s, x_c, self.force_error)
+                                    self.gamma, float(self.contact_threshold), self.xi, x_c, self.force_error)
         return x_c
 
     def rebase(self, t: float, x_c, f_d=None) -> None:
@@ -236,7 +242,7 @@ class AdaptiveImpedance:
         arguments, the state by reference (the run updates it in place), NOT_A_GAIN in PBIC's K
         and k_e_nominal."""
         return (True, self.state, self.M, self.B, np.full(2, NOT_A_GAIN), NOT_A_GAIN, self.K_free, self.gamma,
-                float(self.delta_x_e), float(self.contact_threshold), self.period_s, *self.task.path)
+                float(self.delta_x_e), float(self.contact_threshold), self.xi, *self.task.path)
 
     def absorb_compiled(self, force_error: np.ndarray, in_contact: bool) -> None:
         """After loop.run_steps: its last step's f_e - f_d (taken, not copied) and whether that

@@ -72,6 +72,7 @@ class ClosedLoop:
         self.controller_kind = controller
         self.ik_method = ik
         self.period_ns = scenario.period_ns
+        self.xi = seconds(self.period_ns)      # the control period (s) the kernels take
         self.plant = build_plant(scenario, environment)
         self.sensor = build_sensor(scenario)
         self.processor = build_processor(scenario)
@@ -101,7 +102,7 @@ class ClosedLoop:
         out = self.force_loop.step(t, wrench)
         q_prev = self.ik.q
         q_cmd = self.ik.step(out.x_c)
-        qd_cmd = joint_rate(q_cmd, q_prev, self.scenario.period_s)
+        qd_cmd = joint_rate(q_cmd, q_prev, self.xi)
         sample = Sample(t, q, plant.qd.copy(), plant.effort, f_true, raw, wrench,
                         out.f_d, out.x_c, q_cmd, out.psi, out.mode)
         plant.step(q_cmd, qd_cmd)
@@ -130,7 +131,7 @@ class ClosedLoop:
         codes = np.empty(stop - start, dtype=np.int64)
         force_error, flags = np.empty(2), np.zeros(2)
         k, noise_next, outcome = run_steps(
-            start, stop, plant.step_index, self.period_ns, self.scenario.period_s,
+            start, stop, plant.step_index, self.period_ns,
             sensor.compiled_args(), proc.compiled_args(), loop.compiled_args(), ctrl.compiled_args(),
             ik.compiled_args(), self._plant_args,
             (cols["t"], cols["q"], cols["qd"], cols["effort"], cols["f_tool_true"], cols["raw_wrench"],
@@ -151,7 +152,7 @@ class ClosedLoop:
 
 
 @kernel
-def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_loop, controller, ik, plant,
+def run_steps(start, stop, step0, period_ns, sensor, processor, force_loop, controller, ik, plant,
               cols, force_error, flags):
     """ClosedLoop.step for steps start..stop-1 (rows of cols; plant step step0 at start), the
     pieces' kernels called in step()'s order with step()'s arguments. Stops before a step that
@@ -162,16 +163,17 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_
     pieces' compiled_args() (FtSensorModel, WrenchProcessor, ForceLoop, the impedance law,
     IkResolver, Plant), in the order their docstrings give; the states in them are updated in
     place (the IK's in ik[0], a copy). flags[0] is the last sample's saturation flag,
-    force_error the last step's f_e - f_d.
+    force_error the last step's f_e - f_d. xi, the impedance law's sampling period
+    seconds(period_ns), is the control period (s) every piece's kernel takes (ClosedLoop builds
+    them all from one scenario).
     """
     s_bias, noise, i_noise, s_rated, s_tool, s_has_tool = sensor
     (p_bias, sos, zi, z, p_rated, p_tool, p_has_tool, restart, last_t, dropout_s) = processor
     f_d, force_limit, paused = force_loop
-    (adaptive, c_state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, threshold, c_period, start_xy, velocity,
+    (adaptive, c_state, M, B, K, k_e_nominal, K_free, gamma, delta_x_e, threshold, xi, start_xy, velocity,
      normal) = controller
-    q_ik, lengths, limits, kappa, lambda_max, k1, ik_period = ik
-    (p_state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work, kt, arm_lengths,
-     plant_period) = plant
+    q_ik, lengths, limits, kappa, lambda_max, k1 = ik
+    (p_state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work, kt, arm_lengths) = plant
     (t_col, q_col, qd_col, effort_col, f_true_col, raw_col, wrench_col, f_d_col, x_c_col, q_cmd_col,
      psi_col, codes) = cols
     n = q_ik.size
@@ -187,7 +189,7 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_
             return k, i_noise, NEEDS_STEP
         px, py = tip(q, arm_lengths)
         f_true[0], f_true[1] = contact_force(contact[0], contact[1], contact[2], contact[3],
-                                             step * plant_period, px, py)
+                                             step * xi, px, py)
         weight = tool_weight(s_tool, phi) if s_has_tool else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         sensor_sample(f_true, phi, s_bias, weight, noise, i_noise, s_rated, raw)
         # ft_sensor_driver (WrenchProcessor.process)
@@ -222,22 +224,22 @@ def run_steps(start, stop, step0, period_ns, period_s, sensor, processor, force_
         x_c = x_c_col[k]
         if adaptive:
             contact_now = avic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, delta_x_e,
-                                    M, B, K_free, gamma, threshold, c_period, x_c, f_e)
+                                    M, B, K_free, gamma, threshold, xi, x_c, f_e)
             psi_col[k, 0], psi_col[k, 1] = c_state[4], c_state[5]
         else:
             pbic_step(c_state, -fx, -fy, f_d[0], f_d[1], start_xy, velocity, normal, t, k_e_nominal,
-                      M, B, K, c_period, x_c, f_e)
+                      M, B, K, xi, x_c, f_e)
             contact_now = force >= 1.0
             psi_col[k, 0], psi_col[k, 1] = 0.0, 0.0
         codes[k - start] = 0 if contact_now else 1
         force_error[0], force_error[1] = f_e[0], f_e[1]
         # ik_resolver
         q_cmd = q_cmd_col[k]
-        clik_step(q_ik, x_c, lengths, limits, kappa, lambda_max, k1, ik_period, q_cmd)
-        qd_cmd = joint_rate(q_cmd, q_ik, period_s)
+        clik_step(q_ik, x_c, lengths, limits, kappa, lambda_max, k1, xi, q_cmd)
+        qd_cmd = joint_rate(q_cmd, q_ik, xi)
         q_ik[:] = q_cmd
         # plant_sim: hold q_cmd over [t_k, t_k+1)
-        failed = integrate(p_state, voltage, q_cmd, qd_cmd, step * plant_period, h, 0, substeps, servo, elec,
+        failed = integrate(p_state, voltage, q_cmd, qd_cmd, step * xi, h, 0, substeps, servo, elec,
                            dynamics, extra, contact, True, (0.0, 0.0), work)
         if failed:
             flags[1] = failed

@@ -17,12 +17,13 @@ never formed. Those closed forms replace an SVD, a solve and an inverse per cont
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from avic_control.jit import kernel
 from avic_control.robot_model import PlanarArm, chain_sums, gram, manipulability_gradient_from
+from avic_control.timebase import seconds
 
 
 def pseudo_inverse(J: np.ndarray) -> np.ndarray:
@@ -95,22 +96,22 @@ def yoshikawa_step(J: np.ndarray, z: np.ndarray, k1: float) -> np.ndarray:
 
 
 @kernel
-def joint_rate(q_cmd, q_prev, period_s: float):
+def joint_rate(q_cmd, q_prev, xi: float):
     """The joint rate sent with q_cmd (JointState.velocity of /joint_command): the backward
-    difference (q_cmd - q_prev) / period over one control step (arrays); arrays of steps work too."""
-    return (q_cmd - q_prev) / period_s
+    difference (q_cmd - q_prev) / xi over one control step of xi s (arrays); arrays of steps work too."""
+    return (q_cmd - q_prev) / xi
 
 
 @kernel
 def clik_step(q: np.ndarray, x_c: np.ndarray, lengths: np.ndarray, limits: np.ndarray, kappa: float,
-              lambda_max: float, k1: float, period_s: float, out: np.ndarray) -> None:
+              lambda_max: float, k1: float, xi: float, out: np.ndarray) -> None:
     """One CLIK step from q towards x_c: the new joint command, written into out (n,).
 
         q_k = clip(q + J# (x_c - fk(q)) + xi (I - J+ J) z k,  limits)
 
     J# the DLS inverse J^T (G + lambda^2 I)^-1 with lambda^2 from sigma_min^2 of G (eq. 6-7);
     the null-space term (eq. 8-11, as `yoshikawa_step`: z = grad w, k = k1 / (2 |P z|), zero
-    where the projected gradient vanishes) only if k1 > 0, with xi = period_s. (I - J+ J) z
+    where the projected gradient vanishes) only if k1 > 0, xi the sampling period (s). (I - J+ J) z
     is z - J^T G^-1 (J z) (eq. 4-5). limits: (n, 2) [lower, upper] (rad).
     """
     C, S = chain_sums(q, lengths)
@@ -131,7 +132,7 @@ def clik_step(q: np.ndarray, x_c: np.ndarray, lengths: np.ndarray, limits: np.nd
             zpz += z[i] * pz[i]
         norm = math.sqrt(max(zpz, 0.0))
         if norm >= 1e-12:
-            dq = dq + period_s * (pz * (k1 / (2.0 * norm)))
+            dq = dq + xi * (pz * (k1 / (2.0 * norm)))
     for i in range(q.size):
         out[i] = min(max(q[i] + dq[i], limits[i, 0]), limits[i, 1])
 
@@ -143,6 +144,7 @@ class IkResolver:
     `state` is the joint command q (rad), the resolver's only memory. kappa (m) is the size of
     the singular region on the smallest singular value, lambda_max (m) the largest damping,
     k1 the normalised null-space gain of eq. 11. Joint limits are enforced by clipping.
+    period_ns is the control period (integer ns), xi = seconds(period_ns) that of eq. 8.
     """
 
     arm: PlanarArm
@@ -150,9 +152,10 @@ class IkResolver:
     kappa: float = 0.05
     lambda_max: float = 0.03
     k1: float = 0.5
-    period_s: float = 1e-3
+    period_ns: int = field(kw_only=True)
 
     def __post_init__(self):
+        self.xi = seconds(self.period_ns)
         if self.method not in ("dls", "dls-sa"):
             raise ValueError(f"unknown IK method {self.method!r}: use 'dls' or 'dls-sa'")
         if self.kappa <= 0 or self.lambda_max < 0:
@@ -176,17 +179,18 @@ class IkResolver:
         k1 = self.k1 if self.method == "dls-sa" else 0.0
         q = np.empty(self.arm.n)          # a new array: a caller may keep the last command
         clik_step(self.state, np.array(x_c, dtype=float), self.arm.lengths, self.arm.joint_limits,
-                  self.kappa, self.lambda_max, k1, self.period_s, q)
+                  self.kappa, self.lambda_max, k1, self.xi, q)
         self.state = q
         return q
 
     def compiled_args(self) -> tuple:
         """What loop.run_steps takes of the resolver: (q, lengths, joint limits, kappa, lambda_max,
-        k1, period_s), clik_step's arguments as step() passes them (k1 = 0 for 'dls'). q is a
+        k1), clik_step's arguments as step() passes them (k1 = 0 for 'dls'; xi, the control
+        period every piece shares, comes in the impedance law's). q is a
         copy of the state for the run to write in place: step() replaces the state and never
         writes into it, so a caller may hold an earlier command."""
         return (self.state.copy(), self.arm.lengths, self.arm.joint_limits, self.kappa, self.lambda_max,
-                self.k1 if self.method == "dls-sa" else 0.0, self.period_s)
+                self.k1 if self.method == "dls-sa" else 0.0)
 
     def absorb_compiled(self, q) -> None:
         """After loop.run_steps: its last joint command q becomes the state (copied, as reset)."""

@@ -105,7 +105,7 @@ def ideal_servo_model(scenario: Scenario, k_e: float, M=None, B=None) -> AxisMod
     ctrl = AdaptiveImpedance(task, a["M"] if M is None else M, a["B"] if B is None else B,
                              a["K_free"], [0.0, 0.0], a["delta_x_e_m"],
                              contact_threshold=scenario.force["contact_threshold_N"],
-                             period_s=scenario.period_s)
+                             period_ns=scenario.period_ns)
     n, x_s, f_d = task.normal, task.start, task.desired_wrench()
     pen = task.desired_force / k_e
     e_eq = (a["delta_x_e_m"] - pen) * n  # x_c = x_e' - e = x_s + pen n

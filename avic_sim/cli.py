@@ -14,6 +14,7 @@ import yaml
 from avic_control import yaml_loader
 from avic_control.scenario import build_arm, config_dir, list_scenarios, load_scenario, parse_overrides, rate_override
 from avic_control.stability import analyse
+from avic_control.timebase import period_ns_at
 from avic_ros.env import ros_environment
 from avic_sim import strict_json
 from avic_sim import paper_figures
@@ -208,9 +209,10 @@ def cmd_tune_pid(args) -> int:
 
     robot_path = Path(args.robot) if args.robot else config_dir() / "robot.yaml"
     robot_cfg = yaml_loader.read(robot_path)
-    gains = tune_pid(robot_cfg)
+    period_ns = period_ns_at(args.rate)
+    gains = tune_pid(robot_cfg, period_ns)
     out = Path(args.out) if args.out else robot_path
-    write_gains(out, gains, tuning_summary(robot_cfg, gains))
+    write_gains(out, gains, tuning_summary(robot_cfg, gains, period_ns))
     if args.json:
         _print_json(gains)
     else:
@@ -566,6 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune-pid", help="tune the joint PID gains by SQP (SLSQP) and write them")
     t.add_argument("--robot", help="robot YAML to start from (default: config/robot.yaml)")
     t.add_argument("--out", help="file to write (default: the robot YAML itself)")
+    t.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
+                   help="control rate the experiments run at (default 1000 Hz, the scenarios' 1 ms)")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_tune_pid)
 

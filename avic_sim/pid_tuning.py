@@ -28,6 +28,7 @@ from scipy.optimize import minimize
 
 from avic_control.plant.robot import Plant
 from avic_control.robot_model import PlanarArm
+from avic_control.timebase import seconds
 
 # Rows 1 and 17 of Table 1 (DLS + singularity avoidance): the ends of the flat-surface task.
 DEFAULT_POSES = ((-0.85, 2.16, 0.39), (-1.98, 0.85, 1.23))
@@ -64,12 +65,14 @@ def _quintic(t: float) -> tuple[float, float]:
             MOVE_RAD / MOVE_S * 30 * s**2 * (1 - s) ** 2)
 
 
-def _run(robot_cfg, arm, gains, q0, environment, duration, reference, period_s) -> dict:
-    """Sampled t (k,), q_ref, q, voltage (k, n) of one experiment; reference(t) -> (offset, rate)."""
+def _run(robot_cfg, arm, gains, q0, environment, duration, reference, period_ns) -> dict:
+    """Sampled t (k,), q_ref, q, voltage (k, n) of one experiment, one sample per control period
+    period_ns (integer ns); reference(t) -> (offset, rate)."""
     cfg = dict(robot_cfg, servo=dict(robot_cfg.get("servo", {}), **gains))
-    plant = Plant.from_config(cfg, arm, environment, q0, period_s)
-    steps = int(round(duration / period_s))
-    t = np.arange(steps) * period_s
+    plant = Plant.from_config(cfg, arm, environment, q0, period_ns)
+    xi = seconds(period_ns)
+    steps = int(round(duration / xi))
+    t = np.arange(steps) * xi
     q_ref = np.empty((steps, arm.n))
     q = np.empty((steps, arm.n))
     voltage = np.empty((steps, arm.n))
@@ -84,8 +87,9 @@ def _run(robot_cfg, arm, gains, q0, environment, duration, reference, period_s) 
     return {"t": t, "q_ref": q_ref, "q": q, "voltage": voltage, "step_gain": plant.servo.step_gain}
 
 
-def joint_test(robot_cfg: dict, gains: dict, poses=None, period_s: float = 1e-3) -> dict:
-    """Run the experiments: {"poses", "move": [per pose], "step": [per pose], "load"}."""
+def joint_test(robot_cfg: dict, gains: dict, period_ns: int, poses=None) -> dict:
+    """Run the experiments at the control period period_ns (integer ns): {"poses", "move": [per
+    pose], "step": [per pose], "load"}."""
     arm = arm_from_config(robot_cfg["arm"])
     poses = np.atleast_2d(np.asarray(DEFAULT_POSES if poses is None else poses, dtype=float))
     if poses.shape[1] != arm.n:
@@ -93,12 +97,12 @@ def joint_test(robot_cfg: dict, gains: dict, poses=None, period_s: float = 1e-3)
     free = _Load(np.zeros(2), 0.0)
     return {
         "poses": poses,
-        "move": [_run(robot_cfg, arm, gains, q0, free, MOVE_RUN_S, _quintic, period_s)
+        "move": [_run(robot_cfg, arm, gains, q0, free, MOVE_RUN_S, _quintic, period_ns)
                  for q0 in poses],
         "step": [_run(robot_cfg, arm, gains, q0, free, STEP_RUN_S, lambda t: (STEP_RAD, 0.0),
-                      period_s) for q0 in poses],
+                      period_ns) for q0 in poses],
         "load": _run(robot_cfg, arm, gains, poses[0], _Load(LOAD_N, LOAD_AT_S), LOAD_RUN_S,
-                     lambda t: (0.0, 0.0), period_s),
+                     lambda t: (0.0, 0.0), period_ns),
     }
 
 
@@ -137,10 +141,11 @@ def _gains(x: np.ndarray, n: int, fixed: dict) -> dict:
     return {"kp": g[0].tolist(), "ki": g[1].tolist(), "kd": g[2].tolist(), **fixed}
 
 
-def tune_pid(robot_cfg: dict, poses=None, overshoot_max: float = 0.02, voltage_fraction: float = 0.8,
+def tune_pid(robot_cfg: dict, period_ns: int, poses=None, overshoot_max: float = 0.02, voltage_fraction: float = 0.8,
              load_recovery_max: float = 0.5, derivative_filter_s: float = 1e-3,
              anti_windup: float = 100.0, maxiter: int = 25, verbose: bool = False) -> dict:
-    """SLSQP over (kp, ki, kd) per joint; returns the `servo:` section (gains + fixed filter/anti-windup).
+    """SLSQP over (kp, ki, kd) per joint, the experiments run at the control period period_ns
+    (integer ns); returns the `servo:` section (gains + fixed filter/anti-windup).
 
     Variables are the gains scaled by their upper bounds. Results are cached by x, so the cost
     and the constraints (and their finite-difference gradients) share one simulation per point.
@@ -157,7 +162,7 @@ def tune_pid(robot_cfg: dict, poses=None, overshoot_max: float = 0.02, voltage_f
         key = np.round(x, 12).tobytes()
         if key not in cache:
             g = _gains(np.clip(x, 0.0, None), n, fixed)
-            cache[key] = (x.copy(), evaluate(joint_test(robot_cfg, g, poses)))
+            cache[key] = (x.copy(), evaluate(joint_test(robot_cfg, g, period_ns, poses)))
         return cache[key][1]
 
     def constraints(x, margin=1.0):
@@ -180,13 +185,13 @@ def tune_pid(robot_cfg: dict, poses=None, overshoot_max: float = 0.02, voltage_f
     return _gains(min(feasible, key=lambda c: c[0])[1], n, fixed)
 
 
-def tuning_summary(robot_cfg: dict, gains: dict, poses=None, overshoot_max: float = 0.02,
+def tuning_summary(robot_cfg: dict, gains: dict, period_ns: int, poses=None, overshoot_max: float = 0.02,
                    voltage_fraction: float = 0.8, load_recovery_max: float = 0.5) -> str:
     """How the gains were obtained and how they do, as lines for write_gains' comment.
 
-    Pass the constraint values given to tune_pid; the results are measured again here.
+    Pass the period and the constraint values given to tune_pid; the results are measured again here.
     """
-    r = evaluate(joint_test(robot_cfg, gains, poses))
+    r = evaluate(joint_test(robot_cfg, gains, period_ns, poses))
     pct = lambda a: "/".join(f"{100 * v:.1f}" for v in a)  # noqa: E731
     text = (
         f"Written by `avic tune-pid` (avic_sim.pid_tuning.tune_pid): SLSQP on the real plant from rest"

@@ -10,7 +10,7 @@ TASK = SurfaceTask.create([0.165, 0.17], [0.0, -0.05], [1.0, 0.0], 20.0)
 
 
 def loop():
-    ctrl = AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [0.05, 0.05], 0.002)
+    ctrl = AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [0.05, 0.05], 0.002, period_ns=1_000_000)
     return ForceLoop(ctrl, max_age_s=0.05, force_limit_N=100.0, retract_m=0.005)
 
 

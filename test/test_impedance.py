@@ -3,7 +3,10 @@ import numpy as np
 import pytest
 
 from avic_control.impedance import AdaptiveImpedance, ClassicalImpedance
+from avic_control.timebase import seconds
 from avic_control.trajectory import SurfaceTask
+
+PERIOD_NS = 1_000_000   # 1 ms
 
 TASK = SurfaceTask.create(start=[0.165, 0.17], velocity=[0.0, 0.0], normal=[1.0, 0.0], desired_force=20.0)
 F_D = TASK.desired_wrench()
@@ -14,8 +17,9 @@ def k_e_at(t):
     return [k for ts, k in SCHEDULE if t >= ts][-1]
 
 
-def run_ideal(ctrl, T=10.0, dt=1e-3):
-    """Wall at x = 0.165 m; the tool reaches x_c one step later; returns t and the normal force."""
+def run_ideal(ctrl, T=10.0):
+    """Wall at x = 0.165 m; the tool reaches x_c one step later (ctrl's period); returns t and the normal force."""
+    dt = seconds(ctrl.period_ns)
     x = TASK.start.copy()
     ts, fs = [], []
     for k in range(int(T / dt) + 1):
@@ -29,7 +33,7 @@ def run_ideal(ctrl, T=10.0, dt=1e-3):
 
 def avic(gamma=0.1):
     return AdaptiveImpedance(TASK, M=[1, 1], B=[260, 260], K_free=[40, 40], gamma=[gamma, gamma],
-                             delta_x_e=0.002, contact_threshold=1.0)
+                             delta_x_e=0.002, contact_threshold=1.0, period_ns=PERIOD_NS)
 
 
 def test_avic_steady_state_error_vanishes_after_every_stiffness_step():
@@ -41,7 +45,7 @@ def test_avic_steady_state_error_vanishes_after_every_stiffness_step():
 
 def test_classical_keeps_the_eq25_steady_state_error():
     K = 4000.0  # a stiff target makes eq. 25's error large enough to see clearly
-    ctrl = ClassicalImpedance(TASK, M=[1, 1], B=[200, 200], K=[K, 0], k_e_nominal=10000.0)
+    ctrl = ClassicalImpedance(TASK, M=[1, 1], B=[200, 200], K=[K, 0], k_e_nominal=10000.0, period_ns=PERIOD_NS)
     t, f = run_ideal(ctrl)
     x_r_minus_x_e = 20.0 / 10000.0
     for end, k_e in ((3.5, 10000.0), (7.0, 8000.0), (10.001, 6000.0)):
@@ -88,7 +92,7 @@ def test_gain_changes_are_bumpless():
     ctrl.set_gains(B=[300, 300], gamma=[0.05, 0.05])
     assert ctrl.B * ctrl.psi == pytest.approx(b_psi)
     assert ctrl.estimated_surface(0.5) - ctrl.state[:2] == pytest.approx(x_before)
-    cl = ClassicalImpedance(TASK, [1, 1], [200, 200], [40, 0], 10000.0)
+    cl = ClassicalImpedance(TASK, [1, 1], [200, 200], [40, 0], 10000.0, period_ns=PERIOD_NS)
     x0 = cl.step(0.0, np.array([15.0, 0.0]), F_D)
     cl.set_gains(0.0, F_D, k_e_nominal=5000.0, f_d_new=2 * F_D)
     assert cl.reference(0.0, 2 * F_D) - cl.state[:2] == pytest.approx(x0)
@@ -96,11 +100,11 @@ def test_gain_changes_are_bumpless():
 
 def test_invalid_gains_are_refused():
     with pytest.raises(ValueError, match="B must be > 0"):
-        AdaptiveImpedance(TASK, [1, 1], [0, 260], [40, 40], [0.1, 0.1], 0.002)
+        AdaptiveImpedance(TASK, [1, 1], [0, 260], [40, 40], [0.1, 0.1], 0.002, period_ns=PERIOD_NS)
     with pytest.raises(ValueError, match="delta_x_e"):
-        AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [0.1, 0.1], -0.001)
+        AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [0.1, 0.1], -0.001, period_ns=PERIOD_NS)
     with pytest.raises(ValueError, match="gamma"):
-        AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [-0.1, 0.1], 0.002)
+        AdaptiveImpedance(TASK, [1, 1], [260, 260], [40, 40], [-0.1, 0.1], 0.002, period_ns=PERIOD_NS)
 
 
 def test_the_compiled_steps_equal_the_equations_in_vector_form_on_random_states():
@@ -108,8 +112,9 @@ def test_the_compiled_steps_equal_the_equations_in_vector_form_on_random_states(
     rng = np.random.default_rng(3)
     task = SurfaceTask.create([0.15, 0.15], [0.0075, -0.002], [0.6, -0.8], 20.0)
     M, B, K, gamma, dt = np.array([1.0, 2.0]), np.array([260.0, 180.0]), np.array([40.0, 15.0]), np.array([0.05, 0.12]), 2e-3
-    pbic = ClassicalImpedance(task, M, B, K, k_e_nominal=8000.0, period_s=dt)
-    avic_ = AdaptiveImpedance(task, M, B, K, gamma, delta_x_e=0.002, contact_threshold=1.0, period_s=dt)
+    period_ns = 2_000_000
+    pbic = ClassicalImpedance(task, M, B, K, k_e_nominal=8000.0, period_ns=period_ns)
+    avic_ = AdaptiveImpedance(task, M, B, K, gamma, delta_x_e=0.002, contact_threshold=1.0, period_ns=period_ns)
     contacts = 0
     for _ in range(300):
         t, f_e, f_d = rng.uniform(0, 10), rng.normal(0, 2.0, 2) * rng.choice([0.1, 10.0]), rng.normal(0, 20.0, 2)
@@ -148,9 +153,9 @@ def test_compiled_args_give_every_gain_a_slot_of_its_own():
     """A different value for every gain: each law's in its own slot, the state by reference,
     NaN in the other law's slots (PBIC's M is not in gamma's slot, nor its k_e_nominal in
     delta_x_e's)."""
-    pbic = ClassicalImpedance(TASK, M=[1.5, 1.25], B=[260, 250], K=[400, 300], k_e_nominal=9000.0, period_s=2e-3)
+    pbic = ClassicalImpedance(TASK, M=[1.5, 1.25], B=[260, 250], K=[400, 300], k_e_nominal=9000.0, period_ns=2_000_000)
     avic_ = AdaptiveImpedance(TASK, M=[1.5, 1.25], B=[260, 250], K_free=[40, 30], gamma=[0.1, 0.2],
-                              delta_x_e=0.002, contact_threshold=2.0, period_s=2e-3)
+                              delta_x_e=0.002, contact_threshold=2.0, period_ns=2_000_000)
     p, a = (dict(zip(SLOTS, ctrl.compiled_args(), strict=True)) for ctrl in (pbic, avic_))
     assert (p["adaptive"], a["adaptive"]) == (False, True)
     assert p["state"] is pbic.state and a["state"] is avic_.state

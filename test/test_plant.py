@@ -11,6 +11,7 @@ from avic_sim.pid_tuning import DEFAULT_POSES, STEP_RAD, arm_from_config, write_
 
 ROBOT_YAML = Path(__file__).resolve().parents[1] / "config" / "robot.yaml"
 ROW1, ROW17 = (np.array(p) for p in DEFAULT_POSES)  # Table 1, the ends of the task
+PERIOD_NS = 1_000_000   # 1 ms
 
 
 class FreeSpace:
@@ -34,7 +35,7 @@ def cfg():
 
 
 def make(cfg, env=None, q0=ROW1):
-    return Plant.from_config(cfg, arm_from_config(cfg["arm"]), FreeSpace() if env is None else env, q0)
+    return Plant.from_config(cfg, arm_from_config(cfg["arm"]), FreeSpace() if env is None else env, q0, PERIOD_NS)
 
 
 @pytest.mark.parametrize("q0", [ROW1, ROW17, np.array([0.0, 0.0, 0.0])])
@@ -141,12 +142,12 @@ def test_from_config_rejects_wrong_shapes(cfg):
     ]
     for key, value, match in bad:
         with pytest.raises(ValueError, match=match):
-            Plant.from_config({**cfg, key: value}, arm, FreeSpace(), ROW1)
+            Plant.from_config({**cfg, key: value}, arm, FreeSpace(), ROW1, PERIOD_NS)
     with pytest.raises(ValueError, match="q0"):
-        Plant.from_config(cfg, arm, FreeSpace(), ROW1[:2])
+        Plant.from_config(cfg, arm, FreeSpace(), ROW1[:2], PERIOD_NS)
     four = PlanarArm.from_lengths([0.2] * 4, [0.2] * 4)
     with pytest.raises(ValueError, match="4 values"):
-        Plant.from_config(cfg, four, FreeSpace(), np.zeros(4))
+        Plant.from_config(cfg, four, FreeSpace(), np.zeros(4), PERIOD_NS)
 
 
 def test_write_gains_replaces_only_the_servo_block(tmp_path, cfg):

@@ -6,6 +6,8 @@ from avic_control.redundancy import (IkResolver, dls_inverse, gradient_projectio
                                      pseudo_inverse, variable_damping, yoshikawa_step)
 from avic_control.robot_model import PlanarArm
 
+PERIOD_NS = 1_000_000   # 1 ms
+
 ARM = PlanarArm.from_lengths([0.221, 0.156, 0.197], [0.25, 0.25, 0.25])
 Q = np.array([-0.85, 2.16, 0.39])
 
@@ -55,7 +57,7 @@ def test_yoshikawa_step_has_norm_k1_over_2_and_raises_w():
 def test_clik_tracks_a_line_and_sa_raises_manipulability():
     runs = {}
     for method in ("dls", "dls-sa"):
-        ik = IkResolver(ARM, method=method, kappa=0.05, lambda_max=0.03, k1=0.5)
+        ik = IkResolver(ARM, method=method, kappa=0.05, lambda_max=0.03, k1=0.5, period_ns=PERIOD_NS)
         q0 = ik.solve([0.165, 0.17], Q)
         ik.reset(q0)
         ws, errs = [], []
@@ -71,14 +73,14 @@ def test_clik_tracks_a_line_and_sa_raises_manipulability():
 
 def test_joint_limits_are_respected_and_bad_config_is_refused():
     arm = PlanarArm.from_lengths([0.221, 0.156, 0.197], [0.25] * 3, joint_limits=[[-1, 1]] * 3)
-    ik = IkResolver(arm)
+    ik = IkResolver(arm, period_ns=PERIOD_NS)
     ik.reset([0.9, 0.9, 0.9])
     q = ik.step([0.0, 0.5])
     assert np.all(np.abs(q) <= 1.0)
     with pytest.raises(ValueError):
-        IkResolver(arm, method="jacobian-transpose")
+        IkResolver(arm, method="jacobian-transpose", period_ns=PERIOD_NS)
     with pytest.raises(ValueError):
-        IkResolver(arm, k1=2.0)
+        IkResolver(arm, k1=2.0, period_ns=PERIOD_NS)
 
 
 def reference_clik_step(arm, q, x_c, kappa, lambda_max, k1, period_s):
@@ -94,7 +96,7 @@ def reference_clik_step(arm, q, x_c, kappa, lambda_max, k1, period_s):
 @pytest.mark.parametrize("method", ["dls", "dls-sa"])
 def test_the_compiled_clik_step_equals_the_matrix_forms_on_random_states(method):
     arm = PlanarArm.from_lengths([0.221, 0.156, 0.197], [0.25] * 3, joint_limits=[[-2.0, 2.0]] * 3)
-    ik = IkResolver(arm, method=method, kappa=0.05, lambda_max=0.03, k1=0.7, period_s=2e-3)
+    ik = IkResolver(arm, method=method, kappa=0.05, lambda_max=0.03, k1=0.7, period_ns=2_000_000)
     rng = np.random.default_rng(7)
     damped = clipped = 0
     for _ in range(500):

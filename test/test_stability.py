@@ -122,7 +122,7 @@ def ideal_servo_run(scenario, k_e, gamma, steps, kick_m=1e-5):
     x_s = np.asarray(scenario.trajectory["start_m"], float)
     task = SurfaceTask.create(x_s, [0.0, 0.0], n, f_d)
     ctrl = AdaptiveImpedance(task, a["M"], a["B"], a["K_free"], [gamma, gamma], a["delta_x_e_m"],
-                             contact_threshold=scenario.force["contact_threshold_N"], period_s=dt)
+                             contact_threshold=scenario.force["contact_threshold_N"], period_ns=scenario.period_ns)
     env = Environment(Surface(**scenario.surface), StiffnessSchedule([0.0], [k_e]))
     pen = f_d / k_e
     ctrl.state[:2] = (a["delta_x_e_m"] - pen) * n  # at rest: x_c = x_e' - e = x_s + pen n, e' = psi = 0

@@ -65,7 +65,7 @@ def test_the_ik_resolvers_per_step_kernels_are_warm_once_it_is_built():
         assert all(len(s) == 1 for s in built), built
         q_prev = ik.q.copy()
         q = ik.step(ik.arm.fk(ik.q) + np.array([1e-4, 0.0])).copy()
-        redundancy.joint_rate(q, q_prev, ik.period_s)
+        redundancy.joint_rate(q, q_prev, ik.xi)
         ik.arm.manipulability(q)
         assert [list(k.signatures) for k in kernels] == built
     """)

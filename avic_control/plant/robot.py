@@ -1,8 +1,8 @@
 """The simulated robot: arm dynamics (eq. 13) + DC motors + PID joint servos + contact.
 
 One control step (docs/conventions.md) holds the command over [t_k, t_k+1) and integrates
-`substeps` fixed physics steps h = period_s / substeps. Each substep: the PID reads q
-and outputs the motor voltage; the armature current is advanced exactly with qd held
+`substeps` fixed physics steps h = xi / substeps, xi = seconds(period_ns) the control period.
+Each substep: the PID reads q and outputs the motor voltage; the armature current is advanced exactly with qd held
 (DcMotor.current_step) and its mean over the step drives the joint; the environment
 gives the force on the tool at the current tool position; then semi-implicit (symplectic)
 Euler, qd += h qdd, q += h qd.
@@ -34,6 +34,7 @@ from avic_control.plant.environment import contact_force
 from avic_control.plant.motor import DcMotor
 from avic_control.plant.servo import PidServo, pid_update
 from avic_control.robot_model import PlanarArm, tip
+from avic_control.timebase import seconds
 
 SERVO_KEYS = ("kp", "ki", "kd", "derivative_filter_s", "anti_windup")
 
@@ -103,13 +104,13 @@ class Plant:
     """
 
     def __init__(self, arm: PlanarArm, dynamics: ArmDynamics, motor: DcMotor, gains: dict,
-                 environment, period_s: float = 1e-3, substeps: int = 10, q0=None):
+                 environment, period_ns: int, substeps: int = 10, q0=None):
         n = arm.n
         if dynamics.n != n:
             raise ValueError("dynamics was built for a different arm")
-        if not period_s > 0 or int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"need period_s > 0 and an integer substeps >= 1, got "
-                             f"{period_s}, {substeps}")
+        if int(period_ns) != period_ns or period_ns < 1 or int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"need an integer period_ns >= 1 and an integer substeps >= 1, got "
+                             f"{period_ns}, {substeps}")
         missing = [k for k in SERVO_KEYS if k not in gains]
         if missing:
             raise ValueError(f"servo gains are missing {missing}")
@@ -118,9 +119,10 @@ class Plant:
         self.motor = motor
         self.environment = environment
         self.n = n
-        self.period_s = float(period_s)
+        self.period_ns = int(period_ns)
+        self.xi = seconds(self.period_ns)    # the control period (s)
         self.substeps = int(substeps)
-        self.h = self.period_s / self.substeps
+        self.h = self.xi / self.substeps
         self.step_index = 0
         self.time_offset_s = 0.0   # t at step 0: 0 but for the emulated drives' plant (emulated.arm)
 
@@ -157,7 +159,7 @@ class Plant:
 
     @classmethod
     def from_config(cls, robot_cfg: dict, arm: PlanarArm, environment, q0,
-                    period_s: float = 1e-3) -> "Plant":
+                    period_ns: int) -> "Plant":
         """From the `robot` dict (config/robot.yaml); ValueError on a missing key or wrong shape."""
         n = arm.n
         for section in ("friction", "motor", "servo"):
@@ -178,7 +180,7 @@ class Plant:
                 raise ValueError(f"robot.servo.{key} must be a scalar")
             gains[key] = float(sv[key])
         substeps = robot_cfg.get("physics", {}).get("substeps", 10)
-        return cls(arm, dynamics, motor, gains, environment, period_s, substeps, q0)
+        return cls(arm, dynamics, motor, gains, environment, period_ns, substeps, q0)
 
     # --- state --------------------------------------------------------------------------
     @property
@@ -204,9 +206,9 @@ class Plant:
 
     @property
     def t(self) -> float:
-        """time_offset_s + step_index * period_s (s), not an accumulated sum. loop.run_steps
+        """time_offset_s + step_index * xi (s), not an accumulated sum. loop.run_steps
         counts from step_index alone: a plant it runs keeps time_offset_s at 0."""
-        return self.time_offset_s + self.step_index * self.period_s
+        return self.time_offset_s + self.step_index * self.xi
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels now, by stepping a copy once: a
@@ -219,11 +221,11 @@ class Plant:
     def compiled_args(self) -> tuple | None:
         """What loop.run_steps takes of the plant, None if the environment is not the compiled
         contact model: (state, voltage, h, substeps, servo, elec, dynamics, extra, contact, work,
-        k_t, link lengths, period_s), integrate's arguments and the effort's k_t."""
+        k_t, link lengths), integrate's arguments and the effort's k_t."""
         if not self._use_contact:
             return None
         return (self._state, self.servo.voltage, self.h, self.substeps, *self._kernel_args, self._work,
-                self._kt, self.arm.lengths, self.period_s)
+                self._kt, self.arm.lengths)
 
     def absorb_compiled(self, steps: int) -> None:
         """After loop.run_steps took `steps` control steps on the arrays compiled_args() handed

@@ -41,7 +41,6 @@ class IkResolverNode(AvicNode):
         self.ik = build_ik(self.scenario, self.params["ik"])
         if self.params["k1"] >= 0:
             self.ik.k1 = self.params["k1"]
-        self.period_s = self.scenario.period_s
         self.pub = self.create_publisher(JointState, "/joint_command", PUBLISH_DEPTH)
         self.pub_w = self.create_publisher(Float64, "~/manipulability", PUBLISH_DEPTH)
         self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
@@ -100,7 +99,7 @@ class IkResolverNode(AvicNode):
                 self.get_logger().warn(f"holding: {problem}")
                 self.report("warn", f"hold: {problem}", {"stamp_ns": ns}, ns)
             self.holding = True
-        self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.period_s)),),
+        self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.ik.xi)),),
                         lambda: (Float64(data=self.ik.arm.manipulability(q_cmd)),))
         self.done_at(self.run_ns(ns))
 
