@@ -54,6 +54,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from avic_control.realtime import prepare_cycle_thread
+from avic_control.timebase import seconds
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 from avic_ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
@@ -93,7 +94,7 @@ def _kind(cause: str) -> str:
 @dataclass
 class BridgeConfig:
     limits: list[JointLimits]
-    period_s: float = 0.001
+    period_ns: int                       # the control period (integer ns)
     command_timeout_s: float = 0.05
     enable_timeout_s: float = 2.0
     max_missed_cycles: int = 20
@@ -126,6 +127,7 @@ class Bridge:
     def __init__(self, config: BridgeConfig):
         self.cfg = config
         self.n = len(config.limits)
+        self.period_s = seconds(config.period_ns)
         self.state = "INIT"
         self.faults: list[str] = []          # latched causes, cleared by reset()
         self.events: list[tuple[str, str, str]] = []   # (level, message, state) for /diagnostics
@@ -275,7 +277,7 @@ class Bridge:
         if not math.isfinite(fb.position):
             out.append(f"{name} non-finite position")
         elif prev is not None and abs(fb.position - prev) > self.cfg.implausible_factor * lim.qd_max * \
-                max(now - self._last_pos_t[i], self.cfg.period_s) + 1e-4:
+                max(now - self._last_pos_t[i], self.period_s) + 1e-4:
             out.append(f"{name} implausible position jump {fb.position - prev:+.4f} rad")
         if self.state == "RUNNING" and self._targets is not None and math.isfinite(fb.position) and \
                 abs(self._targets[i] - fb.position) > self.cfg.following_error_rad:
@@ -293,7 +295,6 @@ class Bridge:
         if self._command is not None and not self._armed:
             self._armed = True
         targets, velocities = [], []
-        dt = self.cfg.period_s
         for i, lim in enumerate(self.cfg.limits):
             prev = self._targets[i]
             want = self._command[0][i] if self._armed else prev
@@ -301,12 +302,12 @@ class Bridge:
             if q != want:
                 self.counters.clamped += 1
             step = q - prev
-            max_step = lim.qd_max * dt
+            max_step = lim.qd_max * self.period_s
             if abs(step) > max_step:
                 self.counters.rate_limited += 1
                 q = prev + math.copysign(max_step, step)
             targets.append(q)
-            velocities.append((q - prev) / dt)
+            velocities.append((q - prev) / self.period_s)
         self._targets = targets
         actions = [action] * self.n
         return CycleOutput(list(targets), velocities, actions, self.state)
@@ -435,8 +436,8 @@ class BridgeLoop:
         self.bridge = bridge
         self.bus = bus
         self.timing = timing
-        self.period_s = bridge.cfg.period_s
-        self.period_ns = round(self.period_s * 1e9)
+        self.period_ns = bridge.cfg.period_ns
+        self.period_s = bridge.period_s
         if feedback_timeout_s is None:   # lockstep has no deadline: wait for slow (emulated) feedback
             # (0.5 s: a loaded 2-core machine stalls the emulator's process for 100s of ms)
             feedback_timeout_s = 0.8 * self.period_s if timing == "free-run" else max(0.8 * self.period_s, 0.5)

@@ -57,7 +57,7 @@ class DriveConfig:
     profile: str
     scalings: list
     limits: list
-    period_s: float
+    period_ns: int                       # the control period (integer ns)
     node_ids: list = field(default_factory=list)
     master_node_id: int = 127
     myrio_base_id: int = DEFAULT_BASE
@@ -83,7 +83,7 @@ class DriveConfig:
                                  rated_torque_mNm, motor.gear_efficiency) for i in range(n)]
         bounds = np.asarray(robot["arm"].get("joint_limits_rad", [[-np.pi, np.pi]] * n), dtype=float)
         limits = [JointLimits(float(lo), float(hi), float(qd_max_rad_s)) for lo, hi in bounds]
-        return cls(profile=profile, scalings=scalings, limits=limits, period_s=scenario.period_s,
+        return cls(profile=profile, scalings=scalings, limits=limits, period_ns=scenario.period_ns,
                    node_ids=list(node_ids or range(1, n + 1)),
                    torque_constant_nm_a=motor.torque_constant_nm_a, **kw)
 
@@ -113,7 +113,7 @@ class Hardware:
 
     def make_loop(self, **kw) -> BridgeLoop:
         c = self.cfg
-        bridge = Bridge(BridgeConfig(c.limits, c.period_s, c.command_timeout_s, c.enable_timeout_s,
+        bridge = Bridge(BridgeConfig(c.limits, c.period_ns, c.command_timeout_s, c.enable_timeout_s,
                                      following_error_rad=c.following_error_rad))
         return BridgeLoop(bridge, self.bus, **kw)
 

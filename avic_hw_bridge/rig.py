@@ -16,6 +16,7 @@ import time
 import can
 
 from avic_control.scenario import load_scenario
+from avic_control.timebase import seconds
 from avic_hw_bridge.emulated.profiles import build_emulator
 from avic_hw_bridge.hardware import DriveConfig, Hardware
 
@@ -79,7 +80,7 @@ class EmulatedRig:
         """Send q_cmd = fn(t, q0) (t from the first command, q0 the joint state then) every period;
         after wait_running."""
         q0 = list(self.states[-1][1])
-        period = self.cfg.period_s
+        period = seconds(self.cfg.period_ns)
 
         def run():
             t0 = time.monotonic()

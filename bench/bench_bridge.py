@@ -81,7 +81,7 @@ def bench_loop(profile: str, seconds: float) -> dict:
 
 
 def bench_step(n: int = 20000) -> dict:
-    b = Bridge(BridgeConfig([JointLimits(-2.8, 2.8, 3.0)] * 3))
+    b = Bridge(BridgeConfig([JointLimits(-2.8, 2.8, 3.0)] * 3, 1_000_000))
     b.start(0.0)
     fb = [DriveFeedback(0.1, 0.0, 0.0, "enabled", True, True)] * 3
     b.step(0.0, fb)

@@ -8,6 +8,7 @@ from avic_hw_bridge.drives.base import DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
 DT = 0.001
+PERIOD_NS = 1_000_000   # DT
 
 
 def fb(q=0.0, state="enabled", fresh=True, alive=True):
@@ -15,7 +16,7 @@ def fb(q=0.0, state="enabled", fresh=True, alive=True):
 
 
 def running_bridge(n=2, **kw):
-    b = Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)] * n, DT, **kw))
+    b = Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)] * n, PERIOD_NS, **kw))
     b.start(0.0)
     out = b.step(0.001, [fb(state="disabled")] * n)
     assert out.actions == ["fault_reset"] * n and b.state == "ENABLING"
@@ -191,7 +192,7 @@ def test_missing_feedback_and_following_error():
 
 
 def test_enable_timeout_and_persisting_cause_refaults_after_reset():
-    b = Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)], DT, enable_timeout_s=0.1))
+    b = Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)], PERIOD_NS, enable_timeout_s=0.1))
     b.start(0.0)
     b.step(0.05, [fb(state="disabled")])
     b.step(0.2, [fb(state="disabled")])
@@ -199,4 +200,4 @@ def test_enable_timeout_and_persisting_cause_refaults_after_reset():
     assert b.reset(0.3)[0]
     b.step(0.301, [fb(alive=False, state="disabled")])
     assert b.state == "FAULT"
-    assert not Bridge(BridgeConfig([JointLimits(-1, 1, 1)])).reset(0.0)[0]   # nothing to reset in INIT
+    assert not Bridge(BridgeConfig([JointLimits(-1, 1, 1)], PERIOD_NS)).reset(0.0)[0]   # nothing to reset in INIT

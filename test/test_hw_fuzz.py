@@ -25,7 +25,7 @@ def test_fuzz_myrio_master_receive_and_decoders():
     rng = random.Random(20240611)
     n = 3
     master = mp.MyRioBus(can.Bus(interface="virtual", channel="fuzz"), [JointScaling()] * n,
-                         [JointLimits(-2.8, 2.8, 3.0)] * n, 0.001)
+                         [JointLimits(-2.8, 2.8, 3.0)] * n, 1_000_000)
     ids = [mp.DEFAULT_BASE + k + j for k in (mp.SETPOINT, mp.FEEDBACK, mp.TELEMETRY) for j in range(n)]
     accepted = 0
     try:
@@ -51,7 +51,7 @@ def test_fuzz_myrio_master_receive_and_decoders():
 def test_fuzz_rdt_client_and_statusword_and_bridge():
     rng = random.Random(7)
     client = rdt.NetFtClient("127.0.0.1", 9, dropout_timeout_s=10.0, fault_after_s=10.0)
-    bridge = Bridge(BridgeConfig([JointLimits(-2.8, 2.8, 3.0)] * 2))
+    bridge = Bridge(BridgeConfig([JointLimits(-2.8, 2.8, 3.0)] * 2, 1_000_000))
     bridge.start(0.0)
     states = ("enabled", "quick_stop", "fault", "disabled", "unknown")
     try:

@@ -26,12 +26,12 @@ def test_request_and_record_layout():
 
 def test_emulated_sensor_binds_to_loopback_only():
     with pytest.raises(ValueError, match="loopback"):
-        NetFtServer("0.0.0.0", 0)
+        NetFtServer("0.0.0.0", 0, period_ns=1_000_000)
 
 
 @pytest.fixture
 def sensor():
-    server = NetFtServer("127.0.0.1", 0, counts_per_force=1e6, counts_per_torque=1e6, period_s=0.001).start()
+    server = NetFtServer("127.0.0.1", 0, counts_per_force=1e6, counts_per_torque=1e6, period_ns=1_000_000).start()
     yield server
     server.close()
 
@@ -149,7 +149,7 @@ def test_reconnect_when_the_sensor_starts_late():
                              retry_initial_s=0.02, retry_max_s=0.05).start()
     try:
         time.sleep(0.1)                                       # nobody there: requests refused/lost
-        server = NetFtServer("127.0.0.1", port).start()
+        server = NetFtServer("127.0.0.1", port, period_ns=1_000_000).start()
         try:
             assert wait(lambda: client.latest(0.01) is not None, 1.0), client.stats
         finally:

@@ -59,7 +59,7 @@ def test_stale_feedback_is_rejected_and_counted():
     from avic_hw_bridge.units import JointLimits, JointScaling
 
     bus = mp.MyRioBus(can.Bus(interface="virtual", channel="stale-test"), [JointScaling()], [JointLimits(-1, 1, 1)],
-                      0.001)
+                      1_000_000)
     try:
         bus.seq = 5
         for seq, expected in ((4, 1), (5, 1)):

@@ -56,6 +56,7 @@ from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 
+from avic_control.timebase import seconds
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
 from avic_hw_bridge.udp_can import prepared
 from avic_hw_bridge.units import JointLimits, JointScaling
@@ -287,7 +288,7 @@ class Epos4Bus(DriveBus):
     def open(cls, cfg, can_bus: can.BusABC) -> "Epos4Bus":
         """A canopen Network on `can_bus` with the drives of `cfg` (hardware.DriveConfig), connected."""
         network = canopen.Network(can_bus)
-        bus = cls(network, cfg.node_ids, cfg.scalings, cfg.limits, cfg.period_s, master_node_id=cfg.master_node_id,
+        bus = cls(network, cfg.node_ids, cfg.scalings, cfg.limits, cfg.period_ns, master_node_id=cfg.master_node_id,
                   heartbeat_ms=cfg.heartbeat_ms, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
                   following_error_window_rad=cfg.following_error_rad, tpdo2_every=cfg.tpdo2_every)
         network.connect()
@@ -295,7 +296,7 @@ class Epos4Bus(DriveBus):
         return bus
 
     def __init__(self, network: canopen.Network, node_ids, scalings: list[JointScaling],
-                 limits: list[JointLimits], period_s: float, *, master_node_id: int = 0x7F,
+                 limits: list[JointLimits], period_ns: int, *, master_node_id: int = 0x7F,
                  heartbeat_ms: int = 20, heartbeat_timeout_s: float = 0.1,
                  following_error_window_rad: float = 0.05, following_error_timeout_ms: int = 10,
                  tpdo2_every: int = 4, sdo_timeout_s: float = 0.5):
@@ -312,7 +313,8 @@ class Epos4Bus(DriveBus):
         self.n = len(self.ids)
         self.scalings = scalings
         self.limits = limits
-        self.period_s = float(period_s)
+        self.period_ns = int(period_ns)
+        self.period_s = seconds(self.period_ns)
         self.master_node_id = master_node_id
         self.heartbeat_ms = int(heartbeat_ms)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
@@ -347,8 +349,8 @@ class Epos4Bus(DriveBus):
     # --- configuration ---------------------------------------------------------------
     def configure(self) -> None:
         """SDO configuration and PDO mapping of every drive, then NMT OPERATIONAL."""
-        period_ms = round(self.period_s * 1000)
-        if abs(period_ms - self.period_s * 1000) > 1e-9 or not 1 <= period_ms <= 255:
+        ms, rest = divmod(self.period_ns, 1_000_000)     # 0x60C2: value x 10^-3 s
+        if rest or not 1 <= ms <= 255:
             raise ValueError(f"the interpolation period must be a whole number of ms in 1..255, got {self.period_s} s")
         for i, node in enumerate(self.nodes):
             node.nmt.state = "PRE-OPERATIONAL"
@@ -361,8 +363,8 @@ class Epos4Bus(DriveBus):
             lo, hi = lim.inc_range(sc)
             writes = [
                 (0x6060, None, CSP),
-                (0x60C2, 1, period_ms), (0x60C2, 2, -3),
-                (0x1006, None, period_ms * 1000),
+                (0x60C2, 1, ms), (0x60C2, 2, -3),
+                (0x1006, None, self.period_ns // 1000),   # the SYNC period, us
                 (0x6065, None, max(1, round(abs(self.fe_window_rad * sc.inc_per_rad)))),
                 (0x6066, None, self.fe_timeout_ms),
                 (0x605A, None, QUICK_STOP_OPTION_STAY),

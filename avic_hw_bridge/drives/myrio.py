@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import can
 
 from avic_control.plant.motor import DcMotor
+from avic_control.timebase import seconds
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback, Reception, can_bus_off
 from avic_hw_bridge.udp_can import burst
 from avic_hw_bridge.units import JointLimits, JointScaling
@@ -212,18 +213,18 @@ class MyRioBus(DriveBus):
     def open(cls, cfg, can_bus: can.BusABC) -> "MyRioBus":
         """The joints of `cfg` (hardware.DriveConfig) on `can_bus`: ids from myrio_base_id, a joint
         silent for heartbeat_timeout_s is lost."""
-        return cls(can_bus, cfg.scalings, cfg.limits, cfg.period_s, base=cfg.myrio_base_id,
+        return cls(can_bus, cfg.scalings, cfg.limits, cfg.period_ns, base=cfg.myrio_base_id,
                    alive_timeout_s=cfg.heartbeat_timeout_s, torque_constant_nm_a=cfg.torque_constant_nm_a)
 
     def __init__(self, bus: can.BusABC, scalings: list[JointScaling], limits: list[JointLimits],
-                 period_s: float, *, base: int = DEFAULT_BASE, alive_timeout_s: float = 0.1,
+                 period_ns: int, *, base: int = DEFAULT_BASE, alive_timeout_s: float = 0.1,
                  torque_constant_nm_a: float = DcMotor.torque_constant_nm_a):
         self.bus = bus
         self.n = len(scalings)
         if not 1 <= self.n <= MAX_JOINTS or len(limits) != self.n:
             raise ValueError(f"need 1..{MAX_JOINTS} joints with one limit each")
         self.scalings, self.limits = scalings, limits
-        self.period_s = period_s
+        self.period_s = seconds(period_ns)
         self.base = base
         self.alive_timeout_s = alive_timeout_s
         self.kt = torque_constant_nm_a

@@ -11,6 +11,7 @@ import socket
 import threading
 import time
 
+from avic_control.timebase import seconds
 from avic_hw_bridge.ft_sources.netft import (CMD_START_BUFFERED, CMD_START_REALTIME, CMD_STOP, DEFAULT_PORT,
                                              STATUS_ERROR, RdtError, decode_request, encode_record,
                                              wrench_to_counts)
@@ -36,7 +37,7 @@ class NetFtServer:
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
     streaming client at once (the emulator calls it at each SYNC; `stage(wrench)` converts the
     next one ahead, off the SYNC's path, and `update()` sends it); while no update comes,
-    records repeat every 2 `period_s`, as a free-running sensor streams (not every period: with
+    records repeat every 2 control periods (`period_ns`, integer ns), as a free-running sensor streams (not every period: with
     SYNCs about a period apart, that repeat could fall due between two and send a record twice,
     and its thread woke, taking the interpreter lock, every period). Fault injection:
     `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
@@ -44,14 +45,13 @@ class NetFtServer:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                 counts_per_force: float = 1e6, counts_per_torque: float = 1e6, period_s: float = 0.001):
+                 counts_per_force: float = 1e6, counts_per_torque: float = 1e6, period_ns: int):
         check_loopback(host)
         self.cpf, self.cpt = counts_per_force, counts_per_torque
-        self.period_s = float(period_s)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
-        self.repeat_s = 2 * self.period_s
+        self.repeat_s = 2 * seconds(period_ns)
         self.sock.settimeout(self.repeat_s)
         self.address = self.sock.getsockname()
         self.clients: dict = {}          # address -> remaining samples (0: endless)

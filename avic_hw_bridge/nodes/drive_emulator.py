@@ -140,7 +140,7 @@ def main(argv=None) -> int:
     ft = None
     if args.netft_port:
         ft = NetFtServer("127.0.0.1", args.netft_port, counts_per_force=args.counts_per_force,
-                         counts_per_torque=args.counts_per_torque, period_s=scenario.period_s)
+                         counts_per_torque=args.counts_per_torque, period_ns=scenario.period_ns)
     bus = BusConfig(args.interface, args.channel, 0, args.port).open()
     node_ids = [int(v) for v in args.node_ids.split(",")] if args.node_ids else None
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
