@@ -20,7 +20,6 @@ from std_msgs.msg import String
 from avic_control.build import CONTROLLERS, build_controller
 from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
-from avic_control.scenario import load_scenario
 from avic_control.stability import check_gamma
 from avic_control.timebase import seconds
 from avic_ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
@@ -49,8 +48,9 @@ SPECS = [
     ParamSpec("force_limit_N", float, 300.0, "retract above this contact force", range=(1.0, 5000.0)),
     ParamSpec("retract_m", float, 0.005, "retract distance against the normal", range=(0.0, 0.1)),
 ]
-GAIN_KEYS = {"avic": {"M": "avic.M", "B": "avic.B", "gamma": "avic.gamma", "K": "avic.K_free"},
-             "classical": {"M": "classical.M", "B": "classical.B", "K": "classical.K"}}
+GAIN_KEYS = {"avic": {"M": "M", "B": "B", "gamma": "gamma", "K": "K_free"},
+             "classical": {"M": "M", "B": "B", "K": "K"}}
+"""Per controller: gain parameter -> its key in the scenario's section of that controller."""
 
 
 class ImpedanceController(AvicNode):
@@ -61,18 +61,20 @@ class ImpedanceController(AvicNode):
         super().__init__(on_change=self.on_change)
         p = self.params
         self.kind = p["controller"]
-        overrides = {key: [float(v) for v in p[name]] for name, key in GAIN_KEYS[self.kind].items() if p[name]}
-        if overrides:
-            try:
-                self.scenario = load_scenario(p["scenario"], {**self.scenario_overrides, **overrides})
-            except ValueError as exc:
-                raise ParameterError(", ".join(overrides), list(overrides.values()), str(exc)) from None
+        # The gain parameters in place of the scenario's (the one AvicNode loaded), checked by the controller.
+        names = [name for name in GAIN_KEYS[self.kind] if p[name]]
+        section = {**getattr(self.scenario, self.kind),
+                   **{GAIN_KEYS[self.kind][name]: np.asarray(p[name], float) for name in names}}
+        self.scenario = dataclasses.replace(self.scenario, **{self.kind: section})
         try:
-            if self.kind == "avic":
-                check_gamma(self.scenario, self.scenario.avic["gamma"])
             controller = build_controller(self.scenario, self.kind)
-        except ValueError as exc:  # e.g. an unstable gamma: the message gives both numbers
-            raise ParameterError("gamma", p["gamma"] or self.scenario.avic["gamma"].tolist(), str(exc)) from None
+        except ValueError as exc:  # e.g. M or B not > 0
+            raise ParameterError(", ".join(names), [p[name] for name in names], str(exc)) from None
+        if self.kind == "avic":
+            try:
+                check_gamma(self.scenario, self.scenario.avic["gamma"])
+            except ValueError as exc:  # an unstable gamma: the message gives both numbers
+                raise ParameterError("gamma", p["gamma"] or self.scenario.avic["gamma"].tolist(), str(exc)) from None
         self.loop = ForceLoop(controller, p["max_age_s"], p["force_limit_N"], p["retract_m"])
         if p["desired_force_N"] > 0:
             self.loop.set_desired(self.loop.task.desired_wrench(p["desired_force_N"]))
