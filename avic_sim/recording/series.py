@@ -18,6 +18,7 @@ from typing import Iterable
 import numpy as np
 
 from avic_control.scenario import build_arm
+from avic_control.timebase import period_ns_of
 from avic_ros.topics import RUN_END
 from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
@@ -167,7 +168,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     run = parse_run_metadata(scan.metadata)
     scenario = scenario_from_metadata(run) if run.get("scenario_raw") or run.get("scenario") else None
     period = scenario.period_ns if scenario is not None else \
-        round(run["control_period_s"] * 1e9) if run.get("control_period_s") else None
+        period_ns_of(run["control_period_s"]) if run.get("control_period_s") else None
     owner = by_topic.get(OWNER_TOPIC, {}).get("stamp_ns", wrench["stamp_ns"])
     wall = wall_clock_stamps(run.get("nodes"), owner, period)
     stamped = {t: c["stamp_ns"] for t, c in by_topic.items() if "stamp_ns" in c and (t in STEP_TOPICS or not wall)}
