@@ -15,7 +15,7 @@ cleanup() (the device stopped and closed), then unconfigured; finalized only if 
 A transition the current state does not have (activate while active, anything once finalized)
 is refused, as rclcpp does: ChangeState answers success=false, trigger_*() returns FAILURE, the
 node logs and reports on /diagnostics one line `activate refused: not a transition from active
-(valid: deactivate, shutdown)` and stays where it is (`refusal`, a work-around of rclpy's).
+(valid: deactivate, shutdown)` and stays where it is (rclpy_workarounds.refusal: rclpy raises instead).
 
 `autostart` (default true): the node configures and activates itself when built, so a plain
 `ros2 run` runs it as before and a failed configure ends the process with the reason. The
@@ -37,6 +37,7 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 
 from avic_ros.node import AvicNode
+from avic_ros.rclpy_workarounds import answer_refusals_first, refusal
 from avic_ros.runtime import NodeError, ParamSpec
 from avic_ros.topics import PUBLISH_DEPTH
 
@@ -60,24 +61,6 @@ REASON_S = 5.0
 """How long LifecycleClient waits for a node's reason on /diagnostics after success=false."""
 
 
-# --- work-around: rclpy 7.1.6 (Jazzy) does not refuse a transition the current state lacks ------
-# rclpy's LifecycleNodeMixin.__change_state, behind the ChangeState service and every trigger_*,
-# hands the transition to rcl unchecked: one not registered in the current state raises RCLError
-# ("Transition is not registered") out of the service callback, run() ends the node with it ("a
-# callback raised") and the client never gets an answer; trigger_shutdown() from finalized
-# raises too. rclcpp answers success=false and stays. So AvicLifecycleNode asks `refusal` first,
-# in its trigger_*() and, through `answer_refusals_first`, in its ChangeState service. Still
-# needed while test_hw_lifecycle.py::test_rclpy_still_raises_on_a_transition_the_state_lacks passes.
-def refusal(state: str, available, transition: int | str) -> str | None:
-    """None if `transition` (an id, or a label as ChangeState may carry one) leaves `state` by
-    one of `available` (rcl's available_transitions rows: id, label, ...); else why not."""
-    rows = [(row[0], row[1]) for row in available]
-    if any(transition == (label if isinstance(transition, str) else tid) for tid, label in rows):
-        return None
-    valid = ", ".join(dict.fromkeys(label for _, label in rows)) or "none"
-    return f"not a transition from {state} (valid: {valid})"
-
-
 def transition_name(transition: int | str) -> str:
     """A transition as a line names it: its label, the primary ones' ids by theirs."""
     if isinstance(transition, str):
@@ -85,20 +68,6 @@ def transition_name(transition: int | str) -> str:
     names = {tid: label for label, tid in TRANSITIONS.items() if tid is not None}
     names.update({tid: f"shutdown (from {state})" for state, tid in SHUTDOWN.items()})
     return names.get(transition, f"transition {transition}")
-
-
-def answer_refusals_first(service, refused) -> None:
-    """Make rclpy's ChangeState server (`service`) answer success=false, without calling its own
-    handler, to a request for which refused(label or id) is true."""
-    answer = service.callback
-
-    def change_state(request: ChangeState.Request, response: ChangeState.Response):
-        if refused(request.transition.label or request.transition.id):
-            response.success = False
-            return response
-        return answer(request, response)
-
-    service.callback = change_state
 
 
 class AvicLifecycleNode(AvicNode, LifecycleNode):
@@ -113,7 +82,7 @@ class AvicLifecycleNode(AvicNode, LifecycleNode):
     def __init__(self, **kw):
         super().__init__(**kw)
         self.failure: str | None = None   # why the last transition failed or was refused
-        answer_refusals_first(self._service_change_state, self._refused)
+        answer_refusals_first(self, self._refused)
 
     def autostart(self) -> None:
         """Configure and activate now if `autostart`; NodeError with the reason if either fails."""

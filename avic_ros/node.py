@@ -16,6 +16,7 @@ from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_ros.composition import composed, node_options
 from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_ros.messages import diagnostics, to_ns
+from avic_ros.rclpy_workarounds import now_ns
 from avic_ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_ros.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
 
@@ -182,9 +183,7 @@ class AvicNode(Node):
     def now_ns(self) -> int:
         """This node's clock in ns (ROS time: /clock's under use_sim_time), as
         get_clock().now().nanoseconds without building an rclpy Time (~2 us, at every message)."""
-        clock = self.get_clock()
-        with clock.handle:
-            return clock.handle.get_now().nanoseconds
+        return now_ns(self.get_clock())
 
     def stamp_verdict(self, topic: str, ns: int, answered_ns: int, clock_ns: int | None = None) -> str:
         """lockstep.classify of a message stamped ns against this node's clock (or clock_ns);

@@ -6,14 +6,14 @@ A node module's `main()` is one line::
         return run(ImpedanceControllerNode, args)
 
 `run` spins the node on `rclpy.experimental.EventsExecutor` (about 1.1 ms round trip for a
-5-process ring at 1 kHz, against 4-8 ms for SingleThreadedExecutor). That executor spins in
-C++ and wakes only for its own events: rclpy's SIGINT/SIGTERM handlers shut the context down
-but do not wake it, so a node with no pending work would spin forever. `run` therefore
-installs its own Python handlers for SIGINT and SIGTERM (rclpy's are not installed), and
-spins in slices of `poll_s` so that the main thread returns to Python, runs the handler and
-sees the stop request within `poll_s`. The slices matter twice over with rclpy 7.1.6: there,
-`EventsExecutor.spin()` and `spin_until_future_complete()` without a timeout never fire
-timers and keep one core busy; with a timeout they work.
+5-process ring at 1 kHz, against 4-8 ms for SingleThreadedExecutor), in slices of `poll_s`
+with SIGINT and SIGTERM handlers of its own (rclpy's are not installed): with rclpy 7.1.6 that
+executor neither fires timers in a spin without a timeout nor wakes for rclpy's handlers
+(rclpy_workarounds, where every rclpy and Fast DDS work-around is, with its test).
+`spin_nodes` is made of one piece per concern: the signals (rclpy_workarounds.stop_signals),
+the executor (spin_until, start_timer_thread), the watchdog (`verdict` on a node that failed or
+a callback that raised, `watch_stacks` and `stack_deadline` for one that is stuck) and the end
+(`_end`, teardown.py).
 
 A node stops:
 - on SIGINT or SIGTERM (exit code 0);
@@ -64,6 +64,7 @@ argument: an unknown ROS argument, refused with one line and exit code 2 like an
 """
 from __future__ import annotations
 
+import contextlib
 import difflib
 import faulthandler
 import inspect
@@ -74,7 +75,7 @@ import textwrap
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,14 +86,13 @@ from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from avic_control import realtime
 from avic_ros import teardown
+from avic_ros.rclpy_workarounds import UnknownROSArgsError, spin_until, start_timer_thread, stop_signals
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -409,17 +409,6 @@ def wait_for_subscribers(node: Node, publisher, count: int = 1, timeout_s: float
     return True
 
 
-class _StopRequest:
-    """Set by our signal handlers. The handler only records the signal: it runs in the main
-    thread between two bytecodes, possibly inside a callback, so it takes no lock."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-
-    def handler(self, signum, frame) -> None:  # noqa: ARG002 - signal handler signature
-        self.signum = signum
-
-
 def _print_error(prog: str, message: str) -> None:
     sys.stderr.write(f"{prog}: error: {' '.join(str(message).split())}\n")
     sys.stderr.flush()
@@ -527,10 +516,8 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     recorder past its grace time) must not end it as killed. A caller that goes on restores them.
     """
     prog = prog or _program_name()
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
-    stop = _StopRequest()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, stop.handler)
+    watch_stacks()
+    stop = stop_signals()
     context = rclpy.get_default_context()
     nodes: list[Node] = []
     executor = None
@@ -545,12 +532,28 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     return code
 
 
+def watch_stacks() -> None:
+    """SIGUSR1 prints the Python stack of every thread on stderr, and the process goes on (module doc)."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+
+
+@contextlib.contextmanager
+def stack_deadline(timeout_s: float) -> Iterator[None]:
+    """Run the block; if it outlives timeout_s (a callback or a release stuck, even with the GIL
+    held), every thread's stack goes to stderr and the process ends with exit code 1."""
+    faulthandler.dump_traceback_later(timeout_s, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
 def _start(build: Callable[[], list[Node]], args, context, prog: str) -> tuple[list[Node], int]:
     """rclpy initialised and the nodes built: (nodes, EXIT_OK), or ([], the exit code) with one
     line on stderr saying why not."""
     try:
         rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
-    except _rclpy.UnknownROSArgsError as exc:   # e.g. `--ros-args --help`: rcl has no --help
+    except UnknownROSArgsError as exc:   # e.g. `--ros-args --help`: rcl has no --help
         _print_error(prog, f"unknown ROS arguments after --ros-args: {exc} (the program's own, "
                            "e.g. --help, go before --ros-args)")
         return [], EXIT_BAD_PARAMETER
@@ -571,7 +574,7 @@ def _start(build: Callable[[], list[Node]], args, context, prog: str) -> tuple[l
     return [], EXIT_FAILURE
 
 
-def _spin(executor, nodes: list[Node], bus, stop: _StopRequest, context, poll_s: float, prog: str) -> int:
+def _spin(executor, nodes: list[Node], bus, stop, context, poll_s: float, prog: str) -> int:
     """Spin until a stop condition (module doc); the run's exit code."""
     for node in nodes:
         executor.add_node(node)
@@ -581,22 +584,32 @@ def _spin(executor, nodes: list[Node], bus, stop: _StopRequest, context, poll_s:
             node.destroy_subscription(dds_subscription)
     waiter, is_set = _all_finished(nodes)
     failure = bus.failure if bus is not None else Future()
-    name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
-    code = EXIT_OK
+    raised = None
     try:
-        before = realtime.thread_ids()
-        executor.spin_once(timeout_sec=0)     # the events executor starts its timer thread here
-        realtime.register_wakers(realtime.thread_ids() - before)
-        while (stop.signum is None and not waiter.done() and not is_set() and not failure.done()
-               and context.ok()):
-            executor.spin_until_future_complete(waiter, timeout_sec=poll_s)
+        start_timer_thread(executor)
+        spin_until(executor, waiter, lambda: (stop.signum is None and not is_set() and not failure.done()
+                                              and context.ok()), poll_s)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # a callback raised
         traceback.print_exc()
-        culprit = _node_of(exc, nodes)
-        _print_error(prog, f"{name(culprit) if culprit else ''}a callback raised ({type(exc).__name__}: {exc}); "
-                           "stopping")
+        raised = exc
+    code = verdict(nodes, raised, failure, waiter, prog)
+    if stop.signum is not None:
+        nodes[0].get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
+    return code
+
+
+def verdict(nodes: list[Node], raised: BaseException | None, failure: Future, waiter: Future, prog: str) -> int:
+    """The exit code of a spin that ended: 1 if a callback raised (`raised`, or the bus's `failure`:
+    (node name, exception)) or a node failed (`waiter`, _all_finished), with one line on stderr
+    naming the node when there are several; else a node's own exit code, or 0."""
+    name = (lambda node: f"{node.get_name()}: ") if len(nodes) > 1 else (lambda node: "")
+    code = EXIT_OK
+    if raised is not None:
+        culprit = _node_of(raised, nodes)
+        _print_error(prog, f"{name(culprit) if culprit else ''}a callback raised ({type(raised).__name__}: "
+                           f"{raised}); stopping")
         code = EXIT_FAILURE
     if failure.done():
         node_name, exc = failure.result()
@@ -610,8 +623,6 @@ def _spin(executor, nodes: list[Node], bus, stop: _StopRequest, context, poll_s:
             code = EXIT_FAILURE
         elif isinstance(result, int) and not isinstance(result, bool):
             code = result
-    if stop.signum is not None:
-        nodes[0].get_logger().info(f"stopping on {signal.Signals(stop.signum).name}")
     return code
 
 
@@ -619,8 +630,7 @@ def _end(executor, nodes: list[Node], bus, context, code: int, prog: str, cleanu
          delivery_timeout_s: float) -> int:
     """After the spin (module doc, teardown.py): deliver, release, then the DDS tear-down under
     the settled exit code; returns that code."""
-    faulthandler.dump_traceback_later(cleanup_timeout_s + delivery_timeout_s, exit=True)
-    try:
+    with stack_deadline(cleanup_timeout_s + delivery_timeout_s):
         if bus is not None and context.ok():
             bus.flush()
         deadline = time.monotonic() + delivery_timeout_s
@@ -628,8 +638,6 @@ def _end(executor, nodes: list[Node], bus, context, code: int, prog: str, cleanu
             if context.ok():
                 _deliver(node, max(deadline - time.monotonic(), 0.0))
         code = teardown.release(nodes, code, prog, EXIT_FAILURE)
-    finally:
-        faulthandler.cancel_dump_traceback_later()
     teardown.dds_teardown(executor, nodes, context, code, prog)
     return code
 

@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("avic_control", "avic_ros", "avic_sim", "avic_hw_bridge", "avic_bringup")
 NODE_KIT = {"avic_ros.node", "avic_ros.runtime", "avic_ros.messages",
-            "avic_ros.composition", "avic_ros.intra_process", "avic_ros.lifecycle"}
+            "avic_ros.composition", "avic_ros.intra_process", "avic_ros.lifecycle", "avic_ros.rclpy_workarounds"}
 
 LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.pid_tuning"): "scipy.optimize (~0.4 s) for `avic tune-pid` only",

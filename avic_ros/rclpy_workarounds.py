@@ -1,0 +1,124 @@
+"""Every work-around of rclpy 7.1.6 (Jazzy) and Fast DDS 2.14 behaviour in the node kit: the
+code here, or, for the exit path, in teardown.py (pure, no rclpy import). Each entry names the
+upstream behaviour, what avic does instead, and the test that fails once upstream is fixed (or,
+where the behaviour is a race, the test that fails when the work-around goes): when that test
+says so, the work-around can go.
+
+Here:
+- `spin_until`: EventsExecutor.spin_until_future_complete() without a timeout never fires a
+  timer and keeps a core busy; we spin in slices with a timeout.
+  test_rclpy_workarounds.py::test_events_executor_without_a_timeout_neither_fires_timers_nor_stops
+- `stop_signals`: rclpy's SIGINT/SIGTERM handlers shut the context down but do not wake the
+  EventsExecutor: a node with no pending work spins on. We install Python handlers of our own
+  (rclpy's not at all, SignalHandlerOptions.NO) that `spin_until`'s slices see.
+  test_rclpy_workarounds.py::test_events_executor_without_a_timeout_neither_fires_timers_nor_stops
+- `start_timer_thread`: the EventsExecutor starts its timer thread in its first spin and names
+  it nowhere; we find it by the thread ids before and after (realtime.register_wakers raises it
+  to the cycle's priority). test_rclpy_workarounds.py::test_events_executor_starts_one_thread_in_its_first_spin
+- `now_ns`: rclpy's Clock reads the time only as an rclpy Time (~2 us, at every message); we
+  read the clock's `handle` (the C clock) directly.
+  test_rclpy_workarounds.py::test_rclpy_clock_reads_the_time_only_as_a_time
+- `UnknownROSArgsError`: rclpy.init raises it for an unknown ROS argument, but only its C
+  extension (rclpy.impl) has the class. test_rclpy_workarounds.py::test_rclpy_exports_no_unknown_ros_args_error
+- `refusal`, `answer_refusals_first`: rclpy's lifecycle node raises RCLError on a transition
+  the current state lacks, where rclcpp refuses (lifecycle.AvicLifecycleNode asks first).
+  test_hw_lifecycle.py::test_rclpy_still_raises_on_a_transition_the_state_lacks
+
+Elsewhere, named here:
+- teardown.pinned_to_one_cpu: Fast DDS 2.14's participant deletion livelocks across two CPUs
+  (see there). bench/bench_teardown.py counts the exits that need the deadline with and without it.
+- teardown.ExitDeadline: that livelock, and any hang in native code with the GIL held, cannot be
+  ended from Python. test_ros_runtime.py::test_a_dds_tear_down_stuck_with_the_gil_held_ends_with_the_runs_exit_code
+- teardown.dds_teardown's executor.shutdown() first: left to the executor's destructor, after
+  context.try_shutdown(), about one exit in 40 hung in Fast DDS. bench/bench_teardown.py
+- intra_process.IntraProcessBus.seal: rclpy has neither ignore_local_publications nor the
+  publisher's GID, so a composed subscriber's DDS copy of a local topic is destroyed.
+  test_rclpy_workarounds.py::test_rclpy_subscriptions_cannot_ignore_local_publications
+- the `started`/`ready_sent` guards of plant_sim.try_start, servo_bridge.try_start and
+  recorder: under the EventsExecutor a cancelled timer's queued event still calls back.
+  test_node_start.py (each start callback run twice)
+"""
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable
+
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode
+from rclpy.task import Future
+
+from avic_control import realtime
+
+UnknownROSArgsError = _rclpy.UnknownROSArgsError
+"""What rclpy.init raises for an unknown ROS argument (`--ros-args --help`)."""
+
+
+def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: float) -> None:
+    """Spin `executor` until `future` is done or go_on() is false, looking at both at least
+    every poll_s (the slices in which a signal handler runs, and the EventsExecutor fires timers)."""
+    while go_on() and not future.done():
+        executor.spin_until_future_complete(future, timeout_sec=poll_s)
+
+
+class StopRequest:
+    """Set by the handlers of `stop_signals`. A handler only records the signal: it runs in the
+    main thread between two bytecodes, possibly inside a callback, so it takes no lock."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def handler(self, signum, frame) -> None:  # noqa: ARG002 - signal handler signature
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def stop_signals() -> StopRequest:
+    """A StopRequest whose handler is now SIGINT's and SIGTERM's. They stay installed: a caller
+    that goes on after the run puts its own back (replayer.replay)."""
+    stop = StopRequest()
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, stop.handler)
+    return stop
+
+
+def start_timer_thread(executor) -> set[int]:
+    """Spin `executor` once without waiting, which starts the EventsExecutor's timer thread, and
+    register the threads that started meanwhile as realtime wakers; their kernel ids."""
+    before = realtime.thread_ids()
+    executor.spin_once(timeout_sec=0)
+    started = realtime.thread_ids() - before
+    realtime.register_wakers(started)
+    return started
+
+
+def now_ns(clock) -> int:
+    """clock.now().nanoseconds without building an rclpy Time."""
+    with clock.handle:
+        return clock.handle.get_now().nanoseconds
+
+
+def refusal(state: str, available, transition: int | str) -> str | None:
+    """None if `transition` (an id, or a label as ChangeState may carry one) leaves `state` by
+    one of `available` (rcl's available_transitions rows: id, label, ...); else why not."""
+    rows = [(row[0], row[1]) for row in available]
+    if any(transition == (label if isinstance(transition, str) else tid) for tid, label in rows):
+        return None
+    valid = ", ".join(dict.fromkeys(label for _, label in rows)) or "none"
+    return f"not a transition from {state} (valid: {valid})"
+
+
+def answer_refusals_first(node: LifecycleNode, refused) -> None:
+    """Make `node`'s ChangeState server (rclpy's) answer success=false, without calling its own
+    handler, to a request for which refused(label or id) is true."""
+    service = node._service_change_state
+    answer = service.callback
+
+    def change_state(request, response):
+        if refused(request.transition.label or request.transition.id):
+            response.success = False
+            return response
+        return answer(request, response)
+
+    service.callback = change_state

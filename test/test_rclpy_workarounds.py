@@ -1,0 +1,224 @@
+"""avic_ros.rclpy_workarounds: the upstream behaviours its work-arounds answer (each test here
+fails once rclpy or Fast DDS behaves; then the work-around it names can go), and the pieces
+runtime.spin_nodes is made of."""
+from __future__ import annotations
+
+import inspect
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from avic_ros import env as ros_env
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+EVENTS_EXECUTOR_PROBE = """
+import rclpy
+from rclpy.experimental import EventsExecutor
+from rclpy.task import Future
+rclpy.init()                     # rclpy's own SIGINT/SIGTERM handlers
+node = rclpy.create_node("probe")
+fired = Future()
+node.create_timer(0.05, lambda: fired.set_result(True))
+executor = EventsExecutor()
+executor.add_node(node)
+print("spinning", flush=True)
+executor.spin_until_future_complete(fired)
+print("returned", flush=True)
+"""
+
+
+def test_events_executor_without_a_timeout_neither_fires_timers_nor_stops(ros_domain):
+    """Why spin_until spins in slices and stop_signals installs handlers of its own: spun without
+    a timeout, rclpy 7.1.6's EventsExecutor never fires a 50 ms timer, and rclpy's SIGTERM handler
+    does not end the spin either (the probe is killed)."""
+    probe = subprocess.Popen([sys.executable, "-c", EVENTS_EXECUTOR_PROBE], stdout=subprocess.PIPE, text=True,
+                             env=dict(ros_env.ros_environment(ros_domain), PYTHONPATH=str(REPO_ROOT)))
+    try:
+        assert probe.stdout.readline() == "spinning\n"
+        time.sleep(1.0)
+        probe.send_signal(signal.SIGTERM)
+        time.sleep(1.5)
+        assert probe.poll() is None, "the spin returned: spin in one call, and let rclpy's handlers stop it"
+    finally:
+        probe.kill()
+        probe.wait(10)
+    assert probe.stdout.read() == ""
+
+
+def test_events_executor_starts_one_thread_in_its_first_spin(ros_client):
+    """Why start_timer_thread looks at the thread ids: the timer thread starts in the first spin
+    and rclpy names it nowhere; when it does, register that thread instead."""
+    from rclpy.experimental import EventsExecutor
+
+    from avic_control import realtime
+    from avic_ros.rclpy_workarounds import start_timer_thread
+
+    import rclpy
+
+    node = rclpy.create_node("timer_owner", context=ros_client.context)
+    node.create_timer(1.0, lambda: None)
+    executor = EventsExecutor(context=ros_client.context)
+    executor.add_node(node)
+    try:
+        assert not [name for name in dir(executor) if "thread" in name.lower()]
+        before = realtime.thread_ids()
+        started = start_timer_thread(executor)
+        assert len(started) == 1 and started <= realtime.thread_ids() - before
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_rclpy_clock_reads_the_time_only_as_a_time(ros_client):
+    """Why now_ns reads the clock's handle: rclpy's Clock has now() (an rclpy Time) and no reader
+    of plain nanoseconds; when it has one, use it."""
+    from rclpy.clock import Clock
+
+    from avic_ros.rclpy_workarounds import now_ns
+
+    assert {name for name in dir(Clock) if not name.startswith("_")} == \
+        {"clock_type", "create_jump_callback", "handle", "now", "sleep_for", "sleep_until"}
+    clock = ros_client.node.get_clock()
+    before = clock.now().nanoseconds
+    assert before <= now_ns(clock) <= clock.now().nanoseconds
+
+
+def test_rclpy_exports_no_unknown_ros_args_error():
+    """Why UnknownROSArgsError comes from rclpy's C extension: rclpy.exceptions lacks it."""
+    import rclpy.exceptions
+
+    from avic_ros.rclpy_workarounds import UnknownROSArgsError
+
+    assert not hasattr(rclpy.exceptions, "UnknownROSArgsError")
+    assert issubclass(UnknownROSArgsError, Exception)
+
+
+def test_rclpy_subscriptions_cannot_ignore_local_publications():
+    """Why IntraProcessBus.seal destroys a composed subscriber's DDS subscription: rclpy's
+    create_subscription has no ignore_local_publications, and a message carries no publisher GID
+    to tell the local copies apart."""
+    from rclpy.node import Node
+
+    options = inspect.signature(Node.create_subscription).parameters
+    assert "ignore_local_publications" not in options and "subscription_options" not in options
+
+
+# --- the pieces of spin_nodes ------------------------------------------------------------
+
+def test_stop_signals_records_sigint_and_sigterm_and_stays_installed():
+    from avic_ros.rclpy_workarounds import stop_signals
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        stop = stop_signals()
+        assert stop.signum is None
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.signum == signal.SIGTERM
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.signum == signal.SIGINT
+        assert all(signal.getsignal(sig) == stop.handler for sig in previous)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class _Slices:
+    """An executor stand-in that counts its slices and completes `future` at the `done_at`th."""
+
+    def __init__(self, done_at=None):
+        self.slices, self.done_at = [], done_at
+
+    def spin_until_future_complete(self, future, timeout_sec):
+        self.slices.append(timeout_sec)
+        if len(self.slices) == self.done_at:
+            future.set_result(None)
+
+
+def test_spin_until_spins_in_slices_until_the_future_or_the_stop():
+    from rclpy.task import Future
+
+    from avic_ros.rclpy_workarounds import spin_until
+
+    executor = _Slices(done_at=3)
+    spin_until(executor, Future(), lambda: True, 0.1)
+    assert executor.slices == [0.1, 0.1, 0.1]
+    executor = _Slices()
+    spin_until(executor, Future(), lambda: len(executor.slices) < 2, 0.05)
+    assert executor.slices == [0.05, 0.05]
+    done = Future()
+    done.set_result(None)
+    executor = _Slices()
+    spin_until(executor, done, lambda: True, 0.1)
+    assert executor.slices == []
+
+
+class _Named:
+    def __init__(self, name):
+        self.name = name
+
+    def get_name(self):
+        return self.name
+
+    def callback(self):
+        raise ValueError("bad value")
+
+
+def _done(result):
+    from rclpy.task import Future
+
+    future = Future()
+    if result is not None:
+        future.set_result(result)
+    return future
+
+
+def test_verdict_names_what_ended_the_run(capsys):
+    from avic_ros.runtime import verdict
+
+    one, two = _Named("one"), _Named("two")
+    try:
+        two.callback()
+    except ValueError as exc:
+        raised = exc
+    assert verdict([one, two], raised, _done(None), _done(None), "prog") == 1
+    assert capsys.readouterr().err == "prog: error: two: a callback raised (ValueError: bad value); stopping\n"
+    assert verdict([one], None, _done(("one", KeyError("k"))), _done(None), "prog") == 1
+    assert "prog: error: one: a callback raised (KeyError: 'k'); stopping\n" in capsys.readouterr().err
+    assert verdict([one, two], None, _done(None), _done((two, RuntimeError("lost"), None)), "prog") == 1
+    assert capsys.readouterr().err == "prog: error: two: RuntimeError: lost\n"
+    assert verdict([one], None, _done(None), _done((one, None, 3)), "prog") == 3
+    assert verdict([one], None, _done(None), _done((one, None, True)), "prog") == 0
+    assert verdict([one], None, _done(None), _done(None), "prog") == 0
+    assert capsys.readouterr().err == ""
+
+
+STACK_DEADLINE_PROBE = """
+import time
+from avic_ros.runtime import stack_deadline
+with stack_deadline(5.0):
+    pass
+with stack_deadline(0.3):
+    time.sleep(30)
+"""
+
+
+def test_stack_deadline_ends_a_stuck_block_with_every_threads_stack():
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", STACK_DEADLINE_PROBE], capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)))
+    assert done.returncode == 1
+    assert "Timeout (0:00:00.300000)!" in done.stderr and "line 7 in <module>" in done.stderr, done.stderr
+    assert time.monotonic() - t0 < 20.0
+
+
+def test_watch_stacks_prints_the_stacks_on_sigusr1_and_goes_on():
+    probe = ("import os, signal\nfrom avic_ros.runtime import watch_stacks\nwatch_stacks()\n"
+             "os.kill(os.getpid(), signal.SIGUSR1)\nprint('went on', flush=True)\n")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)))
+    assert done.returncode == 0 and done.stdout == "went on\n"
+    assert "Current thread" in done.stderr
