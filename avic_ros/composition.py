@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 from rclpy.node import Node
 
+from avic_ros.delivery import BusDelivery, Delivery
 from avic_ros.intra_process import IntraProcessBus
 from avic_ros.runtime import (EXIT_OK, NodeError, ParameterError, node_about, node_help, spin_nodes,
                                       wants_help)
@@ -33,10 +34,11 @@ NODE_ARGS = "[--ros-args -p NAME:=VALUE ... --params-file FILE]"
 
 @dataclass(frozen=True)
 class Composed:
-    """What a node being built in a container gets: its command line and the process's bus."""
+    """What a node being built in a container gets: its command line and its delivery, on the
+    process's bus."""
 
     cli_args: tuple[str, ...]
-    bus: IntraProcessBus
+    delivery: Delivery
 
 
 _BUILDING: contextvars.ContextVar[Composed | None] = contextvars.ContextVar("avic_composed", default=None)
@@ -88,12 +90,13 @@ def run_composed(components: Sequence[tuple[str, Callable[[], Node], Sequence[st
                                    for label, factory in asked))
         return EXIT_OK
     bus = IntraProcessBus(None, flush_after=flush_after)
+    delivery = BusDelivery(bus)
 
     def build() -> list[Node]:
         nodes = []
         for label, factory, cli_args in components:
             try:
-                with _building(Composed(tuple(cli_args), bus)):
+                with _building(Composed(tuple(cli_args), delivery)):
                     nodes.append(factory())
             except ParameterError as exc:
                 raise ParameterError(exc.name, exc.value, exc.reason, node=label) from None

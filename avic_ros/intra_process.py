@@ -1,5 +1,5 @@
 """In-process delivery between composed nodes: what rclcpp's intra-process communication does
-and rclpy lacks (composition.run_composed uses it; the nodes never see it).
+and rclpy lacks (composition.run_composed gives each composed node a delivery.BusDelivery on it).
 
 A message that a composed node publishes reaches the composed subscribers of that topic as the
 very object published (no serialization, no DDS round trip; subscribers must not modify it),
@@ -174,7 +174,7 @@ class IntraProcessBus:
 
     def attach_bundle(self, node: Node) -> None:
         """Publish the step bundle from `node` (rclpy's publisher: the bundle is no composed topic)."""
-        self.bundle = Node.create_publisher(node, message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
+        self.bundle = node.create_publisher(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
 
     def _bundle_subscribers(self) -> int:
         self._bundle_n = 0 if self.bundle is None else self.bundle.get_subscription_count()

@@ -14,6 +14,7 @@ from std_msgs.msg import Bool
 
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
 from avic_ros.composition import composed, node_options
+from avic_ros.delivery import DDS
 from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_ros.messages import diagnostics, to_ns
 from avic_ros.rclpy_workarounds import now_ns
@@ -99,7 +100,7 @@ class AvicNode(Node):
 
     def __init__(self, on_change=None, owns_run: bool = False, reports_faults: bool = False):
         settings = composed()
-        self._bus = None if settings is None else settings.bus   # in a container: in-process delivery
+        self.delivery = DDS if settings is None else settings.delivery   # in a container: in-process
         super().__init__(self.NAME, **node_options())
         self.params = declare_parameters(self, self.param_specs(), on_change=on_change)
         self.scenario_overrides = {}   # `set`, then `rate_hz`: a node that reloads the scenario applies them too
@@ -124,61 +125,49 @@ class AvicNode(Node):
         self.finished = Future()
         self._origin_ns = None         # run_ns: the first stamp this node saw
         self._ending = False           # winding down (done_at, /run_end): one linger timer
-        self._diag = self.create_publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
+        self._diag = self.publisher(DiagnosticArray, "/diagnostics", PUBLISH_DEPTH)
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)   # for timers on the wall clock under sim time too
         self.dropped = 0               # messages refused by stamp_verdict
         self._pub_run_fault = None
         if owns_run:
-            self._pub_run_end = self.create_publisher(DiagnosticArray, RUN_END, LATCHED)
-            self.create_subscription(DiagnosticArray, RUN_FAULT, self._on_run_fault, LATCHED)
+            self._pub_run_end = self.publisher(DiagnosticArray, RUN_END, LATCHED)
+            self.subscription(DiagnosticArray, RUN_FAULT, self._on_run_fault, LATCHED)
         else:
-            self.create_subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
+            self.subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
             if reports_faults:
-                self._pub_run_fault = self.create_publisher(DiagnosticArray, RUN_FAULT, LATCHED)
+                self._pub_run_fault = self.publisher(DiagnosticArray, RUN_FAULT, LATCHED)
 
-    def create_publisher(self, msg_type, topic, qos_profile, **kw):
-        """rclpy's; in a container, wrapped for in-process delivery (intra_process)."""
-        pub = super().create_publisher(msg_type, topic, qos_profile, **kw)
-        bus = getattr(self, "_bus", None)   # None too while rclpy's own __init__ creates its publishers
-        return pub if bus is None else bus.publisher(pub)
+    def publisher(self, msg_type, topic: str, qos_profile, **kw):
+        """A publisher on `topic` (rclpy's create_publisher arguments), made by the node's delivery:
+        in a container, one that also delivers in-process (intra_process)."""
+        return self.delivery.publisher(self, msg_type, topic, qos_profile, **kw)
 
-    def create_subscription(self, msg_type, topic, callback, qos_profile, **kw):
-        """rclpy's; in a container, also registered for in-process delivery (intra_process)."""
-        sub = super().create_subscription(msg_type, topic, callback, qos_profile, **kw)
-        bus = getattr(self, "_bus", None)
-        if bus is None:
-            return sub
-        depth = qos_profile if isinstance(qos_profile, int) else qos_profile.depth
-        return bus.subscription(self, sub, callback, depth, raw=kw.get("raw", False))
+    def subscription(self, msg_type, topic: str, callback, qos_profile, **kw):
+        """A subscription to `topic` (rclpy's create_subscription arguments, raw= too), made by
+        the node's delivery: in a container, also served in-process (intra_process)."""
+        return self.delivery.subscription(self, msg_type, topic, callback, qos_profile, **kw)
+
+    def subscribers(self, topic: str) -> int:
+        """The topic's subscribers: rclpy's count, and in a container the composed subscribers that
+        in-process delivery serves and, for a bundled topic, the step bundle's (intra_process)."""
+        return self.delivery.subscribers(self, topic)
 
     def after_answer(self, work) -> None:
         """work() once the chain's command for this step is out (in a container: intra_process,
         `defer`), or at once outside one: building and publishing what only observers read."""
-        if self._bus is None:
-            work()
-        else:
-            self._bus.defer(self, work)
+        self.delivery.after_answer(self, work)
 
     def hold_deferred(self) -> None:
         """In a container: the publications held back for other processes (intra_process) go out
         on send_deferred() only (or when the outbox is full), no longer once the chain's command
         is delivered: for a node whose cycle sends them while it waits for I/O (servo_bridge in
         free-run). Outside a container, nothing."""
-        if self._bus is not None:
-            self._bus.flush_after = None
+        self.delivery.hold()
 
     def send_deferred(self) -> None:
         """After hold_deferred(): the publications held back for other processes go out over DDS
         now. A cyclic node calls it once its cycle's output is out, where it would otherwise wait."""
-        if self._bus is not None and self._bus.flush_after is None:
-            self._bus.flush()
-
-    def count_subscribers(self, topic_name: str) -> int:
-        """rclpy's count, plus the composed subscribers that in-process delivery serves and, for
-        a bundled topic, the step bundle's (intra_process)."""
-        count = super().count_subscribers(topic_name)
-        bus = getattr(self, "_bus", None)
-        return count if bus is None else count + bus.subscriber_count(self.resolve_topic_name(topic_name))
+        self.delivery.send_held()
 
     def now_ns(self) -> int:
         """This node's clock in ns (ROS time: /clock's under use_sim_time), as
@@ -219,7 +208,7 @@ class AvicNode(Node):
                 on_ready(topic)
 
         for topic in ready:
-            self.create_subscription(Bool, topic, lambda m, t=topic: update(m, t), LATCHED)
+            self.subscription(Bool, topic, lambda m, t=topic: update(m, t), LATCHED)
         return ready
 
     def watch_answers(self) -> StepAnswers:
@@ -228,11 +217,11 @@ class AvicNode(Node):
         delivery hands the message itself (a raw one would serialize it, ~20 us each); the owner
         of the steps adds /joint_command itself."""
         answers = StepAnswers()
-        raw = self._bus is None
+        raw = not self.delivery.local
         for (topic, _), kind in zip(CHAIN, (WrenchStamped, PoseStamped)):
             stamp = stamp_ns if raw else (lambda msg: to_ns(msg.header.stamp))
-            self.create_subscription(kind, topic, lambda data, t=topic, stamp=stamp: answers.saw(t, stamp(data)), 10,
-                                     raw=raw)
+            self.subscription(kind, topic, lambda data, t=topic, stamp=stamp: answers.saw(t, stamp(data)), 10,
+                              raw=raw)
         return answers
 
     def report(self, level: str, message: str, values: dict, ns: int | None = None) -> None:

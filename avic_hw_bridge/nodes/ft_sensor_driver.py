@@ -82,19 +82,19 @@ class FtSensorDriver(AvicLifecycleNode):
     def __init__(self):
         super().__init__(reports_faults=True)
         self.processor = build_processor(self.scenario)
-        self.pub = self.create_publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
+        self.pub = self.publisher(WrenchStamped, "/wrench", PUBLISH_DEPTH)
         self.kind = FT_SOURCES[self.params["backend"]]
         self.source = None      # configure .. cleanup
         self.active = False
         if self.kind.raw_topic is not None:
-            self.create_subscription(WrenchStamped, self.kind.raw_topic, self.on_raw, 10)
+            self.subscription(WrenchStamped, self.kind.raw_topic, self.on_raw, 10)
         if self.kind.latches_faults:
             self.create_service(Trigger, "~/reset", self.on_reset)
             self.create_timer(1.0, self.report_source)
         self._stepped_at = 0.0  # time.monotonic() of the last /joint_states while active
         if self.kind.raw_topic is None:   # a source that streams on its own queues records between steps
             self.create_timer(IDLE_S, self.drain_idle, clock=self.wall)
-        self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
+        self.subscription(JointState, "/joint_states", self.on_joints, 10)
         self.create_service(Trigger, "~/tare", self.on_tare)
         self.create_service(Trigger, "~/reset_tare", self.on_reset_tare)
         self.angles = OrderedDict()     # ns -> tool angle

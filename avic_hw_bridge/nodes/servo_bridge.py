@@ -158,9 +158,9 @@ class ServoBridge(AvicLifecycleNode):
             heartbeat_ms=p["heartbeat_ms"], heartbeat_timeout_s=p["heartbeat_timeout_s"],
             following_error_rad=p["following_error_rad"], tpdo2_every=p["tpdo2_every"])
         self.bus_cfg = BusConfig(p["interface"], p["channel"], p["bitrate"], p["udp_port"])
-        self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
-        self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH) if self.lockstep else None
-        self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
+        self.pub_js = self.publisher(JointState, "/joint_states", PUBLISH_DEPTH)
+        self.pub_clock = self.publisher(ClockMsg, "/clock", PUBLISH_DEPTH) if self.lockstep else None
+        self.sub_cmd = self.subscription(JointState, "/joint_command", self.on_command, 10)
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.answers = self.watch_answers()
         if not self.lockstep:   # composed: the DDS copies go out in the wait for the drives (on_sent)

@@ -42,10 +42,10 @@ class IkResolverNode(AvicNode):
         if self.params["k1"] >= 0:
             self.ik.k1 = self.params["k1"]
         self.period_s = self.scenario.period_s
-        self.pub = self.create_publisher(JointState, "/joint_command", PUBLISH_DEPTH)
-        self.pub_w = self.create_publisher(Float64, "~/manipulability", PUBLISH_DEPTH)
-        self.create_subscription(JointState, "/joint_states", self.on_joints, 10)
-        self.create_subscription(PoseStamped, "/commanded_pose", self.on_pose, 10)
+        self.pub = self.publisher(JointState, "/joint_command", PUBLISH_DEPTH)
+        self.pub_w = self.publisher(Float64, "~/manipulability", PUBLISH_DEPTH)
+        self.subscription(JointState, "/joint_states", self.on_joints, 10)
+        self.subscription(PoseStamped, "/commanded_pose", self.on_pose, 10)
         self.js = {}            # ns -> q, the first few steps (initialisation)
         self.js_ns = None       # newest joint-state stamp
         self.js_ok = True

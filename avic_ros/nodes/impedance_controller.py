@@ -76,13 +76,13 @@ class ImpedanceController(AvicNode):
         self.loop = ForceLoop(controller, p["max_age_s"], p["force_limit_N"], p["retract_m"])
         if p["desired_force_N"] > 0:
             self.loop.set_desired(self.loop.task.desired_wrench(p["desired_force_N"]))
-        self.pub_pose = self.create_publisher(PoseStamped, "/commanded_pose", PUBLISH_DEPTH)
-        self.pub_fd = self.create_publisher(WrenchStamped, "~/desired_wrench", PUBLISH_DEPTH)
-        self.pub_err = self.create_publisher(Vector3Stamped, "~/force_error", PUBLISH_DEPTH)
-        self.pub_psi = self.create_publisher(Vector3Stamped, "~/psi", PUBLISH_DEPTH)
-        self.pub_mode = self.create_publisher(String, "~/mode", PUBLISH_DEPTH)
-        self.create_subscription(WrenchStamped, "/wrench", self.on_wrench, 10)
-        self.create_subscription(WrenchStamped, "/desired_wrench", self.on_desired, 10)
+        self.pub_pose = self.publisher(PoseStamped, "/commanded_pose", PUBLISH_DEPTH)
+        self.pub_fd = self.publisher(WrenchStamped, "~/desired_wrench", PUBLISH_DEPTH)
+        self.pub_err = self.publisher(Vector3Stamped, "~/force_error", PUBLISH_DEPTH)
+        self.pub_psi = self.publisher(Vector3Stamped, "~/psi", PUBLISH_DEPTH)
+        self.pub_mode = self.publisher(String, "~/mode", PUBLISH_DEPTH)
+        self.subscription(WrenchStamped, "/wrench", self.on_wrench, 10)
+        self.subscription(WrenchStamped, "/desired_wrench", self.on_desired, 10)
         self.ns0 = None
         self.reply = StepReply(self.pub_pose, self.pub_fd, self.pub_err, self.pub_psi, self.pub_mode,
                                later=self.after_answer)

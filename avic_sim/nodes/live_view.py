@@ -55,8 +55,8 @@ class LiveView(AvicNode):
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])
         self.sent = {t: 0 for t in (*GRAPH_TOPICS, MARKERS)}
         for topic, type_name in GRAPH_TOPICS.items():
-            self.create_subscription(message_class(type_name), topic, self._callback(topic, rate), OBSERVER,
-                                     raw=True)
+            self.subscription(message_class(type_name), topic, self._callback(topic, rate), OBSERVER,
+                              raw=True)
         if not is_loopback(host):
             self.get_logger().warn(f"serving on {host}, not loopback: whoever reaches it can watch the run")
         # the URL on stdout too: scripts and tests read the port from it

@@ -70,10 +70,10 @@ class PlantSim(AvicNode):
         self.sensor = build_sensor(sc)
         self.period_ns = sc.period_ns
         self.lockstep = self.params["lockstep"]
-        self.pub_clock = self.create_publisher(ClockMsg, "/clock", PUBLISH_DEPTH)
-        self.pub_js = self.create_publisher(JointState, "/joint_states", PUBLISH_DEPTH)
-        self.pub_raw = self.create_publisher(WrenchStamped, "/ft_sensor/raw", PUBLISH_DEPTH)
-        self.sub_cmd = self.create_subscription(JointState, "/joint_command", self.on_command, 10)
+        self.pub_clock = self.publisher(ClockMsg, "/clock", PUBLISH_DEPTH)
+        self.pub_js = self.publisher(JointState, "/joint_states", PUBLISH_DEPTH)
+        self.pub_raw = self.publisher(WrenchStamped, "/ft_sensor/raw", PUBLISH_DEPTH)
+        self.sub_cmd = self.subscription(JointState, "/joint_command", self.on_command, 10)
         self.answers = self.watch_answers()
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.k = 0
@@ -101,7 +101,7 @@ class PlantSim(AvicNode):
         if self.started:   # an event of the timer queued before its cancel() still calls back (EventsExecutor)
             return
         counts = {item.partition("=")[0]: int(item.partition("=")[2]) for item in self.params["wait_for"]}
-        short = {t: f"{self.count_subscribers(t)}/{c}" for t, c in counts.items() if self.count_subscribers(t) < c}
+        short = {t: f"{self.subscribers(t)}/{c}" for t, c in counts.items() if self.subscribers(t) < c}
         if self.sub_cmd.get_publisher_count() < 1:
             short["/joint_command publishers"] = "0/1"
         if short:

@@ -117,13 +117,13 @@ class Recorder(AvicNode):
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.on_topic[topic] = self._callback(topic)
             if topic not in bundled:
-                self.subs[topic] = self.create_subscription(message_class(type_name), topic, self.on_topic[topic],
-                                                            qos, raw=True)
+                self.subs[topic] = self.subscription(message_class(type_name), topic, self.on_topic[topic],
+                                                     qos, raw=True)
         if bundled:
-            bundle = self.create_subscription(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, self.on_bundle, qos,
-                                            raw=True)
+            bundle = self.subscription(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, self.on_bundle, qos,
+                                       raw=True)
             self.subs.update(dict.fromkeys(bundled, bundle))
-        self.pub_ready = self.create_publisher(Bool, "/recorder/ready", LATCHED)
+        self.pub_ready = self.publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
         self.run_end_ns = None         # the stamp of the first /run_end (the owner's clock)
         self.published = None          # (servo_bridge's `published` counter, its stamp), last /diagnostics
