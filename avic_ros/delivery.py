@@ -22,6 +22,9 @@ class Delivery(Protocol):
     def subscription(self, node, msg_type, topic: str, callback, qos_profile, **kw):
         """A subscription of `node` to `topic` (rclpy's create_subscription arguments, raw= too)."""
 
+    def adopt(self, node, subscription, callback, depth: int):
+        """What serves `subscription`, one rclpy made for `node` by itself (its /clock)."""
+
     def subscribers(self, node, topic: str) -> int:
         """How many subscribers `topic` has, however they are served."""
 
@@ -45,6 +48,9 @@ class DdsDelivery:
 
     def subscription(self, node, msg_type, topic: str, callback, qos_profile, **kw):
         return node.create_subscription(msg_type, topic, callback, qos_profile, **kw)
+
+    def adopt(self, node, subscription, callback, depth: int):  # noqa: ARG002 - Delivery's signature
+        return subscription
 
     def subscribers(self, node, topic: str) -> int:
         return node.count_subscribers(topic)
@@ -78,6 +84,9 @@ class BusDelivery:
         sub = node.create_subscription(msg_type, topic, callback, qos_profile, **kw)
         depth = qos_profile if isinstance(qos_profile, int) else qos_profile.depth
         return self.bus.subscription(node, sub, callback, depth, raw=kw.get("raw", False))
+
+    def adopt(self, node, subscription, callback, depth: int):
+        return self.bus.subscription(node, subscription, callback, depth)
 
     def subscribers(self, node, topic: str) -> int:
         """DDS's count, plus the composed subscribers the bus serves and, for a bundled topic,

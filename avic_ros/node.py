@@ -17,7 +17,7 @@ from avic_ros.composition import composed, node_options
 from avic_ros.delivery import DDS
 from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_ros.messages import diagnostics, to_ns
-from avic_ros.rclpy_workarounds import now_ns
+from avic_ros.rclpy_workarounds import adopt_clock_subscription, now_ns
 from avic_ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_ros.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
 
@@ -102,6 +102,7 @@ class AvicNode(Node):
         settings = composed()
         self.delivery = DDS if settings is None else settings.delivery   # in a container: in-process
         super().__init__(self.NAME, **node_options())
+        adopt_clock_subscription(self, lambda sub, callback, depth: self.delivery.adopt(self, sub, callback, depth))
         self.params = declare_parameters(self, self.param_specs(), on_change=on_change)
         self.scenario_overrides = {}   # `set`, then `rate_hz`: a node that reloads the scenario applies them too
         for name, parse in (("set", lambda v: parse_overrides(item for item in v if item)),

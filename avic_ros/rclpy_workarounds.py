@@ -18,6 +18,10 @@ Here:
 - `now_ns`: rclpy's Clock reads the time only as an rclpy Time (~2 us, at every message); we
   read the clock's `handle` (the C clock) directly.
   test_rclpy_workarounds.py::test_rclpy_clock_reads_the_time_only_as_a_time
+- `adopt_clock_subscription`: under use_sim_time rclpy's TimeSource subscribes the node to
+  /clock through rclpy's own create_subscription, with no way to pass a delivery: the node's
+  delivery takes that subscription over (a composed node hears /clock in-process; its DDS copy
+  goes in IntraProcessBus.seal). test_rclpy_workarounds.py::test_rclpy_time_source_subscribes_to_clock_by_itself
 - `UnknownROSArgsError`: rclpy.init raises it for an unknown ROS argument, but only its C
   extension (rclpy.impl) has the class. test_rclpy_workarounds.py::test_rclpy_exports_no_unknown_ros_args_error
 - `refusal`, `answer_refusals_first`: rclpy's lifecycle node raises RCLError on a transition
@@ -97,6 +101,18 @@ def now_ns(clock) -> int:
     """clock.now().nanoseconds without building an rclpy Time."""
     with clock.handle:
         return clock.handle.get_now().nanoseconds
+
+
+CLOCK_DEPTH = 1
+"""The depth of the TimeSource's /clock subscription (rclpy's QoSProfile there)."""
+
+
+def adopt_clock_subscription(node, adopt) -> None:
+    """Hand the /clock subscription that rclpy's TimeSource made for `node` (use_sim_time), if
+    any, to adopt(subscription, callback, depth), and keep what it returns as the TimeSource's."""
+    source = node._time_source
+    if source._clock_sub is not None:
+        source._clock_sub = adopt(source._clock_sub, source.clock_callback, CLOCK_DEPTH)
 
 
 def refusal(state: str, available, transition: int | str) -> str | None:

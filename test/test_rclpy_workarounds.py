@@ -222,3 +222,28 @@ def test_watch_stacks_prints_the_stacks_on_sigusr1_and_goes_on():
                           env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)))
     assert done.returncode == 0 and done.stdout == "went on\n"
     assert "Current thread" in done.stderr
+
+
+def test_rclpy_time_source_subscribes_to_clock_by_itself(ros_client):
+    """Why adopt_clock_subscription hands the TimeSource's /clock subscription to the delivery:
+    under use_sim_time rclpy subscribes through the node's create_subscription, taking no
+    delivery; when it takes one, pass the delivery's instead."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.time_source import TimeSource
+
+    from avic_ros.rclpy_workarounds import CLOCK_DEPTH, adopt_clock_subscription
+
+    assert list(inspect.signature(TimeSource.__init__).parameters) == ["self", "node"]
+    node = rclpy.create_node("sim_time", context=ros_client.context,
+                             parameter_overrides=[Parameter("use_sim_time", value=True)])
+    try:
+        made = node._time_source._clock_sub
+        assert made is not None and made.topic_name == "/clock" and made in node.subscriptions
+        adopted = []
+        adopt_clock_subscription(node, lambda sub, callback, depth: adopted.append((sub, callback, depth)) or "own")
+        assert adopted == [(made, node._time_source.clock_callback, CLOCK_DEPTH)]
+        assert node._time_source._clock_sub == "own"
+        node._time_source._clock_sub = made
+    finally:
+        node.destroy_node()
