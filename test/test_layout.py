@@ -2,6 +2,7 @@
 no import hides inside a function except the documented ones, and every pure module is under
 the no-ROS contract."""
 import ast
+import re
 import configparser
 from pathlib import Path
 
@@ -80,3 +81,10 @@ def test_architecture_names_each_local_import_and_each_package_in_its_picture():
     assert documented == LOCAL_IMPORTS.keys()
     picture = text[text.index("```"):text.index("```", text.index("```") + 3)]
     assert all(package in picture for package in PACKAGES)
+
+
+def test_architecture_names_the_node_kits_rclpy_modules():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    part = text[text.index("node kit's rclpy part"):text.index("the nodes and the bringup level")]
+    named = {m.replace("/", ".") for m in re.findall(r"`(avic_ros/\w+)\.py`", part)}
+    assert named == NODE_KIT
