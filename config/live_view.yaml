@@ -8,3 +8,4 @@ live_view:
     host: "127.0.0.1"          # bind address; any other lets whoever reaches it watch (README)
     port: 8765                 # 0: a free one (logged)
     publish_hz: 100.0          # per topic, by stamp; 0: every message
+    require: ["/joint_states", "/wrench", "/commanded_pose"]   # each matched: /live_view/ready true

@@ -14,7 +14,7 @@
 # ft_sensor_driver, impedance_controller, ik_resolver and plant_sim in one process (control_chain,
 # in-process delivery), the recorder in its own. --live: live_view too, the run live in Foxglove on
 # ws://127.0.0.1:8765 (config/live_view.yaml; AVIC_LIVE_PORT another port, 0 a free one; README
-# "Live view in Foxglove").
+# "Live view in Foxglove"); the run's step 0 waits until the viewer has matched the graph.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"
@@ -60,7 +60,9 @@ avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "contr
 avic_node "$composed" ft_sensor_driver "${common[@]}"
 avic_node "$composed" impedance_controller "${common[@]}" -p "controller:=$controller"
 avic_node "$composed" ik_resolver "${common[@]}" -p "ik:=$ik"
-avic_node "$composed" plant_sim "${common[@]}"
+plant=("${common[@]}")   # --live: step 0 waits for the viewer too, which then sees the whole run
+[ "$live" = 0 ] || plant+=(-p 'wait_ready:=["/recorder/ready", "/live_view/ready"]')
+avic_node "$composed" plant_sim "${plant[@]}"
 [ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 plant_pid="${AVIC_PIDS[-1]}"
 

@@ -131,7 +131,7 @@ def recorded(mcap, topics):
 @pytest.mark.parametrize("publish_hz", [100.0, 0.0], ids=["100Hz", "every-message"])
 def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path, publish_hz):
     """A lockstep crack run (1 kHz, 2 s) with live_view, watched by an independent client from the
-    first step: the advertised channels are the graph's topics with the recorder's schemas; every
+    first step (plant_sim waits for /live_view/ready as run_sim.sh --live has it do): the advertised channels are the graph's topics with the recorder's schemas; every
     /wrench, /joint_states and /markers it gets, decoded with the advertised schema, is what the
     recorder wrote for that stamp (the very bytes); at 100 Hz exactly the steps at multiples of
     10 ms, each once. The server listens on 127.0.0.1 only, and the metrics are the batch run's."""
@@ -167,7 +167,8 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
                  start(ros_processes, "ft_sensor_driver", *common),
                  start(ros_processes, "impedance_controller", *common, "controller:=avic"),
                  start(ros_processes, "ik_resolver", *common, "ik:=dls"),
-                 start(ros_processes, "plant_sim", *common)]
+                 start(ros_processes, "plant_sim", *common,
+                       'wait_ready:=["/recorder/ready", "/live_view/ready"]')]
         got = {"/wrench": [], "/joint_states": [], MARKERS: []}
         deadline = time.monotonic() + 150
         while not client.closed and time.monotonic() < deadline:   # the viewer ends with the run
@@ -186,10 +187,10 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
         msgs = got[topic]
         stamps = [stamp_ns(m.payload) for m in msgs]
         assert stamps == sorted(stamps), topic     # in order; every message: a resent step comes again
-        # Nothing in the graph waits for a viewer: a publisher may match it some steps into the run
-        # (seen: /wrench from step 249 on; in a full suite run on 2 cores, /commanded_pose from step
-        # ~930), and its first message is the first after the match.
-        assert len(stamps) >= 5, (topic, len(stamps))
+        # plant_sim held step 0 until /live_view/ready (every marker topic matched): the viewer sees
+        # the run from its start, but for what best effort loses (without the wait, a publisher
+        # matched it as late as the last step of a full suite run on 2 cores)
+        assert len(stamps) >= 5 and stamps[0] <= 100 * MS, (topic, len(stamps), stamps[:3])
         after = [k * MS for k in range(steps) if k * MS > stamps[0] and (not publish_hz or k % 10 == 0)]
         stamps = sorted(set(stamps))
         if publish_hz:   # at most one a 10 ms slot: the first that came, the step at the multiple unless it was lost

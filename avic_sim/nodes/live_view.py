@@ -9,21 +9,26 @@ An observer in its own process, as the recorder is, that never slows the loop: i
 subscriptions are best effort, keep last 10, so no publisher of the graph keeps a sample, sends
 a repair, or waits at its end for this node's acknowledgement (a reliable reader would get all
 three, runtime.DELIVERY_TIMEOUT_S); a viewer that falls behind loses messages, the loop none.
-No node of the graph waits for it. It binds to 127.0.0.1 by default: whoever reaches the
-address can watch (README). It ends with the run (/run_end), or on SIGINT/SIGTERM.
+It says on /live_view/ready (latched, true) once each topic of `require` has a matched
+publisher; a node that should wait for the viewer before its first step names that topic in its
+`wait_ready` (run_sim.sh --live does so for plant_sim), otherwise no node waits for it. It binds
+to 127.0.0.1 by default: whoever reaches the address can watch (README). It ends with the run
+(/run_end), or on SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
 import sys
 import time
 
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import serialize_message
+from std_msgs.msg import Bool
 
 from avic_control.scene import Scene
 from avic_ros.messages import decode_topic, marker_array, message_class
-from avic_ros.node import AvicNode
-from avic_ros.runtime import ParamSpec, run
+from avic_ros.node import LATCHED, AvicNode
+from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
 from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback, \
     is_stamped
@@ -41,6 +46,8 @@ SPECS = [
     ParamSpec("publish_hz", float, DEFAULT_RATE_HZ, "per topic, at most one message per 1/publish_hz of its "
               "stamps goes out (per-step topics; /diagnostics and /run_end all); 0: every message",
               range=(0.0, 1e6), read_only=True),
+    ParamSpec("require", Parameter.Type.STRING_ARRAY, list(MARKER_TOPICS), "topics of the graph that each need a matched "
+              "publisher before /live_view/ready says true", read_only=True),
 ]
 
 
@@ -54,15 +61,29 @@ class LiveView(AvicNode):
         self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate, decode_topic)
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])
         self.sent = {t: 0 for t in (*GRAPH_TOPICS, MARKERS)}
-        for topic, type_name in GRAPH_TOPICS.items():
-            self.subscription(message_class(type_name), topic, self._callback(topic, rate), OBSERVER,
-                              raw=True)
+        self.subs = {topic: self.subscription(message_class(type_name), topic, self._callback(topic, rate),
+                                              OBSERVER, raw=True)
+                     for topic, type_name in GRAPH_TOPICS.items()}
+        unknown = [t for t in self.params["require"] if t not in self.subs]
+        if unknown:
+            raise ParameterError("require", self.params["require"], f"not topics of the graph: {unknown}")
+        self.pub_ready = self.publisher(Bool, "/live_view/ready", LATCHED)
+        self.ready_timer = self.create_timer(0.02, self.check_ready, clock=self.wall)
         if not is_loopback(host):
             self.get_logger().warn(f"serving on {host}, not loopback: whoever reaches it can watch the run")
         # the URL on stdout too: scripts and tests read the port from it
         print(f"live_view: serving {self.server.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
         self.get_logger().info(f"serving {self.server.url}, {len(self.server.channels)} channels, "
                                + (f"{rate:g} Hz per topic" if rate else "every message"))
+
+    def check_ready(self) -> None:
+        """/live_view/ready true, once, when every `require` topic has a matched publisher."""
+        if self.ready_timer.is_canceled():   # an event queued before its cancel() still calls back
+            return
+        if all(self.subs[t].get_publisher_count() >= 1 for t in self.params["require"]):
+            self.ready_timer.cancel()
+            self.pub_ready.publish(Bool(data=True))
+            self.get_logger().info(f"matched the publishers of {len(self.params['require'])} topics: ready")
 
     def _callback(self, topic: str, rate: float):
         decimator = Decimator(rate if topic in TOPICS else 0.0)
