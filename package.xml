@@ -17,6 +17,8 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
@@ -25,7 +27,8 @@
   <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-msgpack</exec_depend>
-  <!-- No rosdep keys: canopen, mcap, mcap-ros2-support, dask[distributed], pyarrow come from pip (requirements.txt). -->
+  <!-- No apt rosdep keys: canopen, mcap, mcap-ros2-support, dask[distributed], pyarrow, foxglove-sdk
+       come from pip, before colcon build (README "The ROS graph": the pip step, versions of requirements.txt). -->
 
   <test_depend>python3-pytest</test_depend>
 
