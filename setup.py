@@ -25,6 +25,7 @@ INSTALL_REQUIRES = [
     "mcap-ros2-support>=0.5",
     "dask[distributed]>=2024.8",
     "pyarrow>=15",
+    "bokeh>=3.1",
     "foxglove-sdk>=0.30",
 ]
 

@@ -15,7 +15,8 @@ Why Dask (dask.distributed): the runs are independent, seconds long and numpy/nu
 a pool of worker processes is what they need; distributed gives that on this machine with no
 set-up (an embedded LocalCluster, one single-threaded worker per core, everything on
 127.0.0.1, its dashboard on a free port), and the same code on a cluster (`--scheduler tcp://HOST:PORT`), with futures
-completed in any order for the progress bar.
+completed in any order for the progress bar. A sweep that runs points first says on stderr which
+scheduler runs them and where its dashboard is (announce).
 
 Bad input (a grid, --workers, --scheduler, --out) is refused before any run (SweepError). A
 --scheduler must answer Dask's identity request as a scheduler within SCHEDULER_TIMEOUT_S:
@@ -35,6 +36,7 @@ import logging
 import math
 import os
 import socket
+import sys
 import tempfile
 import time
 import traceback
@@ -189,6 +191,17 @@ def connect_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> C
         raise SweepError(f"--scheduler {address}: cannot connect: {exc}") from None
 
 
+def announce(client: Client, local: bool) -> str:
+    """The line a sweep prints on stderr before its first point: the scheduler's address (the local
+    cluster's or --scheduler's) and its dashboard's link, or that it serves none."""
+    try:
+        dashboard = client.dashboard_link or "none"
+    except KeyError:   # a scheduler started without one (Client.dashboard_link has no default for it)
+        dashboard = "none"
+    where = "local Dask cluster" if local else "Dask scheduler"
+    return f"sweep: {where} {client.scheduler.address}, dashboard {dashboard}"
+
+
 def grid(axes: list[Axis]) -> list[dict]:
     """Every point of the product of the axes, as {key: value}, the last axis fastest."""
     keys = [a.key for a in axes]
@@ -341,8 +354,9 @@ def _save(out: Path, rows: list[dict], sweep: Sweep, kept: int, total: int) -> i
 
 def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: int | None = None,
             only_stable: bool = False, progress: bool | None = None) -> list[dict]:
-    """Run the points not yet in out's table; return every row (old and new). SweepError for bad
-    input (before any run), SweepFailure if the table cannot be written."""
+    """Run the points not yet in out's table, saying first on stderr where (announce); return every
+    row (old and new). SweepError for bad input (before any run), SweepFailure if the table cannot
+    be written."""
     n_workers = check_workers(workers, scheduler)
     if scheduler:
         check_scheduler(scheduler)
@@ -362,6 +376,7 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
                                    dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
         with client:
+            print(announce(client, local=cluster is not None), file=sys.stderr, flush=True)
             futures = [client.submit(run_point, sweep.scenario, sweep.sets or {}, p, sweep.controller, sweep.ik,
                                      pure=False) for p in todo]
             written, failed = len(rows), False

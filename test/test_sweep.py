@@ -2,11 +2,13 @@
 same rows, point for point), resuming, unstable points marked or refused, the CLI."""
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -103,13 +105,35 @@ def test_an_interrupted_sweep_keeps_the_points_it_ran(tmp_path, monkeypatch):
     rows = execute(sweep, tmp_path, workers=1, progress=False)
     assert len(rows) == 3 and len(_rows(tmp_path / "sweep.parquet")) == 3
 
+def test_a_sweep_says_where_its_cluster_and_dashboard_are(tmp_path, monkeypatch, capsys):
+    """The local cluster's address and dashboard link on stderr before the first point, both on
+    127.0.0.1; the dashboard answers (bokeh: it was a "Dask needs bokeh" page)."""
+    import avic_sim.sweep as sweep_module
+
+    real, answers = sweep_module.as_completed, []
+    expected = r"sweep: local Dask cluster tcp://127\.0\.0\.1:\d+, dashboard (http://127\.0\.0\.1:\d+/status)"
+
+    def after_the_line(futures):
+        line = capsys.readouterr().err.strip()
+        found = re.fullmatch(expected, line)
+        assert found, f"not the cluster's address and dashboard link: {line!r}"
+        with urllib.request.urlopen(found.group(1), timeout=30) as page:
+            answers.append((page.status, b"Dask needs bokeh" in page.read()))
+        yield from real(futures)
+
+    monkeypatch.setattr(sweep_module, "as_completed", after_the_line)
+    execute(Sweep("flat", (parse_axis("gamma=0.05"),), sets={"duration_s": 0.2}), tmp_path, workers=1,
+            progress=False)
+    assert answers == [(200, False)]
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def test_a_real_scheduler_and_two_workers_give_the_local_table(local, tmp_path):
+def test_a_real_scheduler_and_two_workers_give_the_local_table(local, tmp_path, capsys):
     sweep, out = local
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -131,7 +155,9 @@ def test_a_real_scheduler_and_two_workers_give_the_local_table(local, tmp_path):
             except OSError:
                 assert time.monotonic() < deadline, "the dask scheduler did not come up"
                 time.sleep(0.5)
+        capsys.readouterr()
         execute(sweep, tmp_path, scheduler=address, progress=False)
+        assert capsys.readouterr().err.startswith(f"sweep: Dask scheduler {address}, dashboard ")
         assert _rows(tmp_path / "sweep.parquet") == _rows(out / "sweep.parquet")
     finally:
         for p in procs:
@@ -296,9 +322,10 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
     argv = ["sweep", "flat", "--grid", "gamma=0.05,0.06,0.07,0.08", "--set", "duration_s=0.2", "--workers", "1",
             "--out", str(tmp_path)]
     assert cli.main(argv) == 1
-    captured = capsys.readouterr()
-    assert captured.err == (f"avic sweep: error: {tmp_path / 'sweep.parquet'}: No space left on device: the sweep "
-                            "stopped; the table keeps 2 of its 4 points (a rerun runs the other 2)\n"), captured.err
+    where, error = capsys.readouterr().err.splitlines()
+    assert where.startswith("sweep: local Dask cluster ")
+    assert error == (f"avic sweep: error: {tmp_path / 'sweep.parquet'}: No space left on device: the sweep "
+                     "stopped; the table keeps 2 of its 4 points (a rerun runs the other 2)"), error
     assert len(_rows(tmp_path / "sweep.parquet")) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.csv", "sweep.parquet"]   # no temporary file left
 
