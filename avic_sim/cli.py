@@ -28,6 +28,19 @@ from avic_sim.report import figure_series, write_compare, write_run
 from avic_sim.simulator import metrics_context, run, run_metrics
 
 
+DEFAULT_SCENARIO = "flat"
+"""The scenario of every subcommand that takes one, when none is given."""
+
+
+def _scenario_argument(parser: argparse.ArgumentParser, *flags: str) -> None:
+    """Add the scenario argument (args.scenario): the positional SCENARIO, or the option named by
+    `flags`; a shipped scenario's name or a YAML file, DEFAULT_SCENARIO when omitted."""
+    names, nargs = (flags, {}) if flags else (("scenario",), {"nargs": "?"})
+    parser.add_argument(*names, **nargs, default=DEFAULT_SCENARIO, metavar="SCENARIO",
+                        help=f"a shipped scenario's name (avic sim --list) or a YAML file "
+                             f"(default: {DEFAULT_SCENARIO})")
+
+
 def _print_json(obj) -> None:
     sys.stdout.write(strict_json.dumps(obj) + "\n")
 
@@ -118,9 +131,6 @@ def cmd_sim(args) -> int:
         for name, desc in list_scenarios():
             print(f"{name:10s} {desc}")
         return 0
-    if args.scenario is None:
-        raise ValueError("give a scenario name or YAML file (avic sim --list)")
-
     sc = _load(args)
     try:
         duration = sc.run_duration(args.duration)
@@ -522,21 +532,18 @@ def build_parser() -> argparse.ArgumentParser:
     ksub = k.add_subparsers(dest="what", required=True)
     fk = ksub.add_parser("fk", help="end-effector x, y (m) and manipulability w of joint angles (rad)")
     fk.add_argument("q", nargs="+", type=float, metavar="Q", help="joint angles, rad")
-    fk.add_argument("--scenario", default="flat", help="scenario whose arm to use (default: flat)")
+    _scenario_argument(fk, "--scenario")
     fk.add_argument("--json", action="store_true")
     fk.set_defaults(func=cmd_kinematics)
 
-    def scenario_opts(sp, optional):
-        if optional:
-            sp.add_argument("scenario", nargs="?", default="flat", help="scenario name or YAML file (default flat)")
-        else:
-            sp.add_argument("scenario", nargs="?", help="scenario name or YAML file")
+    def scenario_opts(sp):
+        _scenario_argument(sp)
         sp.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a scenario key, e.g. --set force.desired_N=15 (repeatable)")
         sp.add_argument("--json", action="store_true", help="machine-readable output on stdout")
 
     s = sub.add_parser("sim", help="run a scenario's closed loop in one process (batch)")
-    scenario_opts(s, optional=False)
+    scenario_opts(s)
     s.add_argument("--list", action="store_true", help="list the shipped scenarios")
     s.add_argument("--controller", choices=("avic", "classical"), default="avic")
     s.add_argument("--ik", choices=("dls", "dls-sa"), default="dls")
@@ -550,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     st = sub.add_parser("stability", help="gamma bound: paper eq. 51 vs the implemented discrete loop")
-    scenario_opts(st, optional=True)
+    scenario_opts(st)
     st.add_argument("--m", type=float, help="impedance mass M on both axes, kg")
     st.add_argument("--b", type=float, help="impedance damping B on both axes, N s/m")
     st.add_argument("--xi", type=float, help="sampling period xi, s")
@@ -574,7 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_tune_pid)
 
     c = sub.add_parser("compare", help="classical vs AVIC, DLS vs DLS+SA, Table 1 - beside the paper's numbers")
-    scenario_opts(c, optional=True)
+    scenario_opts(c)
     c.add_argument("--transitions", type=_transition_list, default=TRANSITIONS_S, metavar="T,T,...",
                    help="also compare the overshoot with every stiffness change ramped over each of these times, s "
                         f"(default {','.join(map(str, TRANSITIONS_S))}; '' for none)")
@@ -588,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "row per point (its values, metrics, gamma stability, status), rewritten after "
                                    "each point: a second run with the same arguments resumes. Figures: each "
                                    "metric over one axis, or a heatmap per metric over two.")
-    w.add_argument("scenario", help="scenario name or YAML file")
+    _scenario_argument(w)
     w.add_argument("--grid", action="append", required=True, metavar="KEY=START:STOP:N|KEY=V1,V2,...",
                    help="an axis: a dotted scenario key (or gamma, B, M, transition_s) over N values from START "
                         "to STOP, or over the listed values (repeatable)")

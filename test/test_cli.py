@@ -85,12 +85,21 @@ def test_kinematics_of_table_1_row_1(capsys):
     (["sim", "flat", "--set", "force.desired_N"], "avic sim: error: --set 'force.desired_N': expected KEY=VALUE"),
     (["sim", "flat", "--set", "avic.B=[1,"], "avic sim: error: --set 'avic.B=[1,': the value is not YAML"),
     (["sim", "flat", "--set", 'force.desired_N="20"'], "force.desired_N: expected a number, got '20'"),
-    (["sim"], "avic sim: error: give a scenario name or YAML file (avic sim --list)"),
     (["kinematics", "fk", "0", "0"], "avic kinematics: error: the arm has 3 joints, got 2 angles"),
     (["stability", "flat", "--set", "ik.k1"], "avic stability: error: --set 'ik.k1': expected KEY=VALUE"),
 ])
 def test_usage_errors_exit_2_with_one_line(capsys, argv, message):
     assert message in usage_error(capsys, argv)
+
+
+@pytest.mark.parametrize("argv", [["sim"], ["stability"], ["compare"], ["sweep", "--grid", "gamma=0.1", "--out", "d"],
+                                  ["kinematics", "fk", "0", "0", "0"]])
+def test_every_subcommand_that_takes_a_scenario_defaults_to_flat(capsys, argv):
+    """`avic sweep` once needed a scenario where compare and stability took flat."""
+    assert cli.build_parser().parse_args(argv).scenario == "flat"
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args([*argv[:2 if argv[0] == "kinematics" else 1], "--help"])
+    assert "(default: flat)" in " ".join(capsys.readouterr().out.split())
 
 
 def test_set_numbers_are_read_as_typed_and_no_base_60(capsys):
