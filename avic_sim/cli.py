@@ -1,4 +1,4 @@
-"""`avic` command line: kinematics, sim, stability, tune-pid, compare, analyze, recover, replay."""
+"""`avic` command line: kinematics, sim, stability, tune-pid, compare, sweep, analyze, recover, replay."""
 from __future__ import annotations
 
 import argparse
@@ -591,10 +591,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("sweep", help="batch runs over a grid of scenario keys (Dask), into a resumable table",
                        description="Batch runs over the product of the --grid axes, on a local Dask cluster "
-                                   "(one worker per core) or --scheduler; DIR/sweep.parquet and sweep.csv hold a "
-                                   "row per point (its values, metrics, gamma stability, status), rewritten after "
-                                   "each point: a second run with the same arguments resumes. Figures: each "
-                                   "metric over one axis, or a heatmap per metric over two.")
+                                   "(one worker per core, or --workers) or --scheduler, whose address and dashboard "
+                                   "link are the first line on stderr; DIR/sweep.parquet and sweep.csv hold a row "
+                                   "per point (its values, metrics, gamma stability, status), rewritten as points "
+                                   "finish, at most once a second, and at the end or an interruption: a second run "
+                                   "with the same arguments resumes. Figures: each metric over one axis, or a "
+                                   "heatmap per metric over two.")
     _scenario_argument(w)
     w.add_argument("--grid", action="append", required=True, metavar="KEY=START:STOP:N|KEY=V1,V2,...",
                    help="an axis: a dotted scenario key (or gamma, B, M, transition_s) over N values from START "

@@ -343,3 +343,15 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
     captured = capsys.readouterr()
     assert captured.err == f"avic sweep: error: {tmp_path}: No space left on device: no figures; the table holds " \
                            "all 4 points\n", captured.err
+
+
+def test_the_help_says_how_often_the_table_is_rewritten(capsys):
+    """It said "after each point"; the table is rewritten as points finish, every WRITE_EVERY_S at most."""
+    import avic_sim.sweep as sweep_module
+    from avic_sim import cli
+
+    assert sweep_module.WRITE_EVERY_S == 1.0
+    with pytest.raises(SystemExit):
+        cli.main(["sweep", "--help"])
+    assert "rewritten as points finish, at most once a second, and at the end" in " ".join(
+        capsys.readouterr().out.split())
