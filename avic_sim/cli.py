@@ -679,7 +679,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also start live_view (config/live_view.yaml): the replay live in Foxglove on "
                     "ws://127.0.0.1:8765, stopped when the replay ends")
     rp.add_argument("--out", metavar="OUT.mcap",
-                    help="write what was published and the --wait-for answers (as received) to OUT.mcap")
+                    help="write what was published and the --wait-for answers (as received) to OUT.mcap, "
+                    "with the recording's run metadata: `avic analyze OUT.mcap` reads it as the recorded run")
     rp.add_argument("--domain-id", type=int, metavar="N", help="ROS domain of the live graph (default: ROS_DOMAIN_ID)")
     rp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rp.add_argument("--json", action="store_true", help="statistics on stdout as JSON")

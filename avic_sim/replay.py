@@ -26,7 +26,14 @@ Two ways to replay:
 
 With `out`, the replayer writes what it published and the `wait_for` answers it received
 (raw, log time = wall clock of receipt, as the recorder writes) to a new MCAP: the answers are
-flow-controlled by the lockstep, so none is lost to a slow reader.
+flow-controlled by the lockstep, so none is lost to a slow reader. That file is a recording
+`avic analyze` reads: it carries the source's run records (`avic_run`, `avic_run_end`:
+scenario, controller, ik, period, node parameters, how the run ended; `ReplayPlan.run_records`)
+as they are, and the replay's own apart (`avic_replay`, `avic_replay_end`). The messages keep
+their recorded bytes and so their original header stamps; their log times are the replay's
+wall clock, in the order published. Analysed, a replay of every recorded topic thus gives the
+original run's metrics; a replay of some topics into fresh nodes, the run those nodes made on
+the recorded input, under the recorded run's metadata.
 
 Reading streams the file chunk by chunk, each chunk CRC-checked (memory: one chunk); a
 truncated file (its writer was killed) is replayed up to its last complete chunk, with a
@@ -47,7 +54,9 @@ from mcap.records import Channel, Schema
 
 from avic_control import yaml_loader
 from avic_ros.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stamp_ns
-from avic_sim.recording.reader import checked_records, is_complete, iter_raw_messages, stream_errors
+from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
+from avic_sim.recording.reader import (checked_records, is_complete, iter_raw_messages, read_metadata,
+                                       stream_errors)
 from avic_sim.recording.schemas import message_definition
 
 CLOCK_TOPIC = "/clock"
@@ -381,6 +390,9 @@ class ReplayPlan:
     settle_s: float = 0.5
     out: Path | None = None  # MCAP of what the replay published and the --wait-for answers it received
     stats: dict = dataclasses.field(default_factory=dict)
+    run_records: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
+    """The source's avic_run and avic_run_end metadata records (those it has), {name: {key:
+    value}}: `out` carries them as they are, so it is analysed as the recorded run."""
 
     @property
     def lockstep(self) -> bool:
@@ -415,7 +427,8 @@ def make_plan(path, topics: Iterable[str] | None = None, rate: float | None = No
     """Validate a replay's options against the file; raises ReplayError with the reason.
 
     rate None: 1 (timed), 0 (lockstep: as fast as the consumers answer). out: an MCAP file to
-    write (not the recording itself, in an existing directory)."""
+    write (not the recording itself, in an existing directory); the plan then holds the
+    source's run records (run_records) for it."""
     path = Path(path)
     if out is not None:
         out = Path(out)
@@ -436,8 +449,12 @@ def make_plan(path, topics: Iterable[str] | None = None, rate: float | None = No
             raise ReplayError(f"{name} must be > 0, got {value}")
     if not settle_s >= 0 or max_resends < 0:
         raise ReplayError("--settle and --max-resends must be >= 0")
+    records = {}
+    if out is not None:
+        metadata = read_metadata(path)
+        records = {name: metadata[name] for name in (RUN_METADATA, RUN_END_METADATA) if name in metadata}
     return ReplayPlan(path, channels, chosen, clock, rate, timing, waits, float(resend_timeout_s),
-                      int(max_resends), float(discovery_timeout_s), float(settle_s), out)
+                      int(max_resends), float(discovery_timeout_s), float(settle_s), out, run_records=records)
 
 
 __all__ = ["CLOCK_TOPIC", "ChannelInfo", "Event", "Qos", "Record", "ReplayError", "ReplayPlan", "Step",

@@ -2,7 +2,8 @@
 topic filter, steps, /clock, bad input), then live: a lockstep 0.5 s run of the whole graph is
 recorded, its /wrench replayed (lockstep, with /clock) into a fresh impedance_controller, whose
 answers must equal the recorded ones byte for byte, and differ with another gamma; a timed
-replay keeps its rate; an unanswered step is resent, then the replay fails.
+replay keeps its rate; the file `avic replay --out` writes of a whole run is analysed as that
+run; an unanswered step is resent, then the replay fails.
 """
 from __future__ import annotations
 
@@ -370,6 +371,32 @@ def test_timed_replay_keeps_the_recorded_order_and_its_rate(recorded, ros_proces
     assert [d for _, d in received] == [r.data for r in records]  # every message, in file order, unchanged
     took = received[-1][0] - received[0][0]
     assert abs(took - span_s / 4) < 0.05 + 0.05 * span_s, (took, span_s)
+
+
+def test_the_file_replay_out_writes_is_analysed_as_the_recorded_run(recorded, ros_processes, tmp_path, capsys):
+    """`avic analyze` refused it: no avic_run record, and the replay's stats as avic_run_end. Now
+    it carries the source's run records, the recorded bytes (stamps) in the recorded order, and
+    gives the recorded run's metrics and recording status exactly."""
+    from avic_sim.recording.reader import read_metadata
+
+    mcap, _ = recorded
+    out = tmp_path / "replayed.mcap"
+    replay = ros_processes.start_module("replay", "avic_sim.cli", "replay", str(mcap), "--rate", "0", "--out",
+                                        str(out), "--discovery-timeout", "0.5", "--json")
+    assert replay.wait(60) == 0, replay.stderr()[-3000:]
+    stats = json.loads(replay.stdout())
+    assert stats["complete"] and stats["messages"] == sum(c.count for c in read_channels(mcap).values())
+    source, replayed = read_metadata(mcap), read_metadata(out)
+    for name in ("avic_run", "avic_run_end"):
+        assert replayed[name] == source[name], name
+    assert replayed["avic_replay"]["source"] == str(mcap)
+    assert json.loads(replayed["avic_replay_end"]["stats"])["messages"] == stats["messages"]
+    analyses = []
+    for path in (mcap, out):
+        assert cli.main(["analyze", "--json", str(path)]) == 0
+        analyses.append(json.loads(capsys.readouterr().out))
+    assert analyses[1] == analyses[0]
+    assert analyses[0]["recording"]["complete"] and analyses[0]["scenario"] == "flat"
 
 
 def test_an_unanswered_step_is_resent_then_the_replay_fails(recorded, ros_processes, ros_client):

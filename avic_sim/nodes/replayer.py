@@ -7,7 +7,10 @@ a worker thread: it sleeps to each message's wall time (timed) or waits on a con
 the raw subscriptions of the --wait-for topics notify from the executor (lockstep); the main
 thread spins the node with avic_ros.runtime.run (SIGINT/SIGTERM stop it cleanly:
 the worker sees the stop at once, wherever it waits). --out: an MCAP of what was published
-and of the --wait-for answers as received (McapRunWriter, the recorder's layout).
+and of the --wait-for answers as received (McapRunWriter, the recorder's layout), with the
+source's avic_run and avic_run_end records (avic_sim/replay.py: `avic analyze` reads it as
+the recorded run) and the replay's own, avic_replay (its options) and avic_replay_end (its
+stats).
 
 Start: the worker waits (up to discovery_timeout_s) until every --wait-for topic has a
 matched publisher and some replayed topic a matched subscriber, and then until no match has
@@ -37,12 +40,17 @@ from avic_ros.lockstep import Resends, StepUnanswered
 from avic_ros.messages import message_class
 from avic_ros.runtime import run
 from avic_ros.topics import PUBLISH_DEPTH, stamp_ns
+from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
 from avic_sim.recording.reader import CorruptChunkError
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
 
 PROG = "avic replay"
+REPLAY_METADATA = "avic_replay"
+"""--out's record of the replay's options (source, topics, clock, wait_for, rate, timing, start_time)."""
+REPLAY_END_METADATA = "avic_replay_end"
+"""--out's record of the replay's stats (JSON: `avic replay --json` but its exit code), written at the end."""
 
 
 class _Stopped(Exception):
@@ -87,15 +95,16 @@ class Replayer(Node):
         self._worker.start()
 
     def _open_out(self):
-        """--out: an MCAP (the recorder's layout) of the published topics and the answers."""
+        """--out: an MCAP (the recorder's layout) of the published topics and the answers, with
+        the source's avic_run record and the replay's options (avic_replay)."""
         plan = self.plan
-        writer = McapRunWriter(plan.out)
+        writer = McapRunWriter(plan.out, metadata=plan.run_records.get(RUN_METADATA))
         for topic, (type_name, qos) in plan.publishers().items():
             writer.add_channel(topic, type_name, qos_yaml(qos.reliability, qos.durability, qos.history, qos.depth))
         for topic, (type_name, _) in plan.wait_for.items():
             if topic not in plan.publishers():
                 writer.add_channel(topic, type_name, qos_yaml())
-        writer.add_metadata("avic_replay", {
+        writer.add_metadata(REPLAY_METADATA, {
             "source": str(plan.path), "topics": " ".join(plan.topics), "clock": str(plan.clock),
             "wait_for": " ".join(plan.wait_for), "rate": repr(plan.rate), "timing": plan.timing,
             "start_time": datetime.now(timezone.utc).isoformat(timespec="milliseconds")})
@@ -105,7 +114,8 @@ class Replayer(Node):
         with self.cond:  # answers are written under the same lock: none after the close
             writer, self.writer = self.writer, None
         if writer is not None:
-            writer.close({"stats": json.dumps(self.stats, sort_keys=True, default=str)})
+            writer.add_metadata(REPLAY_END_METADATA, {"stats": json.dumps(self.stats, sort_keys=True, default=str)})
+            writer.close(self.plan.run_records.get(RUN_END_METADATA))
 
     # --- answers (executor thread) ---------------------------------------------------------
     def _on_answer(self, topic: str, stamped: bool):
