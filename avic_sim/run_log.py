@@ -32,4 +32,7 @@ class RunLog:
     manipulability: np.ndarray
     k_e: np.ndarray
     wall_time_s: float = 0.0
+    free_run: bool = False
+    """The run's owner stepped on the wall clock (a free-run recording, steps.free_running), not
+    as fast as the loop computed or the chain answered: wall_time_s gives no real-time factor."""
     extra: dict = field(default_factory=dict)

@@ -67,7 +67,9 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
 
 
 def run_metrics(log: RunLog) -> dict:
-    """metrics.json content: identification of the run plus compute_metrics()."""
+    """metrics.json content: identification of the run plus compute_metrics(), and
+    real_time_factor: the run's time per second of wall time, None without a wall time or for a
+    free run (RunLog.free_run: it went at the wall clock's pace)."""
     sc = log.scenario
     out = {
         "scenario": sc.name,
@@ -77,5 +79,6 @@ def run_metrics(log: RunLog) -> dict:
         "control_period_s": sc.period_s,
     }
     out.update(compute_metrics(log.t, log.wrench, log.f_d, log.x, log.manipulability, metrics_context(sc)))
-    out["real_time_factor"] = float((log.t[-1] - log.t[0]) / log.wall_time_s) if log.wall_time_s else None
+    paced = log.wall_time_s and not log.free_run
+    out["real_time_factor"] = float((log.t[-1] - log.t[0]) / log.wall_time_s) if paced else None
     return out

@@ -244,6 +244,7 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     metrics = json.loads(script.stdout())
     status = metrics["recording"]
     assert status["complete"] and status["stamps"] == "wall clock", status
+    assert metrics["real_time_factor"] is None   # the run went at the wall clock's pace: it has none
     # the period grid covers the wall-clock second; how much of it ran is the machine's (100 of
     # 252 steps on a loaded one)
     assert status["steps"] + status["cycles_skipped"] >= 250 and status["steps"] >= 25, status

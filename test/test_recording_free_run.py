@@ -27,8 +27,8 @@ from avic_sim.recording.batch import write_run_mcap
 from avic_sim.recording.metadata import run_metadata
 from avic_sim.recording.reader import iter_raw_messages
 from avic_sim.recording.series import recording_status, run_log_from_mcap, series_from_mcap
-from avic_sim.recording.steps import (PUBLISHED, RECORDED_STRAY, cycles_skipped, recorded_steps_missing, recorded_stray,
-                                      run_steps, sim_time_steps, steps_missing, stray_note, unreceived,
+from avic_sim.recording.steps import (PUBLISHED, RECORDED_STRAY, cycles_skipped, free_running, recorded_steps_missing,
+                                      recorded_stray, run_steps, sim_time_steps, steps_missing, stray_note, unreceived,
                                       wall_clock_stamps)
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.simulator import metrics_context, run, run_metrics
@@ -128,7 +128,7 @@ def test_metrics_use_the_runs_time_windows(batch, free_run):
     direct = compute_metrics(t, log.wrench[rows], log.f_d[rows], log.x[rows], log.manipulability[rows],
                              metrics_context(sc))
     assert json.dumps({k: m[k] for k in direct}, sort_keys=True) == json.dumps(direct, sort_keys=True)
-    assert m["duration_s"] == END_S and m["real_time_factor"] == pytest.approx(END_S / 1.5)
+    assert m["duration_s"] == END_S and m["real_time_factor"] is None   # it went at the wall clock's pace
 
     grid = log.t <= 1.001   # the batch's steps over the same second
     ref = compute_metrics(log.t[grid], log.wrench[grid], log.f_d[grid], log.x[grid], log.manipulability[grid],
@@ -157,6 +157,7 @@ def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run
     assert cli.main(["analyze", str(free_run)]) == 0
     out, err = capsys.readouterr()
     assert err == "" and "| 1.001 s at 1 ms" in out
+    assert "real-time factor" not in out   # run_hw.sh printed "real-time factor 0.7x" for such a run
     line = f"{STEPS} on the wall clock, {SKIPPED} cycles of the period skipped, 0 steps unanswered (deadline misses)"
     assert out.splitlines()[-1] == f"  steps                {line}"
     assert cli.main(["analyze", str(free_run), "--plot", str(tmp_path)]) == 0
@@ -285,8 +286,28 @@ def test_sim_time_recordings_are_read_as_before(batch):
     _, log, path = batch
     s = series_from_mcap(path)
     assert s["stamps"] is None and s["origin_ns"] == 0 and np.array_equal(s["t"], log.t)
-    status = run_log_from_mcap(path).extra["recording"]
+    recorded = run_log_from_mcap(path)
+    status = recorded.extra["recording"]
     assert "stamps" not in status and "cycles_skipped" not in status and status["steps"] == len(log.t)
+    assert run_metrics(recorded)["real_time_factor"] == pytest.approx(run_metrics(log)["real_time_factor"])
+
+
+def test_only_a_run_not_stepped_on_the_wall_clock_has_a_real_time_factor(batch, tmp_path, capsys):
+    """plant_sim free-run stamps sim time, but steps on the wall clock as servo_bridge free-run
+    does: no real-time factor either, in the text or in --json (null); lockstep keeps it."""
+    _, log, path = batch
+    for lockstep in (True, False):
+        nodes = {"plant_sim": {"lockstep": lockstep, "stop_after_s": BATCH_S, "use_sim_time": True}}
+        run_file = with_strays(path, tmp_path / f"lockstep_{lockstep}.mcap",
+                               end={**end_metadata(), "nodes": json.dumps(nodes)})
+        assert cli.main(["analyze", str(run_file)]) == 0
+        text = capsys.readouterr().out
+        assert cli.main(["analyze", str(run_file), "--json"]) == 0
+        factor = json.loads(capsys.readouterr().out)["real_time_factor"]
+        if lockstep:
+            assert factor == pytest.approx(float(log.t[-1]) / 1.5) and "  real-time factor     " in text
+        else:
+            assert factor is None and "real-time factor" not in text
 
 
 # --- steps (the recorder's count too) ------------------------------------------------------------
@@ -300,6 +321,10 @@ def test_which_runs_are_stamped_on_the_wall_clock():
     assert wall_clock_stamps({}, off, PERIOD) and wall_clock_stamps(None, set(off), PERIOD)
     assert not wall_clock_stamps({}, on, PERIOD) and not wall_clock_stamps({}, off, None)
     assert not wall_clock_stamps({}, on + [2_500_000], PERIOD)   # one stray stamp off the grid: still sim time
+    assert free_running({"servo_bridge": {"timing": "free-run"}}) and free_running({"plant_sim": {"lockstep": False}})
+    assert not free_running({"servo_bridge": {"timing": "lockstep"}})
+    assert not free_running({"plant_sim": {"lockstep": True}})
+    assert not free_running({"avic_sim.simulator": {}}) and not free_running(None)
 
 
 def test_run_steps_cycles_skipped_and_unreceived():

@@ -24,8 +24,8 @@ from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metada
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
 from avic_sim.recording.steps import (CLOCK_TOPIC, OWNER_TOPIC, PUBLISHED, RUN_END_NS, RunEnd, cycles_skipped,
-                                     failed_end, known_steps, run_steps, step_messages, steps_missing, steps_of_run,
-                                     stray_note, unanswered, wall_clock_stamps)
+                                     failed_end, free_running, known_steps, run_steps, step_messages, steps_missing,
+                                     steps_of_run, stray_note, unanswered, wall_clock_stamps)
 from avic_sim.run_log import RunLog
 
 
@@ -375,7 +375,8 @@ def run_log_from_mcap(path):
 
     x and manipulability come from q through the scenario's arm (PlanarArm.tool_kinematics, the
     batch's own); columns a recording does not carry (f_tool_true, k_e, and any
-    RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown).
+    RunLog field added later) are NaN. wall_time_s is the recorded one (0 if unknown); free_run:
+    the run was stamped on the wall clock, or its owner stepped on it (steps.free_running).
     A wall-clock run (free-run hardware) and a failed run keep their rows up to the run's last
     step (recording_status end_s): the ones after it are the nodes' linger, which a complete
     sim-time run does not have."""
@@ -394,6 +395,7 @@ def run_log_from_mcap(path):
         "t": s["t"], "q": s["q"], "qd": s["qd"], "effort": s["effort"], "q_cmd": s["q_cmd"], "x": x,
         "x_c": s["x_c"], "wrench": s["wrench"], "f_d": s["f_d"], "psi": s["psi"], "mode": s["mode"],
         "raw_wrench": s["raw_wrench"], "manipulability": w, "wall_time_s": float(run.get("wall_time_s") or 0.0),
+        "free_run": s["stamps"] is not None or free_running(run.get("nodes")),
         "extra": {"source": str(path), "metadata": s["metadata"], "run": run, "counts": s["counts"],
                   "recording": status},
     }

@@ -61,6 +61,16 @@ def _array(stamps: Iterable[int]) -> np.ndarray:
     return np.fromiter(stamps, dtype=np.int64)
 
 
+def free_running(nodes: dict | None) -> bool:
+    """Whether a run's owner stepped on a timer of the wall clock (servo_bridge timing free-run,
+    plant_sim lockstep false), as its parameters in `nodes` ({node: {parameter: value}}, as
+    avic_run_end holds them) say; False when they say lockstep, or nothing (the batch). Such a
+    run keeps the wall clock's pace by construction: it has no real-time factor."""
+    nodes = nodes or {}
+    return (nodes.get("servo_bridge") or {}).get("timing") == "free-run" or \
+        (nodes.get("plant_sim") or {}).get("lockstep") is False
+
+
 def wall_clock_stamps(nodes: dict | None, stamps: Iterable[int] = (), period_ns: int | None = None) -> bool:
     """Whether a run's steps are stamped on the wall clock: servo_bridge's `timing` parameter
     is free-run (in `nodes`, {node: {parameter: value}}, as avic_run_end holds them); plant_sim
