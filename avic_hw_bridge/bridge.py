@@ -343,6 +343,29 @@ class Bridge:
         out, self.events = self.events, []
         return out
 
+    def summary(self, overruns: int | None = None) -> list[str]:
+        """status() for people: one line per state or counter, with what it counts. overruns:
+        the free-run loop's late cycles (LoopStats.overruns; None, lockstep: no line)."""
+        c = self.counters
+        if self.state == "RUNNING":
+            state = "RUNNING: the drives followed the commands to the end"
+        elif self.state in LATCHED_STATES:
+            state = f"{self.state}: a fault latched, the drives stopped ({'; '.join(self.faults) or 'no cause left'})"
+        else:
+            state = f"{self.state}: the drives were not running at the end"
+        lines = [f"state            {state}",
+                 f"cycles           {c.cycles} (one per SYNC, the start-up and the end included)"]
+        if overruns is not None:
+            lines.append(f"late cycles      {overruns} (started well over a period after the one before: "
+                         "a deadline missed)")
+        lines += [f"missed feedback  {c.missed_feedback} (a drive's feedback not in for its cycle, summed over "
+                  f"the drives; {self.cfg.max_missed_cycles + 1} in a row latch a fault)",
+                  f"commands         {c.commands} taken, {c.rejected} refused (bad length or value), "
+                  f"{c.clamped} clamped to a joint limit, {c.rate_limited} rate-limited to qd_max",
+                  f"watchdog         {c.watchdog} (quick stops for want of a command), faults {c.faults} latched, "
+                  f"resets {c.resets}"]
+        return lines
+
     def status(self) -> dict:
         c = self.counters
         return {"state": self.state, "faults": "; ".join(self.faults), "commands": c.commands,

@@ -194,7 +194,10 @@ if [ "$status" != 0 ]; then
 fi
 bridge_log="$AVIC_RUN_DIR/${AVIC_EXE[$bridge_pid]}.log"   # servo_bridge.log, or control_chain.log
 done_line="$(grep -h "\[servo_bridge\]: done: " "$bridge_log" | tail -n 1 | sed 's/^.*done: //')"
-echo "run_hw.sh: servo_bridge $done_line" >&2
+# its status for people: the "end: " lines logged after its last "done: " (Bridge.summary)
+echo "run_hw.sh: servo_bridge at the end of the run:" >&2
+awk '/\[servo_bridge\]: done: /{n = 0} /\[servo_bridge\]: end: /{sub(/^.*\[servo_bridge\]: end: /, ""); l[n++] = $0}
+     END{for (i = 0; i < n; i++) print "  " l[i]}' "$bridge_log" >&2
 if [ "$json" = 1 ]; then
   "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json
 else

@@ -201,3 +201,17 @@ def test_enable_timeout_and_persisting_cause_refaults_after_reset():
     b.step(0.301, [fb(alive=False, state="disabled")])
     assert b.state == "FAULT"
     assert not Bridge(BridgeConfig([JointLimits(-1, 1, 1)], PERIOD_NS)).reset(0.0)[0]   # nothing to reset in INIT
+
+
+def test_the_summary_says_what_each_counter_counts():
+    """run_hw.sh printed status() as a raw dict, `missed_feedback: 3` unexplained."""
+    b = running_bridge(2, max_missed_cycles=3)
+    b.step(0.003, [fb(), fb(fresh=False)])
+    lines = b.summary(overruns=2)
+    assert lines[0] == "state            RUNNING: the drives followed the commands to the end"
+    assert lines[1].startswith("cycles           3 (one per SYNC")
+    assert lines[2].startswith("late cycles      2 (") and "deadline missed" in lines[2]
+    assert lines[3].startswith("missed feedback  1 (") and "4 in a row latch a fault" in lines[3]
+    assert not any(line.startswith("late cycles") for line in b.summary())   # lockstep: no deadline
+    b.step(0.004, [fb(state="fault"), fb()])
+    assert b.summary()[0].startswith("state            FAULT: a fault latched, the drives stopped (")

@@ -342,6 +342,8 @@ class ServoBridge(AvicLifecycleNode):
         self.get_logger().info(f"done: {self.loop.bridge.status() if self.loop else 'not configured'}")
         if self.loop is not None:
             self.get_logger().info(f"timing of the run: {json.dumps(self.hw.timing(self.loop, last=None))}")
+            for line in self.loop.bridge.summary(None if self.lockstep else self.loop.stats.overruns):
+                self.get_logger().info(f"end: {line}")
 
 
 def main(args=None):
