@@ -360,7 +360,7 @@ class Bridge:
                          "a deadline missed)")
         lines += [f"missed feedback  {c.missed_feedback} (a drive's feedback not in for its cycle, summed over "
                   f"the drives; {self.cfg.max_missed_cycles + 1} in a row latch a fault)",
-                  f"commands         {c.commands} taken, {c.rejected} refused (bad length or value), "
+                  f"commands         {c.commands} taken, {c.rejected} rejected (bad length or value), "
                   f"{c.clamped} clamped to a joint limit, {c.rate_limited} rate-limited to qd_max",
                   f"watchdog         {c.watchdog} (quick stops for want of a command), faults {c.faults} latched, "
                   f"resets {c.resets}"]
