@@ -59,6 +59,8 @@ SHUTDOWN = {"unconfigured": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,
 """The id of the shutdown transition out of each primary state."""
 REASON_S = 5.0
 """How long LifecycleClient waits for a node's reason on /diagnostics after success=false."""
+GET_RESEND_S = 2.0
+"""How long LifecycleClient waits for a get_state answer before it asks again (rclpy_workarounds)."""
 
 
 def transition_name(transition: int | str) -> str:
@@ -210,22 +212,34 @@ class LifecycleClient:
         return any(f"{info.node_namespace.rstrip('/')}/{info.node_name}".lstrip("/") == target
                    for info in self.node.get_publishers_info_by_topic("/diagnostics"))
 
-    def _call(self, target: str, srv_type, service: str, request, timeout_s: float):
-        key = (target, service)
-        if key not in self._clients:
-            self._clients[key] = self.node.create_client(srv_type, f"/{target}/{service}")
-        client = self._clients[key]
+    def _client(self, target: str, service: str):
+        """The target's client of `service`; both of its clients are made at its first call, so
+        that a get_state answered (the server has matched our response reader) vouches for both."""
+        if (target, service) not in self._clients:
+            for name, srv_type in (("get_state", GetState), ("change_state", ChangeState)):
+                self._clients[(target, name)] = self.node.create_client(srv_type, f"/{target}/{name}")
+        return self._clients[(target, service)]
+
+    def _call(self, target: str, service: str, request, timeout_s: float, resend_s: float | None = None):
+        """The target's answer to `request`; an idempotent request is sent again every resend_s
+        while unanswered (rclpy_workarounds: a response sent before the server matched our reader)."""
+        client = self._client(target, service)
         if not client.wait_for_service(timeout_sec=timeout_s):
             raise TimeoutError(f"/{target}/{service}: no such service within {timeout_s:g} s")
-        future = client.call_async(request)
-        self.executor.spin_until_future_complete(future, timeout_sec=timeout_s)
-        if not future.done():
-            raise TimeoutError(f"/{target}/{service}: no answer within {timeout_s:g} s")
-        return future.result()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            future = client.call_async(request)
+            left = deadline - time.monotonic()
+            self.executor.spin_until_future_complete(future, timeout_sec=max(0.0, min(left, resend_s or left)))
+            if future.done():
+                return future.result()
+            client.remove_pending_request(future)
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"/{target}/{service}: no answer within {timeout_s:g} s")
 
     def get(self, target: str, timeout_s: float = 10.0) -> str:
         """The label of the node's current state (unconfigured, inactive, active, finalized, ...)."""
-        return self._call(target, GetState, "get_state", GetState.Request(), timeout_s).current_state.label
+        return self._call(target, "get_state", GetState.Request(), timeout_s, GET_RESEND_S).current_state.label
 
     def set(self, target: str, transition: str, timeout_s: float = 60.0) -> tuple[bool, str]:
         """Trigger `transition` (a TRANSITIONS label); (True, "") if done, else (False, the node's
@@ -233,9 +247,10 @@ class LifecycleClient:
         if transition not in TRANSITIONS:
             raise ValueError(f"unknown transition {transition!r} (one of {', '.join(TRANSITIONS)})")
         self._spin_until(lambda: self._reports_seen(target), REASON_S)
+        self.get(target, timeout_s)   # answered: the target has matched this client's response readers
         self._errors.pop(target, None)
         request = ChangeState.Request(transition=Transition(label=transition))
-        if self._call(target, ChangeState, "change_state", request, timeout_s).success:
+        if self._call(target, "change_state", request, timeout_s).success:
             return True, ""
         # the node's report of why, published before its answer, may come after it
         if self._spin_until(lambda: target in self._errors, REASON_S):

@@ -38,6 +38,13 @@ Elsewhere, named here:
 - intra_process.IntraProcessBus.seal: rclpy has neither ignore_local_publications nor the
   publisher's GID, so a composed subscriber's DDS copy of a local topic is destroyed.
   test_rclpy_workarounds.py::test_rclpy_subscriptions_cannot_ignore_local_publications
+- lifecycle.LifecycleClient: rmw_fastrtps sends a service response after waiting at most 100 ms
+  for the server to match the client's response reader (ros2/rmw_fastrtps#390, #467); later than
+  that the response is lost and the call never completes. Under load a fresh client's first
+  get_state went unanswered for 30 s. The client asks get_state again every GET_RESEND_S (it is
+  idempotent) and asks it before each change_state (not idempotent), whose client is made with
+  it. A race: test_hw_lifecycle.py (each test's first get_state of a fresh node) shows the
+  work-around holds, not the upstream behaviour.
 - the `started`/`ready_sent` guards of plant_sim.try_start, servo_bridge.try_start and
   recorder: under the EventsExecutor a cancelled timer's queued event still calls back.
   test_node_start.py (each start callback run twice)
