@@ -193,6 +193,7 @@ class LifecycleClient:
         if executor is None:
             self.executor.add_node(node)
         self._clients = {}
+        self._answered: set[str] = set()   # targets that answered a get_state of these clients
         self._errors: dict[str, str] = {}
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, PUBLISH_DEPTH)
 
@@ -239,7 +240,9 @@ class LifecycleClient:
 
     def get(self, target: str, timeout_s: float = 10.0) -> str:
         """The label of the node's current state (unconfigured, inactive, active, finalized, ...)."""
-        return self._call(target, "get_state", GetState.Request(), timeout_s, GET_RESEND_S).current_state.label
+        label = self._call(target, "get_state", GetState.Request(), timeout_s, GET_RESEND_S).current_state.label
+        self._answered.add(target)
+        return label
 
     def set(self, target: str, transition: str, timeout_s: float = 60.0) -> tuple[bool, str]:
         """Trigger `transition` (a TRANSITIONS label); (True, "") if done, else (False, the node's
@@ -247,7 +250,8 @@ class LifecycleClient:
         if transition not in TRANSITIONS:
             raise ValueError(f"unknown transition {transition!r} (one of {', '.join(TRANSITIONS)})")
         self._spin_until(lambda: self._reports_seen(target), REASON_S)
-        self.get(target, timeout_s)   # answered: the target has matched this client's response readers
+        if target not in self._answered:   # once answered, the target has matched both response readers
+            self.get(target, timeout_s)
         self._errors.pop(target, None)
         request = ChangeState.Request(transition=Transition(label=transition))
         if self._call(target, "change_state", request, timeout_s).success:

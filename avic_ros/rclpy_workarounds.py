@@ -42,12 +42,13 @@ Elsewhere, named here:
   for the server to match the client's response reader (ros2/rmw_fastrtps#390, #467); later than
   that the response is lost and the call never completes. Under load a fresh client's first
   get_state went unanswered for 30 s. The client asks get_state again every GET_RESEND_S (it is
-  idempotent) and asks it before each change_state (not idempotent), whose client is made with
-  it. A race: test_hw_lifecycle.py (each test's first get_state of a fresh node) shows the
+  idempotent) and, before a target's first change_state (not idempotent, never resent), has it
+  answer one: both of a target's clients are made together. A race: test_hw_lifecycle.py (each test's first get_state of a fresh node) shows the
   work-around holds, not the upstream behaviour.
 - the `started`/`ready_sent` guards of plant_sim.try_start, servo_bridge.try_start and
-  recorder: under the EventsExecutor a cancelled timer's queued event still calls back.
-  test_node_start.py (each start callback run twice)
+  recorder, and live_view.check_ready's is_canceled(): under the EventsExecutor a cancelled
+  timer's queued event still calls back. test_node_start.py (each start callback run twice;
+  live_view's: none, a second /live_view/ready true would be harmless)
 """
 from __future__ import annotations
 
