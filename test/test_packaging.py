@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 from packaging.requirements import Requirement
+from test_layout import PACKAGES
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("avic_control", "avic_ros", "avic_sim", "avic_hw_bridge", "avic_bringup")
 
 
 def canonical(name: str) -> str:
