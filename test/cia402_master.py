@@ -29,6 +29,8 @@ U8, U16, U32, I8, I16, I32 = (odlib.UNSIGNED8, odlib.UNSIGNED16, odlib.UNSIGNED3
 PROFILE_402 = 402
 CSP = "CYCLIC SYNCHRONOUS POSITION"
 MAX_PDOS = 4
+HEARTBEAT_S = 0.05   # the producer heartbeat time the master sets (0x1017, 50 ms)
+NMT_ANSWER_S = 1.0   # how long a drive has to report an NMT state the master commanded
 
 
 def _var(name, index, subindex, data_type, access="rw"):
@@ -116,7 +118,7 @@ def run(network: canopen.Network, node_id: int, *, synchronous: bool = False, pe
     node = BaseNode402(node_id, profile_dictionary(rpdos, tpdos))
     network.add_node(node)
     node.nmt.state = "PRE-OPERATIONAL"
-    node.sdo[0x1017].raw = 50
+    node.sdo[0x1017].raw = round(HEARTBEAT_S * 1000)
     node.nmt.wait_for_heartbeat(1.0)
     rep.vendor_id, rep.product_code = node.sdo[0x1018][1].raw, node.sdo[0x1018][2].raw
     rep.device_type = node.sdo[0x1000].raw
@@ -168,7 +170,12 @@ def run(network: canopen.Network, node_id: int, *, synchronous: bool = False, pe
             rpdo.stop()
         network.sync.stop()
     node.nmt.state = "PRE-OPERATIONAL"
-    node.nmt.wait_for_heartbeat(1.0)
+    # Heartbeats sent before the drive took the command still say OPERATIONAL: its answer is the
+    # first one that does not, within NMT_ANSWER_S.
+    deadline = time.monotonic() + NMT_ANSWER_S
+    while (node.nmt.wait_for_heartbeat(max(deadline - time.monotonic(), HEARTBEAT_S)) == "OPERATIONAL"
+           and time.monotonic() < deadline):
+        pass
     rep.nmt_end = node.nmt.state
     node.sdo[0x1017].raw = 0
     del network[node_id]
