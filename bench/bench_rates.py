@@ -142,12 +142,15 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
             "others": win["others_s"] / max(win["wall_s"], 1e-9)}
 
 
-def run_hw(scenario: str, duration: float, rate: float, out: Path) -> dict:
+def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=None, on_done=None,
+           env: dict | None = None, extra: tuple[str, ...] = ()) -> dict:
     """One free-run run_hw.sh --emulate --composed: its metrics, the bridge's timing and state,
-    the recorder's missing steps, and the CPU of its processes per step."""
+    the recorder's missing steps, and the CPU of its processes per step. on_running({name: pid})
+    is called once the drives are enabled, on_done({name: pid}) once the bridge's run is done;
+    env: the script's environment (default this process's); extra: more run_hw.sh arguments."""
     run = out / f"hw-{rate:g}"
     cmd = ["bash", str(ROOT / "scripts" / "run_hw.sh"), scenario, "--emulate", "--composed", "--timing", "free-run",
-           "--rate", f"{rate:g}", "--duration", f"{duration:g}", "--out", str(run), "--json"]
+           "--rate", f"{rate:g}", "--duration", f"{duration:g}", "--out", str(run), "--json", *extra]
     if rate == 250:
         cmd += ["--set", "sensor.cutoff_hz=100.0"]
     err = out / f"hw-{rate:g}.stderr"
@@ -155,16 +158,20 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path) -> dict:
     t0 = t1 = None
     try:
         with err.open("w") as stderr:
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
             log = run / "control_chain.log"
             while proc.poll() is None:
-                sampler.watch({name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)",
-                                                                           err.read_text())})
+                pids = {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", err.read_text())}
+                sampler.watch(pids)
                 text = log.read_text() if log.exists() else ""
                 if t0 is None and "drives enabled" in text:
                     t0 = time.monotonic_ns()
+                    if on_running:
+                        on_running(pids)
                 if t1 is None and "done: {" in text:
                     t1 = time.monotonic_ns()
+                    if on_done:
+                        on_done(pids)
                 time.sleep(0.01)
             stdout = proc.stdout.read()
     finally:
@@ -173,12 +180,17 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path) -> dict:
     timing = re.search(r"timing of the run: (\{.*\})", chain)
     done = re.search(r"done: (\{.*\})", chain)
     missing = re.search(r"steps missing (\{.*?\})", (run / "recorder.log").read_text())
-    if proc.returncode != 0 or not timing or not done or t0 is None or t1 is None:
+    if proc.returncode not in (0, 3) or not timing or not done or t0 is None or t1 is None:
         raise RuntimeError(f"run_hw.sh exit {proc.returncode}; {err}:\n{err.read_text()[-1500:]}")
-    recording = json.loads(stdout)["recording"]
+    bridge = ast.literal_eval(done.group(1))
+    if proc.returncode == 0:
+        recording = json.loads(stdout)["recording"]
+    else:   # 3: avic analyze refused the recording (the recorder missed steps): the bridge's count
+        recording = {"steps": bridge["commands"], "cycles_skipped": None,
+                     "refused": err.read_text().strip().splitlines()[-1]}
     win = sampler.window(t0, t1)
     steps = max(recording["steps"], 1)
-    return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": ast.literal_eval(done.group(1)),
+    return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": bridge,
             "recorder_missing": sum(ast.literal_eval(missing.group(1)).values()) if missing else None,
             "cpu_ms": sum(p["total"] for p in win["procs"].values()) * 1e3 / steps,
             "cpu_by_process": {name: {k: v * 1e3 / steps for k, v in p.items()} for name, p in win["procs"].items()}}
@@ -240,6 +252,10 @@ def main() -> int:
                 continue
             if mode == "hw":
                 r, t, b = c["recording"], c["timing"], c["bridge"]
+                if r["cycles_skipped"] is None:
+                    print(f"  {rate:5.0f}  {mode:9s}  no analysis ({r['refused']}); CPU {c['cpu_ms']:.3f} ms/step, "
+                          f"state {b['state']}, {b['watchdog']} watchdog trips")
+                    continue
                 print(f"  {rate:5.0f}  {mode:9s}  {r['cycles_skipped'] / max(r['steps'] + r['cycles_skipped'], 1) * 100:7.2f} %   "
                       f"{t['command_ms_p50']:7.3f} {t['command_ms_p99']:7.3f}  | {c['cpu_ms']:7.3f}     | "
                       f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}")
