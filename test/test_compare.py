@@ -1,5 +1,5 @@
 """avic compare's transition study: the overshoot reduction of AVIC against classical PBIC when
-the stiffness change is a step (the paper's schedules) and when it ramps (README "Results")."""
+the stiffness change is a step (the paper's schedules) and when it ramps (docs/paper.md)."""
 import pytest
 
 from avic_control.scenario import ScenarioError, load_scenario

@@ -52,7 +52,8 @@ def test_every_pure_module_is_under_the_no_ros_contract():
 
 def test_readme_what_is_where_names_every_module():
     readme = (ROOT / "README.md").read_text()
-    table = readme[readme.index("## What is where"):readme.index("## The ROS graph")]
+    start = readme.index("## What is where")
+    table = readme[start:readme.index("\n## ", start)]
     missing = [name for name, path in modules() if path.name != "__init__.py" and f"`{path.stem}" not in table
                and f" {path.stem}" not in table]
     assert not missing, "README 'What is where' does not name these modules"

@@ -15,7 +15,7 @@ from avic_control.stability import (UnstableGammaError, analyse, check_gamma, fu
                                     ideal_servo_model, paper_bound)
 from avic_control.trajectory import SurfaceTask
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+PAPER_DOC = Path(__file__).resolve().parents[1] / "docs" / "paper.md"
 SCENARIOS = ("flat", "slope", "crack", "burr")
 
 
@@ -194,7 +194,7 @@ def test_full_loop_limit_by_brute_force(flat):
         assert rate == pytest.approx(expected, rel=0.05), (factor, rate, expected)
 
 
-# --- check_gamma and the README table --------------------------------------------------------
+# --- check_gamma and docs/paper.md's table --------------------------------------------------------
 
 @pytest.mark.parametrize("name, limit_4g, eq51_4g", [("flat", "0.1874", "0.2063"),
                                                      ("slope", "0.1852", "0.1935")])
@@ -221,8 +221,8 @@ def test_check_gamma_refuses_negative_or_non_finite(flat, gamma):
         check_gamma(flat, gamma)
 
 
-def test_flat_limits_as_the_readme_prints_them(reports):
-    """README, 'Update-rate bound (eq. 51)', flat row: 0.206 | 0.260 | 0.187 (at k_e = 6000 N/m)."""
+def test_flat_limits_as_the_paper_doc_prints_them(reports):
+    """docs/paper.md, 'Update-rate bound (eq. 51)', flat row: 0.206 | 0.260 | 0.187 (at k_e = 6000 N/m)."""
     rep = reports["flat"]
     assert rep.paper_bound == pytest.approx([0.2063492, 0.2063492], abs=1e-7)
     assert [round(v, 3) for v in rep.ideal_servo_limit.values()] == [0.260, 0.260, 0.260]
@@ -231,8 +231,8 @@ def test_flat_limits_as_the_readme_prints_them(reports):
     assert min(rep.full_loop_limit, key=rep.full_loop_limit.get) == 6000.0
 
 
-def _readme_table() -> dict:
-    text = README.read_text()
+def _paper_doc_table() -> dict:
+    text = PAPER_DOC.read_text()
     start = text.index("| scenario | eq. 51 | discrete loop, ideal servo |")
     rows = {}
     for line in text[start:].splitlines()[2:]:
@@ -243,9 +243,9 @@ def _readme_table() -> dict:
     return rows
 
 
-def test_readme_gamma_table_is_what_analyse_computes(reports):
-    """Every number of the README's gamma table (eq. 51, ideal servo, full plant; 3 decimals)."""
-    table = _readme_table()
+def test_the_paper_docs_gamma_table_is_what_analyse_computes(reports):
+    """Every number of docs/paper.md's gamma table (eq. 51, ideal servo, full plant; 3 decimals)."""
+    table = _paper_doc_table()
     assert sorted(table) == sorted(SCENARIOS)
     for name, (eq51, ideal, full) in table.items():
         rep = reports[name]

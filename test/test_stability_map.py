@@ -19,7 +19,7 @@ def test_a_row_is_classed_by_contact_loss_then_ringing():
 
 def test_the_bounds_per_b_are_eq_51_and_the_loops_limit():
     b = bounds("flat", {}, 260.0)
-    assert b["paper_eq51"] == pytest.approx(260 * 0.001 / (260 * 0.001 + 1.0))   # 0.2063 (README)
+    assert b["paper_eq51"] == pytest.approx(260 * 0.001 / (260 * 0.001 + 1.0))   # 0.2063 (docs/paper.md)
     assert b["loop"] == pytest.approx(0.1874, abs=1e-4)                          # avic stability flat
 
 
