@@ -28,7 +28,7 @@
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-msgpack</exec_depend>
   <!-- No apt rosdep keys: canopen, mcap, mcap-ros2-support, dask[distributed], pyarrow, bokeh,
-       foxglove-sdk come from pip, before colcon build (README "The ROS graph": the pip step, versions of requirements.txt). -->
+       foxglove-sdk come from pip, before colcon build (README "Install as a package, or with colcon": the pip step, versions of requirements.txt). -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,7 +1,7 @@
 """The paper's headline claims recomputed: overshoot reduction, manipulability gain, Table 1.
 
 The paper's stiffness changes are steps, under which the overshoot reduction does not
-reproduce (README "Results"); `transition_study` repeats the classical/AVIC comparison with
+reproduce (docs/paper.md); `transition_study` repeats the classical/AVIC comparison with
 each change ramped over a transition time instead, to find where, if anywhere, it does.
 """
 from __future__ import annotations

@@ -12,7 +12,7 @@ three, runtime.DELIVERY_TIMEOUT_S); a viewer that falls behind loses messages, t
 It says on /live_view/ready (latched, true) once each topic of `require` has a matched
 publisher; a node that should wait for the viewer before its first step names that topic in its
 `wait_ready` (run_sim.sh --live does so for plant_sim), otherwise no node waits for it. It binds
-to 127.0.0.1 by default: whoever reaches the address can watch (README). It ends with the run
+to 127.0.0.1 by default: whoever reaches the address can watch (docs/recording.md). It ends with the run
 (/run_end), or on SIGINT/SIGTERM.
 """
 from __future__ import annotations
