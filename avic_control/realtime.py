@@ -13,7 +13,7 @@ before its first cycle:
   `register_wakers` get the same priority: the events executor's timer thread, which wakes
   those ticks and would otherwise wait for a core behind the observers (bench/RESULTS.md,
   "Cycle thread at SCHED_FIFO");
-- mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page fault to disk in the cycle
+- mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT), unless told not to: no page fault to disk in the cycle
   (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);
 - CPU affinity only to an isolated CPU (/sys/devices/system/cpu/isolated, the isolcpus=
   boot option): pinning to a CPU the scheduler still shares gains nothing;
@@ -21,7 +21,8 @@ before its first cycle:
   automatic collector is off; `GcBetweenCycles.collect()` runs the generation that is due,
   as the collector would, after a cycle's work and before the thread sleeps.
 
-`RealtimeReport.line()` is the one log line saying which of these took effect.
+`intent_line()` is the line its caller logs before, saying what it is about to take and how to
+run without it; `RealtimeReport.line()` the one log line after, saying which of these took effect.
 """
 from __future__ import annotations
 
@@ -46,6 +47,25 @@ class RealtimeReport:
     def line(self) -> str:
         return (f"real time: scheduler {self.scheduler}; memory {self.memory}; affinity {self.affinity}; "
                 f"gc {self.gc}")
+
+
+def intent_line(priority: int, lock_memory: bool, *, fifo_off: str, lock_off: str = "",
+                threads: str = "the cycle's thread") -> str | None:
+    """The line to log before taking SCHED_FIFO or locking memory, naming how to run without.
+
+    :param priority: the SCHED_FIFO priority about to be asked for (0 or less: none).
+    :param lock_memory: whether the process's memory is about to be locked (mlockall).
+    :param fifo_off: the caller's parameter or option that turns SCHED_FIFO off ("fifo_priority:=0").
+    :param lock_off: the one that turns the memory lock off.
+    :param threads: which threads get SCHED_FIFO.
+    :returns: the line, or None when neither is asked for.
+    """
+    taking = ([f"SCHED_FIFO {priority} (the OS permitting) for {threads}"] if priority > 0 else []) + \
+        (["a memory lock (mlockall) for the whole process"] if lock_memory else [])
+    if not taking:
+        return None
+    off = ([fifo_off] if priority > 0 else []) + ([lock_off] if lock_memory and lock_off else [])
+    return f"real time: taking {' and '.join(taking)}; to run without: {', '.join(off)}"
 
 
 def parse_cpu_list(text: str) -> list[int]:
@@ -149,12 +169,13 @@ class GcBetweenCycles:
         return gen
 
 
-def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCycles]:
+def prepare_cycle_thread(priority: int = 0, lock_memory: bool = True) -> tuple[RealtimeReport, GcBetweenCycles]:
     """Apply what the OS permits to the calling thread and process (module docstring): call it
     once, on the cycle's thread, before the first cycle.
 
     :param priority: the SCHED_FIFO priority of the thread and of the `register_wakers`
         threads (0: none), as for schedule_fifo.
+    :param lock_memory: lock the process's memory (mlockall); False: leave it unlocked.
     :returns: the report of what took effect (its `line()` for the log), and the collector the
         caller runs between its cycles and closes when it ends. SCHED_FIFO or the memory lock
         refused by the OS is in the report, not raised.
@@ -163,6 +184,7 @@ def prepare_cycle_thread(priority: int = 0) -> tuple[RealtimeReport, GcBetweenCy
     scheduler = schedule_fifo(priority)
     if scheduler.startswith("SCHED_FIFO"):
         scheduler += _schedule_wakers(priority)
-    report = RealtimeReport(scheduler=scheduler, memory=_lock_memory(), affinity=_affinity(),
+    memory = _lock_memory() if lock_memory else "not locked (not asked for)"
+    report = RealtimeReport(scheduler=scheduler, memory=memory, affinity=_affinity(),
                             gc="frozen heap, collector off, due generations collected between cycles")
     return report, GcBetweenCycles()

@@ -446,14 +446,14 @@ class BridgeLoop:
     the drives sampled it and the plant stepped on, so it cannot be asked for again, and a run
     that went on without it would leave a step no topic has.
     Free-run: the thread the cycles run on is prepared by avic_control.realtime (SCHED_FIFO at
-    fifo_priority if > 0, memory locked, garbage collected between cycles), which reports
+    fifo_priority if > 0, memory locked if lock_memory, garbage collected between cycles), which reports
     which of these took effect through on_event.
     """
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
                  feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None, on_sent=None,
                  resend_timeout_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
-                 steps: int | None = None, gate=None, fifo_priority: int = 0):
+                 steps: int | None = None, gate=None, fifo_priority: int = 0, lock_memory: bool = True):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
         self.bridge = bridge
@@ -475,6 +475,7 @@ class BridgeLoop:
         self.completed = threading.Event()
         self.gate = gate or (lambda: True)
         self.fifo_priority = fifo_priority
+        self.lock_memory = lock_memory
         self.stats = LoopStats()
         self.k = 0
         self.stamp_ns = 0
@@ -491,6 +492,7 @@ class BridgeLoop:
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
+        self.realtime = None                       # free-run: what _prepare took (realtime.RealtimeReport)
         self.failed: BaseException | None = None   # set if the loop died
 
     def start(self, *, thread: bool = True) -> None:
@@ -527,8 +529,8 @@ class BridgeLoop:
 
     def _prepare(self) -> None:
         """Real-time practice for the thread that runs the free-run cycles (avic_control.realtime)."""
-        report, self._collector = prepare_cycle_thread(self.fifo_priority)
-        self.on_event("ok", report.line(), {})
+        self.realtime, self._collector = prepare_cycle_thread(self.fifo_priority, self.lock_memory)
+        self.on_event("ok", self.realtime.line(), {})
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from avic_control.realtime import GcBetweenCycles, isolated_cpus, parse_cpu_list
+from avic_control.realtime import GcBetweenCycles, intent_line, isolated_cpus, parse_cpu_list
 
 PROBE = r"""
 import gc, os, threading
@@ -17,7 +17,7 @@ stop = threading.Event()
 waker = threading.Thread(target=stop.wait); waker.start()
 register_wakers({waker.native_id})          # as runtime.spin_nodes registers the executor's timer thread
 def cycle_thread():
-    report, collector = prepare_cycle_thread(int(os.environ["PRIORITY"]))
+    report, collector = prepare_cycle_thread(int(os.environ["PRIORITY"]), os.environ.get("LOCK", "1") == "1")
     out["line"] = report.line()
     out["policy"] = os.sched_getscheduler(threading.get_native_id())
     out["waker_policy"] = os.sched_getscheduler(waker.native_id)
@@ -31,8 +31,8 @@ print(repr({**out, "gc_on_after": gc.isenabled(), "main_policy": os.sched_getsch
 """
 
 
-def probe(priority: int) -> dict:
-    env = {**os.environ, "PRIORITY": str(priority)}
+def probe(priority: int, lock_memory: bool = True) -> dict:
+    env = {**os.environ, "PRIORITY": str(priority), "LOCK": "1" if lock_memory else "0"}
     done = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     return eval(done.stdout)  # noqa: S307 - our own repr of a dict
@@ -49,6 +49,25 @@ def test_the_cycle_thread_gets_locked_memory_and_the_collector_off_and_says_so()
     assert got["policy"] == got["waker_policy"] == os.SCHED_OTHER
     assert not got["gc_on_in_cycle"] and got["frozen"] > 0
     assert got["gc_on_after"]            # close() gave the process its collector back
+
+
+def test_memory_is_left_unlocked_when_asked():
+    got = probe(0, lock_memory=False)
+    assert "; memory not locked (not asked for); " in got["line"], got["line"]
+    assert got["vmlck_kb"] == 0
+
+
+def test_the_line_before_says_what_is_taken_and_how_to_run_without():
+    """run_hw.sh took SCHED_FIFO and locked memory without saying so first."""
+    assert intent_line(50, True, fifo_off="fifo_priority:=0", lock_off="lock_memory:=false") == \
+        ("real time: taking SCHED_FIFO 50 (the OS permitting) for the cycle's thread and a memory lock (mlockall) "
+         "for the whole process; to run without: fifo_priority:=0, lock_memory:=false")
+    assert intent_line(0, True, fifo_off="fifo_priority:=0", lock_off="lock_memory:=false") == \
+        "real time: taking a memory lock (mlockall) for the whole process; to run without: lock_memory:=false"
+    assert intent_line(40, False, fifo_off="--fifo-priority 0", threads="every thread of the emulator") == \
+        ("real time: taking SCHED_FIFO 40 (the OS permitting) for every thread of the emulator; to run without: "
+         "--fifo-priority 0")
+    assert intent_line(0, False, fifo_off="--fifo-priority 0") is None
 
 
 def test_sched_fifo_for_the_cycle_thread_only_when_asked():

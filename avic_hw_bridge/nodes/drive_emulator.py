@@ -35,7 +35,7 @@ import sys
 import time
 
 from avic_control import yaml_loader
-from avic_control.realtime import schedule_fifo
+from avic_control.realtime import intent_line, schedule_fifo
 from avic_control.scenario import build_arm, load_scenario, parse_overrides, rate_override
 from avic_hw_bridge.emulated.arm import scalings_from_scenario
 from avic_hw_bridge.emulated.netft import NetFtServer
@@ -146,6 +146,10 @@ def main(argv=None) -> int:
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
                               scalings=scalings_from_scenario(scenario, args.counts_per_rev, args.velocity_unit),
                               watchdog_s=args.watchdog_s, timing=args.timing)
+    intent = intent_line(args.fifo_priority, False, threads="every thread of the emulator",
+                         fifo_off="--fifo-priority 0 (run_hw.sh: AVIC_EMULATOR_FIFO=0)")
+    if intent:
+        print(f"drive_emulator: {intent}", flush=True)
     scheduler = schedule_fifo(args.fifo_priority)   # before the first thread: each inherits it
     if ft is not None:
         ft.start()
