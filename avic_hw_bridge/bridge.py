@@ -85,6 +85,39 @@ STANDSTILL = 0.01
 """DISABLING ends when every answering drive moves slower than this fraction of its qd_max."""
 
 
+SKIPPED_WARN = 0.01
+"""Bridge.summary warns when more than this fraction of a free-run's cycles were skipped."""
+FAULT_CHECKS = [
+    ("command watchdog", "the node it names (its log in the run directory) and the machine's load; "
+                         "command_timeout_s is the limit"),
+    ("no feedback of step", "the emulated drives' log (drive_emulator.log) and the machine's load"),
+    ("following error", "a blocked or overloaded joint, the drive's gains; following_error_rad is the limit"),
+    ("overcurrent", "the motor wiring, a blocked joint, the drive's current limit"),
+    ("overvoltage", "the supply, and braking energy when the arm decelerates"),
+    ("undervoltage", "the power supply and its cabling"),
+    ("temperature", "the cooling of the drive and motor, the load of the run"),
+    ("position sensor", "the encoder and its cable, counts_per_rev"),
+    ("heartbeat", "the drive's power, its CAN cable and termination, its node id; heartbeat_timeout_s"),
+    ("silent", "the drive's power, its CAN cable and termination, its node id; heartbeat_timeout_s"),
+    ("feedback lost", "the bus load and bit rate (tpdo2_every), the cable, the machine's load"),
+    ("bus off", "the CAN wiring and termination, every node on the same bit rate"),
+    ("position jump", "the encoder and its cable; counts_per_rev, gear_ratio and directions"),
+    ("non-finite position", "the encoder and its cable; counts_per_rev, gear_ratio and directions"),
+    ("left operation enabled", "the drive's enable input (STO) and power stage, and its EMCY text"),
+    ("unknown state", "the drive profile (profile) and node_ids match the drives on the bus"),
+    ("enable timeout", "the drive's power stage and enable input (STO), a fault it still reports; "
+                       "enable_timeout_s"),
+    ("F/T", "the force/torque sensor: its cable or network (netft_host), its log (ft_sensor_driver)"),
+    ("FAULT (", "the drive's EMCY text above and its error history in the drive's manual"),
+]
+"""What to check for a latched cause: the first (substring, advice) whose substring is in it."""
+
+
+def fault_check(cause: str) -> str:
+    """What to check for a latched fault cause (FAULT_CHECKS); '' when no entry fits."""
+    return next((advice for key, advice in FAULT_CHECKS if key in cause), "")
+
+
 def _kind(cause: str) -> str:
     """A cause without its numbers, the drive kept ('drive 2 feedback lost (21 cycles)' ~ '(22 cycles)')."""
     m = re.match(r"(drive \d+ )?(.*)", cause, re.S)
@@ -143,12 +176,14 @@ class Bridge:
         self._halted = [False] * self.n      # DISABLING: reported quick-stopped at a standstill
         self._stopped = [False] * self.n     # latched: reported quick-stopped, faulted or disabled since
         self._alive = [True] * self.n
+        self._asked = False                  # a cycle since start(): its SYNC is the next step's to answer
 
     # --- inputs ------------------------------------------------------------------------
     def start(self, now: float) -> None:
         """INIT -> ENABLING; a command from before (a deactivated run's last) does not arm the watchdog."""
         if self.state == "INIT":
             self._clear()
+        self._asked = False
         self._fire("start", now, "enabling the drives")
 
     def stop(self, now: float) -> None:
@@ -208,7 +243,7 @@ class Bridge:
         for i, fb in enumerate(feedback):
             if fb.fresh:
                 self._missed[i] = 0
-            else:
+            elif self._asked:   # the first cycle after start() answers no SYNC: nothing missed
                 self._missed[i] += 1
                 self.counters.missed_feedback += 1
             causes += self._check_drive(i, fb, now)
@@ -247,6 +282,7 @@ class Bridge:
             self._alive[i] = fb.alive
         out = self._output(feedback)
         out.actions = [a if seen else "disable" for a, seen in zip(out.actions, self._seen)]
+        self._asked = True
         return out
 
     def _latch(self, causes: list[str]) -> None:
@@ -343,27 +379,50 @@ class Bridge:
         out, self.events = self.events, []
         return out
 
-    def summary(self, overruns: int | None = None) -> list[str]:
-        """status() for people: one line per state or counter, with what it counts. overruns:
-        the free-run loop's late cycles (LoopStats.overruns; None, lockstep: no line)."""
+    def summary(self, skipped: int | None = None) -> list[str]:
+        """status() for people: one line per state or counter, with what it means, then each
+        latched fault with what to check (FAULT_CHECKS), and a line starting 'warning:' when
+        more than SKIPPED_WARN of the cycles were skipped.
+
+        :param skipped: the free-run loop's skipped cycles (LoopStats.skipped: periods in which
+            no cycle ran); None for lockstep, which has no deadline to miss.
+        """
         c = self.counters
         if self.state == "RUNNING":
             state = "RUNNING: the drives followed the commands to the end"
         elif self.state in LATCHED_STATES:
-            state = f"{self.state}: a fault latched, the drives stopped ({'; '.join(self.faults) or 'no cause left'})"
+            state = f"{self.state}: a fault latched, the drives were stopped (the causes below)"
         else:
             state = f"{self.state}: the drives were not running at the end"
         lines = [f"state            {state}",
-                 f"cycles           {c.cycles} (one per SYNC, the start-up and the end included)"]
-        if overruns is not None:
-            lines.append(f"late cycles      {overruns} (started well over a period after the one before: "
-                         "a deadline missed)")
-        lines += [f"missed feedback  {c.missed_feedback} (a drive's feedback not in for its cycle, summed over "
-                  f"the drives; {self.cfg.max_missed_cycles + 1} in a row latch a fault)",
+                 f"cycles           {c.cycles} at {1 / self.period_s:g} Hz (one SYNC each, the start-up and the end "
+                 "included)"]
+        warning = None
+        if skipped is None:
+            lines.append("skipped cycles   none: lockstep, each cycle waits for the chain's answer (no deadline)")
+        else:
+            share = skipped / (c.cycles + skipped) if c.cycles + skipped else 0.0
+            lines.append(f"skipped cycles   {skipped} of {c.cycles + skipped} ({100 * share:.2f} %): periods in which "
+                         "the loop was late and sent no SYNC, deadlines missed (the drives held their last target)")
+            if share > SKIPPED_WARN:
+                warning = (f"warning: {100 * share:.1f} % of the cycles were skipped (more than "
+                           f"{100 * SKIPPED_WARN:g} %): the control loop did not keep its rate; check the machine's "
+                           "load, that SCHED_FIFO took effect (the 'real time:' line of the log), or a lower rate")
+        lines += [f"missed feedback  {c.missed_feedback} (drive answers to a SYNC not in within its cycle, summed over "
+                  f"the drives: no joint state published for that SYNC; {self.cfg.max_missed_cycles + 1} in a row "
+                  "from one drive latch a fault)",
                   f"commands         {c.commands} taken, {c.rejected} rejected (bad length or value), "
                   f"{c.clamped} clamped to a joint limit, {c.rate_limited} rate-limited to qd_max",
-                  f"watchdog         {c.watchdog} (quick stops for want of a command), faults {c.faults} latched, "
-                  f"resets {c.resets}"]
+                  f"watchdog trips   {c.watchdog} (quick stops: no command for command_timeout_s "
+                  f"{self.cfg.command_timeout_s:g} s)",
+                  f"faults           {c.faults + c.watchdog} latched (the watchdog's included), {c.resets} reset"
+                  + (f"; {len(self.faults)} cause(s) below" if self.faults else "")]
+        for cause in self.faults:
+            lines.append(f"fault            {cause}")
+            if fault_check(cause):
+                lines.append(f"  check          {fault_check(cause)}")
+        if warning:
+            lines.append(warning)
         return lines
 
     def status(self) -> dict:
@@ -398,13 +457,16 @@ class LoopStats:
     """Timing of the cycles (s): cycle = compute + bus time of one cycle, feedback = SYNC to
     all feedback in, command = SYNC to the command answering that SYNC's joint state (the
     chain's whole answer; one that came after a later SYNC is not counted), period = between
-    two cycle starts."""
+    two cycle starts. overruns: the cycles that started late (more than 1.5 periods after
+    the last one, or a period after their slot); skipped: the periods of the free-run grid in
+    which no cycle ran (a late cycle may skip several)."""
 
     cycle: list = field(default_factory=list)
     feedback: list = field(default_factory=list)
     command: list = field(default_factory=list)
     period: list = field(default_factory=list)
     overruns: int = 0
+    skipped: int = 0
     keep: int = 100_000
 
     def add(self, name: str, value: float) -> None:
@@ -515,13 +577,16 @@ class BridgeLoop:
         """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
         timer of its executor, so that in a composed process the cycle and the chain it feeds run
         on one thread, with no interpreter lock passed back and forth between two. A tick more
-        than 1.5 periods after the last counts as an overrun. An error ends the loop (`failed`)."""
+        than 1.5 periods after the last counts as an overrun, and the periods between the two as
+        skipped (the timer does not make up the ticks it missed). An error ends the loop (`failed`)."""
         if self._stop.is_set() or self.failed is not None:
             return
         try:
             self._collector.collect()    # after the last cycle's work and the chain's
-            if self._t_last and time.monotonic() - self._t_last > 1.5 * self.period_s:
+            gap = time.monotonic() - self._t_last if self._t_last else 0.0
+            if gap > 1.5 * self.period_s:   # the timer skips the periods it missed (rcl's timer does)
                 self.stats.overruns += 1
+                self.stats.skipped += max(1, round(gap / self.period_s) - 1)
             self.cycle()
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc
@@ -615,6 +680,7 @@ class BridgeLoop:
                         time.sleep(next_t - now)
                     elif now - next_t > self.period_s:
                         self.stats.overruns += 1
+                        self.stats.skipped += int((now - next_t) // self.period_s)
                         next_t = now
                     next_t += self.period_s
                 else:

@@ -32,6 +32,22 @@ class BusConfig:
     bitrate: int = 0
     udp_port: int = 43113
 
+    def describe(self) -> str:
+        """Which bus, in words: 'emulated CAN bus over UDP multicast group ff11:... port 44045
+        (avic_udp, this host only)', 'socketcan can0 (the bit rate set on the link)', 'pcan
+        PCAN_USBBUS1 at 1000000 bit/s'."""
+        if self.interface == "avic_udp":
+            return f"emulated CAN bus over UDP multicast group {self.channel} port {self.udp_port} (avic_udp, this host only)"
+        if self.interface == "udp_multicast":
+            return (f"CAN over UDP multicast group {self.channel} port {self.udp_port} (python-can udp_multicast, "
+                    "this host only)")
+        if self.interface == "virtual":
+            return f"python-can virtual bus {self.channel!r} (this process only)"
+        if self.interface == "socketcan":   # python-can's socketcan takes no bit rate: the link has it
+            return f"socketcan {self.channel} (the bit rate set on the link: ip link set {self.channel} type can bitrate N)"
+        rate = f"at {self.bitrate} bit/s" if self.bitrate else "at the interface's bit rate"
+        return f"{self.interface} {self.channel} {rate}"
+
     def open(self) -> can.BusABC:
         """The python-can bus. udp_multicast and avic_udp (udp_can.UdpCanBus, the same transport
         with compact frames and no own echoes) are held to an interface-local (ff11::/16) group."""

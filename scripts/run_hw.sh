@@ -188,21 +188,29 @@ else
   status=1     # e.g. a latched drive fault: servo_bridge quick-stopped the drives and exited 1
 fi
 avic_stop_all
+bridge_log="$AVIC_RUN_DIR/${AVIC_EXE[$bridge_pid]}.log"   # servo_bridge.log, or control_chain.log
+# servo_bridge's summary for people, failed run or not: the "end: " lines of its last summary
+# (ServoBridge.log_summary, from its "end: bus" line), a warning on a line of its own
+bridge_summary() {
+  local summary
+  summary="$(awk '/\[servo_bridge\]: end: bus /{n = 0} /\[servo_bridge\]: end: /{sub(/^.*\[servo_bridge\]: end: /, ""); l[n++] = $0}
+    END{for (i = 0; i < n; i++) print (l[i] ~ /^warning: / ? "run_hw.sh: " : "  ") l[i]}' "$bridge_log" 2>/dev/null || true)"
+  [ -z "$summary" ] || { echo "run_hw.sh: servo_bridge at the end of the run:"; printf '%s\n' "$summary"; } >&2
+}
 if [ "$status" != 0 ]; then
+  bridge_summary
   echo "run_hw.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
-bridge_log="$AVIC_RUN_DIR/${AVIC_EXE[$bridge_pid]}.log"   # servo_bridge.log, or control_chain.log
 done_line="$(grep -h "\[servo_bridge\]: done: " "$bridge_log" | tail -n 1 | sed 's/^.*done: //')"
-# its status for people: the "end: " lines logged after its last "done: " (Bridge.summary)
-echo "run_hw.sh: servo_bridge at the end of the run:" >&2
-awk '/\[servo_bridge\]: done: /{n = 0} /\[servo_bridge\]: end: /{sub(/^.*\[servo_bridge\]: end: /, ""); l[n++] = $0}
-     END{for (i = 0; i < n; i++) print "  " l[i]}' "$bridge_log" >&2
+analyzed=0   # its exit code is the script's (3: the recording is not the whole run)
 if [ "$json" = 1 ]; then
-  "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json
+  "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json || analyzed=$?
 else
-  "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --plot "$AVIC_RUN_DIR"
+  "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --plot "$AVIC_RUN_DIR" || analyzed=$?
 fi
+bridge_summary
+[ "$analyzed" = 0 ] || exit "$analyzed"
 if [[ "$done_line" != *"'state': 'RUNNING'"* ]]; then   # quick-stopped or faulted: a safe end, not a run
   echo "run_hw.sh: the drives did not finish the run in RUNNING (see the state above and $bridge_log)" >&2
   exit 1

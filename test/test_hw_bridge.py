@@ -1,10 +1,12 @@
-"""avic_hw_bridge.bridge.Bridge without any bus: states, limits, watchdog, latched faults."""
+"""avic_hw_bridge.bridge.Bridge without any bus: states, limits, watchdog, latched faults, the summary;
+BridgeLoop on a bus whose drives answer at once, on a clock of the test's."""
 import math
 
 import pytest
 
-from avic_hw_bridge.bridge import ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, disabled, safe
-from avic_hw_bridge.drives.base import DriveFeedback
+from avic_hw_bridge.bridge import (ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, BridgeLoop, disabled, fault_check,
+                                   safe)
+from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
 DT = 0.001
@@ -207,11 +209,128 @@ def test_the_summary_says_what_each_counter_counts():
     """run_hw.sh printed status() as a raw dict, `missed_feedback: 3` unexplained."""
     b = running_bridge(2, max_missed_cycles=3)
     b.step(0.003, [fb(), fb(fresh=False)])
-    lines = b.summary(overruns=2)
+    lines = b.summary(skipped=0)
     assert lines[0] == "state            RUNNING: the drives followed the commands to the end"
-    assert lines[1].startswith("cycles           3 (one per SYNC")
-    assert lines[2].startswith("late cycles      2 (") and "deadline missed" in lines[2]
-    assert lines[3].startswith("missed feedback  1 (") and "4 in a row latch a fault" in lines[3]
-    assert not any(line.startswith("late cycles") for line in b.summary())   # lockstep: no deadline
-    b.step(0.004, [fb(state="fault"), fb()])
-    assert b.summary()[0].startswith("state            FAULT: a fault latched, the drives stopped (")
+    assert lines[1] == "cycles           3 at 1000 Hz (one SYNC each, the start-up and the end included)"
+    assert lines[2] == ("skipped cycles   0 of 3 (0.00 %): periods in which the loop was late and sent no SYNC, "
+                        "deadlines missed (the drives held their last target)")
+    assert lines[3] == ("missed feedback  1 (drive answers to a SYNC not in within its cycle, summed over the drives: "
+                        "no joint state published for that SYNC; 4 in a row from one drive latch a fault)")
+    assert lines[5] == "watchdog trips   0 (quick stops: no command for command_timeout_s 0.05 s)"
+    assert lines[6] == "faults           0 latched (the watchdog's included), 0 reset"
+    assert len(lines) == 7 and not any(line.startswith("warning:") for line in lines)   # nothing skipped
+    assert b.summary()[2] == ("skipped cycles   none: lockstep, each cycle waits for the chain's answer "
+                              "(no deadline)")
+
+
+def test_the_summary_warns_when_more_than_one_percent_of_the_cycles_were_skipped():
+    b = running_bridge(1)
+    for k in range(97):
+        b.step(0.003 + k * DT, [fb()])
+    assert b.counters.cycles == 99
+    assert not any(line.startswith("warning:") for line in b.summary(skipped=1))   # 1 of 100: 1 %, not more
+    lines = b.summary(skipped=2)                                                   # 2 of 101: 1.98 %
+    assert lines[2].startswith("skipped cycles   2 of 101 (1.98 %): ")
+    assert lines[-1] == ("warning: 2.0 % of the cycles were skipped (more than 1 %): the control loop did not keep "
+                         "its rate; check the machine's load, that SCHED_FIFO took effect (the 'real time:' line of "
+                         "the log), or a lower rate")
+
+
+def test_the_summary_names_each_latched_fault_with_what_to_check():
+    b = running_bridge(2)
+    emcy = "FAULT sw=0x0218, last node 2: EMCY 0x8611 following error (register 0x21: generic, device profile)"
+    b.step(0.003, [fb(), DriveFeedback(0.0, 0.0, 0.0, "fault", True, True, emcy)])
+    lines = b.summary()
+    assert lines[0] == "state            FAULT: a fault latched, the drives were stopped (the causes below)"
+    assert lines[-3] == "faults           1 latched (the watchdog's included), 0 reset; 1 cause(s) below"
+    assert lines[-2] == f"fault            drive 2 FAULT ({emcy})"
+    assert lines[-1] == ("  check          a blocked or overloaded joint, the drive's gains; following_error_rad "
+                         "is the limit")
+    assert fault_check("command watchdog: no command for 0.051 s (command_timeout_s 0.05): impedance_controller "
+                       "went silent").startswith("the node it names")
+    assert fault_check("drive 1 silent (heartbeat lost)").startswith("the drive's power, its CAN cable")
+    assert fault_check("something new") == ""
+
+
+def test_the_first_cycle_after_start_misses_no_feedback():
+    """It answers no SYNC (none has gone out): run_hw.sh's every run ended `missed feedback 3`."""
+    b = Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)] * 3, PERIOD_NS))
+    b.start(0.0)
+    b.step(0.0, [fb(fresh=False, state="unknown")] * 3)   # BridgeLoop's blank feedback before any SYNC
+    assert b.counters.missed_feedback == 0
+    b.step(0.001, [fb(fresh=False, state="unknown")] * 3)  # the first SYNC unanswered: missed
+    assert b.counters.missed_feedback == 3
+
+class AnsweringBus(DriveBus):
+    """A drive bus whose drives answer every SYNC at once, enabled (no CAN at all)."""
+
+    profile = "answering"
+
+    def __init__(self, n):
+        self.n = n
+        self.reception = None
+
+    @classmethod
+    def open(cls, cfg, can_bus):
+        raise NotImplementedError
+
+    def configure(self):
+        pass
+
+    def send(self, targets_rad, velocities_rad_s, actions):
+        pass
+
+    def wait_feedback(self, timeout_s):
+        return True
+
+    def feedback(self, now):
+        return [fb() for _ in range(self.n)]
+
+    def pop_events(self):
+        return []
+
+    def bus_off(self):
+        return False
+
+    def diagnostics(self):
+        return {}
+
+    def close(self):
+        pass
+
+    def receive_on_cycle(self, on):
+        pass
+
+    def poll(self):
+        pass
+
+    def shutdown(self):
+        pass
+
+
+def test_a_late_free_run_tick_counts_the_periods_it_skipped(monkeypatch):
+    """The timer that ticks the free-run cycle does not make up the ticks it missed: a tick 3.1
+    periods after the last one leaves 2 periods without a cycle (LoopStats.skipped), one overrun."""
+    import gc
+    import time as real_time
+    from types import SimpleNamespace
+
+    import avic_hw_bridge.bridge as bridge_module
+
+    clock = [100.0]
+    monkeypatch.setattr(bridge_module, "time", SimpleNamespace(monotonic=lambda: clock[0], time_ns=real_time.time_ns,
+                                                               sleep=real_time.sleep))
+    loop = BridgeLoop(Bridge(BridgeConfig([JointLimits(-1.0, 1.0, 2.0)], PERIOD_NS)), AnsweringBus(1),
+                      fifo_priority=0, lock_memory=False)
+    try:
+        loop.start(thread=False)
+        assert loop.realtime.memory == "not locked (not asked for)"
+        for gap in (0.0, 1.0, 1.0, 3.1, 1.0, 1.6, 1.0):   # periods since the tick before
+            clock[0] += gap * DT
+            loop.tick()
+        assert loop.failed is None and loop.bridge.counters.cycles == 7
+        assert (loop.stats.overruns, loop.stats.skipped) == (2, 3)   # 3.1: 2 skipped; 1.6: 1
+        assert loop.bridge.summary(loop.stats.skipped)[2].startswith("skipped cycles   3 of 10 (30.00 %): ")
+    finally:
+        loop.stop()
+        gc.unfreeze()

@@ -27,6 +27,16 @@ import pytest
 from ros_processes import REPO_ROOT
 
 RUN_HW = str(REPO_ROOT / "scripts" / "run_hw.sh")
+EMULATED_BUS = (r"  bus              emulated CAN bus over UDP multicast group ff11:7079:7468:6f6e:6465:6d6f:6d63:6173 "
+                r"port \d+ \(avic_udp, this host only\)")
+
+
+def end_summary(err: str) -> list[str]:
+    """The lines of run_hw.sh's summary of servo_bridge at the end of the run (from its stderr)."""
+    lines = err.splitlines()
+    start = lines.index("run_hw.sh: servo_bridge at the end of the run:") + 1
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("  ")), len(lines))
+    return lines[start:end]
 
 
 def start_lockstep_run(ros_processes, out, duration_s: float = 2.0):
@@ -66,6 +76,18 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     assert re.search(r"^STOPPING after \d+ plant steps \(0 held for late SYNCs, 0 SYNCs early, 0 SYNCs taken a "
                      r"period or more late\); work per SYNC p50 \d+ us, p99 \d+ us",
                      (out / "drive_emulator.log").read_text(), re.M)
+
+    # servo_bridge's summary for people, in words (it printed a raw dict, the bus as avic_udp:ff11:...)
+    summary = end_summary(script.stderr())
+    assert re.fullmatch(EMULATED_BUS, summary[0]), summary
+    assert summary[1] == "  state            RUNNING: the drives followed the commands to the end", summary
+    assert int(re.fullmatch(r"  cycles           (\d+) at 1000 Hz \(one SYNC each, the start-up and the end "
+                            r"included\)", summary[2]).group(1)) > 1000, summary
+    assert summary[3] == "  skipped cycles   none: lockstep, each cycle waits for the chain's answer (no deadline)"
+    assert re.fullmatch(r"  missed feedback  \d+ \(drive answers to a SYNC not in within its cycle, .*\)", summary[4])
+    assert summary[6:] == ["  watchdog trips   0 (quick stops: no command for command_timeout_s 0.05 s)",
+                           "  faults           0 latched (the watchdog's included), 0 reset"], summary
+    assert "run_hw.sh: warning: " not in script.stderr()
 
     hw = run_log_from_mcap(out / "run.mcap")
     batch = run(load_scenario("flat"), "avic", "dls", duration=DURATION_S, progress=False)
@@ -140,6 +162,14 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
                                    f"HardwareFault: {cause}; drives quick-stopped (exit status 1); logs in {out}", \
         err[-3000:]
     assert f"servo_bridge: error: HardwareFault: {cause}; drives quick-stopped" in err
+    # a failed run's summary too, just before that last line: the fault and what to check
+    summary = end_summary(err)
+    assert err.splitlines()[-len(summary) - 2] == "run_hw.sh: servo_bridge at the end of the run:"
+    assert summary[1] == "  state            FAULT: a fault latched, the drives were stopped (the causes below)"
+    first = summary.index(f"  fault            {cause.removeprefix('FAULT: ')}")   # then the causes latched since
+    assert summary[first + 1] == "    check          the emulated drives' log (drive_emulator.log) and the machine's load"
+    assert re.fullmatch(r"  faults           1 latched \(the watchdog's included\), 0 reset; \d cause\(s\) below",
+                        summary[first - 1]), summary
     # /run_end ends the other nodes on their own (exit 0); the script stops the emulator and any
     # node still up: none is reported as failed
     stopped = re.search(r"^graph: stopped (.*)$", err, re.M).group(1).split(", ")
@@ -253,12 +283,33 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     assert "(from /control_chain/step_bundle)" in (out / "recorder.log").read_text()   # one DDS sample a step
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
+    # said before it is taken, with how to run without
+    intent = ("[servo_bridge]: real time: taking SCHED_FIFO 50 (the OS permitting) for the cycle's thread and a "
+              "memory lock (mlockall) for the whole process; to run without: fifo_priority:=0, lock_memory:=false "
+              "(servo_bridge parameters; run_hw.sh: --params-file)")
+    assert chain_log.index(intent) < chain_log.index("[servo_bridge]: real time: scheduler"), chain_log[-2000:]
+    # the summary: the cycles its loop skipped, and a warning exactly when they are more than 1 %
+    err = script.stderr()
+    summary = end_summary(err)
+    assert re.fullmatch(EMULATED_BUS, summary[0]), summary
+    assert summary[1].startswith(f"  real time        scheduler {scheduler}"), summary
+    assert summary[2] == "  state            RUNNING: the drives followed the commands to the end", summary
+    cycles = int(re.fullmatch(r"  cycles           (\d+) at 250 Hz .*", summary[3]).group(1))
+    skipped, total, share = re.fullmatch(r"  skipped cycles   (\d+) of (\d+) \((\d+\.\d\d) %\): periods in which the "
+                                         r"loop was late and sent no SYNC, deadlines missed .*", summary[4]).groups()
+    assert int(total) == cycles + int(skipped) and float(share) == round(100 * int(skipped) / int(total), 2)
+    warned = [line for line in err.splitlines() if line.startswith("run_hw.sh: warning: ")]
+    assert len(warned) == (int(skipped) > 0.01 * int(total)), (summary, warned)
+    assert "real-time factor" not in err + script.stdout()
     if os.geteuid() == 0:   # the events executor's timer thread at the cycle's priority too (realtime.register_wakers)
         assert re.search(r"real time: scheduler SCHED_FIFO 50 \(and the [1-9]\d* thread\(s\) waking it\);", chain_log)
     emulator = (out / "drive_emulator.log").read_text()
     # the emulated drives at SCHED_FIFO 40 in free-run (run_hw.sh), below the cycle's 50
     emulated = "SCHED_FIFO 40" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert re.search(rf"^READY drive_emulator .*; scheduler {re.escape(emulated)}", emulator, re.M), emulator
+    said = ("drive_emulator: real time: taking SCHED_FIFO 40 (the OS permitting) for every thread of the emulator; "
+            "to run without: --fifo-priority 0 (run_hw.sh: AVIC_EMULATOR_FIFO=0)\n")
+    assert -1 < emulator.find(said) < emulator.index("READY drive_emulator"), emulator   # said before it is taken
     assert re.search(r"^STOPPING after \d+ plant steps \(\d+ held for late SYNCs, \d+ SYNCs early, \d+ SYNCs taken a "
                      r"period or more late\)", emulator, re.M), emulator
     def stamps(topic):

@@ -136,3 +136,18 @@ def test_bus_config_opens_only_interface_local_groups(interface):
         assert isinstance(bus, UdpCanBus) == (interface == "avic_udp")
     finally:
         bus.shutdown()
+
+
+@pytest.mark.parametrize("config, words", [
+    (BusConfig("avic_udp", GROUP, 1000000, 44045),
+     f"emulated CAN bus over UDP multicast group {GROUP} port 44045 (avic_udp, this host only)"),
+    (BusConfig("udp_multicast", GROUP, 0, 44045),
+     f"CAN over UDP multicast group {GROUP} port 44045 (python-can udp_multicast, this host only)"),
+    (BusConfig("socketcan", "can0", 1000000),
+     "socketcan can0 (the bit rate set on the link: ip link set can0 type can bitrate N)"),
+    (BusConfig("pcan", "PCAN_USBBUS1", 1000000), "pcan PCAN_USBBUS1 at 1000000 bit/s"),
+    (BusConfig("pcan", "PCAN_USBBUS1", 0), "pcan PCAN_USBBUS1 at the interface's bit rate"),
+    (BusConfig("virtual", "avic"), "python-can virtual bus 'avic' (this process only)")])
+def test_bus_config_says_which_bus_in_words(config, words):
+    """run_hw.sh showed the bus as `avic_udp:ff11:7079:...`."""
+    assert config.describe() == words

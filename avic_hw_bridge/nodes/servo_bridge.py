@@ -58,6 +58,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from avic_control.realtime import intent_line
 from avic_hw_bridge.bridge import HardwareFault
 from avic_hw_bridge.drives.profiles import DRIVES
 from avic_hw_bridge.hardware import BusConfig, DriveConfig, open_drive_bus
@@ -120,6 +121,8 @@ SPECS = [
               choices=("free-run", "lockstep"), read_only=True),
     ParamSpec("fifo_priority", int, 0, "free-run: SCHED_FIFO priority of the executor thread the cycle "
               "runs on, where the OS permits it; 0: not (avic_control.realtime)", range=(0, 99), read_only=True),
+    ParamSpec("lock_memory", bool, True, "free-run: lock the process's memory (mlockall) before the first "
+              "cycle; false: not (avic_control.realtime)", read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
     ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
@@ -186,12 +189,11 @@ class ServoBridge(AvicLifecycleNode):
         self.hw = open_drive_bus(self.bus_cfg, self.drive)          # configures the drives (SDO, PDO, NMT)
         self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
                                       max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
-                                      fifo_priority=p["fifo_priority"],
+                                      fifo_priority=p["fifo_priority"], lock_memory=p["lock_memory"],
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event, on_sent=self.send_deferred,
                                       on_clock=self.on_clock if self.lockstep else None)
-        self.get_logger().info(f"{self.drive.profile} drives configured on {self.bus_cfg.interface}:"
-                               f"{self.bus_cfg.channel}")
+        self.get_logger().info(f"{self.drive.profile} drives configured on the {self.bus_cfg.describe()}")
 
     def activate(self) -> None:
         self._t_start = time.monotonic()
@@ -233,6 +235,10 @@ class ServoBridge(AvicLifecycleNode):
             return
         self.started = True
         self.destroy_timer(self.cycle_timers.pop())
+        if not self.lockstep:   # the loop's start takes them (BridgeLoop._prepare): said first
+            intent = self.realtime_intent()
+            if intent:
+                self.get_logger().info(intent)
         self.loop.start(thread=self.lockstep)
         if not self.lockstep:   # the cycle on this node's executor thread, as plant_sim's tick
             self.cycle_timers.append(self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall))
@@ -267,6 +273,7 @@ class ServoBridge(AvicLifecycleNode):
             return
         if self.loop.failed is not None and not self.finished.done():
             self.fail_run(str(self.loop.failed), self.loop.failed)   # the drives are quick-stopped by close()
+            self.log_summary()
             return
         if self.ending:
             return
@@ -288,6 +295,7 @@ class ServoBridge(AvicLifecycleNode):
                        if unstopped else "drives quick-stopped")
             failure = HardwareFault(f"{fault}; {stopped}")
             self.announce_end(str(failure), failed=True)   # the other nodes and the recorder end now
+            self.log_summary()
             self.create_timer(FAULT_LINGER_S, lambda: self.finished.done() or self.finished.set_exception(failure),
                               clock=self.wall)
             return
@@ -342,8 +350,31 @@ class ServoBridge(AvicLifecycleNode):
         self.get_logger().info(f"done: {self.loop.bridge.status() if self.loop else 'not configured'}")
         if self.loop is not None:
             self.get_logger().info(f"timing of the run: {json.dumps(self.hw.timing(self.loop, last=None))}")
-            for line in self.loop.bridge.summary(None if self.lockstep else self.loop.stats.overruns):
-                self.get_logger().info(f"end: {line}")
+        self.log_summary()
+
+    def realtime_intent(self) -> str | None:
+        """What the free-run cycle is about to take (SCHED_FIFO, the memory lock) and the
+        parameters that turn each off (realtime.intent_line); None if neither is asked for."""
+        intent = intent_line(self.params["fifo_priority"], self.params["lock_memory"],
+                             fifo_off="fifo_priority:=0", lock_off="lock_memory:=false")
+        return intent and f"{intent} (servo_bridge parameters; run_hw.sh: --params-file)"
+
+    def log_summary(self) -> None:
+        """The run's end for people, one `end: ` line each (run_hw.sh prints them): the bus in
+        words, what real-time practice took effect (free-run), then Bridge.summary (a
+        `warning:` line at level warn)."""
+        if self.loop is None:
+            return
+        log = self.get_logger()
+        log.info(f"end: bus              {self.bus_cfg.describe()}")
+        if self.loop.realtime is not None:
+            rt = self.loop.realtime
+            log.info(f"end: real time        scheduler {rt.scheduler}; memory {rt.memory}")
+        for line in self.loop.bridge.summary(None if self.lockstep else self.loop.stats.skipped):
+            if line.startswith("warning:"):   # rclpy: one severity per call site
+                log.warn(f"end: {line}")
+            else:
+                log.info(f"end: {line}")
 
 
 def main(args=None):
