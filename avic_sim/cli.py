@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import select
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -697,13 +699,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+EXIT_PIPE_CLOSED = 128 + signal.SIGPIPE
+"""A command whose output's reader went away (`avic sim | head -3`) ends quietly with the exit
+code a shell gives a program SIGPIPE ended (141)."""
+
+
+def _reader_gone(stream) -> bool:
+    """Whether `stream` is a pipe whose reading end is closed (poll says POLLERR on its writer)."""
     try:
-        return args.func(args)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f"avic {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        poll = select.poll()
+        poll.register(stream.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (OSError, ValueError):   # no file descriptor (a test's capture), or closed
+        return False
+
+
+def main(argv=None) -> int:
+    """The avic command; its exit code (each subcommand's help says which). A reader of its
+    stdout or stderr that goes away ends it quietly (EXIT_PIPE_CLOSED), with no traceback."""
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+            try:
+                return args.func(args)
+            except (ValueError, FileNotFoundError, KeyError) as exc:
+                print(f"avic {args.command}: error: {exc}", file=sys.stderr)
+                return 2
+        finally:
+            sys.stdout.flush()   # here, not at the interpreter's exit, where the error could not be caught
+    except BrokenPipeError:
+        gone = [stream for stream in (sys.stdout, sys.stderr) if _reader_gone(stream)]
+        if not gone:    # a pipe of the command's own (a socket, a child): not the reader's leaving
+            raise
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for stream in gone:   # what is still buffered for it is dropped at exit, not flushed into the pipe
+            os.dup2(devnull, stream.fileno())
+        return EXIT_PIPE_CLOSED
 
 
 if __name__ == "__main__":

@@ -122,3 +122,25 @@ def test_a_scenario_file_with_a_key_twice_is_refused_naming_it(capsys, tmp_path)
     err = usage_error(capsys, ["sim", str(path), "--duration", "0.1"])
     assert err == f"avic sim: error: {path}, line {at + 2}: invalid YAML: duplicate key avic.gamma " \
                   f"(first at line {at + 1})\n", err
+
+
+@pytest.mark.parametrize("argv", [["sim", "flat", "--duration", "0.5"], ["sim", "flat", "--duration", "0.5", "--json"],
+                                  ["sim", "--list"], ["sim", "--help"]], ids=["text", "json", "list", "help"])
+def test_a_reader_that_goes_away_ends_the_command_quietly(argv):
+    """`avic sim flat | head -3` ended with a BrokenPipeError traceback. The pipe's reader is
+    gone before the command writes (its end closed before the start): every write meets it."""
+    import os
+    import subprocess
+    import sys
+
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        done = subprocess.run([sys.executable, "-m", "avic_sim.cli", *argv], stdout=write, stderr=subprocess.PIPE,
+                              text=True, timeout=300)
+    finally:
+        os.close(write)
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr
+    # 141 as a shell gives a program SIGPIPE ended; argparse's help swallows the write's error itself
+    assert cli.EXIT_PIPE_CLOSED == 141
+    assert done.returncode == (0 if argv[-1] == "--help" else 141), done.stderr
