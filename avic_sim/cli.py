@@ -554,7 +554,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="directory for metrics.json, PNG figures and run.mcap (the topics)")
     s.add_argument("--rate", type=float, metavar="HZ", help="control rate: control_period_s = 1/HZ (the "
                    "scenario's unless given; the gamma check uses it)")
-    s.add_argument("--gamma", type=float, help="AVIC update rate on both axes")
+    s.add_argument("--gamma", type=float, help="AVIC update rate on both axes; one the check of the discrete loop "
+                   "finds unstable at this rate is refused (exit 2)")
     s.add_argument("--b", type=float, help="AVIC initial damping B on both axes, N s/m")
     s.set_defaults(func=cmd_sim)
 
@@ -579,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", help="file to write (default: the robot YAML itself)")
     t.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
                    help="control rate the experiments run at (default 1000 Hz, the scenarios' 1 ms)")
-    t.add_argument("--json", action="store_true")
+    t.add_argument("--json", action="store_true", help="the gains on stdout as JSON")
     t.set_defaults(func=cmd_tune_pid)
 
     c = sub.add_parser("compare", help="classical vs AVIC, DLS vs DLS+SA, Table 1 - beside the paper's numbers")

@@ -10,7 +10,7 @@ servo_bridge:
     set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     interface: socketcan       # python-can interface: socketcan, pcan, kvaser, slcan, virtual, udp_multicast, avic_udp
     channel: can0
-    bitrate: 1000000           # bit/s; 0: leave the interface's
+    bitrate: 1000000           # bit/s of an interface opened with one (pcan, kvaser, slcan); socketcan: the link's (ip link)
     profile: epos4             # epos4 (CiA 402 CSP) or myrio (docs/myrio_can_protocol.md)
     node_ids: [1, 2, 3]        # epos4: CANopen node id per joint
     counts_per_rev: 4096       # encoder increments per motor revolution (4 x 1024 lines)

@@ -1,20 +1,29 @@
 #!/usr/bin/env bash
 # Run the hardware graph: servo_bridge in place of plant_sim, ft_sensor_driver on its Net F/T
 # backend, impedance_controller, ik_resolver and recorder, each as its own process; record it to
-# MCAP and print its metrics (the same code as `avic sim` and run_sim.sh).
+# MCAP (DIR/run.mcap; --out DIR, default runs/hw-SCENARIO-CONTROLLER-IK-TIME) and print its metrics
+# (`avic analyze`, the same code as `avic sim` and run_sim.sh; --json: as JSON on stdout; a real-time
+# factor only in lockstep, a free-run goes at the wall clock's pace), then servo_bridge's summary on
+# stderr, a failed run's too: the bus, state, cycles, skipped cycles (free-run: deadlines missed),
+# missed feedback, watchdog trips, each latched fault (a drive's with its EMCY text) and what to check;
+# a warning line when more than 1 % of the cycles were skipped.
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
 #                     [--rate HZ] [--set KEY=VALUE]... [--composed] [--live] [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
 #                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
-# Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0,
-# e.g. pcan PCAN_USBBUS1), --netft-host the sensor; timing free-run (wall clock).
+# Defaults: scenario flat, --controller avic, --ik dls, --duration the scenario's duration_s, --profile epos4.
+# Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0, whose
+# bit rate is the link's; e.g. pcan PCAN_USBBUS1), --netft-host the sensor (default 192.168.1.1);
+# timing free-run (wall clock). In free-run servo_bridge says first, then takes, SCHED_FIFO 50 for its
+# cycle (fifo_priority in config/servo_bridge.yaml) and a memory lock (lock_memory); turn either off
+# in a --params-file (servo_bridge: ros__parameters: fifo_priority: 0, lock_memory: false).
 # --emulate also starts drive_emulator: emulated drives on an avic_udp bus (avic_hw_bridge.udp_can:
 # python-can's udp_multicast transport, compact frames, no own echoes; --interface udp_multicast
 # for python-can's own) in the interface-local ff11:: scope (never leaves the host) and an emulated ATI Net F/T on 127.0.0.1;
 # timing lockstep by default (sim time, /clock from servo_bridge); --inject (repeatable, checked first:
 # drive_emulator --check-inject) is passed to it (a fault S s after the first SYNC, e.g. heartbeat_loss@3:joint=1). AVIC_EMULATOR_FIFO=N
 # runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
-# 50, as real drives answer on processors of their own; 0 in lockstep; README "The hardware path").
+# 50, as real drives answer on processors of their own; 0 in lockstep; docs/hardware.md).
 # Stops every process it started (by PID) at the end or on Ctrl-C (as run_sim.sh: SIGTERM, SIGKILL after
 # AVIC_STOP_GRACE_S, exit 130); a --params-file that cannot be read is refused first. A node that fails (e.g. servo_bridge
 # on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
@@ -26,6 +35,9 @@
 # script steps them configure -> activate through their lifecycle services (graph.sh avic_lifecycle_up).
 # --live: live_view too, the run live in Foxglove on ws://127.0.0.1:8765 (another address: host in
 # --params-file; AVIC_LIVE_PORT another port, 0 a free one).
+# Exit codes: 0 a complete run with the drives RUNNING at its end; 1 a failed run or drives not
+# RUNNING at the end; 2 bad input (nothing started); 3 the recording does not hold the whole run
+# (avic analyze); 130 Ctrl-C.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"

@@ -115,6 +115,23 @@ def test_emulated_hardware_graph_matches_the_simulated_run(ros_processes, tmp_pa
     assert m_hw["contact_lost_fraction"] == 0.0
 
 
+def test_run_hw_help_names_every_option_its_defaults_and_exit_codes():
+    """Its help lacked --json, --out's default, the exit codes and how to turn SCHED_FIFO and the
+    memory lock off."""
+    import subprocess
+
+    script = open(RUN_HW).read()
+    parsed = set(re.findall(r"^    (--[a-z-]+)\)", script, re.M)) | {"--composed", "--live", "--json", "--emulate"}
+    done = subprocess.run(["bash", RUN_HW, "--help"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert [o for o in sorted(parsed) if o not in done.stdout] == []
+    for said in ("default runs/hw-SCENARIO-CONTROLLER-IK-TIME", "--json: as JSON on stdout",
+                 "fifo_priority: 0, lock_memory: false", "AVIC_EMULATOR_FIFO", "a real-time\nfactor only in lockstep",
+                 "Exit codes: 0 a complete run with the drives RUNNING at its end; 1 a failed run or drives not\n"
+                 "RUNNING at the end; 2 bad input (nothing started); 3 the recording does not hold the whole run"):
+        assert said in done.stdout, said
+
+
 def _log_time(log: str, pattern: str) -> float:
     """The wall time (s) of the first ROS log line matching pattern."""
     return float(re.search(r"^\[\w+\] \[(\d+\.\d+)\] " + pattern, log, re.M).group(1))

@@ -84,8 +84,9 @@ SPECS = [
               "udp_multicast, avic_udp: avic_hw_bridge.udp_can, ...)", read_only=True),
     ParamSpec("channel", str, "avic", "python-can channel (can0, PCAN_USBBUS1, an ff11:: group for "
               "udp_multicast or avic_udp, ...)", read_only=True),
-    ParamSpec("bitrate", int, 1000000, "CAN bit rate (bit/s); 0: leave the interface's", range=(0, 8000000),
-              read_only=True),
+    ParamSpec("bitrate", int, 1000000, "CAN bit rate (bit/s) of an interface opened with one (pcan, kvaser, "
+              "slcan, ...); 0: leave the interface's. socketcan takes the link's (ip link set can0 type can "
+              "bitrate N)", range=(0, 8000000), read_only=True),
     ParamSpec("udp_port", int, 43113, "udp_multicast and avic_udp only: UDP port", range=(1024, 65535), read_only=True),
     ParamSpec("profile", str, "epos4", "drive profile", choices=tuple(DRIVES), read_only=True),
     # The three arrays below are read at start only; not read_only because declare_parameters sets an
