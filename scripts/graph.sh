@@ -148,7 +148,8 @@ avic_fail() {  # avic_fail PID REASON: name the first node that failed, with its
   AVIC_FAILURE="$name (pid $1): ${cause:+$cause (}$2${cause:+)}"
   if [ -s "$log" ]; then
     echo "graph: $name (pid $1) failed first: $2; the end of $log:" >&2
-    tail -n 5 "$log" | sed 's/^/graph:   | /' >&2
+    # without servo_bridge's end-of-run summary (its "end: " lines: run_hw.sh prints them whole)
+    { grep -v '^\[[A-Z]*\] \[[0-9.]*\] \[servo_bridge\]: end: ' "$log" || true; } | tail -n 5 | sed 's/^/graph:   | /' >&2
   else
     echo "graph: $name (pid $1) failed first: $2; its log $log is empty" >&2
   fi

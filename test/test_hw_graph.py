@@ -179,6 +179,10 @@ def test_a_latched_drive_fault_ends_the_run_within_a_second(ros_processes, tmp_p
                                    f"HardwareFault: {cause}; drives quick-stopped (exit status 1); logs in {out}", \
         err[-3000:]
     assert f"servo_bridge: error: HardwareFault: {cause}; drives quick-stopped" in err
+    # the end of its log that graph.sh shows: the lines before the summary, not the summary's
+    tail = [line for line in err.splitlines() if line.startswith("graph:   | ")]
+    assert len(tail) == 5 and not any("]: end: " in line for line in tail), tail
+    assert tail[-1] == f"graph:   | servo_bridge: error: HardwareFault: {cause}; drives quick-stopped", tail
     # a failed run's summary too, just before that last line: the fault and what to check
     summary = end_summary(err)
     assert err.splitlines()[-len(summary) - 2] == "run_hw.sh: servo_bridge at the end of the run:"
