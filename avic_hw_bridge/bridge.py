@@ -459,7 +459,8 @@ class LoopStats:
     chain's whole answer; one that came after a later SYNC is not counted), period = between
     two cycle starts. overruns: the cycles that started late (more than 1.5 periods after
     the last one, or a period after their slot); skipped: the periods of the free-run grid in
-    which no cycle ran (a late cycle may skip several)."""
+    which no cycle ran (a late cycle may skip several; ticks that come late one after another
+    fall behind the grid, as the recording's stamps show: series' cycles_skipped)."""
 
     cycle: list = field(default_factory=list)
     feedback: list = field(default_factory=list)
@@ -553,6 +554,7 @@ class BridgeLoop:
         self._origin_ns = None                     # the stamp of the first joint state (0 in lockstep)
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
+        self._grid = None                          # free-run ticks: tick()
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
         self.realtime = None                       # free-run: what _prepare took (realtime.RealtimeReport)
         self.failed: BaseException | None = None   # set if the loop died
@@ -565,6 +567,7 @@ class BridgeLoop:
             raise ValueError("lockstep cycles in the loop's own thread")
         self._stop.clear()
         self._t_last = 0.0
+        self._grid = None
         self.bridge.start(self.now())
         if thread:
             self._thread = threading.Thread(target=self._run, name="bridge-loop", daemon=True)
@@ -577,16 +580,22 @@ class BridgeLoop:
         """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
         timer of its executor, so that in a composed process the cycle and the chain it feeds run
         on one thread, with no interpreter lock passed back and forth between two. A tick more
-        than 1.5 periods after the last counts as an overrun, and the periods between the two as
-        skipped (the timer does not make up the ticks it missed). An error ends the loop (`failed`)."""
+        than 1.5 periods after the last counts as an overrun; the periods of the grid from the
+        first tick since start() that had no tick count as skipped (the timer does not make up
+        the ticks it missed). An error ends the loop (`failed`)."""
         if self._stop.is_set() or self.failed is not None:
             return
         try:
             self._collector.collect()    # after the last cycle's work and the chain's
-            gap = time.monotonic() - self._t_last if self._t_last else 0.0
-            if gap > 1.5 * self.period_s:   # the timer skips the periods it missed (rcl's timer does)
+            now = time.monotonic()
+            if self._t_last and now - self._t_last > 1.5 * self.period_s:
                 self.stats.overruns += 1
-                self.stats.skipped += max(1, round(gap / self.period_s) - 1)
+            if self._grid is None:       # (first tick's time, skipped before it, ticks since)
+                self._grid = (now, self.stats.skipped, 0)
+            t0, before, ticks = self._grid
+            self._grid = (t0, before, ticks + 1)
+            slots = round((now - t0) / self.period_s) + 1
+            self.stats.skipped = max(self.stats.skipped, before + slots - (ticks + 1))
             self.cycle()
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc

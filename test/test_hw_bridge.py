@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from avic_hw_bridge.bridge import (ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, BridgeLoop, disabled, fault_check,
-                                   safe)
+from avic_hw_bridge.bridge import (ACTIONS, STATES, TRANSITIONS, Bridge, BridgeConfig, BridgeLoop, disabled,
+                                   fault_check, safe)
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 
@@ -308,9 +308,15 @@ class AnsweringBus(DriveBus):
         pass
 
 
-def test_a_late_free_run_tick_counts_the_periods_it_skipped(monkeypatch):
-    """The timer that ticks the free-run cycle does not make up the ticks it missed: a tick 3.1
-    periods after the last one leaves 2 periods without a cycle (LoopStats.skipped), one overrun."""
+@pytest.mark.parametrize("gaps, overruns, skipped", [
+    ((0.0, 1.0, 1.0, 3.1, 1.0, 1.6, 1.0), 2, 3),   # 3.1 periods after the last: 2 skipped; 1.6: 1
+    ((0.0,) + (1.4,) * 9, 0, 4),                    # late one after another: 14 slots in 12.6 periods, 10 ticks
+])
+def test_free_run_ticks_count_the_periods_of_the_grid_they_skipped(monkeypatch, gaps, overruns, skipped):
+    """The timer that ticks the free-run cycle does not make up the ticks it missed: the periods
+    of the grid from the first tick that had none are skipped (LoopStats.skipped), as the
+    recording's stamps show them (series' cycles_skipped); a tick more than 1.5 periods after
+    the last is an overrun."""
     import gc
     import time as real_time
     from types import SimpleNamespace
@@ -325,12 +331,14 @@ def test_a_late_free_run_tick_counts_the_periods_it_skipped(monkeypatch):
     try:
         loop.start(thread=False)
         assert loop.realtime.memory == "not locked (not asked for)"
-        for gap in (0.0, 1.0, 1.0, 3.1, 1.0, 1.6, 1.0):   # periods since the tick before
+        for gap in gaps:   # periods since the tick before
             clock[0] += gap * DT
             loop.tick()
-        assert loop.failed is None and loop.bridge.counters.cycles == 7
-        assert (loop.stats.overruns, loop.stats.skipped) == (2, 3)   # 3.1: 2 skipped; 1.6: 1
-        assert loop.bridge.summary(loop.stats.skipped)[2].startswith("skipped cycles   3 of 10 (30.00 %): ")
+        assert loop.failed is None and loop.bridge.counters.cycles == len(gaps)
+        assert (loop.stats.overruns, loop.stats.skipped) == (overruns, skipped)
+        total = len(gaps) + skipped
+        assert loop.bridge.summary(loop.stats.skipped)[2].startswith(
+            f"skipped cycles   {skipped} of {total} ({100 * skipped / total:.2f} %): ")
     finally:
         loop.stop()
         gc.unfreeze()
