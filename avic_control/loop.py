@@ -109,6 +109,17 @@ class ClosedLoop:
         return sample
 
     # --- many steps in one compiled call ----------------------------------------------------
+    def run(self, steps: int) -> dict:
+        """`steps` steps from where the loop is, step() then fill(): a column per Sample field, one
+        row a step (mode as objects)."""
+        first = self.step()
+        cols = {name: np.empty((steps, *np.shape(value)), dtype=object if name == "mode" else float)
+                for name, value in vars(first).items()}
+        for name, col in cols.items():
+            col[0] = getattr(first, name)
+        self.fill(cols, 1, steps)
+        return cols
+
     def fill(self, cols: dict, start: int, stop: int) -> None:
         """Steps start..stop-1 into rows start..stop-1 of `cols` (a preallocated column per Sample
         field, the mode as its string): by run_steps while the steps take the normal path,

@@ -160,8 +160,7 @@ def full_loop_model(scenario: Scenario, k_e: float, settle_s: float = 1.0) -> Ax
     surface = build_environment(sc).surface
     env = Environment(surface, StiffnessSchedule([0.0], [k_e]))
     settle = ClosedLoop(sc_cl, "classical", "dls", environment=env)
-    for _ in range(int(settle_s / sc.period_s)):
-        sample = settle.step()
+    x_c = settle.run(max(int(settle_s / sc.period_s), 1))["x_c"][-1]   # fill: step()'s numbers, compiled
     loop = ClosedLoop(sc, "avic", "dls", environment=env)
     loop.plant.state = settle.plant.state
     loop.plant.step_index = k0 = settle.plant.step_index
@@ -169,7 +168,7 @@ def full_loop_model(scenario: Scenario, k_e: float, settle_s: float = 1.0) -> Ax
     loop.ik.state = settle.ik.state.copy()
     ctrl = loop.controller
     ctrl.state = np.zeros_like(ctrl.state)
-    ctrl.state[:2] = ctrl.estimated_surface(0.0) - sample.x_c
+    ctrl.state[:2] = ctrl.estimated_surface(0.0) - x_c
 
     def step(z, gamma):
         # The same loop object is reused: every piece of state that evolves is in z.

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create (or refresh) the project venv in .venv with every dependency and avic installed editable.
-# Idempotent: re-running only reinstalls when a requirements file or setup.py changed.
+# Idempotent: re-running only reinstalls when a requirements file or setup.py changed, and only
+# compiles the kernels (python -m avic_control.aot, about a minute) when their build is not current.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${AVIC_VENV:-$root/.venv}"
@@ -21,3 +22,4 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     || { echo "bootstrap: the install is incomplete" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
+"$venv/bin/python" -m avic_control.aot   # the compiled kernels (avic_control/jit.py): once, silent while current

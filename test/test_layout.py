@@ -16,6 +16,12 @@ LOCAL_IMPORTS = {
     ("avic_sim.cli", "avic_sim.nodes.replayer"): "rclpy, once `avic replay` has set the ROS environment",
     ("avic_sim.cli", "avic_sim.sweep"): "dask.distributed and pyarrow (~0.6 s) for `avic sweep` only",
     ("avic_sim.cli", "avic_sim.stability_map"): "the same (it runs a sweep), for `avic stability --map` only",
+    ("avic_control.aot", "avic_control.build"): "after jit.start_build(): kernels decorated to record types",
+    ("avic_control.aot", "avic_control.loop"): "after jit.start_build(): kernels decorated to record types",
+    ("avic_control.aot", "avic_control.scenario"): "after jit.start_build(): kernels decorated to record types",
+    ("avic_control.aot", "numba.core"): "~0.3 s, only when the build is not current (bootstrap.sh asks at each start)",
+    ("avic_control.aot", "numba.pycc"): "~0.3 s, only when the build is not current (bootstrap.sh asks at each start)",
+    ("avic_control.jit", "numba"): "~0.3 s, only in jit mode or for a call the ahead-of-time build does not serve",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
 }
