@@ -303,7 +303,8 @@ def _build(directory: Path, fp: str) -> dict | None:
         sys.stderr.flush()
         start = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "avic_control.aot", "--out", str(directory), "--quiet"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                              cwd=PACKAGE.parent)   # -m puts the cwd first on sys.path: this package's
         took = time.monotonic() - start
         manifest = current_build(directory, fp)
         if proc.returncode == 0 and manifest is not None:

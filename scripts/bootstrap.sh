@@ -22,4 +22,4 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     || { echo "bootstrap: the install is incomplete" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
-"$venv/bin/python" -m avic_control.aot   # the compiled kernels (avic_control/jit.py): once, silent while current
+(cd "$root" && "$venv/bin/python" -m avic_control.aot)   # the kernels (avic_control/jit.py): silent while current
