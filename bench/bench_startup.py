@@ -13,7 +13,9 @@ of the previous commit, bootstrapped) is timed beside this checkout: every comma
 untimed per tree first (its caches warm: the kernels, .pyc files), then N rounds, each round
 both trees back to back, the order swapped every round (ABBA), so that a change of the shared
 machine's load hits both alike. PYTHONDONTWRITEBYTECODE is dropped from the commands'
-environment (a user's Python writes .pyc files) and ROS_DOMAIN_ID (the scripts take a free one).
+environment, so that the untimed run writes the .pyc files a user's Python keeps (with it set
+and none written, every process compiles avic's sources: ~0.2 s each), and ROS_DOMAIN_ID (the
+scripts take a free one).
 Printed per command: the median and the fastest of each tree, the ratio of the medians
 (this / baseline) and the target; the load average before and after.
 --fresh: also the first run's compilation once per tree, into an empty directory: this tree's
