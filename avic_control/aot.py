@@ -11,19 +11,20 @@ signature compiled; --quiet: failures only):
 3. link: numba.pycc builds the extension module; it and its manifest (the fingerprint, and per
    kernel its exports with their argument types) replace the previous build atomically.
 DIR defaults to jit.default_build_dir (the package directory, or the user cache's where that is
-read-only). Exit 0 on success, 1 with the cause on stderr if numba or the C compiler fail.
+read-only). One build at a time per directory (jit.build_lock); a build already current is left
+as it is (--force: rebuilt). Exit 0 on success; 1 with the cause on stderr if numba or the C
+compiler fail, recorded in the manifest (processes then use numba's JIT without retrying).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
 
 from avic_control import jit
 
@@ -67,6 +68,7 @@ def record_workload() -> None:
 
 
 def compile_kernels(out: Path, fp: str, say) -> None:
+    import numpy as np
     from numba.pycc import CC
 
     start = time.monotonic()
@@ -128,15 +130,22 @@ def main(argv: list[str] | None = None) -> int:
             print(line, file=sys.stderr, flush=True)
             last[0] = time.monotonic()
 
-    if not args.force and not (jit.current_build(out, fp) or {"failed": True}).get("failed"):
+    def current() -> bool:
+        return not (jit.current_build(out, fp) or {"failed": True}).get("failed")
+
+    if not args.force and current():
         say(f"aot: the kernels in {out} are compiled and current", verbose=True)
         return 0
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        compile_kernels(out, fp, say)
+        with jit.build_lock(out, lambda line: say(line, always=True)):
+            if not args.force and current():   # built by the process that held the lock
+                return 0
+            compile_kernels(out, fp, say)
     except Exception as exc:   # numba, the C compiler, the file system: one line, exit 1
-        print(f"aot: {type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}",
-              file=sys.stderr)
+        reason = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[-1]}"
+        print(f"aot: compiling the kernels failed: {reason}", file=sys.stderr)
+        with contextlib.suppress(OSError):   # the processes that find this use the JIT, without retrying
+            jit.manifest_path(out).write_text(json.dumps({"fingerprint": fp, "failed": reason}))
         return 1
     return 0
 

@@ -38,6 +38,7 @@ Where the machine code comes from, chosen once per process:
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import fcntl
 import importlib.machinery
@@ -50,10 +51,9 @@ import threading
 import time
 import types
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 PACKAGE = Path(__file__).resolve().parent
 """The avic_control package directory: the kernels' sources, and the build's home if writable."""
@@ -203,9 +203,11 @@ def _tracer(record: Kernel):
 # --- the ahead-of-time build --------------------------------------------------------------------
 def fingerprint() -> str:
     """What a build must match to be current: a CRC-32 and the size of the sources of every
-    avic_control module with a kernel (and of this module and the builder), numpy's and Python's
-    versions (a change detector: zlib is imported already, hashlib's OpenSSL is not)."""
-    crc, size = zlib.crc32(f"{FORMAT}|{sys.version}|{np.__version__}".encode()), 0
+    avic_control module with a kernel (and of this module and the builder), numpy's version file
+    and Python's version (a change detector: zlib is imported already, hashlib's OpenSSL is not;
+    numpy is not imported, so that bootstrap.sh's check at each start stays quick)."""
+    numpy_version = Path(importlib.util.find_spec("numpy").origin).with_name("version.py").read_bytes()
+    crc, size = zlib.crc32(f"{FORMAT}|{sys.version}|".encode() + numpy_version), 0
     for path in sorted(PACKAGE.rglob("*.py")):
         text = path.read_bytes()
         if b"@kernel" in text or path.name in ("jit.py", "aot.py"):
@@ -281,56 +283,48 @@ def _ensure_loaded() -> None:
             _bind(record)
 
 
-def _build(directory: Path, fp: str) -> dict | None:
-    """Run avic_control.aot into `directory` under a lock (one build for the processes that start
-    together), saying so before and how long it took after; its manifest, or one recording
-    the failure (then this and later processes use numba's JIT, without retrying)."""
+@contextlib.contextmanager
+def build_lock(directory: Path, say) -> Iterator[None]:
+    """Hold the build directory's lock (one build at a time, for the processes that start
+    together); `say` gets a line if another process holds it."""
     directory.mkdir(parents=True, exist_ok=True)
     with open(directory / (MODULE + ".lock"), "w") as lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            sys.stderr.write("avic: waiting for another process compiling the kernels\n")
+            say(f"avic: waiting for another process compiling the kernels into {directory}")
             fcntl.flock(lock, fcntl.LOCK_EX)
-            manifest = current_build(directory, fp)
-            if manifest is not None:
-                return manifest
-        manifest = current_build(directory, fp)
-        if manifest is not None:
-            return manifest
-        sys.stderr.write(f"avic: compiling the kernels into {directory} (once after an install or an "
-                         f"edit of a kernel; about a minute)\n")
-        sys.stderr.flush()
-        start = time.monotonic()
-        proc = subprocess.run([sys.executable, "-m", "avic_control.aot", "--out", str(directory), "--quiet"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                              cwd=PACKAGE.parent)   # -m puts the cwd first on sys.path: this package's
-        took = time.monotonic() - start
-        manifest = current_build(directory, fp)
-        if proc.returncode == 0 and manifest is not None:
-            sys.stderr.write(f"avic: kernels compiled in {took:.0f} s\n")
-            return manifest
-        reason = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
-        sys.stderr.write(f"avic: compiling the kernels failed ({reason}); numba's JIT compiles each at its "
-                         f"first call instead (python -m avic_control.aot to retry)\n")
-        failed = {"fingerprint": fp, "failed": reason}
-        try:
-            manifest_path(directory).write_text(json.dumps(failed))
-        except OSError:
-            pass
-        return failed
+        yield
+
+
+def _build(directory: Path, fp: str) -> dict:
+    """Run avic_control.aot into `directory` (its lines on stderr), saying so before and how long
+    it took after; its manifest, or the one recording a failure (then this and later processes
+    use numba's JIT, without retrying)."""
+    sys.stderr.write("avic: compiling the kernels (the first run after an install or an edit of a kernel; "
+                     "about a minute)\n")
+    sys.stderr.flush()
+    start = time.monotonic()
+    code = subprocess.run([sys.executable, "-m", "avic_control.aot", "--out", str(directory)],
+                          stdout=subprocess.DEVNULL, cwd=PACKAGE.parent).returncode   # -m: the cwd's package
+    manifest = current_build(directory, fp) or {"fingerprint": fp, "failed": f"exit code {code}"}
+    if manifest.get("failed"):
+        sys.stderr.write(f"avic: numba's JIT compiles each kernel at its first call instead "
+                         f"(python -m avic_control.aot to retry the build)\n")
+    else:
+        sys.stderr.write(f"avic: kernels ready in {time.monotonic() - start:.0f} s\n")
+    return manifest
 
 
 # --- the fronts' argument checks ----------------------------------------------------------------
-_SCALARS = {"float64": (float, np.float64), "int64": (int, np.int64), "bool": (bool, np.bool_)}
-
-
 def check_expression(spec, value: str, env: dict) -> str:
     """A Python expression true when `value` has the numba type `spec` describes (avic_control.aot's
     type_spec: numba.typeof's answer for it); names it needs go into env."""
+    import numpy as np
     kind = spec[0]
     if kind == "scalar":
-        env[f"_s_{spec[1]}"] = frozenset(_SCALARS[spec[1]])
+        scalars = {"float64": (float, np.float64), "int64": (int, np.int64), "bool": (bool, np.bool_)}
+        env[f"_s_{spec[1]}"] = frozenset(scalars[spec[1]])
         return f"type({value}) in _s_{spec[1]}"
     if kind == "none":
         return f"{value} is None"

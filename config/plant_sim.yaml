@@ -14,5 +14,5 @@ plant_sim:
     wait_for: ["/joint_states=3", "/ft_sensor/raw=2", "/wrench=3", "/commanded_pose=3", "/joint_command=2",
                "/impedance_controller/mode=1"]
     wait_ready: ["/recorder/ready"]  # hold at step 0 until the recorder has it on every topic ([""]: none)
-    settle_s: 0.5              # then this much wall time for the last endpoint matches
+    settle_s: 0.1              # then this much wall time for the last endpoint matches (a lost step 0 is resent)
     discovery_timeout_s: 30.0

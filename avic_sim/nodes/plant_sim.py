@@ -51,7 +51,7 @@ SPECS = [
               "start once each topic has this many subscribers in the graph (TOPIC=COUNT), then "
               "settle_s more", validator=_wait_for_ok),
     WAIT_READY,
-    ParamSpec("settle_s", float, 0.5, "wall time between a complete graph and the first step, for the "
+    ParamSpec("settle_s", float, 0.1, "wall time between a complete graph and the first step, for the "
               "remaining endpoint matches", range=(0.0, 60.0)),
     ParamSpec("discovery_timeout_s", float, 30.0, "give up if the graph is not complete by then",
               range=(0.1, 600.0)),
