@@ -343,16 +343,34 @@ def check_expression(spec, value: str, env: dict) -> str:
     raise ValueError(f"unknown type spec {spec!r}")
 
 
+def _immutable(spec) -> bool:
+    """A tuple of scalars (or of such tuples): its identity fixes its type."""
+    return spec[0] in ("scalar", "none") or (spec[0] == "tuple" and all(map(_immutable, spec[1])))
+
+
+def _keep(cell: list, value) -> bool:
+    cell[0] = value
+    return True
+
+
 def _bind(record: Kernel) -> None:
-    """Set the front's implementation: the compiled exports in order, then numba's JIT."""
+    """Set the front's implementation: the compiled exports in order, then numba's JIT. A tuple
+    of scalars that passed its check is remembered (a strong reference, so its id is not
+    reused): the pieces pass the same constants' tuple every call, checked once."""
     exports = _state["exports"].get(record.name, [])
-    env = {"_jit": _jit_call(record)}
+    env = {"_jit": _jit_call(record), "_keep": _keep}
     lines = [f"def dispatch({record.params}):"]
+    params = record.params.split(", ") if record.params else []
     for i, (export, specs, signature) in enumerate(exports):
         env[f"_aot{i}"] = getattr(_state["module"], export)
-        params = record.params.split(", ") if record.params else []
-        checks = " and ".join(check_expression(s, p, env) for s, p in zip(specs, params)) or "True"
-        lines += [f"    if {checks}:", f"        return _aot{i}({record.params})"]
+        checks = []
+        for j, (spec, param) in enumerate(zip(specs, params)):
+            check = check_expression(spec, param, env)
+            if spec[0] == "tuple" and _immutable(spec):
+                env[f"_c{i}_{j}"] = [None]
+                check = f"({param} is _c{i}_{j}[0] or ({check} and _keep(_c{i}_{j}, {param})))"
+            checks.append(check)
+        lines += [f"    if {' and '.join(checks) or 'True'}:", f"        return _aot{i}({record.params})"]
         record.front.signatures.append(signature)
     lines.append(f"    return _jit({record.params})")
     exec("\n".join(lines) + "\n", env)
