@@ -211,7 +211,7 @@ class Plant:
         return self.time_offset_s + self.step_index * self.xi
 
     def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the kernels now, by stepping a copy once: a
+        """Load (or, the first time, compile) the kernels now, by stepping a copy once: a
         process that must answer within a control period (drive_emulator) or that others
         wait on (plant_sim) does not stall for seconds at its first step on a fresh machine."""
         twin = copy.deepcopy(self)
