@@ -32,7 +32,7 @@ avic_ros_environment() {  # avic_ros_environment [--new]: loopback Fast DDS prof
   # (avic_ros.env) and the ROS_DOMAIN_ID already set, if any (to join a graph), else a
   # free one. --new (the scripts: a graph of their own) refuses a set domain that is in use.
   local out
-  out="$("$AVIC_VENV/bin/python" - "$@" <<'EOF'
+  out="$("$AVIC_VENV/bin/python" -P - "$@" <<'EOF'
 import os, shlex, sys
 from avic_ros.env import domain_in_use, ros_environment
 given = os.environ.get("ROS_DOMAIN_ID", "").strip()
@@ -58,7 +58,7 @@ EOF
 }
 
 avic_deadline() {  # avic_deadline SCENARIO [DURATION_S]: wall seconds the run's owner gets to end
-  "$AVIC_VENV/bin/python" - "$1" "${2:-}" "$AVIC_SLOWEST_RTF" "$AVIC_RATE_MARGIN" "$AVIC_STARTUP_S" <<'EOF'
+  "$AVIC_VENV/bin/python" -P - "$1" "${2:-}" "$AVIC_SLOWEST_RTF" "$AVIC_RATE_MARGIN" "$AVIC_STARTUP_S" <<'EOF'
 import math, sys
 from avic_control.scenario import load_scenario
 scenario, duration, rtf, margin, startup = sys.argv[1:]
@@ -268,7 +268,7 @@ avic_duration() {  # avic_duration SCENARIO DURATION RATE [KEY=VALUE...]: check 
   # overrides (set:=[KEY=VALUE...], rate_hz:=RATE; RATE "" or 0: the scenario's) and print DURATION as a ROS
   # double (Scenario.run_duration: 0 the scenario's duration_s, at most its max_duration_s; "" stays "");
   # exit 2 naming the problem if any is invalid
-  "$AVIC_VENV/bin/python" - "$(basename "$0")" "$@" <<'PY'
+  "$AVIC_VENV/bin/python" -P - "$(basename "$0")" "$@" <<'PY'
 import sys
 from avic_control.scenario import load_scenario, parse_overrides, rate_override
 prog, name, value, *rest = sys.argv[1:]

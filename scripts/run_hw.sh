@@ -74,7 +74,7 @@ if [ "$timing" = lockstep ] && [ "$emulate" = 0 ]; then
 fi
 emulator_sets=(); for item in ${sets[@]+"${sets[@]}"}; do emulator_sets+=(--set "$item"); done
 if [ "${#inject[@]}" -gt 0 ]; then   # each fault checked against this run before anything starts
-  "$AVIC_VENV/bin/python" -m avic_hw_bridge.nodes.drive_emulator --check-inject --scenario "$scenario" --rate "$rate" \
+  "$AVIC_VENV/bin/python" -P -m avic_hw_bridge.nodes.drive_emulator --check-inject --scenario "$scenario" --rate "$rate" \
     --profile "$profile" --run-duration "${duration:-0}" ${emulator_sets[@]+"${emulator_sets[@]}"} "${inject[@]}" || exit 2
 fi
 

@@ -241,6 +241,20 @@ def test_a_duration_past_the_path_or_not_finite_exits_2_before_starting_anything
     assert "graph:" not in done.stderr  # refused before the ROS environment and any process
 
 
+def test_the_scripts_python_helpers_import_their_own_checkout_from_any_directory(tmp_path):
+    """`python -` and `python -m` put the working directory first on sys.path: run from another
+    checkout, the helpers imported its avic_control (graph.sh, run_hw.sh: python -P)."""
+    import subprocess
+
+    decoy = tmp_path / "avic_control"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the avic_control of the working directory')\n")
+    for script in ([SCRIPT], [HW_SCRIPT, "--emulate"]):
+        done = subprocess.run(["bash", script[0], "flat", "--duration", "inf", *script[1:]], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and "must be a finite number of seconds" in done.stderr, done.stderr
+
+
 def test_duration_zero_is_the_scenario_duration_in_the_scripts():
     """run_sim.sh and run_hw.sh pass avic_duration's value as every node's stop_after_s."""
     import subprocess
