@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             compile_kernels(out, fp, say)
     except Exception as exc:   # numba, the C compiler, the file system: one line, exit 1
-        reason = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[-1]}"
+        reason = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"
         print(f"aot: compiling the kernels failed: {reason}", file=sys.stderr)
         with contextlib.suppress(OSError):   # the processes that find this use the JIT, without retrying
             jit.manifest_path(out).write_text(json.dumps({"fingerprint": fp, "failed": reason}))
