@@ -43,6 +43,7 @@ import copy
 import fcntl
 import importlib.machinery
 import importlib.util
+import inspect
 import json
 import os
 import subprocess
@@ -64,9 +65,6 @@ MODULE = "_avic_kernels"
 FORMAT = 1
 """The build's layout (manifest and export naming); part of the fingerprint."""
 
-MODES = ("aot", "jit", "python")
-
-
 def _mode() -> str:
     if os.environ.get("NUMBA_DISABLE_JIT", "0").strip() not in ("", "0"):
         return "python"
@@ -84,11 +82,13 @@ MODE = _mode()
 @dataclass
 class Kernel:
     """One decorated function: its Python source function, the callable that stands for it in
-    its module (front), and the ahead-of-time signatures it serves."""
+    its module (front, whose .signatures lists what it serves), the front's globals (namespace:
+    _impl, its implementation), the argument types recorded in build mode (seen) and numba's
+    dispatcher once a call needs the JIT."""
 
     py_func: types.FunctionType
     front: types.FunctionType | None = None
-    namespace: dict = field(default_factory=dict)   # the front's globals: _impl, what it calls
+    namespace: dict = field(default_factory=dict)
     seen: set = field(default_factory=set)
     dispatcher: object = None
 
@@ -119,7 +119,7 @@ def kernel(func):
         from numba import njit
         return njit(cache=True, error_model="numpy")(func)
     code = func.__code__
-    if code.co_flags & (0x04 | 0x08) or code.co_kwonlyargcount:
+    if code.co_flags & (inspect.CO_VARARGS | inspect.CO_VARKEYWORDS) or code.co_kwonlyargcount:
         raise TypeError(f"kernel {func.__qualname__}: positional parameters only")
     record = Kernel(func)
     exec(f"def {func.__name__}({record.params}):\n    return _impl({record.params})\n", record.namespace)
