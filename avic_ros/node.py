@@ -17,6 +17,7 @@ from avic_ros.composition import composed, node_options
 from avic_ros.delivery import DDS
 from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_ros.messages import diagnostics, to_ns
+from avic_ros.progress import PROGRESS_S, process_age_s, run_line
 from avic_ros.rclpy_workarounds import adopt_clock_subscription, now_ns
 from avic_ros.runtime import ParameterError, ParamSpec, declare_parameters
 from avic_ros.topics import PUBLISH_DEPTH, RUN_END, RUN_FAULT, stamp_ns
@@ -88,7 +89,11 @@ class AvicNode(Node):
     owns_run: the run's owner (plant_sim, servo_bridge), the one node that ends runs (/run_end,
     announce_end) and hears the faults the others latch (/run_fault, on_node_fault); the others
     stop on its /run_end. reports_faults: a node that latches faults of its own says so on
-    /run_fault (report_fault)."""
+    /run_fault (report_fault).
+
+    What the node is doing, for the person running the graph, goes through `tell` (its
+    `<name>.progress` logger, which scripts/graph.sh relays): `ready` once it spins, and the
+    run's owner its progress every PROGRESS_S of wall time (run_position) and at the end."""
 
     NAME: str = ""
     PARAMS: Sequence[ParamSpec] = ()
@@ -130,13 +135,45 @@ class AvicNode(Node):
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)   # for timers on the wall clock under sim time too
         self.dropped = 0               # messages refused by stamp_verdict
         self._pub_run_fault = None
+        self._told = self.get_logger().get_child("progress")
+        self._ended = False            # the run's owner: /run_end sent, its progress told for the last time
+        self._ready_timer = self.create_timer(0.0, self._tell_ready, clock=self.wall)
         if owns_run:
+            self.create_timer(PROGRESS_S, self.tell_progress, clock=self.wall)
             self._pub_run_end = self.publisher(DiagnosticArray, RUN_END, LATCHED)
             self.subscription(DiagnosticArray, RUN_FAULT, self._on_run_fault, LATCHED)
         else:
             self.subscription(DiagnosticArray, RUN_END, self._on_run_end, LATCHED)
             if reports_faults:
                 self._pub_run_fault = self.publisher(DiagnosticArray, RUN_FAULT, LATCHED)
+
+    paced = True
+    """The run's owner: a run not tied to the wall clock (lockstep), its real-time factor told."""
+
+    def tell(self, text: str) -> None:
+        """One line for the person running the graph (class doc): logged (info) on `<name>.progress`."""
+        self._told.info(text)
+
+    def _tell_ready(self) -> None:
+        if self._ready_timer is None:   # an event queued before the timer went still calls back (EventsExecutor)
+            return
+        self.destroy_timer(self._ready_timer)
+        self._ready_timer = None
+        age = process_age_s()
+        self.tell("ready" + (f", {age:.1f} s after its process started" if age is not None else ""))
+
+    def run_position(self) -> tuple[int, float] | None:
+        """The run's owner: (the run's time reached, ns from its first step; the wall seconds that
+        took), None before the first step."""
+        return None
+
+    def tell_progress(self) -> None:
+        """The run's owner: its progress line (progress.run_line) while it runs."""
+        position = self.run_position()
+        if position is None or self._ended:
+            return
+        ns, wall_s = position
+        self.tell(run_line(ns / 1e9, None if self.stop_ns is None else self.stop_ns / 1e9, wall_s, self.paced))
 
     def publisher(self, msg_type, topic: str, qos_profile, **kw):
         """A publisher on `topic` (rclpy's create_publisher arguments), made by the node's delivery:
@@ -230,8 +267,12 @@ class AvicNode(Node):
         self._diag.publish(diagnostics(self.get_name(), level, message, values, ns))
 
     def announce_end(self, message: str, failed: bool, ns: int | None = None) -> None:
-        """The run's owner: /run_end (RUN_END) says the run is over, and if it failed, why."""
+        """The run's owner: /run_end (RUN_END) says the run is over, and if it failed, why; a
+        complete run's last progress line is told."""
         ns = self.now_ns() if ns is None else ns
+        if not failed:
+            self.tell_progress()
+        self._ended = True
         self._pub_run_end.publish(diagnostics(self.get_name(), "error" if failed else "ok", message, {}, ns))
 
     def fail_run(self, reason: str, failure: BaseException | None = None) -> None:
