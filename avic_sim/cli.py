@@ -387,9 +387,18 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _say(command: str, text: str) -> None:
+    """What a command is doing, on stderr (stdout stays its output: --json)."""
+    print(f"avic {command}: {text}", file=sys.stderr, flush=True)
+
+
 def cmd_analyze(args) -> int:
     paths = [Path(args.run)] + ([Path(args.compare)] if args.compare else [])
-    runs = [(p, run_log_from_mcap(p)) for p in paths]
+    runs = []
+    for p in paths:
+        _say("analyze", f"reading {p}")
+        runs.append((p, run_log_from_mcap(p)))
+    _say("analyze", "computing the metrics")
     metrics = [run_metrics(log) for _, log in runs]
     names = [p.stem for p in paths]
     if len(set(names)) < len(names):  # e.g. two run.mcap: name them by their directories
@@ -402,6 +411,7 @@ def cmd_analyze(args) -> int:
     code = 0 if all(s["complete"] for s in statuses) else 3
     if args.plot:
         out = Path(args.plot)
+        _say("analyze", f"drawing the figures into {out}")
         figures = []
         for k, ((p, log), m, label) in enumerate(zip(runs, metrics, labels)):
             sub = out if k == 0 else out / "compare"

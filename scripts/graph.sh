@@ -6,6 +6,10 @@
 # the others, stopped by the script, are reported as stopped. avic_traps: on SIGINT (a terminal's
 # Ctrl-C, which reaches every process of its group) or SIGTERM a script stops every node it started
 # and exits 130 (avic_interrupted).
+# What the nodes tell the person running the graph (AvicNode.tell: their `<name>.progress` logger,
+# e.g. `ready`, the run's progress once a second, `recording closed`) is relayed from their logs to
+# stderr as `<name>: <line>` while the script waits (avic_relay); on a terminal the progress lines
+# are one bar, redrawn in place.
 
 AVIC_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 AVIC_VENV="${AVIC_VENV:-$AVIC_ROOT/.venv}"
@@ -14,6 +18,14 @@ declare -A AVIC_EXE=()      # pid -> the executable started as it
 AVIC_FAILURE=""           # "NAME (pid PID): REASON" of the node that failed first
 declare -A AVIC_STATUS=()   # pid -> exit status, once reaped
 declare -A AVIC_STOPPED=()  # pid -> 1 if the script stopped it
+declare -A AVIC_LOG_FD=()   # pid -> the fd its log is read on (avic_relay), until it is reaped
+declare -A AVIC_LOG_PART=() # pid -> the start of a line of its log not ended yet
+declare -A AVIC_RELAY_ALL=()  # pid -> 1: every line of its log is for people (AVIC_RELAY=all avic_spawn)
+AVIC_BAR=0                  # 1 while a progress bar is drawn on the terminal's last line
+declare -A AVIC_READY=()    # pid -> 1 once it told `ready`
+AVIC_SAID_AT=$SECONDS       # when the last line was relayed (or a node started): avic_heartbeat
+AVIC_QUIET_S="${AVIC_QUIET_S:-4}"   # a heartbeat line after this many seconds without one (whole s)
+AVIC_WAITING=""             # what the script waits for the running nodes to do, for avic_heartbeat
 
 # Slowest lockstep real-time factor measured on the 2-core development machine (bench_graph
 # 0.17-0.37, run_hw.sh --emulate ~0.22); a run's deadline allows AVIC_RATE_MARGIN times slower,
@@ -80,11 +92,99 @@ avic_spawn() {  # avic_spawn EXE [args...]: start one executable of avic in the 
     cmd=("$AVIC_VENV/bin/$exe")
   fi
   [ -z "${AVIC_NICE:-}" ] || cmd=(nice -n "$AVIC_NICE" "${cmd[@]}")
+  local log="$AVIC_RUN_DIR/$exe.log" fd
+  : >"$log"
+  exec {fd}<"$log"       # read from its start by avic_relay (opened before the process writes)
   AVIC_SPAWNING="$exe"   # for a signal between the start and the next line (avic_interrupted)
-  "${cmd[@]}" "$@" >"$AVIC_RUN_DIR/$exe.log" 2>&1 </dev/null &
+  "${cmd[@]}" "$@" >>"$log" 2>&1 </dev/null &
   AVIC_PIDS+=("$!")
   AVIC_EXE[$!]="$exe"
+  AVIC_LOG_FD[$!]="$fd"
+  [ "${AVIC_RELAY:-}" != all ] || AVIC_RELAY_ALL[$!]=1
+  AVIC_SAID_AT=$SECONDS
   echo "graph: started $exe (pid $!)" >&2
+}
+
+avic_relay() {  # relay the lines for people that the nodes logged since the last call (module doc). It
+  # runs in the signal trap too (avic_stop_all): no command substitution, every return explicit.
+  local pid line
+  for pid in "${!AVIC_LOG_FD[@]}"; do
+    while IFS= read -r -u "${AVIC_LOG_FD[$pid]}" line; do
+      avic_say "$pid" "${AVIC_LOG_PART[$pid]-}$line"
+      AVIC_LOG_PART[$pid]=""
+    done
+    AVIC_LOG_PART[$pid]+="$line"   # a line being written: the rest comes later
+  done
+  avic_heartbeat
+  return 0
+}
+
+avic_heartbeat() {  # after AVIC_QUIET_S without a line: one saying which nodes are still starting, or
+  # which are running (the script is waiting on them); so that no 5 s pass in silence
+  [ $((SECONDS - AVIC_SAID_AT)) -ge "$AVIC_QUIET_S" ] || return 0
+  local pid starting="" running=""
+  for pid in "${AVIC_PIDS[@]}"; do
+    [ -n "${AVIC_LOG_FD[$pid]+x}" ] || continue                  # reaped
+    if [ -n "${AVIC_READY[$pid]+x}" ] || [ -n "${AVIC_RELAY_ALL[$pid]+x}" ]; then
+      running+="${running:+, }${AVIC_EXE[$pid]}"
+    else
+      starting+="${starting:+, }${AVIC_EXE[$pid]}"
+    fi
+  done
+  avic_bar_clear
+  if [ -n "$starting" ]; then
+    echo "graph: still starting (imports, kernels, parameters): $starting${running:+; ready: $running}" >&2
+  elif [ -n "$running" ]; then
+    echo "graph: waiting for $running${AVIC_WAITING:+ $AVIC_WAITING} (nothing new in their logs for" \
+         "$((SECONDS - AVIC_SAID_AT)) s)" >&2
+  fi
+  AVIC_SAID_AT=$SECONDS
+  return 0
+}
+
+avic_relay_end() {  # avic_relay_end PID: relay what is left of PID's log (it has ended), stop reading it
+  local fd="${AVIC_LOG_FD[$1]-}"
+  [ -n "$fd" ] || return 0
+  avic_relay
+  [ -z "${AVIC_LOG_PART[$1]-}" ] || avic_say "$1" "${AVIC_LOG_PART[$1]}"
+  unset "AVIC_LOG_FD[$1]" "AVIC_LOG_PART[$1]"
+  exec {fd}<&-
+  return 0
+}
+
+avic_say() {  # avic_say PID LINE: one line of PID's log, on stderr if it is for people: a node's
+  # `[LEVEL] [stamp] [NAME.progress]: TEXT` as `NAME: TEXT`, or (AVIC_RELAY_ALL) any line as `EXE: LINE`.
+  # A progress line (avic_ros.progress.run_line) is drawn as a bar on a terminal, kept once complete.
+  local name text fill
+  if [[ "$2" =~ ^\[[A-Z]+\]\ \[[0-9.]+\]\ \[([A-Za-z0-9_]+)\.progress\]:\ (.*)$ ]]; then
+    name="${BASH_REMATCH[1]}" text="${BASH_REMATCH[2]}"
+  elif [ -n "${AVIC_RELAY_ALL[$1]+x}" ] && [ -n "$2" ]; then
+    name="${AVIC_EXE[$1]}" text="$2"
+  else
+    return 0
+  fi
+  AVIC_SAID_AT=$SECONDS
+  [[ "$text" != ready* ]] || AVIC_READY[$1]=1
+  if [ -t 2 ] && [[ "$text" =~ ^(simulated|ran)\ ([0-9.]+)\ /\ ([0-9.]+)\ s\ \(([0-9]+)\ %\) ]]; then
+    printf -v fill '%*s' $(( BASH_REMATCH[4] > 100 ? 20 : BASH_REMATCH[4] / 5 )) ''
+    printf -v fill '%-20s' "${fill// /#}"
+    printf '\r\033[K%s: |%s| %s' "$name" "$fill" "$text" >&2
+    AVIC_BAR=1
+    [ "${BASH_REMATCH[2]}" = "${BASH_REMATCH[3]}" ] || return 0
+    printf '\n' >&2                 # the last one stays
+    AVIC_BAR=0
+    return 0
+  fi
+  avic_bar_clear
+  printf '%s: %s\n' "$name" "$text" >&2
+  return 0
+}
+
+avic_bar_clear() {  # remove the progress bar from the terminal's last line, if one is drawn there
+  [ "$AVIC_BAR" = 1 ] || return 0
+  printf '\r\033[K' >&2
+  AVIC_BAR=0
+  return 0
 }
 
 avic_start() {  # avic_start EXE [ros args...]: one node with config/EXE.yaml, then the args
@@ -117,7 +217,7 @@ avic_lifecycle_up() {  # avic_lifecycle_up NODE...: step each managed node (auto
   # 1 as soon as a transition (its reason in avic_lifecycle.log) or another of our nodes fails, named (avic_fail)
   local node
   for node in "$@"; do
-    avic_spawn avic_lifecycle set "$node" configure activate
+    AVIC_RELAY=all avic_spawn avic_lifecycle set "$node" configure activate
     avic_wait_pid "${AVIC_PIDS[-1]}" "$AVIC_STARTUP_S" || { avic_fail "${AVIC_PIDS[-1]}" "$node not active"; return 1; }
   done
 }
@@ -127,6 +227,7 @@ avic_reap() {  # avic_reap PID: wait for it once, remember its exit status
     local rc=0
     wait "$1" 2>/dev/null || rc=$?
     AVIC_STATUS[$1]=$rc
+    avic_relay_end "$1"
   fi
   return "${AVIC_STATUS[$1]}"
 }
@@ -142,6 +243,7 @@ avic_status_text() {  # avic_status_text RC: "exit status RC" or "killed by SIGN
 avic_fail() {  # avic_fail PID REASON: name the first node that failed, with its cause (the last
   # `NAME: error: ...` line of its log, the one line an avic executable fails with) and the end of its log
   [ -z "$AVIC_FAILURE" ] || return 0
+  avic_bar_clear
   local name="${AVIC_EXE[$1]}" log cause=""
   log="$AVIC_RUN_DIR/$name.log"
   [ ! -s "$log" ] || cause="$(sed -n "s/^$name: error: //p" "$log" | tail -n 1)"
@@ -165,6 +267,7 @@ avic_wait_pid() {  # avic_wait_pid PID TIMEOUT_S: wait for PID to end; its exit 
         [ "$rc" = 0 ] || { avic_fail "$other" "$(avic_status_text "$rc")"; return 1; }
       fi
     done
+    avic_relay
     sleep 0.1
   done
   rc=0; avic_reap "$pid" || rc=$?
@@ -199,6 +302,8 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
     AVIC_STOPPED[$pid]=1
     stopped+="${stopped:+, }${AVIC_EXE[$pid]} (pid $pid)"
   done
+  avic_relay
+  avic_bar_clear
   [ -n "$stopped" ] || return 0
   echo "graph: stopped $stopped" >&2
   deadline=$((SECONDS + AVIC_STOP_GRACE_S))
@@ -208,6 +313,7 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
       [ -z "${AVIC_STATUS[$pid]+x}" ] && kill -0 "$pid" 2>/dev/null && alive+=("$pid")
     done
     [ "${#alive[@]}" -gt 0 ] && [ "$SECONDS" -lt "$deadline" ] || break
+    avic_relay
     sleep 0.1
   done
   if [ "${#alive[@]}" -gt 0 ]; then
@@ -230,6 +336,7 @@ avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM tr
   # nodes': each of those got the terminal's second SIGINT too, a stop request it already has.
   trap '' INT TERM
   set +e
+  avic_bar_clear
   local pid last="${!:-}"
   if [ -n "$last" ] && [ -z "${AVIC_EXE[$last]+x}" ]; then   # started, not yet listed (avic_spawn)
     AVIC_PIDS+=("$last")
@@ -316,6 +423,7 @@ avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owne
   # (a free-run node whose last step was lost) is stopped with SIGTERM, which ends it cleanly.
   # Returns 1 if a node failed (named by avic_fail).
   local timeout="$1" pid rc; shift
+  AVIC_WAITING="to end after the run"   # avic_heartbeat
   for pid in "${AVIC_PIDS[@]}"; do
     [[ " $* " == *" $pid "* ]] && continue
     rc=0; avic_wait_pid "$pid" "$timeout" || rc=$?

@@ -167,10 +167,18 @@ if [ "$emulate" = 1 ]; then
     --channel "$channel" --port "$can_port" --netft-port "$netft_port" --watchdog-s "$watchdog" --fifo-priority "$emulator_fifo" \
     --run-duration "${duration:-0}" \
     ${emulator_sets[@]+"${emulator_sets[@]}"} ${inject[@]+"${inject[@]}"}
-  for _ in $(seq 400); do grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break; sleep 0.05; done
+  for i in $(seq 400); do
+    grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" 2>/dev/null && break
+    [ $((i % 80)) != 0 ] || echo "run_hw.sh: waiting for drive_emulator's READY ($((i / 20)) s of 20)" >&2
+    sleep 0.05
+  done
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
+  echo "drive_emulator: ready: $(sed -n 's/^READY drive_emulator //p' "$AVIC_RUN_DIR/drive_emulator.log" | head -n 1)" >&2
 fi
+nodes=$((5 + live))
+echo "run_hw.sh: starting $nodes nodes in $([ "$composed" = 1 ] && echo "$((nodes - 3))" || echo "$nodes") processes;" \
+     "each says when it is ready, then the run its progress once a second" >&2
 avic_observer "$timing" recorder "${ros_args[@]}"
 [ "$live" = 0 ] || avic_observer "$timing" live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
@@ -198,6 +206,7 @@ done_line="$(grep -h "\[servo_bridge\]: done: " "$bridge_log" | tail -n 1 | sed 
 echo "run_hw.sh: servo_bridge at the end of the run:" >&2
 awk '/\[servo_bridge\]: done: /{n = 0} /\[servo_bridge\]: end: /{sub(/^.*\[servo_bridge\]: end: /, ""); l[n++] = $0}
      END{for (i = 0; i < n; i++) print "  " l[i]}' "$bridge_log" >&2
+echo "run_hw.sh: analysing the recording (avic analyze)" >&2
 if [ "$json" = 1 ]; then
   "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json
 else

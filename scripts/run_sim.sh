@@ -54,6 +54,9 @@ avic_traps
 common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
+nodes=$((5 + live))
+echo "run_sim.sh: starting $nodes nodes in $([ "$composed" = 1 ] && echo "$((nodes - 3))" || echo "$nodes") processes;" \
+     "each says when it is ready, then the run its progress once a second" >&2
 avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik" \
   -p "step_bundle:=$([ "$composed" = 1 ] && echo true || echo false)"   # composed: the chain's step bundle
 [ "$live" = 0 ] || avic_start live_view "${common[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
@@ -77,6 +80,7 @@ if [ "$status" != 0 ]; then
   echo "run_sim.sh: the run failed: $AVIC_FAILURE; logs in $AVIC_RUN_DIR" >&2
   exit 1
 fi
+echo "run_sim.sh: analysing the recording (avic analyze)" >&2
 if [ "$json" = 1 ]; then
   "$AVIC_VENV/bin/avic" analyze "$AVIC_RUN_DIR/run.mcap" --json
 else

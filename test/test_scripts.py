@@ -48,6 +48,9 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
     assert math.isclose(metrics["force"]["rms_error_N"], batch["force"]["rms_error_N"], rel_tol=1e-9)
     assert math.isclose(metrics["manipulability"]["mean"], batch["manipulability"]["mean"], rel_tol=1e-9)
     assert (out / "run.mcap").is_file()
+    err = script.stderr()   # what it did, relayed from the nodes' logs, whichever process runs them
+    assert re.search(r"^plant_sim: simulated 0\.500 / 0\.500 s \(100 %\), \d+\.\d+x real time$", err, re.M), err
+    assert re.search(rf"^recorder: recording closed: {out}/run\.mcap, \d+ messages, no step missing$", err, re.M), err
     started = re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())
     assert [name for name, _ in started] == (["recorder", "control_chain"] if composed else
                                              ["recorder", *(["live_view"] if live else []), "ft_sensor_driver",
@@ -79,11 +82,44 @@ def test_run_sim_at_250_hz_is_the_batch_run_at_250_hz(ros_processes, tmp_path):
         assert math.isclose(metrics[section][key], batch[section][key], rel_tol=1e-9), (section, key)
 
 
+def test_run_sim_says_what_it_is_doing_from_the_start_to_the_figures(ros_processes, tmp_path):
+    """Observed: `run_sim.sh flat --duration 1` printed `graph: started plant_sim (pid ..)`, then
+    nothing for 20 s until the metrics. Now every phase says so on stderr, the nodes' lines relayed
+    from their logs: each node ready, the graph complete, the recorder ready, the run's progress about
+    once a second (at least one line per whole second the run took, bar one, and its last line
+    once), the recording closed, the metrics computed, the figures drawn."""
+    from avic_sim.recording.reader import iter_raw_messages
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--duration", "0.3", "--out", str(out)])
+    assert script.wait(180) == 0, script.stderr()[-3000:]
+    err = script.stderr()
+    assert "run_sim.sh: starting 5 nodes in 5 processes; each says when it is ready" in err
+    ready = re.findall(r"^(\w+): ready, (\d+\.\d) s after its process started$", err, re.M)
+    assert sorted(name for name, _ in ready) == sorted(_started(script)), err
+    assert "plant_sim: graph complete; running flat for 301 steps (lockstep), step 0 held until /recorder/ready\n" in err
+    assert re.search(r"^recorder: 11 topics received, parameters of 4 nodes: ready to record", err, re.M), err
+    progress = re.findall(r"^plant_sim: simulated (\d+\.\d+) / 0\.300 s \((\d+) %\), (\d+\.\d+)x real time$",
+                          err, re.M)
+    done = [float(s) for s, _, _ in progress]
+    assert done == sorted(done) and done.count(0.3) == 1 and done[-1] == 0.3, progress
+    wall = json.loads((out / "plant_sim.log").read_text().rsplit("done: ", 1)[1].splitlines()[0])["wall_time_s"]
+    assert len(progress) >= int(wall), (wall, progress)   # int(wall) - 1 a second, and the last
+    messages = len(list(iter_raw_messages(out / "run.mcap")))
+    assert f"recorder: recording closed: {out}/run.mcap, {messages} messages, no step missing\n" in err
+    lines = err.splitlines()
+    at = [lines.index(line) for line in ("run_sim.sh: analysing the recording (avic analyze)",
+                                         f"avic analyze: reading {out}/run.mcap", "avic analyze: computing the metrics",
+                                         f"avic analyze: drawing the figures into {out}")]
+    assert at == sorted(at), lines[-12:]
+    assert (out / "force.png").is_file()
+
+
 def _started(script) -> dict:
     return {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())}
 
 
-RUNNING = {SCRIPT: ("recorder.log", "ready"), HW_SCRIPT: ("servo_bridge.log", "running (lockstep)")}
+RUNNING = {SCRIPT: ("recorder.log", "ready to record"), HW_SCRIPT: ("servo_bridge.log", "running (lockstep)")}
 """The line in a node's log that says the script's graph is running: the recorder has had every
 topic (run_sim.sh), the bridge steps the drives (run_hw.sh --emulate: lockstep)."""
 OWNER = {SCRIPT: "plant_sim", HW_SCRIPT: "servo_bridge"}
@@ -263,7 +299,7 @@ def test_a_node_killed_mid_run_is_named_and_its_peers_reported_stopped(ros_proce
     script.wait_for_output(r"started plant_sim \(pid \d+\)", 60.0, stream="stderr")
     deadline = time.monotonic() + 60
     log = out / "recorder.log"   # the background shell that starts the recorder creates it: maybe not yet
-    while not (log.exists() and "ready" in log.read_text()) and time.monotonic() < deadline:
+    while not (log.exists() and "ready to record" in log.read_text()) and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.0)  # running
     pids = _started(script)

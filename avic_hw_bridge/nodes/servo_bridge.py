@@ -149,6 +149,7 @@ class ServoBridge(AvicLifecycleNode):
         self.n = n
         self.names = joint_names(n)
         self.lockstep = p["timing"] == "lockstep"
+        self.paced = self.lockstep
         self.drive = DriveConfig.from_scenario(
             sc, profile=p["profile"], node_ids=p["node_ids"] or None, master_node_id=p["master_node_id"],
             myrio_base_id=p["myrio_base_id"], counts_per_rev=p["counts_per_rev"], gear_ratio=p["gear_ratio"] or None,
@@ -169,6 +170,7 @@ class ServoBridge(AvicLifecycleNode):
         self.loop = None
         self.cycle_timers = []  # activate .. deactivate: the discovery, then (free-run) the cycle
         self.ns0 = None
+        self.first_state_at = None   # monotonic time of the first /joint_states
         self.started = False
         self.ending = False
         self.latched = None     # (the latched fault, when): the run ends once the drives report the stop
@@ -190,8 +192,7 @@ class ServoBridge(AvicLifecycleNode):
                                       gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event, on_sent=self.send_deferred,
                                       on_clock=self.on_clock if self.lockstep else None)
-        self.get_logger().info(f"{self.drive.profile} drives configured on {self.bus_cfg.interface}:"
-                               f"{self.bus_cfg.channel}")
+        self.tell(f"{self.drive.profile} drives configured on {self.bus_cfg.interface}:{self.bus_cfg.channel}")
 
     def activate(self) -> None:
         self._t_start = time.monotonic()
@@ -236,7 +237,7 @@ class ServoBridge(AvicLifecycleNode):
         self.loop.start(thread=self.lockstep)
         if not self.lockstep:   # the cycle on this node's executor thread, as plant_sim's tick
             self.cycle_timers.append(self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall))
-        self.get_logger().info(f"running ({self.params['timing']})")
+        self.tell(f"running ({self.params['timing']})")
 
     # --- from the loop (its thread in lockstep, this executor in free-run) ----------------
     def on_clock(self, ns: int) -> None:
@@ -248,8 +249,13 @@ class ServoBridge(AvicLifecycleNode):
         self.pub_js.publish(joint_state(ns, q, qd, effort))
         self.published += 1
         if self.ns0 is None:
-            self.ns0 = ns
+            self.ns0, self.first_state_at = ns, time.monotonic()
         self.latest_ns = ns - (0 if self.lockstep else self.ns0)   # done_at runs in the executor: check_end
+
+    def run_position(self) -> tuple[int, float] | None:
+        if self.latest_ns is None:
+            return None
+        return self.latest_ns, time.monotonic() - self.first_state_at
 
     def on_event(self, level: str, message: str, values: dict) -> None:
         log = self.get_logger()

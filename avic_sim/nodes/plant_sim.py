@@ -40,6 +40,9 @@ def _wait_for_ok(items):
             return f"{item!r} is not TOPIC=COUNT"
 
 
+WAIT_TELL_S = 3.0
+"""Wall time between two lines saying what the start still waits for."""
+
 SPECS = [
     ParamSpec("lockstep", bool, True, "step only when the command for the current step arrived "
               "(deterministic); false: step on the wall clock (free-run)", read_only=True),
@@ -70,6 +73,7 @@ class PlantSim(AvicNode):
         self.sensor = build_sensor(sc)
         self.period_ns = sc.period_ns
         self.lockstep = self.params["lockstep"]
+        self.paced = self.lockstep
         self.pub_clock = self.publisher(ClockMsg, "/clock", PUBLISH_DEPTH)
         self.pub_js = self.publisher(JointState, "/joint_states", PUBLISH_DEPTH)
         self.pub_raw = self.publisher(WrenchStamped, "/ft_sensor/raw", PUBLISH_DEPTH)
@@ -89,6 +93,7 @@ class PlantSim(AvicNode):
         self._run_start = None
         self._run_end = None
         self.command_ns = -1         # free-run: stamp of self.command
+        self._waiting = (None, 0.0)  # what the start waits for, told when it changes or WAIT_TELL_S later
         self.ready = self.watch_ready(self.on_ready)
         self.discovery = self.create_timer(0.05, self.try_start, clock=self.wall)
 
@@ -106,6 +111,8 @@ class PlantSim(AvicNode):
             short["/joint_command publishers"] = "0/1"
         if short:
             self._ready_at = None
+            self.tell_waiting("waiting for the graph: " + ", ".join(
+                (t if t.endswith(" publishers") else f"{t} subscribers") + f" {n}" for t, n in short.items()))
             if time.monotonic() - self._t_start > self.params["discovery_timeout_s"]:
                 self.fail_run(f"the graph did not come up: {short}")
             return
@@ -116,12 +123,25 @@ class PlantSim(AvicNode):
         self.started = True
         self.discovery.cancel()
         self._run_start = time.monotonic()
-        self.get_logger().info(f"graph complete; running {self.scenario.name} for {self.steps or 'unlimited'} steps "
-                               f"({'lockstep' if self.lockstep else 'free-run'})")
+        self.tell(f"graph complete; running {self.scenario.name} for {self.steps or 'unlimited'} steps "
+                  f"({'lockstep' if self.lockstep else 'free-run'})" +
+                  (f", step 0 held until {', '.join(self.ready)}" if self.ready else ""))
         self.publish_step()
         self.create_timer(self.params["resend_timeout_s"] / 2, self.resend, clock=self.wall)
         if not self.lockstep:
             self.create_timer(self.scenario.period_s, self.tick, clock=self.wall)
+
+    def tell_waiting(self, what: str) -> None:
+        """Tell what the start waits for when that changes, and again every WAIT_TELL_S."""
+        told, at = self._waiting
+        if what != told or time.monotonic() - at >= WAIT_TELL_S:
+            self._waiting = (what, time.monotonic())
+            self.tell(what)
+
+    def run_position(self) -> tuple[int, float] | None:
+        if self._run_start is None or self.k == 0:
+            return None
+        return (self.k - 1) * self.period_ns, (self._run_end or time.monotonic()) - self._run_start
 
     def on_ready(self, topic: str) -> None:
         if self.lockstep and self.k == 0 and self.command is not None and all(self.ready.values()):

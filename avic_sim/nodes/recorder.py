@@ -220,8 +220,8 @@ class Recorder(AvicNode):
         self.ready_timer.cancel()
         self.pub_ready.publish(Bool(data=True))
         source = f" (from {STEP_BUNDLE})" if self.params["step_bundle"] else ""
-        self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}{source}, parameters of "
-                               f"{len(self.node_params)} nodes: ready")
+        self.tell(f"{len(require)} topics {self.params['ready_on']}{source}, parameters of "
+                  f"{len(self.node_params)} nodes: ready to record (/recorder/ready)")
 
     def check_idle(self) -> None:
         """Nothing for idle_timeout_s after the run started: the publishers are gone or the
@@ -264,6 +264,9 @@ class Recorder(AvicNode):
                                                     time.monotonic() - self._started, self.run_failed, steps_of_run,
                                                     end_ns))
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
+        lost = ", ".join(f"{topic} {n}" for topic, n in missing.items() if n)
+        self.tell(f"recording closed: {self.path}, {sum(counts.values())} messages, "
+                  + (f"steps missing: {lost}" if lost else "no step missing"))
         if stray:
             self.get_logger().warn(f"{self.path}: {stray_note(stray, RECORDED_STRAY)}")
         self.missing, self.total = missing, sum(counts.values())
