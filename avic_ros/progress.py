@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from typing import Callable, TextIO
 
@@ -47,13 +48,15 @@ class Progress:
     """A command's progress on `stream` (stderr), `total` units of work. On a terminal tqdm's
     bar (shown after `delay_s`, redrawn at most every half second, `postfix(n, wall_s)` beside
     it); elsewhere a line `desc: line(n, wall_s)` at most every `interval_s` once `delay_s` has
-    passed, and at close the last one (unless nothing was done or that very line is out).
-    enabled False: nothing. A context manager; update(k) adds k units, set(n) sets them."""
+    passed, and at close the last one (unless nothing was done or that very line is out);
+    heartbeat: those lines come from a thread of its own too, for a caller that waits between
+    updates (a sweep waiting for its points). enabled False: nothing. A context manager;
+    update(k) adds k units, set(n) sets them."""
 
     def __init__(self, desc: str, total: float, unit: str = "it", line: Callable[[float, float], str] | None = None,
                  postfix: Callable[[float, float], str] | None = None, enabled: bool = True,
                  stream: TextIO | None = None, interval_s: float = PROGRESS_S, delay_s: float = 0.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 heartbeat: bool = False, clock: Callable[[], float] = time.monotonic):
         self.stream = sys.stderr if stream is None else stream
         self.desc, self.total, self.unit = desc, total, unit
         self.line = line or self.count_line
@@ -64,13 +67,23 @@ class Progress:
         self.n = 0
         self.said = None             # (when, n) of the last plain line
         self.bar = None
+        self.lock = threading.Lock()
+        self.closed = threading.Event()
         if enabled and terminal(self.stream):
             self.bar = tqdm(total=total, unit=unit, desc=desc, file=self.stream, delay=delay_s, mininterval=0.5,
                             leave=False, dynamic_ncols=True)
+        elif enabled and heartbeat:
+            threading.Thread(target=self._beat, name="progress", daemon=True).start()
+
+    def _beat(self) -> None:
+        while not self.closed.wait(self.interval_s / 4):
+            with self.lock:
+                self._set(self.n)
 
     def count_line(self, n: float, wall_s: float) -> str:
-        """`3 / 12 points (25 %)`"""
-        return f"{n:g} / {self.total:g} {self.unit} ({100 * n / self.total:.0f} %)" if self.total else f"{n:g} {self.unit}"
+        """`3 / 12 points (25 %), 6 s`"""
+        done = f"{n:g} / {self.total:g} {self.unit} ({100 * n / self.total:.0f} %)" if self.total else f"{n:g} {self.unit}"
+        return f"{done}, {wall_s:.0f} s"
 
     def __enter__(self) -> Progress:
         return self
@@ -79,9 +92,14 @@ class Progress:
         self.close()
 
     def update(self, k: float = 1) -> None:
-        self.set(self.n + k)
+        with self.lock:
+            self._set(self.n + k)
 
     def set(self, n: float) -> None:
+        with self.lock:
+            self._set(n)
+
+    def _set(self, n: float) -> None:
         step, self.n = n - self.n, n
         if not self.enabled:
             return
@@ -98,6 +116,11 @@ class Progress:
         print(f"{self.desc}: {self.line(self.n, now - self.start)}", file=self.stream, flush=True)
 
     def close(self) -> None:
+        self.closed.set()
+        with self.lock:
+            self._close()
+
+    def _close(self) -> None:
         if self.bar is not None:
             self.bar.close()
             self.bar = None

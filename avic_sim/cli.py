@@ -45,6 +45,11 @@ def _print_json(obj) -> None:
     sys.stdout.write(strict_json.dumps(obj) + "\n")
 
 
+def _say(command: str, text: str) -> None:
+    """What a command is doing, on stderr (stdout stays its output: --json)."""
+    print(f"avic {command}: {text}", file=sys.stderr, flush=True)
+
+
 def _overrides(args) -> dict:
     """--set KEY=VALUE (YAML values) plus the shorthand flags."""
     out = parse_overrides(getattr(args, "set", None) or [])
@@ -183,6 +188,7 @@ def _stability_map(args) -> int:
     except (SweepError, SweepFailure) as exc:
         print(f"avic stability: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, SweepError) else 1
+    _say("stability", f"drawing the map into {out / 'stability_map.png'}")
     try:
         path = stability_map_figure(result, out / "stability_map.png", f"{args.scenario}: measured outcome of each run")
     except OSError as exc:   # e.g. a full disk: the table is whole
@@ -220,7 +226,7 @@ def cmd_tune_pid(args) -> int:
     robot_path = Path(args.robot) if args.robot else config_dir() / "robot.yaml"
     robot_cfg = yaml_loader.read(robot_path)
     period_ns = period_ns_at(args.rate)
-    gains = tune_pid(robot_cfg, period_ns)
+    gains = tune_pid(robot_cfg, period_ns, progress=not args.json)
     out = Path(args.out) if args.out else robot_path
     write_gains(out, gains, tuning_summary(robot_cfg, gains, period_ns))
     if args.json:
@@ -385,11 +391,6 @@ def _report_md(runs: list, metrics: list, labels: list, figures: list) -> str:
             if f.suffix == ".png":
                 lines.append(f"![{label}: {f.stem}]({f.as_posix()})")
     return "\n".join(lines) + "\n"
-
-
-def _say(command: str, text: str) -> None:
-    """What a command is doing, on stderr (stdout stays its output: --json)."""
-    print(f"avic {command}: {text}", file=sys.stderr, flush=True)
 
 
 def cmd_analyze(args) -> int:

@@ -29,6 +29,7 @@ from scipy.optimize import minimize
 from avic_control.plant.robot import Plant
 from avic_control.robot_model import PlanarArm
 from avic_control.timebase import seconds
+from avic_ros.progress import Progress
 
 # Rows 1 and 17 of Table 1 (DLS + singularity avoidance): the ends of the flat-surface task.
 DEFAULT_POSES = ((-0.85, 2.16, 0.39), (-1.98, 0.85, 1.23))
@@ -143,7 +144,7 @@ def _gains(x: np.ndarray, n: int, fixed: dict) -> dict:
 
 def tune_pid(robot_cfg: dict, period_ns: int, poses=None, overshoot_max: float = 0.02, voltage_fraction: float = 0.8,
              load_recovery_max: float = 0.5, derivative_filter_s: float = 1e-3,
-             anti_windup: float = 100.0, maxiter: int = 25, verbose: bool = False) -> dict:
+             anti_windup: float = 100.0, maxiter: int = 25, verbose: bool = False, progress: bool = False) -> dict:
     """SLSQP over (kp, ki, kd) per joint, the experiments run at the control period period_ns
     (integer ns); returns the `servo:` section (gains + fixed filter/anti-windup).
 
@@ -151,7 +152,8 @@ def tune_pid(robot_cfg: dict, period_ns: int, poses=None, overshoot_max: float =
     and the constraints (and their finite-difference gradients) share one simulation per point.
     The overshoots are maxima over samples (not smooth), so SLSQP may end hovering just outside
     an active bound: it works to SQP_MARGIN of each bound, and the answer is the cheapest point
-    it evaluated that meets the real bounds.
+    it evaluated that meets the real bounds. progress: its iterations on stderr (progress.Progress,
+    the experiments run so far and the best cost that meets the bounds).
     """
     n = len(robot_cfg["arm"]["lengths_m"])
     fixed = {"derivative_filter_s": float(derivative_filter_s), "anti_windup": float(anti_windup)}
@@ -163,7 +165,11 @@ def tune_pid(robot_cfg: dict, period_ns: int, poses=None, overshoot_max: float =
         if key not in cache:
             g = _gains(np.clip(x, 0.0, None), n, fixed)
             cache[key] = (x.copy(), evaluate(joint_test(robot_cfg, g, period_ns, poses)))
+            bar.set(bar.n)   # a line a second in a log, also within an iteration
         return cache[key][1]
+
+    def line(done, wall_s):
+        return (f"SLSQP iteration {done:g} of at most {maxiter}, {len(cache)} gain sets tried ({wall_s:.0f} s)")
 
     def constraints(x, margin=1.0):
         r = result(x)
@@ -175,9 +181,11 @@ def tune_pid(robot_cfg: dict, period_ns: int, poses=None, overshoot_max: float =
     names = ("kp", "ki", "kd")
     x0 = np.concatenate([np.full(n, INITIAL[k] / GAIN_UPPER[k]) for k in names])
     bounds = [(GAIN_LOWER[k] / GAIN_UPPER[k], 1.0) for k in names for _ in range(n)]
-    sol = minimize(lambda x: result(x)["cost"], x0, method="SLSQP", bounds=bounds,
-                   constraints=[{"type": "ineq", "fun": constraints, "args": (SQP_MARGIN,)}],
-                   options={"maxiter": maxiter, "eps": 1e-4, "ftol": 1e-5, "disp": verbose})
+    with Progress("tune-pid", maxiter, unit="iterations", enabled=progress, line=line) as bar:
+        sol = minimize(lambda x: result(x)["cost"], x0, method="SLSQP", bounds=bounds,
+                       constraints=[{"type": "ineq", "fun": constraints, "args": (SQP_MARGIN,)}],
+                       options={"maxiter": maxiter, "eps": 1e-4, "ftol": 1e-5, "disp": verbose},
+                       callback=lambda xk: bar.update(1))
     feasible = [(r["cost"], x) for x, r in cache.values()
                 if np.all(constraints(x) >= 0) and all(lo <= v <= hi for v, (lo, hi) in zip(x, bounds))]
     if not feasible:

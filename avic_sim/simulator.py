@@ -1,21 +1,20 @@
 """Batch simulator: run one scenario's closed loop in one process and collect its time series."""
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
-from tqdm import tqdm
 
 from avic_control.force_loop import MODES
 from avic_control.loop import ClosedLoop
 from avic_control.scenario import Scenario, build_arm
 from avic_control.stability import check_gamma
+from avic_ros.progress import Progress, run_line
 from avic_sim.metrics import MetricsContext, compute_metrics
 from avic_sim.run_log import RunLog
 
 MODE_DTYPE = f"<U{max(map(len, MODES))}"
-PROGRESS_STEPS = 2500  # steps between two updates of the progress bar
+PROGRESS_STEPS = 2500  # steps between two looks at the progress (a line at most every PROGRESS_S)
 
 
 def metrics_context(scenario: Scenario) -> MetricsContext:
@@ -34,7 +33,8 @@ def metrics_context(scenario: Scenario) -> MetricsContext:
 def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration: float | None = None,
         progress: bool | None = None, loop: ClosedLoop | None = None, check_stability: bool = True) -> RunLog:
     """Run the closed loop for `duration` s (Scenario.run_duration: None or 0 the scenario's,
-    at most its max_duration_s); progress bar on stderr. The log's columns are allocated up
+    at most its max_duration_s); its progress on stderr (progress.Progress: a bar on a terminal,
+    else a line a second and the last one; progress False: none). The log's columns are allocated up
     front, a fixed number of bytes a step (324 for a 3R arm). An AVIC gamma that
     stability.check_gamma finds unstable is refused unless check_stability is False (a sweep
     runs it to map the outcome)."""
@@ -50,16 +50,16 @@ def run(scenario: Scenario, controller: str = "avic", ik: str = "dls", duration:
             for name, value in vars(sample).items()}
     for name, col in cols.items():
         col[0] = getattr(sample, name)
-    # The bar appears only if the run lasts longer than a second (mininterval/delay).
-    bar = tqdm(total=steps, unit="step", file=sys.stderr, delay=1.0, mininterval=0.5, leave=False,
-               disable=(progress is False) or (progress is None and not sys.stderr.isatty()),
-               desc=f"{scenario.name}/{controller}/{ik}")
-    with bar:
-        bar.update(1)
+    # A bar or a line only once the run has lasted a second; in a log its last line always.
+    last = steps - 1
+    period_s = scenario.period_s
+    with Progress(f"{scenario.name}/{controller}/{ik}", last * period_s, unit="s", enabled=progress is not False,
+                  delay_s=1.0, line=lambda done, wall: run_line(done, last * period_s, wall),
+                  postfix=lambda done, wall: f"{done / wall:.1f}x real time" if wall > 0 else "") as bar:
         for k in range(1, steps, PROGRESS_STEPS):   # ClosedLoop.fill: compiled, the same numbers as step()
             stop = min(k + PROGRESS_STEPS, steps)
             loop.fill(cols, k, stop)
-            bar.update(stop - k)
+            bar.set((stop - 1) * period_s)
     wall = time.perf_counter() - start
     x, w = arm.tool_kinematics(cols["q"])
     return RunLog(scenario=scenario, controller=controller, ik=ik, x=x, manipulability=w,

@@ -51,11 +51,11 @@ import pyarrow.parquet as pq
 from dask.distributed import Client, LocalCluster, as_completed
 from distributed.comm import connect
 from distributed.core import send_recv
-from tqdm import tqdm
 
 from avic_control import yaml_loader
 from avic_control.scenario import ScenarioError, load_scenario
 from avic_control.stability import UnstableGammaError, check_gamma
+from avic_ros.progress import Progress
 from avic_sim.simulator import run, run_metrics
 
 ALIASES = {"gamma": "avic.gamma", "B": "avic.B", "M": "avic.M", "transition_s": "stiffness.transition_s"}
@@ -372,6 +372,10 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
         if scheduler:
             client = connect_scheduler(scheduler)
         else:
+            if progress is not False:
+                workers_text = f"{n_workers} worker process{'es' * (n_workers != 1)}"
+                print(f"sweep: starting a local Dask cluster of {workers_text} for {len(todo)} points",
+                      file=sys.stderr, flush=True)
             cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
@@ -381,8 +385,9 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
                                      pure=False) for p in todo]
             written, failed = len(rows), False
             try:
-                with tqdm(total=len(points), initial=len(points) - len(todo), unit="point", desc="sweep",
-                          disable=(progress is False) or None) as bar:
+                with Progress("sweep", len(points), unit="points", enabled=progress is not False,
+                              heartbeat=True) as bar:
+                    bar.set(len(points) - len(todo))
                     last = time.monotonic()
                     for future in as_completed(futures):
                         rows.append(future.result())

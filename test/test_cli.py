@@ -1,4 +1,5 @@
 """avic_sim.cli: usage errors exit 2 with one line, durations are bounded, JSON is strict."""
+import contextlib
 import json
 
 import pytest
@@ -122,3 +123,31 @@ def test_a_scenario_file_with_a_key_twice_is_refused_naming_it(capsys, tmp_path)
     err = usage_error(capsys, ["sim", str(path), "--duration", "0.1"])
     assert err == f"avic sim: error: {path}, line {at + 2}: invalid YAML: duplicate key avic.gamma " \
                   f"(first at line {at + 1})\n", err
+
+
+def test_sim_says_its_progress_on_stderr_in_a_log_and_json_stays_clean(capsys):
+    """Observed: `avic sim` drew its bar only on a terminal: in a log or CI it said nothing until the
+    summary. With stderr not a terminal it writes plain lines (at most one a second, and its last
+    one); --json keeps stdout the JSON alone."""
+    assert cli.main(["sim", "flat", "--duration", "0.3"]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("flat | controller avic | ik dls | 0.300 s at 1 ms")
+    last = err.splitlines()[-1]
+    assert last.startswith("flat/avic/dls: simulated 0.300 / 0.300 s (100 %), ") and last.endswith("x real time"), err
+    assert cli.main(["sim", "flat", "--duration", "0.3", "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert strict_loads(out)["duration_s"] == pytest.approx(0.3) and err == ""
+
+
+def test_tune_pid_says_its_iterations_on_stderr(capsys):
+    """`avic tune-pid` ran its SQP for 15-30 s without a line; it says each second which iteration it is at."""
+    from avic_control.scenario import config_dir
+    from avic_control.timebase import period_ns_at
+    from avic_control.yaml_loader import read
+    from avic_sim.pid_tuning import tune_pid
+
+    with contextlib.suppress(RuntimeError):   # one iteration may find no feasible gains: not the point here
+        tune_pid(read(config_dir() / "robot.yaml"), period_ns_at(1000.0), maxiter=1, progress=True)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "tune-pid: SLSQP iteration 0 of at most 1, 1 gain sets tried (0 s)"
+    assert lines[-1].startswith("tune-pid: SLSQP iteration 1 of at most 1, "), lines

@@ -37,7 +37,7 @@ def test_a_short_run_says_only_its_last_line_and_a_disabled_one_nothing():
     clock, out = FakeClock(), io.StringIO()
     with Progress("sweep", 4, unit="points", stream=out, delay_s=1.0, clock=clock) as bar:
         bar.update(4)
-    assert out.getvalue() == "sweep: 4 / 4 points (100 %)\n"
+    assert out.getvalue() == "sweep: 4 / 4 points (100 %), 0 s\n"
     out = io.StringIO()
     with Progress("sweep", 4, unit="points", stream=out, enabled=False, clock=clock) as bar:
         clock.t += 10
@@ -48,3 +48,23 @@ def test_a_short_run_says_only_its_last_line_and_a_disabled_one_nothing():
 def test_the_process_age_is_known_on_linux():
     age = process_age_s()
     assert age is not None and age > 0
+
+
+def test_a_heartbeat_says_the_count_while_the_caller_waits():
+    """A sweep waits for its points between updates: its own thread says the count meanwhile."""
+    import threading
+
+    out, said = io.StringIO(), threading.Event()
+
+    class Stream(io.StringIO):
+        def write(self, text):
+            out.write(text)
+            said.set()
+            return len(text)
+
+    bar = Progress("sweep", 12, unit="points", stream=Stream(), interval_s=0.01, heartbeat=True)
+    bar.set(3)
+    said.clear()
+    assert said.wait(60)      # no update since: the heartbeat's line
+    bar.close()
+    assert out.getvalue().splitlines()[-1].startswith("sweep: 3 / 12 points (25 %), ")

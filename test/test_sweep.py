@@ -322,8 +322,10 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
     argv = ["sweep", "flat", "--grid", "gamma=0.05,0.06,0.07,0.08", "--set", "duration_s=0.2", "--workers", "1",
             "--out", str(tmp_path)]
     assert cli.main(argv) == 1
-    where, error = capsys.readouterr().err.splitlines()
-    assert where.startswith("sweep: local Dask cluster ")
+    err = capsys.readouterr().err.splitlines()   # what it does, its progress, then the one error line
+    assert err[:2] == ["sweep: starting a local Dask cluster of 1 worker process for 4 points", err[1]]
+    assert err[1].startswith("sweep: local Dask cluster ") and err[2].startswith("sweep: 0 / 4 points (0 %), ")
+    error = err[-1]
     assert error == (f"avic sweep: error: {tmp_path / 'sweep.parquet'}: No space left on device: the sweep "
                      "stopped; the table keeps 2 of its 4 points (a rerun runs the other 2)"), error
     assert len(_rows(tmp_path / "sweep.parquet")) == 2

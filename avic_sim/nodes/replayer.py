@@ -34,10 +34,10 @@ from datetime import datetime, timezone
 from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
-from tqdm import tqdm
 
 from avic_ros.lockstep import Resends, StepUnanswered
 from avic_ros.messages import message_class
+from avic_ros.progress import Progress
 from avic_ros.runtime import run
 from avic_ros.topics import PUBLISH_DEPTH, stamp_ns
 from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
@@ -47,6 +47,8 @@ from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
 
 PROG = "avic replay"
+WAIT_TELL_S = 4.0
+"""Wall time between two lines saying what the start of a replay waits for."""
 REPLAY_METADATA = "avic_replay"
 """--out's record of the replay's options (source, topics, clock, wait_for, rate, timing, start_time)."""
 REPLAY_END_METADATA = "avic_replay_end"
@@ -173,6 +175,7 @@ class Replayer(Node):
         plan = self.plan
         deadline = time.monotonic() + plan.discovery_timeout_s
         last, since = None, time.monotonic()
+        said = None                 # when the wait was last told (a line every WAIT_TELL_S)
         while True:
             if self._stop.is_set():
                 raise _Stopped
@@ -185,6 +188,13 @@ class Replayer(Node):
             ready = not mute and len(silent) < len(self.pubs)
             if ready and time.monotonic() - since >= plan.settle_s:
                 break
+            if self.progress and (said is None or time.monotonic() - said >= WAIT_TELL_S):
+                said = time.monotonic()
+                wanted = [f"a publisher of {', '.join(mute)}"] if mute else []
+                wanted += ["a subscriber of a replayed topic"] if len(silent) == len(self.pubs) else []
+                sys.stderr.write(f"{PROG}: waiting for {' and '.join(wanted) or 'the matches to settle'} "
+                                 f"({time.monotonic() - deadline + plan.discovery_timeout_s:.0f} s of at most "
+                                 f"{plan.discovery_timeout_s:g} s)\n")
             if not ready and time.monotonic() >= deadline:
                 if mute:
                     raise ReplayFailure(f"nothing publishes {', '.join(mute)} (--wait-for) after "
@@ -206,13 +216,12 @@ class Replayer(Node):
         self.stats["topics"][topic] += 1
         self.stats["messages"] += 1
 
-    def _bar(self, unit: str):
-        return tqdm(total=self.plan.total(), unit=unit, file=sys.stderr, desc="replay", mininterval=0.5,
-                    disable=None if self.progress else True, leave=False)  # None: a terminal only
+    def _bar(self, unit: str) -> Progress:
+        return Progress("avic replay", self.plan.total(), unit=unit, enabled=self.progress)
 
     def _run_timed(self) -> None:
         t0 = time.monotonic_ns()
-        with self._bar("msg") as bar:
+        with self._bar("messages") as bar:
             for event in self.plan.schedule():
                 if self._stop.is_set():
                     raise _Stopped
@@ -243,7 +252,7 @@ class Replayer(Node):
         plan = self.plan
         resends = Resends(plan.resend_timeout_s, plan.max_resends)
         t0 = time.monotonic_ns()
-        with self._bar("step") as bar:
+        with self._bar("steps") as bar:
             for step in plan.schedule():
                 if step.offset_ns:
                     self._sleep((t0 + step.offset_ns - time.monotonic_ns()) / 1e9)
