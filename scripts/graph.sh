@@ -165,15 +165,18 @@ avic_say() {  # avic_say PID LINE: one line of PID's log, on stderr if it is for
   fi
   AVIC_SAID_AT=$SECONDS
   [[ "$text" != ready* ]] || AVIC_READY[$1]=1
-  if [ -t 2 ] && [[ "$text" =~ ^(simulated|ran)\ ([0-9.]+)\ /\ ([0-9.]+)\ s\ \(([0-9]+)\ %\) ]]; then
-    printf -v fill '%*s' $(( BASH_REMATCH[4] > 100 ? 20 : BASH_REMATCH[4] / 5 )) ''
-    printf -v fill '%-20s' "${fill// /#}"
-    printf '\r\033[K%s: |%s| %s' "$name" "$fill" "$text" >&2
-    AVIC_BAR=1
-    [ "${BASH_REMATCH[2]}" = "${BASH_REMATCH[3]}" ] || return 0
-    printf '\n' >&2                 # the last one stays
-    AVIC_BAR=0
-    return 0
+  if [[ "$text" =~ ^(simulated|ran)\ ([0-9.]+)\ /\ ([0-9.]+)\ s\ \(([0-9]+)\ %\) ]]; then
+    [ "${BASH_REMATCH[2]}" != "${BASH_REMATCH[3]}" ] || AVIC_WAITING="to end after the run"   # its last line
+    if [ -t 2 ]; then
+      printf -v fill '%*s' $(( BASH_REMATCH[4] > 100 ? 20 : BASH_REMATCH[4] / 5 )) ''
+      printf -v fill '%-20s' "${fill// /#}"
+      printf '\r\033[K%s: |%s| %s' "$name" "$fill" "$text" >&2
+      AVIC_BAR=1
+      [ "${BASH_REMATCH[2]}" = "${BASH_REMATCH[3]}" ] || return 0
+      printf '\n' >&2               # the last one stays
+      AVIC_BAR=0
+      return 0
+    fi
   fi
   avic_bar_clear
   printf '%s: %s\n' "$name" "$text" >&2
@@ -306,6 +309,7 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
   avic_bar_clear
   [ -n "$stopped" ] || return 0
   echo "graph: stopped $stopped" >&2
+  AVIC_WAITING="to end (SIGTERM sent)"   # avic_heartbeat
   deadline=$((SECONDS + AVIC_STOP_GRACE_S))
   while :; do
     alive=()
@@ -423,7 +427,6 @@ avic_wait_rest() {  # avic_wait_rest TIMEOUT_S SKIP_PID...: after the run's owne
   # (a free-run node whose last step was lost) is stopped with SIGTERM, which ends it cleanly.
   # Returns 1 if a node failed (named by avic_fail).
   local timeout="$1" pid rc; shift
-  AVIC_WAITING="to end after the run"   # avic_heartbeat
   for pid in "${AVIC_PIDS[@]}"; do
     [[ " $* " == *" $pid "* ]] && continue
     rc=0; avic_wait_pid "$pid" "$timeout" || rc=$?

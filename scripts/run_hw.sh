@@ -175,6 +175,7 @@ if [ "$emulate" = 1 ]; then
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
   echo "drive_emulator: ready: $(sed -n 's/^READY drive_emulator //p' "$AVIC_RUN_DIR/drive_emulator.log" | head -n 1)" >&2
+  AVIC_READY[${AVIC_PIDS[0]}]=1   # for graph.sh's heartbeat: up, not starting
 fi
 nodes=$((5 + live))
 echo "run_hw.sh: starting $nodes nodes in $([ "$composed" = 1 ] && echo "$((nodes - 3))" || echo "$nodes") processes;" \
