@@ -1,23 +1,47 @@
 #!/usr/bin/env bash
 # Create (or refresh) the project venv in .venv with every dependency and avic installed editable.
-# Idempotent: re-running only reinstalls when a requirements file or setup.py changed.
+# Idempotent: re-running only reinstalls when a requirements file or setup.py changed. While it
+# works, a line every 3 s says how long it has taken and what pip is at (its log: .venv/pip.log).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${AVIC_VENV:-$root/.venv}"
 python="${PYTHON:-python3}"
+
+watched() {  # watched WHAT LOG CMD...: run CMD (output to LOG) with a line every 3 s; its exit status
+  local what="$1" log="$2" pid rc=0 start=$SECONDS said=$SECONDS at; shift 2
+  "$@" >"$log" 2>&1 &
+  pid=$!
+  trap 'kill "$pid" 2>/dev/null || true' EXIT
+  while kill -0 "$pid" 2>/dev/null; do
+    sleep 0.5
+    [ $((SECONDS - said)) -ge 3 ] || continue
+    said=$SECONDS
+    at="$(sed -nE 's/^(Collecting|Downloading|Building wheel for) ([^ ]+).*/\L\1\E \2/p
+                   s/^Installing collected packages.*/installing the packages/p' "$log" | tail -n 1)"
+    echo "bootstrap: $what, $((SECONDS - start)) s${at:+: $at}" >&2
+  done
+  trap - EXIT
+  wait "$pid" || rc=$?
+  [ "$rc" = 0 ] || { echo "bootstrap: $what failed (exit status $rc); the end of $log:" >&2
+                     tail -n 15 "$log" | sed 's/^/bootstrap:   | /' >&2; }
+  return "$rc"
+}
+
 if [ ! -x "$venv/bin/python" ]; then
   echo "bootstrap: creating $venv" >&2
-  "$python" -m venv "$venv"
+  mkdir -p "$venv"
+  watched "creating the venv" "$venv/venv.log" "$python" -m venv "$venv" || exit 1
 fi
 stamp="$venv/.avic-requirements"
 want="$(cat "$root/requirements.txt" "$root/requirements-dev.txt" "$root/setup.py" | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  echo "bootstrap: installing dependencies into $venv (about a minute on a fresh machine)" >&2
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check -r "$root/requirements-dev.txt" 2>&1 \
-    | grep -v "^WARNING: Location" >&2 || true
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$root" 2>&1 \
-    | grep -v "^WARNING: Location" >&2 || true
+  echo "bootstrap: installing dependencies into $venv (2-3 minutes on a fresh machine; once only)" >&2
+  start=$SECONDS
+  pip=("$venv/bin/python" -m pip install --disable-pip-version-check --progress-bar off)
+  watched "installing" "$venv/pip.log" \
+    bash -c '"${@:2}" -r "$1/requirements-dev.txt" && "${@:2}" --no-deps -e "$1"' _ "$root" "${pip[@]}" || exit 1
   "$venv/bin/python" -c "import avic_sim, rclpy, numpy, scipy, yaml, matplotlib, tqdm" \
     || { echo "bootstrap: the install is incomplete" >&2; exit 1; }
   echo "$want" > "$stamp"
+  echo "bootstrap: installed in $((SECONDS - start)) s" >&2
 fi

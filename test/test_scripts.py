@@ -384,3 +384,29 @@ def test_a_second_shell_joins_the_graph_by_its_domain_id(ros_processes, tmp_path
     assert f"ROS_DOMAIN_ID={domain} is in use on this host" in second.stderr()
     script.signal(signal.SIGINT)
     assert script.wait(30) == 130
+
+
+def test_bootstrap_says_what_pip_is_at_while_it_installs(tmp_path):
+    """Observed: a fresh clone's install printed one line, then nothing for 2-3 minutes. While pip
+    runs (here a stand-in python whose pip takes 6 s), a line every 3 s says how long it has taken
+    and what pip is at; the end says how long the install took."""
+    import subprocess
+
+    fake = tmp_path / "python3"
+    fake.write_text("#!/bin/bash\n"
+                    'if [ "$2" = venv ]; then mkdir -p "$3/bin" && cp "$0" "$3/bin/python"; exit 0; fi\n'
+                    'if [ "$2" = pip ] && [[ " $* " != *" --no-deps "* ]]; then\n'
+                    '  echo "Collecting numpy>=1.26 (from -r requirements.txt (line 1))"; sleep 3\n'
+                    '  echo "Installing collected packages: numpy"; sleep 3\nfi\n')
+    fake.chmod(0o755)
+    venv = tmp_path / "venv"
+    done = subprocess.run(["bash", str(REPO_ROOT / "scripts" / "bootstrap.sh")], capture_output=True, text=True,
+                          env={**os.environ, "AVIC_VENV": str(venv), "PYTHON": str(fake)}, timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.splitlines()
+    assert lines[:2] == [f"bootstrap: creating {venv}", f"bootstrap: installing dependencies into {venv} (2-3 "
+                         "minutes on a fresh machine; once only)"], lines
+    during = [re.fullmatch(r"bootstrap: installing, (\d+) s: (collecting numpy>=1\.26|installing the packages)", line)
+              for line in lines[2:-1]]
+    assert during and all(during), lines
+    assert re.fullmatch(r"bootstrap: installed in \d+ s", lines[-1]), lines
