@@ -8,16 +8,20 @@ else plain lines at most every PROGRESS_S (a log, CI), and its last line always.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import Callable, TextIO
 
 from tqdm import tqdm
 
 PROGRESS_S = 1.0
 """Wall time between two progress lines."""
+PHASE_S = 3.0
+"""Wall time between two lines of a phase that has no count of its own (phase)."""
 
 
 def run_line(done_s: float, total_s: float | None, wall_s: float, paced: bool = True) -> str:
@@ -38,6 +42,32 @@ def process_age_s() -> float | None:
         return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
+
+
+@contextlib.contextmanager
+def phase(desc: str, what: str, enabled: bool = True, stream: TextIO | None = None,
+          interval_s: float = PHASE_S) -> Iterator[None]:
+    """`desc: what` on stderr, then `desc: what, 3 s` every interval_s (a thread of its own) until
+    the block ends: a step that takes a while and has no count of its own (drawing figures).
+    enabled False: nothing."""
+    if not enabled:
+        yield
+        return
+    stream = sys.stderr if stream is None else stream
+    print(f"{desc}: {what}", file=stream, flush=True)
+    start, done = time.monotonic(), threading.Event()
+
+    def beat() -> None:
+        while not done.wait(interval_s):
+            print(f"{desc}: {what}, {time.monotonic() - start:.0f} s", file=stream, flush=True)
+
+    thread = threading.Thread(target=beat, name="phase", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 def terminal(stream: TextIO) -> bool:

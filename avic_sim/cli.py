@@ -16,6 +16,7 @@ from avic_control.scenario import build_arm, config_dir, list_scenarios, load_sc
 from avic_control.stability import analyse
 from avic_control.timebase import period_ns_at
 from avic_ros.env import ros_environment
+from avic_ros.progress import phase
 from avic_sim import strict_json
 from avic_sim import paper_figures
 from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
@@ -45,9 +46,10 @@ def _print_json(obj) -> None:
     sys.stdout.write(strict_json.dumps(obj) + "\n")
 
 
-def _say(command: str, text: str) -> None:
-    """What a command is doing, on stderr (stdout stays its output: --json)."""
-    print(f"avic {command}: {text}", file=sys.stderr, flush=True)
+def _phase(command: str, text: str):
+    """What a command is doing, on stderr (stdout stays its output: --json), and every few seconds
+    that it still is (progress.phase)."""
+    return phase(f"avic {command}", text)
 
 
 def _overrides(args) -> dict:
@@ -188,9 +190,10 @@ def _stability_map(args) -> int:
     except (SweepError, SweepFailure) as exc:
         print(f"avic stability: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, SweepError) else 1
-    _say("stability", f"drawing the map into {out / 'stability_map.png'}")
     try:
-        path = stability_map_figure(result, out / "stability_map.png", f"{args.scenario}: measured outcome of each run")
+        with _phase("stability", f"drawing the map into {out / 'stability_map.png'}"):
+            path = stability_map_figure(result, out / "stability_map.png",
+                                        f"{args.scenario}: measured outcome of each run")
     except OSError as exc:   # e.g. a full disk: the table is whole
         print(f"avic stability: error: {exc.filename or out}: {exc.strerror or exc}: no figure; the table holds "
               f"every point", file=sys.stderr)
@@ -306,7 +309,8 @@ def cmd_sweep(args) -> int:
         print(f"avic sweep: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, SweepError) else 1
     try:
-        figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
+        with _phase("sweep", f"drawing the figures into {out}"):
+            figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
     except OSError as exc:   # e.g. a full disk: the table is whole
         print(f"avic sweep: error: {exc.filename or out}: {exc.strerror or exc}: no figures; the table holds "
               f"all {len(rows)} points", file=sys.stderr)
@@ -397,10 +401,10 @@ def cmd_analyze(args) -> int:
     paths = [Path(args.run)] + ([Path(args.compare)] if args.compare else [])
     runs = []
     for p in paths:
-        _say("analyze", f"reading {p}")
-        runs.append((p, run_log_from_mcap(p)))
-    _say("analyze", "computing the metrics")
-    metrics = [run_metrics(log) for _, log in runs]
+        with _phase("analyze", f"reading {p}"):
+            runs.append((p, run_log_from_mcap(p)))
+    with _phase("analyze", "computing the metrics"):
+        metrics = [run_metrics(log) for _, log in runs]
     names = [p.stem for p in paths]
     if len(set(names)) < len(names):  # e.g. two run.mcap: name them by their directories
         names = [f"{p.parent.name}/{p.stem}" for p in paths]
@@ -412,23 +416,23 @@ def cmd_analyze(args) -> int:
     code = 0 if all(s["complete"] for s in statuses) else 3
     if args.plot:
         out = Path(args.plot)
-        _say("analyze", f"drawing the figures into {out}")
-        figures = []
-        for k, ((p, log), m, label) in enumerate(zip(runs, metrics, labels)):
-            sub = out if k == 0 else out / "compare"
-            files = write_run(log, m, sub, mcap=False)
-            figures.append((label, [f.relative_to(out) for f in files]))
-        if len(runs) == 2:
-            err = {}
-            for (_, log), label in zip(runs, labels):
-                fs = figure_series(log)
-                err[label] = (fs["t"], fs["f_n"] - fs["f_d_n"])
-            end = max(float(log.t[-1]) for _, log in runs)
-            switches = [ts for ts in metrics_context(runs[0][1].scenario).switch_times if ts <= end]
-            path = compare_figure(err, out / "compare_force_error.png", switches)
-            tracking = paper_figures.write(paper_figures.tracking_figure([log for _, log in runs], " vs ".join(labels)),
-                                           out / "compare_tracking.png")
-            figures.append(("both", [path.relative_to(out), tracking.relative_to(out)]))
+        with _phase("analyze", f"drawing the figures into {out}"):
+            figures = []
+            for k, ((p, log), m, label) in enumerate(zip(runs, metrics, labels)):
+                sub = out if k == 0 else out / "compare"
+                files = write_run(log, m, sub, mcap=False)
+                figures.append((label, [f.relative_to(out) for f in files]))
+            if len(runs) == 2:
+                err = {}
+                for (_, log), label in zip(runs, labels):
+                    fs = figure_series(log)
+                    err[label] = (fs["t"], fs["f_n"] - fs["f_d_n"])
+                end = max(float(log.t[-1]) for _, log in runs)
+                switches = [ts for ts in metrics_context(runs[0][1].scenario).switch_times if ts <= end]
+                path = compare_figure(err, out / "compare_force_error.png", switches)
+                both = paper_figures.tracking_figure([log for _, log in runs], " vs ".join(labels))
+                tracking = paper_figures.write(both, out / "compare_tracking.png")
+                figures.append(("both", [path.relative_to(out), tracking.relative_to(out)]))
         (out / "report.md").write_text(_report_md(runs, metrics, labels, figures))
     if args.json:
         printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]

@@ -11,11 +11,11 @@ one drawn); the linear limit is the smallest over the scenario's stiffness value
 """
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from avic_control.scenario import load_scenario
 from avic_control.stability import analyse, paper_bound
+from avic_ros.progress import phase
 from avic_sim.sweep import Axis, Sweep, execute, point_id
 
 SETTLED, RINGING, LOST = "settled", "ringing", "contact lost"
@@ -45,9 +45,8 @@ def stability_map(scenario: str, gammas, bs, out: Path, sets: dict | None = None
     sets = sets or {}
     sweep = Sweep(scenario, (Axis("avic.gamma", tuple(gammas)), Axis("avic.B", tuple(bs))), "avic", "dls", sets)
     rows = {r["point"]: r for r in execute(sweep, Path(out), workers=workers, progress=progress)}
-    if progress is not False:
-        print(f"stability: the linear bounds for {len(bs)} dampings (eq. 51 and the discrete loop)", file=sys.stderr,
-              flush=True)
     classes = {(g, b): outcome(rows[point_id({"avic.gamma": g, "avic.B": b})]) for g in gammas for b in bs}
-    return {"gammas": list(gammas), "bs": list(bs), "outcome": classes,
-            "bounds": {b: bounds(scenario, sets, b) for b in bs}}
+    with phase("avic stability", f"the linear bounds of {len(bs)} dampings (eq. 51, the discrete loop)",
+               enabled=progress is not False):
+        limits = {b: bounds(scenario, sets, b) for b in bs}
+    return {"gammas": list(gammas), "bs": list(bs), "outcome": classes, "bounds": limits}

@@ -55,7 +55,7 @@ from distributed.core import send_recv
 from avic_control import yaml_loader
 from avic_control.scenario import ScenarioError, load_scenario
 from avic_control.stability import UnstableGammaError, check_gamma
-from avic_ros.progress import Progress
+from avic_ros.progress import Progress, phase
 from avic_sim.simulator import run, run_metrics
 
 ALIASES = {"gamma": "avic.gamma", "B": "avic.B", "M": "avic.M", "transition_s": "stiffness.transition_s"}
@@ -372,12 +372,11 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
         if scheduler:
             client = connect_scheduler(scheduler)
         else:
-            if progress is not False:
-                workers_text = f"{n_workers} worker process{'es' * (n_workers != 1)}"
-                print(f"sweep: starting a local Dask cluster of {workers_text} for {len(todo)} points",
-                      file=sys.stderr, flush=True)
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+            workers_text = f"{n_workers} worker process{'es' * (n_workers != 1)}"
+            with phase("sweep", f"starting a local Dask cluster of {workers_text} for {len(todo)} points",
+                       enabled=progress is not False):
+                cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
             client = Client(cluster)
         with client:
             print(announce(client, local=cluster is not None), file=sys.stderr, flush=True)

@@ -68,3 +68,24 @@ def test_a_heartbeat_says_the_count_while_the_caller_waits():
     assert said.wait(60)      # no update since: the heartbeat's line
     bar.close()
     assert out.getvalue().splitlines()[-1].startswith("sweep: 3 / 12 points (25 %), ")
+
+
+def test_a_phase_says_what_it_does_and_that_it_still_does():
+    import threading
+
+    from avic_ros.progress import phase
+
+    out, lines = io.StringIO(), threading.Semaphore(0)
+
+    class Stream(io.StringIO):
+        def write(self, text):
+            out.write(text)
+            if text.endswith("\n"):
+                lines.release()
+            return len(text)
+
+    with phase("avic analyze", "drawing the figures into runs/x", stream=Stream(), interval_s=0.01):
+        assert lines.acquire(timeout=60) and lines.acquire(timeout=60)   # the first line, then a heartbeat
+    said = out.getvalue().splitlines()
+    assert said[0] == "avic analyze: drawing the figures into runs/x"
+    assert said[1].startswith("avic analyze: drawing the figures into runs/x, ") and said[1].endswith(" s")

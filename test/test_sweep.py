@@ -323,8 +323,9 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
             "--out", str(tmp_path)]
     assert cli.main(argv) == 1
     err = capsys.readouterr().err.splitlines()   # what it does, its progress, then the one error line
-    assert err[:2] == ["sweep: starting a local Dask cluster of 1 worker process for 4 points", err[1]]
-    assert err[1].startswith("sweep: local Dask cluster ") and err[2].startswith("sweep: 0 / 4 points (0 %), ")
+    assert err[0] == "sweep: starting a local Dask cluster of 1 worker process for 4 points"
+    assert [line for line in err if line.startswith("sweep: local Dask cluster ")], err
+    assert [line for line in err if line.startswith("sweep: 0 / 4 points (0 %), ")], err
     error = err[-1]
     assert error == (f"avic sweep: error: {tmp_path / 'sweep.parquet'}: No space left on device: the sweep "
                      "stopped; the table keeps 2 of its 4 points (a rerun runs the other 2)"), error
@@ -342,9 +343,10 @@ def test_a_full_disk_stops_the_sweep_keeping_the_rows_written(tmp_path, monkeypa
     from matplotlib.figure import Figure
     monkeypatch.setattr(Figure, "savefig", full)
     assert cli.main(argv) == 1        # all 4 points in the table: no run, the figures only
-    captured = capsys.readouterr()
-    assert captured.err == f"avic sweep: error: {tmp_path}: No space left on device: no figures; the table holds " \
-                           "all 4 points\n", captured.err
+    drawing, *still, error = capsys.readouterr().err.splitlines()   # still: a line every 3 s if it is slow
+    assert drawing == f"avic sweep: drawing the figures into {tmp_path}"
+    assert all(line.startswith(f"{drawing}, ") for line in still), still
+    assert error == f"avic sweep: error: {tmp_path}: No space left on device: no figures; the table holds all 4 points"
 
 
 def test_the_help_says_how_often_the_table_is_rewritten(capsys):
