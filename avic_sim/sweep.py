@@ -400,5 +400,6 @@ def execute(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: i
                     _save(out, rows, sweep, written, len(points))
     finally:
         if cluster is not None:
-            cluster.close()
+            with phase("sweep", "stopping the local Dask cluster", enabled=progress is not False):
+                cluster.close()
     return rows

@@ -47,7 +47,7 @@ from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
 
 PROG = "avic replay"
-WAIT_TELL_S = 4.0
+WAIT_TELL_S = 3.0
 """Wall time between two lines saying what the start of a replay waits for."""
 REPLAY_METADATA = "avic_replay"
 """--out's record of the replay's options (source, topics, clock, wait_for, rate, timing, start_time)."""
