@@ -5,10 +5,13 @@
   tmp_path; teardown stops only the PIDs the test started (SIGTERM, then SIGKILL).
 - ros_client: an rclpy node in the test process on the same domain and loopback profile,
   in its own context (for parameter clients, probes, ...).
+- capnotes: capsys without the lines a command says while it works (avic_ros.progress.phase:
+  `avic analyze: reading ...`), for a test of its notes and errors alone.
 """
 from __future__ import annotations
 
 import os
+import re
 
 import pytest
 from ros_processes import RosProcessGroup
@@ -28,6 +31,25 @@ def ros_processes(ros_domain, tmp_path):
         yield group
     finally:
         group.stop_all()
+
+
+WORKING = re.compile(r"avic analyze: (reading .*|computing the metrics|drawing the figures into .*)(, \d+ s)?\n")
+"""What `avic analyze` says while it works (its phases), each line whole."""
+
+
+class CapNotes:
+    def __init__(self, capsys):
+        self.capsys = capsys
+
+    def readouterr(self):
+        captured = self.capsys.readouterr()
+        return captured._replace(err="".join(line for line in captured.err.splitlines(keepends=True)
+                                             if not WORKING.fullmatch(line)))
+
+
+@pytest.fixture
+def capnotes(capsys):
+    return CapNotes(capsys)
 
 
 class RosClient:

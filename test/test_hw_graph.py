@@ -170,7 +170,7 @@ LATCHED = [("ft_status", r"ft_sensor_driver: F/T fault latched: sensor status 0x
 
 
 @pytest.mark.parametrize("kind, cause", LATCHED, ids=[kind for kind, _ in LATCHED])
-def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_processes, tmp_path, capsys, kind,
+def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_processes, tmp_path, capnotes, kind,
                                                                             cause):
     """Observed: `run_hw.sh flat --emulate --inject ft_status@1` (or ft_dropout): ft_sensor_driver
     latched `sensor status 0x80000000`, then the run ended 5 s later with `no /wrench ...:
@@ -207,9 +207,9 @@ def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_
     bridge = [s for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status
               if s.hardware_id == "servo_bridge" and re.fullmatch(cause, s.message)]
     assert bridge, [s.message for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status][-10:]
-    capsys.readouterr()
+    capnotes.readouterr()
     assert cli.main(["analyze", str(mcap)]) == 3
-    said = capsys.readouterr().err.splitlines()
+    said = capnotes.readouterr().err.splitlines()
     assert said[0] == f"avic analyze: {mcap}: the run failed: {end['run_failed']}"
     # judged by the owner's steps up to its /run_end (sim time: its step): the quick stop's
     # cycles, answered or not, are no stray, and no step after the end is missing

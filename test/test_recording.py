@@ -389,10 +389,10 @@ def test_writer_flushes_by_log_time_and_counts_sequences(tmp_path):
 
 # --- the CLI -----------------------------------------------------------------------------------
 
-def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys):
+def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capnotes):
     _, _, out, path = batch
     assert cli.main(["analyze", str(path), "--json"]) == 0
-    printed = json.loads(capsys.readouterr().out)
+    printed = json.loads(capnotes.readouterr().out)
     recording = printed.pop("recording")
     assert _json_text(printed) == _json_text(json.loads((out / "metrics.json").read_text()))
     assert recording["complete"] and recording["notes"] == [] and recording["steps"] == round(DURATION * 1000) + 1
@@ -400,7 +400,7 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
 
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
-    capsys.readouterr()
+    capnotes.readouterr()
     for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "tracking.png",
                  "arm.png", "compare_force_error.png", "compare_tracking.png", "compare/force.png", "report.md",
                  "metrics.json"):
@@ -410,20 +410,20 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys
     assert "(complete, " in report
 
 
-def test_avic_recover_cli(batch, tmp_path, capsys):
+def test_avic_recover_cli(batch, tmp_path, capnotes):
     _, _, _, path = batch
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     assert cli.main(["recover", str(cut), str(tmp_path / "ok.mcap"), "--json"]) == 0
-    counts = json.loads(capsys.readouterr().out)
+    counts = json.loads(capnotes.readouterr().out)
     assert counts["truncated"] and 0 < counts["messages"] < len(TOPICS) * DURATION * 1000
     assert is_complete(tmp_path / "ok.mcap")
 
 
 # --- never lose a file: recover's output, analyze's input ------------------------------------
 
-def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_path, capsys, monkeypatch):
+def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_path, capnotes, monkeypatch):
     _, _, _, path = batch
     precious = tmp_path / "precious.mcap"
     precious.write_bytes(b"precious")
@@ -432,16 +432,16 @@ def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_pa
         return sorted(p.name for p in tmp_path.iterdir())
 
     assert cli.main(["recover", str(tmp_path / "nonexistent.mcap"), str(precious)]) == 2
-    assert capsys.readouterr().err == f"avic recover: error: {tmp_path / 'nonexistent.mcap'}: no such file\n"
+    assert capnotes.readouterr().err == f"avic recover: error: {tmp_path / 'nonexistent.mcap'}: no such file\n"
     assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
 
     assert cli.main(["recover", str(path), str(precious)]) == 2  # an existing output: refused
-    assert capsys.readouterr().err == f"avic recover: error: {precious} exists; --force overwrites it\n"
+    assert capnotes.readouterr().err == f"avic recover: error: {precious} exists; --force overwrites it\n"
     assert precious.read_bytes() == b"precious" and files() == ["precious.mcap"]
 
     (tmp_path / "text.mcap").write_text("not a recording\n")
     assert cli.main(["recover", str(tmp_path / "text.mcap"), str(tmp_path / "out.mcap")]) == 2
-    assert "not an MCAP file" in capsys.readouterr().err and files() == ["precious.mcap", "text.mcap"]
+    assert "not an MCAP file" in capnotes.readouterr().err and files() == ["precious.mcap", "text.mcap"]
 
     from mcap.writer import Writer
 
@@ -455,12 +455,12 @@ def test_recover_never_overwrites_and_leaves_nothing_when_it_fails(batch, tmp_pa
     assert precious.read_bytes() == b"precious" and files() == ["precious.mcap", "text.mcap"]
 
     assert cli.main(["recover", str(path), str(precious), "--force"]) == 0
-    capsys.readouterr()
+    capnotes.readouterr()
     assert is_complete(precious) and _raw_messages(precious, complete=True) == _raw_messages(path, complete=True)
     assert files() == ["precious.mcap", "text.mcap"]
 
 
-def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, tmp_path, capsys):
+def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, tmp_path, capnotes):
     _, _, out, _ = batch
     (tmp_path / "text.mcap").write_text("not a recording\n")
     for arg, reason in ((tmp_path / "missing.mcap", f"{tmp_path / 'missing.mcap'}: no such file"),
@@ -468,7 +468,7 @@ def test_analyze_a_missing_file_a_directory_or_not_mcap_one_line_exit_2(batch, t
                         (out, f"{out} is a directory, not an MCAP file (the run's recording is {out / 'run.mcap'})"),
                         (tmp_path / "text.mcap", "not an MCAP file (it does not start with the MCAP magic)")):
         assert cli.main(["analyze", str(arg)]) == 2, arg
-        err = capsys.readouterr().err
+        err = capnotes.readouterr().err
         assert err.startswith("avic analyze: error: ") and err.endswith(reason + "\n") and err.count("\n") == 1
 
 
@@ -521,10 +521,10 @@ def test_every_reader_stops_at_a_corrupt_chunk_and_names_it(damaged):
     assert read_metadata(bad) == read_metadata(good)
 
 
-def test_analyze_stops_at_a_corrupt_chunk_and_says_so(damaged, capsys):
+def test_analyze_stops_at_a_corrupt_chunk_and_says_so(damaged, capnotes):
     _, _, bad, index, _ = damaged
     assert cli.main(["analyze", str(bad), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     recording = json.loads(out)["recording"]
     assert not recording["complete"] and recording["corrupt_chunk"]["offset"] == index.chunk_start_offset
     assert recording["end_s"] == 0.299 and recording["expected_end_s"] == DURATION
@@ -534,11 +534,11 @@ def test_analyze_stops_at_a_corrupt_chunk_and_says_so(damaged, capsys):
     assert "analysed up to it (0.299 s of 0.600 s)" in lines[0]
 
 
-def test_recover_drops_a_corrupt_chunk_and_keeps_every_valid_one_after_it(damaged, tmp_path, capsys):
+def test_recover_drops_a_corrupt_chunk_and_keeps_every_valid_one_after_it(damaged, tmp_path, capnotes):
     _, good, bad, index, _ = damaged
     fixed = tmp_path / "fixed.mcap"
     assert cli.main(["recover", str(bad), str(fixed), "--json"]) == 0
-    counts = json.loads(capsys.readouterr().out)
+    counts = json.loads(capnotes.readouterr().out)
     dropped = counts["dropped"]
     assert not counts["truncated"] and dropped["chunks"] == 1
     assert dropped["log_time_ns"] == [300_000_000, 400_000_000]
@@ -561,7 +561,7 @@ def test_recover_drops_a_corrupt_chunk_and_keeps_every_valid_one_after_it(damage
     assert [m for m in after if m[4] > 100_000_000] == [m for m in before if m[4] > 100_000_000]
 
     assert cli.main(["recover", str(bad), str(tmp_path / "text.mcap")]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    lines = capnotes.readouterr().out.splitlines()
     assert lines[0].endswith(f"; dropped 1 corrupt chunk ({dropped['messages']} messages)")
     assert lines[1].startswith(f"  dropped: corrupt chunk at byte {index.chunk_start_offset} (log time 0.300-0.400 s")
 
@@ -594,13 +594,13 @@ def test_expected_end_is_the_step_owners_stop_time():
     assert expected_end_s({}, sc) == sc.duration_s == 10.0
 
 
-def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capsys):
+def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capnotes):
     log, _, _, path = batch
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])  # the writer was killed
     assert cli.main(["analyze", str(cut), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     recording = json.loads(out)["recording"]
     end = recording["end_s"]
     assert recording["truncated"] and not recording["complete"] and 0.1 < end < 0.5
@@ -613,16 +613,16 @@ def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capsys):
     assert cli.main(["analyze", str(short), "--plot", str(plots)]) == 3
     note = (f"the run ended early: its last step is at {end:.3f} s of 0.600 s "
             f"({round(end * 1000) + 1} of 601 steps)")
-    assert capsys.readouterr().err == f"avic analyze: {short}: {note}\n"
+    assert capnotes.readouterr().err == f"avic analyze: {short}: {note}\n"
     assert f"(**incomplete**: {note}, " in (plots / "report.md").read_text()
 
 
-def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capsys):
+def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capnotes):
     log = batch[0]
     path = tmp_path / "missed.mcap"
     write_run_mcap(log, path, metadata={"steps_missing": {"/clock": 2, "/wrench": 0}})
     assert cli.main(["analyze", str(path), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     recording = json.loads(out)["recording"]
     assert not recording["complete"] and recording["recorder_steps_missing"] == {"/clock": 2}
     assert err == f"avic analyze: {path}: the recorder missed steps: /clock 2\n"
@@ -674,7 +674,7 @@ def _metrics_close(a, b, tol=1e-12):
 
 
 @pytest.mark.parametrize("case", list(STRAYS))
-def test_stray_messages_leave_a_lockstep_run_and_its_metrics_as_they_are(case, batch, tmp_path, capsys):
+def test_stray_messages_leave_a_lockstep_run_and_its_metrics_as_they_are(case, batch, tmp_path, capnotes):
     """A recording holds what was on the wire: a message stamped for no step of the run (ahead of
     the owner, past its last step, off the grid, before step 0) or a step's second message with
     other values is left out of the analysis and named, on stderr and in --json. The run stays
@@ -683,7 +683,7 @@ def test_stray_messages_leave_a_lockstep_run_and_its_metrics_as_they_are(case, b
     strays, stamps = STRAYS[case]
     path = with_strays(clean, tmp_path / "stray.mcap", strays)
     assert cli.main(["analyze", str(path), "--json"]) == 0
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     printed = json.loads(out)
     recording = printed.pop("recording")
     assert _metrics_close(printed, json.loads(json.dumps(metrics))), case
@@ -697,14 +697,14 @@ def test_stray_messages_leave_a_lockstep_run_and_its_metrics_as_they_are(case, b
     assert recording["stray_note"] == note and err == f"avic analyze: {path}: {note}\n"
 
 
-def test_a_resent_step_is_no_stray_and_a_missing_step_still_missing(batch, tmp_path, capsys):
+def test_a_resent_step_is_no_stray_and_a_missing_step_still_missing(batch, tmp_path, capnotes):
     """A step sent again as it was (the owner's resend, the chain's answer from its cache) is no
     stray; a step lost is still missing, beside a stray message, and the report says both."""
     _, metrics, _, clean = batch
     resent = with_strays(clean, tmp_path / "resent.mcap", [(0, t, 0, 0) for t in ("/joint_states", "/wrench")]
                          + [(300 * MS, "/wrench", 300 * MS, 300 * MS)])
     assert cli.main(["analyze", str(resent), "--json"]) == 0
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     printed = json.loads(out)
     assert printed.pop("recording")["stray_messages"] == {} and err == ""
     assert _metrics_close(printed, json.loads(json.dumps(metrics)))
@@ -712,7 +712,7 @@ def test_a_resent_step_is_no_stray_and_a_missing_step_still_missing(batch, tmp_p
     lost = with_strays(clean, tmp_path / "lost.mcap", [(100 * MS, "/wrench", 10**18, 0)], drop=[("/wrench", 300 * MS)])
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(lost), "--plot", str(plots)]) == 3
-    err = capsys.readouterr().err
+    err = capnotes.readouterr().err
     missing = "1 of the 601 steps up to 0.600 s are missing from /wrench"
     stray = ("stray messages left out (stamped for no step of the run, or a step's second message that differs): "
              "/wrench 1 (stamped 1000000000.000000 s)")
@@ -721,11 +721,11 @@ def test_a_resent_step_is_no_stray_and_a_missing_step_still_missing(batch, tmp_p
     assert f" messages; {stray})" in (plots / "report.md").read_text()
 
 
-def test_a_recorder_that_counted_a_stray_stamp_as_a_negative_miss_missed_nothing(batch, tmp_path, capsys):
+def test_a_recorder_that_counted_a_stray_stamp_as_a_negative_miss_missed_nothing(batch, tmp_path, capnotes):
     path = tmp_path / "old.mcap"
     write_run_mcap(batch[0], path, metadata={"steps_missing": {"/wrench": -1, "/clock": 0}})
     assert cli.main(["analyze", str(path), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["recording"]["recorder_steps_missing"] == {}
+    assert json.loads(capnotes.readouterr().out)["recording"]["recorder_steps_missing"] == {}
 
 
 # --- a failed run ------------------------------------------------------------------------------
@@ -735,7 +735,7 @@ OWN = ("/joint_states", "/clock")
 RECORDED = [t for t in TOPICS if t not in ("/impedance_controller/mode", "/ik_resolver/manipulability")]
 
 
-def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capsys):
+def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capnotes):
     """Observed: `run_hw.sh flat --emulate --inject ft_status@1` (lockstep): the F/T fault latched,
     servo_bridge ran its quick stop, publishing /joint_states and /clock with no answer, the
     loaded recorder lost some /joint_states, then /run_end; `avic analyze` named the quick
@@ -757,7 +757,7 @@ def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch
     path = with_strays(clean, tmp_path / "failed.mcap", [(130 * MS, "/wrench", 400 * MS, 0)], drop,
                        run_end=(152 * MS, 150 * MS, CAUSE), end=end)
     assert cli.main(["analyze", str(path), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     recording = json.loads(out)["recording"]
     notes = [f"the run failed: servo_bridge: {CAUSE}",
              "the run ended early: its last step is at 0.150 s of 0.600 s (151 of 601 steps)",
@@ -775,7 +775,7 @@ def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch
     old = with_strays(path, tmp_path / "old.mcap", end={**{k: v for k, v in end.items() if k != "run_end_ns"},
                                                        "steps_missing": json.dumps({"/wrench": 501})})
     assert cli.main(["analyze", str(old), "--json"]) == 3
-    assert json.loads(capsys.readouterr().out)["recording"]["notes"] == notes[:3]
+    assert json.loads(capnotes.readouterr().out)["recording"]["notes"] == notes[:3]
 
     # the recorder, from the stamps it received, the stray one included: the same count
     from avic_sim.recording.steps import RUN_END_NS, recorded_steps_missing, recorded_stray

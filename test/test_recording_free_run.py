@@ -145,7 +145,7 @@ def test_metrics_use_the_runs_time_windows(batch, free_run):
     assert m["contact_lost_fraction"] == ref["contact_lost_fraction"] == 0.0
 
 
-def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run, tmp_path, capsys):
+def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run, tmp_path, capnotes):
     status = run_log_from_mcap(free_run).extra["recording"]
     assert status["complete"] and status["notes"] == [], status["notes"]
     assert (status["steps"], status["cycles_skipped"], status["steps_after_end"]) == (STEPS, SKIPPED, AFTER)
@@ -155,7 +155,7 @@ def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run
     assert status["recorder_steps_missing"] == {}   # counted on duration / period: not this run's steps
 
     assert cli.main(["analyze", str(free_run)]) == 0
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     assert err == "" and "| 1.001 s at 1 ms" in out
     assert "real-time factor" not in out   # run_hw.sh printed "real-time factor 0.7x" for such a run
     line = f"{STEPS} on the wall clock, {SKIPPED} cycles of the period skipped, 0 steps unanswered (deadline misses)"
@@ -165,7 +165,7 @@ def test_skipped_cycles_are_deadline_misses_not_an_incomplete_recording(free_run
     assert f"| steps | {line} |" in report and "(complete, " in report
 
 
-def test_steps_missing_count_per_topic_against_the_published_steps(batch, tmp_path, capsys):
+def test_steps_missing_count_per_topic_against_the_published_steps(batch, tmp_path, capnotes):
     """/joint_states 702 lost (its answers are there: still a step of the run), /wrench 501 and
     503, /joint_command 600, 602, 603; /wrench 1100 after the run's end does not count."""
     drop = {("/joint_states", 702), ("/wrench", 501), ("/wrench", 503), ("/joint_command", 600),
@@ -183,12 +183,12 @@ def test_steps_missing_count_per_topic_against_the_published_steps(batch, tmp_pa
     assert not status["complete"] and status["notes"] == notes
 
     assert cli.main(["analyze", str(path), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     assert json.loads(out)["recording"]["notes"] == notes
     assert err == "".join(f"avic analyze: {path}: {note}\n" for note in notes)
 
 
-def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp_path, capsys):
+def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp_path, capnotes):
     """Steps 800 and 801 have their /joint_states and nothing else (ft_sensor_driver had no fresh
     F/T sample: no /wrench, so no answer downstream): 2 steps unanswered, the recording complete;
     the recorder counts them the same way."""
@@ -207,7 +207,7 @@ def test_a_step_the_chain_answered_on_no_topic_is_its_miss_not_a_loss(batch, tmp
     stamps["/joint_command"] = stamps["/joint_command"][1:]       # a lost message: lacks on one topic
     assert recorded_steps_missing(stamps, NODES, PERIOD, None, None)[0]["/joint_command"] == 1
     assert cli.main(["analyze", str(path)]) == 0
-    assert capsys.readouterr().out.splitlines()[-1].endswith(f"{SKIPPED} cycles of the period skipped, "
+    assert capnotes.readouterr().out.splitlines()[-1].endswith(f"{SKIPPED} cycles of the period skipped, "
                                                              "2 steps unanswered (deadline misses)")
 
 
@@ -230,20 +230,20 @@ STRAYS = {  # (after step k, topic, stamp, like step k) each
 
 
 @pytest.mark.parametrize("case", list(STRAYS))
-def test_stray_messages_leave_a_free_run_and_its_metrics_as_they_are(case, free_run, tmp_path, capsys):
+def test_stray_messages_leave_a_free_run_and_its_metrics_as_they_are(case, free_run, tmp_path, capnotes):
     """On the wall clock a step is the owner's (its /joint_states, or a stamp several answer topics
     carry): a stamp one answer topic alone carries, before the first step, far ahead or a few
     cycles ahead, is stray, and so is a step's second message with other values (one recorded
     ahead of the owner's step is not the step's). Left out and named; the run, its steps, its
     skipped cycles and its metrics are the clean recording's."""
     assert cli.main(["analyze", str(free_run), "--json"]) == 0
-    clean = json.loads(capsys.readouterr().out)
+    clean = json.loads(capnotes.readouterr().out)
     clean_status = clean.pop("recording")
     strays, stamps = STRAYS[case]
     path = with_strays(free_run, tmp_path / "stray.mcap", [(_at(k)[1], t, ns, _at(like or KS[0])[0])
                                                            for k, t, ns, like in strays])
     assert cli.main(["analyze", str(path), "--json"]) == 0
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     printed = json.loads(out)
     status = printed.pop("recording")
     assert json.dumps(printed, sort_keys=True) == json.dumps(clean, sort_keys=True)
@@ -292,7 +292,7 @@ def test_sim_time_recordings_are_read_as_before(batch):
     assert run_metrics(recorded)["real_time_factor"] == pytest.approx(run_metrics(log)["real_time_factor"])
 
 
-def test_only_a_run_not_stepped_on_the_wall_clock_has_a_real_time_factor(batch, tmp_path, capsys):
+def test_only_a_run_not_stepped_on_the_wall_clock_has_a_real_time_factor(batch, tmp_path, capnotes):
     """plant_sim free-run stamps sim time, but steps on the wall clock as servo_bridge free-run
     does: no real-time factor either, in the text or in --json (null); lockstep keeps it."""
     _, log, path = batch
@@ -301,9 +301,9 @@ def test_only_a_run_not_stepped_on_the_wall_clock_has_a_real_time_factor(batch, 
         run_file = with_strays(path, tmp_path / f"lockstep_{lockstep}.mcap",
                                end={**end_metadata(), "nodes": json.dumps(nodes)})
         assert cli.main(["analyze", str(run_file)]) == 0
-        text = capsys.readouterr().out
+        text = capnotes.readouterr().out
         assert cli.main(["analyze", str(run_file), "--json"]) == 0
-        factor = json.loads(capsys.readouterr().out)["real_time_factor"]
+        factor = json.loads(capnotes.readouterr().out)["real_time_factor"]
         if lockstep:
             assert factor == pytest.approx(float(log.t[-1]) / 1.5) and "  real-time factor     " in text
         else:
@@ -405,7 +405,7 @@ CAUSE = "FAULT: drive 2: EMCY 0x8611 following error; drives quick-stopped"
 FAULT_K, END_K = 600, 800   # the chain answers up to step 600; servo_bridge's /run_end 0.5 ms after step 800's SYNC
 
 
-def test_a_failed_free_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capsys):
+def test_a_failed_free_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tmp_path, capnotes):
     """A drive fault latched after step 600: servo_bridge quick-stops, publishing /joint_states
     with no answer, says /run_end 0.5 ms after step 800's SYNC and cycles on (its linger).
     /joint_states 500 is lost (its answers show it), 650 and 651 too (no answer shows them:
@@ -427,7 +427,7 @@ def test_a_failed_free_run_is_judged_by_its_owners_steps_up_to_its_end(batch, tm
                        end=end_metadata(steps_missing=missing, steps_of_run=PUBLISHED, run_end_ns=str(end_ns),
                                         run_failed=f"servo_bridge: {CAUSE}"))
     assert cli.main(["analyze", str(path), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     status = json.loads(out)["recording"]
     steps = int(np.count_nonzero(KS <= END_K)) - 2      # less 650 and 651, which no topic has
     end_s = (int(_at(END_K)[0]) - int(STAMPS[0])) / 1e9
