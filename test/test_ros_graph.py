@@ -164,7 +164,7 @@ def test_a_silent_node_fails_the_run_and_is_named(ros_processes, tmp_path):
     ctrl = start(ros_processes, "impedance_controller", *common)
     start(ros_processes, "ik_resolver", *common)
     plant = start(ros_processes, "plant_sim", *common, "max_resends:=5")
-    rec.wait_for_output(r"ready$", 60, stream="stderr")
+    rec.wait_for_output(r"ready to record", 60, stream="stderr")
     time.sleep(0.5)
     os.kill(ctrl.pid, signal.SIGSTOP)
     try:
