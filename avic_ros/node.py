@@ -148,7 +148,8 @@ class AvicNode(Node):
                 self._pub_run_fault = self.publisher(DiagnosticArray, RUN_FAULT, LATCHED)
 
     paced = True
-    """The run's owner: a run not tied to the wall clock (lockstep), its real-time factor told."""
+    """The run's owner: True if its run is not tied to the wall clock (lockstep), so that its
+    progress gives the real-time factor (progress.run_line)."""
 
     def tell(self, text: str) -> None:
         """One line for the person running the graph (class doc): logged (info) on `<name>.progress`."""
