@@ -32,6 +32,12 @@ samples a step, is a large share of the chain's period (bench/RESULTS.md, "Costs
 in a composed chain"). A topic's own DDS
 subscribers (a live viewer, `ros2 topic echo`) still get its own samples, the same bytes.
 
+The tap (`attach_tap`, a `Tap`): one observer in the process itself, the chain's recording
+(avic_sim.nodes.recorder composed in control_chain), sees every message published on its
+`topics` as the object published, its topic and the wall-clock time of the publish (ns), on the
+publisher's thread, before any delivery; it must not block. It counts as one subscriber of each
+of its topics (subscriber_count), as a recorder in another process would.
+
 Work for observers only (the controller's desired wrench, force error, psi and mode, the IK's
 manipulability: built and published by AvicNode.after_answer) waits in `later` until the chain's
 answer, the first delivery on `answer_topic` (/joint_command), is done, and runs before that
@@ -51,7 +57,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 from rclpy.node import Node
 from rclpy.task import Future
@@ -61,6 +67,17 @@ from avic_ros.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
+
+
+class Tap(Protocol):
+    """What sees every message the composed nodes publish on its topics (module doc)."""
+
+    topics: frozenset[str]
+    """The topics it takes; it counts as one subscriber of each."""
+
+    def offer(self, topic: str, msg, time_ns: int) -> None:
+        """msg (the published object, not to be modified) was published on topic at time_ns (wall
+        clock, ns); called on the publisher's thread: it must not block."""
 
 
 class LocalSubscription:
@@ -139,6 +156,7 @@ class IntraProcessBus:
         self.outbox_limit = outbox_limit
         self.bundled = frozenset(bundled)
         self.bundle = None               # attach_bundle: the STEP_BUNDLE DDS publisher
+        self.tap: Tap | None = None      # attach_tap
         self.publishers: dict[str, list[LocalPublisher]] = {}
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
@@ -177,6 +195,10 @@ class IntraProcessBus:
         """Publish the step bundle from `node` (rclpy's publisher: the bundle is no composed topic)."""
         self.bundle = node.create_publisher(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
 
+    def attach_tap(self, tap: Tap) -> None:
+        """tap sees every message published on its topics from now on (module doc)."""
+        self.tap = tap
+
     def _bundle_subscribers(self) -> int:
         self._bundle_n = 0 if self.bundle is None else self.bundle.get_subscription_count()
         return self._bundle_n
@@ -190,11 +212,16 @@ class IntraProcessBus:
                 pub.remote = pub.dds.get_subscription_count()
 
     def subscriber_count(self, topic: str) -> int:
-        """The topic's composed subscribers, plus the step bundle's for a bundled topic."""
-        local = sum(s.active for s in self.subscriptions.get(topic, ()))
+        """The topic's composed subscribers, the tap if it takes the topic, plus the step bundle's
+        for a bundled topic."""
+        local = sum(s.active for s in self.subscriptions.get(topic, ())) + (self.tap is not None
+                                                                          and topic in self.tap.topics)
         return local + (self._bundle_subscribers() if topic in self.bundled else 0)
 
     def publish(self, pub: LocalPublisher, msg) -> None:
+        tap = self.tap
+        if tap is not None and pub.topic_name in tap.topics:
+            tap.offer(pub.topic_name, msg, time.time_ns())
         for sub in self.subscriptions.get(pub.topic_name, ()):
             if sub.active:
                 sub._offer(msg)

@@ -401,3 +401,45 @@ def test_the_step_bundle_carries_a_flushs_bundled_copies_as_one_sample(composed,
     assert len(bundles) == 1
     assert unpack_bundle(bundles[0]) == [("/numbers" if isinstance(m, Int32) else "/text", cdr(m)) for m in sent]
     assert texts == ["a", "b"] and others == [7]
+
+
+def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their_subscriber(composed):
+    """attach_tap: the tap gets each message published on its topics (the object itself, its topic,
+    the wall clock of the publish) on the publisher's thread, before any delivery, in publish order;
+    another topic's never; it counts as one subscriber of each of its topics, of no other."""
+    import threading
+
+    bus, (talker, listener), executor = composed
+    numbers = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    other = bus.publisher(talker.create_publisher(Int32, "/other", 10))
+    delivered = []
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", delivered.append, 10),
+                     delivered.append, 10)
+
+    class Tap:
+        topics = frozenset({"/numbers", "/text"})
+
+        def __init__(self):
+            self.seen = []
+
+        def offer(self, topic, msg, time_ns):
+            self.seen.append((topic, msg, time_ns, threading.get_ident(), len(delivered)))
+
+    tap = Tap()
+    bus.attach_tap(tap)
+    _seal(bus)
+    assert bus.subscriber_count("/numbers") == 2 and bus.subscriber_count("/text") == 1
+    assert bus.subscriber_count("/other") == 0 and numbers.get_subscription_count() == 2
+    before = time.time_ns()
+    sent = [Int32(data=k) for k in range(3)]
+    for msg in sent:
+        numbers.publish(msg)
+    other.publish(Int32(data=9))
+    after = time.time_ns()
+    assert [(t, m) for t, m, *_ in tap.seen] == [("/numbers", m) for m in sent]
+    assert all(a is b for (_, a, *_), b in zip(tap.seen, sent))
+    stamps = [ns for _, _, ns, _, _ in tap.seen]
+    assert before <= stamps[0] <= stamps[1] <= stamps[2] <= after
+    assert {ident for *_, ident, _ in tap.seen} == {threading.get_ident()}   # the publisher's thread
+    assert [n for *_, n in tap.seen] == [0, 0, 0]                            # before any delivery
+    _spin(executor, lambda: len(delivered) == 3)
