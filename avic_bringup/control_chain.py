@@ -7,8 +7,9 @@
 Each `--node NAME` is one of the executables below; the arguments up to the next `--node` are
 its command line, the same as its own process would get (parameters files, `-p`, `-r`).
 The nodes are built in order and spin together on one executor; the chain's messages between
-them go in-process (avic_ros.intra_process) and over DDS to the other processes (the
-recorder, viewers) once the cycle's /joint_command is out: when it is delivered, or with
+them go in-process (avic_ros.intra_process), to a composed recorder (`--node recorder`, last:
+it writes the run's MCAP on a thread of its own from the objects the nodes publish) and over
+DDS to the other processes (a recorder of its own, viewers) once the cycle's /joint_command is out: when it is delivered, or with
 servo_bridge in free-run once the next SYNC is sent, in the wait for the drives' answer
 (AvicNode.hold_deferred, send_deferred). scripts/run_sim.sh and run_hw.sh
 start it with `--composed`. Exit codes: 0 when every node ended its run, 2 on an invalid
@@ -27,12 +28,14 @@ from avic_ros.nodes.ik_resolver import IkResolverNode
 from avic_ros.nodes.impedance_controller import ImpedanceController
 from avic_ros.runtime import wants_help
 from avic_sim.nodes.plant_sim import PlantSim
+from avic_sim.nodes.recorder import Recorder
 
 COMPONENTS = {
     "ft_sensor_driver": FtSensorDriver,
     "impedance_controller": ImpedanceController,
     "ik_resolver": IkResolverNode,
     "plant_sim": PlantSim,
+    "recorder": Recorder,
     "servo_bridge": ServoBridge,
 }
 """The nodes a container can hold: executable name -> node class."""

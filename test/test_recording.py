@@ -387,6 +387,146 @@ def test_writer_flushes_by_log_time_and_counts_sequences(tmp_path):
     assert [m.sequence for m in msgs] == list(range(1000))
 
 
+# --- the composed recorder's feed ------------------------------------------------------------
+
+def _feed_writer(path, **options):
+    writer = McapRunWriter(path, **options)
+    writer.add_channel("/ik_resolver/manipulability", "std_msgs/msg/Float64")
+    return writer
+
+
+def _float64(topic, value) -> bytes:
+    return cdr_encoder("std_msgs/msg/Float64")({"data": value})
+
+
+def test_a_feed_writes_in_order_off_the_offering_thread_and_counts_what_its_full_queue_refused(tmp_path):
+    """MessageFeed: offer() only queues (nothing encoded on the offering thread); past `limit`
+    waiting, a message is not taken but counted per topic; the thread writes the rest in order."""
+    import threading
+
+    from avic_sim.recording.feed import MessageFeed
+
+    writes, threads = [], set()
+
+    def encode(topic, value):
+        threads.add(threading.get_ident())
+        return _float64(topic, value)
+
+    feed = MessageFeed({"/a", "/b"}, encode, lambda topic, data, ns: writes.append((topic, data, ns)), limit=5)
+    for k in range(7):
+        feed.offer("/a" if k % 2 == 0 else "/b", float(k), k)
+    assert not writes and not threads and feed.overflow == {"/a": 1, "/b": 1}   # 5 taken, 5 and 6 not
+    feed.start()
+    feed.close(timeout_s=30)
+    assert [(t, ns) for t, _, ns in writes] == [("/a", 0), ("/b", 1), ("/a", 2), ("/b", 3), ("/a", 4)]
+    assert writes[3][1] == _float64("/b", 3.0)
+    assert threads and threading.get_ident() not in threads
+    feed.offer("/a", 9.0, 9)   # closed: nothing more taken
+    assert len(writes) == 5
+
+
+def _disk_full(room, real_write):
+    """A DirectFile.write that fails with ENOSPC once `room` bytes are written (a full disk),
+    having written what fits, as a disk that fills mid-write does."""
+    import errno
+
+    def write(file, data):
+        size = memoryview(data).nbytes
+        if file.tell() + size > room:
+            if room > file.tell():
+                real_write(file, memoryview(data)[:room - file.tell()])
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(file, data)
+
+    return write
+
+
+def test_a_feed_whose_disk_fills_stops_once_and_leaves_a_file_avic_recover_completes(tmp_path, monkeypatch, capsys):
+    """A write that fails mid-run (ENOSPC): on_error once with it, nothing more taken or written;
+    the writer abandoned, the file as far as it got is read by `avic recover` (and then analysed
+    as any recording)."""
+    import errno
+
+    from avic_sim.recording import writer as writer_module
+    from avic_sim.recording.feed import MessageFeed
+
+    monkeypatch.setattr(writer_module.DirectFile, "write", _disk_full(40_000, writer_module.DirectFile.write))
+    path = tmp_path / "full.mcap"
+    writer = _feed_writer(path, flush_wall_s=None, compression="none")
+    errors = []
+    feed = MessageFeed({"/ik_resolver/manipulability"}, _float64,
+                       lambda topic, data, ns: writer.write_serialized(topic, data, ns), on_error=errors.append)
+    for k in range(5000):   # 5 s at 1 kHz: far more than 40 kB
+        feed.offer("/ik_resolver/manipulability", float(k), k * 1_000_000)
+    feed.start()
+    feed.close(timeout_s=60)
+    assert len(errors) == 1 and errors[0].errno == errno.ENOSPC
+    written = writer.message_count
+    assert 0 < written < 5000
+    feed.offer("/ik_resolver/manipulability", 1.0, 10**10)   # no more taken
+    writer.abandon()
+    assert path.stat().st_size == 40_000 and not is_complete(path)
+    monkeypatch.undo()
+    assert cli.main(["recover", str(path), str(tmp_path / "fixed.mcap")]) == 0
+    values = [m.message.data for m in iter_messages(tmp_path / "fixed.mcap")]
+    assert values == [float(k) for k in range(len(values))] and 0 < len(values) <= written
+
+
+def test_a_composed_recorders_file_holds_all_but_its_last_50_ms_at_any_time(tmp_path):
+    """The composed recorder's writer (recorder.COMPOSED_FLUSH_NS) fed as in the chain: whatever
+    the moment of a SIGKILL, the file on disk holds every message up to COMPOSED_FLUSH_NS (50 ms)
+    of log time before the newest written; the feed's drain adds DRAIN_S (10 ms): under 100 ms
+    lost. Then, with nothing more coming, the idle flush puts the rest on disk."""
+    import shutil
+
+    from avic_sim.nodes.recorder import COMPOSED_FLUSH_NS
+    from avic_sim.recording.feed import DRAIN_S, MessageFeed
+
+    assert COMPOSED_FLUSH_NS + DRAIN_S * 1e9 < 100_000_000
+    path = tmp_path / "live.mcap"
+    writer = _feed_writer(path, flush_period_ns=COMPOSED_FLUSH_NS, flush_wall_s=None)
+    copies = []
+
+    def write(topic, data, ns):
+        writer.write_serialized(topic, data, ns)
+        if ns % 37_000_000 == 0:   # now and then, the file as a SIGKILL would leave it
+            copy = tmp_path / f"killed-{len(copies)}.mcap"
+            shutil.copyfile(path, copy)
+            copies.append((copy, ns))
+
+    feed = MessageFeed({"/ik_resolver/manipulability"}, _float64, write)
+    for k in range(2000):
+        feed.offer("/ik_resolver/manipulability", float(k), k * 1_000_000)
+    feed.start()
+    feed.close(timeout_s=60)
+    assert len(copies) >= 50
+    for copy, newest in copies:
+        on_disk = [m[4] for m in _raw_messages(copy, complete=False)]
+        assert (max(on_disk) if on_disk else -1) >= newest - COMPOSED_FLUSH_NS, (copy, newest)
+    waiting = tmp_path / "idle.mcap"
+    writer = _feed_writer(waiting, flush_period_ns=COMPOSED_FLUSH_NS, flush_wall_s=COMPOSED_FLUSH_NS / 1e9)
+    feed = MessageFeed({"/ik_resolver/manipulability"}, _float64, writer.write_serialized, idle=writer.flush_if_due)
+    feed.start()
+    feed.offer("/ik_resolver/manipulability", 1.0, 5)
+    deadline = time.monotonic() + 60
+    while not _raw_messages(waiting, complete=False) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [m[4] for m in _raw_messages(waiting, complete=False)] == [5]   # on disk, the file still open
+    feed.close(timeout_s=30)
+    writer.close()
+
+
+def test_analyze_says_when_the_recorders_queue_was_full(batch, tmp_path, capsys):
+    log = batch[0]
+    path = tmp_path / "overflow.mcap"
+    write_run_mcap(log, path, metadata={"queue_overflow": json.dumps({"/joint_states": 3, "/wrench": 0})})
+    assert cli.main(["analyze", str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    recording = json.loads(out)["recording"]
+    assert not recording["complete"] and recording["queue_overflow"] == {"/joint_states": 3}
+    assert err == f"avic analyze: {path}: the recorder's queue was full: 3 messages not recorded (/joint_states 3)\n"
+
+
 # --- the CLI -----------------------------------------------------------------------------------
 
 def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capsys):

@@ -16,15 +16,28 @@ at level error) counts up to the stamp of that /run_end only (run_end_ns), the a
 the last step the chain answered (avic_sim.recording.steps.failed_end). A stamp that is no step of
 the run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
 it came, but counts as no step received; the recorder names the stray stamps in one line.
-With `step_bundle` (a composed control_chain: run_sim.sh and run_hw.sh --composed) the
-graph's TOPICS come as the chain's step bundle (avic_ros.topics.STEP_BUNDLE: one DDS
-sample per send of the chain instead of one per topic and step) and are recorded each under its
-own topic, exactly as if they had come one by one; the bundle itself is not recorded.
 SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
 the force, avic_sim.markers.StepMarkers as the live view draws them) are written at
 `markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording.
 
-Readiness: the recorder publishes true on /recorder/ready (transient local) once every topic
+Composed in control_chain (`--node recorder`, last: run_sim.sh and run_hw.sh --composed), it
+records the chain's own messages with no DDS at all: the chain's bus hands it each message
+object its nodes publish (avic_ros.intra_process's tap), and a thread of its own encodes and
+writes them (avic_sim.recording.feed.MessageFeed: a bounded queue, so the publisher never waits;
+a message the full queue could not take is counted, per topic, as avic_run_end
+`queue_overflow`, and its steps as missing). Log time = publish time = the wall clock of the
+publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
+chain loses at most the open chunk and the queue's last DRAIN_S: under 100 ms of the run. It is
+open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
+/run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
+with every node's parameters read in the process. Messages of other processes are not in it.
+
+A recording that cannot go on (the output cannot be opened: exit 2 as an invalid `output`; a
+write that fails mid-run, e.g. a full disk) stops the run: /run_fault names the cause and the
+run's owner ends the run (servo_bridge quick-stops the drives); the part written stays on disk
+for `avic recover`.
+
+Readiness (in a process of its own): the recorder publishes true on /recorder/ready (transient local) once every topic
 of `require` has delivered a message (`ready_on: received`; plant_sim holds and resends step 0
 until then, so no later step can be lost to a match the plant cannot see), or has a matched
 publisher (`matched`: for servo_bridge, which waits before its first SYNC; the publishers'
@@ -32,6 +45,7 @@ side of a match can lag, so a few first steps may be lost - and are counted).
 """
 from __future__ import annotations
 
+import errno
 import json
 import sys
 import time
@@ -47,16 +61,17 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Bool
 
 from avic_control.scene import Scene
-from avic_ros.messages import decode_topic, marker_array, message_class, to_ns
+from avic_ros.messages import cdr, decode_topic, marker_array, message_class, to_ns
 from avic_ros.node import LATCHED, AvicNode
-from avic_ros.runtime import ParamSpec, run
+from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, STEP_BUNDLE,
                                  STEP_BUNDLE_TYPE, TOPICS, stamp_ns, unpack_bundle)
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
-from avic_sim.recording.metadata import run_metadata
+from avic_sim.recording.feed import MessageFeed
+from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
-from avic_sim.recording.writer import McapRunWriter
+from avic_sim.recording.writer import FLUSH_PERIOD_NS, McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
 # Topics carrying one message per control step: the run is complete when the last step's arrived.
@@ -68,6 +83,7 @@ STAMPED_TOPICS = ("/clock", "/joint_states", "/ft_sensor/raw", "/wrench", "/comm
                   "/impedance_controller/psi", "/joint_command")
 PARAMETERS_TIMEOUT_S = 5.0
 NODES = ("plant_sim", "servo_bridge", "ft_sensor_driver", "impedance_controller", "ik_resolver")
+COMPOSED_FLUSH_NS = FLUSH_PERIOD_NS // 2   # composed: the open chunk's span at most (log and wall time)
 
 SPECS = [
     ParamSpec("output", str, "", "MCAP file to write; empty: runs/<UTC time>/run.mcap", read_only=True),
@@ -93,13 +109,19 @@ class Recorder(AvicNode):
     PARAMS = SPECS
 
     def __init__(self):
-        super().__init__()
+        super().__init__(reports_faults=True)
+        self.composed = self.delivery.local    # in control_chain: fed by the chain's bus
         out = self.params["output"] or f"runs/{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}/run.mcap"
         self.path = Path(out)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.writer = McapRunWriter(self.path, metadata=run_metadata(
-            self.scenario, self.params["controller"], self.params["ik"], source="ros",
-            stop_after_s=self.params["stop_after_s"]))
+        flush = {"flush_period_ns": COMPOSED_FLUSH_NS, "flush_wall_s": COMPOSED_FLUSH_NS / 1e9} if self.composed else {}
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = McapRunWriter(self.path, metadata=run_metadata(
+                self.scenario, self.params["controller"], self.params["ik"], source="ros",
+                stop_after_s=self.params["stop_after_s"]), **flush)
+        except OSError as exc:
+            raise ParameterError("output", out, f"cannot be written: {exc.strerror or exc}") from None
+        self.write_failed = ""         # why the file could not be written on, once it could not
         qos = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.RELIABLE,
                          durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
         self.last_stamp = {t: -1 for t in STEP_TOPICS}
@@ -116,8 +138,9 @@ class Recorder(AvicNode):
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.on_topic[topic] = self._callback(topic)
-            if topic not in bundled:
-                self.subs[topic] = self.subscription(message_class(type_name), topic, self.on_topic[topic],
+            if topic not in bundled and not self.composed:
+                self.subs[topic] = self.subscription(message_class(type_name), topic,
+                                                     lambda data, on=self.on_topic[topic]: self.take(on, data),
                                                      qos, raw=True)
         if bundled:
             bundle = self.subscription(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, self.on_bundle, qos,
@@ -131,11 +154,19 @@ class Recorder(AvicNode):
         self._param_clients: dict = {}        # {node: (list_parameters, get_parameters) clients}
         self._asked: set = set()
         self._started = time.monotonic()
-        wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(0.05, self.writer.flush_if_due, clock=wall)
         self.ready_sent = False
-        self.ready_timer = self.create_timer(0.02, self.check_ready, clock=wall)
         self.last_rx = None            # monotonic time of the newest message, from the first step after ready
+        self.feed = None
+        if self.composed:
+            self.feed = MessageFeed(GRAPH_TOPICS, lambda topic, msg: cdr(msg),
+                                    lambda topic, data, ns: self.on_topic[topic](data, ns),
+                                    self.writer.flush_if_due, self.on_write_error)
+            self.delivery.bus.attach_tap(self.feed)
+            self.feed.start()
+            return
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.05, self.flush_if_due, clock=wall)
+        self.ready_timer = self.create_timer(0.02, self.check_ready, clock=wall)
         self.create_timer(0.5, self.check_idle, clock=wall)
 
     def _callback(self, topic: str):
@@ -145,8 +176,10 @@ class Recorder(AvicNode):
         run_end = topic == RUN_END
         markers = self.markers if topic in MARKER_TOPICS else None
 
-        def on_message(data: bytes) -> None:
-            now = time.time_ns()
+        composed = self.composed
+
+        def on_message(data: bytes, now: int) -> None:
+            """data (CDR) on topic at now (wall clock, ns); OSError if the file cannot be written."""
             self.writer.write_serialized(topic, data, now)
             self.received.add(topic)
             scene = markers.offer(topic, data) if markers is not None else None
@@ -161,7 +194,7 @@ class Recorder(AvicNode):
             if stamps is not None:
                 ns = stamp_ns(data)
                 stamps.add(ns)
-                if step_topic:
+                if step_topic and not composed:   # composed: the run ends with the chain's /run_end
                     self.last_stamp[topic] = max(self.last_stamp[topic], self.run_ns(ns))
                     if self.stop_ns is not None and min(self.last_stamp.values()) >= self.stop_ns:
                         self.done_at(self.stop_ns)
@@ -176,10 +209,37 @@ class Recorder(AvicNode):
         except ValueError as exc:
             self.get_logger().error(f"{STEP_BUNDLE}: {exc}; skipped", throttle_duration_sec=1.0)
             return
-        for topic, cdr in parts:
+        for topic, data in parts:
             on_message = self.on_topic.get(topic)
             if on_message is not None:
-                on_message(cdr)
+                self.take(on_message, data)
+
+    def take(self, on_message, data: bytes) -> None:
+        """A message received over DDS, now: on_message(data, now) unless the file failed."""
+        if self.write_failed:
+            return
+        try:
+            on_message(data, time.time_ns())
+        except OSError as exc:
+            self.on_write_error(exc)
+
+    def flush_if_due(self) -> None:
+        if self.write_failed:
+            return
+        try:
+            self.writer.flush_if_due()
+        except OSError as exc:
+            self.on_write_error(exc)
+
+    def on_write_error(self, exc: OSError) -> None:
+        """The file cannot be written on (composed: on the feed's thread): no more writes, and the
+        run stops, its owner told on /run_fault (servo_bridge quick-stops the drives)."""
+        if self.write_failed:
+            return
+        reason = errno.errorcode.get(exc.errno, "") if exc.errno else ""
+        self.write_failed = f"cannot write {self.path}: {exc.strerror or exc}{f' ({reason})' if reason else ''}"
+        self.get_logger().error(f"{self.write_failed}; stopping the run (the part written: avic recover)")
+        self.report_fault(self.write_failed)
 
     def note_published(self, data: bytes) -> None:
         """Keep servo_bridge's `published` counter (the /joint_states it sent) and the stamp of
@@ -253,17 +313,44 @@ class Recorder(AvicNode):
 
             lister.call_async(ListParameters.Request()).add_done_callback(got_names)
 
+    def composed_parameters(self) -> dict:
+        """{node: {parameter: value}} of every node of the graph in this process (composed)."""
+        return {node.get_name(): {name: parameter_value_to_python(p.get_parameter_value())
+                                  for name, p in node.get_parameters_by_prefix("").items()}
+                for node in self.executor.get_nodes() if node.get_name() in NODES}
+
     def close(self) -> None:
         if self.writer is None:
             return
+        if self.feed is not None:
+            self.feed.close()          # what is queued written, the thread ended
+        if self.write_failed:
+            self.writer.abandon()      # as it is on disk: `avic recover` makes it whole
+            self.get_logger().error(f"{self.path} holds the run up to where writing failed ({self.write_failed}): "
+                                    f"`avic recover` rewrites it complete")
+            self.missing, self.total, self.stray, self.writer = {}, self.writer.message_count, {}, None
+            return
+        if self.composed and self.executor is not None:
+            self.node_params = self.composed_parameters()
         end_ns = self.run_end_ns if self.run_failed else None   # a failed run counts up to its end
         missing, steps_of_run = recorded_steps_missing(self.stamps, self.node_params, self.scenario.period_ns,
                                                        self.steps, self.stop_ns, self.published, end_ns)
         stray = recorded_stray(self.stamps, self.node_params, self.scenario.period_ns, self.steps, end_ns)
-        counts = self.writer.close(run_metadata_end(self.node_params, self.writer.counts(), missing,
-                                                    time.monotonic() - self._started, self.run_failed, steps_of_run,
-                                                    end_ns))
+        end = run_metadata_end(self.node_params, self.writer.counts(), missing, time.monotonic() - self._started,
+                               self.run_failed, steps_of_run, end_ns)
+        if self.feed is not None:
+            end[QUEUE_OVERFLOW] = json.dumps(self.feed.overflow, sort_keys=True)
+        try:
+            counts = self.writer.close(end)
+        except OSError as exc:
+            self.on_write_error(exc)
+            self.writer.abandon()
+            self.writer = None
+            return
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
+        if self.feed is not None and self.feed.overflow:
+            self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(self.feed.overflow.values())} "
+                                   f"messages not recorded {self.feed.overflow}")
         if stray:
             self.get_logger().warn(f"{self.path}: {stray_note(stray, RECORDED_STRAY)}")
         self.missing, self.total = missing, sum(counts.values())
@@ -271,13 +358,18 @@ class Recorder(AvicNode):
         self.writer = None
 
     def on_run_complete(self) -> None:
-        """The recorder ends once it holds every topic's last step (done_at) or after idle_timeout_s,
-        not on /run_end: steps still queued for it when the owner ends are recorded too."""
+        """In a process of its own the recorder ends once it holds every topic's last step (done_at)
+        or after idle_timeout_s, not on /run_end: steps still queued for it when the owner ends are
+        recorded too. Composed, it ends as the chain's other nodes (the file closes at release)."""
+        if self.composed:
+            super().on_run_complete()
 
     def on_run_failed(self, reason: str) -> None:
         self.run_failed = reason  # into avic_run_end; the file is closed next (on_finish)
 
     def on_finish(self) -> None:
+        if self.composed:      # the chain's nodes still publish until the container releases them
+            return
         self.close()
         dropped = {t: m for t, m in self.missing.items() if m}
         self.report("warn" if dropped else "ok", f"steps missing {dropped}" if dropped else "no step missing",

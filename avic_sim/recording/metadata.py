@@ -22,6 +22,9 @@ from avic_control.scenario import load_scenario
 RUN_METADATA = "avic_run"
 RUN_END_METADATA = "avic_run_end"
 METADATA_FORMAT = "avic_run/1"
+QUEUE_OVERFLOW = "queue_overflow"
+"""avic_run_end key of a recorder composed in the chain's process (avic_sim.recording.feed):
+JSON {topic: messages its full queue could not take}; absent or {} when it took every one."""
 
 
 @functools.lru_cache(maxsize=1)

@@ -20,7 +20,7 @@ import numpy as np
 from avic_control.scenario import build_arm
 from avic_control.timebase import period_ns_of
 from avic_ros.topics import RUN_END
-from avic_sim.recording.metadata import parse_run_metadata, scenario_from_metadata
+from avic_sim.recording.metadata import QUEUE_OVERFLOW, parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
 from avic_sim.recording.steps import (CLOCK_TOPIC, OWNER_TOPIC, PUBLISHED, RUN_END_NS, RunEnd, cycles_skipped,
@@ -253,7 +253,16 @@ def _end_notes(run: dict, corrupt: CorruptChunk | None, truncated: bool, end_s: 
                      "`avic recover` makes it a complete file")
     elif early is not None:
         notes.append(f"the run ended early: its last step is at {end_s:.3f} s{of} {early}")
+    overflow = queue_overflow(run)
+    if overflow:
+        notes.append(f"the recorder's queue was full: {sum(overflow.values())} messages not recorded ("
+                     + ", ".join(f"{k} {v}" for k, v in sorted(overflow.items())) + ")")
     return notes
+
+
+def queue_overflow(run: dict) -> dict:
+    """avic_run_end queue_overflow: {topic: messages a composed recorder's full queue lost}."""
+    return {k: v for k, v in json.loads(run.get(QUEUE_OVERFLOW) or "{}").items() if v}
 
 
 def _recorder_missing(run: dict) -> dict:
@@ -268,8 +277,9 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
     the file was closed, no chunk is corrupt, its last /wrench step is the run's last
-    (expected_end_s), no step is missing from /wrench up to it, and the recorder (avic_run_end
-    steps_missing) missed no step on any topic.
+    (expected_end_s), no step is missing from /wrench up to it, the recorder (avic_run_end
+    steps_missing) missed no step on any topic and a composed recorder's queue took every
+    message (avic_run_end queue_overflow, reported as queue_overflow {topic: count}).
 
     stamps: a wall-clock run's {topic: stamps} (series_from_mcap's `stamps`; None on sim time,
     where step k is k x period): see wall_clock_status. stray: series_from_mcap's `stray`
@@ -312,7 +322,7 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     return {"complete": not notes, "end_s": end_ns / 1e9, "expected_end_s": expected, "steps": steps,
             "expected_steps": expected_steps, "steps_missing": gap, "recorder_steps_missing": recorder,
             "truncated": truncated, "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
-            "steps_after_end": after, **found}
+            "steps_after_end": after, "queue_overflow": queue_overflow(run), **found}
 
 
 def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChunk | None, stamps: dict,
@@ -366,7 +376,7 @@ def wall_clock_status(run: dict, scenario, truncated: bool, corrupt: CorruptChun
             "corrupt_chunk": None if corrupt is None else corrupt._asdict(), "notes": notes,
             "stamps": "wall clock", "origin_ns": origin, "steps_missing_by_topic": missing,
             "cycles_skipped": cycles_skipped(steps, period), "steps_unanswered": len(unanswered(steps, stamps)),
-            "steps_after_end": after}
+            "steps_after_end": after, "queue_overflow": queue_overflow(run)}
 
 
 def run_log_from_mcap(path):

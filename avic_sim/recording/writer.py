@@ -215,6 +215,18 @@ class McapRunWriter:
             self._closed = True
         return self.counts()
 
+    def abandon(self) -> None:
+        """Close the file as it is, without a summary (a write failed: what reached the disk is
+        left for avic_sim.recording.recover)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._file.close()
+            except OSError:
+                pass
+
     def __enter__(self) -> "McapRunWriter":
         return self
 

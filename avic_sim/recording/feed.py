@@ -1,0 +1,89 @@
+"""MessageFeed: messages taken on the publisher's thread without blocking, then encoded and
+written on a thread of their own: the recording in a composed chain's process
+(avic_sim.nodes.recorder, fed by avic_ros.intra_process's tap with the objects the nodes built).
+
+`offer(topic, message, time_ns)` (any thread) appends to a bounded queue; with `limit`
+messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
+writer that falls behind costs the publisher nothing and what it lost is known. The feed's
+thread takes the messages in order and calls `write(topic, encode(topic, message), time_ns)`,
+letting other threads run between two messages; with the queue empty it waits `drain_s` and
+calls `idle()` (the writer's flush_if_due). An OSError from encode, write or idle (a full disk,
+a file that cannot be written) stops the thread: `on_error(exc)` once, and from then on
+nothing is taken. close() writes what is queued, then ends the thread.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+
+QUEUE_LIMIT = 100_000  # messages waiting at most: ~8 s of a 1 kHz chain's dozen messages a step
+DRAIN_S = 0.01         # an empty queue is looked at again after this long (wall s)
+
+
+class MessageFeed:
+    """A bounded queue of published messages and the thread that writes them (module doc)."""
+
+    def __init__(self, topics: Iterable[str], encode: Callable[[str, object], bytes],
+                 write: Callable[[str, bytes, int], None], idle: Callable[[], object] = lambda: None,
+                 on_error: Callable[[OSError], None] = lambda exc: None, limit: int = QUEUE_LIMIT,
+                 drain_s: float = DRAIN_S, name: str = "recording"):
+        self.topics = frozenset(topics)
+        self.encode, self.write, self.idle, self.on_error = encode, write, idle, on_error
+        self.limit, self.drain_s = int(limit), drain_s
+        self.overflow: dict[str, int] = {}
+        self.error: OSError | None = None
+        self._queue: deque = deque()
+        self._taking = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def offer(self, topic: str, msg, time_ns: int) -> None:
+        """Queue msg (published on topic at time_ns), or count it if the queue is full."""
+        if not self._taking:
+            return
+        if len(self._queue) >= self.limit:
+            self.overflow[topic] = self.overflow.get(topic, 0) + 1
+            return
+        self._queue.append((topic, msg, time_ns))
+
+    def close(self, timeout_s: float | None = None) -> None:
+        """Take no more; write what is queued (unless a write failed) and end the thread."""
+        self._taking = False
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+        elif self._thread.ident is None:   # never started: write here
+            self._drain()
+
+    def _run(self) -> None:
+        while self._drain() and not self._stop.wait(self.drain_s):
+            try:
+                self.idle()
+            except OSError as exc:
+                self._fail(exc)
+                return
+        if self.error is None:
+            self._drain()
+
+    def _drain(self) -> bool:
+        """Write every queued message; False once a write failed."""
+        queue = self._queue
+        while queue and self.error is None:
+            topic, msg, time_ns = queue.popleft()
+            try:
+                self.write(topic, self.encode(topic, msg), time_ns)
+            except OSError as exc:
+                self._fail(exc)
+            time.sleep(0)   # the GIL to a thread waiting for it (a control cycle) between two messages
+        return self.error is None
+
+    def _fail(self, exc: OSError) -> None:
+        self._taking = False
+        self.error = exc
+        self._queue.clear()
+        self.on_error(exc)
