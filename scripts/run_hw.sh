@@ -20,8 +20,9 @@
 # on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
-# --composed: ft_sensor_driver, impedance_controller, ik_resolver and servo_bridge in one process
-# (control_chain, in-process delivery); the recorder and drive_emulator in their own.
+# --composed: ft_sensor_driver, impedance_controller, ik_resolver, servo_bridge and the recorder in one
+# process (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of
+# its own, open before the first SYNC); drive_emulator in its own.
 # servo_bridge and ft_sensor_driver are managed nodes started unconfigured (autostart false): the
 # script steps them configure -> activate through their lifecycle services (graph.sh avic_lifecycle_up).
 # --live: live_view too, the run live in Foxglove on ws://127.0.0.1:8765 (another address: host in
@@ -131,6 +132,7 @@ servo_bridge:
     profile: "$profile"
     timing: "$timing"
     expected_subscribers: 3
+    wait_ready: [$([ "$composed" = 1 ] && echo '""' || echo '"/recorder/ready"')]
     heartbeat_timeout_s: $heartbeat_timeout
     autostart: false
 ft_sensor_driver:
@@ -153,7 +155,7 @@ recorder:
     ik: "$ik"
     require: [$require]
     ready_on: $ready_on
-    step_bundle: $([ "$composed" = 1 ] && echo true || echo false)
+    step_bundle: false
 EOF
 ros_args=(--params-file "$params")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")
@@ -171,13 +173,13 @@ if [ "$emulate" = 1 ]; then
   grep -q '^READY' "$AVIC_RUN_DIR/drive_emulator.log" || { echo "run_hw.sh: drive_emulator did not start" >&2;
     tail -n 20 "$AVIC_RUN_DIR/drive_emulator.log" >&2; exit 1; }
 fi
-avic_observer "$timing" recorder "${ros_args[@]}"
+[ "$composed" = 1 ] || avic_observer "$timing" recorder "${ros_args[@]}"
 [ "$live" = 0 ] || avic_observer "$timing" live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
 avic_node "$composed" impedance_controller "${ros_args[@]}"
 avic_node "$composed" ik_resolver "${ros_args[@]}"
 avic_node "$composed" servo_bridge "${ros_args[@]}"
-[ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
+[ "$composed" = 0 ] || { avic_compose recorder "${ros_args[@]}"; avic_spawn control_chain "${AVIC_CHAIN[@]}"; }
 bridge_pid="${AVIC_PIDS[-1]}"
 
 status=0

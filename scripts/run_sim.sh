@@ -11,8 +11,8 @@
 # failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.
 # The metrics come from the recording, computed by the same code as `avic sim`. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set). --composed:
-# ft_sensor_driver, impedance_controller, ik_resolver and plant_sim in one process (control_chain,
-# in-process delivery), the recorder in its own. --live: live_view too, the run live in Foxglove on
+# ft_sensor_driver, impedance_controller, ik_resolver, plant_sim and the recorder in one process
+# (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of its own). --live: live_view too, the run live in Foxglove on
 # ws://127.0.0.1:8765 (config/live_view.yaml; AVIC_LIVE_PORT another port, 0 a free one; README
 # "Live view in Foxglove"); the run's step 0 waits until the viewer has matched the graph.
 set -euo pipefail
@@ -54,16 +54,18 @@ avic_traps
 common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
-avic_start recorder "${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik" \
-  -p "step_bundle:=$([ "$composed" = 1 ] && echo true || echo false)"   # composed: the chain's step bundle
+recording=("${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik")
+[ "$composed" = 1 ] || avic_start recorder "${recording[@]}"
 [ "$live" = 0 ] || avic_start live_view "${common[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${common[@]}"
 avic_node "$composed" impedance_controller "${common[@]}" -p "controller:=$controller"
 avic_node "$composed" ik_resolver "${common[@]}" -p "ik:=$ik"
-plant=("${common[@]}")   # --live: step 0 waits for the viewer too, which then sees the whole run
-[ "$live" = 0 ] || plant+=(-p 'wait_ready:=["/recorder/ready", "/live_view/ready"]')
+# step 0 waits for the recorder (composed: none, it is open before the chain's first step) and,
+# --live, the viewer, which then sees the whole run
+ready=(); [ "$composed" = 1 ] || ready+=('"/recorder/ready"'); [ "$live" = 0 ] || ready+=('"/live_view/ready"')
+plant=("${common[@]}" -p "wait_ready:=[$(IFS=,; echo "${ready[*]:-\"\"}")]")
 avic_node "$composed" plant_sim "${plant[@]}"
-[ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
+[ "$composed" = 0 ] || { avic_compose recorder "${recording[@]}"; avic_spawn control_chain "${AVIC_CHAIN[@]}"; }
 plant_pid="${AVIC_PIDS[-1]}"
 
 status=0

@@ -250,7 +250,7 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     assert status["steps"] + status["cycles_skipped"] >= 250 and status["steps"] >= 25, status
     chain_log = (out / "control_chain.log").read_text()
     assert "'state': 'RUNNING'" in chain_log and "'watchdog': 0" in chain_log, chain_log[-2000:]
-    assert "(from /control_chain/step_bundle)" in (out / "recorder.log").read_text()   # one DDS sample a step
+    assert "[recorder]: wrote " in chain_log and not (out / "recorder.log").exists()   # the chain recorded itself
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     if os.geteuid() == 0:   # the events executor's timer thread at the cycle's priority too (realtime.register_wakers)

@@ -27,10 +27,12 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("composed,live", [(False, False), (True, False), (False, True)],
                          ids=["processes", "composed", "live"])
 def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, live):
-    """Five processes, or (--composed) the recorder and one control_chain process with the other
-    four nodes (in-process delivery between them), or (--live) the five with live_view watching at
-    the full graph rate of 1 kHz: the batch run's metrics, to 1e-9; every step recorded."""
+    """Five processes, or (--composed) one control_chain process with the five nodes (in-process
+    delivery between them; the recorder fed by the chain's bus, no recorder process), or (--live)
+    the five with live_view watching at the full graph rate of 1 kHz: the batch run's metrics, to
+    1e-9; every step recorded."""
     from avic_control.scenario import load_scenario
+    from avic_sim.recording.reader import read_metadata
     from avic_sim.simulator import run, run_metrics
 
     out = tmp_path / "run"
@@ -49,11 +51,15 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
     assert math.isclose(metrics["manipulability"]["mean"], batch["manipulability"]["mean"], rel_tol=1e-9)
     assert (out / "run.mcap").is_file()
     started = re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())
-    assert [name for name, _ in started] == (["recorder", "control_chain"] if composed else
+    assert [name for name, _ in started] == (["control_chain"] if composed else
                                              ["recorder", *(["live_view"] if live else []), "ft_sensor_driver",
                                               "impedance_controller", "ik_resolver", "plant_sim"])
-    bundle = "(from /control_chain/step_bundle)" in (out / "recorder.log").read_text()
-    assert bundle == composed    # composed: the recorder took the chain's per-step topics as its step bundle
+    if composed:   # the chain's recorder wrote the file: every node's parameters, its queue took everything
+        assert "[recorder]: wrote " in (out / "control_chain.log").read_text() and not (out / "recorder.log").exists()
+        end = read_metadata(out / "run.mcap")["avic_run_end"]
+        assert json.loads(end["queue_overflow"]) == {}
+        assert sorted(json.loads(end["nodes"])) == ["ft_sensor_driver", "ik_resolver", "impedance_controller",
+                                                   "plant_sim"]
     if live:   # it served the run and ended with it, on its own
         log = (out / "live_view.log").read_text()
         assert re.search(r"serving ws://127\.0\.0\.1:\d+", log) and "sent " in log, log[-2000:]
