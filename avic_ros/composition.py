@@ -7,7 +7,7 @@ remaps), exactly what its own process would get, and none of the process's: rclp
 `cli_args` with `use_global_arguments=False`. AvicNode takes them from `node_options()` while
 the container builds it, so a node does not know how it was started. Every node then runs on
 one EventsExecutor (runtime.spin_nodes), its topics between composed nodes on an
-intra_process.IntraProcessBus, which also publishes the step bundle (from the first node).
+intra_process.IntraProcessBus.
 An invalid parameter exits 2, a node's failure or a callback that raises exits 1, each with
 one line naming the node. `-h`/`--help` in a node's command line (before its `--ros-args`)
 prints that node's help (runtime.node_help) and exits 0 before anything is built;
@@ -102,8 +102,6 @@ def run_composed(components: Sequence[tuple[str, Callable[[], Node], Sequence[st
                 raise ParameterError(exc.name, exc.value, exc.reason, node=label) from None
             except Exception as exc:
                 raise NodeError(f"{label}: {type(exc).__name__}: {exc}") from exc
-        if nodes:
-            bus.attach_bundle(nodes[0])   # the step bundle for the recorder (intra_process)
         return nodes
 
     return spin_nodes(build, [prog], prog=prog, bus=bus, **run_kw)

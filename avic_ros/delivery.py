@@ -89,8 +89,7 @@ class BusDelivery:
         return self.bus.subscription(node, subscription, callback, depth)
 
     def subscribers(self, node, topic: str) -> int:
-        """DDS's count, plus the composed subscribers the bus serves and, for a bundled topic,
-        the step bundle's (intra_process)."""
+        """DDS's count, plus the composed subscribers the bus serves and its tap (intra_process)."""
         return node.count_subscribers(topic) + self.bus.subscriber_count(node.resolve_topic_name(topic))
 
     def after_answer(self, node, work: Callable[[], None]) -> None:

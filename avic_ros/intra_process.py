@@ -13,8 +13,8 @@ as nothing else can lose a message). A raw subscription gets the serialized byte
 may be called from any thread (servo_bridge's cycle thread): the executor's task queue takes
 posts from any thread, and the deliveries run in the executor.
 
-The same message still goes out over DDS to the subscribers in other processes (recorder,
-viewers), later: the bus keeps those publications in an outbox and sends them once it has
+The same message still goes out over DDS to the subscribers in other processes (a recorder
+of its own, viewers), later: the bus keeps those publications in an outbox and sends them once it has
 delivered a message on `flush_after` (the chain's /joint_command: the cycle's command is out),
 or, with flush_after None, when a node calls `flush()` (AvicNode.hold_deferred, send_deferred:
 servo_bridge in free-run, once its next SYNC is out, in the wait for the drives' answer), and
@@ -23,14 +23,6 @@ with no subscriber in another process skips DDS altogether. Whether one has is c
 every RECOUNT_S (and whenever a node asks for a live count), not at each message: a count is a
 call into the rmw, and a step would ask for dozens. A subscriber that joins misses at most
 that much of a run, as a late DDS match may.
-
-The step bundle (avic_ros.topics.STEP_BUNDLE, `attach_bundle`): a subscriber in another
-process, the recorder of a composed graph, gets the held copies of the `bundled` topics (the
-graph's TOPICS) of one flush as one DDS sample, where it would otherwise take one per topic:
-each DDS sample to another process costs the publisher and the subscriber CPU time that, nine
-samples a step, is a large share of the chain's period (bench/RESULTS.md, "Costs per message
-in a composed chain"). A topic's own DDS
-subscribers (a live viewer, `ros2 topic echo`) still get its own samples, the same bytes.
 
 The tap (`attach_tap`, a `Tap`): one observer in the process itself, the chain's recording
 (avic_sim.nodes.recorder composed in control_chain), sees every message published on its
@@ -59,11 +51,9 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from rclpy.node import Node
 from rclpy.task import Future
 
-from avic_ros.messages import cdr, message_class
-from avic_ros.topics import PUBLISH_DEPTH, STEP_BUNDLE, STEP_BUNDLE_TYPE, TOPICS, pack_bundle
+from avic_ros.messages import cdr
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
@@ -129,15 +119,13 @@ class LocalPublisher:
     def __init__(self, bus: "IntraProcessBus", dds_publisher):
         self.bus, self.dds = bus, dds_publisher
         self.topic_name = dds_publisher.topic_name
-        self.bundled = self.topic_name in bus.bundled
         self.remote = 0          # DDS subscribers (other processes), as last counted
 
     def publish(self, msg) -> None:
         self.bus.publish(self, msg)
 
     def get_subscription_count(self) -> int:
-        """DDS subscribers (other processes once sealed), the step bundle's for a bundled topic,
-        and the composed ones."""
+        """DDS subscribers (other processes once sealed), and the composed ones (the tap too)."""
         self.remote = self.dds.get_subscription_count()
         return self.remote + self.bus.subscriber_count(self.topic_name)
 
@@ -148,20 +136,16 @@ class LocalPublisher:
 class IntraProcessBus:
     """The composed nodes' topics in one process; see the module doc."""
 
-    def __init__(self, executor, flush_after: str | None = "/joint_command", outbox_limit: int = OUTBOX_LIMIT,
-                 bundled=frozenset(TOPICS)):
+    def __init__(self, executor, flush_after: str | None = "/joint_command", outbox_limit: int = OUTBOX_LIMIT):
         self.executor = executor
         self.flush_after = flush_after
         self.answer_topic = flush_after      # the chain's answer: `later` runs once it is delivered
         self.outbox_limit = outbox_limit
-        self.bundled = frozenset(bundled)
-        self.bundle = None               # attach_bundle: the STEP_BUNDLE DDS publisher
         self.tap: Tap | None = None      # attach_tap
         self.publishers: dict[str, list[LocalPublisher]] = {}
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
         self.failure = Future()
-        self._bundle_n = 0               # the step bundle's DDS subscribers, as last counted
         self._recount_at = 0.0           # monotonic time of the next recount
         self._turns: deque = deque()     # one entry per offered message, in publish order
         self._later: deque = deque()     # (node, work) for observers, in order (defer)
@@ -191,32 +175,21 @@ class IntraProcessBus:
                     replaced.append((sub.dds, sub.node))
         return replaced
 
-    def attach_bundle(self, node: Node) -> None:
-        """Publish the step bundle from `node` (rclpy's publisher: the bundle is no composed topic)."""
-        self.bundle = node.create_publisher(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, PUBLISH_DEPTH)
-
     def attach_tap(self, tap: Tap) -> None:
         """tap sees every message published on its topics from now on (module doc)."""
         self.tap = tap
 
-    def _bundle_subscribers(self) -> int:
-        self._bundle_n = 0 if self.bundle is None else self.bundle.get_subscription_count()
-        return self._bundle_n
-
     def _recount(self) -> None:
-        """Count every publisher's DDS subscribers and the bundle's again (RECOUNT_S)."""
+        """Count every publisher's DDS subscribers again (RECOUNT_S)."""
         self._recount_at = time.monotonic() + RECOUNT_S
-        self._bundle_subscribers()
         for pubs in self.publishers.values():
             for pub in pubs:
                 pub.remote = pub.dds.get_subscription_count()
 
     def subscriber_count(self, topic: str) -> int:
-        """The topic's composed subscribers, the tap if it takes the topic, plus the step bundle's
-        for a bundled topic."""
-        local = sum(s.active for s in self.subscriptions.get(topic, ())) + (self.tap is not None
-                                                                          and topic in self.tap.topics)
-        return local + (self._bundle_subscribers() if topic in self.bundled else 0)
+        """The topic's composed subscribers, and the tap if it takes the topic."""
+        return sum(s.active for s in self.subscriptions.get(topic, ())) + (self.tap is not None
+                                                                         and topic in self.tap.topics)
 
     def publish(self, pub: LocalPublisher, msg) -> None:
         tap = self.tap
@@ -227,7 +200,7 @@ class IntraProcessBus:
                 sub._offer(msg)
         if time.monotonic() >= self._recount_at:
             self._recount()
-        if (pub.bundled and self._bundle_n) or pub.remote:
+        if pub.remote:
             self.outbox.append((pub, msg))
             if len(self.outbox) >= self.outbox_limit:
                 self.flush()
@@ -274,18 +247,8 @@ class IntraProcessBus:
                 sub._deliver()
 
     def flush(self) -> None:
-        """Send the outbox over DDS, in publish order (from any thread): a bundled topic's messages
-        as one step bundle when it has subscribers, and as their own samples to their topic's."""
+        """Send the outbox over DDS, in publish order (from any thread)."""
         with self._flushing:
-            parts = [] if self._bundle_n else None
             while self.outbox:
                 pub, msg = self.outbox.popleft()
-                if parts is None or not pub.bundled:
-                    pub.dds.publish(msg)
-                    continue
-                data = cdr(msg)
-                parts.append((pub.topic_name, data))
-                if pub.remote:
-                    pub.dds.publish(data)
-            if parts:
-                self.bundle.publish(pack_bundle(parts))
+                pub.dds.publish(msg)

@@ -150,7 +150,7 @@ class AvicNode(Node):
 
     def subscribers(self, topic: str) -> int:
         """The topic's subscribers: rclpy's count, and in a container the composed subscribers that
-        in-process delivery serves and, for a bundled topic, the step bundle's (intra_process)."""
+        in-process delivery serves and the bus's tap (intra_process)."""
         return self.delivery.subscribers(self, topic)
 
     def after_answer(self, work) -> None:

@@ -45,45 +45,6 @@ DiagnosticArray status, ERROR, the cause. The owner, the one node that ends runs
 fails the run naming that node and cause at once (servo_bridge quick-stops the drives first),
 instead of waiting for the step the faulted node no longer answers."""
 
-STEP_BUNDLE = "/control_chain/step_bundle"
-STEP_BUNDLE_TYPE = "std_msgs/msg/UInt8MultiArray"
-"""A composed control chain's DDS copies of its TOPICS messages of one send as one sample
-(avic_ros.intra_process): per message the topic and its CDR, `pack_bundle` /
-`unpack_bundle`. The recorder of a composed graph (`step_bundle`) takes them so, one DDS sample a
-step for both processes instead of one per topic; it records each under its own topic, never
-the bundle. A subscriber of a topic itself still gets that topic's own samples."""
-_BUNDLE_HEAD = struct.Struct("<4sIII")   # CDR header; MultiArrayLayout: no dim, data_offset 0; len(data)
-_BUNDLE_ENTRY = struct.Struct("<HI")       # len(topic), len(cdr); then the topic (UTF-8), the CDR
-
-
-def pack_bundle(parts) -> bytes:
-    """[(topic, CDR), ...] -> the CDR of a STEP_BUNDLE_TYPE message carrying them in order."""
-    body = b"".join(_BUNDLE_ENTRY.pack(len(name), len(data)) + name + data
-                    for name, data in ((topic.encode(), data) for topic, data in parts))
-    return _BUNDLE_HEAD.pack(CDR_HEADER, 0, 0, len(body)) + body
-
-
-def unpack_bundle(cdr: bytes) -> list[tuple[str, bytes]]:
-    """pack_bundle's parts back; ValueError on anything else."""
-    if len(cdr) < _BUNDLE_HEAD.size:
-        raise ValueError(f"a step bundle has at least {_BUNDLE_HEAD.size} bytes, got {len(cdr)}")
-    head, dims, _, size = _BUNDLE_HEAD.unpack_from(cdr)
-    # The header's options (its last two bytes) may count the padding a transport appended.
-    if head[:2] != CDR_HEADER[:2] or dims or size > len(cdr) - _BUNDLE_HEAD.size:
-        raise ValueError("not a step bundle (a little-endian UInt8MultiArray of pack_bundle)")
-    parts, at, end = [], _BUNDLE_HEAD.size, _BUNDLE_HEAD.size + size
-    while at < end:
-        if at + _BUNDLE_ENTRY.size > end:
-            raise ValueError(f"a step bundle cut at byte {at}")
-        n_topic, n_data = _BUNDLE_ENTRY.unpack_from(cdr, at)
-        at += _BUNDLE_ENTRY.size
-        if at + n_topic + n_data > end:
-            raise ValueError(f"a step bundle cut at byte {at}")
-        parts.append((cdr[at:at + n_topic].decode(), cdr[at + n_topic:at + n_topic + n_data]))
-        at += n_topic + n_data
-    return parts
-
-
 BASE_FRAME = "base_link"
 SENSOR_FRAME = "ft_sensor"
 FRAMES: dict[str, str] = {"/ft_sensor/raw": SENSOR_FRAME}

@@ -8,4 +8,3 @@ recorder:
     set: [""]                  # scenario overrides KEY=VALUE, as avic sim --set
     output: ""                 # empty: runs/<UTC time>/run.mcap
     markers_hz: 50.0           # /markers (the arm for Foxglove's 3D panel) at this rate of the steps; 0: none
-    step_bundle: false         # true: the graph's per-step topics from a composed control_chain's step bundle (run_sim.sh and run_hw.sh --composed set it)

@@ -155,7 +155,6 @@ recorder:
     ik: "$ik"
     require: [$require]
     ready_on: $ready_on
-    step_bundle: false
 EOF
 ros_args=(--params-file "$params")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")

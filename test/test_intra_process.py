@@ -347,62 +347,6 @@ def test_cdr_lays_each_per_step_message_out_as_rclpy_does(index):
     assert deserialize_message(data, type(msg)) == msg
 
 
-def test_a_step_bundle_is_a_uint8multiarray_of_its_messages_in_order():
-    from rclpy.serialization import deserialize_message
-    from std_msgs.msg import UInt8MultiArray
-
-    from avic_ros.topics import pack_bundle, unpack_bundle
-
-    parts = [("/wrench", b"\x00\x01\x00\x00abc"), ("/joint_states", bytes(range(40))), ("/ü", b"")]
-    data = pack_bundle(parts)
-    msg = deserialize_message(data, UInt8MultiArray)
-    assert not msg.layout.dim and msg.layout.data_offset == 0 and len(msg.data) == len(data) - 16
-    assert unpack_bundle(data) == parts
-    assert unpack_bundle(data[:2] + b"\x00\x03" + data[4:] + b"\x00" * 3) == parts   # a transport's padding
-    assert unpack_bundle(pack_bundle([])) == []
-    for bad in (data[:-1], data[:10], b"\x01\x01\x00\x00" + data[4:]):
-        with pytest.raises(ValueError):
-            unpack_bundle(bad)
-
-
-def test_the_step_bundle_carries_a_flushs_bundled_copies_as_one_sample(composed, ros_client):
-    """A subscriber of STEP_BUNDLE in another process gets the bundled topics' copies of one flush
-    as one sample, in publish order; a bundled topic's own subscriber still gets its samples; a
-    topic not bundled goes on its own; the bundle's subscriber counts for every bundled topic."""
-    from std_msgs.msg import UInt8MultiArray
-
-    from avic_ros.messages import cdr
-    from avic_ros.topics import STEP_BUNDLE, unpack_bundle
-
-    bus, (talker, listener), executor = composed
-    bus.bundled = frozenset({"/numbers", "/text"})
-    bus.attach_bundle(talker)
-    numbers = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
-    text = bus.publisher(talker.create_publisher(String, "/text", 100))
-    other = bus.publisher(talker.create_publisher(Int32, "/other", 100))
-    bundles, texts, others = [], [], []
-    ros_client.node.create_subscription(UInt8MultiArray, STEP_BUNDLE, bundles.append, 100, raw=True)
-    ros_client.node.create_subscription(String, "/text", lambda m: texts.append(m.data), 100)
-    ros_client.node.create_subscription(Int32, "/other", lambda m: others.append(m.data), 100)
-    _seal(bus)
-    _spin(executor, lambda: bus.bundle.get_subscription_count() == 1 and text.dds.get_subscription_count() == 1
-          and other.get_subscription_count() == 1)
-    assert numbers.get_subscription_count() == 1 and text.get_subscription_count() == 2
-    sent = [Int32(data=0), String(data="a"), Int32(data=1), String(data="b")]
-    for msg in sent:
-        (numbers if isinstance(msg, Int32) else text).publish(msg)
-    other.publish(Int32(data=7))
-    bus.flush()
-    deadline = time.monotonic() + 5
-    while (not bundles or len(texts) < 2 or not others) and time.monotonic() < deadline:
-        ros_client.executor.spin_once(timeout_sec=0.05)
-    for _ in range(5):
-        ros_client.executor.spin_once(timeout_sec=0.02)
-    assert len(bundles) == 1
-    assert unpack_bundle(bundles[0]) == [("/numbers" if isinstance(m, Int32) else "/text", cdr(m)) for m in sent]
-    assert texts == ["a", "b"] and others == [7]
-
-
 def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their_subscriber(composed):
     """attach_tap: the tap gets each message published on its topics (the object itself, its topic,
     the wall clock of the publish) on the publisher's thread, before any delivery, in publish order;

@@ -768,25 +768,6 @@ def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capsys):
     assert err == f"avic analyze: {path}: the recorder missed steps: /clock 2\n"
 
 
-def test_the_recorder_hands_a_step_bundles_messages_to_their_topics_and_skips_a_malformed_one():
-    """Recorder.on_bundle (step_bundle): each part to its topic's callback in order, a topic it
-    does not record ignored; a malformed bundle logged once and skipped, nothing delivered."""
-    import types
-
-    from avic_ros.topics import pack_bundle
-    from avic_sim.nodes.recorder import Recorder
-
-    got, errors = [], []
-    logger = types.SimpleNamespace(error=lambda text, **kw: errors.append(text))
-    fake = types.SimpleNamespace(get_logger=lambda: logger,
-                                 on_topic={t: (lambda data, t=t: got.append((t, data))) for t in ("/wrench", "/clock")})
-    parts = [("/wrench", b"\x00\x01\x00\x00w1"), ("/elsewhere", b"x"), ("/clock", b"c"), ("/wrench", b"w2")]
-    Recorder.on_bundle(fake, pack_bundle(parts))
-    assert got == [("/wrench", b"\x00\x01\x00\x00w1"), ("/clock", b"c"), ("/wrench", b"w2")] and not errors
-    Recorder.on_bundle(fake, pack_bundle(parts)[:-1])
-    assert len(got) == 3 and len(errors) == 1 and "/control_chain/step_bundle" in errors[0]
-
-
 # --- stray messages ----------------------------------------------------------------------------
 
 MS = 1_000_000

@@ -64,8 +64,7 @@ from avic_control.scene import Scene
 from avic_ros.messages import cdr, decode_topic, marker_array, message_class, to_ns
 from avic_ros.node import LATCHED, AvicNode
 from avic_ros.runtime import ParameterError, ParamSpec, run
-from avic_ros.topics import (MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, STEP_BUNDLE,
-                                 STEP_BUNDLE_TYPE, TOPICS, stamp_ns, unpack_bundle)
+from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, TOPICS, stamp_ns
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
 from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
@@ -93,8 +92,6 @@ SPECS = [
               "between the run's first step and its last", range=(0.1, 3600.0), read_only=True),
     ParamSpec("markers_hz", float, 50.0, "/markers (the arm, for Foxglove's 3D panel) written at this rate of "
               "the steps' stamps; 0: none", range=(0.0, 1e6), read_only=True),
-    ParamSpec("step_bundle", bool, False, "take the graph's TOPICS from a composed control_chain's step bundle "
-              f"({STEP_BUNDLE}, one DDS sample a step) instead of one subscription each", read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
               "or has a matched publisher (matched)", choices=("received", "matched"), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(TOPICS),
@@ -133,19 +130,14 @@ class Recorder(AvicNode):
         if self.params["markers_hz"] > 0:
             self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
             self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
-        bundled = set(TOPICS) if self.params["step_bundle"] else set()
-        self.on_topic = {}             # topic -> its callback (the step bundle's parts go to theirs)
+        self.on_topic = {}             # topic -> its callback
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.on_topic[topic] = self._callback(topic)
-            if topic not in bundled and not self.composed:
+            if not self.composed:
                 self.subs[topic] = self.subscription(message_class(type_name), topic,
                                                      lambda data, on=self.on_topic[topic]: self.take(on, data),
                                                      qos, raw=True)
-        if bundled:
-            bundle = self.subscription(message_class(STEP_BUNDLE_TYPE), STEP_BUNDLE, self.on_bundle, qos,
-                                       raw=True)
-            self.subs.update(dict.fromkeys(bundled, bundle))
         self.pub_ready = self.publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
         self.run_end_ns = None         # the stamp of the first /run_end (the owner's clock)
@@ -200,19 +192,6 @@ class Recorder(AvicNode):
                         self.done_at(self.stop_ns)
 
         return on_message
-
-    def on_bundle(self, data: bytes) -> None:
-        """A step bundle: each message to its topic's callback, in the order the chain published them
-        (a malformed one is logged and skipped: its steps count as missing)."""
-        try:
-            parts = unpack_bundle(data)
-        except ValueError as exc:
-            self.get_logger().error(f"{STEP_BUNDLE}: {exc}; skipped", throttle_duration_sec=1.0)
-            return
-        for topic, data in parts:
-            on_message = self.on_topic.get(topic)
-            if on_message is not None:
-                self.take(on_message, data)
 
     def take(self, on_message, data: bytes) -> None:
         """A message received over DDS, now: on_message(data, now) unless the file failed."""
@@ -279,8 +258,7 @@ class Recorder(AvicNode):
         self.ready_sent = True
         self.ready_timer.cancel()
         self.pub_ready.publish(Bool(data=True))
-        source = f" (from {STEP_BUNDLE})" if self.params["step_bundle"] else ""
-        self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}{source}, parameters of "
+        self.get_logger().info(f"{len(require)} topics {self.params['ready_on']}, parameters of "
                                f"{len(self.node_params)} nodes: ready")
 
     def check_idle(self) -> None:
