@@ -18,16 +18,16 @@ def test_control_chain_splits_its_command_line_at_each_node():
     assert parse(argv) == [("ik_resolver", ["--ros-args", "-p", "ik:=dls"]), ("plant_sim", ["--ros-args", "-r", "a:=b"])]
     assert parse(["--node", "servo_bridge"]) == [("servo_bridge", [])]
     for bad, reason in ((["--ros-args"], "before the first --node"), ([], "usage"), (["--node"], "usage"),
-                        (["--node", "recorder"], "not a composable node"),
+                        (["--node", "live_view"], "not a composable node"),
                         (["--node", "ik_resolver", "--node", "ik_resolver"], "given twice")):
         with pytest.raises(ValueError, match=reason):
             parse(bad)
 
 
 def test_control_chain_refuses_a_bad_command_line_with_exit_2(capsys):
-    assert main(["--node", "recorder"]) == 2
+    assert main(["--node", "live_view"]) == 2
     err = capsys.readouterr().err
-    assert err == f"control_chain: error: --node recorder: not a composable node (one of {', '.join(COMPONENTS)})\n"
+    assert err == f"control_chain: error: --node live_view: not a composable node (one of {', '.join(COMPONENTS)})\n"
 
 
 def _chain(group, *nodes):
