@@ -8,19 +8,19 @@ recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose com
 arrived by the next tick is a deadline miss):
 - five:     plant_sim, ft_sensor_driver, impedance_controller, ik_resolver, recorder, one
             process each (scripts/run_sim.sh);
-- composed: the first four in one control_chain process (in-process delivery), the recorder
-            in its own (run_sim.sh --composed).
+- composed: the five in one control_chain process (in-process delivery; the recorder fed by
+            the chain's bus, writing on a thread of its own: run_sim.sh --composed).
 Then the floor, at the same rate: a trivial Python loop in its own process on absolute
 deadlines, sleeping to each, busy each cycle for as long as the composed chain's own work
 per cycle in this run (its cycle p50: publish of step k to its /joint_command, all on one
 thread; capped at 90 % of the period). A floor miss is a cycle whose work ends after the next
-deadline. The CPU a step costs after its command (the DDS copies for the recorder) is in the
-CPU column, not in the floor's work.
+deadline. The CPU a step costs after its command (the DDS copies for the recorder of `five`,
+the composed recorder's thread) is in the CPU column, not in the floor's work.
 
 - hw:       the hardware chain on emulated drives, `scripts/run_hw.sh --emulate --composed
-            --timing free-run`: ft_sensor_driver (Net F/T), impedance_controller, ik_resolver and
-            servo_bridge in one control_chain process, drive_emulator (3 EPOS4s on an avic_udp
-            CAN bus, the Net F/T on 127.0.0.1) and the recorder (nice 10) in their own. A miss is
+            --timing free-run`: ft_sensor_driver (Net F/T), impedance_controller, ik_resolver,
+            servo_bridge and the recorder in one control_chain process, drive_emulator (3 EPOS4s
+            on an avic_udp CAN bus, the Net F/T on 127.0.0.1) in its own. A miss is
             a cycle of the period grid with no step (the loop ran late past it: `avic analyze`'s
             cycles_skipped); cycle is servo_bridge's SYNC k -> the command answering step k
             (bridge.LoopStats.command). Also: watchdog trips, the bridge's state at the end and
@@ -78,13 +78,14 @@ print(misses, n, late[n // 2], late[int(n * 0.99)])
 """
 
 
-def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str) -> list[str]:
+def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str,
+              composed: bool = False) -> list[str]:
     args = ["--ros-args", "--params-file", str(ROOT / "config" / f"{exe}.yaml"), "-p", f"scenario:={scenario}",
             "-p", f"stop_after_s:={duration}", "-p", f"rate_hz:={rate:.9f}"]
     if rate == 250:
         args += ["-p", 'set:=["sensor.cutoff_hz=100.0"]']
     if exe == "plant_sim":
-        args += ["-p", "lockstep:=false"]
+        args += ["-p", "lockstep:=false"] + (["-p", 'wait_ready:=[""]'] if composed else [])
     if exe == "recorder":
         args += ["-p", f"output:={out / tag}.mcap"]
     return args
@@ -95,15 +96,14 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
     tag = f"{mode}-{rate:g}"
     env = ros_environment(None)
     py = sys.executable
-    if mode == "composed":
+    if mode == "composed":   # the recorder last in the chain, as run_sim.sh --composed
         chain = [py, "-m", "avic_bringup.control_chain"]
-        for exe in CHAIN:
-            chain += ["--node", exe] + node_args(exe, scenario, duration, rate, out, tag)
+        for exe in (*CHAIN, "recorder"):
+            chain += ["--node", exe] + node_args(exe, scenario, duration, rate, out, tag, composed=True)
         cmds = {"control_chain": chain}
     else:
         cmds = {exe: [py, "-m", NODE_MODULES[exe]] + node_args(exe, scenario, duration, rate, out, tag)
-                for exe in CHAIN}
-    cmds["recorder"] = [py, "-m", NODE_MODULES["recorder"]] + node_args("recorder", scenario, duration, rate, out, tag)
+                for exe in (*CHAIN, "recorder")}
     owner = "control_chain" if mode == "composed" else "plant_sim"
     logs, procs, sampler = {}, {}, CpuSampler().start()
     try:
@@ -172,7 +172,7 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path) -> dict:
     chain = (run / "control_chain.log").read_text()
     timing = re.search(r"timing of the run: (\{.*\})", chain)
     done = re.search(r"done: (\{.*\})", chain)
-    missing = re.search(r"steps missing (\{.*?\})", (run / "recorder.log").read_text())
+    missing = re.search(r"\[recorder\]: wrote .*; steps missing (\{.*?\})", chain)   # the chain's recorder
     if proc.returncode != 0 or not timing or not done or t0 is None or t1 is None:
         raise RuntimeError(f"run_hw.sh exit {proc.returncode}; {err}:\n{err.read_text()[-1500:]}")
     recording = json.loads(stdout)["recording"]
