@@ -27,7 +27,8 @@ writes them (avic_sim.recording.feed.MessageFeed: a bounded queue, so the publis
 a message the full queue could not take is counted, per topic, as avic_run_end
 `queue_overflow`, and its steps as missing). Log time = publish time = the wall clock of the
 publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
-chain loses at most the open chunk and the queue's last DRAIN_S: under 100 ms of the run. It is
+chain loses at most the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as
+long as the thread keeps up (the closing line says how far behind the publishes it wrote). It is
 open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
 /run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
 with every node's parameters read in the process. Messages of other processes are not in it.
@@ -325,7 +326,8 @@ class Recorder(AvicNode):
             self.writer.abandon()
             self.writer = None
             return
-        self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages; steps missing {missing}")
+        behind = "" if self.feed is None else f" (written at most {self.feed.max_lag_ns / 1e6:.0f} ms after their publish)"
+        self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages{behind}; steps missing {missing}")
         if self.feed is not None and self.feed.overflow:
             self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(self.feed.overflow.values())} "
                                    f"messages not recorded {self.feed.overflow}")

@@ -6,8 +6,12 @@ written on a thread of their own: the recording in a composed chain's process
 messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
 writer that falls behind costs the publisher nothing and what it lost is known. The feed's
 thread takes the messages in order and calls `write(topic, encode(topic, message), time_ns)`,
-letting other threads run between two messages; with the queue empty it waits `drain_s` and
-calls `idle()` (the writer's flush_if_due). An OSError from encode, write or idle (a full disk,
+letting other threads run every YIELD_EVERY messages (a thread waiting for the GIL, a control
+cycle, would otherwise wait up to the interpreter's 5 ms switch interval), or every
+BEHIND_EVERY while it is more than BEHIND_NS behind the publishers (a chain that holds the GIL
+all the time, a lockstep run, would otherwise leave it a few messages every 5 ms); with the queue empty it waits `drain_s` and
+calls `idle()` (the writer's flush_if_due). `max_lag_ns`: how far behind the publishers
+the writes ran at most (sampled every YIELD_EVERY messages; time_ns on the wall clock). An OSError from encode, write or idle (a full disk,
 a file that cannot be written) stops the thread: `on_error(exc)` once, and from then on
 nothing is taken. close() writes what is queued, then ends the thread.
 """
@@ -20,6 +24,9 @@ from collections.abc import Callable, Iterable
 
 QUEUE_LIMIT = 100_000  # messages waiting at most: ~8 s of a 1 kHz chain's dozen messages a step
 DRAIN_S = 0.01         # an empty queue is looked at again after this long (wall s)
+YIELD_EVERY = 4        # messages written between two releases of the GIL (~0.1 ms of work) ...
+BEHIND_EVERY = 64      # ... or, more than BEHIND_NS behind the publishers, this many (~1 ms)
+BEHIND_NS = 20_000_000
 
 
 class MessageFeed:
@@ -33,6 +40,7 @@ class MessageFeed:
         self.encode, self.write, self.idle, self.on_error = encode, write, idle, on_error
         self.limit, self.drain_s = int(limit), drain_s
         self.overflow: dict[str, int] = {}
+        self.max_lag_ns = 0             # the longest a written message waited (from its time_ns), sampled
         self.error: OSError | None = None
         self._queue: deque = deque()
         self._taking = True
@@ -73,13 +81,19 @@ class MessageFeed:
     def _drain(self) -> bool:
         """Write every queued message; False once a write failed."""
         queue = self._queue
+        due = YIELD_EVERY
         while queue and self.error is None:
             topic, msg, time_ns = queue.popleft()
             try:
                 self.write(topic, self.encode(topic, msg), time_ns)
             except OSError as exc:
                 self._fail(exc)
-            time.sleep(0)   # the GIL to a thread waiting for it (a control cycle) between two messages
+            due -= 1
+            if not due:
+                lag = time.time_ns() - time_ns
+                self.max_lag_ns = max(self.max_lag_ns, lag)
+                due = BEHIND_EVERY if lag > BEHIND_NS else YIELD_EVERY
+                time.sleep(0)   # the GIL to a thread waiting for it (a control cycle)
         return self.error is None
 
     def _fail(self, exc: OSError) -> None:
