@@ -295,3 +295,40 @@ def test_a_running_hardware_graph_is_deactivated_and_reactivated_through_the_lif
     assert text.count("drives enabled") == 2, text[-3000:]
     assert "deactivated: drives quick-stopped and disabled" in text
     assert "'state': 'RUNNING'" in text.split("done: ")[-1]
+
+
+def test_a_composed_recording_that_cannot_grow_stops_the_drives_and_stays_recoverable(ros_processes, tmp_path,
+                                                                                      capsys):
+    """run_hw.sh --emulate --composed, and mid-run control_chain's file cannot grow any more (its
+    RLIMIT_FSIZE set just above run.mcap's size: writes fail with EFBIG, as on a full disk with
+    ENOSPC): the recorder says so on /run_fault, servo_bridge quick-stops the drives and ends the
+    run; the script exits 1 with one line naming the cause; `avic recover` completes what the
+    file holds, every step from the first without a gap."""
+    import resource
+
+    from avic_ros.messages import to_ns
+    from avic_sim import cli
+    from avic_sim.recording.reader import iter_messages
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_hw", ["bash", RUN_HW, "flat", "--emulate", "--composed", "--duration", "14",
+                                            "--out", str(out)])
+    log, mcap = out / "control_chain.log", out / "run.mcap"
+    deadline = time.monotonic() + 180
+    while not (log.exists() and "drives enabled" in log.read_text() and mcap.stat().st_size > 20_000):
+        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
+        time.sleep(0.05)
+    pid = int(re.search(r"started control_chain \(pid (\d+)\)", script.stderr()).group(1))
+    resource.prlimit(pid, resource.RLIMIT_FSIZE, (mcap.stat().st_size + 20_000, resource.RLIM_INFINITY))
+    assert script.wait(120) == 1, script.stderr()[-3000:]
+    cause = f"recorder: cannot write {mcap}: File too large (EFBIG)"
+    assert script.stderr().splitlines()[-1] == (f"run_hw.sh: the run failed: control_chain (pid {pid}): servo_bridge: "
+                                                f"HardwareFault: FAULT: {cause}; drives quick-stopped (exit status 1); "
+                                                f"logs in {out}"), script.stderr()[-2000:]
+    chain = log.read_text()
+    assert f"[servo_bridge]: ending the run: FAULT: {cause}: quick-stopping the drives" in chain, chain[-3000:]
+    capsys.readouterr()
+    assert cli.main(["recover", str(mcap), str(tmp_path / "fixed.mcap")]) == 0
+    stamps = sorted({to_ns(m.message.header.stamp) for m in iter_messages(tmp_path / "fixed.mcap",
+                                                                           topics=["/joint_states"])})
+    assert len(stamps) > 10 and stamps == [k * 1_000_000 for k in range(len(stamps))]

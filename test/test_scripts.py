@@ -354,3 +354,60 @@ def test_a_second_shell_joins_the_graph_by_its_domain_id(ros_processes, tmp_path
     assert f"ROS_DOMAIN_ID={domain} is in use on this host" in second.stderr()
     script.signal(signal.SIGINT)
     assert script.wait(30) == 130
+
+
+def _chain_running(script, out, timeout_s=180.0) -> int:
+    """control_chain's pid once its plant has released step 0 (run_sim.sh --composed)."""
+    log = out / "control_chain.log"
+    deadline = time.monotonic() + timeout_s
+    while not (log.exists() and "graph complete; running" in log.read_text()):
+        assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
+        time.sleep(0.05)
+    return _started(script)["control_chain"]
+
+
+def test_a_killed_composed_chain_leaves_its_recording_to_avic_recover(ros_processes, tmp_path, capsys):
+    """run_sim.sh --composed, control_chain SIGKILLed mid-run (the recorder in it): the script fails
+    naming it; run.mcap is not closed, holds every step from the first to where it ends, with no
+    gap, and `avic recover` makes it a complete file that `avic analyze` reads as a run ended early.
+    That a kill loses under 100 ms (the chunks and the queue's drain) is test_recording's
+    test_a_composed_recorders_file_holds_all_but_its_last_50_ms_at_any_time."""
+    from avic_ros.messages import to_ns
+    from avic_sim import cli
+    from avic_sim.recording.reader import is_complete, iter_messages
+
+    out = tmp_path / "run"
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--composed", "--duration", "14",
+                                             "--out", str(out)])
+    pid = _chain_running(script, out)
+    time.sleep(2.0)
+    os.kill(pid, signal.SIGKILL)   # this test's own chain
+    assert script.wait(60) == 1, script.stderr()[-3000:]
+    assert script.stderr().splitlines()[-1] == (f"run_sim.sh: the run failed: control_chain (pid {pid}): killed by "
+                                                f"SIGKILL; logs in {out}")
+    broken, fixed = out / "run.mcap", tmp_path / "fixed.mcap"
+    assert not is_complete(broken)
+    capsys.readouterr()
+    assert cli.main(["recover", str(broken), str(fixed)]) == 0
+    assert "was truncated" in capsys.readouterr().out
+    stamps = [to_ns(m.message.header.stamp) for m in iter_messages(fixed, topics=["/wrench"])]
+    assert len(stamps) > 10 and sorted(set(stamps)) == [k * 1_000_000 for k in range(len(set(stamps)))]
+    assert cli.main(["analyze", str(fixed), "--json"]) == 3     # complete as a file, the run ended early
+    said = capsys.readouterr().err
+    assert "the run ended early" in said and "not closed" not in said, said
+
+
+def test_a_composed_recorder_whose_file_cannot_be_opened_stops_the_chain_before_step_0(ros_processes, tmp_path):
+    """run_sim.sh --composed with run.mcap taken (a directory): control_chain exits 2 on the
+    recorder's `output`, one line naming it and why, before its plant published anything."""
+    out = tmp_path / "run"
+    (out / "run.mcap").mkdir(parents=True)
+    script = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--composed", "--duration", "1",
+                                             "--out", str(out)])
+    assert script.wait(120) == 1, script.stderr()[-3000:]
+    line = (f"control_chain: error: recorder: invalid parameter 'output' = '{out}/run.mcap': cannot be written: "
+            "Is a directory")
+    log = (out / "control_chain.log").read_text()
+    assert line in log.splitlines() and "graph complete" not in log, log[-2000:]
+    assert script.stderr().splitlines()[-1].startswith("run_sim.sh: the run failed: control_chain (pid ")
+    assert "exit status 2" in script.stderr().splitlines()[-1], script.stderr()[-2000:]
