@@ -155,6 +155,7 @@ recorder:
     ik: "$ik"
     require: [$require]
     ready_on: $ready_on
+    lockstep_queue: $([ "$timing" = lockstep ] && echo 500 || echo 0)
 EOF
 ros_args=(--params-file "$params")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")

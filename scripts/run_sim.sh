@@ -65,7 +65,8 @@ avic_node "$composed" ik_resolver "${common[@]}" -p "ik:=$ik"
 ready=(); [ "$composed" = 1 ] || ready+=('"/recorder/ready"'); [ "$live" = 0 ] || ready+=('"/live_view/ready"')
 plant=("${common[@]}" -p "wait_ready:=[$(IFS=,; echo "${ready[*]:-\"\"}")]")
 avic_node "$composed" plant_sim "${plant[@]}"
-[ "$composed" = 0 ] || { avic_compose recorder "${recording[@]}"; avic_spawn control_chain "${AVIC_CHAIN[@]}"; }
+[ "$composed" = 0 ] || { avic_compose recorder "${recording[@]}" -p lockstep_queue:=500   # ~45 steps
+                         avic_spawn control_chain "${AVIC_CHAIN[@]}"; }
 plant_pid="${AVIC_PIDS[-1]}"
 
 status=0

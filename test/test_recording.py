@@ -425,6 +425,28 @@ def test_a_feed_writes_in_order_off_the_offering_thread_and_counts_what_its_full
     assert len(writes) == 5
 
 
+def test_a_feed_with_hold_at_keeps_its_publisher_waiting_while_that_many_are_queued():
+    """hold_at (a lockstep run: no deadline): offer() waits while hold_at messages are queued, so
+    the queue, and what a kill would lose, never holds more; every message is written, in order."""
+    from avic_sim.recording.feed import MessageFeed
+
+    queued, written = [], []
+    feed = None
+
+    def write(topic, data, ns):
+        queued.append(len(feed._queue))
+        written.append(ns)
+        time.sleep(0.001)   # a writer slower than its publisher
+
+    feed = MessageFeed({"/a"}, lambda topic, msg: b"", write, hold_at=10)
+    feed.start()
+    for k in range(200):
+        feed.offer("/a", None, k)
+    feed.close(timeout_s=60)
+    assert written == list(range(200)) and not feed.overflow
+    assert max(queued) <= 10, max(queued)
+
+
 def _disk_full(room, real_write):
     """A DirectFile.write that fails with ENOSPC once `room` bytes are written (a full disk),
     having written what fits, as a disk that fills mid-write does."""

@@ -28,7 +28,8 @@ a message the full queue could not take is counted, per topic, as avic_run_end
 `queue_overflow`, and its steps as missing). Log time = publish time = the wall clock of the
 publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
 chain loses at most the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as
-long as the thread keeps up (the closing line says how far behind the publishes it wrote). It is
+long as the thread keeps up (the closing line says how far behind the publishes it wrote); in a
+lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. It is
 open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
 /run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
 with every node's parameters read in the process. Messages of other processes are not in it.
@@ -93,6 +94,9 @@ SPECS = [
               "between the run's first step and its last", range=(0.1, 3600.0), read_only=True),
     ParamSpec("markers_hz", float, 50.0, "/markers (the arm, for Foxglove's 3D panel) written at this rate of "
               "the steps' stamps; 0: none", range=(0.0, 1e6), read_only=True),
+    ParamSpec("lockstep_queue", int, 0, "composed in a lockstep run (no deadline to miss): the chain's node that "
+              "publishes waits while this many messages wait for the file, which bounds what a kill of the chain "
+              "loses (0: never wait, as a free-run cycle must not)", range=(0, 1_000_000), read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
               "or has a matched publisher (matched)", choices=("received", "matched"), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(TOPICS),
@@ -153,7 +157,8 @@ class Recorder(AvicNode):
         if self.composed:
             self.feed = MessageFeed(GRAPH_TOPICS, lambda topic, msg: cdr(msg),
                                     lambda topic, data, ns: self.on_topic[topic](data, ns),
-                                    self.writer.flush_if_due, self.on_write_error)
+                                    self.writer.flush_if_due, self.on_write_error,
+                                    hold_at=self.params["lockstep_queue"] or None)
             self.delivery.bus.attach_tap(self.feed)
             self.feed.start()
             return

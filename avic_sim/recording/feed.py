@@ -7,10 +7,12 @@ messages waiting, the message is not taken but counted (`overflow`, {topic: coun
 writer that falls behind costs the publisher nothing and what it lost is known. The feed's
 thread takes the messages in order and calls `write(topic, encode(topic, message), time_ns)`,
 letting other threads run every YIELD_EVERY messages (a thread waiting for the GIL, a control
-cycle, would otherwise wait up to the interpreter's 5 ms switch interval), or every
-BEHIND_EVERY while it is more than BEHIND_NS behind the publishers (a chain that holds the GIL
-all the time, a lockstep run, would otherwise leave it a few messages every 5 ms); with the queue empty it waits `drain_s` and
-calls `idle()` (the writer's flush_if_due). `max_lag_ns`: how far behind the publishers
+cycle, would otherwise wait up to the interpreter's 5 ms switch interval), less often while it
+is behind the publishers (BEHIND: a chain that holds the GIL all the time, a lockstep run,
+would otherwise leave it a few messages every 5 ms, and a kill would lose all it is behind); with the queue empty it waits `drain_s` and
+calls `idle()` (the writer's flush_if_due). With `hold_at` (for a publisher that has no
+deadline: a lockstep run), offer() waits while that many messages are queued, until half of
+them are written (HOLD_S at most), so the queue, and what a kill loses, stays that short. `max_lag_ns`: how far behind the publishers
 the writes ran at most (sampled every YIELD_EVERY messages; time_ns on the wall clock). An OSError from encode, write or idle (a full disk,
 a file that cannot be written) stops the thread: `on_error(exc)` once, and from then on
 nothing is taken. close() writes what is queued, then ends the thread.
@@ -24,9 +26,11 @@ from collections.abc import Callable, Iterable
 
 QUEUE_LIMIT = 100_000  # messages waiting at most: ~8 s of a 1 kHz chain's dozen messages a step
 DRAIN_S = 0.01         # an empty queue is looked at again after this long (wall s)
-YIELD_EVERY = 4        # messages written between two releases of the GIL (~0.1 ms of work) ...
-BEHIND_EVERY = 64      # ... or, more than BEHIND_NS behind the publishers, this many (~1 ms)
-BEHIND_NS = 20_000_000
+HOLD_S = 1.0           # hold_at: the longest offer() waits for room (a thread that stalls)
+YIELD_EVERY = 4        # messages written between two releases of the GIL (~0.1 ms of work), ...
+BEHIND = ((100_000_000, 1024), (20_000_000, 64))
+"""... or, more than so many ns behind the publishers, this many (~15 ms: the interpreter's 5 ms
+switch interval takes it from the thread in between; ~1 ms)."""
 
 
 class MessageFeed:
@@ -35,10 +39,11 @@ class MessageFeed:
     def __init__(self, topics: Iterable[str], encode: Callable[[str, object], bytes],
                  write: Callable[[str, bytes, int], None], idle: Callable[[], object] = lambda: None,
                  on_error: Callable[[OSError], None] = lambda exc: None, limit: int = QUEUE_LIMIT,
-                 drain_s: float = DRAIN_S, name: str = "recording"):
+                 drain_s: float = DRAIN_S, hold_at: int | None = None, name: str = "recording"):
         self.topics = frozenset(topics)
         self.encode, self.write, self.idle, self.on_error = encode, write, idle, on_error
-        self.limit, self.drain_s = int(limit), drain_s
+        self.limit, self.drain_s, self.hold_at = int(limit), drain_s, hold_at
+        self._room = threading.Event()   # hold_at: set when the queue is down to half of it
         self.overflow: dict[str, int] = {}
         self.max_lag_ns = 0             # the longest a written message waited (from its time_ns), sampled
         self.error: OSError | None = None
@@ -54,6 +59,10 @@ class MessageFeed:
         """Queue msg (published on topic at time_ns), or count it if the queue is full."""
         if not self._taking:
             return
+        if self.hold_at is not None and len(self._queue) >= self.hold_at:
+            self._room.clear()
+            if self._taking and len(self._queue) >= self.hold_at:
+                self._room.wait(HOLD_S)
         if len(self._queue) >= self.limit:
             self.overflow[topic] = self.overflow.get(topic, 0) + 1
             return
@@ -63,6 +72,7 @@ class MessageFeed:
         """Take no more; write what is queued (unless a write failed) and end the thread."""
         self._taking = False
         self._stop.set()
+        self._room.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
         elif self._thread.ident is None:   # never started: write here
@@ -82,7 +92,10 @@ class MessageFeed:
         """Write every queued message; False once a write failed."""
         queue = self._queue
         due = YIELD_EVERY
+        room = -1 if self.hold_at is None else self.hold_at // 2
         while queue and self.error is None:
+            if len(queue) <= room and not self._room.is_set():
+                self._room.set()
             topic, msg, time_ns = queue.popleft()
             try:
                 self.write(topic, self.encode(topic, msg), time_ns)
@@ -92,7 +105,7 @@ class MessageFeed:
             if not due:
                 lag = time.time_ns() - time_ns
                 self.max_lag_ns = max(self.max_lag_ns, lag)
-                due = BEHIND_EVERY if lag > BEHIND_NS else YIELD_EVERY
+                due = next((every for ns, every in BEHIND if lag > ns), YIELD_EVERY)
                 time.sleep(0)   # the GIL to a thread waiting for it (a control cycle)
         return self.error is None
 
@@ -100,4 +113,5 @@ class MessageFeed:
         self._taking = False
         self.error = exc
         self._queue.clear()
+        self._room.set()
         self.on_error(exc)
