@@ -109,11 +109,13 @@ def diagnostics(node_name: str, level: str, message: str, values: dict, ns: int)
 
 
 def cdr(msg) -> bytes:
-    """The CDR of msg as rclpy.serialization.serialize_message lays it out (plain little-endian
-    CDR, each field aligned on its size after the 4-byte header; the padding zeroed, where Fast
-    CDR leaves what its buffer held), in a fraction of its time for the graph's per-step types:
-    one cached struct.Struct per frame_id, joint names and sequence lengths. rclpy's for any
-    other type."""
+    """The CDR of msg as DDS carries it and a recorder of the graph receives it (plain
+    little-endian CDR, each field aligned on its size after the 4-byte header, the padding
+    zeroed; it ends with its last field: rclpy.serialization.serialize_message's buffer can
+    be longer, e.g. 8 bytes past a JointState whose velocity or effort is empty, which rosbags
+    refuses), in a fraction of serialize_message's time for the graph's per-step types: one
+    cached struct.Struct per frame_id, joint names and sequence lengths. rclpy's for any other
+    type."""
     encode = _ENCODERS.get(type(msg))
     return serialize_message(msg) if encode is None else encode(msg)
 
@@ -171,8 +173,9 @@ def _joint_state_layout(frame_id: str, names: tuple[str, ...], lengths: tuple[in
     for n in lengths:
         fmt.append(f"{_pad(at, 4)}I")
         at += (-at) % 4 + 4
-        fmt.append(f"{_pad(at, 8)}{n}d")   # aligned even when empty, as Fast CDR does
-        at += (-at) % 8 + 8 * n
+        if n:   # an empty sequence has no element to align
+            fmt.append(f"{_pad(at, 8)}{n}d")
+            at += (-at) % 8 + 8 * n
         const.append(n)
     return struct.Struct("".join(fmt)), tuple(const)
 

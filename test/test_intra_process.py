@@ -334,17 +334,23 @@ def _per_step_messages():
 
 
 @pytest.mark.parametrize("index", range(13))
-def test_cdr_lays_each_per_step_message_out_as_rclpy_does(index):
-    """avic_ros.messages.cdr against rclpy: the same length, read back as the same message
-    (Fast CDR leaves its padding bytes as its buffer held them, cdr zeroes them)."""
+def test_cdr_lays_each_per_step_message_out_as_dds_carries_it(index):
+    """avic_ros.messages.cdr against two other implementations: rclpy reads it back as the same
+    message; rosbags (what reads recordings) reads it and writes the very same bytes, so it ends
+    with its last field, where serialize_message's buffer may run on (up to 8 bytes past a
+    JointState with an empty sequence; rosbags refuses such a message)."""
     from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.typesys import Stores, get_typestore
 
     from avic_ros.messages import cdr
 
     msg = _per_step_messages()[index]
     data = cdr(msg)
-    assert len(data) == len(serialize_message(msg))
     assert deserialize_message(data, type(msg)) == msg
+    name = f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+    store = get_typestore(Stores.LATEST)
+    assert bytes(store.serialize_cdr(store.deserialize_cdr(data, name), name)) == data
+    assert len(data) <= len(serialize_message(msg))
 
 
 def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their_subscriber(composed):
