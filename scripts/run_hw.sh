@@ -156,6 +156,7 @@ recorder:
     require: [$require]
     ready_on: $ready_on
     lockstep_queue: $([ "$timing" = lockstep ] && echo 500 || echo 0)
+    fifo_priority: $([ "$timing" = free-run ] && echo 39 || echo 0)
 EOF
 ros_args=(--params-file "$params")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")

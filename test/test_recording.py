@@ -447,6 +447,25 @@ def test_a_feed_with_hold_at_keeps_its_publisher_waiting_while_that_many_are_que
     assert max(queued) <= 10, max(queued)
 
 
+def test_a_feed_writes_as_soon_as_a_wake_on_message_is_queued():
+    """wake_on (the step's command): the thread, waiting for drain_s (here an hour), writes what
+    is queued once such a message comes."""
+    from avic_sim.recording.feed import MessageFeed
+
+    written, started = [], []
+    feed = MessageFeed({"/a", "/cmd"}, lambda topic, msg: b"", lambda topic, data, ns: written.append(topic),
+                       drain_s=3600, wake_on={"/cmd"}, on_start=lambda: started.append(True))
+    feed.start()
+    deadline = time.monotonic() + 60
+    for k in range(3):
+        feed.offer("/a", None, 2 * k)
+        feed.offer("/cmd", None, 2 * k + 1)
+        while len(written) < 2 * k + 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert written == ["/a", "/cmd"] * 3 and started == [True]
+    feed.close(timeout_s=30)
+
+
 def _disk_full(room, real_write):
     """A DirectFile.write that fails with ENOSPC once `room` bytes are written (a full disk),
     having written what fits, as a disk that fills mid-write does."""

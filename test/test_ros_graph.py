@@ -25,16 +25,36 @@ def flatten(d, prefix=""):
             yield prefix + k, v
 
 
-@pytest.mark.parametrize("scenario,controller,ik", [("flat", "avic", "dls-sa"), ("crack", "classical", "dls")])
-def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, controller, ik):
+def compose(group, *nodes):
+    """One control_chain process of (exe, params...) nodes, each with config/<exe>.yaml."""
+    argv = []
+    for exe, *params in nodes:
+        argv += ["--node", exe, "--ros-args", "--params-file", str(REPO_ROOT / "config" / f"{exe}.yaml")]
+        for p in params:
+            argv += ["-p", p]
+    return group.start_module("control_chain", "avic_bringup.control_chain", *argv)
+
+
+@pytest.mark.parametrize("scenario,controller,ik,composed", [("flat", "avic", "dls-sa", False),
+                                                             ("crack", "classical", "dls", False),
+                                                             ("crack", "classical", "dls", True)],
+                         ids=["flat", "crack", "crack-composed"])
+def test_lockstep_run_equals_the_batch_run(ros_processes, tmp_path, scenario, controller, ik, composed):
+    """Five processes, or (composed) one control_chain whose recorder takes the chain's messages
+    from its bus: every step recorded, every message decoded by rosbags, the batch metrics."""
     duration = 2.0
     mcap = tmp_path / "run.mcap"
     common = [f"scenario:={scenario}", f"stop_after_s:={duration}"]
-    procs = [start(ros_processes, "recorder", *common, f"output:={mcap}", f"controller:={controller}", f"ik:={ik}"),
-             start(ros_processes, "ft_sensor_driver", *common),
-             start(ros_processes, "impedance_controller", *common, f"controller:={controller}"),
-             start(ros_processes, "ik_resolver", *common, f"ik:={ik}"),
-             start(ros_processes, "plant_sim", *common)]
+    nodes = [("recorder", *common, f"output:={mcap}", f"controller:={controller}", f"ik:={ik}"),
+             ("ft_sensor_driver", *common),
+             ("impedance_controller", *common, f"controller:={controller}"),
+             ("ik_resolver", *common, f"ik:={ik}"),
+             ("plant_sim", *common)]
+    if composed:   # the recorder last, open before step 0: nothing to wait for
+        procs = [compose(ros_processes, *nodes[1:4], (*nodes[4], 'wait_ready:=[""]'),
+                         (*nodes[0], "lockstep_queue:=500"))]
+    else:
+        procs = [start(ros_processes, *node) for node in nodes]
     for p in reversed(procs):  # plant first: it ends the run
         assert p.wait(120) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}\n{p.stdout()[-2000:]}"
 

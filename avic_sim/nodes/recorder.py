@@ -29,7 +29,10 @@ a message the full queue could not take is counted, per topic, as avic_run_end
 publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
 chain loses at most the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as
 long as the thread keeps up (the closing line says how far behind the publishes it wrote); in a
-lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. It is
+lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. The
+thread writes each step once its /joint_command is queued, in the loop's wait for the next step;
+in free-run `fifo_priority` keeps it from being preempted by the machine's other work while it
+holds the interpreter lock that the cycle then waits for. It is
 open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
 /run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
 with every node's parameters read in the process. Messages of other processes are not in it.
@@ -62,6 +65,7 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Bool
 
+from avic_control.realtime import schedule_fifo
 from avic_control.scene import Scene
 from avic_ros.messages import cdr, decode_topic, marker_array, message_class, to_ns
 from avic_ros.node import LATCHED, AvicNode
@@ -97,6 +101,9 @@ SPECS = [
     ParamSpec("lockstep_queue", int, 0, "composed in a lockstep run (no deadline to miss): the chain's node that "
               "publishes waits while this many messages wait for the file, which bounds what a kill of the chain "
               "loses (0: never wait, as a free-run cycle must not)", range=(0, 1_000_000), read_only=True),
+    ParamSpec("fifo_priority", int, 0, "composed in free-run: SCHED_FIFO priority of the recording's thread, below "
+              "every real-time thread of the run (servo_bridge's cycle, the emulated drives); 0: SCHED_OTHER",
+              range=(0, 99), read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
               "or has a matched publisher (matched)", choices=("received", "matched"), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(TOPICS),
@@ -143,7 +150,6 @@ class Recorder(AvicNode):
                 self.subs[topic] = self.subscription(message_class(type_name), topic,
                                                      lambda data, on=self.on_topic[topic]: self.take(on, data),
                                                      qos, raw=True)
-        self.pub_ready = self.publisher(Bool, "/recorder/ready", LATCHED)
         self.run_failed = ""           # the reason on /run_end, if the run's owner said it failed
         self.run_end_ns = None         # the stamp of the first /run_end (the owner's clock)
         self.published = None          # (servo_bridge's `published` counter, its stamp), last /diagnostics
@@ -158,10 +164,12 @@ class Recorder(AvicNode):
             self.feed = MessageFeed(GRAPH_TOPICS, lambda topic, msg: cdr(msg),
                                     lambda topic, data, ns: self.on_topic[topic](data, ns),
                                     self.writer.flush_if_due, self.on_write_error,
-                                    hold_at=self.params["lockstep_queue"] or None)
+                                    hold_at=self.params["lockstep_queue"] or None, wake_on=(STEP_TOPICS[-1],),
+                                    on_start=self.prepare_feed_thread)
             self.delivery.bus.attach_tap(self.feed)
             self.feed.start()
             return
+        self.pub_ready = self.publisher(Bool, "/recorder/ready", LATCHED)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.05, self.flush_if_due, clock=wall)
         self.ready_timer = self.create_timer(0.02, self.check_ready, clock=wall)
@@ -198,6 +206,11 @@ class Recorder(AvicNode):
                         self.done_at(self.stop_ns)
 
         return on_message
+
+    def prepare_feed_thread(self) -> None:
+        """Composed, on the recording's thread: SCHED_FIFO at `fifo_priority` if asked (and allowed)."""
+        if self.params["fifo_priority"] > 0:
+            self.get_logger().info(f"recording thread: {schedule_fifo(self.params['fifo_priority'])}")
 
     def take(self, on_message, data: bytes) -> None:
         """A message received over DDS, now: on_message(data, now) unless the file failed."""

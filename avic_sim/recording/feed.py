@@ -5,12 +5,15 @@ written on a thread of their own: the recording in a composed chain's process
 `offer(topic, message, time_ns)` (any thread) appends to a bounded queue; with `limit`
 messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
 writer that falls behind costs the publisher nothing and what it lost is known. The feed's
-thread takes the messages in order and calls `write(topic, encode(topic, message), time_ns)`,
+thread (`on_start()` first, on it: e.g. its scheduling) takes the messages in order and calls
+`write(topic, encode(topic, message), time_ns)`,
 letting other threads run every YIELD_EVERY messages (a thread waiting for the GIL, a control
 cycle, would otherwise wait up to the interpreter's 5 ms switch interval), less often while it
 is behind the publishers (BEHIND: a chain that holds the GIL all the time, a lockstep run,
 would otherwise leave it a few messages every 5 ms, and a kill would lose all it is behind); with the queue empty it waits `drain_s` and
-calls `idle()` (the writer's flush_if_due). With `hold_at` (for a publisher that has no
+calls `idle()` (the writer's flush_if_due); a message on a `wake_on` topic (a control step's
+last, its command) wakes it at once, so that it writes a step while the loop waits for the next
+rather than in bursts of DRAIN_S at any point of the cycle. With `hold_at` (for a publisher that has no
 deadline: a lockstep run), offer() waits while that many messages are queued, until half of
 them are written (HOLD_S at most), so the queue, and what a kill loses, stays that short. `max_lag_ns`: how far behind the publishers
 the writes ran at most (sampled every YIELD_EVERY messages; time_ns on the wall clock). An OSError from encode, write or idle (a full disk,
@@ -39,11 +42,14 @@ class MessageFeed:
     def __init__(self, topics: Iterable[str], encode: Callable[[str, object], bytes],
                  write: Callable[[str, bytes, int], None], idle: Callable[[], object] = lambda: None,
                  on_error: Callable[[OSError], None] = lambda exc: None, limit: int = QUEUE_LIMIT,
-                 drain_s: float = DRAIN_S, hold_at: int | None = None, name: str = "recording"):
+                 drain_s: float = DRAIN_S, hold_at: int | None = None, wake_on: Iterable[str] = (),
+                 on_start: Callable[[], object] = lambda: None, name: str = "recording"):
         self.topics = frozenset(topics)
-        self.encode, self.write, self.idle, self.on_error = encode, write, idle, on_error
+        self.encode, self.write, self.idle, self.on_error, self.on_start = encode, write, idle, on_error, on_start
         self.limit, self.drain_s, self.hold_at = int(limit), drain_s, hold_at
         self._room = threading.Event()   # hold_at: set when the queue is down to half of it
+        self.wake_on = frozenset(wake_on)
+        self._wake = threading.Event()   # a wake_on message is queued, or close()
         self.overflow: dict[str, int] = {}
         self.max_lag_ns = 0             # the longest a written message waited (from its time_ns), sampled
         self.error: OSError | None = None
@@ -67,19 +73,25 @@ class MessageFeed:
             self.overflow[topic] = self.overflow.get(topic, 0) + 1
             return
         self._queue.append((topic, msg, time_ns))
+        if topic in self.wake_on:
+            self._wake.set()
 
     def close(self, timeout_s: float | None = None) -> None:
         """Take no more; write what is queued (unless a write failed) and end the thread."""
         self._taking = False
         self._stop.set()
         self._room.set()
+        self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
         elif self._thread.ident is None:   # never started: write here
             self._drain()
 
     def _run(self) -> None:
-        while self._drain() and not self._stop.wait(self.drain_s):
+        self.on_start()
+        while self._drain() and not self._stop.is_set():
+            self._wake.wait(self.drain_s)
+            self._wake.clear()
             try:
                 self.idle()
             except OSError as exc:
