@@ -251,6 +251,8 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     chain_log = (out / "control_chain.log").read_text()
     assert "'state': 'RUNNING'" in chain_log and "'watchdog': 0" in chain_log, chain_log[-2000:]
     assert "[recorder]: wrote " in chain_log and not (out / "recorder.log").exists()   # the chain recorded itself
+    recording = "SCHED_FIFO 39" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
+    assert f"[recorder]: recording thread: {recording}" in chain_log, chain_log[-2000:]   # below the cycle's 50
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     if os.geteuid() == 0:   # the events executor's timer thread at the cycle's priority too (realtime.register_wakers)
