@@ -4,21 +4,23 @@ written on a thread of their own: the recording in a composed chain's process
 
 `offer(topic, message, time_ns)` (any thread) appends to a bounded queue; with `limit`
 messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
-writer that falls behind costs the publisher nothing and what it lost is known. The feed's
-thread (`on_start()` first, on it: e.g. its scheduling) takes the messages in order and calls
-`write(topic, encode(topic, message), time_ns)`,
-letting other threads run every YIELD_EVERY messages (a thread waiting for the GIL, a control
-cycle, would otherwise wait up to the interpreter's 5 ms switch interval), less often while it
-is behind the publishers (BEHIND: a chain that holds the GIL all the time, a lockstep run,
-would otherwise leave it a few messages every 5 ms, and a kill would lose all it is behind); with the queue empty it waits `drain_s` and
-calls `idle()` (the writer's flush_if_due); a message on a `wake_on` topic (a control step's
-last, its command) wakes it at once, so that it writes a step while the loop waits for the next
-rather than in bursts of DRAIN_S at any point of the cycle. With `hold_at` (for a publisher that has no
-deadline: a lockstep run), offer() waits while that many messages are queued, until half of
-them are written (HOLD_S at most), so the queue, and what a kill loses, stays that short. `max_lag_ns`: how far behind the publishers
-the writes ran at most (sampled every YIELD_EVERY messages; time_ns on the wall clock). An OSError from encode, write or idle (a full disk,
-a file that cannot be written) stops the thread: `on_error(exc)` once, and from then on
-nothing is taken. close() writes what is queued, then ends the thread.
+writer that falls behind costs the publisher nothing and what it lost is known. With
+`hold_at` (a publisher with no deadline: a lockstep run), offer() waits instead while that
+many are queued, until half of them are written (HOLD_S at most), so the queue, and what a
+kill loses, stays that short.
+
+The feed's thread runs `on_start()` (e.g. its scheduling), then takes the messages in order:
+`write(topic, encode(topic, message), time_ns)`. It lets other threads have the interpreter
+lock every YIELD_EVERY messages (a control cycle waiting for it would otherwise wait up to the
+interpreter's 5 ms switch interval), less often while it is behind the publishers (BEHIND: a
+chain that holds the lock all the time, a lockstep run, would otherwise leave it a few
+messages every 5 ms). With the queue empty it waits for a message on a `wake_on` topic (a
+step's command: it then writes the step while the loop waits for the next) or `drain_s`, and
+calls `idle()` (the writer's flush_if_due). `max_lag_ns`: how far behind the publishers it
+wrote at most (sampled every YIELD_EVERY messages or more, on the wall clock). An OSError
+from encode, write or idle (a full disk, a file that cannot be written) stops it:
+`on_error(exc)` once, and from then on nothing is taken. close() writes what is queued, then
+ends the thread.
 """
 from __future__ import annotations
 
