@@ -334,70 +334,62 @@ def _per_step_messages():
 
 
 @pytest.mark.parametrize("index", range(13))
-def test_cdr_lays_each_per_step_message_out_as_rclpy_does(index):
-    """avic_ros.messages.cdr against rclpy: the same length, read back as the same message
-    (Fast CDR leaves its padding bytes as its buffer held them, cdr zeroes them)."""
+def test_cdr_lays_each_per_step_message_out_as_dds_carries_it(index):
+    """avic_ros.messages.cdr against two other implementations: rclpy reads it back as the same
+    message; rosbags (what reads recordings) reads it and writes the very same bytes, so it ends
+    with its last field, where serialize_message's buffer may run on (up to 8 bytes past a
+    JointState with an empty sequence; rosbags refuses such a message)."""
     from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.typesys import Stores, get_typestore
 
     from avic_ros.messages import cdr
 
     msg = _per_step_messages()[index]
     data = cdr(msg)
-    assert len(data) == len(serialize_message(msg))
     assert deserialize_message(data, type(msg)) == msg
+    name = f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+    store = get_typestore(Stores.LATEST)
+    assert bytes(store.serialize_cdr(store.deserialize_cdr(data, name), name)) == data
+    assert len(data) <= len(serialize_message(msg))
 
 
-def test_a_step_bundle_is_a_uint8multiarray_of_its_messages_in_order():
-    from rclpy.serialization import deserialize_message
-    from std_msgs.msg import UInt8MultiArray
-
-    from avic_ros.topics import pack_bundle, unpack_bundle
-
-    parts = [("/wrench", b"\x00\x01\x00\x00abc"), ("/joint_states", bytes(range(40))), ("/ü", b"")]
-    data = pack_bundle(parts)
-    msg = deserialize_message(data, UInt8MultiArray)
-    assert not msg.layout.dim and msg.layout.data_offset == 0 and len(msg.data) == len(data) - 16
-    assert unpack_bundle(data) == parts
-    assert unpack_bundle(data[:2] + b"\x00\x03" + data[4:] + b"\x00" * 3) == parts   # a transport's padding
-    assert unpack_bundle(pack_bundle([])) == []
-    for bad in (data[:-1], data[:10], b"\x01\x01\x00\x00" + data[4:]):
-        with pytest.raises(ValueError):
-            unpack_bundle(bad)
-
-
-def test_the_step_bundle_carries_a_flushs_bundled_copies_as_one_sample(composed, ros_client):
-    """A subscriber of STEP_BUNDLE in another process gets the bundled topics' copies of one flush
-    as one sample, in publish order; a bundled topic's own subscriber still gets its samples; a
-    topic not bundled goes on its own; the bundle's subscriber counts for every bundled topic."""
-    from std_msgs.msg import UInt8MultiArray
-
-    from avic_ros.messages import cdr
-    from avic_ros.topics import STEP_BUNDLE, unpack_bundle
+def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their_subscriber(composed):
+    """attach_tap: the tap gets each message published on its topics (the object itself, its topic,
+    the wall clock of the publish) on the publisher's thread, before any delivery, in publish order;
+    another topic's never; it counts as one subscriber of each of its topics, of no other."""
+    import threading
 
     bus, (talker, listener), executor = composed
-    bus.bundled = frozenset({"/numbers", "/text"})
-    bus.attach_bundle(talker)
-    numbers = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
-    text = bus.publisher(talker.create_publisher(String, "/text", 100))
-    other = bus.publisher(talker.create_publisher(Int32, "/other", 100))
-    bundles, texts, others = [], [], []
-    ros_client.node.create_subscription(UInt8MultiArray, STEP_BUNDLE, bundles.append, 100, raw=True)
-    ros_client.node.create_subscription(String, "/text", lambda m: texts.append(m.data), 100)
-    ros_client.node.create_subscription(Int32, "/other", lambda m: others.append(m.data), 100)
+    numbers = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    other = bus.publisher(talker.create_publisher(Int32, "/other", 10))
+    delivered = []
+    bus.subscription(listener, listener.create_subscription(Int32, "/numbers", delivered.append, 10),
+                     delivered.append, 10)
+
+    class Tap:
+        topics = frozenset({"/numbers", "/text"})
+
+        def __init__(self):
+            self.seen = []
+
+        def offer(self, topic, msg, time_ns):
+            self.seen.append((topic, msg, time_ns, threading.get_ident(), len(delivered)))
+
+    tap = Tap()
+    bus.attach_tap(tap)
     _seal(bus)
-    _spin(executor, lambda: bus.bundle.get_subscription_count() == 1 and text.dds.get_subscription_count() == 1
-          and other.get_subscription_count() == 1)
-    assert numbers.get_subscription_count() == 1 and text.get_subscription_count() == 2
-    sent = [Int32(data=0), String(data="a"), Int32(data=1), String(data="b")]
+    assert bus.subscriber_count("/numbers") == 2 and bus.subscriber_count("/text") == 1
+    assert bus.subscriber_count("/other") == 0 and numbers.get_subscription_count() == 2
+    before = time.time_ns()
+    sent = [Int32(data=k) for k in range(3)]
     for msg in sent:
-        (numbers if isinstance(msg, Int32) else text).publish(msg)
-    other.publish(Int32(data=7))
-    bus.flush()
-    deadline = time.monotonic() + 5
-    while (not bundles or len(texts) < 2 or not others) and time.monotonic() < deadline:
-        ros_client.executor.spin_once(timeout_sec=0.05)
-    for _ in range(5):
-        ros_client.executor.spin_once(timeout_sec=0.02)
-    assert len(bundles) == 1
-    assert unpack_bundle(bundles[0]) == [("/numbers" if isinstance(m, Int32) else "/text", cdr(m)) for m in sent]
-    assert texts == ["a", "b"] and others == [7]
+        numbers.publish(msg)
+    other.publish(Int32(data=9))
+    after = time.time_ns()
+    assert [(t, m) for t, m, *_ in tap.seen] == [("/numbers", m) for m in sent]
+    assert all(a is b for (_, a, *_), b in zip(tap.seen, sent))
+    stamps = [ns for _, _, ns, _, _ in tap.seen]
+    assert before <= stamps[0] <= stamps[1] <= stamps[2] <= after
+    assert {ident for *_, ident, _ in tap.seen} == {threading.get_ident()}   # the publisher's thread
+    assert [n for *_, n in tap.seen] == [0, 0, 0]                            # before any delivery
+    _spin(executor, lambda: len(delivered) == 3)

@@ -1,0 +1,131 @@
+"""MessageFeed: messages taken on the publisher's thread without blocking, then encoded and
+written on a thread of their own: the recording in a composed chain's process
+(avic_sim.nodes.recorder, fed by avic_ros.intra_process's tap with the objects the nodes built).
+
+`offer(topic, message, time_ns)` (any thread) appends to a bounded queue; with `limit`
+messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
+writer that falls behind costs the publisher nothing and what it lost is known. With
+`hold_at` (a publisher with no deadline: a lockstep run), offer() waits instead while that
+many are queued, until half of them are written (HOLD_S at most), so the queue, and what a
+kill loses, stays that short.
+
+The feed's thread runs `on_start()` (e.g. its scheduling), then takes the messages in order:
+`write(topic, encode(topic, message), time_ns)`. It lets other threads have the interpreter
+lock every YIELD_EVERY messages (a control cycle waiting for it would otherwise wait up to the
+interpreter's 5 ms switch interval), less often while it is behind the publishers (BEHIND: a
+chain that holds the lock all the time, a lockstep run, would otherwise leave it a few
+messages every 5 ms). With the queue empty it waits for a message on a `wake_on` topic (a
+step's command: it then writes the step while the loop waits for the next) or `drain_s`, and
+calls `idle()` (the writer's flush_if_due). `max_lag_ns`: how far behind the publishers it
+wrote at most (sampled every YIELD_EVERY messages or more, on the wall clock). An OSError
+from encode, write or idle (a full disk, a file that cannot be written) stops it:
+`on_error(exc)` once, and from then on nothing is taken. close() writes what is queued, then
+ends the thread.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+
+QUEUE_LIMIT = 100_000  # messages waiting at most: ~8 s of a 1 kHz chain's dozen messages a step
+DRAIN_S = 0.01         # an empty queue is looked at again after this long (wall s)
+HOLD_S = 1.0           # hold_at: the longest offer() waits for room (a thread that stalls)
+YIELD_EVERY = 4        # messages written between two releases of the GIL (~0.1 ms of work), ...
+BEHIND = ((100_000_000, 1024), (20_000_000, 64))
+"""... or, more than so many ns behind the publishers, this many (~15 ms: the interpreter's 5 ms
+switch interval takes it from the thread in between; ~1 ms)."""
+
+
+class MessageFeed:
+    """A bounded queue of published messages and the thread that writes them (module doc)."""
+
+    def __init__(self, topics: Iterable[str], encode: Callable[[str, object], bytes],
+                 write: Callable[[str, bytes, int], None], idle: Callable[[], object] = lambda: None,
+                 on_error: Callable[[OSError], None] = lambda exc: None, limit: int = QUEUE_LIMIT,
+                 drain_s: float = DRAIN_S, hold_at: int | None = None, wake_on: Iterable[str] = (),
+                 on_start: Callable[[], object] = lambda: None, name: str = "recording"):
+        self.topics = frozenset(topics)
+        self.encode, self.write, self.idle, self.on_error, self.on_start = encode, write, idle, on_error, on_start
+        self.limit, self.drain_s, self.hold_at = int(limit), drain_s, hold_at
+        self._room = threading.Event()   # hold_at: set when the queue is down to half of it
+        self.wake_on = frozenset(wake_on)
+        self._wake = threading.Event()   # a wake_on message is queued, or close()
+        self.overflow: dict[str, int] = {}
+        self.max_lag_ns = 0             # the longest a written message waited (from its time_ns), sampled
+        self.error: OSError | None = None
+        self._queue: deque = deque()
+        self._taking = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def offer(self, topic: str, msg, time_ns: int) -> None:
+        """Queue msg (published on topic at time_ns), or count it if the queue is full."""
+        if not self._taking:
+            return
+        if self.hold_at is not None and len(self._queue) >= self.hold_at:
+            self._room.clear()
+            if self._taking and len(self._queue) >= self.hold_at:
+                self._room.wait(HOLD_S)
+        if len(self._queue) >= self.limit:
+            self.overflow[topic] = self.overflow.get(topic, 0) + 1
+            return
+        self._queue.append((topic, msg, time_ns))
+        if topic in self.wake_on:
+            self._wake.set()
+
+    def close(self, timeout_s: float | None = None) -> None:
+        """Take no more; write what is queued (unless a write failed) and end the thread."""
+        self._taking = False
+        self._stop.set()
+        self._room.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+        elif self._thread.ident is None:   # never started: write here
+            self._drain()
+
+    def _run(self) -> None:
+        self.on_start()
+        while self._drain() and not self._stop.is_set():
+            self._wake.wait(self.drain_s)
+            self._wake.clear()
+            try:
+                self.idle()
+            except OSError as exc:
+                self._fail(exc)
+                return
+        if self.error is None:
+            self._drain()
+
+    def _drain(self) -> bool:
+        """Write every queued message; False once a write failed."""
+        queue = self._queue
+        due = YIELD_EVERY
+        room = -1 if self.hold_at is None else self.hold_at // 2
+        while queue and self.error is None:
+            if len(queue) <= room and not self._room.is_set():
+                self._room.set()
+            topic, msg, time_ns = queue.popleft()
+            try:
+                self.write(topic, self.encode(topic, msg), time_ns)
+            except OSError as exc:
+                self._fail(exc)
+            due -= 1
+            if not due:
+                lag = time.time_ns() - time_ns
+                self.max_lag_ns = max(self.max_lag_ns, lag)
+                due = next((every for ns, every in BEHIND if lag > ns), YIELD_EVERY)
+                time.sleep(0)   # the GIL to a thread waiting for it (a control cycle)
+        return self.error is None
+
+    def _fail(self, exc: OSError) -> None:
+        self._taking = False
+        self.error = exc
+        self._queue.clear()
+        self._room.set()
+        self.on_error(exc)
