@@ -557,12 +557,12 @@ def test_a_composed_recorders_file_holds_all_but_its_last_50_ms_at_any_time(tmp_
     writer.close()
 
 
-def test_analyze_says_when_the_recorders_queue_was_full(batch, tmp_path, capsys):
+def test_analyze_says_when_the_recorders_queue_was_full(batch, tmp_path, capnotes):
     log = batch[0]
     path = tmp_path / "overflow.mcap"
     write_run_mcap(log, path, metadata={"queue_overflow": json.dumps({"/joint_states": 3, "/wrench": 0})})
     assert cli.main(["analyze", str(path), "--json"]) == 3
-    out, err = capsys.readouterr()
+    out, err = capnotes.readouterr()
     recording = json.loads(out)["recording"]
     assert not recording["complete"] and recording["queue_overflow"] == {"/joint_states": 3}
     assert err == f"avic analyze: {path}: the recorder's queue was full: 3 messages not recorded (/joint_states 3)\n"
