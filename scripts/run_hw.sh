@@ -193,7 +193,8 @@ if [ "$emulate" = 1 ]; then
   AVIC_READY[${AVIC_PIDS[0]}]=1   # for graph.sh's heartbeat: up, not starting
 fi
 nodes=$((5 + live))   # composed: the chain holds all but live_view
-echo "run_hw.sh: starting $nodes nodes in $([ "$composed" = 1 ] && echo "$((nodes - 4))" || echo "$nodes") processes;" \
+procs=$([ "$composed" = 1 ] && echo "$((nodes - 4))" || echo "$nodes")
+echo "run_hw.sh: starting $nodes nodes in $procs process$([ "$procs" = 1 ] || echo es);" \
      "each says when it is ready, then the run its progress once a second" >&2
 [ "$composed" = 1 ] || avic_observer "$timing" recorder "${ros_args[@]}"
 [ "$live" = 0 ] || avic_observer "$timing" live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"

@@ -55,7 +55,8 @@ common=(-p "scenario:=$scenario" -p "rate_hz:=$rate" -p "set:=$set_list")
 [ -n "$duration" ] && common+=(-p "stop_after_s:=$duration")
 echo "run_sim.sh: $scenario, controller $controller, ik $ik -> $AVIC_RUN_DIR" >&2
 nodes=$((5 + live))   # composed: the chain holds all but live_view
-echo "run_sim.sh: starting $nodes nodes in $([ "$composed" = 1 ] && echo "$((nodes - 4))" || echo "$nodes") processes;" \
+procs=$([ "$composed" = 1 ] && echo "$((nodes - 4))" || echo "$nodes")
+echo "run_sim.sh: starting $nodes nodes in $procs process$([ "$procs" = 1 ] || echo es);" \
      "each says when it is ready, then the run its progress once a second" >&2
 recording=("${common[@]}" -p "output:=$AVIC_RUN_DIR/run.mcap" -p "controller:=$controller" -p "ik:=$ik")
 [ "$composed" = 1 ] || avic_start recorder "${recording[@]}"
