@@ -29,10 +29,10 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _emulator(ros_processes, port):
+def _emulator(ros_processes, port, *args):
     emulator = ros_processes.start_module(
         "drive_emulator", "avic_hw_bridge.nodes.drive_emulator", "--scenario", "flat", "--profile", "epos4",
-        "--interface", "udp_multicast", "--channel", DEFAULT_GROUP, "--port", str(port), "--netft-port", "0")
+        "--interface", "udp_multicast", "--channel", DEFAULT_GROUP, "--port", str(port), "--netft-port", "0", *args)
     emulator.wait_for_output(r"^READY", 60)
     return emulator
 

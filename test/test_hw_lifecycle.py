@@ -78,13 +78,21 @@ def lifecycle(ros_client):
     return LifecycleClient(ros_client.node, ros_client.executor)
 
 
+LIFECYCLE_RATE_HZ = 250.0
+"""The cycle rate of the lifecycle test: its transitions, not the loop's timing, are under test.
+At 1 kHz, beside two busy loops and the suite, a 21 ms stall of the free-run loop latched
+'feedback lost' (21 cycles) and quick-stopped the drives before the test's deactivate."""
+LIFECYCLE_CUTOFF = "sensor.cutoff_hz=100.0"   # below the Nyquist frequency of 250 Hz
+
+
 def test_servo_bridge_steps_through_its_lifecycle_services(ros_processes, lifecycle):
     port = _free_udp_port()
-    _emulator(ros_processes, port)
+    _emulator(ros_processes, port, "--rate", f"{LIFECYCLE_RATE_HZ:g}", "--set", LIFECYCLE_CUTOFF)
     with can.Bus(interface="udp_multicast", channel=DEFAULT_GROUP, port=port) as listener:
         log = BusLog(listener)
         try:
-            bridge = _bridge(ros_processes, port, "autostart:=false", "command_timeout_s:=10.0")
+            bridge = _bridge(ros_processes, port, "autostart:=false", "command_timeout_s:=10.0",
+                             f"rate_hz:={LIFECYCLE_RATE_HZ}", f'set:=["{LIFECYCLE_CUTOFF}"]')
             assert lifecycle.get("servo_bridge", 30.0) == "unconfigured"
             t = time.monotonic()
             time.sleep(0.3)
