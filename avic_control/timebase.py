@@ -3,6 +3,8 @@
 `seconds` is the one conversion to the float time the pure modules take, so a node and the batch
 compute the same t. The control period is an integer `period_ns` inside; `period_ns_of` and
 `period_ns_at` are the one derivation of it from the edges' control_period_s (s) and rate_hz (Hz).
+`Decimator` thins a stream to a rate by its stamps (the live view, the recorder's /markers, a
+composed chain's copies for viewers).
 """
 from __future__ import annotations
 
@@ -41,3 +43,23 @@ def period_ns_at(rate_hz: float) -> int:
         raise ValueError(f"rate {rate_hz:g} Hz: its period {1e9 / rate_hz:,.3f} ns is not a whole number of ns "
                          "(a rate that divides 1e9: 1000, 500, 250, 200, ...)")
     return ns
+
+
+class Decimator:
+    """At most one message per slot of period_ns (0: every message)."""
+
+    def __init__(self, rate_hz: float):
+        if not rate_hz >= 0:
+            raise ValueError(f"rate must be >= 0 Hz, got {rate_hz}")
+        self.period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
+        self._slot = None
+
+    def due(self, ns: int) -> bool:
+        """True if a message at ns (stamp or arrival, ns) is the first of its slot."""
+        if not self.period_ns:
+            return True
+        slot = ns // self.period_ns
+        if slot == self._slot:
+            return False
+        self._slot = slot
+        return True

@@ -78,7 +78,7 @@ class BusDelivery:
         self.bus = bus
 
     def publisher(self, node, msg_type, topic: str, qos_profile, **kw):
-        return self.bus.publisher(node.create_publisher(msg_type, topic, qos_profile, **kw))
+        return self.bus.publisher(node, node.create_publisher(msg_type, topic, qos_profile, **kw))
 
     def subscription(self, node, msg_type, topic: str, callback, qos_profile, **kw):
         sub = node.create_subscription(msg_type, topic, callback, qos_profile, **kw)

@@ -22,7 +22,12 @@ whenever the outbox reaches `outbox_limit`; so an observer never delays the loop
 with no subscriber in another process skips DDS altogether. Whether one has is counted again
 every RECOUNT_S (and whenever a node asks for a live count), not at each message: a count is a
 call into the rmw, and a step would ask for dozens. A subscriber that joins misses at most
-that much of a run, as a late DDS match may.
+that much of a run, as a late DDS match may. A per-step topic (topics.VIEWER_TOPICS) whose
+subscribers in other processes are all best effort, viewers that take what they get, goes out
+at topics.VIEWER_HZ by its stamps (the first message of each slot, timebase.Decimator; an
+unstamped one by the clock), not every step; once a reliable subscriber is among them (a
+recorder of its own, `ros2 topic echo`), every message does again, from the recount that
+finds it.
 
 The tap (`attach_tap`, a `Tap`): one observer in the process itself, the chain's recording
 (avic_sim.nodes.recorder composed in control_chain), sees every message published on its
@@ -51,9 +56,12 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from rclpy.qos import QoSReliabilityPolicy
 from rclpy.task import Future
 
+from avic_control.timebase import Decimator
 from avic_ros.messages import cdr
+from avic_ros.topics import VIEWER_HZ, VIEWER_TOPICS
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
@@ -116,17 +124,40 @@ class LocalSubscription:
 class LocalPublisher:
     """A composed node's publisher: local delivery now, the DDS publication in the outbox."""
 
-    def __init__(self, bus: "IntraProcessBus", dds_publisher):
-        self.bus, self.dds = bus, dds_publisher
+    def __init__(self, bus: "IntraProcessBus", node, dds_publisher):
+        self.bus, self.node, self.dds = bus, node, dds_publisher
         self.topic_name = dds_publisher.topic_name
         self.remote = 0          # DDS subscribers (other processes), as last counted
+        self.every_step = True   # one of them is reliable, or the topic is not thinned for viewers
+        self.thinned = Decimator(VIEWER_HZ) if self.topic_name in VIEWER_TOPICS else None
+        self.stamped = hasattr(dds_publisher.msg_type, "header")
+        self._unsure = False     # the graph showed fewer subscribers than are matched: ask again
+
+    def count(self) -> None:
+        """Count the DDS subscribers again; if that changed, ask the graph whether one of them is
+        reliable (every step, too, while it shows fewer than are matched)."""
+        remote = self.dds.get_subscription_count()
+        if self.thinned is not None and (remote != self.remote or self._unsure):
+            local = self.bus.node_names()
+            seen = [info.qos_profile.reliability for info in self.node.get_subscriptions_info_by_topic(self.topic_name)
+                    if info.node_name not in local]
+            self._unsure = len(seen) < remote
+            self.every_step = self._unsure or QoSReliabilityPolicy.RELIABLE in seen
+        self.remote = remote
+
+    def for_viewers(self, msg) -> bool:
+        """Whether msg is the one of its VIEWER_HZ slot (by its header stamp, or the clock)."""
+        if self.stamped:
+            stamp = msg.header.stamp
+            return self.thinned.due(stamp.sec * 1_000_000_000 + stamp.nanosec)
+        return self.thinned.due(time.monotonic_ns())
 
     def publish(self, msg) -> None:
         self.bus.publish(self, msg)
 
     def get_subscription_count(self) -> int:
         """DDS subscribers (other processes once sealed), and the composed ones (the tap too)."""
-        self.remote = self.dds.get_subscription_count()
+        self.count()
         return self.remote + self.bus.subscriber_count(self.topic_name)
 
     def __getattr__(self, name):
@@ -153,8 +184,8 @@ class IntraProcessBus:
         self._lock = threading.Lock()
         self._flushing = threading.Lock()   # flush() from a node's cycle thread and from the executor
 
-    def publisher(self, dds_publisher) -> LocalPublisher:
-        pub = LocalPublisher(self, dds_publisher)
+    def publisher(self, node, dds_publisher) -> LocalPublisher:
+        pub = LocalPublisher(self, node, dds_publisher)
         self.publishers.setdefault(pub.topic_name, []).append(pub)
         return pub
 
@@ -184,7 +215,12 @@ class IntraProcessBus:
         self._recount_at = time.monotonic() + RECOUNT_S
         for pubs in self.publishers.values():
             for pub in pubs:
-                pub.remote = pub.dds.get_subscription_count()
+                pub.count()
+
+    def node_names(self) -> set[str]:
+        """The names of the composed nodes that publish or subscribe on the bus."""
+        return {pub.node.get_name() for pubs in self.publishers.values() for pub in pubs} | {
+            sub.node.get_name() for subs in self.subscriptions.values() for sub in subs}
 
     def subscriber_count(self, topic: str) -> int:
         """The topic's composed subscribers, and the tap if it takes the topic."""
@@ -200,7 +236,7 @@ class IntraProcessBus:
                 sub._offer(msg)
         if time.monotonic() >= self._recount_at:
             self._recount()
-        if pub.remote:
+        if pub.remote and (pub.every_step or pub.for_viewers(msg)):
             self.outbox.append((pub, msg))
             if len(self.outbox) >= self.outbox_limit:
                 self.flush()

@@ -55,6 +55,14 @@ def joint_names(n: int) -> list[str]:
     return [f"joint{i + 1}" for i in range(n)]
 
 
+VIEWER_HZ = 100.0
+"""The rate of a per-step topic (TOPICS but /clock) for viewers: what live_view serves by
+default, and what a composed chain sends over DDS to a process whose subscribers of that topic
+are all best effort (a viewer that takes what it gets), by stamp (intra_process); a reliable
+subscriber (a recorder of its own, `ros2 topic echo`) gets every step."""
+VIEWER_TOPICS = frozenset(TOPICS) - {"/clock"}
+"""The topics VIEWER_HZ thins; /clock keeps every tick (a use_sim_time node takes it best effort)."""
+
 PUBLISH_DEPTH = 1000
 """History depth of every publisher of the graph (reliable, keep last). A reliable keep-last
 writer overwrites samples a slow reader has not acknowledged yet, so this is how far the

@@ -3,7 +3,7 @@ each as the CDR the graph carries with the `ros2msg` schema the recorder writes
 (avic_sim.recording.schemas.message_definition, the one home of schemas), and the per-topic
 decimation by stamp. No ROS import: avic_sim.nodes.live_view subscribes and hands over bytes.
 
-Decimation (avic_sim.markers.Decimator) is per topic, on the stamps of stamped topics (a
+Decimation (avic_control.timebase.Decimator) is per topic, on the stamps of stamped topics (a
 std_msgs/Header or a builtin_interfaces/Time first: `is_stamped`), on the arrival time of the
 others (Float64, String).
 """
@@ -15,11 +15,12 @@ import re
 
 import foxglove
 
+from avic_ros.topics import VIEWER_HZ
 from avic_sim.recording.schemas import message_definition
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
-DEFAULT_RATE_HZ = 100.0
+DEFAULT_RATE_HZ = VIEWER_HZ
 
 
 @functools.lru_cache(maxsize=None)

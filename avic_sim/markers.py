@@ -14,30 +14,11 @@ again) starts a new slot at once.
 from __future__ import annotations
 
 from avic_control.scene import Scene
+from avic_control.timebase import Decimator
 from avic_ros.topics import stamp_ns
 
 MARKER_TOPICS = ("/joint_states", "/wrench", "/commanded_pose")
 """What StepMarkers is offered: the step's joint angles, force and commanded point."""
-
-
-class Decimator:
-    """At most one message per slot of period_ns (0: every message)."""
-
-    def __init__(self, rate_hz: float):
-        if not rate_hz >= 0:
-            raise ValueError(f"rate must be >= 0 Hz, got {rate_hz}")
-        self.period_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
-        self._slot = None
-
-    def due(self, ns: int) -> bool:
-        """True if a message at ns (stamp or arrival, ns) is the first of its slot."""
-        if not self.period_ns:
-            return True
-        slot = ns // self.period_ns
-        if slot == self._slot:
-            return False
-        self._slot = slot
-        return True
 
 
 class Recent:

@@ -54,7 +54,7 @@ def _spin(executor, until, timeout_s=5.0):
 
 def test_messages_arrive_in_order_as_the_published_objects_after_the_publishers_callback(composed):
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 10))
     got, inside = [], []
     publishing = [False]
 
@@ -84,8 +84,8 @@ def test_one_pump_task_delivers_a_burst_across_topics_in_publish_order_answers_l
     publishes is delivered after the turns already queued; the whole burst, answers included,
     costs one task of the executor's queue, not one per message."""
     bus, (talker, listener), executor = composed
-    pubs = {t: bus.publisher(talker.create_publisher(Int32, t, 10)) for t in ("/a", "/b")}
-    answer = bus.publisher(listener.create_publisher(Int32, "/answer", 10))
+    pubs = {t: bus.publisher(talker, talker.create_publisher(Int32, t, 10)) for t in ("/a", "/b")}
+    answer = bus.publisher(listener, listener.create_publisher(Int32, "/answer", 10))
     log = []
 
     def on(topic):
@@ -121,8 +121,8 @@ def test_work_deferred_for_observers_runs_after_the_answer_is_delivered_and_befo
     that answer's flush; in a burst with no answer, once nothing else is left; in order; a raise
     ends the deliveries naming the node."""
     bus, (talker, listener), executor = composed
-    step, answer = (bus.publisher(talker.create_publisher(Int32, t, 10)) for t in ("/step", "/flush"))
-    observed = bus.publisher(talker.create_publisher(Int32, "/observed", 10))
+    step, answer = (bus.publisher(talker, talker.create_publisher(Int32, t, 10)) for t in ("/step", "/flush"))
+    observed = bus.publisher(talker, talker.create_publisher(Int32, "/observed", 10))
     log = []
     flush = bus.flush
     bus.flush = lambda: (log.append("flush"), flush())[1]
@@ -157,7 +157,7 @@ def test_a_thread_publishing_while_the_executor_delivers_strands_nothing(compose
     import threading
 
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 10))
     got = []
     cb = lambda m: got.append(m.data)  # noqa: E731
     bus.subscription(listener, listener.create_subscription(Int32, "/numbers", cb, 10), cb, 10)
@@ -179,7 +179,7 @@ def test_a_thread_publishing_while_the_executor_delivers_strands_nothing(compose
 
 def test_depth_keeps_the_newest_and_counts_the_rest_reliable_and_best_effort_alike(composed):
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 10))
     got = {"reliable": [], "best_effort": [], "shallow": []}
     subs = {}
     for key, depth, rel in (("reliable", 100, QoSReliabilityPolicy.RELIABLE),
@@ -200,7 +200,7 @@ def test_a_raw_subscription_gets_the_serialized_message(composed):
     from rclpy.serialization import serialize_message
 
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(String, "/text", 10))
+    pub = bus.publisher(talker, talker.create_publisher(String, "/text", 10))
     got = []
     bus.subscription(listener, listener.create_subscription(String, "/text", got.append, 10, raw=True),
                      got.append, 10, raw=True)
@@ -212,7 +212,7 @@ def test_a_raw_subscription_gets_the_serialized_message(composed):
 
 def test_a_subscriber_that_raises_stops_the_deliveries_and_is_named(composed):
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 10))
     got = []
 
     def fragile(m):
@@ -233,8 +233,8 @@ def test_a_subscriber_that_raises_stops_the_deliveries_and_is_named(composed):
 
 def test_another_processs_subscriber_gets_the_dds_copy_once_the_flush_topic_is_delivered(composed, ros_client):
     bus, (talker, listener), executor = composed
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
-    flush = bus.publisher(talker.create_publisher(Int32, "/flush", 10))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 100))
+    flush = bus.publisher(talker, talker.create_publisher(Int32, "/flush", 10))
     local = []
     bus.subscription(listener, listener.create_subscription(Int32, "/flush", local.append, 10), local.append, 10)
     remote = []
@@ -265,7 +265,7 @@ def test_the_bus_counts_dds_subscribers_every_recount_s_and_a_late_one_gets_the_
 
     bus, (talker, listener), executor = composed
     bus.flush_after = None
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 100))
     count = pub.dds.get_subscription_count
     calls = []
     pub.dds.get_subscription_count = lambda: (calls.append(1), count())[1]
@@ -294,7 +294,7 @@ def test_with_no_flush_topic_the_dds_copies_wait_for_flush_from_a_cycle_thread_i
 
     bus, (talker, listener), executor = composed
     bus.flush_after = None
-    pub = bus.publisher(talker.create_publisher(Int32, "/numbers", 100))
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 100))
     local = []
     bus.subscription(listener, listener.create_subscription(Int32, "/numbers", local.append, 100), local.append, 100)
     remote = []
@@ -315,6 +315,56 @@ def test_with_no_flush_topic_the_dds_copies_wait_for_flush_from_a_cycle_thread_i
     while len(remote) < 20 and time.monotonic() < deadline:
         ros_client.executor.spin_once(timeout_sec=0.05)
     assert remote == list(range(20))
+
+
+def test_best_effort_viewers_get_a_per_step_topic_at_viewer_hz_by_stamp_a_reliable_one_every_step(composed, ros_client):
+    """A per-step topic whose subscribers in other processes are all best effort (live_view) goes
+    out at VIEWER_HZ by its stamps: at 1 kHz stamps, the steps at multiples of 10 ms; once a
+    reliable subscriber matches too (a recorder of its own), both get every step. /clock and the
+    topics that are not per step keep every message."""
+    from avic_ros.intra_process import RECOUNT_S
+    from avic_ros.messages import wrench_stamped
+    from avic_ros.topics import VIEWER_HZ
+    from geometry_msgs.msg import WrenchStamped
+
+    assert VIEWER_HZ == 100.0
+    bus, (talker, listener), executor = composed
+    bus.flush_after = None
+    pub = bus.publisher(talker, talker.create_publisher(WrenchStamped, "/wrench", 1000))
+    other = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 1000))
+    viewer, texts, recorder = [], [], []
+    best_effort = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.BEST_EFFORT)
+    ros_client.node.create_subscription(WrenchStamped, "/wrench", lambda m: viewer.append(
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), best_effort)
+    ros_client.node.create_subscription(Int32, "/numbers", lambda m: texts.append(m.data), best_effort)
+    _seal(bus)
+    _spin(executor, lambda: pub.get_subscription_count() == 1 and other.get_subscription_count() == 1)
+
+    def steps(first: int, n: int) -> None:
+        for k in range(first, first + n):       # 1 kHz stamps, 0.5 ms into each period
+            pub.publish(wrench_stamped(k * 1_000_000 + 500_000, [float(k)] * 6, "base_link"))
+            other.publish(Int32(data=k))
+        bus.flush()
+
+    def take(until, timeout_s=5.0):
+        deadline = time.monotonic() + timeout_s
+        while not until() and time.monotonic() < deadline:
+            ros_client.executor.spin_once(timeout_sec=0.02)
+
+    steps(0, 100)
+    take(lambda: len(viewer) >= 10 and len(texts) >= 100)
+    assert viewer == [k * 10_000_000 + 500_000 for k in range(10)]     # one per 10 ms slot, its first
+    assert texts == list(range(100))                                   # not a per-step topic: all
+    ros_client.node.create_subscription(WrenchStamped, "/wrench", lambda m: recorder.append(
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), QoSProfile(depth=1000,
+                                                                        reliability=QoSReliabilityPolicy.RELIABLE))
+    _spin(executor, lambda: pub.dds.get_subscription_count() == 2)
+    time.sleep(RECOUNT_S)                      # the next publish recounts
+    del viewer[:]
+    steps(100, 100)
+    take(lambda: len(recorder) >= 100 and len(viewer) >= 100)
+    expected = [k * 1_000_000 + 500_000 for k in range(100, 200)]
+    assert recorder == expected and viewer == expected
 
 
 def _per_step_messages():
@@ -360,8 +410,8 @@ def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their
     import threading
 
     bus, (talker, listener), executor = composed
-    numbers = bus.publisher(talker.create_publisher(Int32, "/numbers", 10))
-    other = bus.publisher(talker.create_publisher(Int32, "/other", 10))
+    numbers = bus.publisher(talker, talker.create_publisher(Int32, "/numbers", 10))
+    other = bus.publisher(talker, talker.create_publisher(Int32, "/other", 10))
     delivered = []
     bus.subscription(listener, listener.create_subscription(Int32, "/numbers", delivered.append, 10),
                      delivered.append, 10)

@@ -1,4 +1,5 @@
 """scripts/run_sim.sh end to end: the README's main job, its --json contract and Ctrl-C."""
+import ast
 import json
 import math
 import os
@@ -24,13 +25,14 @@ def _alive(pid: int) -> bool:
         return f.read().split(") ")[1][0] != "Z"
 
 
-@pytest.mark.parametrize("composed,live", [(False, False), (True, False), (False, True)],
-                         ids=["processes", "composed", "live"])
+@pytest.mark.parametrize("composed,live", [(False, False), (True, False), (False, True), (True, True)],
+                         ids=["processes", "composed", "live", "composed-live"])
 def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, live):
     """Five processes, or (--composed) one control_chain process with the five nodes (in-process
     delivery between them; the recorder fed by the chain's bus, no recorder process), or (--live)
-    the five with live_view watching at the full graph rate of 1 kHz: the batch run's metrics, to
-    1e-9; every step recorded."""
+    the five with live_view watching at the full graph rate of 1 kHz, or the chain sending it the
+    per-step topics at VIEWER_HZ (composed-live): the batch run's metrics, to 1e-9; every step
+    recorded; the viewer served /markers built from what it got."""
     from avic_control.scenario import load_scenario
     from avic_sim.recording.reader import read_metadata
     from avic_sim.simulator import run, run_metrics
@@ -54,7 +56,7 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
     assert re.search(r"^plant_sim: simulated 0\.500 / 0\.500 s \(100 %\), \d+\.\d+x real time$", err, re.M), err
     assert re.search(rf"^recorder: recording closed: {out}/run\.mcap, \d+ messages, no step missing$", err, re.M), err
     started = re.findall(r"started (\w+) \(pid (\d+)\)", script.stderr())
-    assert [name for name, _ in started] == (["control_chain"] if composed else
+    assert [name for name, _ in started] == ([*(["live_view"] if live else []), "control_chain"] if composed else
                                              ["recorder", *(["live_view"] if live else []), "ft_sensor_driver",
                                               "impedance_controller", "ik_resolver", "plant_sim"])
     if composed:   # the chain's recorder wrote the file: every node's parameters, its queue took everything
@@ -65,7 +67,9 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
                                                    "plant_sim"]
     if live:   # it served the run and ended with it, on its own
         log = (out / "live_view.log").read_text()
-        assert re.search(r"serving ws://127\.0\.0\.1:\d+", log) and "sent " in log, log[-2000:]
+        assert re.search(r"serving ws://127\.0\.0\.1:\d+", log), log[-2000:]
+        sent = ast.literal_eval(re.search(r"sent \d+ messages: (\{.*\})", log).group(1))
+        assert 1 <= sent["/wrench"] <= 51 and sent["/markers"] >= 1, sent   # 100 Hz of a 0.5 s run
         assert "stopped live_view" not in script.stderr()
     assert not any(_alive(int(pid)) for _, pid in started)
 

@@ -32,7 +32,8 @@ from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
 from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback, \
     is_stamped
-from avic_sim.markers import MARKER_TOPICS, Decimator, StepMarkers
+from avic_control.timebase import Decimator
+from avic_sim.markers import MARKER_TOPICS, StepMarkers
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # what the recorder records (docs/topics.md)
 OBSERVER = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.BEST_EFFORT,
@@ -44,7 +45,8 @@ SPECS = [
     ParamSpec("port", int, DEFAULT_PORT, "TCP port of the server (0: a free one, logged)", range=(0, 65535),
               read_only=True),
     ParamSpec("publish_hz", float, DEFAULT_RATE_HZ, "per topic, at most one message per 1/publish_hz of its "
-              "stamps goes out (per-step topics; /diagnostics and /run_end all); 0: every message",
+              "stamps goes out (per-step topics; /diagnostics and /run_end all); 0: every message it gets (a "
+              "composed chain sends a best-effort subscriber like this one at most 100 Hz: topics.VIEWER_HZ)",
               range=(0.0, 1e6), read_only=True),
     ParamSpec("require", Parameter.Type.STRING_ARRAY, list(MARKER_TOPICS), "topics of the graph that each need a matched "
               "publisher before /live_view/ready says true", read_only=True),
