@@ -29,7 +29,7 @@ def save_figure(plt, fig, path) -> Path:
 
 def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> list:
     """Write position, force, force error, manipulability and psi figures; return the paths (the
-    tool path over the surface and the arm: avic_sim.paper_figures, tracking.png and arm.png).
+    tool path over the surface and the arm: avic_sim.paper_figures, tracking.png and fig2_schematic.png).
 
     `series` holds arrays t, x (N,2), x_ref (N,2), f_n (N,), f_d_n (N,), manipulability (N,),
     psi (N,2) (may be absent for classical).

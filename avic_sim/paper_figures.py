@@ -6,7 +6,8 @@
   (classical and AVIC: Figs. 6 and 7 as one comparison);
 - `manipulability_figure`: the index w over the run for DLS and DLS+SA, with Table 1's printed indices
   as points at the run's sample nearest each printed position (crack only: Table 1's run);
-- `arm_figure`: the arm drawn at regular intervals over the surface, as Fig. 2's schematic draws it.
+- `schematic_figure`: Fig. 2, the arm's schematic from config/robot.yaml over the scenario's surface, and
+  the run's arm at a few instants.
 
 Each `*_figure` returns the matplotlib Figure (tests read its lines back); `write` saves it.
 """
@@ -102,25 +103,220 @@ def manipulability_figure(dls: RunLog, dls_sa: RunLog, title: str):
     return fig
 
 
-def arm_figure(log: RunLog, title: str, poses: int = 9):
-    """The arm at `poses` instants evenly over the run (lighter earlier), over the surface."""
+def arm_clear(arm, surface, q, samples: int = 60) -> bool:
+    """True if no link of the arm at q is inside the material: links 1 to n-1 nowhere, the last
+    link no deeper than the tool tip's own contact deflection (d = f_e / k_e at the tip)."""
+    pts = arm.link_points(q)
+    tip = max(surface.penetration(pts[-1]), 0.0)
+    u = np.linspace(0.0, 1.0, samples)[:, None]
+    for i, (a, b) in enumerate(zip(pts[:-1], pts[1:])):
+        allowed = tip if i == arm.n - 1 else 0.0
+        if max(surface.penetration(p) for p in a + u * (b - a)) > allowed + 1e-9:
+            return False
+    return True
+
+
+def schematic_instants(log: RunLog, count: int = 3, step_s: float = 0.5) -> np.ndarray:
+    """Sample indices of `count` instants spread over the run, chosen among those every `step_s`
+    at which the arm is clear of the material (`arm_clear`: no link collision is modelled, so
+    the run's arm may pass behind the wall line)."""
+    arm, surface = build_arm(log.scenario), build_environment(log.scenario).surface
+    every = max(int(round(step_s / log.scenario.period_s)), 1)
+    clear = [k for k in range(0, len(log.t), every) if arm_clear(arm, surface, log.q[k])]
+    if len(clear) <= count:
+        return np.array(clear, dtype=int)
+    return np.array([clear[i] for i in np.linspace(0, len(clear) - 1, count).round().astype(int)])
+
+
+def clear_pose(arm, surface, p, samples: int = 720) -> np.ndarray:
+    """The joint vector of largest manipulability over the self-motion that puts the tool at p
+    with the arm clear of the material (`arm_clear`), the tool angle scanned at 2 pi / samples;
+    ValueError if there is none."""
+    poses = [q for i in range(samples) for q in arm.self_motion(p, 2 * np.pi * i / samples)
+             if arm_clear(arm, surface, q)]
+    if not poses:
+        raise ValueError(f"no pose of the arm reaches {list(p)} clear of the material")
+    return np.array(max(poses, key=arm.manipulability))
+
+
+MATERIAL_DEPTH_M = 0.05   # how far behind the surface Fig. 2 draws the material
+MARGIN_M = 0.03           # how far beyond the path's ends it draws the surface
+LABEL_BOX = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.85}
+ZONE_SHADES = ("#c9b79c", "#ddd0bb", "#eee6d8", "#f6f1ea")   # one per stiffness interval, in order
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.hypot(*v)
+
+
+def _angle_arc(ax, centre, start_rad, sweep_rad, radius, text):
+    """A joint angle: an arc of `sweep_rad` from the direction `start_rad` with an arrow head at its
+    end and its label just outside the arc's middle."""
+    from matplotlib.patches import Arc
+    a0, a1 = sorted((start_rad, start_rad + sweep_rad))
+    ax.add_patch(Arc(centre, 2 * radius, 2 * radius, theta1=np.degrees(a0), theta2=np.degrees(a1),
+                     color="tab:purple", lw=1.0, zorder=4))
+    end = start_rad + sweep_rad
+    head = centre + radius * np.array([np.cos(end), np.sin(end)])
+    tangent = np.sign(sweep_rad) * np.array([-np.sin(end), np.cos(end)])
+    ax.annotate("", head, head - 0.6 * tangent, arrowprops=dict(arrowstyle="-|>", color="tab:purple", lw=1.0))
+    mid = start_rad + sweep_rad / 2
+    ax.text(*(centre + 0.6 * radius * np.array([np.cos(mid), np.sin(mid)])), text, color="tab:purple",
+            fontsize=10, ha="center", va="center", zorder=6)
+
+
+def _clearance(point, segments) -> float:
+    """The distance from point to the nearest of the segments ((a, b) pairs)."""
+    best = np.inf
+    for a, b in segments:
+        ab = b - a
+        u = np.clip((point - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+        best = min(best, float(np.hypot(*(point - a - u * ab))))
+    return best
+
+
+def _aligned(side) -> dict:
+    """ha/va that put a text on the `side` (a unit vector) of its anchor point."""
+    return {"ha": "left" if side[0] > 0.3 else "right" if side[0] < -0.3 else "center",
+            "va": "bottom" if side[1] > 0.3 else "top" if side[1] < -0.3 else "center"}
+
+
+def _frame(ax, origin, x_dir, length, names, label, avoid=(), inside=lambda p: False):
+    """A frame: its x (red) and y (green) axes as arrows, their names, and the frame's label
+    beyond the name of its y axis, or across from it: of the two not `inside`, the one farther
+    from `avoid`."""
+    x_dir = _unit(x_dir)
+    y_dir = np.array([-x_dir[1], x_dir[0]])
+    for d, color, name in ((x_dir, "tab:red", names[0]), (y_dir, "tab:green", names[1])):
+        ax.annotate("", origin + length * d, origin, arrowprops=dict(arrowstyle="-|>", color=color, lw=1.4),
+                    zorder=7)
+        ax.text(*(origin + (length + 1.0) * d), name, color=color, fontsize=10, ha="center", va="center")
+    side = max((y_dir, -y_dir), key=lambda v: (not inside(origin + (length + 3.0) * v),
+                                               _clearance(origin + (length + 3.0) * v, avoid)))
+    ax.text(*(origin + (length + 1.8) * side), label, fontsize=8.5, **_aligned(side))
+
+
+def _annotated_arm(ax, arm, surface, q, name: str, avoid: list) -> None:
+    """The arm at q as Fig. 2 draws it: links with their lengths L_i, centres of mass m_i, joint
+    angles q_i (q1 from x0, q_i from the extension of link i-1), the wrist F/T sensor, the base
+    and tool frames; each label on the side of its link farther from the `avoid` segments (cm)."""
+    pts = arm.link_points(q) * CM
+    ax.plot(pts[:, 0], pts[:, 1], "-", color="#34495e", lw=3.2, solid_capstyle="round", zorder=5, label=name)
+    ax.plot(pts[:-1, 0], pts[:-1, 1], "o", color="white", mec="#34495e", mew=1.6, ms=8, zorder=6)
+    com = arm.com_positions(q) * CM
+    ax.plot(com[:, 0], com[:, 1], "o", color="white", mec="k", ms=7, zorder=7,
+            label="centre of mass of link i ($m_i$, at $L_{ci}$ = $L_i$/2)")
+    ax.plot(com[:, 0], com[:, 1], "+", color="k", ms=7, zorder=8)
+    phi = np.cumsum(q)
+    for i in range(arm.n):
+        d = np.array([np.cos(phi[i]), np.sin(phi[i])])
+        side = np.array([-d[1], d[0]])
+        mid = 0.5 * (pts[i] + pts[i + 1])
+        if _clearance(mid + 3.0 * side, avoid) < _clearance(mid - 3.0 * side, avoid):
+            side = -side
+        length, mass = f"$L_{i + 1}$ = {arm.lengths[i] * CM:.1f} cm", f"$m_{i + 1}$"
+        if _clearance(com[i] - 2.0 * side, avoid) > 1.5:     # the mass across the link, else under L_i
+            ax.text(*(com[i] - 0.9 * side), mass, fontsize=9, **_aligned(-side))
+        else:
+            length = f"{mass}\n{length}" if side[1] > 0.3 else f"{length}\n{mass}"
+        ax.text(*(mid + 1.0 * side), length, fontsize=9, linespacing=1.5, **_aligned(side))
+    _angle_arc(ax, pts[0], 0.0, q[0], 4.5, "$q_1$")
+    for i in range(1, arm.n):
+        ext = pts[i] + 4.5 * np.array([np.cos(phi[i - 1]), np.sin(phi[i - 1])])
+        ax.plot([pts[i, 0], ext[0]], [pts[i, 1], ext[1]], ":", color="0.4", lw=0.9, zorder=4)
+        _angle_arc(ax, pts[i], phi[i - 1], q[i], 4.0, f"$q_{i + 1}$")
+    last = np.array([np.cos(phi[-1]), np.sin(phi[-1])])
+    sensor = pts[-1] - 2.5 * last          # the F/T sensor at the wrist, just before the tool tip
+    ax.plot(*sensor, marker=(4, 0, np.degrees(phi[-1]) + 45), color="tab:cyan", mec="k", ms=11, ls="none",
+            zorder=8, label="F/T sensor (wrist)")
+    _frame(ax, np.zeros(2), [1, 0], 5.0, ("$x_0$", "$y_0$"), "base frame {0}")
+    _frame(ax, pts[-1], last, 3.5, ("$x_t$", "$y_t$"), "tool frame {t}", avoid + list(zip(pts[:-1], pts[1:])),
+           inside=lambda p: surface.penetration(p / CM) > -0.01)
+    ax.plot(0, 0, "ks", ms=9, zorder=8)
+
+
+def schematic_figure(log: RunLog, title: str):
+    """Fig. 2's schematic from config/robot.yaml and the run: links L1-L3 with their lengths,
+    joint angles q1-q3, the base and tool frames, the centres of mass, the wrist F/T sensor, the
+    surface with its inward normal and its stiffness zones (k_e of each interval of the schedule,
+    where the commanded path runs then; the crack an empty groove, the burr a bump), the tool
+    path, and the run's arm at a few labelled instants clear of the material (`schematic_instants`),
+    the first one annotated (`_annotated_arm`)."""
     plt = pyplot()
-    arm = build_arm(log.scenario)
-    fig, ax = plt.subplots(figsize=(6, 6.5))
-    profile = surface_cm(log, margin_m=0.05)
-    ax.fill_betweenx(profile[:, 1], profile[:, 0], profile[:, 0].max() + 3, color="0.88")
-    ax.plot(profile[:, 0], profile[:, 1], "k-", lw=1.6, label="surface")
-    ax.plot(log.x[:, 0] * CM, log.x[:, 1] * CM, color="tab:red", lw=1.0, label="tool path")
-    for j, k in enumerate(np.linspace(0, len(log.t) - 1, poses).round().astype(int)):
+    sc = log.scenario
+    arm = build_arm(sc)
+    env = build_environment(sc)
+    surface, ctx = env.surface, metrics_context(sc)
+    n, tangent = surface.normal, surface.tangent
+    fig, ax = plt.subplots(figsize=(7.4, 9.6))
+
+    # the run's arm at a few instants clear of the material, the first annotated; if it is clear at
+    # none, the clear pose of largest w that reaches the run's first tool point is annotated instead
+    ks = schematic_instants(log)
+    if len(ks):
+        q, name = log.q[ks[0]], f"arm at t = {log.t[ks[0]]:.1f} s"
+    else:
+        q = clear_pose(arm, surface, log.x[0])
+        name = "arm reaching the run's first point (the run's arm is never clear)"
+
+    # the material: one band per stiffness interval, where the commanded path runs meanwhile
+    s_start, s_end = (surface.coordinate(p) for p in (ctx.path_start, log.x_c[-1]))
+    ahead = 1.0 if s_end >= s_start else -1.0
+    switches = [t for t in ctx.switch_times if t < log.t[-1]]
+    edges = ([s_start - ahead * MARGIN_M]
+             + [surface.coordinate(ctx.path_start + ctx.path_velocity * t) for t in switches]
+             + [s_end + ahead * MARGIN_M])
+    times = [0.0, *switches, None]
+    for i, (s_a, s_b) in enumerate(zip(edges[:-1], edges[1:])):
+        s_a, s_b = sorted((s_a, s_b))
+        back = [surface.origin + s * tangent + MATERIAL_DEPTH_M * n for s in (s_b, s_a)]
+        band = np.vstack([surface.polyline(s_a, s_b), back]) * CM
+        when = (f"t < {times[1]:g} s" if i == 0 and times[1] is not None else
+                f"t > {times[i]:g} s" if times[i + 1] is None and i else
+                "whole run" if times[i + 1] is None else f"{times[i]:g}-{times[i + 1]:g} s")
+        ax.fill(band[:, 0], band[:, 1], color=ZONE_SHADES[i % len(ZONE_SHADES)], ec="none", zorder=1,
+                label=f"material, $k_e$ = {sc.stiffness_values[i]:,.0f} N/m ({when})")
+    s_lo, s_hi = min(edges), max(edges)
+    profile = surface.polyline(s_lo, s_hi) * CM
+    ax.plot(profile[:, 0], profile[:, 1], "k-", lw=1.6, label="surface", zorder=3)
+    tool = arm.fk(q)     # the normal at the end of the drawn surface farther from the annotated tool
+    s_foot = max((s_lo + 0.01, s_hi - 0.01), key=lambda s: abs(s - surface.coordinate(tool)))
+    foot = (surface.origin + s_foot * tangent) * CM
+    ax.annotate("", foot + 3.5 * n, foot, arrowprops=dict(arrowstyle="-|>", color="k", lw=1.2), zorder=7)
+    ax.text(*(foot + 1.75 * n + 1.0 * tangent), "$n$", fontsize=10, ha="center", va="center")
+    if surface.step:
+        s_mid = 0.5 * (surface.s_start + surface.s_end)
+        inside = (surface.origin + s_mid * tangent + surface.step * n) * CM
+        ax.annotate(sc.surface["profile"], inside, inside - 5.0 * n, fontsize=8.5, ha="center", va="center",
+                    arrowprops=dict(arrowstyle="-", color="0.3", lw=0.7))
+
+    ax.plot(log.x[:, 0] * CM, log.x[:, 1] * CM, color="tab:orange", lw=1.0, ls="--", label="tool path", zorder=3)
+
+    main = arm.link_points(q) * CM
+    away = -n       # out of the material
+    others = []     # what the annotated arm's labels keep clear of
+    for k in ks[1:]:
         pts = arm.link_points(log.q[k]) * CM
-        shade = 0.75 - 0.65 * j / max(poses - 1, 1)
-        ax.plot(pts[:, 0], pts[:, 1], "-", color=str(shade), lw=2.0, label=f"t = {log.t[k]:.1f} s" if j in (0, poses - 1) else None)
-        ax.plot(pts[:-1, 0], pts[:-1, 1], "o", color=str(shade), ms=5)
-    ax.plot(0, 0, "ks", ms=8, label="base")
-    ax.set_aspect("equal", adjustable="datalim")
+        others += list(zip(pts[:-1], pts[1:]))
+        ax.plot(pts[:, 0], pts[:, 1], "-", color="0.68", lw=2.0, solid_capstyle="round", zorder=4,
+                label="arm at later instants" if k == ks[1] else None)
+        ax.plot(pts[:-1, 0], pts[:-1, 1], "o", color="0.68", ms=5, zorder=4)
+        side = max((0.7 * away + 0.7 * tangent, 0.7 * away - 0.7 * tangent),
+                   key=lambda v: _clearance(pts[-1] + 3.0 * v, list(zip(main[:-1], main[1:]))))
+        ax.text(*(pts[-1] + 0.8 * side), f"t = {log.t[k]:.1f} s", fontsize=8, color="0.3",
+                bbox=LABEL_BOX, zorder=9, **_aligned(side))
+    if len(ks):
+        ax.text(*(main[-1] + 0.8 * away - 0.8 * tangent), f"t = {log.t[ks[0]]:.1f} s", fontsize=8,
+                bbox=LABEL_BOX, **_aligned(0.7 * away - 0.7 * tangent))
+    _annotated_arm(ax, arm, surface, q, name, others + list(zip(profile[:-1], profile[1:])))
+
+    ax.set_aspect("equal")
     ax.set_xlabel("x (cm)")
     ax.set_ylabel("y (cm)")
-    ax.legend(fontsize=7, loc="best")
+    (x0, y0), (x1, y1) = ax.dataLim.get_points()
+    fig.set_size_inches(7.4, float(np.clip(6.4 * (y1 - y0) / (x1 - x0) + 2.4, 5.5, 11.0)))
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, frameon=False)
     fig.suptitle(title, fontsize=10)
     return fig
 

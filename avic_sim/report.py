@@ -14,6 +14,8 @@ from avic_sim.recording.batch import write_run_mcap
 from avic_sim.run_log import RunLog
 from avic_sim.simulator import metrics_context
 
+SCHEMATIC = "fig2_schematic.png"   # Fig. 2: paper_figures.schematic_figure
+
 
 def figure_series(log: RunLog) -> dict:
     """The arrays write_figures() plots, from a run."""
@@ -41,7 +43,7 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,
                                                          metrics_context(sc).switch_times)
     written += [paper_figures.write(paper_figures.tracking_figure([log], title), out_dir / "tracking.png"),
-                paper_figures.write(paper_figures.arm_figure(log, title), out_dir / "arm.png")]
+                paper_figures.write(paper_figures.schematic_figure(log, f"Fig. 2: {title}"), out_dir / SCHEMATIC)]
     if mcap:
         write_run_mcap(log, out_dir / "run.mcap")
         written.append(out_dir / "run.mcap")
@@ -51,7 +53,8 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
 def write_compare(res: dict, logs: dict, out_dir: Path) -> list:
     """`avic compare --plot DIR`: the paper's figures of the comparison (avic_sim.paper_figures:
     tracking.png, classical and AVIC with DLS overlaid; manipulability.png, AVIC with DLS and
-    DLS+SA; arm.png, AVIC + DLS+SA), compare.json and report.md embedding them."""
+    DLS+SA; fig2_schematic.png, Fig. 2 with the arm of AVIC + DLS+SA), compare.json and report.md
+    embedding them."""
     out_dir = Path(out_dir)
     name = res["scenario"]
     pf = paper_figures
@@ -60,7 +63,7 @@ def write_compare(res: dict, logs: dict, out_dir: Path) -> list:
                  out_dir / "tracking.png"),
         pf.write(pf.manipulability_figure(logs["avic+dls"], logs["avic+dls-sa"], f"{name}: AVIC, DLS vs DLS+SA"),
                  out_dir / "manipulability.png"),
-        pf.write(pf.arm_figure(logs["avic+dls-sa"], f"{name}: AVIC + DLS+SA"), out_dir / "arm.png"),
+        pf.write(pf.schematic_figure(logs["avic+dls-sa"], f"Fig. 2: {name}, AVIC + DLS+SA"), out_dir / SCHEMATIC),
     ]
     (out_dir / "compare.json").write_text(strict_json.dumps(res) + "\n")
     red, gain = res["overshoot_reduction_pct"], res["manipulability_gain_pct"]

@@ -1,7 +1,8 @@
 """The paper's figures (avic_sim.paper_figures), checked by their data: the lines each panel draws
 are the run's series in the paper's units (cm, N, s), the surface profile holds the crack, Table 1's
-printed indices sit at the run's samples nearest their positions, the arm poses are the forward
-kinematics of the logged angles; `avic compare --plot` writes them and report.md embeds them."""
+printed indices sit at the run's samples nearest their positions; Fig. 2's schematic names what the
+paper's names, draws the arm at its labelled instants by forward kinematics and never inside the
+material, the crack empty; `avic compare --plot` writes them and report.md embeds them."""
 import numpy as np
 import pytest
 
@@ -69,21 +70,98 @@ def test_manipulability_with_table_1_at_the_nearest_samples(crack):
         assert np.all(points[9:, 0] == log.t[-1])
 
 
-def test_the_arm_is_drawn_at_even_instants_by_forward_kinematics(crack):
-    log = crack["dls_sa"]
-    fig = pf.arm_figure(log, "crack", poses=4)
-    poses = [line for line in fig.axes[0].get_lines() if line.get_linestyle() == "-" and len(line.get_xdata()) == 4]
+# --- Fig. 2, the schematic -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def schematic():
+    """Fig. 2 over a whole crack run of AVIC + DLS+SA (its arm is clear of the wall from 4 s on)."""
+    log = run(load_scenario("crack"), "avic", "dls-sa", progress=False)
+    return log, pf.schematic_figure(log, "Fig. 2: crack")
+
+
+def _texts(fig) -> list:
+    return [t for ax in fig.axes for t in ax.texts if t.get_text().strip()]
+
+
+def _arm_lines(ax) -> list:
+    """The arms drawn: the lines of 4 points (base, joints 2 and 3, tool) from the base (0, 0)."""
+    return [np.column_stack([line.get_xdata(), line.get_ydata()]) for line in ax.get_lines()
+            if len(line.get_xdata()) == 4 and line.get_linestyle() == "-"
+            and np.allclose([line.get_xdata()[0], line.get_ydata()[0]], 0.0)]
+
+
+def test_fig2_names_the_links_angles_frames_masses_and_sensor(schematic):
+    log, fig = schematic
     arm = build_arm(log.scenario)
-    ks = np.linspace(0, len(log.t) - 1, 4).round().astype(int)
-    assert len(poses) == 4
-    for line, k in zip(poses, ks):
-        assert np.allclose(np.column_stack([line.get_xdata(), line.get_ydata()]), arm.link_points(log.q[k]) * 100)
+    texts = " | ".join(t.get_text() for t in _texts(fig))
+    for i, length in enumerate(arm.lengths, start=1):      # config/robot.yaml: 0.221, 0.156, 0.197 m
+        assert f"$L_{i}$ = {length * 100:.1f} cm" in texts and f"$q_{i}$" in texts and f"$m_{i}$" in texts
+    for name in ("$x_0$", "$y_0$", "base frame {0}", "$x_t$", "$y_t$", "tool frame {t}", "$n$", "crack"):
+        assert name in texts, name
+    legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert legend == ["material, $k_e$ = 7,000 N/m (t < 4 s)", "material, $k_e$ = 6,000 N/m (4-6 s)",
+                      "material, $k_e$ = 5,000 N/m (t > 6 s)", "surface", "tool path", "arm at later instants",
+                      "arm at t = 4.0 s", "centre of mass of link i ($m_i$, at $L_{ci}$ = $L_i$/2)",
+                      "F/T sensor (wrist)"]
+
+
+def test_fig2_labels_do_not_overlap(schematic):
+    _, fig = schematic
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = [(t.get_text(), t.get_window_extent(renderer)) for t in _texts(fig)]
+    assert {"$q_1$", "$q_2$", "$q_3$", "$x_t$", "$y_t$", "tool frame {t}", "t = 4.0 s"} <= {text for text, _ in boxes}
+    overlaps = [(a, b) for i, (a, box_a) in enumerate(boxes) for b, box_b in boxes[i + 1:] if box_a.overlaps(box_b)]
+    assert overlaps == []
+
+
+def test_fig2_draws_the_runs_arm_at_its_labelled_instants_never_inside_the_material(schematic):
+    log, fig = schematic
+    arm, surface = build_arm(log.scenario), build_environment(log.scenario).surface
+    ax = fig.axes[0]
+    instants = sorted(float(t.get_text()[4:-2]) for t in _texts(fig) if t.get_text().startswith("t = "))
+    assert instants == [4.0, 7.0, 10.0]
+    lines = _arm_lines(ax)
+    assert len(lines) == 3
+    for line, t in zip(sorted(lines, key=lambda p: -p[-1, 1]), instants):   # the tool moves down the wall
+        k = int(round(t / log.scenario.period_s))
+        assert np.allclose(line, arm.link_points(log.q[k]) * 100)          # forward kinematics of the logged q
+        points = line / 100
+        tip = max(surface.penetration(points[-1]), 0.0)                  # the contact deflection, f_e / k_e
+        assert tip < 0.005
+        for i, (a, b) in enumerate(zip(points[:-1], points[1:])):
+            depth = max(surface.penetration(a + u * (b - a)) for u in np.linspace(0, 1, 400))
+            assert depth <= (tip if i == 2 else 0.0) + 1e-9, (t, i, depth)
+
+
+def _filled(ax, point_cm) -> bool:
+    paths = [p.get_path().transformed(p.get_patch_transform()) for p in ax.patches if p.get_fill()]
+    paths += [path for c in ax.collections for path in c.get_paths()]
+    return any(path.contains_point(point_cm) for path in paths)
+
+
+def test_fig2_draws_the_material_in_stiffness_zones_the_crack_empty_the_burr_solid(schematic):
+    log, fig = schematic
+    ax = fig.axes[0]
+    # crack: wall x = 16.5 cm, groove 3 cm deep over y = 5..12 cm; the material behind it, none inside
+    inside = [(x, y) for x in np.linspace(16.7, 19.3, 6) for y in np.linspace(5.3, 11.7, 6)]
+    assert not any(_filled(ax, p) for p in inside)
+    assert all(_filled(ax, p) for p in [(19.8, 8.0), (16.8, 14.0), (16.8, 2.0), (16.8, -20.0)])
+    # the stiffness zones: k_e changes at 4 s and 6 s, the path at 5 cm/s from y = 17 cm: y = -3, -13 cm
+    zones = [p for p in ax.patches if p.get_label().startswith("material")]
+    spans = [sorted({round(y, 6) for y in p.get_xy()[:, 1]})[::len(set(p.get_xy()[:, 1])) - 1] for p in zones]
+    assert spans[0][0] == pytest.approx(-3.0) and spans[1] == pytest.approx([-13.0, -3.0])
+    # burr: 5 mm standing out of the wall over the same interval, filled
+    burr = run(load_scenario("burr"), "avic", "dls-sa", duration=3.0, progress=False)   # the arm never clear
+    ax = pf.schematic_figure(burr, "Fig. 2: burr").axes[0]
+    assert all(_filled(ax, (x, y)) for x in (16.1, 16.3) for y in (6.0, 8.5, 11.0))
+    assert not _filled(ax, (16.1, 14.0)) and not _filled(ax, (16.1, 3.0))
 
 
 def test_avic_compare_plot_writes_the_figures_and_the_report(tmp_path, capsys):
     out = tmp_path / "cmp"
     assert cli.main(["compare", "crack", "--transitions", "", "--set", "duration_s=2.0", "--plot", str(out)]) == 0
     report = (out / "report.md").read_text()
-    for name in ("tracking", "manipulability", "arm"):
+    for name in ("tracking", "manipulability", "fig2_schematic"):
         assert (out / f"{name}.png").stat().st_size > 10_000 and f"![{name}]({name}.png)" in report
     assert "| avic+dls-sa |" in report and (out / "compare.json").is_file()

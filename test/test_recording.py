@@ -583,7 +583,7 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capnot
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
     capnotes.readouterr()
     for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "tracking.png",
-                 "arm.png", "compare_force_error.png", "compare_tracking.png", "compare/force.png", "report.md",
+                 "fig2_schematic.png", "compare_force_error.png", "compare_tracking.png", "compare/force.png", "report.md",
                  "metrics.json"):
         assert (plots / name).is_file() and (plots / name).stat().st_size > 0, name
     report = (plots / "report.md").read_text()
