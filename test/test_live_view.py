@@ -249,14 +249,83 @@ def test_a_foxglove_client_sees_what_the_recorder_wrote(ros_processes, tmp_path,
 
 # --- the Foxglove layout -----------------------------------------------------------------------
 
-def test_the_foxglove_layout_shows_the_graphs_topics():
-    """config/foxglove_layout.json (the app's layout export format): every panel of the tree is
-    configured, and every plotted path names a topic of the graph and a field its type has."""
-    import json
+HEADERLESS = {"/ik_resolver/manipulability"}
+"""Plotted topics whose type (std_msgs/Float64) has no header: no header stamp to plot them on."""
+
+
+PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
+              "int64", "uint64", "string", "wstring"}
+
+
+def _ros2msg_fields(schema_text: str) -> dict:
+    """{type name: {field: (type, is_array)}} of a ros2msg schema as MCAP holds it: the top-level
+    definition (key "") then each `MSG: pkg/Name` section; constants and comments left out."""
     import re
 
-    from avic_ros.messages import message_class
-    from avic_ros.topics import MARKERS, OPTIONAL_TOPICS, TOPICS
+    types, name = {"": {}}, ""
+    for line in schema_text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line or line.startswith("==="):
+            continue
+        if line.startswith("MSG: "):
+            name = line[5:].strip()
+            types[name] = {}
+            continue
+        kind, field = re.split(r"\s+", line)[:2]
+        if "=" in field or "=" in kind:
+            continue
+        array = kind.endswith("]")
+        types[name][field] = (re.sub(r"\[[^]]*\]$", "", kind), array)
+    return types
+
+
+def _resolve(path: str, fields: dict) -> str:
+    """The primitive type a Foxglove message path's fields (`a.b[0].c`, math modifiers `@x` left
+    out) name in the top-level type `fields[""]`; AssertionError naming the first that is missing."""
+    import re
+
+    kind = ""
+    for part in path.split("."):
+        if part.startswith("@"):
+            continue
+        m = re.fullmatch(r"(\w+)(\[\d+\])?", part)
+        assert m, (path, part)
+        assert kind in fields and m.group(1) in fields[kind], (path, part, sorted(fields.get(kind, {})))
+        kind, array = fields[kind][m.group(1)]
+        assert bool(m.group(2)) == array, (path, part, "indexed" if m.group(2) else "an array")
+        if kind not in PRIMITIVES:                      # a message type, maybe by its short name
+            kind = kind if kind in fields else next(t for t in fields if t.endswith("/" + kind))
+    assert kind in PRIMITIVES - {"string", "wstring"}, (path, kind)
+    return kind
+
+
+def test_the_foxglove_layout_opened_on_a_recording_plots_on_its_header_stamps(ros_processes, tmp_path):
+    """config/foxglove_layout.json against a lockstep flat run of the graph (3.6 s): every panel of
+    the tree is configured; every topic a panel shows is in the recording (/diagnostics, which no
+    sim node publishes, is one the recorder takes when published); every plotted path resolves
+    against the recorded ros2msg schema to a number; every series of a stamped type is placed on
+    the header stamp (`timestampMethod: headerStamp`), so the stiffness switch at 3.5 s is at
+    3.5 s though the file's log times are the wall clock of a run at a fraction of real time."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from avic_ros.topics import MARKERS, OPTIONAL_TOPICS
+    from avic_sim.recording.reader import iter_messages
+
+    duration, mcap = 3.6, tmp_path / "run.mcap"
+    common = ["scenario:=flat", f"stop_after_s:={duration}"]
+    procs = [start(ros_processes, "recorder", *common, f"output:={mcap}", "controller:=avic", "ik:=dls"),
+             start(ros_processes, "ft_sensor_driver", *common),
+             start(ros_processes, "impedance_controller", *common, "controller:=avic"),
+             start(ros_processes, "ik_resolver", *common, "ik:=dls"),
+             start(ros_processes, "plant_sim", *common)]
+    for p in reversed(procs):
+        assert p.wait(300) == 0, f"{p.name} failed:\n{p.stderr()[-2000:]}\n{p.stdout()[-2000:]}"
+    with open(mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {s.id: s for s in summary.schemas.values()}
+    recorded = {c.topic: _ros2msg_fields(schemas[c.schema_id].data.decode()) for c in summary.channels.values()}
 
     doc = json.loads((REPO_ROOT / "config" / "foxglove_layout.json").read_text())
 
@@ -265,27 +334,40 @@ def test_the_foxglove_layout_shows_the_graphs_topics():
 
     panels = leaves(doc["layout"])
     assert sorted(panels) == sorted(doc["configById"])
-    kinds = {p.split("!")[0] for p in panels}
-    assert {"3D", "Plot", "DiagnosticSummary"} <= kinds
-    assert doc["configById"]["3D!arm"]["topics"][MARKERS]["visible"] and \
-        doc["configById"]["3D!arm"]["followTf"] == "base_link"
-    assert doc["configById"]["DiagnosticSummary!diagnostics"]["topicToRender"] == "/diagnostics"
-    graph = {**TOPICS, **OPTIONAL_TOPICS}
-    plotted = set()
+    config = doc["configById"]
+    assert {p.split("!")[0] for p in panels} == {"3D", "Plot", "DiagnosticSummary"}
+    assert [t for t, v in config["3D!arm"]["topics"].items() if v["visible"]] == [MARKERS] and MARKERS in recorded
+    assert config["3D!arm"]["followTf"] == "base_link"
+    frames = {m.header.frame_id for m in next(iter_messages(mcap, [MARKERS])).message.markers}
+    assert frames == {"base_link"}
+    diagnostics = config["DiagnosticSummary!diagnostics"]["topicToRender"]
+    assert diagnostics in recorded or diagnostics in OPTIONAL_TOPICS
+    plotted, methods = set(), {}
     for pid in panels:
-        for series in doc["configById"][pid].get("paths", []):
+        for series in config[pid].get("paths", []):
             value = series["value"]
-            topic = next(t for t in sorted(graph, key=len, reverse=True) if value.startswith(t + "."))
+            topic = max((t for t in recorded if value.startswith(t + ".")), key=len, default=None)
+            assert topic is not None, f"{value}: no recorded topic"
+            _resolve(value[len(topic) + 1:], recorded[topic])
             plotted.add(topic)
-            kind = message_class(graph[topic])
-            for field in value[len(topic) + 1:].split("."):
-                if field.startswith("@"):    # a math modifier (@negative)
-                    continue
-                name = re.sub(r"\[\d+\]$", "", field)
-                types = kind.get_fields_and_field_types()
-                assert name in types, (value, name, sorted(types))
-                type_name = re.sub(r"^sequence<(.*)>$|\[\d*\]$", r"\1", types[name])
-                if "/" in type_name:
-                    kind = message_class(type_name.replace("/", "/msg/", 1))
+            stamped = "header" in recorded[topic][""]
+            assert stamped != (topic in HEADERLESS), topic
+            methods[value] = series["timestampMethod"]
+            assert series["timestampMethod"] == ("headerStamp" if stamped else "receiveTime"), value
+            if not stamped:   # on another time than the others: not synced with them
+                assert config[pid]["isSynced"] is False and "receive time" in config[pid]["foxglovePanelTitle"]
     assert plotted == {"/wrench", "/impedance_controller/desired_wrench", "/impedance_controller/force_error",
                        "/impedance_controller/psi", "/ik_resolver/manipulability", "/joint_states"}
+    assert sum(m == "headerStamp" for m in methods.values()) == 11
+
+    # the stiffness switch (10000 -> 8000 N/m at 3.5 s): f_e, held at f_d = 20 N since the contact,
+    # falls (towards 16 N) from the message stamped 3.5 s on; the log times of the same messages are
+    # the wall clock (ns since 1970), the run's 3.6 s spread over the seconds it took
+    wrench = sorted(((m.message.header.stamp.sec * 10**9 + m.message.header.stamp.nanosec, m.log_time_ns,
+                      -m.message.wrench.force.x) for m in iter_messages(mcap, ["/wrench"])))
+    stamps, logs, f_e = (np.array(c) for c in zip(*wrench))
+    held = stamps >= 2 * 10**9
+    k = int(np.flatnonzero(held & (f_e < 19.5))[0])
+    assert stamps[k] == 3_500_000_000 and np.all(np.abs(f_e[held & (stamps < stamps[k])] - 20.0) < 0.5)
+    assert f_e[k + 2] < 16.5
+    assert logs[k] > 1.6e18 and stamps[-1] == duration * 1e9
