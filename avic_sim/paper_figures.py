@@ -128,15 +128,13 @@ def schematic_instants(log: RunLog, count: int = 3, step_s: float = 0.5) -> np.n
     return np.array([clear[i] for i in np.linspace(0, len(clear) - 1, count).round().astype(int)])
 
 
-def clear_pose(arm, surface, p, samples: int = 720) -> np.ndarray:
+def clear_pose(arm, surface, p, samples: int = 720) -> np.ndarray | None:
     """The joint vector of largest manipulability over the self-motion that puts the tool at p
     with the arm clear of the material (`arm_clear`), the tool angle scanned at 2 pi / samples;
-    ValueError if there is none."""
+    None if there is none."""
     poses = [q for i in range(samples) for q in arm.self_motion(p, 2 * np.pi * i / samples)
              if arm_clear(arm, surface, q)]
-    if not poses:
-        raise ValueError(f"no pose of the arm reaches {list(p)} clear of the material")
-    return np.array(max(poses, key=arm.manipulability))
+    return np.array(max(poses, key=arm.manipulability)) if poses else None
 
 
 MATERIAL_DEPTH_M = 0.05   # how far behind the surface Fig. 2 draws the material
@@ -242,7 +240,8 @@ def schematic_figure(log: RunLog, title: str):
     surface with its inward normal and its stiffness zones (k_e of each interval of the schedule,
     where the commanded path runs then; the crack an empty groove, the burr a bump), the tool
     path, and the run's arm at a few labelled instants clear of the material (`schematic_instants`),
-    the first one annotated (`_annotated_arm`)."""
+    the first one annotated (`_annotated_arm`); a run clear at no instant annotates `clear_pose`
+    at its first tool point instead."""
     plt = pyplot()
     sc = log.scenario
     arm = build_arm(sc)
@@ -254,11 +253,13 @@ def schematic_figure(log: RunLog, title: str):
     # the run's arm at a few instants clear of the material, the first annotated; if it is clear at
     # none, the clear pose of largest w that reaches the run's first tool point is annotated instead
     ks = schematic_instants(log)
+    q = log.q[ks[0]] if len(ks) else clear_pose(arm, surface, log.x[0])
     if len(ks):
-        q, name = log.q[ks[0]], f"arm at t = {log.t[ks[0]]:.1f} s"
-    else:
-        q = clear_pose(arm, surface, log.x[0])
+        name = f"arm at t = {log.t[ks[0]]:.1f} s"
+    elif q is not None:
         name = "arm reaching the run's first point (the run's arm is never clear)"
+    else:   # a surface no pose reaching the path's start keeps clear of: the run's own first pose
+        q, name = log.q[0], f"arm at t = {log.t[0]:.1f} s (inside the material: no pose reaching it is clear)"
 
     # the material: one band per stiffness interval, where the commanded path runs meanwhile
     s_start, s_end = (surface.coordinate(p) for p in (ctx.path_start, log.x_c[-1]))

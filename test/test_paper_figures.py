@@ -126,12 +126,17 @@ def test_fig2_draws_the_runs_arm_at_its_labelled_instants_never_inside_the_mater
     for line, t in zip(sorted(lines, key=lambda p: -p[-1, 1]), instants):   # the tool moves down the wall
         k = int(round(t / log.scenario.period_s))
         assert np.allclose(line, arm.link_points(log.q[k]) * 100)          # forward kinematics of the logged q
-        points = line / 100
-        tip = max(surface.penetration(points[-1]), 0.0)                  # the contact deflection, f_e / k_e
-        assert tip < 0.005
-        for i, (a, b) in enumerate(zip(points[:-1], points[1:])):
-            depth = max(surface.penetration(a + u * (b - a)) for u in np.linspace(0, 1, 400))
-            assert depth <= (tip if i == 2 else 0.0) + 1e-9, (t, i, depth)
+        _assert_outside(line / 100, surface)
+
+
+def _assert_outside(points, surface):
+    """No link of the arm through `points` (m) inside the material; the tool tip pressed into it by
+    its contact deflection f_e / k_e (< 5 mm) at most, and the last link no deeper."""
+    tip = max(surface.penetration(points[-1]), 0.0)
+    assert tip < 0.005
+    for i, (a, b) in enumerate(zip(points[:-1], points[1:])):
+        depth = max(surface.penetration(a + u * (b - a)) for u in np.linspace(0, 1, 400))
+        assert depth <= (tip if i == len(points) - 2 else 0.0) + 1e-9, (i, depth)
 
 
 def _filled(ax, point_cm) -> bool:
@@ -154,6 +159,12 @@ def test_fig2_draws_the_material_in_stiffness_zones_the_crack_empty_the_burr_sol
     # burr: 5 mm standing out of the wall over the same interval, filled
     burr = run(load_scenario("burr"), "avic", "dls-sa", duration=3.0, progress=False)   # the arm never clear
     ax = pf.schematic_figure(burr, "Fig. 2: burr").axes[0]
+    assert "arm reaching the run's first point (the run's arm is never clear)" in \
+        [t.get_text() for t in ax.get_legend().get_texts()]
+    (line,) = _arm_lines(ax)                                   # the clear pose reaching x(0), instead
+    assert np.allclose(line[-1] / 100, burr.x[0])
+    assert np.allclose(np.hypot(*np.diff(line / 100, axis=0).T), build_arm(burr.scenario).lengths)
+    _assert_outside(line / 100, build_environment(burr.scenario).surface)
     assert all(_filled(ax, (x, y)) for x in (16.1, 16.3) for y in (6.0, 8.5, 11.0))
     assert not _filled(ax, (16.1, 14.0)) and not _filled(ax, (16.1, 3.0))
 
