@@ -286,11 +286,11 @@ def schematic_figure(log: RunLog, title: str):
     foot = (surface.origin + s_foot * tangent) * CM
     ax.annotate("", foot + 3.5 * n, foot, arrowprops=dict(arrowstyle="-|>", color="k", lw=1.2), zorder=7)
     ax.text(*(foot + 1.75 * n + 1.0 * tangent), "$n$", fontsize=10, ha="center", va="center")
-    if surface.step:
+    if surface.step:     # the feature named in the material behind it, where no arm is drawn
         s_mid = 0.5 * (surface.s_start + surface.s_end)
-        inside = (surface.origin + s_mid * tangent + surface.step * n) * CM
-        ax.annotate(sc.surface["profile"], inside, inside - 5.0 * n, fontsize=8.5, ha="center", va="center",
-                    arrowprops=dict(arrowstyle="-", color="0.3", lw=0.7))
+        level = max(surface.step, 0.0) + 0.5 * (MATERIAL_DEPTH_M - max(surface.step, 0.0))
+        ax.text(*((surface.origin + s_mid * tangent + level * n) * CM), sc.surface["profile"], fontsize=8.5,
+                ha="center", va="center", rotation=90 - (90 - np.degrees(np.arctan2(tangent[1], tangent[0]))) % 180)
 
     ax.plot(log.x[:, 0] * CM, log.x[:, 1] * CM, color="tab:orange", lw=1.0, ls="--", label="tool path", zorder=3)
 
@@ -315,11 +315,26 @@ def schematic_figure(log: RunLog, title: str):
     ax.set_aspect("equal")
     ax.set_xlabel("x (cm)")
     ax.set_ylabel("y (cm)")
-    (x0, y0), (x1, y1) = ax.dataLim.get_points()
-    fig.set_size_inches(7.4, float(np.clip(6.4 * (y1 - y0) / (x1 - x0) + 2.4, 5.5, 11.0)))
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, frameon=False)
     fig.suptitle(title, fontsize=10)
+    for _ in range(2):   # the figure as tall as the drawing, every label inside the axes
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        fig.set_size_inches(7.4, float(np.clip(6.4 * (y1 - y0) / (x1 - x0) + 2.4, 5.5, 11.0)))
+        _fit_texts(fig, ax)
     return fig
+
+
+def _fit_texts(fig, ax, pad_cm: float = 0.8) -> None:
+    """Widen the axes' limits to hold every text of the axes (at the figure's present size)."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    to_data = ax.transData.inverted()
+    corners = [to_data.transform(t.get_window_extent(renderer).get_points()) for t in ax.texts if t.get_text().strip()]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    for (a0, b0), (a1, b1) in corners:
+        x0, x1, y0, y1 = min(x0, a0 - pad_cm), max(x1, a1 + pad_cm), min(y0, b0 - pad_cm), max(y1, b1 + pad_cm)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
 
 
 def write(fig, path: Path) -> Path:
