@@ -48,7 +48,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "avic = avic_sim.cli:main",
+            "avic = avic_bringup.cli:main",
             "plant_sim = avic_sim.nodes.plant_sim:main",
             "ft_sensor_driver = avic_hw_bridge.nodes.ft_sensor_driver:main",
             "impedance_controller = avic_ros.nodes.impedance_controller:main",

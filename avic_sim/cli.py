@@ -540,7 +540,9 @@ def cmd_replay(args) -> int:
     return code
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extensions=()) -> argparse.ArgumentParser:
+    """The avic command's parser; each of `extensions` adds its subcommands to the subparsers
+    (the bringup level adds `avic hw`, which this package cannot import)."""
     p = argparse.ArgumentParser(prog="avic", description="Adaptive variable impedance force tracking on a "
                                 "redundant planar arm: simulation, analysis and checks against the paper.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -712,6 +714,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rp.add_argument("--json", action="store_true", help="statistics on stdout as JSON")
     rp.set_defaults(func=cmd_replay)
+    for extend in extensions:
+        extend(sub)
     return p
 
 
@@ -730,12 +734,12 @@ def _reader_gone(stream) -> bool:
         return False
 
 
-def main(argv=None) -> int:
-    """The avic command; its exit code (each subcommand's help says which). A reader of its
+def main(argv=None, extensions=()) -> int:
+    """The avic command (with the subcommands of `extensions`, see build_parser); its exit code (each subcommand's help says which). A reader of its
     stdout or stderr that goes away ends it quietly (EXIT_PIPE_CLOSED), with no traceback."""
     try:
         try:
-            args = build_parser().parse_args(argv)
+            args = build_parser(extensions).parse_args(argv)
             try:
                 return args.func(args)
             except (ValueError, FileNotFoundError, KeyError) as exc:

@@ -1,0 +1,7 @@
+"""`avic hw check` (placeholder: the engineer of this subcommand replaces this module)."""
+from __future__ import annotations
+
+
+def add_parser(hwsub) -> None:
+    """Add `avic hw check` to the subparsers of `avic hw`."""
+    hwsub.add_parser("check", help="not yet")
