@@ -102,11 +102,29 @@ ERROR_REGISTER_BITS = ["generic", "current", "voltage", "temperature", "communic
                        "device profile", "reserved", "manufacturer"]
 
 
+def emcy_text(code: int) -> str:
+    """'0x8611 following error': an EMCY or error-history (0x1003) error code in words (EMCY_CODES)."""
+    return f"0x{code:04X} " + next((t for c, m, t in EMCY_CODES if code & m == c), "unknown")
+
+
+def describe_register(register: int) -> str:
+    """'register 0x21: generic, device profile': the error register (0x1001) and its bits."""
+    bits = [name for i, name in enumerate(ERROR_REGISTER_BITS) if register >> i & 1]
+    return f"register 0x{register:02X}{': ' + ', '.join(bits) if bits else ''}"
+
+
 def describe_emcy(code: int, register: int) -> str:
     """'0x8611 following error (register 0x21: generic, device profile)'."""
-    text = next((t for c, m, t in EMCY_CODES if code & m == c), "unknown")
-    bits = [name for i, name in enumerate(ERROR_REGISTER_BITS) if register >> i & 1]
-    return f"0x{code:04X} {text} (register 0x{register:02X}{': ' + ', '.join(bits) if bits else ''})"
+    return f"{emcy_text(code)} ({describe_register(register)})"
+
+
+PDO_SET = (
+    ("RPDO", 1, ((0x6040, 0), (0x607A, 0))),    # controlword, target position; transmission type 1
+    ("RPDO", 2, ()),                            # switched off
+    ("TPDO", 1, ((0x6041, 0), (0x6064, 0))),    # statusword, position actual; type 1
+    ("TPDO", 2, ((0x606C, 0), (0x6077, 0))),    # velocity actual, torque actual; type tpdo2_every
+)
+"""The PDOs the bridge maps on every drive (Epos4Bus._map_pdos): (kind, number, mapped objects)."""
 
 
 # --- object dictionary --------------------------------------------------------------------
@@ -414,20 +432,14 @@ class Epos4Bus(DriveBus):
     def _map_pdos(self, node: BaseNode402) -> None:
         node.rpdo.read()
         node.tpdo.read()
-        layout = [
-            (node.rpdo[1], [(0x6040, 0), (0x607A, 0)], 1),
-            (node.tpdo[1], [(0x6041, 0), (0x6064, 0)], 1),
-            (node.tpdo[2], [(0x606C, 0), (0x6077, 0)], self.tpdo2_every),
-        ]
-        for pdo, objects, trans_type in layout:
+        for kind, number, objects in PDO_SET:
+            pdo = (node.rpdo if kind == "RPDO" else node.tpdo)[number]
             pdo.clear()
             for index, sub in objects:
                 pdo.add_variable(index, sub)
-            pdo.trans_type = trans_type
-            pdo.enabled = True
-        node.rpdo[2].clear()
-        node.rpdo[2].enabled = False
-        for pdo in (node.rpdo[1], node.rpdo[2], node.tpdo[1], node.tpdo[2]):
+            if objects:
+                pdo.trans_type = self.tpdo2_every if (kind, number) == ("TPDO", 2) else 1
+            pdo.enabled = bool(objects)
             pdo.save()
 
     def _wire(self, i: int, node: BaseNode402) -> None:
