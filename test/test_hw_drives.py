@@ -74,7 +74,8 @@ BAD_INJECTS = [
     ("epos4", "ft_status@1:status=0", "status must be a status word 0x00000001..0xFFFFFFFF, got 0"),
     ("myrio", "emcy@1:code=0x2310", "emcy (myrio) takes joint, fault_code, not code"),
     ("epos4", "jam@1", "unknown fault 'jam': one of emcy, heartbeat_loss, bus_error, truncated, corrupt, "
-                       "following_error, ft_dropout, ft_status, ft_garbage"),
+                       "following_error, device_type, identity, error_history, pdo_mapping, heartbeat_silent, "
+                       "encoder_offset, ft_dropout, ft_status, ft_garbage"),
 ]
 
 

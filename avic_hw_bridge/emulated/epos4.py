@@ -24,6 +24,7 @@ for both sides. Fault injection: emulated.profiles.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import random
 import struct
@@ -34,6 +35,8 @@ from dataclasses import dataclass
 
 import can
 import canopen
+from canopen import objectdictionary as odlib
+from canopen.sdo import SdoAbortedError
 
 from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.emulated.arm import EmulatedArm
@@ -74,6 +77,11 @@ STATUSWORD = {  # bit 4 voltage enabled, bit 5 quick stop (1 = not active), bit 
     "FAULT REACTION ACTIVE": 0x021F, "FAULT": 0x0208,
 }
 LIVE_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x6061, 0x603F, 0x1001, 0x60F4)   # _EmulatedEpos4.on_read's
+ERROR_HISTORY = 0x1003        # CiA 301 pre-defined error field: sub 0 the number of entries, sub 1 the newest
+ERROR_HISTORY_LENGTH = 8
+VERSIONS = {0x1008: "EPOS4 (avic emulated)", 0x100A: "avic drive emulator"}   # CiA 301 device name, software version
+ABORT_NOT_IN_OD = 0x06020000  # CiA 301 SDO abort: object does not exist
+MISSING_PDO = (0x1801, 0x1A01)   # fault `pdo_mapping`: the drive has no TPDO2
 SW_FOLLOWS_COMMAND = 0x1000   # CSP: drive follows the command value
 SW_FOLLOWING_ERROR = 0x2000
 
@@ -137,12 +145,32 @@ class Cia402Device:
 
 
 # --- the drives on the bus ---------------------------------------------------------------
+def _emulator_objects(od: canopen.ObjectDictionary, heartbeat_ms: int) -> canopen.ObjectDictionary:
+    """The bridge's object dictionary plus what a drive holds beside it and the bridge does not use:
+    the error history (0x1003) and version strings (VERSIONS); 0x1017 as saved in the drive
+    (`heartbeat_ms`, sent from power-up on)."""
+    history = odlib.ODArray("Pre-defined error field", ERROR_HISTORY)
+    for sub in range(ERROR_HISTORY_LENGTH + 1):
+        v = odlib.ODVariable("Number of errors" if sub == 0 else f"Standard error field {sub}", ERROR_HISTORY, sub)
+        v.data_type, v.access_type, v.default = (odlib.UNSIGNED8 if sub == 0 else odlib.UNSIGNED32), "ro", 0
+        history.add_member(v)
+    od.add_object(history)
+    for index, text in VERSIONS.items():
+        v = odlib.ODVariable("Manufacturer device name" if index == 0x1008 else "Manufacturer software version", index)
+        v.data_type, v.access_type, v.default = odlib.VISIBLE_STRING, "const", text
+        od.add_object(v)
+    od[0x1017].default = int(heartbeat_ms)
+    return od
+
+
 class _EmulatedEpos4:
-    def __init__(self, emulator: "Epos4Emulator", joint: int, node_id: int):
+    def __init__(self, emulator: "Epos4Emulator", joint: int, node_id: int, heartbeat_ms: int = 0):
         self.em = emulator
         self.joint = joint
-        self.node = canopen.LocalNode(node_id, build_object_dictionary(node_id))
+        self.node = canopen.LocalNode(node_id, _emulator_objects(build_object_dictionary(node_id), heartbeat_ms))
         self.dev = Cia402Device()
+        self.history: list[int] = []   # 0x1003, newest first
+        self.reads: dict = {}           # (index, subindex or None: all) -> the value an SDO read gives, or an abort code
         self.silent = False
         self.truncate = 0
         self.corrupt = 0
@@ -155,6 +183,7 @@ class _EmulatedEpos4:
         self.pdos = PdoSet(sum(1 for index in od if TPDO_COMM <= index < TPDO_COMM + 0x200))
         self.operational = False
         self.target = 0
+        self.node.add_read_callback(self.on_sdo_read)
         self.node.add_read_callback(self.on_read)
         self.node.add_write_callback(self.on_write)
         self.fe_limits = self._fe_limits()    # 0x6065 window (inc), 0x6066 time-out (s): kept by apply
@@ -170,6 +199,17 @@ class _EmulatedEpos4:
 
     def actual_inc(self) -> int:
         return self.scaling.rad_to_inc(float(self.em.arm.plant.q[self.joint]))
+
+    def on_sdo_read(self, index, subindex, od):
+        """What an SDO read sees beside on_read: the error history, and the values faults put in
+        `reads` (an int abort code for (index, None): the object does not answer)."""
+        if (index, None) in self.reads:
+            raise SdoAbortedError(self.reads[index, None])
+        if (index, subindex) in self.reads:
+            return self.reads[index, subindex]
+        if index == ERROR_HISTORY:
+            return len(self.history) if subindex == 0 else (self.history[subindex - 1] if subindex <= len(self.history) else 0)
+        return None
 
     def on_read(self, index, subindex, od, sampled=None):
         """The drive's live objects (LIVE_OBJECTS); the actual values as sampled at the last SYNC
@@ -197,6 +237,8 @@ class _EmulatedEpos4:
 
     def on_write(self, index, subindex, od, data):
         """An SDO write (canopen LocalNode's write callback): refused as CiA 301 says, else applied."""
+        if (index, None) in self.reads:
+            raise SdoAbortedError(self.reads[index, None])
         self.pdos.check_write(self.node, index, subindex, data, self.node.nmt.state == "OPERATIONAL")
         self.apply(index, subindex, data)
 
@@ -209,6 +251,8 @@ class _EmulatedEpos4:
             self.target = struct.unpack("<i", bytes(data))[0]
         elif index in (0x6065, 0x6066):
             self.fe_limits = self._fe_limits({index: bytes(data)})
+        elif index == ERROR_HISTORY and subindex == 0:
+            self.history.clear()        # CiA 301: writing 0 to sub 0 clears the history
         elif index == 0x1016 and subindex == 1:
             value = struct.unpack("<I", bytes(data))[0]
             master, ms = value >> 16 & 0x7F, value & 0xFFFF
@@ -233,10 +277,16 @@ class _EmulatedEpos4:
     def fault(self, code: int, register: int) -> None:
         was_powered = self.dev.powered
         if self.dev.fault(code, register):
+            self.record_error(code)
             self.em.revision += 1
             if was_powered:
                 self.em.arm.freeze(self.joint)
             self.send_emcy(code, register | 0x01)
+
+    def record_error(self, code: int) -> None:
+        """An error code into the error history (0x1003), newest first."""
+        self.history.insert(0, code)
+        del self.history[ERROR_HISTORY_LENGTH:]
 
     def send_emcy(self, code: int, register: int) -> None:
         if not self.silent:
@@ -359,27 +409,31 @@ class Epos4Emulator:
 
     profile = "epos4"
     FAULTS = {"emcy": ("code", "register"), "heartbeat_loss": (), "bus_error": ("count",), "truncated": ("count",),
-              "corrupt": ("count",), "following_error": ("offset_rad",)}
+              "corrupt": ("count",), "following_error": ("offset_rad",), "device_type": ("value",),
+              "identity": ("value",), "error_history": ("code",), "pdo_mapping": (), "heartbeat_silent": (),
+              "encoder_offset": ("offset_rad",)}
     """The drive faults inject takes and the keys of each (emulated.profiles)."""
 
     @classmethod
     def build(cls, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling], ft: NetFtServer | None = None,
-              *, node_ids=None, watchdog_s: float | None = None) -> "Epos4Emulator":
+              *, node_ids=None, watchdog_s: float | None = None, heartbeat_ms: int = 0) -> "Epos4Emulator":
         """emulated.profiles.build_emulator's entry: node ids 1..n unless given. watchdog_s is the
         myRIO's: an EPOS4 watches the master's heartbeat instead, as the master sets up (0x1016)."""
-        return cls(bus, arm, node_ids or list(range(1, arm.n + 1)), scalings, ft)
+        return cls(bus, arm, node_ids or list(range(1, arm.n + 1)), scalings, ft, heartbeat_ms=heartbeat_ms)
 
     def __init__(self, bus: can.BusABC, arm: EmulatedArm, node_ids, scalings: list[JointScaling],
-                 ft: NetFtServer | None = None):
+                 ft: NetFtServer | None = None, *, heartbeat_ms: int = 0):
+        """heartbeat_ms: each drive's 0x1017 at power-up (as saved in a drive's memory), its
+        heartbeat sent from then on; 0: none until the master sets it."""
         if len(node_ids) != arm.n or len(scalings) != arm.n:
             raise ValueError(f"the arm has {arm.n} joints: need as many node ids and scalings")
         self.arm = arm
-        self.scalings = scalings
+        self.scalings = list(scalings)   # the drives' own: `encoder_offset` moves one drive's zero
         self.ft = ft
         self.network = canopen.Network(bus)
         p = arm.plant
         self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())   # the actual values at the last SYNC
-        self.drives = [_EmulatedEpos4(self, j, node_id) for j, node_id in enumerate(node_ids)]
+        self.drives = [_EmulatedEpos4(self, j, node_id, heartbeat_ms) for j, node_id in enumerate(node_ids)]
         for d in self.drives:
             self.network.add_node(d.node)
             self.network.subscribe(0, d.on_nmt)
@@ -525,5 +579,18 @@ class Epos4Emulator:
                 d.corrupt = int(kw.get("count", 1))
             elif kind == "following_error":
                 d.fe_offset_inc = d.scaling.rad_to_inc(float(kw.get("offset_rad", 0.5))) - d.scaling.rad_to_inc(0.0)
+            elif kind == "device_type":
+                d.reads[0x1000, 0] = int(kw.get("value", 0x00020191))
+            elif kind == "identity":
+                d.reads[0x1018, 1] = int(kw.get("value", 0x00000123))
+            elif kind == "error_history":
+                d.record_error(int(kw.get("code", 0x2310)))
+            elif kind == "pdo_mapping":
+                d.reads.update({(index, None): ABORT_NOT_IN_OD for index in MISSING_PDO})
+            elif kind == "heartbeat_silent":
+                d.node.nmt.stop_heartbeat()
+            elif kind == "encoder_offset":
+                sc = self.scalings[joint]
+                self.scalings[joint] = dataclasses.replace(sc, offset_rad=sc.offset_rad - float(kw.get("offset_rad", 0.5)))
             else:
                 inject_ft(self.ft, kind, kw)

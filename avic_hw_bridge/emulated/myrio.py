@@ -37,9 +37,10 @@ class MyRioEmulator:
 
     @classmethod
     def build(cls, bus: can.BusABC, arm: EmulatedArm, scalings: list[JointScaling], ft: NetFtServer | None = None,
-              *, node_ids=None, watchdog_s: float = 0.05) -> "MyRioEmulator":
+              *, node_ids=None, watchdog_s: float = 0.05, heartbeat_ms: int = 0) -> "MyRioEmulator":
         """emulated.profiles.build_emulator's entry: the motors' torque constant from the arm's
-        scenario. node_ids are the EPOS4's: the myRIO's joints are its frame ids (from `base`)."""
+        scenario. node_ids and heartbeat_ms are the EPOS4's: the myRIO's joints are its frame ids
+        (from `base`), its feedback stream its heartbeat."""
         kt = DcMotor.from_config(arm.scenario.robot["motor"]).torque_constant_nm_a
         return cls(bus, arm, scalings, ft, watchdog_s=watchdog_s, torque_constant_nm_a=kt)
 

@@ -14,6 +14,15 @@ netft.FT_FAULTS (fault_keys), their values FAULT_VALUES (check_fault):
   corrupt           the next `count` feedback frames carry random bytes (right length; myRIO: bad CRC)
   following_error   the drive's position loop sees an extra `offset_rad` of error (a jammed
                     axis): EPOS4 faults with EMCY 0x8611 after the following-error time-out
+  device_type       EPOS4: 0x1000 reads `value` (another device than a CiA 402 drive)
+  identity          EPOS4: 0x1018's vendor-ID reads `value` (another vendor's device)
+  error_history     EPOS4: error `code` of the past in the error history 0x1003 (the drive
+                    is not faulted now)
+  pdo_mapping       EPOS4: the drive has no TPDO2 (0x1801, 0x1A01 do not exist): the bridge's
+                    PDO set does not fit
+  heartbeat_silent  EPOS4: the drive stops its heartbeat, its 0x1017 unchanged; SDO and PDOs go on
+  encoder_offset    EPOS4: the drive's encoder counts from a zero `offset_rad` away (a slipped or
+                    re-homed encoder): the master reads the joint offset_rad off
   ft_dropout        the F/T sensor is silent for `seconds`
   ft_status         the F/T records carry status word `status`
   ft_garbage        the next `count` F/T datagrams have a wrong size
@@ -51,6 +60,7 @@ FAULT_VALUES = {
     "offset_rad": ("a finite angle in rad, not 0", _finite(positive=False)),
     "seconds": ("a finite number of seconds > 0", _finite(positive=True)),
     "status": ("a status word 0x00000001..0xFFFFFFFF", _integer(1, 0xFFFFFFFF)),
+    "value": ("a 32-bit value 0x00000000..0xFFFFFFFF", _integer(0, 0xFFFFFFFF)),
 }
 """What each key of a fault may be: (what, check)."""
 
@@ -77,15 +87,17 @@ def check_fault(profile: str, kind: str, kw: dict) -> None:
 
 
 def build_emulator(profile: str, bus: can.BusABC, scenario, *, node_ids=None, scalings=None, ft=None,
-                   watchdog_s: float = 0.05, timing: str = "lockstep"):
+                   watchdog_s: float = 0.05, timing: str = "lockstep", heartbeat_ms: int = 0):
     """The emulator of `profile` for `scenario` on `bus` (not started), feeding `ft` (an
     emulated.netft.NetFtServer) if given. node_ids: EPOS4 only (default 1..n); watchdog_s:
     the myRIO's setpoint watchdog only (wall time); timing: the master's, `free-run` (the
-    plant follows the wall clock) or `lockstep` (one period per SYNC): emulated.arm."""
+    plant follows the wall clock) or `lockstep` (one period per SYNC): emulated.arm;
+    heartbeat_ms: EPOS4 only, each drive's heartbeat producer time (0x1017) at power-up (0: off
+    until the master sets it)."""
     if profile not in EMULATORS:
         raise ValueError(f"unknown drive profile {profile!r}: {' or '.join(EMULATORS)}")
     if timing not in ("free-run", "lockstep"):
         raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
     arm = EmulatedArm(scenario, realtime=timing == "free-run")
     return EMULATORS[profile].build(bus, arm, scalings or scalings_from_scenario(scenario), ft,
-                                    node_ids=node_ids, watchdog_s=watchdog_s)
+                                    node_ids=node_ids, watchdog_s=watchdog_s, heartbeat_ms=heartbeat_ms)

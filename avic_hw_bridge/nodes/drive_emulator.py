@@ -1,7 +1,7 @@
 """drive_emulator: emulated joint drives on a CAN bus + an emulated ATI Net F/T (a plain process).
 
     drive_emulator [--scenario flat] [--profile epos4|myrio] [--timing free-run|lockstep] [--interface avic_udp]
-                   [--channel ff11:...] [--port 43113] [--node-ids 1,2,3]
+                   [--channel ff11:...] [--port 43113] [--node-ids 1,2,3] [--heartbeat-ms 0]
                    [--netft-port 49152] [--inject KIND@SECONDS[:joint=J,key=value,...]]... [--run-duration S]
                    [--fifo-priority N] [--check-inject]
 
@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", default=DEFAULT_GROUP)
     p.add_argument("--port", type=int, default=43113, help="avic_udp / udp_multicast UDP port")
     p.add_argument("--node-ids", default="", help="epos4 node ids, comma separated (default 1..n)")
+    p.add_argument("--heartbeat-ms", type=int, default=0, choices=range(0, 65536), metavar="0..65535",
+                   help="epos4: each drive's heartbeat producer time (0x1017) at power-up, as saved in a "
+                        "real drive (0: none until the master sets it)")
     p.add_argument("--counts-per-rev", type=int, default=4096)
     p.add_argument("--velocity-unit", choices=("rpm", "inc/s"), default="rpm")
     p.add_argument("--netft-port", type=int, default=DEFAULT_PORT, help="0: no F/T sensor")
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
     node_ids = [int(v) for v in args.node_ids.split(",")] if args.node_ids else None
     emulator = build_emulator(args.profile, bus, scenario, node_ids=node_ids, ft=ft,
                               scalings=scalings_from_scenario(scenario, args.counts_per_rev, args.velocity_unit),
-                              watchdog_s=args.watchdog_s, timing=args.timing)
+                              watchdog_s=args.watchdog_s, timing=args.timing, heartbeat_ms=args.heartbeat_ms)
     intent = intent_line(args.fifo_priority, False, threads="every thread of the emulator",
                          fifo_off="--fifo-priority 0 (run_hw.sh: AVIC_EMULATOR_FIFO=0)")
     if intent:
