@@ -122,7 +122,7 @@ class MyRioEmulator:
                 self.fe_offset[j] = 0.0
             elif st & mp.ST_FAULT:
                 pass
-            elif watchdog or st & mp.ST_WATCHDOG:
+            elif (watchdog and st & mp.ST_ENABLED) or st & mp.ST_WATCHDOG:   # the protocol: enabled joints
                 st = (st | mp.ST_WATCHDOG | mp.ST_QUICK_STOP) & ~mp.ST_ENABLED
             elif sp.command & mp.CMD_QUICK_STOP:
                 st = (st | mp.ST_QUICK_STOP) & ~mp.ST_ENABLED
