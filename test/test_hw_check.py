@@ -23,6 +23,7 @@ from ros_processes import RosProcessGroup
 _channels = itertools.count()
 HEARTBEAT_MS = 50
 INC_RAD = 2 * 3.141592653589793 / (4096 * 60)     # one increment at the joint
+SDO_TIMEOUT = ["--sdo-timeout", "1.5"]            # generous: a loaded machine delays the emulator's answers
 
 
 @pytest.fixture
@@ -44,7 +45,7 @@ def drives():
 
 
 def check(capsys, options, *more):
-    code = main(["hw", "check", *options, "--json", *more])
+    code = main(["hw", "check", *options, *SDO_TIMEOUT, "--json", *more])
     out, err = capsys.readouterr()
     return code, json.loads(out), err
 
@@ -85,7 +86,7 @@ def test_a_drive_emulator_process_on_the_emulated_bus_is_three_nodes_ok(tmp_path
                                       "--netft-port", "0")
         emulator.wait_for_output(r"^READY", 60)
         argv = [sys.executable, "-m", "avic_bringup.cli", "hw", "check", "--interface", "avic_udp", "--channel",
-                DEFAULT_GROUP, "--udp-port", port, "--rate", "500", "--json"]
+                DEFAULT_GROUP, "--udp-port", port, "--rate", "500", "--json", *SDO_TIMEOUT]
         done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
         result = json.loads(done.stdout)
         assert (done.returncode, result["ok"], done.stderr) == (0, True, "")
@@ -95,7 +96,7 @@ def test_a_drive_emulator_process_on_the_emulated_bus_is_three_nodes_ok(tmp_path
         done = subprocess.run([*argv, "--node-ids", "1,2,3,4"], capture_output=True, text=True, timeout=120)
         assert done.returncode == 1
         assert [(r["node_id"], r["problems"][:1]) for r in json.loads(done.stdout)["nodes"] if not r["ok"]] == [
-            (4, ["does not answer (no SDO answer in 0.3 s; no heartbeat either): check its power, node id, bit rate "
+            (4, ["does not answer (no SDO answer in 1.5 s; no heartbeat either): check its power, node id, bit rate "
                  "and the bus's termination"])]
         assert emulator.running(), emulator.stderr()[-2000:]
     finally:
@@ -117,7 +118,7 @@ def test_a_fourth_node_id_that_nobody_answers_is_named(capsys, drives):
     assert [r["ok"] for r in result["nodes"]] == [True, True, True, False]
     four = result["nodes"][3]
     assert (four["node_id"], four["joint"], four["answers"]) == (4, None, False)
-    assert four["problems"] == ["does not answer (no SDO answer in 0.3 s; no heartbeat either): check its power, "
+    assert four["problems"] == ["does not answer (no SDO answer in 1.5 s; no heartbeat either): check its power, "
                                 "node id, bit rate and the bus's termination"]
     assert result["budget"]["ok"]
 
@@ -129,7 +130,7 @@ FAULTS = [
     ("pdo_mapping", {}, "TPDO2: 0x1801 and 0x1A01 not on the drive: the bridge's PDO set does not fit"),
     ("heartbeat_silent", {}, f"heartbeat: 0x1017 = {HEARTBEAT_MS} ms, but none came in"),
     ("encoder_offset", {"offset_rad": 3.0}, "inc = "),
-    ("heartbeat_loss", {}, "does not answer (no SDO answer in 0.3 s; no heartbeat either)"),
+    ("heartbeat_loss", {}, "does not answer (no SDO answer in 1.5 s; no heartbeat either)"),
 ]
 
 
@@ -192,6 +193,7 @@ def test_the_myrio_joints_answer_and_read_as_the_arm_stands(capsys, drives):
     emulator, options = drives("myrio")
     code, result, _ = check(capsys, options, "--rate", "500")
     assert (code, result["ok"]) == (0, True), result
+    assert result["not_checked"].startswith("identity, device type, versions, error history, PDO mapping and heartbeat")
     q = emulator.arm.plant.q
     for r in result["nodes"]:
         assert r["answers"] and r["problems"] == [] and r["feedback_frames"] >= 1
@@ -219,7 +221,7 @@ def test_a_myrio_joint_that_does_not_answer_is_named(capsys, drives):
 def test_the_table_names_each_problem_and_the_budget(capsys, drives):
     emulator, options = drives()
     emulator.inject("error_history", 0, code=0x2310)
-    assert main(["hw", "check", *options, "--rate", "1000"]) == 1
+    assert main(["hw", "check", *options, *SDO_TIMEOUT, "--rate", "1000"]) == 1
     out = capsys.readouterr().out
     assert "node 1: PROBLEM error history 0x1003: 1 entry, newest first: 0x2310 overcurrent" in out
     assert "bus: PROBLEM 1000 Hz: the bus cannot carry it" in out

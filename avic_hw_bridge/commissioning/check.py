@@ -9,7 +9,8 @@ never enables, never moves. Then the bus budget of the bridge's cycle at the rat
 
     {"ok": bool, "profile", "bus": "<the bus in words>",
      "nodes": [{"node_id", "joint", "ok", "problems": ["one line", ...], ...what was read}],
-     "budget": {"ok", "problems", "load", "feedback_ms", "max_rate_hz", "frames", ...}}
+     "budget": {"ok", "problems", "load", "feedback_ms", "max_rate_hz", "frames", ...},
+     "not_checked": "what the profile's protocol cannot tell" (myRIO only)}
 
 Exit 0 when every node is ok and the budget holds at the rate, 1 otherwise (or when the bus
 cannot be opened), 2 on bad input.
@@ -96,6 +97,8 @@ def cmd_check(args) -> int:
         return 1
     ok = all(r["ok"] for r in nodes) and report["ok"]
     result = {"ok": ok, "profile": setup.profile, "bus": where, "nodes": nodes, "budget": report}
+    if setup.profile == "myrio":
+        result["not_checked"] = probe.MYRIO_NOT_CHECKED
     if args.json:
         sys.stdout.write(json.dumps(result) + "\n")
     else:
@@ -137,6 +140,8 @@ def table(result: dict) -> str:
         if epos4 and r["answers"]:
             lines.append(f"{who}: " + _details(r))
         lines += [f"{who}: PROBLEM {p}" for p in r["problems"]]
+    if "not_checked" in result:
+        lines.append(f"not checked: {result['not_checked']}")
     b = result["budget"]
     frames = ", ".join(f"{_count(f)} {f['frame']} ({f['bytes']} B, {f['bits']} bit)" for f in b["frames"])
     lines.append(f"bus budget at {b['rate_hz']:g} Hz, {b['bitrate']} bit/s (worst-case stuffing: {b['frame_bits']}): "

@@ -30,7 +30,10 @@ PRE-OPERATIONAL. Per node, each entry of the result says what it is:
 
 myRIO (docs/myrio_can_protocol.md): the protocol has no object to read; the check sends
 setpoint sets with no flag set (ENABLE = QUICK_STOP = FAULT_RESET = 0: disabled, the joint held,
-the target not tracked) and reads the feedback and telemetry frames that answer them.
+the target not tracked) and reads the feedback and telemetry frames that answer them: whether
+each joint answers, frames rejected (CRC, length, ...), the status flags (fault, quick stop,
+watchdog), the telemetry's fault code, the position as increments and joint angle within the
+limits. What it cannot check: MYRIO_NOT_CHECKED.
 """
 from __future__ import annotations
 
@@ -49,7 +52,6 @@ from avic_hw_bridge.drives.epos4 import (PDO_SET, MAXON_VENDOR_ID, build_object_
                                          describe_emcy, describe_register, emcy_text, unpack_emcy)
 
 PROFILE_402 = 402
-NMT_STOPPED = 4
 NMT_ENTER_PRE_OPERATIONAL = 0x80
 CSP_BIT = 1 << 7                    # 0x6502 bit 7: cyclic synchronous position mode
 ABORT_NOT_IN_OD = 0x06020000        # CiA 301 SDO abort: object does not exist
@@ -58,6 +60,8 @@ HEARTBEAT_WAIT = 3                  # heartbeat periods the check listens for, a
 HEARTBEAT_WAIT_MIN_S = 0.5          # and at least this long (a loaded host delays the frames it reads),
 HEARTBEAT_WAIT_MAX_S = 3.0          # and at most this long
 VERSIONS = {0x1008: "device name", 0x1009: "hardware version", 0x100A: "software version"}
+MYRIO_NOT_CHECKED = ("identity, device type, versions, error history, PDO mapping and heartbeat: the myRIO "
+                     "protocol has none of them (docs/myrio_can_protocol.md); its feedback stream is its heartbeat")
 SET_INTERVAL_S = 0.01               # myRIO: between two setpoint sets of the check
 PDO_BASE = {"RPDO": (0x1400, 0x1600), "TPDO": (0x1800, 0x1A00)}
 COB_ID_INVALID = 1 << 31            # CiA 301: bit 31 of a PDO's COB-ID, the PDO does not exist / is off

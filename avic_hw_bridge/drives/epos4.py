@@ -20,9 +20,10 @@ Per drive (`configure`, in NMT PRE-OPERATIONAL, by SDO):
   TPDO2 (sync, every `tpdo2_every` SYNCs): velocity actual 0x606C + torque actual 0x6077
 then NMT OPERATIONAL.
 
-Bus load: at 1 Mbit/s a 6-byte frame is ~110 bit times and a SYNC ~50, so three drives at
-1 kHz with TPDO2 on every SYNC need ~1.04 ms per 1 ms cycle (104 %). TPDO2 therefore goes
-every 4th SYNC by default (~78 %); velocity and effort are then held up to 3 cycles.
+Bus load (commissioning.budget, worst-case bit stuffing): at 1 Mbit/s a 6-byte frame takes
+115 bit times and a SYNC 55, so three drives at 1 kHz with TPDO2 on every SYNC need 1.09 ms
+per 1 ms cycle (109 %). TPDO2 therefore goes every 4th SYNC by default (83 %); velocity and
+effort are then held up to 3 cycles. `avic hw check` says which rate the bus carries.
 
 Per cycle (`send`): RPDO1 of every drive, then SYNC. The drives latch the targets and sample
 the actual values at the SYNC and answer with their TPDOs; `wait_feedback` returns when the
