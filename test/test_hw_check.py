@@ -145,6 +145,26 @@ def test_each_fault_is_one_line_of_its_node_and_exit_1(capsys, drives, kind, kw,
     assert len(problems) == 1 and line in problems[0], problems
 
 
+def test_a_stopped_node_is_sent_to_pre_operational_and_read(capsys, drives):
+    """NMT STOPPED has no SDO (CiA 301): the check sends that node, and only it, the NMT command to
+    enter PRE-OPERATIONAL once its heartbeat says STOPPED, then reads it as any other."""
+    emulator, options = drives()
+    with can.Bus(interface="virtual", channel=options[3]) as bus:
+        bus.send(can.Message(arbitration_id=0, data=[0x02, 2], is_extended_id=False))   # NMT stop, node 2
+    assert _wait(lambda: emulator.drives[1].node.nmt.state == "STOPPED")
+    code, result, _ = check(capsys, options, "--rate", "500")
+    assert (code, [r.get("nmt_pre_operational_sent", False) for r in result["nodes"]]) == (0, [False, True, False])
+    assert [r["nmt_state"] for r in result["nodes"]] == ["PRE-OPERATIONAL"] * 3
+    assert result["nodes"][1]["device_type"] == "0x00020192"
+
+
+def _wait(predicate, timeout_s=10.0):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return predicate()
+
+
 def test_an_encoder_off_by_its_offset_reads_outside_the_limits(capsys, drives):
     emulator, options = drives()
     q = float(emulator.arm.plant.q[1])

@@ -295,6 +295,11 @@ class _EmulatedEpos4:
             except can.CanError:
                 pass
 
+    def on_sdo_request(self, can_id, data, timestamp) -> None:
+        """An SDO request, served except in NMT STOPPED (CiA 301: SDO is off there)."""
+        if self.node.nmt.state != "STOPPED":
+            self.node.sdo.on_request(can_id, data, timestamp)
+
     def on_nmt(self, can_id, data, timestamp) -> None:
         with self.em._lock:
             self._follow_nmt()
@@ -436,6 +441,8 @@ class Epos4Emulator:
         self.drives = [_EmulatedEpos4(self, j, node_id, heartbeat_ms) for j, node_id in enumerate(node_ids)]
         for d in self.drives:
             self.network.add_node(d.node)
+            self.network.unsubscribe(d.node.sdo.rx_cobid, d.node.sdo.on_request)
+            self.network.subscribe(d.node.sdo.rx_cobid, d.on_sdo_request)
             self.network.subscribe(0, d.on_nmt)
         self.network.subscribe(0x80, self.on_sync)
         self.revision = 0             # bumped by what may change a TPDO between two SYNCs (on_sync)
@@ -569,7 +576,7 @@ class Epos4Emulator:
             elif kind == "heartbeat_loss":
                 d.silent = True
                 d.node.nmt.stop_heartbeat()
-                self.network.unsubscribe(d.node.sdo.rx_cobid, d.node.sdo.on_request)
+                self.network.unsubscribe(d.node.sdo.rx_cobid, d.on_sdo_request)
             elif kind == "bus_error":
                 for _ in range(int(kw.get("count", 10))):
                     self.network.bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
