@@ -68,7 +68,8 @@ def test_three_emulated_epos4s_are_ok_and_read_as_the_arm_stands(capsys, drives)
         assert all(p["bridge_fits"] for p in r["pdos"].values())
         pos = r["position"]
         assert abs(pos["rad"] - float(q[r["joint"] - 1])) <= INC_RAD and pos["within"] and pos["limits_rad"] == [-2.8, 2.8]
-    assert result["budget"]["ok"] and result["budget"]["problems"] == []
+    assert result["bus"]["ok"] and result["bus"]["problems"] == []
+    assert result["bus"]["name"] == f"python-can virtual bus {options[3]!r} (this process only)"
 
 
 def test_a_drive_emulator_process_on_the_emulated_bus_is_three_nodes_ok(tmp_path):
@@ -120,7 +121,7 @@ def test_a_fourth_node_id_that_nobody_answers_is_named(capsys, drives):
     assert (four["node_id"], four["joint"], four["answers"]) == (4, None, False)
     assert four["problems"] == ["does not answer (no SDO answer in 1.5 s; no heartbeat either): check its power, "
                                 "node id, bit rate and the bus's termination"]
-    assert result["budget"]["ok"]
+    assert result["bus"]["ok"]
 
 
 FAULTS = [
@@ -139,7 +140,7 @@ def test_each_fault_is_one_line_of_its_node_and_exit_1(capsys, drives, kind, kw,
     emulator, options = drives()
     emulator.inject(kind, 1, **kw)
     code, result, _ = check(capsys, options, "--rate", "500")
-    assert (code, result["ok"], result["budget"]["ok"]) == (1, False, True)
+    assert (code, result["ok"], result["bus"]["ok"]) == (1, False, True)
     assert [r["ok"] for r in result["nodes"]] == [True, False, True]
     problems = result["nodes"][1]["problems"]
     assert len(problems) == 1 and line in problems[0], problems
@@ -180,7 +181,7 @@ def test_a_rate_the_bus_cannot_carry_is_named_with_the_highest_that_holds(capsys
     code, result, _ = check(capsys, options, "--rate", "1000")
     assert (code, result["ok"]) == (1, False)
     assert all(r["ok"] for r in result["nodes"])
-    b = result["budget"]
+    b = result["bus"]
     # per cycle 3 RPDO1 + 3 TPDO1 (6 bytes: 115 bits), SYNC (55), 3/4 TPDO2 (115): 831.25 bits; heartbeats of
     # 3 drives and the master (65 bits) 20 times a second: 5200 bit/s
     assert b["bits_per_cycle"] == 831.25 and b["bits_per_s_besides"] == 5200

@@ -7,9 +7,10 @@ never enables, never moves. Then the bus budget of the bridge's cycle at the rat
 (commissioning.budget: the frame formula, the margin and why). Prints a table, or with
 `--json` one object:
 
-    {"ok": bool, "profile", "bus": "<the bus in words>",
+    {"ok": bool, "profile",
      "nodes": [{"node_id", "joint", "ok", "problems": ["one line", ...], ...what was read}],
-     "budget": {"ok", "problems", "load", "feedback_ms", "max_rate_hz", "frames", ...},
+     "bus": {"name": "<the bus in words>", "ok", "problems", "load", "feedback_ms", "max_rate_hz",
+             "frames", ...: the budget},
      "not_checked": "what the profile's protocol cannot tell" (myRIO only)}
 
 Exit 0 when every node is ok and the budget holds at the rate, 1 otherwise (or when the bus
@@ -96,7 +97,7 @@ def cmd_check(args) -> int:
         print(f"avic hw check: the {where}: {exc}", file=sys.stderr)
         return 1
     ok = all(r["ok"] for r in nodes) and report["ok"]
-    result = {"ok": ok, "profile": setup.profile, "bus": where, "nodes": nodes, "budget": report}
+    result = {"ok": ok, "profile": setup.profile, "nodes": nodes, "bus": {"name": where, **report}}
     if setup.profile == "myrio":
         result["not_checked"] = probe.MYRIO_NOT_CHECKED
     if args.json:
@@ -133,7 +134,7 @@ def table(result: dict) -> str:
             rows.append([str(r["joint"]), "yes" if r["answers"] else "NO", f"{r['feedback_frames']}/{r['setpoint_sets']}",
                          str(r["telemetry_frames"]), _cell(r.get("status")), *position, "ok" if r["ok"] else "NO"])
     widths = [max(len(row[i]) for row in [head, *rows]) for i in range(len(head))]
-    lines = [f"avic hw check: {result['profile']} on the {result['bus']}"]
+    lines = [f"avic hw check: {result['profile']} on the {result['bus']['name']}"]
     lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in [head, *rows]]
     for r in result["nodes"]:
         who = f"node {r['node_id']}" if epos4 else f"joint {r['joint']}"
@@ -142,7 +143,7 @@ def table(result: dict) -> str:
         lines += [f"{who}: PROBLEM {p}" for p in r["problems"]]
     if "not_checked" in result:
         lines.append(f"not checked: {result['not_checked']}")
-    b = result["budget"]
+    b = result["bus"]
     frames = ", ".join(f"{_count(f)} {f['frame']} ({f['bytes']} B, {f['bits']} bit)" for f in b["frames"])
     lines.append(f"bus budget at {b['rate_hz']:g} Hz, {b['bitrate']} bit/s (worst-case stuffing: {b['frame_bits']}): "
                  f"{frames}; {b['bits_per_cycle']:g} bit per cycle, load {b['load']:.0%} (at most "
