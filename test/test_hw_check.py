@@ -279,3 +279,21 @@ def test_avic_help_does_not_import_python_can_or_canopen():
             "print(sorted(m for m in ('can', 'canopen') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.stdout.strip().splitlines()[-1] == "[]", done.stderr
+
+
+def test_the_params_file_scaling_is_the_one_the_angles_are_read_with(capsys, drives, tmp_path):
+    """A params file over config/servo_bridge.yaml, as run_hw.sh layers them: joint 1 counted the
+    other way round and offset by 0.1 rad reads -q + 0.1 from the same increments."""
+    emulator, options = drives()
+    params = tmp_path / "extra.yaml"
+    params.write_text("servo_bridge:\n  ros__parameters:\n    directions: [-1, 1, 1]\n    offsets_rad: [0.1, 0.0, 0.0]\n")
+    _, result, _ = check(capsys, options, "--rate", "500", "--params-file", str(params))
+    q = float(emulator.arm.plant.q[0])
+    assert abs(result["nodes"][0]["position"]["rad"] - (-q + 0.1)) <= INC_RAD
+    assert abs(result["nodes"][1]["position"]["rad"] - float(emulator.arm.plant.q[1])) <= INC_RAD
+
+
+def test_a_params_file_that_cannot_be_read_is_one_line_exit_2(capsys, tmp_path):
+    missing = tmp_path / "nowhere.yaml"
+    assert main([*OPTIONS, "--params-file", str(missing)]) == 2
+    assert capsys.readouterr() == ("", f"avic hw: error: --params-file {missing}: No such file or directory\n")
