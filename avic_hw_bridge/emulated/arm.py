@@ -158,6 +158,13 @@ class EmulatedArm:
         """Joint i leaves the powered state: hold it where it is."""
         self.hold[i] = self._ref0[i] = self._ref1[i] = float(self.plant.q[i])
 
+    def move_by_hand(self, q) -> None:
+        """The arm moved by hand, with no drive powered, to `q` (rad): at rest there, held as a
+        brake holds it, every joint's reference there (for `avic hw calibrate`'s tests)."""
+        self.plant.reset(q, self.plant.step_index)
+        self.hold[:] = self._ref0[:] = self._ref1[:] = self.plant.q
+        self.raw_wrench = self.measure()
+
     def demand(self, i: int) -> float:
         """The reference at the plant's instant (the end of the last integrated ramp)."""
         return float(self._ref1[i])

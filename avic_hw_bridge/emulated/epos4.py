@@ -505,6 +505,19 @@ class Epos4Emulator:
             return
         d.hb_suspect = None
 
+    def move_by_hand(self, q) -> None:
+        """The arm moved by hand to `q` (rad, EmulatedArm.move_by_hand), the drives disabled: the
+        position actual values read at once as a real drive's encoder would (the sample is taken
+        again, no SYNC needed). ValueError while a drive is powered: a powered axis holds."""
+        with self._lock:
+            if any(d.dev.powered for d in self.drives):
+                raise ValueError("a drive is powered: its axis cannot be moved by hand")
+            self.arm.move_by_hand(q)
+            p = self.arm.plant
+            self.sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
+            self._answer = None
+            self.revision += 1
+
     # --- fault injection ---------------------------------------------------------------
     def inject(self, kind: str, joint: int = 0, **kw) -> None:
         d = self.drives[joint]
