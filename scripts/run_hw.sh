@@ -10,7 +10,7 @@
 #   scripts/run_hw.sh [SCENARIO] [--controller avic|classical] [--ik dls|dls-sa] [--duration S]
 #                     [--rate HZ] [--set KEY=VALUE]... [--composed] [--live] [--out DIR] [--json] [--emulate] [--profile epos4|myrio]
 #                     [--timing free-run|lockstep] [--interface IF --channel CH]
-#                     [--netft-host IP] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
+#                     [--netft-host IP] [--calibration FILE] [--params-file EXTRA.yaml] [--inject KIND@S[:joint=J,...]]...
 # Defaults: scenario flat, --controller avic, --ik dls, --duration the scenario's duration_s, --profile epos4.
 # Real drives (no --emulate): --interface/--channel name the CAN adapter (default socketcan can0, whose
 # bit rate is the link's; e.g. pcan PCAN_USBBUS1), --netft-host the sensor (default 192.168.1.1);
@@ -27,7 +27,9 @@
 # Stops every process it started (by PID) at the end or on Ctrl-C (as run_sim.sh: SIGTERM, SIGKILL after
 # AVIC_STOP_GRACE_S, exit 130); a --params-file that cannot be read is refused first. A node that fails (e.g. servo_bridge
 # on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
-# config/<exe>.yaml, then DIR/params.yaml (written here), then --params-file. --rate and --set
+# config/<exe>.yaml, then DIR/params.yaml (written here), then --calibration FILE (servo_bridge's
+# offsets_rad and directions, as `avic hw calibrate` measures and writes them; checked as --params-file
+# is), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 # --composed: ft_sensor_driver, impedance_controller, ik_resolver, servo_bridge and the recorder in one
 # process (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of
@@ -45,9 +47,9 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 source "$here/graph.sh"
 
 scenario=flat controller=avic ik=dls duration="" out="" json=0 emulate=0 profile=epos4 timing=""
-interface="" channel="" netft_host="" extra_params="" inject=() rate="" sets=() composed=0 live=0
+interface="" channel="" netft_host="" extra_params="" calibration="" inject=() rate="" sets=() composed=0 live=0
 while [ $# -gt 0 ]; do
-  case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file|--rate|--set) avic_needs_value "$1" $# ;; esac
+  case "$1" in --controller|--ik|--duration|--out|--profile|--timing|--interface|--channel|--netft-host|--inject|--params-file|--calibration|--rate|--set) avic_needs_value "$1" $# ;; esac
   case "$1" in
     --rate) rate="$2"; shift 2 ;;
     --set) sets+=("$2"); shift 2 ;;
@@ -64,6 +66,7 @@ while [ $# -gt 0 ]; do
     --netft-host) netft_host="$2"; shift 2 ;;
     --inject) inject+=(--inject "$2"); shift 2 ;;
     --params-file) extra_params="$(avic_readable_file --params-file "$2")" || exit 2; shift 2 ;;
+    --calibration) calibration="$(avic_readable_file --calibration "$2")" || exit 2; shift 2 ;;
     --composed) composed=1; shift ;;
     --live) live=1; shift ;;
     -h|--help) sed -n '2,/^set -euo/{/^#/p}' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
@@ -171,10 +174,12 @@ recorder:
     fifo_priority: $([ "$timing" = free-run ] && echo 39 || echo 0)
 EOF
 ros_args=(--params-file "$params")
+[ -n "$calibration" ] && ros_args+=(--params-file "$calibration")
 [ -n "$extra_params" ] && ros_args+=(--params-file "$extra_params")
 
 echo "run_hw.sh: $scenario, controller $controller, ik $ik, $profile drives on ${interface:-socketcan}:${channel:-can0}," \
      "$timing$([ "$emulate" = 1 ] && echo ', emulated') -> $AVIC_RUN_DIR" >&2
+[ -z "$calibration" ] || echo "run_hw.sh: servo_bridge calibration (offsets_rad, directions): $calibration" >&2
 if [ "$emulate" = 1 ]; then
   default_fifo=0; [ "$timing" = free-run ] && default_fifo=40
   emulator_fifo="${AVIC_EMULATOR_FIFO:-$default_fifo}"   # SCHED_FIFO for the emulated drives (drive_emulator --fifo-priority)
