@@ -24,6 +24,10 @@ LOCAL_IMPORTS = {
     ("avic_control.aot", "numba.pycc"): "~0.3 s, only when the build is not current (bootstrap.sh asks at each start)",
     ("avic_control.jit", "numpy"): "~0.1 s, not for bootstrap.sh's check of the build at each start",
     ("avic_control.jit", "numba"): "~0.3 s, only in jit mode or for a call the ahead-of-time build does not serve",
+    ("avic_hw_bridge.commissioning.bus", "avic_hw_bridge.hardware"): "python-can and the bridge, once `avic hw` opens the bus",
+    ("avic_hw_bridge.commissioning.bus", "canopen"): "~0.2 s with python-can, once `avic hw` opens the bus",
+    ("avic_hw_bridge.commissioning.bus", "canopen.profiles.p402"): "the same",
+    ("avic_hw_bridge.commissioning.bus", "avic_hw_bridge.drives.epos4"): "canopen, once `avic hw` opens the bus",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
 }
