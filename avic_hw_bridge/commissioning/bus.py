@@ -167,7 +167,7 @@ def open_network(can_bus, node_ids, sdo_timeout_s: float = DEFAULT_SDO_TIMEOUT_S
     for node_id in node_ids:
         node = BaseNode402(node_id, build_object_dictionary(node_id))
         node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
-        node.sdo.MAX_RETRIES = 0
+        node.sdo.MAX_RETRIES = 1     # canopen counts the first request: 1 is a single try
         network.add_node(node)
         nodes.append(node)
     network.connect()
