@@ -28,6 +28,7 @@ LOCAL_IMPORTS = {
     ("avic_hw_bridge.commissioning.bus", "canopen"): "~0.2 s with python-can, once `avic hw` opens the bus",
     ("avic_hw_bridge.commissioning.bus", "canopen.profiles.p402"): "the same",
     ("avic_hw_bridge.commissioning.bus", "avic_hw_bridge.drives.epos4"): "canopen, once `avic hw` opens the bus",
+    ("avic_hw_bridge.commissioning.calibrate", "canopen.sdo"): "its SDO errors, once `avic hw calibrate` reads the drives",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
 }
