@@ -241,8 +241,8 @@ def _run(args) -> int:
         return 2
     reader = None
     try:
-        print(f"{PROG}: reading nodes {', '.join(map(str, s.drive.node_ids))} on the {s.bus.describe()} "
-              "(SDO reads only: nothing is enabled)", file=sys.stderr, flush=True)
+        print(f"{PROG}: reading nodes {', '.join(map(str, s.drive.node_ids))} on the {s.bus.describe()}; "
+              "SDO reads only, nothing is enabled", file=sys.stderr, flush=True)
         try:
             reader = Reader(s)
         except Exception as exc:    # python-can's and the OS's ways to say the adapter is not there
