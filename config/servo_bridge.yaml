@@ -24,7 +24,7 @@ servo_bridge:
     end_on_fault: true         # a latched fault ends the run (exit 1); false: latched until ~/reset
     following_error_rad: 0.1
     timing: free-run           # lockstep only with emulated drives (scripts/run_hw.sh --emulate)
-    fifo_priority: 50          # free-run: SCHED_FIFO for the executor thread the cycle runs on (0: not); docs/hardware.md "2. Real drives"
+    fifo_priority: 50          # free-run: SCHED_FIFO for the executor thread the cycle runs on (0: not); docs/hardware.md "8. The first real run"
     lock_memory: true          # free-run: lock the process's memory (mlockall) before the first cycle (false: not)
     resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time
     max_resends: 25            # lockstep: a step unanswered after this many resends (5 s) fails the run
