@@ -246,3 +246,15 @@ def test_run_hw_takes_the_written_file(ros_processes, tmp_path):
                                             "--calibration", str(calibration), "--out", str(out)])
     assert script.wait(300) == 0, script.stderr()[-3000:]
     assert f"run_hw.sh: servo_bridge calibration (offsets_rad, directions): {calibration}\n" in script.stderr()
+
+
+def test_run_hw_refuses_a_calibration_it_cannot_read(tmp_path):
+    """--calibration is checked with the arguments, as --params-file is: one line, exit 2, nothing
+    started (no run directory)."""
+    import subprocess
+
+    missing = tmp_path / "calibration.yaml"
+    done = subprocess.run(["bash", RUN_HW, "flat", "--emulate", "--calibration", str(missing), "--out",
+                           str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
+    assert (done.returncode, done.stderr) == (2, f"run_hw.sh: --calibration {missing}: no such file\n")
+    assert not (tmp_path / "run").exists()
