@@ -176,9 +176,19 @@ def test_an_encoder_off_by_its_offset_reads_outside_the_limits(capsys, drives):
     assert "rad, outside the joint's limits [-2.8, 2.8] rad" in result["nodes"][1]["problems"][0]
 
 
+def test_on_an_emulated_bus_the_budget_is_a_note_of_what_a_real_bus_would_carry(capsys, drives):
+    _, options = drives()
+    code, result, _ = check(capsys, options)         # the scenario's 1 kHz
+    assert (code, result["ok"], result["bus"]["ok"], result["bus"]["problems"]) == (0, True, True, [])
+    assert result["bus"]["notes"] == [
+        "the virtual bus has no bit time, so this is no problem here; on a real bus at 1000000 bit/s: 1000 Hz: the "
+        "bus cannot carry it: " + result["bus"]["notes"][0].split("the bus cannot carry it: ", 1)[1]]
+    assert result["bus"]["notes"][0].endswith("the highest rate that holds is 500 Hz")
+
+
 def test_a_rate_the_bus_cannot_carry_is_named_with_the_highest_that_holds(capsys, drives):
     _, options = drives()
-    code, result, _ = check(capsys, options, "--rate", "1000")
+    code, result, _ = check(capsys, options, "--rate", "1000", "--bitrate", "1000000")
     assert (code, result["ok"]) == (1, False)
     assert all(r["ok"] for r in result["nodes"])
     b = result["bus"]
@@ -242,7 +252,7 @@ def test_a_myrio_joint_that_does_not_answer_is_named(capsys, drives):
 def test_the_table_names_each_problem_and_the_budget(capsys, drives):
     emulator, options = drives()
     emulator.inject("error_history", 0, code=0x2310)
-    assert main(["hw", "check", *options, *SDO_TIMEOUT, "--rate", "1000"]) == 1
+    assert main(["hw", "check", *options, *SDO_TIMEOUT, "--rate", "1000", "--bitrate", "1000000"]) == 1
     out = capsys.readouterr().out
     assert "node 1: PROBLEM error history 0x1003: 1 entry, newest first: 0x2310 overcurrent" in out
     assert "bus: PROBLEM 1000 Hz: the bus cannot carry it" in out

@@ -13,6 +13,7 @@ never enables, never moves. Then the bus budget of the bridge's cycle at the rat
              "frames", ...: the budget},
      "not_checked": "what the profile's protocol cannot tell" (myRIO only)}
 
+On an emulated bus (NO_BIT_TIME) the budget's problems are notes, unless --bitrate is given.
 Exit 0 when every node is ok and the budget holds at the rate, 1 otherwise (or when the bus
 cannot be opened), 2 on bad input.
 """
@@ -24,6 +25,11 @@ import math
 import sys
 
 from avic_hw_bridge.commissioning.bus import Setup, add_bus_arguments
+
+
+NO_BIT_TIME = ("avic_udp", "udp_multicast", "virtual")
+"""Emulated buses, which carry any rate: the budget is that of a real bus at the bit rate, a
+note and not a problem, unless --bitrate asks for it."""
 
 
 def _vendor(text: str) -> int | str | None:
@@ -87,6 +93,10 @@ def cmd_check(args) -> int:
         raise ValueError("bitrate: the budget needs the bus's bit rate (> 0 bit/s), got 0: pass --bitrate")
     report = budget.budget(setup.profile, n, bitrate, rate, margin=margin, tpdo2_every=drive_cfg.tpdo2_every,
                            heartbeat_ms=drive_cfg.heartbeat_ms)
+    if bus_cfg.interface in NO_BIT_TIME and args.bitrate is None:
+        report = {**report, "ok": True, "problems": [], "notes": [
+            f"the {bus_cfg.interface} bus has no bit time, so this is no problem here; on a real bus at {bitrate} "
+            f"bit/s: {problem}" for problem in report["problems"]]}
     try:
         can_bus = probe.open_bus(bus_cfg)
         if setup.profile == "epos4":
@@ -149,7 +159,7 @@ def table(result: dict) -> str:
                  f"{frames}; {b['bits_per_cycle']:g} bit per cycle, load {b['load']:.0%} (at most "
                  f"{1 - b['margin']:.0%}), feedback {b['feedback_ms']:.3f} ms after the tick (at most half the period); "
                  + (f"highest rate {b['max_rate_hz']:g} Hz" if b["max_rate_hz"] else "no rate holds"))
-    lines += [f"bus: PROBLEM {p}" for p in b["problems"]]
+    lines += [f"bus: PROBLEM {p}" for p in b["problems"]] + [f"bus: note: {n}" for n in b.get("notes", ())]
     lines.append("ok" if result["ok"] else "NOT ok: " + str(sum(len(r["problems"]) for r in result["nodes"])
                                                            + len(b["problems"])) + " problem(s)")
     return "\n".join(lines)
