@@ -22,13 +22,13 @@ from avic_ros.progress import phase
 from avic_sim import strict_json
 from avic_sim import paper_figures
 from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
-from avic_sim.figures import compare_figure, stability_map_figure, sweep_figures
+from avic_sim.figures import stability_map_figure, sweep_figures
 from avic_sim.recording.reader import CorruptChunk, read_metadata
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
 from avic_sim.replay import make_plan
-from avic_sim.report import figure_series, write_compare, write_run
-from avic_sim.simulator import metrics_context, run, run_metrics
+from avic_sim.report import write_compare, write_run
+from avic_sim.simulator import run, run_metrics
 
 
 DEFAULT_SCENARIO = "flat"
@@ -425,16 +425,9 @@ def cmd_analyze(args) -> int:
                 files = write_run(log, m, sub, mcap=False)
                 figures.append((label, [f.relative_to(out) for f in files]))
             if len(runs) == 2:
-                err = {}
-                for (_, log), label in zip(runs, labels):
-                    fs = figure_series(log)
-                    err[label] = (fs["t"], fs["f_n"] - fs["f_d_n"])
-                end = max(float(log.t[-1]) for _, log in runs)
-                switches = [ts for ts in metrics_context(runs[0][1].scenario).switch_times if ts <= end]
-                path = compare_figure(err, out / "compare_force_error.png", switches)
-                both = paper_figures.tracking_figure([log for _, log in runs], " vs ".join(labels))
+                both = paper_figures.comparison_figure([log for _, log in runs], " vs ".join(labels), labels)
                 tracking = paper_figures.write(both, out / "compare_tracking.png")
-                figures.append(("both", [path.relative_to(out), tracking.relative_to(out)]))
+                figures.append(("both", [tracking.relative_to(out)]))
         (out / "report.md").write_text(_report_md(runs, metrics, labels, figures))
     if args.json:
         printed = [{**m, "recording": s} for m, s in zip(metrics, statuses)]
@@ -604,7 +597,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also compare the overshoot with every stiffness change ramped over each of these times, s "
                         f"(default {','.join(map(str, TRANSITIONS_S))}; '' for none)")
     c.add_argument("--plot", metavar="DIR", help="write the paper's figures of the comparison (position and force "
-                   "tracking, manipulability with Table 1, the arm), compare.json and report.md to DIR")
+                   "tracking, Figs. 6-10 by number and classical vs AVIC; manipulability with Table 1; the arm), "
+                   "compare.json and report.md to DIR")
     c.set_defaults(func=cmd_compare)
 
     w = sub.add_parser("sweep", help="batch runs over a grid of scenario keys (Dask), into a resumable table",

@@ -7,6 +7,15 @@ from pathlib import Path
 import numpy as np
 
 
+METHOD_NAMES = {"classical": "classical", "avic": "AVIC", "dls": "DLS", "dls-sa": "DLS+SA"}
+"""How a figure names each controller and IK method."""
+
+
+def method_name(method: str) -> str:
+    """A controller's or IK method's name in a figure ('dls-sa': DLS+SA)."""
+    return METHOD_NAMES.get(method, method)
+
+
 def pyplot():
     """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
@@ -27,9 +36,14 @@ def save_figure(plt, fig, path) -> Path:
     return path
 
 
+def write(fig, path) -> Path:
+    """save_figure with pyplot: a `*_figure`'s Figure to path."""
+    return save_figure(pyplot(), fig, path)
+
+
 def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> list:
     """Write position, force, force error, manipulability and psi figures; return the paths (the
-    tool path over the surface and the arm: avic_sim.paper_figures, tracking.png and arm.png).
+    paper's figure of the run and the arm: avic_sim.paper_figures).
 
     `series` holds arrays t, x (N,2), x_ref (N,2), f_n (N,), f_d_n (N,), manipulability (N,),
     psi (N,2) (may be absent for classical).
@@ -91,21 +105,6 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
         save(fig, "psi.png")
 
     return written
-
-
-def compare_figure(runs: dict, out_path: Path, switch_times=()) -> Path:
-    """Force error of several runs on one axis (e.g. classical vs AVIC); runs: label -> (t, err)."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for label, (t, err) in runs.items():
-        ax.plot(t, err, lw=1.0, label=label)
-    for ts in switch_times:
-        ax.axvline(ts, color="0.6", lw=0.8, ls=":")
-    ax.axhline(0, color="k", lw=0.6)
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("force error (N)")
-    ax.legend(fontsize=8)
-    return save_figure(plt, fig, out_path)
 
 
 SWEEP_METRICS = ("force.rms_error_N", "force.overshoot_N", "position.rms_error_m", "manipulability.mean",

@@ -5,6 +5,9 @@ import numpy as np
 
 OVERSHOOT_REDUCTION_PCT = 56.13    # sec. 5: AVIC vs constant impedance, force-error overshoot
 MANIPULABILITY_GAIN_PCT = 5.95     # sec. 5: DLS + singularity avoidance vs DLS
+FIGURES = {("flat", "classical"): 6, ("flat", "avic"): 7, ("slope", "avic"): 8, ("crack", "avic"): 9,
+           ("burr", "avic"): 10}
+"""The paper's position and force tracking figure of each (scenario, controller) it runs."""
 CLASSICAL_FLAT_OVERSHOOT_N = (62.0, 21.0)  # Fig. 6 caption, flat surface, at t = 3.5 s and 7 s
 
 # Table 1 (crack scenario): x, y (cm); DLS theta1-3 (rad), index (cm^2); DLS+SA theta1-3, index.

@@ -1,9 +1,15 @@
-"""Figures like the paper's, in its units (cm, N, s; matplotlib, Agg backend):
+"""Figures like the paper's (matplotlib, Agg backend; positions in mm along the surface normal,
+forces in N, times in s):
 
-- `tracking_figure`: the pair of panels of Figs. 6-10, (a) position tracking, the commanded point x_c and
-  the tool x against the surface profile with its crack or burr, (b) force tracking, f_e against
-  f_d along the surface normal with the stiffness switches marked; several runs overlaid
-  (classical and AVIC: Figs. 6 and 7 as one comparison);
+- `run_figure`: Figs. 6-10 for one run, (a) position tracking against time, the tool x and the
+  commanded point x_c along the surface normal n with the surface under the tool (so the
+  penetration f_d / k_e shows its steps), (b) force tracking, f_e against f_d, the stiffness
+  switches marked; on a surface with a crack or a burr each panel has a boxed inset of the run
+  after the feature, leaving out the edge spikes (Fig. 9's boxed graph). `figure_name` gives
+  its file name under the paper's number (`fig7_flat_avic.png`);
+- `comparison_figure`: several runs of one scenario (classical and AVIC), position, force and
+  force error against time, each run in a line style of its own that stays visible where the
+  curves meet, and below them one zoomed panel around each stiffness switch;
 - `manipulability_figure`: the index w over the run for DLS and DLS+SA, with Table 1's printed indices
   as points at the run's sample nearest each printed position (crack only: Table 1's run);
 - `arm_figure`: the arm drawn at regular intervals over the surface, as Fig. 2's schematic draws it.
@@ -12,17 +18,26 @@ Each `*_figure` returns the matplotlib Figure (tests read its lines back); `writ
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
 from avic_control.scenario import build_arm, build_environment
 from avic_sim import paper
-from avic_sim.figures import pyplot, save_figure
+from avic_sim.figures import method_name, pyplot, write
 from avic_sim.run_log import RunLog
 from avic_sim.simulator import metrics_context
 
 CM = 100.0
+MM = 1000.0
+LEAD_S = 0.1
+"""How long before a stiffness switch its zoomed panel starts (s)."""
+SETTLED_N = 1.0
+"""The force error under which the run is taken to have settled after a crack or burr (N)."""
+STYLES = ({"color": "tab:red", "lw": 3.0, "alpha": 0.45, "ls": "-"},
+          {"color": "tab:blue", "lw": 1.2, "ls": (0, (4, 2))},
+          {"color": "tab:green", "lw": 1.0, "ls": ":"})
+"""Line styles of the runs a comparison overlays: a wide pale solid line under a thin dashed
+one, so that both show where the curves coincide."""
 
 
 def surface_cm(log: RunLog, margin_m: float = 0.02) -> np.ndarray:
@@ -38,42 +53,250 @@ def normal_forces(log: RunLog) -> tuple[np.ndarray, np.ndarray]:
     return -log.wrench[:, :2] @ n, log.f_d @ n
 
 
-def path_axes(log: RunLog) -> tuple[int, int]:
-    """(horizontal, vertical) base_link axes of panel (a): the one along the surface horizontal
-    (a wall with normal x: y across, x up, so that mm of penetration and the crack show)."""
-    n = metrics_context(log.scenario).normal
-    return (1, 0) if abs(n[0]) > abs(n[1]) else (0, 1)
+def normal_positions(log: RunLog) -> dict:
+    """Positions along the surface's inward normal n from its origin (mm, > 0 into the
+    material), at each step: 'surface' under the tool (the crack's bottom, the burr's top),
+    'x' the tool, 'x_c' the commanded point."""
+    surface = build_environment(log.scenario).surface
+    s = (log.x - surface.origin) @ surface.tangent
+    step = np.where((surface.s_start <= s) & (s <= surface.s_end), surface.step, 0.0)
+    return {"surface": step * MM, "x": (log.x - surface.origin) @ surface.normal * MM,
+            "x_c": (log.x_c - surface.origin) @ surface.normal * MM}
+
+
+def feature_end_s(log: RunLog) -> float | None:
+    """When the tool last leaves the crack or burr (s), None on a surface without one or if
+    the run never reaches it."""
+    inside = normal_positions(log)["surface"] != 0.0
+    return float(log.t[np.nonzero(inside)[0][-1]]) if inside.any() else None
 
 
 def label(log: RunLog) -> str:
-    return f"{'AVIC' if log.controller == 'avic' else 'classical'} + {log.ik.upper()}"
+    return f"{method_name(log.controller)} + {method_name(log.ik)}"
 
 
-def tracking_figure(logs: list[RunLog], title: str):
-    """Figs. 6-10's pair of panels for the runs of one scenario, overlaid."""
+def figure_name(log: RunLog) -> str:
+    """The run's file name under the paper's figure number (`fig9_crack_avic.png`), or without
+    one for a scenario and controller the paper draws no figure of (`crack_classical.png`)."""
+    number = paper.FIGURES.get((log.scenario.name, log.controller))
+    stem = f"{log.scenario.name}_{log.controller}"
+    return f"fig{number}_{stem}.png" if number else f"{stem}.png"
+
+
+def figure_title(log: RunLog) -> str:
+    """The run's figure title: the paper's number where it has one ('Fig. 7, flat: AVIC + DLS')."""
+    number = paper.FIGURES.get((log.scenario.name, log.controller))
+    return f"{f'Fig. {number}, ' if number else ''}{log.scenario.name}: {label(log)}"
+
+
+def switches(log: RunLog) -> list:
+    """(t, k_e before, k_e after) of each stiffness switch within the run."""
+    st = log.scenario.stiffness
+    return [(ts, a, b) for ts, a, b in zip(st.times_s[1:], st.k_e, st.k_e[1:]) if ts <= log.t[-1]]
+
+
+def _mark_switches(ax, log: RunLog) -> None:
+    """A dotted line at each stiffness switch."""
+    for k, (ts, _, _) in enumerate(switches(log)):
+        ax.axvline(ts, color="0.45", lw=0.9, ls=":", label="stiffness switch" if k == 0 else None)
+
+
+def _name_switches(ax, log: RunLog) -> None:
+    """k_e before and after each stiffness switch, at the top of ax."""
+    for ts, a, b in switches(log):
+        ax.annotate(f"$k_e$ {a:g} → {b:g} N/m", (ts, 1.0), xycoords=("data", "axes fraction"),
+                    xytext=(3, -3), textcoords="offset points", ha="left", va="top", fontsize=7, color="0.3")
+
+
+def _fit(ax, t0: float, t1: float, margin: float = 0.15) -> None:
+    """x-range t0..t1, y-range the data of ax's lines in it plus a margin."""
+    ys = []
+    for line in ax.get_lines():
+        t, y = np.asarray(line.get_xdata(), dtype=float), np.asarray(line.get_ydata(), dtype=float)
+        if t.size > 2:
+            ys.append(y[(t >= t0) & (t <= t1)])
+    ys = np.concatenate(ys)
+    lo, hi = float(ys.min()), float(ys.max())
+    pad = max(hi - lo, 0.1) * margin
+    ax.set_xlim(t0, t1)
+    ax.set_ylim(lo - pad, hi + pad)
+
+
+def quiet_start_s(log: RunLog) -> float | None:
+    """After a crack or burr: when the edges' transients are over (s), LEAD_S after the last
+    sample with |f_e - f_d| > SETTLED_N between the tool leaving the feature and the next
+    stiffness switch (at most LEAD_S before that switch). None without a feature, or if the
+    run ends first."""
+    end = feature_end_s(log)
+    if end is None:
+        return None
+    later = [ts for ts, _, _ in switches(log) if ts > end]
+    until = later[0] if later else float(log.t[-1])
+    f_e, f_d = normal_forces(log)
+    loud = (log.t > end) & (log.t < until) & (np.abs(f_e - f_d) > SETTLED_N)
+    start = min(float(log.t[loud][-1]) if loud.any() else end, until - 2 * LEAD_S) + LEAD_S
+    return start if end < start < log.t[-1] - LEAD_S else None
+
+
+def _boxed_inset(ax, draw, logs: list[RunLog], squash: float = 4.0):
+    """After a crack or burr: an inset of ax drawn by draw(inset), from the latest
+    quiet_start_s of the logs to the end, its y-range the data there (so the edge spikes are
+    left out), the zoomed region boxed in ax (Fig. 9's boxed graph). Drawn only where the
+    spikes squash that data, ax's y-range over squash times the inset's, over the right part of
+    ax, above or below that data, where there is more room. None where not drawn."""
+    starts = [quiet_start_s(log) for log in logs]
+    if None in starts:
+        return None
+    log, start = logs[0], max(starts)
+    y0, y1 = ax.get_ylim()
+    probe = ax.inset_axes((0, 0, 0, 0))
+    draw(probe)
+    _fit(probe, start, float(log.t[-1]))
+    lo, hi = probe.get_ylim()
+    probe.remove()
+    if (y1 - y0) < squash * (hi - lo):
+        return None
+    below, above = (lo - y0) / (y1 - y0), (y1 - hi) / (y1 - y0)
+    bottom, top = (hi - y0) / (y1 - y0) + 0.05, 0.8
+    if below > above:
+        bottom, top = 0.08, (lo - y0) / (y1 - y0) - 0.05
+    inset = ax.inset_axes((0.42, bottom, 0.56, max(top - bottom, 0.3)))
+    draw(inset)
+    _fit(inset, start, float(log.t[-1]))
+    inset.tick_params(labelsize=7)
+    inset.set_title(f"after the {log.scenario.surface['profile']}", fontsize=7, pad=2)
+    ax.indicate_inset_zoom(inset, edgecolor="0.3")
+    return inset
+
+
+def _material(ax, t, surface) -> None:
+    """The material beyond the surface under the tool, shaded (the y-range is set after)."""
+    ax.fill_between(t, surface, surface.max() + 100.0, color="0.93", lw=0, label="material")
+
+
+def _position_lines(ax, log: RunLog, commanded: bool = True) -> None:
+    p = normal_positions(log)
+    _material(ax, log.t, p["surface"])
+    ax.plot(log.t, p["surface"], "k-", lw=1.4, label="surface")
+    if commanded:
+        ax.plot(log.t, p["x_c"], color="tab:orange", lw=1.0, ls=(0, (4, 2)), label="commanded $x_c$")
+    ax.plot(log.t, p["x"], color="tab:blue", lw=1.2, label="tool $x$")
+    _mark_switches(ax, log)
+
+
+def _force_lines(ax, log: RunLog) -> None:
+    f_e, f_d = normal_forces(log)
+    ax.plot(log.t, f_d, "k--", lw=1.0, label="desired $f_d$")
+    ax.plot(log.t, f_e, color="tab:blue", lw=1.1, label="exerted $f_e$")
+    _mark_switches(ax, log)
+
+
+POSITION_LABEL = "position along $n$ (mm)"
+FORCE_LABEL = "force along $n$ (N)"
+ERROR_LABEL = "force error $f_e - f_d$ (N)"
+
+
+def run_figure(log: RunLog, title: str):
+    """Figs. 6-10 for one run: (a) position and (b) force tracking against time, stacked on one
+    time axis; a boxed inset in each after a crack or burr."""
     plt = pyplot()
-    fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.6]})
-    h, v = path_axes(logs[0])
-    profile = surface_cm(logs[0])
-    ax_a.plot(profile[:, h], profile[:, v], "k-", lw=1.6, label="surface")
-    for log, color in zip(logs, ("tab:red", "tab:blue", "tab:green")):
-        ax_a.plot(log.x_c[:, h] * CM, log.x_c[:, v] * CM, "--", color=color, lw=0.9, label=f"x_c, {label(log)}")
-        ax_a.plot(log.x[:, h] * CM, log.x[:, v] * CM, "-", color=color, lw=1.3, label=f"x, {label(log)}")
-    ax_a.set_xlabel(f"{'xy'[h]} (cm)")
-    ax_a.set_ylabel(f"{'xy'[v]} (cm)")
-    ax_a.set_title("(a) position tracking", fontsize=9)
-    ax_a.legend(fontsize=7, loc="best")
-    f_d = normal_forces(logs[0])[1]
-    ax_b.plot(logs[0].t, f_d, "k--", lw=1.0, label="f_d")
-    for log, color in zip(logs, ("tab:red", "tab:blue", "tab:green")):
-        ax_b.plot(log.t, normal_forces(log)[0], color=color, lw=1.1, label=f"f_e, {label(log)}")
-    for ts in metrics_context(logs[0].scenario).switch_times:
-        if ts <= logs[0].t[-1]:
-            ax_b.axvline(ts, color="0.5", lw=0.8, ls=":")
+    fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(8.5, 7.0), sharex=True)
+    _position_lines(ax_a, log)
+    ax_a.set_ylim(*_padded(ax_a))
+    ax_a.set_ylabel(POSITION_LABEL)
+    ax_a.set_title("(a) position tracking ($n$: the surface normal, into the material)", fontsize=9)
+    _boxed_inset(ax_a, lambda ax: _position_lines(ax, log), [log])
+    _force_lines(ax_b, log)
+    _name_switches(ax_b, log)
+    ax_b.set_ylabel(FORCE_LABEL)
     ax_b.set_xlabel("t (s)")
-    ax_b.set_ylabel("normal force (N)")
-    ax_b.set_title("(b) force tracking (dotted: stiffness switches)", fontsize=9)
-    ax_b.legend(fontsize=7, loc="best")
+    ax_b.set_title("(b) force tracking", fontsize=9)
+    _boxed_inset(ax_b, lambda ax: _force_lines(ax, log), [log])
+    for ax in (ax_a, ax_b):
+        ax.set_xlim(log.t[0], log.t[-1])
+        ax.tick_params(labelbottom=ax is ax_b)
+        ax.legend(fontsize=7, loc="upper left" if feature_end_s(log) is not None else "best")
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def _padded(ax, margin: float = 0.08) -> tuple[float, float]:
+    """y-range of ax's plotted lines (not the shading) plus a margin."""
+    ys = np.concatenate([np.asarray(line.get_ydata(), dtype=float) for line in ax.get_lines()
+                         if np.size(line.get_ydata()) > 2])
+    lo, hi = float(ys.min()), float(ys.max())
+    pad = max(hi - lo, 0.1) * margin
+    return lo - pad, hi + pad
+
+
+def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = None):
+    """Runs of one scenario overlaid (STYLES: the first wide and pale, the next thin and dashed):
+    (a) the tool along the surface normal with the surface, (b) f_e with f_d, (c) f_e - f_d,
+    against time; (d) one panel per stiffness switch, f_e - f_d from LEAD_S before it to the end
+    of the overshoot metric's window (avic_sim.metrics), its range boxed in (c); after a crack or
+    burr boxed insets in (a) and (b) leave out the edge spikes. names: each run's legend entry
+    (default: its controller + IK)."""
+    plt = pyplot()
+    first = logs[0]
+    names = [label(log) for log in logs] if names is None else names
+    ctx = metrics_context(first.scenario)
+    sw = switches(first)
+    fig = plt.figure(figsize=(9.0, 10.5 if sw else 8.0))
+    grid = fig.add_gridspec(4 if sw else 3, max(len(sw), 1), height_ratios=[1, 1, 1, 0.9][:4 if sw else 3])
+    ax_a = fig.add_subplot(grid[0, :])
+    ax_b, ax_c = fig.add_subplot(grid[1, :], sharex=ax_a), fig.add_subplot(grid[2, :], sharex=ax_a)
+
+    def positions(ax):
+        p = normal_positions(first)
+        _material(ax, first.t, p["surface"])
+        ax.plot(first.t, p["surface"], "k-", lw=1.4, label="surface")
+        for log, style, name in zip(logs, STYLES, names):
+            ax.plot(log.t, normal_positions(log)["x"], **style, label=f"tool $x$, {name}")
+        _mark_switches(ax, first)
+
+    def forces(ax):
+        ax.plot(first.t, normal_forces(first)[1], "k--", lw=0.9, label="desired $f_d$")
+        for log, style, name in zip(logs, STYLES, names):
+            ax.plot(log.t, normal_forces(log)[0], **style, label=f"$f_e$, {name}")
+        _mark_switches(ax, first)
+
+    def errors(ax):
+        ax.axhline(0.0, color="k", lw=0.6)
+        for log, style, name in zip(logs, STYLES, names):
+            f_e, f_d = normal_forces(log)
+            ax.plot(log.t, f_e - f_d, **style, label=name)
+        _mark_switches(ax, first)
+
+    positions(ax_a)
+    ax_a.set_ylim(*_padded(ax_a))
+    ax_a.set_ylabel(POSITION_LABEL)
+    ax_a.set_title("(a) position tracking ($n$: the surface normal, into the material)", fontsize=9)
+    _boxed_inset(ax_a, positions, logs)
+    forces(ax_b)
+    _name_switches(ax_b, first)
+    ax_b.set_ylabel(FORCE_LABEL)
+    ax_b.set_title("(b) force tracking", fontsize=9)
+    _boxed_inset(ax_b, forces, logs)
+    errors(ax_c)
+    ax_c.set_ylabel(ERROR_LABEL)
+    ax_c.set_xlabel("t (s)")
+    ax_c.set_title("(c) force error" + (" (boxed: the panels below)" if sw else ""), fontsize=9)
+    for ax in (ax_a, ax_b, ax_c):
+        ax.set_xlim(first.t[0], first.t[-1])
+        ax.tick_params(labelbottom=ax is ax_c)
+        ax.legend(fontsize=7, loc="upper left" if feature_end_s(first) is not None else "best")
+    for k, (ts, a, b) in enumerate(sw):
+        ax = fig.add_subplot(grid[3, k])
+        errors(ax)
+        ramp = ctx.transition_times[k] if k < len(ctx.transition_times) else 0.0
+        _fit(ax, ts - LEAD_S, min(ts + ramp + ctx.overshoot_window_s, float(first.t[-1])))
+        ax.set_title(f"({chr(ord('d') + k)}) at t = {ts:g} s: $k_e$ {a:g} → {b:g} N/m", fontsize=8)
+        ax.set_xlabel("t (s)")
+        ax.tick_params(labelsize=7)
+        if k == 0:
+            ax.set_ylabel(ERROR_LABEL, fontsize=8)
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        ax_c.indicate_inset((x0, y0, x1 - x0, y1 - y0), edgecolor="0.3")
     fig.suptitle(title, fontsize=10)
     return fig
 
@@ -91,10 +314,10 @@ def manipulability_figure(dls: RunLog, dls_sa: RunLog, title: str):
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.8))
     for log, color, column in ((dls, "tab:blue", 5), (dls_sa, "tab:green", 9)):
-        ax.plot(log.t, log.manipulability * CM ** 2, color=color, lw=1.2, label=f"{log.ik.upper()}, this run")
+        ax.plot(log.t, log.manipulability * CM ** 2, color=color, lw=1.2, label=f"{method_name(log.ik)}, this run")
         if log.scenario.name == "crack":
             t, w = table1_points(log, column)
-            ax.plot(t, w, "o", color=color, ms=4, mfc="none", label=f"{log.ik.upper()}, Table 1 (printed)")
+            ax.plot(t, w, "o", color=color, ms=4, mfc="none", label=f"{method_name(log.ik)}, Table 1 (printed)")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("manipulability w (cm$^2$)")
     ax.legend(fontsize=7)
@@ -123,7 +346,3 @@ def arm_figure(log: RunLog, title: str, poses: int = 9):
     ax.legend(fontsize=7, loc="best")
     fig.suptitle(title, fontsize=10)
     return fig
-
-
-def write(fig, path: Path) -> Path:
-    return save_figure(pyplot(), fig, path)

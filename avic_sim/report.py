@@ -40,7 +40,8 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     title = f"{sc.name}: {log.controller} + {log.ik}"
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,
                                                          metrics_context(sc).switch_times)
-    written += [paper_figures.write(paper_figures.tracking_figure([log], title), out_dir / "tracking.png"),
+    written += [paper_figures.write(paper_figures.run_figure(log, paper_figures.figure_title(log)),
+                                    out_dir / paper_figures.figure_name(log)),
                 paper_figures.write(paper_figures.arm_figure(log, title), out_dir / "arm.png")]
     if mcap:
         write_run_mcap(log, out_dir / "run.mcap")
@@ -49,15 +50,20 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
 
 
 def write_compare(res: dict, logs: dict, out_dir: Path) -> list:
-    """`avic compare --plot DIR`: the paper's figures of the comparison (avic_sim.paper_figures:
-    tracking.png, classical and AVIC with DLS overlaid; manipulability.png, AVIC with DLS and
-    DLS+SA; arm.png, AVIC + DLS+SA), compare.json and report.md embedding them."""
+    """`avic compare --plot DIR`: the paper's figures of the comparison (avic_sim.paper_figures):
+    Figs. 6-10 by their numbers (`fig7_flat_avic.png`: the AVIC + DLS run; the classical +
+    DLS run where the paper draws it, `fig6_flat_classical.png`); compare_SCENARIO.png, classical
+    and AVIC with DLS overlaid; manipulability.png, AVIC with DLS and DLS+SA; arm.png, AVIC +
+    DLS+SA; compare.json and report.md embedding them."""
     out_dir = Path(out_dir)
     name = res["scenario"]
     pf = paper_figures
-    figures = [
-        pf.write(pf.tracking_figure([logs["classical+dls"], logs["avic+dls"]], f"{name}: classical vs AVIC (DLS)"),
-                 out_dir / "tracking.png"),
+    classical, avic = logs["classical+dls"], logs["avic+dls"]
+    drawn = [log for log in (classical, avic) if log is avic or pf.figure_name(log).startswith("fig")]
+    figures = [pf.write(pf.run_figure(log, pf.figure_title(log)), out_dir / pf.figure_name(log)) for log in drawn]
+    figures += [
+        pf.write(pf.comparison_figure([classical, avic], f"{name}: classical vs AVIC (DLS)"),
+                 out_dir / f"compare_{name}.png"),
         pf.write(pf.manipulability_figure(logs["avic+dls"], logs["avic+dls-sa"], f"{name}: AVIC, DLS vs DLS+SA"),
                  out_dir / "manipulability.png"),
         pf.write(pf.arm_figure(logs["avic+dls-sa"], f"{name}: AVIC + DLS+SA"), out_dir / "arm.png"),

@@ -1,7 +1,9 @@
-"""The paper's figures (avic_sim.paper_figures), checked by their data: the lines each panel draws
-are the run's series in the paper's units (cm, N, s), the surface profile holds the crack, Table 1's
-printed indices sit at the run's samples nearest their positions, the arm poses are the forward
-kinematics of the logged angles; `avic compare --plot` writes them and report.md embeds them."""
+"""The paper's figures (avic_sim.paper_figures), checked by what a reader needs, from the
+matplotlib objects: panel titles, axis labels with units, legend entries, the lines each panel
+draws (the run's series in mm, N, s), the insets and zoomed panels and their ranges, the file
+names under the paper's numbers; Table 1's printed indices sit at the run's samples nearest their
+positions, the arm poses are the forward kinematics of the logged angles; `avic compare --plot`
+writes them and report.md embeds them."""
 import numpy as np
 import pytest
 
@@ -34,32 +36,116 @@ def test_the_surface_polyline_has_the_crack_with_vertical_edges():
     assert len(build_environment(load_scenario("flat")).surface.polyline(-0.1, 0.1)) == 2
 
 
-def test_tracking_panels_draw_the_runs_in_cm_and_newtons(crack):
-    logs = [crack["classical"], crack["dls"]]
-    fig = pf.tracking_figure(logs, "crack")
-    (ax_a, ax_b) = fig.axes
-    a, b = _lines(ax_a), _lines(ax_b)
-    # (a): y across, x up (a wall of normal x); the surface, x_c and x of each run
-    surface = build_environment(logs[0].scenario).surface
-    assert a["surface"][:, 1].max() == pytest.approx((0.165 + 0.03) * 100)     # the crack's bottom
-    assert np.allclose(a["surface"], surface.polyline(*sorted(a["surface"][[0, -1], 0] / 100 - 0.17))[:, ::-1] * 100)
-    for log in logs:
-        name = pf.label(log)
-        assert np.allclose(a[f"x, {name}"], log.x[:, ::-1] * 100) and np.allclose(a[f"x_c, {name}"], log.x_c[:, ::-1] * 100)
-        f_e, f_d = pf.normal_forces(log)
-        assert np.allclose(b[f"f_e, {name}"], np.column_stack([log.t, f_e]))
-    assert np.allclose(b["f_d"][:, 1], 20.0)
-    # a 3 s crack run has no stiffness switch yet (4 s, 6 s): none drawn
-    assert set(b) == {"f_d", "f_e, classical + DLS", "f_e, AVIC + DLS"}
-    fig = pf.tracking_figure([run(load_scenario("flat"), "avic", "dls", duration=4.0, progress=False)], "flat")
-    switches = [line.get_xdata()[0] for line in fig.axes[1].get_lines() if line.get_label().startswith("_")]
-    assert switches == [3.5]
+@pytest.fixture(scope="module")
+def full():
+    """classical + DLS and AVIC + DLS over each scenario's whole 10 s (every stiffness switch)."""
+    return {name: {ctrl: run(load_scenario(name), ctrl, "dls", progress=False) for ctrl in ("classical", "avic")}
+            for name in ("flat", "slope", "crack", "burr")}
+
+
+def _legend(ax) -> list:
+    return [text.get_text() for text in ax.get_legend().get_texts()]
+
+
+def _window(line, t0, t1) -> np.ndarray:
+    t, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+    return y[(t >= t0) & (t <= t1)]
+
+
+@pytest.mark.parametrize("name", ["flat", "slope", "crack", "burr"])
+def test_the_run_figure_is_position_and_force_against_time_with_the_penetration_steps(full, name):
+    log = full[name]["avic"]
+    fig = pf.run_figure(log, pf.figure_title(log))
+    ax_a, ax_b = fig.axes
+    assert ax_a.get_title().startswith("(a) position tracking") and ax_b.get_title() == "(b) force tracking"
+    assert (ax_a.get_ylabel(), ax_b.get_ylabel(), ax_b.get_xlabel()) == (
+        "position along $n$ (mm)", "force along $n$ (N)", "t (s)")
+    assert _legend(ax_a) == ["material", "surface", "commanded $x_c$", "tool $x$", "stiffness switch"]
+    assert _legend(ax_b) == ["desired $f_d$", "exerted $f_e$", "stiffness switch"]
+    lines_a, lines_b = _lines(ax_a), _lines(ax_b)
+    surface = build_environment(log.scenario).surface
+    # the tool along the inward normal, mm, against time
+    assert np.allclose(lines_a["tool $x$"], np.column_stack([log.t, (log.x - surface.origin) @ surface.normal * 1e3]))
+    assert np.allclose(lines_b["exerted $f_e$"], np.column_stack([log.t, pf.normal_forces(log)[0]]))
+    switches = [line.get_xdata()[0] for line in ax_b.get_lines() if line.get_linestyle() == ":"]
+    assert switches == list(log.scenario.stiffness_times[1:])
+    # before each switch and at the end, the tool is f_d / k_e into the material (steps >= 0.47 mm)
+    tool = next(line for line in ax_a.get_lines() if line.get_label() == "tool $x$")
+    for end, k_e in zip(list(log.scenario.stiffness_times[1:]) + [10.0], log.scenario.stiffness.k_e):
+        assert _window(tool, end - 0.2, end).mean() == pytest.approx(20.0 / k_e * 1e3, abs=0.05)
+    assert fig.get_suptitle() == {"flat": "Fig. 7, flat: AVIC + DLS", "slope": "Fig. 8, slope: AVIC + DLS",
+                                  "crack": "Fig. 9, crack: AVIC + DLS", "burr": "Fig. 10, burr: AVIC + DLS"}[name]
+
+
+@pytest.mark.parametrize("name", ["crack", "burr"])
+def test_after_a_crack_or_burr_a_boxed_inset_leaves_the_edge_spikes_out(full, name):
+    log = full[name]["avic"]
+    fig = pf.run_figure(log, name)
+    ax_b = fig.axes[1]
+    f_e = pf.normal_forces(log)[0]
+    spike = f_e[(log.t > 0.9) & (log.t < 2.6)].max()        # the tool crosses the edges at 1 s and 2.4 s
+    assert spike > 50.0 and ax_b.get_ylim()[1] > spike
+    (inset,) = ax_b.child_axes
+    t0, t1 = inset.get_xlim()
+    assert 2.4 < t0 < 4.0 and t1 == 10.0                   # after the feature, both switches (4 s, 6 s) in it
+    lo, hi = inset.get_ylim()
+    after = f_e[log.t >= t0]
+    assert hi < 30.0 < spike and lo <= after.min() and hi >= after.max()
+    assert inset.get_title() == f"after the {name}"
+
+
+@pytest.mark.parametrize("name", ["flat", "slope", "crack", "burr"])
+def test_the_comparison_keeps_both_runs_visible_and_zooms_on_each_switch(full, name):
+    logs = [full[name]["classical"], full[name]["avic"]]
+    fig = pf.comparison_figure(logs, name)
+    titles = [ax.get_title() for ax in fig.axes]
+    ax_a, ax_b, ax_c = fig.axes[:3]
+    assert titles[0].startswith("(a) position tracking") and titles[1] == "(b) force tracking"
+    assert titles[2].startswith("(c) force error")
+    assert ax_c.get_ylabel() == "force error $f_e - f_d$ (N)" and ax_c.get_xlabel() == "t (s)"
+    assert _legend(ax_b) == ["desired $f_d$", "$f_e$, classical + DLS", "$f_e$, AVIC + DLS", "stiffness switch"]
+    assert _legend(ax_c) == ["classical + DLS", "AVIC + DLS", "stiffness switch"]
+    # the first run wide and pale under the second's thin dashes: both show where they coincide
+    classical, avic = (next(line for line in ax_c.get_lines() if line.get_label() == lab)
+                       for lab in ("classical + DLS", "AVIC + DLS"))
+    assert classical.get_linewidth() >= 2 * avic.get_linewidth() and classical.get_linestyle() == "-"
+    assert avic.get_linestyle() == "--" and classical.get_color() != avic.get_color()
+    # one zoomed panel per switch, bracketing it, its y-range the two runs' error around it
+    zooms = fig.axes[3:]
+    times = logs[0].scenario.stiffness_times[1:]
+    assert len(zooms) == len(times) == 2
+    for k, (zoom, ts) in enumerate(zip(zooms, times)):
+        t0, t1 = zoom.get_xlim()
+        assert t0 < ts < t1 and t1 - t0 < 1.0
+        assert zoom.get_title().startswith(f"({'de'[k]}) at t = {ts:g} s: $k_e$")
+        lo, hi = zoom.get_ylim()
+        for log in logs:
+            f_e, f_d = pf.normal_forces(log)
+            err = (f_e - f_d)[(log.t >= t0) & (log.t <= t1)]
+            assert lo <= err.min() and err.max() <= hi
+        assert hi - lo < 15.0
+    if name in ("crack", "burr"):
+        spike = max((pf.normal_forces(log)[0] - 20.0)[(log.t > 0.9) & (log.t < 2.6)].max() for log in logs)
+        assert spike > 30.0 and all(zoom.get_ylim()[1] < spike for zoom in zooms)
+        (inset,) = ax_b.child_axes
+        assert inset.get_ylim()[1] < 30.0 < 20.0 + spike and 2.4 < inset.get_xlim()[0] < 4.0
+    else:
+        assert ax_b.child_axes == []
+
+
+def test_each_run_figure_is_named_by_the_papers_number():
+    names = {(sc, ctrl): pf.figure_name(run(load_scenario(sc), ctrl, "dls", duration=0.01, progress=False))
+             for sc in ("flat", "slope", "crack", "burr") for ctrl in ("classical", "avic")}
+    assert names == {("flat", "classical"): "fig6_flat_classical.png", ("flat", "avic"): "fig7_flat_avic.png",
+                     ("slope", "classical"): "slope_classical.png", ("slope", "avic"): "fig8_slope_avic.png",
+                     ("crack", "classical"): "crack_classical.png", ("crack", "avic"): "fig9_crack_avic.png",
+                     ("burr", "classical"): "burr_classical.png", ("burr", "avic"): "fig10_burr_avic.png"}
 
 
 def test_manipulability_with_table_1_at_the_nearest_samples(crack):
     fig = pf.manipulability_figure(crack["dls"], crack["dls_sa"], "crack")
     lines = _lines(fig.axes[0])
-    for log, column, name in ((crack["dls"], 5, "DLS"), (crack["dls_sa"], 9, "DLS-SA")):
+    for log, column, name in ((crack["dls"], 5, "DLS"), (crack["dls_sa"], 9, "DLS+SA")):
         assert np.allclose(lines[f"{name}, this run"], np.column_stack([log.t, log.manipulability * 1e4]))
         points = lines[f"{name}, Table 1 (printed)"]
         assert np.array_equal(points[:, 1], paper.TABLE1[:, column])
@@ -80,10 +166,15 @@ def test_the_arm_is_drawn_at_even_instants_by_forward_kinematics(crack):
         assert np.allclose(np.column_stack([line.get_xdata(), line.get_ydata()]), arm.link_points(log.q[k]) * 100)
 
 
-def test_avic_compare_plot_writes_the_figures_and_the_report(tmp_path, capsys):
+@pytest.mark.parametrize("name, figures", [
+    ("flat", ["fig6_flat_classical", "fig7_flat_avic", "compare_flat"]),
+    ("crack", ["fig9_crack_avic", "compare_crack"]),
+])
+def test_avic_compare_plot_writes_the_figures_and_the_report(tmp_path, capsys, name, figures):
     out = tmp_path / "cmp"
-    assert cli.main(["compare", "crack", "--transitions", "", "--set", "duration_s=2.0", "--plot", str(out)]) == 0
+    assert cli.main(["compare", name, "--transitions", "", "--set", "duration_s=2.0", "--plot", str(out)]) == 0
     report = (out / "report.md").read_text()
-    for name in ("tracking", "manipulability", "arm"):
-        assert (out / f"{name}.png").stat().st_size > 10_000 and f"![{name}]({name}.png)" in report
+    for figure in figures + ["manipulability", "arm"]:
+        assert (out / f"{figure}.png").stat().st_size > 10_000 and f"![{figure}]({figure}.png)" in report
+    assert sorted(p.name for p in out.glob("*.png")) == sorted(f"{f}.png" for f in figures + ["manipulability", "arm"])
     assert "| avic+dls-sa |" in report and (out / "compare.json").is_file()

@@ -582,10 +582,10 @@ def test_avic_analyze_json_equals_metrics_json_and_plots(batch, tmp_path, capnot
     plots = tmp_path / "plots"
     assert cli.main(["analyze", str(path), "--plot", str(plots), "--compare", str(path)]) == 0
     capnotes.readouterr()
-    for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "tracking.png",
-                 "arm.png", "compare_force_error.png", "compare_tracking.png", "compare/force.png", "report.md",
-                 "metrics.json"):
+    for name in ("force.png", "force_error.png", "position.png", "manipulability.png", "psi.png", "fig7_flat_avic.png",
+                 "arm.png", "compare_tracking.png", "compare/force.png", "report.md", "metrics.json"):
         assert (plots / name).is_file() and (plots / name).stat().st_size > 0, name
+    assert not (plots / "tracking.png").exists() and not (plots / "compare_force_error.png").exists()
     report = (plots / "report.md").read_text()
     assert "| force.rms_error_N |" in report and "![" in report and "difference" in report
     assert "(complete, " in report
