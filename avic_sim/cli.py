@@ -22,7 +22,7 @@ from avic_ros.progress import phase
 from avic_sim import strict_json
 from avic_sim import paper_figures
 from avic_sim.compare import TRANSITIONS_S, compare, compare_runs
-from avic_sim.figures import stability_map_figure, sweep_figures
+from avic_sim.figures import stability_map_figure, sweep_figures, write
 from avic_sim.recording.reader import CorruptChunk, read_metadata
 from avic_sim.recording.recover import recover
 from avic_sim.recording.series import run_log_from_mcap
@@ -194,8 +194,8 @@ def _stability_map(args) -> int:
         return 2 if isinstance(exc, SweepError) else 1
     try:
         with _phase("stability", f"drawing the map into {out / 'stability_map.png'}"):
-            path = stability_map_figure(result, out / "stability_map.png",
-                                        f"{args.scenario}: measured outcome of each run")
+            path = write(stability_map_figure(result, f"{args.scenario}: measured outcome of each run"),
+                         out / "stability_map.png")
     except OSError as exc:   # e.g. a full disk: the table is whole
         print(f"avic stability: error: {exc.filename or out}: {exc.strerror or exc}: no figure; the table holds "
               f"every point", file=sys.stderr)
@@ -312,7 +312,7 @@ def cmd_sweep(args) -> int:
         return 2 if isinstance(exc, SweepError) else 1
     try:
         with _phase("sweep", f"drawing the figures into {out}"):
-            figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out)
+            figures = sweep_figures(rows, [(a.key, a.values) for a in axes], out, Path(args.scenario).stem)
     except OSError as exc:   # e.g. a full disk: the table is whole
         print(f"avic sweep: error: {exc.filename or out}: {exc.strerror or exc}: no figures; the table holds "
               f"all {len(rows)} points", file=sys.stderr)

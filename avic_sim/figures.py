@@ -107,6 +107,58 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
     return written
 
 
+QUANTITIES = {
+    # scenario keys a sweep runs over (avic_control/scenario.py)
+    "avic.gamma": ("update rate", "γ", "", 1.0),
+    "avic.B": ("damping", "B", "N s/m", 1.0),
+    "avic.M": ("inertia", "M", "kg", 1.0),
+    "avic.K_free": ("free-space stiffness", "$K_{free}$", "N/m", 1.0),
+    "avic.delta_x_e_m": ("surface over-estimate", "$δx_e$", "mm", 1e3),
+    "classical.B": ("damping", "B", "N s/m", 1.0),
+    "classical.K": ("stiffness", "K", "N/m", 1.0),
+    "classical.M": ("inertia", "M", "kg", 1.0),
+    "stiffness.transition_s": ("transition time", "", "s", 1.0),
+    "force.desired_N": ("desired force", "$f_d$", "N", 1.0),
+    "force.contact_threshold_N": ("contact threshold", "", "N", 1.0),
+    "sensor.noise_std_N": ("sensor noise", "σ", "N", 1.0),
+    "sensor.cutoff_hz": ("sensor cut-off", "$f_c$", "Hz", 1.0),
+    "ik.k1": ("null-space gain", "$k_1$", "", 1.0),
+    "ik.kappa_m": ("singular region", "κ", "mm", 1e3),
+    "ik.lambda_max_m": ("maximum damping", "$λ_{max}$", "mm", 1e3),
+    "control_period_s": ("sampling period", "ξ", "ms", 1e3),
+    # metrics (avic_sim/metrics.py)
+    "force.rms_error_N": ("rms force error", "", "N", 1.0),
+    "force.overshoot_N": ("peak force error at a switch", "", "N", 1.0),
+    "position.rms_error_m": ("rms position error", "", "mm", 1e3),
+    "manipulability.mean": ("mean manipulability", "w", "cm²", 1e4),
+    "contact_lost_fraction": ("contact lost", "", "% of the run", 1e2),
+}
+"""How a figure names a scenario key or a metric: key -> (name, symbol, unit, scale), the
+value in SI units times scale being in unit. A key not here is shown as it is."""
+
+
+def quantity_label(key: str) -> str:
+    """An axis label for a scenario key or metric: 'damping B (N s/m)', 'update rate γ'."""
+    name, symbol, unit, _ = QUANTITIES.get(key, (key, "", "", 1.0))
+    return " ".join(part for part in (name, symbol, f"({unit})" if unit else "") if part)
+
+
+def quantity_scale(key: str) -> float:
+    """What a value of key in SI units is multiplied by to be in its label's unit."""
+    return QUANTITIES.get(key, (key, "", "", 1.0))[3]
+
+
+def _ticks(key: str, values) -> list:
+    """Tick labels of the values of key, in its label's unit."""
+    scale = quantity_scale(key)
+    return [f"{v * scale:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v) for v in values]
+
+
+def _rotation(labels: list, width_chars: int = 70) -> int:
+    """0, or 30 degrees where the labels side by side would be wider than width_chars."""
+    return 0 if sum(len(text) + 2 for text in labels) <= width_chars else 30
+
+
 SWEEP_METRICS = ("force.rms_error_N", "force.overshoot_N", "position.rms_error_m", "manipulability.mean",
                  "contact_lost_fraction")
 """What a sweep figure shows (force.overshoot_N: the largest over the stiffness changes)."""
@@ -120,62 +172,89 @@ def _sweep_value(row: dict, metric: str) -> float:
     return float("nan") if value is None else float(value)
 
 
-def sweep_figures(rows: list, axes: list, out_dir: Path) -> list:
-    """Each metric over one axis (line plots, one PNG) or two (a heatmap per metric); points
-    gamma-unstable by stability.check_gamma are marked x, failed ones are blank. None for more
-    axes. axes: (key, values) in grid order."""
+def _cells(rows: list, axes: list) -> dict:
+    return {tuple(repr(r.get(key)) for key, _ in axes): r for r in rows}
+
+
+UNSTABLE_LABEL = "γ unstable (loop check)"
+
+
+def sweep_line_figure(rows: list, key: str, values, title: str):
+    """Each metric over one axis, one panel each; gamma-unstable points marked x, failed ones
+    left out."""
+    plt = pyplot()
+    by_point = _cells(rows, [(key, values)])
+    fig, axs = plt.subplots(len(SWEEP_METRICS), 1, figsize=(7.0, 2.0 * len(SWEEP_METRICS)), sharex=True)
+    x = np.arange(len(values))
+    for ax, metric in zip(axs, SWEEP_METRICS):
+        cells = [by_point.get((repr(v),), {}) for v in values]
+        y = np.array([_sweep_value(c, metric) if c.get("status") == "ok" else np.nan for c in cells])
+        y = y * quantity_scale(metric)
+        ax.plot(x, y, "o-", ms=3, lw=1.0)
+        bad = [i for i, c in enumerate(cells) if c.get("stable") is False]
+        ax.plot(x[bad], y[bad], "x", color="tab:red", ms=7, label=UNSTABLE_LABEL)
+        ax.set_ylabel(quantity_label(metric), fontsize=8)
+        ax.tick_params(labelsize=8)
+        if bad and ax is axs[0]:
+            ax.legend(fontsize=7)
+    ticks = _ticks(key, values)
+    axs[-1].set_xticks(x, ticks, rotation=_rotation(ticks))
+    axs[-1].set_xlabel(quantity_label(key))
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def sweep_heatmap_figure(rows: list, axes: list, metric: str, title: str):
+    """One metric over two axes (rows: the first axis, columns: the second); gamma-unstable
+    points marked x, failed ones blank."""
+    plt = pyplot()
+    by_point = _cells(rows, axes)
+    (key0, values0), (key1, values1) = axes
+    grid = np.full((len(values0), len(values1)), np.nan)
+    unstable = []
+    for i, v0 in enumerate(values0):
+        for j, v1 in enumerate(values1):
+            cell = by_point.get((repr(v0), repr(v1)), {})
+            if cell.get("status") == "ok":
+                grid[i, j] = _sweep_value(cell, metric) * quantity_scale(metric)
+            if cell.get("stable") is False:
+                unstable.append((j, i))
+    fig, ax = plt.subplots(figsize=(7.0, 5.0))
+    image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+    fig.colorbar(image, ax=ax, label=quantity_label(metric))
+    if unstable:
+        ax.plot(*zip(*unstable), "x", color="tab:red", ms=6, label=UNSTABLE_LABEL)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
+    ticks0, ticks1 = _ticks(key0, values0), _ticks(key1, values1)
+    ax.set_xticks(range(len(values1)), ticks1, rotation=_rotation(ticks1))
+    ax.set_yticks(range(len(values0)), ticks0)
+    ax.set_xlabel(quantity_label(key1))
+    ax.set_ylabel(quantity_label(key0))
+    ax.set_title(title, fontsize=10)
+    return fig
+
+
+def sweep_figures(rows: list, axes: list, out_dir: Path, scenario: str) -> list:
+    """Each metric over one axis (sweep_line_figure, one PNG) or two (sweep_heatmap_figure, a PNG
+    per metric); nothing for more axes. axes: (key, values) in grid order; scenario: the swept
+    scenario's name, for the titles."""
     if not 1 <= len(axes) <= 2:
         return []
     plt = pyplot()
     out_dir = Path(out_dir)
-    by_point = {tuple(repr(r.get(key)) for key, _ in axes): r for r in rows}
-    labels = [[f"{v:.4g}" if isinstance(v, float) else str(v) for v in values] for _, values in axes]
-    written = []
+    over = " and ".join(quantity_label(key) for key, _ in axes)
     if len(axes) == 1:
         (key, values), = axes
-        fig, axs = plt.subplots(len(SWEEP_METRICS), 1, figsize=(6.5, 1.9 * len(SWEEP_METRICS)), sharex=True)
-        x = np.arange(len(values))
-        for ax, metric in zip(axs, SWEEP_METRICS):
-            cells = [by_point.get((repr(v),), {}) for v in values]
-            y = np.array([_sweep_value(c, metric) if c.get("status") == "ok" else np.nan for c in cells])
-            ax.plot(x, y, "o-", ms=3, lw=1.0)
-            bad = [i for i, c in enumerate(cells) if c.get("stable") is False]
-            ax.plot(x[bad], y[bad], "x", color="tab:red", ms=7, label="gamma unstable (eq. 51 loop check)")
-            ax.set_ylabel(metric, fontsize=7)
-            if bad:
-                ax.legend(fontsize=7)
-        axs[-1].set_xticks(x, labels[0], rotation=60, fontsize=7)
-        axs[-1].set_xlabel(key)
+        fig = sweep_line_figure(rows, key, values, f"{scenario}: the metrics over {over}")
         return [save_figure(plt, fig, out_dir / "sweep.png")]
-    (key0, values0), (key1, values1) = axes
-    for metric in SWEEP_METRICS:
-        grid = np.full((len(values0), len(values1)), np.nan)
-        unstable = []
-        for i, v0 in enumerate(values0):
-            for j, v1 in enumerate(values1):
-                cell = by_point.get((repr(v0), repr(v1)), {})
-                if cell.get("status") == "ok":
-                    grid[i, j] = _sweep_value(cell, metric)
-                if cell.get("stable") is False:
-                    unstable.append((j, i))
-        fig, ax = plt.subplots(figsize=(6.5, 5))
-        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
-        fig.colorbar(image, ax=ax, label=metric)
-        if unstable:
-            ax.plot(*zip(*unstable), "x", color="tab:red", ms=6, label="gamma unstable (loop check)")
-            ax.legend(fontsize=7, loc="upper right")
-        ax.set_xticks(range(len(values1)), labels[1], rotation=60, fontsize=7)
-        ax.set_yticks(range(len(values0)), labels[0], fontsize=7)
-        ax.set_xlabel(key1)
-        ax.set_ylabel(key0)
-        written.append(save_figure(plt, fig, out_dir / f"sweep_{metric.replace('.', '_')}.png"))
-    return written
+    return [save_figure(plt, sweep_heatmap_figure(rows, axes, metric, f"{scenario}: {quantity_label(metric)} over {over}"),
+                        out_dir / f"sweep_{metric.replace('.', '_')}.png") for metric in SWEEP_METRICS]
 
 
 MAP_STYLE = {"settled": ("o", "tab:green"), "ringing": ("s", "tab:orange"), "contact lost": ("X", "tab:red")}
 
 
-def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
+def stability_map_figure(result: dict, title: str):
     """avic stability --map: each point's measured outcome over (B, gamma), with eq. 51's bound and
     the implemented loop's linear limit as curves over B (result: stability_map.stability_map)."""
     plt = pyplot()
@@ -187,8 +266,8 @@ def stability_map_figure(result: dict, out_path: Path, title: str) -> Path:
     bs = result["bs"]
     ax.plot(bs, [result["bounds"][b]["paper_eq51"] for b in bs], "k--", lw=1.2, label="paper, eq. 51")
     ax.plot(bs, [result["bounds"][b]["loop"] for b in bs], "k-", lw=1.2, label="implemented loop, linear limit")
-    ax.set_xlabel("B (N s/m)")
-    ax.set_ylabel("gamma")
-    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(quantity_label("avic.B"))
+    ax.set_ylabel(quantity_label("avic.gamma"))
+    ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return save_figure(plt, fig, out_path)
+    return fig
