@@ -191,6 +191,8 @@ def _force_lines(ax, log: RunLog) -> None:
     _mark_switches(ax, log)
 
 
+LEGEND = {"fontsize": 7, "loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}
+"""A legend beside its panel, on the right, where it hides no curve."""
 POSITION_LABEL = "position along $n$ (mm)"
 FORCE_LABEL = "force along $n$ (N)"
 ERROR_LABEL = "force error $f_e - f_d$ (N)"
@@ -200,7 +202,7 @@ def run_figure(log: RunLog, title: str):
     """Figs. 6-10 for one run: (a) position and (b) force tracking against time, stacked on one
     time axis; a boxed inset in each after a crack or burr."""
     plt = pyplot()
-    fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(8.5, 7.0), sharex=True)
+    fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(10.0, 7.0), sharex=True)
     _position_lines(ax_a, log)
     ax_a.set_ylim(*_padded(ax_a))
     ax_a.set_ylabel(POSITION_LABEL)
@@ -215,7 +217,7 @@ def run_figure(log: RunLog, title: str):
     for ax in (ax_a, ax_b):
         ax.set_xlim(log.t[0], log.t[-1])
         ax.tick_params(labelbottom=ax is ax_b)
-        ax.legend(fontsize=7, loc="upper left" if feature_end_s(log) is not None else "best")
+        ax.legend(**LEGEND)
     fig.suptitle(title, fontsize=10)
     return fig
 
@@ -241,7 +243,7 @@ def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = 
     names = [label(log) for log in logs] if names is None else names
     ctx = metrics_context(first.scenario)
     sw = switches(first)
-    fig = plt.figure(figsize=(9.0, 10.5 if sw else 8.0))
+    fig = plt.figure(figsize=(10.5, 10.5 if sw else 8.0))
     grid = fig.add_gridspec(4 if sw else 3, max(len(sw), 1), height_ratios=[1, 1, 1, 0.9][:4 if sw else 3])
     ax_a = fig.add_subplot(grid[0, :])
     ax_b, ax_c = fig.add_subplot(grid[1, :], sharex=ax_a), fig.add_subplot(grid[2, :], sharex=ax_a)
@@ -284,7 +286,7 @@ def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = 
     for ax in (ax_a, ax_b, ax_c):
         ax.set_xlim(first.t[0], first.t[-1])
         ax.tick_params(labelbottom=ax is ax_c)
-        ax.legend(fontsize=7, loc="upper left" if feature_end_s(first) is not None else "best")
+        ax.legend(**LEGEND)
     for k, (ts, a, b) in enumerate(sw):
         ax = fig.add_subplot(grid[3, k])
         errors(ax)
