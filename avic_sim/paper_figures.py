@@ -14,10 +14,10 @@ forces in N, times in s):
   as points at the run's sample nearest each printed position (crack only: Table 1's run);
 - `arm_figure`: the arm drawn at regular intervals over the surface, as Fig. 2's schematic draws it.
 
-Each `*_figure` returns the matplotlib Figure (tests read its lines back); `write` saves it.
+Each `*_figure` returns the matplotlib Figure (tests read its lines back); `write`
+(avic_sim.figures.write) saves it.
 """
 from __future__ import annotations
-
 
 import numpy as np
 
@@ -58,8 +58,7 @@ def normal_positions(log: RunLog) -> dict:
     material), at each step: 'surface' under the tool (the crack's bottom, the burr's top),
     'x' the tool, 'x_c' the commanded point."""
     surface = build_environment(log.scenario).surface
-    s = (log.x - surface.origin) @ surface.tangent
-    step = np.where((surface.s_start <= s) & (s <= surface.s_end), surface.step, 0.0)
+    step = np.array([surface.offset(s) for s in (log.x - surface.origin) @ surface.tangent])
     return {"surface": step * MM, "x": (log.x - surface.origin) @ surface.normal * MM,
             "x_c": (log.x_c - surface.origin) @ surface.normal * MM}
 
@@ -108,8 +107,8 @@ def _name_switches(ax, log: RunLog) -> None:
                     xytext=(3, -3), textcoords="offset points", ha="left", va="top", fontsize=7, color="0.3")
 
 
-def _fit(ax, t0: float, t1: float, margin: float = 0.15) -> None:
-    """x-range t0..t1, y-range the data of ax's lines in it plus a margin."""
+def _y_range(ax, t0: float = -np.inf, t1: float = np.inf, margin: float = 0.15) -> tuple[float, float]:
+    """The range of ax's curves (not its axvlines and axhlines) over t0..t1, plus a margin."""
     ys = []
     for line in ax.get_lines():
         t, y = np.asarray(line.get_xdata(), dtype=float), np.asarray(line.get_ydata(), dtype=float)
@@ -118,8 +117,13 @@ def _fit(ax, t0: float, t1: float, margin: float = 0.15) -> None:
     ys = np.concatenate(ys)
     lo, hi = float(ys.min()), float(ys.max())
     pad = max(hi - lo, 0.1) * margin
+    return lo - pad, hi + pad
+
+
+def _fit(ax, t0: float, t1: float) -> None:
+    """x-range t0..t1, y-range ax's curves over it."""
     ax.set_xlim(t0, t1)
-    ax.set_ylim(lo - pad, hi + pad)
+    ax.set_ylim(*_y_range(ax, t0, t1))
 
 
 def quiet_start_s(log: RunLog) -> float | None:
@@ -151,8 +155,7 @@ def _boxed_inset(ax, draw, logs: list[RunLog], squash: float = 4.0):
     y0, y1 = ax.get_ylim()
     probe = ax.inset_axes((0, 0, 0, 0))
     draw(probe)
-    _fit(probe, start, float(log.t[-1]))
-    lo, hi = probe.get_ylim()
+    lo, hi = _y_range(probe, start, float(log.t[-1]))
     probe.remove()
     if (y1 - y0) < squash * (hi - lo):
         return None
@@ -174,12 +177,11 @@ def _material(ax, t, surface) -> None:
     ax.fill_between(t, surface, surface.max() + 100.0, color="0.93", lw=0, label="material")
 
 
-def _position_lines(ax, log: RunLog, commanded: bool = True) -> None:
+def _position_lines(ax, log: RunLog) -> None:
     p = normal_positions(log)
     _material(ax, log.t, p["surface"])
     ax.plot(log.t, p["surface"], "k-", lw=1.4, label="surface")
-    if commanded:
-        ax.plot(log.t, p["x_c"], color="tab:orange", lw=1.0, ls=(0, (4, 2)), label="commanded $x_c$")
+    ax.plot(log.t, p["x_c"], color="tab:orange", lw=1.0, ls=(0, (4, 2)), label="commanded $x_c$")
     ax.plot(log.t, p["x"], color="tab:blue", lw=1.2, label="tool $x$")
     _mark_switches(ax, log)
 
@@ -204,7 +206,7 @@ def run_figure(log: RunLog, title: str):
     plt = pyplot()
     fig, (ax_a, ax_b) = plt.subplots(2, 1, figsize=(10.0, 7.0), sharex=True)
     _position_lines(ax_a, log)
-    ax_a.set_ylim(*_padded(ax_a))
+    ax_a.set_ylim(*_y_range(ax_a, margin=0.08))
     ax_a.set_ylabel(POSITION_LABEL)
     ax_a.set_title("(a) position tracking ($n$: the surface normal, into the material)", fontsize=9)
     _boxed_inset(ax_a, lambda ax: _position_lines(ax, log), [log])
@@ -220,15 +222,6 @@ def run_figure(log: RunLog, title: str):
         ax.legend(**LEGEND)
     fig.suptitle(title, fontsize=10)
     return fig
-
-
-def _padded(ax, margin: float = 0.08) -> tuple[float, float]:
-    """y-range of ax's plotted lines (not the shading) plus a margin."""
-    ys = np.concatenate([np.asarray(line.get_ydata(), dtype=float) for line in ax.get_lines()
-                         if np.size(line.get_ydata()) > 2])
-    lo, hi = float(ys.min()), float(ys.max())
-    pad = max(hi - lo, 0.1) * margin
-    return lo - pad, hi + pad
 
 
 def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = None):
@@ -270,7 +263,7 @@ def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = 
         _mark_switches(ax, first)
 
     positions(ax_a)
-    ax_a.set_ylim(*_padded(ax_a))
+    ax_a.set_ylim(*_y_range(ax_a, margin=0.08))
     ax_a.set_ylabel(POSITION_LABEL)
     ax_a.set_title("(a) position tracking ($n$: the surface normal, into the material)", fontsize=9)
     _boxed_inset(ax_a, positions, logs)
