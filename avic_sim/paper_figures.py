@@ -145,9 +145,10 @@ def quiet_start_s(log: RunLog) -> float | None:
 def _boxed_inset(ax, draw, logs: list[RunLog], squash: float = 4.0):
     """After a crack or burr: an inset of ax drawn by draw(inset), from the latest
     quiet_start_s of the logs to the end, its y-range the data there (so the edge spikes are
-    left out), the zoomed region boxed in ax (Fig. 9's boxed graph). Drawn only where the
-    spikes squash that data, ax's y-range over squash times the inset's, over the right part of
-    ax, above or below that data, where there is more room. None where not drawn."""
+    left out), the zoomed region boxed in ax (Fig. 9's boxed graph; ax's x-range is to be the
+    run's). Drawn only where the spikes squash that data, ax's y-range over squash times the
+    inset's: over the zoomed times (at least the right 28 % of ax, at most the right 58 %),
+    above or below that data, where there is more room. None where not drawn."""
     starts = [quiet_start_s(log) for log in logs]
     if None in starts:
         return None
@@ -163,7 +164,8 @@ def _boxed_inset(ax, draw, logs: list[RunLog], squash: float = 4.0):
     bottom, top = (hi - y0) / (y1 - y0) + 0.05, 0.8
     if below > above:
         bottom, top = 0.08, (lo - y0) / (y1 - y0) - 0.05
-    inset = ax.inset_axes((0.42, bottom, 0.56, max(top - bottom, 0.3)))
+    left = min(max((start - log.t[0]) / (log.t[-1] - log.t[0]), 0.42), 0.7)
+    inset = ax.inset_axes((left, bottom, 0.98 - left, max(top - bottom, 0.3)))
     draw(inset)
     _fit(inset, start, float(log.t[-1]))
     inset.tick_params(labelsize=7)

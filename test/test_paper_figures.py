@@ -92,6 +92,8 @@ def test_after_a_crack_or_burr_a_boxed_inset_leaves_the_edge_spikes_out(full, na
     after = f_e[log.t >= t0]
     assert hi < 30.0 < spike and lo <= after.min() and hi >= after.max()
     assert inset.get_title() == f"after the {name}"
+    fig.canvas.draw()       # the inset sits right of the far edge (2.4 s): it hides no spike
+    assert inset.get_window_extent().x0 > ax_b.transData.transform((2.5, 0.0))[0]
 
 
 @pytest.mark.parametrize("name", ["flat", "slope", "crack", "burr"])
