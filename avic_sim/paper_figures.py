@@ -14,8 +14,7 @@ forces in N, times in s):
   as points at the run's sample nearest each printed position (crack only: Table 1's run);
 - `arm_figure`: the arm drawn at regular intervals over the surface, as Fig. 2's schematic draws it.
 
-Each `*_figure` returns the matplotlib Figure (tests read its lines back); `write`
-(avic_sim.figures.write) saves it.
+Each `*_figure` returns the matplotlib Figure (tests read its lines back); `write` saves it.
 """
 from __future__ import annotations
 

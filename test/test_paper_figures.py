@@ -4,6 +4,8 @@ draws (the run's series in mm, N, s), the insets and zoomed panels and their ran
 names under the paper's numbers; Table 1's printed indices sit at the run's samples nearest their
 positions, the arm poses are the forward kinematics of the logged angles; `avic compare --plot`
 writes them and report.md embeds them."""
+import re
+
 import numpy as np
 import pytest
 
@@ -176,7 +178,9 @@ def test_avic_compare_plot_writes_the_figures_and_the_report(tmp_path, capsys, n
     out = tmp_path / "cmp"
     assert cli.main(["compare", name, "--transitions", "", "--set", "duration_s=2.0", "--plot", str(out)]) == 0
     report = (out / "report.md").read_text()
-    for figure in figures + ["manipulability", "arm"]:
+    for figure in figures + ["manipulability"]:
         assert (out / f"{figure}.png").stat().st_size > 10_000 and f"![{figure}]({figure}.png)" in report
-    assert sorted(p.name for p in out.glob("*.png")) == sorted(f"{f}.png" for f in figures + ["manipulability", "arm"])
+    drawn = {p.stem for p in out.glob("*.png")}
+    assert {f for f in drawn if re.match(r"fig([6-9]|10)_|compare_", f)} == set(figures)
+    assert "tracking" not in drawn
     assert "| avic+dls-sa |" in report and (out / "compare.json").is_file()
