@@ -70,6 +70,7 @@ def feature_end_s(log: RunLog) -> float | None:
 
 
 def label(log: RunLog) -> str:
+    """The run's controller and IK as the figures name them ('AVIC + DLS+SA')."""
     return f"{method_name(log.controller)} + {method_name(log.ik)}"
 
 

@@ -37,7 +37,7 @@ def write_run(log: RunLog, metrics: dict, out_dir: Path, mcap: bool = True) -> l
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(strict_json.dumps(metrics) + "\n")
     sc = log.scenario
-    title = f"{sc.name}: {log.controller} + {log.ik}"
+    title = f"{sc.name}: {paper_figures.label(log)}"
     written = [out_dir / "metrics.json"] + write_figures(figure_series(log), out_dir, title,
                                                          metrics_context(sc).switch_times)
     written += [paper_figures.write(paper_figures.run_figure(log, paper_figures.figure_title(log)),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from avic_control.scenario import build_arm, build_environment, load_scenario
-from avic_sim import cli, paper
+from avic_sim import cli, figures, paper, report
 from avic_sim import paper_figures as pf
 from avic_sim.simulator import run
 
@@ -184,3 +184,20 @@ def test_avic_compare_plot_writes_the_figures_and_the_report(tmp_path, capsys, n
     assert {f for f in drawn if re.match(r"fig([6-9]|10)_|compare_", f)} == set(figures)
     assert "tracking" not in drawn
     assert "| avic+dls-sa |" in report and (out / "compare.json").is_file()
+
+
+def test_every_figure_of_a_run_spells_the_methods_one_way(tmp_path, monkeypatch):
+    """avic sim --out's figures (report.write_run) title the run 'AVIC + DLS+SA', as the legends do."""
+    titles = {}
+
+    def keep(plt, fig, path):
+        titles[path.name] = fig.get_suptitle()
+        plt.close(fig)
+        return path
+
+    monkeypatch.setattr(figures, "save_figure", keep)
+    log = run(load_scenario("flat"), "avic", "dls-sa", duration=0.2, progress=False)
+    report.write_run(log, {}, tmp_path, mcap=False)
+    assert len(titles) >= 6 and titles["fig7_flat_avic.png"] == "Fig. 7, flat: AVIC + DLS+SA"
+    assert titles["force.png"] == "flat: AVIC + DLS+SA"
+    assert all(title.endswith("flat: AVIC + DLS+SA") for title in titles.values()), titles
