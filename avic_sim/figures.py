@@ -247,7 +247,8 @@ def sweep_figures(rows: list, axes: list, out_dir: Path, scenario: str) -> list:
         (key, values), = axes
         fig = sweep_line_figure(rows, key, values, f"{scenario}: the metrics over {over}")
         return [save_figure(plt, fig, out_dir / "sweep.png")]
-    return [save_figure(plt, sweep_heatmap_figure(rows, axes, metric, f"{scenario}: {quantity_label(metric)} over {over}"),
+    titles = {metric: f"{scenario}: {quantity_label(metric)} over {over}" for metric in SWEEP_METRICS}
+    return [save_figure(plt, sweep_heatmap_figure(rows, axes, metric, titles[metric]),
                         out_dir / f"sweep_{metric.replace('.', '_')}.png") for metric in SWEEP_METRICS]
 
 
