@@ -27,9 +27,11 @@ def pyplot():
 
 
 def save_figure(plt, fig, path) -> Path:
-    """Lay out, write (110 dpi, the directory made if needed) and close a figure."""
+    """Lay out (tight, unless the figure has a layout of its own), write (110 dpi, the directory
+    made if needed) and close a figure."""
     path = Path(path)
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -238,10 +238,10 @@ def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = 
     names = [label(log) for log in logs] if names is None else names
     ctx = metrics_context(first.scenario)
     sw = switches(first)
-    fig = plt.figure(figsize=(10.5, 10.5 if sw else 8.0))
-    grid = fig.add_gridspec(4 if sw else 3, max(len(sw), 1), height_ratios=[1, 1, 1, 0.9][:4 if sw else 3])
-    ax_a = fig.add_subplot(grid[0, :])
-    ax_b, ax_c = fig.add_subplot(grid[1, :], sharex=ax_a), fig.add_subplot(grid[2, :], sharex=ax_a)
+    fig = plt.figure(figsize=(10.5, 10.0 if sw else 7.5), layout="constrained")
+    main, below = fig.subfigures(2, 1, height_ratios=[3, 1]) if sw else (fig, None)
+    ax_a, ax_b, ax_c = main.subplots(3, 1, sharex=True)
+    zooms = np.atleast_1d(below.subplots(1, len(sw))) if sw else []
 
     def positions(ax):
         p = normal_positions(first)
@@ -280,10 +280,8 @@ def comparison_figure(logs: list[RunLog], title: str, names: list[str] | None = 
     ax_c.set_title("(c) force error" + (" (boxed: the panels below)" if sw else ""), fontsize=9)
     for ax in (ax_a, ax_b, ax_c):
         ax.set_xlim(first.t[0], first.t[-1])
-        ax.tick_params(labelbottom=ax is ax_c)
         ax.legend(**LEGEND)
-    for k, (ts, a, b) in enumerate(sw):
-        ax = fig.add_subplot(grid[3, k])
+    for k, (ax, (ts, a, b)) in enumerate(zip(zooms, sw)):
         errors(ax)
         ramp = ctx.transition_times[k] if k < len(ctx.transition_times) else 0.0
         _fit(ax, ts - LEAD_S, min(ts + ramp + ctx.overshoot_window_s, float(first.t[-1])))
