@@ -32,6 +32,7 @@ LOCAL_IMPORTS = {
     ("avic_hw_bridge.commissioning.calibrate", "canopen.sdo"): "its SDO errors, once `avic hw calibrate` reads the drives",
     ("avic_sim.figures", "matplotlib"): "~0.4 s, only when figures are drawn",
     ("avic_sim.figures", "matplotlib.pyplot"): "~0.4 s, only when figures are drawn",
+    ("avic_sim.paper_figures", "matplotlib.patches"): "with matplotlib (~0.4 s), only when Fig. 2 is drawn",
 }
 """The function-local imports allowed, each with its reason (docs/architecture.md)."""
 
