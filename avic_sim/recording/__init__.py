@@ -14,6 +14,7 @@ This package holds no names: import each from the module that defines it.
 - `metadata`: the run metadata records (`run_metadata`, `parse_run_metadata`,
   `scenario_from_metadata`), `package_version`, the git commit
 - `writer`: `McapRunWriter`, crash-safe to ~100 ms of data, and its unbuffered file
+- `piped`: `PipedRunWriter`, a run's file written by a process of its own, fed over a pipe
 - `feed`: `MessageFeed`, messages queued on the publisher's thread, written on one of its own
 - `cdr_layout`: fixed-layout CDR, numpy encode/decode of whole columns (`Layout`)
 - `batch`: a batch RunLog to MCAP (`write_run_mcap`), `stamps_ns`

@@ -41,8 +41,8 @@ class DirectFile:
     killed process leaves all completed records on disk (mcap wraps a RawIOBase in a
     BufferedWriter, which would hold back up to 8 KiB)."""
 
-    def __init__(self, path: Path, exclusive: bool = False):
-        self._file = open(path, "xb" if exclusive else "wb", buffering=0)
+    def __init__(self, path: Path, exclusive: bool = False, fd: int | None = None):
+        self._file = open(path if fd is None else fd, "xb" if exclusive else "wb", buffering=0)
         self._pos = 0
 
     def write(self, data) -> int:
@@ -89,7 +89,8 @@ class McapRunWriter:
 
     def __init__(self, path, chunk_size: int = CHUNK_SIZE, compression: str | None = None,
                  flush_period_ns: int | None = FLUSH_PERIOD_NS, flush_wall_s: float | None = FLUSH_WALL_S,
-                 metadata: dict[str, str] | None = None):
+                 metadata: dict[str, str] | None = None, fd: int | None = None):
+        """fd: a file descriptor open on `path` to write to (the file is opened otherwise)."""
         compression = default_compression() if compression is None else compression
         kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
                  "": CompressionType.NONE}
@@ -100,7 +101,7 @@ class McapRunWriter:
         self.chunk_size = int(chunk_size)
         self.flush_period_ns = flush_period_ns
         self.flush_wall_s = flush_wall_s
-        self._file = DirectFile(self.path)
+        self._file = DirectFile(self.path, fd=fd)
         # mcap's own size limit only as a backstop: this class decides when a chunk closes
         self._writer = Writer(self._file, chunk_size=2 * self.chunk_size, compression=kinds[compression])
         self._writer.start(profile="ros2", library=f"{LIBRARY_IDENTIFIER} avic/{package_version()}")
@@ -142,8 +143,9 @@ class McapRunWriter:
 
     # messages
 
-    def write_serialized(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Write one CDR message (e.g. a raw=True subscription's bytes) on a registered topic."""
+    def write_serialized(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
+        """Write one CDR message (e.g. a raw=True subscription's bytes) on a registered topic;
+        True (taken: PipedRunWriter's answer, which may refuse)."""
         ch = self._channels.get(topic)
         if ch is None:
             raise KeyError(f"topic {topic} not registered (add_channel first)")
@@ -163,6 +165,7 @@ class McapRunWriter:
                     or (self.flush_period_ns is not None and log_time_ns - self._chunk_first_ns >= self.flush_period_ns)
                     or (self.flush_wall_s is not None and time.monotonic() - self._last_flush >= self.flush_wall_s)):
                 self._flush_locked()
+        return True
 
     def write_message(self, topic: str, message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Encode a message (dict or object with the type's fields) to CDR from the channel's
