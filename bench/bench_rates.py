@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_rates.py [--duration 10] [--rates 1000,500,250]
         [--modes five,composed,hw] [--scenario flat] [--keep DIR]
+        [--recorder inside,process] [--rounds 1] [--load 0]
 
 For each rate, each mode runs the simulated graph in free-run on the wall clock with the
 recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose command has not
@@ -26,6 +27,12 @@ the composed recorder's thread) is in the CPU column, not in the floor's work.
             (bridge.LoopStats.command). Also: watchdog trips, the bridge's state at the end and
             the steps the recorder missed.
 
+--recorder (hw only): `inside`, the recorder in control_chain (as run_hw.sh --composed), and/or
+`process`, the recorder in a process of its own at nice 10 fed over DDS (AVIC_RECORDER_PROCESS=1),
+the layouts alternating within each round. --rounds N: the whole table N times, in one run.
+--load N: N busy Python loops (`while 1: pass`) beside every cell and floor, started before the
+first cell and ended (by PID) after the last.
+
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
 for the floor: misses and wake-up lateness p50/p99. 250 Hz runs with sensor.cutoff_hz=100
@@ -39,6 +46,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+import os
 import re
 import subprocess
 import sys
@@ -143,17 +151,18 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
 
 
 def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=None, on_done=None,
-           env: dict | None = None, extra: tuple[str, ...] = ()) -> dict:
+           env: dict | None = None, extra: tuple[str, ...] = (), tag: str = "") -> dict:
     """One free-run run_hw.sh --emulate --composed: its metrics, the bridge's timing and state,
     the recorder's missing steps, and the CPU of its processes per step. on_running({name: pid})
     is called once the drives are enabled, on_done({name: pid}) once the bridge's run is done;
-    env: the script's environment (default this process's); extra: more run_hw.sh arguments."""
-    run = out / f"hw-{rate:g}"
+    env: the script's environment (default this process's); extra: more run_hw.sh arguments; tag:
+    the end of the run's directory name (hw-RATE-TAG)."""
+    run = out / f"hw-{rate:g}{tag}"
     cmd = ["bash", str(ROOT / "scripts" / "run_hw.sh"), scenario, "--emulate", "--composed", "--timing", "free-run",
            "--rate", f"{rate:g}", "--duration", f"{duration:g}", "--out", str(run), "--json", *extra]
     if rate == 250:
         cmd += ["--set", "sensor.cutoff_hz=100.0"]
-    err = out / f"hw-{rate:g}.stderr"
+    err = out / f"hw-{rate:g}{tag}.stderr"
     sampler = CpuSampler().start()
     t0 = t1 = None
     try:
@@ -179,7 +188,9 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
     chain = (run / "control_chain.log").read_text()
     timing = re.search(r"timing of the run: (\{.*\})", chain)
     done = re.search(r"done: (\{.*\})", chain)
-    missing = re.search(r"\[recorder\]: wrote .*; steps missing (\{.*?\})", chain)   # the chain's recorder
+    recorder = run / "recorder.log"   # the recorder in a process of its own (AVIC_RECORDER_PROCESS=1)
+    missing = re.search(r"\[recorder\]: wrote .*; steps missing (\{.*?\})",
+                        recorder.read_text() if recorder.exists() else chain)
     if proc.returncode not in (0, 3) or not timing or not done or t0 is None or t1 is None:
         raise RuntimeError(f"run_hw.sh exit {proc.returncode}; {err}:\n{err.read_text()[-1500:]}")
     bridge = ast.literal_eval(done.group(1))
@@ -211,7 +222,15 @@ def main() -> int:
     ap.add_argument("--modes", default="five,composed,hw")
     ap.add_argument("--scenario", default="flat")
     ap.add_argument("--keep", metavar="DIR", help="keep logs and recordings in DIR")
+    ap.add_argument("--recorder", default="inside", help="hw: inside (control_chain), process (its own), or both")
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--load", type=int, default=0, help="busy Python loops beside the run")
     args = ap.parse_args()
+    layouts = [r for r in args.recorder.split(",") if r]
+    if not layouts or any(r not in ("inside", "process") for r in layouts):
+        ap.error("--recorder: inside, process or both")
+    if args.rounds < 1 or args.load < 0:
+        ap.error("--rounds >= 1, --load >= 0")
     rates = [float(r) for r in args.rates.split(",")]
     modes = [m for m in args.modes.split(",") if m]
     if any(m not in ("five", "composed", "hw") for m in modes) or not modes:
@@ -220,37 +239,46 @@ def main() -> int:
     out = Path(args.keep or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
+    load = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(args.load)]
     try:
-        for rate in rates:
-            cells = {}
-            for mode in modes:
-                try:
-                    cells[mode] = (run_hw(args.scenario, args.duration, rate, out) if mode == "hw" else
-                                   run_graph(mode, args.scenario, args.duration, rate, out))
-                except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
-                    cells[mode] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
-            hw = cells.get("hw", {}).get("timing")
-            if hw:   # the hardware chain's own work a cycle: its send and its answer
-                cycle = hw["cycle_ms_p50"] - 2 * hw["feedback_ms_p50"] + hw["command_ms_p50"]
-            else:
-                cycle = next((cells[m]["summary"]["cycle_p50_ms"] for m in ("composed", "five")
-                              if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
-            work = min(cycle * 1e-3, 0.9 / rate)
-            cells["floor"] = run_floor(rate, work, args.duration)
-            rows.append((rate, cells))
+        for round_ in range(args.rounds):
+            for rate in rates:
+                cells = {}
+                for mode in modes:
+                    for layout in (layouts if mode == "hw" else ("inside",)):
+                        cell = mode if layout == "inside" else f"{mode}/proc"
+                        env = None if layout == "inside" else {**os.environ, "AVIC_RECORDER_PROCESS": "1"}
+                        try:
+                            cells[cell] = (run_hw(args.scenario, args.duration, rate, out, env=env,
+                                                  tag=f"-{layout}-{round_}") if mode == "hw"
+                                           else run_graph(mode, args.scenario, args.duration, rate, out))
+                        except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
+                            cells[cell] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
+                hw = next((cells[c]["timing"] for c in ("hw", "hw/proc") if cells.get(c, {}).get("timing")), None)
+                if hw:   # the hardware chain's own work a cycle: its send and its answer
+                    cycle = hw["cycle_ms_p50"] - 2 * hw["feedback_ms_p50"] + hw["command_ms_p50"]
+                else:
+                    cycle = next((cells[m]["summary"]["cycle_p50_ms"] for m in ("composed", "five")
+                                  if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
+                work = min(cycle * 1e-3, 0.9 / rate)
+                cells["floor"] = run_floor(rate, work, args.duration)
+                rows.append((rate, cells))
     finally:
+        for busy in load:   # this run's own loops, by PID
+            busy.kill()
+            busy.wait()
         if tmp is not None:
             tmp.cleanup()
-    print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on; misses = steps whose command came "
-          f"after the next tick (floor: cycles whose work ended after the next deadline)")
+    print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on, {args.load} busy loops beside; "
+          f"misses = steps whose command came after the next tick (floor: cycles whose work ended after the next deadline)")
     print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others (hw: the run's end)")
     for rate, cells in rows:
-        for mode in modes:
+        for mode in (c for c in cells if c != "floor"):
             c = cells[mode]
             if "error" in c:
                 print(f"  {rate:5.0f}  {mode:9s}  failed: {c['error']}")
                 continue
-            if mode == "hw":
+            if mode.startswith("hw"):
                 r, t, b = c["recording"], c["timing"], c["bridge"]
                 if r["cycles_skipped"] is None:
                     print(f"  {rate:5.0f}  {mode:9s}  no analysis ({r['refused']}); CPU {c['cpu_ms']:.3f} ms/step, "

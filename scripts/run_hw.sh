@@ -31,7 +31,9 @@
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 # --composed: ft_sensor_driver, impedance_controller, ik_resolver, servo_bridge and the recorder in one
 # process (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of
-# its own, open before the first SYNC); drive_emulator in its own.
+# its own, open before the first SYNC); drive_emulator in its own. AVIC_RECORDER_PROCESS=1 (for
+# bench/bench_rates.py --recorder process): the recorder in a process of its own, fed over DDS, as
+# without --composed.
 # servo_bridge and ft_sensor_driver are managed nodes started unconfigured (autostart false): the
 # script steps them configure -> activate through their lifecycle services (graph.sh avic_lifecycle_up).
 # --live: live_view too, the run live in Foxglove on ws://127.0.0.1:8765 (another address: host in
@@ -109,6 +111,7 @@ if [ "$emulate" = 1 ]; then
 s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
 fi
 sim_time=false; [ "$timing" = lockstep ] && sim_time=true
+inside=$composed; [ "${AVIC_RECORDER_PROCESS:-0}" = 1 ] && inside=0   # the recorder in control_chain
 # The recorder is ready once every recorded topic has its publisher: no /ft_sensor/raw on this
 # graph (the driver reads the sensor itself), and /clock only in lockstep.
 require='"/joint_states", "/wrench", "/commanded_pose", "/impedance_controller/desired_wrench", '\
@@ -144,7 +147,7 @@ servo_bridge:
     profile: "$profile"
     timing: "$timing"
     expected_subscribers: 3
-    wait_ready: [$([ "$composed" = 1 ] && echo '""' || echo '"/recorder/ready"')]
+    wait_ready: [$([ "$inside" = 1 ] && echo '""' || echo '"/recorder/ready"')]
     heartbeat_timeout_s: $heartbeat_timeout
     autostart: false
 ft_sensor_driver:
@@ -193,16 +196,17 @@ if [ "$emulate" = 1 ]; then
   AVIC_READY[${AVIC_PIDS[0]}]=1   # for graph.sh's heartbeat: up, not starting
 fi
 nodes=$((5 + live))   # composed: the chain holds all but live_view
-procs=$([ "$composed" = 1 ] && echo "$((nodes - 4))" || echo "$nodes")
+procs=$([ "$composed" = 1 ] && echo "$((nodes - 3 - inside))" || echo "$nodes")
 echo "run_hw.sh: starting $nodes nodes in $procs process$([ "$procs" = 1 ] || echo es);" \
      "each says when it is ready, then the run its progress once a second" >&2
-[ "$composed" = 1 ] || avic_observer "$timing" recorder "${ros_args[@]}"
+[ "$inside" = 1 ] || avic_observer "$timing" recorder "${ros_args[@]}"
 [ "$live" = 0 ] || avic_observer "$timing" live_view "${ros_args[@]}" -p "port:=${AVIC_LIVE_PORT:-8765}"
 avic_node "$composed" ft_sensor_driver "${ros_args[@]}"
 avic_node "$composed" impedance_controller "${ros_args[@]}"
 avic_node "$composed" ik_resolver "${ros_args[@]}"
 avic_node "$composed" servo_bridge "${ros_args[@]}"
-[ "$composed" = 0 ] || { avic_compose recorder "${ros_args[@]}"; avic_spawn control_chain "${AVIC_CHAIN[@]}"; }
+[ "$inside" = 0 ] || avic_compose recorder "${ros_args[@]}"
+[ "$composed" = 0 ] || avic_spawn control_chain "${AVIC_CHAIN[@]}"
 bridge_pid="${AVIC_PIDS[-1]}"
 
 status=0
