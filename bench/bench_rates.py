@@ -171,8 +171,11 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
             log = run / "control_chain.log"
             while proc.poll() is None:
                 pids = {name: int(pid) for name, pid in re.findall(r"started (\w+) \(pid (\d+)\)", err.read_text())}
-                sampler.watch(pids)
                 text = log.read_text() if log.exists() else ""
+                writing = re.search(r"\[recorder\]: recording .* by process (\d+)", text)   # the chain's writer
+                if writing:
+                    pids["recording"] = int(writing.group(1))
+                sampler.watch(pids)
                 if t0 is None and "drives enabled" in text:
                     t0 = time.monotonic_ns()
                     if on_running:
@@ -199,6 +202,8 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
     else:   # 3: avic analyze refused the recording (the recorder missed steps): the bridge's count
         recording = {"steps": bridge["commands"], "cycles_skipped": None,
                      "refused": err.read_text().strip().splitlines()[-1]}
+    skipped = re.search(r"skipped cycles +(\d+) of (\d+)", err.read_text())   # the bridge's own count
+    recording["bridge_skipped"] = (int(skipped.group(1)), int(skipped.group(2))) if skipped else None
     win = sampler.window(t0, t1)
     steps = max(recording["steps"], 1)
     return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": bridge,
@@ -280,13 +285,16 @@ def main() -> int:
                 continue
             if mode.startswith("hw"):
                 r, t, b = c["recording"], c["timing"], c["bridge"]
+                skipped = r["bridge_skipped"]
+                bridge = f"{skipped[0] / max(skipped[1], 1) * 100:.2f} %" if skipped else "?"
                 if r["cycles_skipped"] is None:
-                    print(f"  {rate:5.0f}  {mode:9s}  no analysis ({r['refused']}); CPU {c['cpu_ms']:.3f} ms/step, "
-                          f"state {b['state']}, {b['watchdog']} watchdog trips")
-                    continue
-                print(f"  {rate:5.0f}  {mode:9s}  {r['cycles_skipped'] / max(r['steps'] + r['cycles_skipped'], 1) * 100:7.2f} %   "
-                      f"{t['command_ms_p50']:7.3f} {t['command_ms_p99']:7.3f}  | {c['cpu_ms']:7.3f}     | "
-                      f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}")
+                    print(f"  {rate:5.0f}  {mode:9s}  no analysis ({r['refused'][:100]}); bridge: {bridge} skipped; "
+                          f"CPU {c['cpu_ms']:.3f} ms/step, state {b['state']}, {b['watchdog']} watchdog trips, "
+                          f"recorder missed {c['recorder_missing']}")
+                else:
+                    print(f"  {rate:5.0f}  {mode:9s}  {r['cycles_skipped'] / max(r['steps'] + r['cycles_skipped'], 1) * 100:7.2f} %   "
+                          f"{t['command_ms_p50']:7.3f} {t['command_ms_p99']:7.3f}  | {c['cpu_ms']:7.3f}     | "
+                          f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}")
                 print("                   CPU ms/step: " + "; ".join(
                     f"{name} {kinds['total']:.2f} (" + ", ".join(f"{k} {v:.2f}" for k, v in kinds.items()
                                                              if k != "total" and v >= 0.01) + ")"

@@ -373,9 +373,9 @@ def test_a_running_hardware_graph_is_deactivated_and_reactivated_through_the_lif
 
 def test_a_composed_recording_that_cannot_grow_stops_the_drives_and_stays_recoverable(ros_processes, tmp_path,
                                                                                       capsys):
-    """run_hw.sh --emulate --composed, and mid-run control_chain's file cannot grow any more (its
-    RLIMIT_FSIZE set just above run.mcap's size: writes fail with EFBIG, as on a full disk with
-    ENOSPC): the recorder says so on /run_fault, servo_bridge quick-stops the drives and ends the
+    """run_hw.sh --emulate --composed, and mid-run control_chain's file cannot grow any more (the
+    RLIMIT_FSIZE of its writing process set just above run.mcap's size: writes fail with EFBIG, as
+    on a full disk with ENOSPC): the recorder says so on /run_fault, servo_bridge quick-stops the drives and ends the
     run; the script exits 1 with one line naming the cause; `avic recover` completes what the
     file holds, every step from the first without a gap."""
     import resource
@@ -393,7 +393,8 @@ def test_a_composed_recording_that_cannot_grow_stops_the_drives_and_stays_recove
         assert time.monotonic() < deadline and script.running(), script.stderr()[-3000:]
         time.sleep(0.05)
     pid = int(re.search(r"started control_chain \(pid (\d+)\)", script.stderr()).group(1))
-    resource.prlimit(pid, resource.RLIMIT_FSIZE, (mcap.stat().st_size + 20_000, resource.RLIM_INFINITY))
+    writing = int(re.search(r"\[recorder\]: recording .* by process (\d+)", log.read_text()).group(1))
+    resource.prlimit(writing, resource.RLIMIT_FSIZE, (mcap.stat().st_size + 20_000, resource.RLIM_INFINITY))
     assert script.wait(120) == 1, script.stderr()[-3000:]
     cause = f"recorder: cannot write {mcap}: File too large (EFBIG)"
     assert script.stderr().splitlines()[-1] == (f"run_hw.sh: the run failed: control_chain (pid {pid}): servo_bridge: "

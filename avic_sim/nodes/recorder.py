@@ -22,20 +22,24 @@ the force, avic_sim.markers.StepMarkers as the live view draws them) are written
 
 Composed in control_chain (`--node recorder`, last: run_sim.sh and run_hw.sh --composed), it
 records the chain's own messages with no DDS at all: the chain's bus hands it each message
-object its nodes publish (avic_ros.intra_process's tap), and a thread of its own encodes and
-writes them (avic_sim.recording.feed.MessageFeed: a bounded queue, so the publisher never waits;
-a message the full queue could not take is counted, per topic, as avic_run_end
-`queue_overflow`, and its steps as missing). Log time = publish time = the wall clock of the
-publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
-chain loses at most the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as
-long as the thread keeps up (the closing line says how far behind the publishes it wrote); in a
+object its nodes publish (avic_ros.intra_process's tap), a thread of its own encodes them
+(avic_sim.recording.feed.MessageFeed: a bounded queue, so the publisher never waits) and a
+process of its own writes the file (avic_sim.recording.piped.PipedRunWriter: the CDR bytes over a
+pipe that is never waited for, so the MCAP writing holds no lock of the chain's interpreter). A
+message that the full queue or the pipe's full buffer could not take is counted, per topic, as
+avic_run_end `queue_overflow`, and its steps as missing. Log time = publish time = the wall
+clock of the publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, and the
+writing process outlives a SIGKILL of the chain long enough to write all it was handed, so a
+kill loses at most what the queue held (its last DRAIN_S, under 100 ms of the run, as long as
+the thread keeps up: the closing line says how far behind the publishes it wrote); in a
 lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. The
-thread writes each step once its /joint_command is queued, in the loop's wait for the next step;
-in free-run `fifo_priority` keeps it from being preempted by the machine's other work while it
-holds the interpreter lock that the cycle then waits for. It is
-open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
-/run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
-with every node's parameters read in the process. Messages of other processes are not in it.
+thread encodes each step once its /joint_command is queued, in the loop's wait for the next
+step; in free-run `fifo_priority` keeps the thread and the writing process from being
+preempted by the machine's other work (the thread holds the interpreter lock that the cycle
+then waits for). It is open before the chain's first step (nothing waits for /recorder/ready),
+ends with the run's /run_end as the chain's other nodes do, and closes the file when the chain
+releases its nodes, with every node's parameters read in the process. Messages of other
+processes are not in it.
 
 A recording that cannot go on (the output cannot be opened: exit 2 as an invalid `output`; a
 write that fails mid-run, e.g. a full disk) stops the run: /run_fault names the cause and the
@@ -74,6 +78,7 @@ from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPT
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
 from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
+from avic_sim.recording.piped import PipedRunWriter
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
 from avic_sim.recording.writer import FLUSH_PERIOD_NS, McapRunWriter
@@ -101,7 +106,8 @@ SPECS = [
     ParamSpec("lockstep_queue", int, 0, "composed in a lockstep run (no deadline to miss): the chain's node that "
               "publishes waits while this many messages wait for the file, which bounds what a kill of the chain "
               "loses (0: never wait, as a free-run cycle must not)", range=(0, 1_000_000), read_only=True),
-    ParamSpec("fifo_priority", int, 0, "composed in free-run: SCHED_FIFO priority of the recording's thread, below "
+    ParamSpec("fifo_priority", int, 0, "composed in free-run: SCHED_FIFO priority of the recording's thread and "
+              "its writing process, below "
               "every real-time thread of the run (servo_bridge's cycle, the emulated drives); 0: SCHED_OTHER",
               range=(0, 99), read_only=True),
     ParamSpec("ready_on", str, "received", "ready once every `require` topic delivered a message (received) "
@@ -122,12 +128,16 @@ class Recorder(AvicNode):
         self.composed = self.delivery.local    # in control_chain: fed by the chain's bus
         out = self.params["output"] or f"runs/{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}/run.mcap"
         self.path = Path(out)
-        flush = {"flush_period_ns": COMPOSED_FLUSH_NS, "flush_wall_s": COMPOSED_FLUSH_NS / 1e9} if self.composed else {}
+        metadata = run_metadata(self.scenario, self.params["controller"], self.params["ik"], source="ros",
+                                stop_after_s=self.params["stop_after_s"])
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.writer = McapRunWriter(self.path, metadata=run_metadata(
-                self.scenario, self.params["controller"], self.params["ik"], source="ros",
-                stop_after_s=self.params["stop_after_s"]), **flush)
+            if self.composed:   # written by a process of its own, fed over a pipe
+                self.writer = PipedRunWriter(self.path, metadata, flush_period_ns=COMPOSED_FLUSH_NS,
+                                             flush_wall_s=COMPOSED_FLUSH_NS / 1e9,
+                                             fifo_priority=self.params["fifo_priority"])
+            else:
+                self.writer = McapRunWriter(self.path, metadata=metadata)
         except OSError as exc:
             raise ParameterError("output", out, f"cannot be written: {exc.strerror or exc}") from None
         self.write_failed = ""         # why the file could not be written on, once it could not
@@ -168,6 +178,7 @@ class Recorder(AvicNode):
                                     on_start=self.prepare_feed_thread)
             self.delivery.bus.attach_tap(self.feed)
             self.feed.start()
+            self.get_logger().info(f"recording {self.path} by process {self.writer.pid}")
             return
         self.pub_ready = self.publisher(Bool, "/recorder/ready", LATCHED)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -186,7 +197,8 @@ class Recorder(AvicNode):
 
         def on_message(data: bytes, now: int) -> None:
             """data (CDR) on topic at now (wall clock, ns); OSError if the file cannot be written."""
-            self.writer.write_serialized(topic, data, now)
+            if not self.writer.write_serialized(topic, data, now):
+                return                            # not taken (counted): the step is missing
             self.received.add(topic)
             scene = markers.offer(topic, data) if markers is not None else None
             if scene is not None:
@@ -336,7 +348,9 @@ class Recorder(AvicNode):
         end = run_metadata_end(self.node_params, self.writer.counts(), missing, time.monotonic() - self._started,
                                self.run_failed, steps_of_run, end_ns)
         if self.feed is not None:
-            end[QUEUE_OVERFLOW] = json.dumps(self.feed.overflow, sort_keys=True)
+            overflow = {t: self.feed.overflow.get(t, 0) + self.writer.overflow.get(t, 0)
+                        for t in {*self.feed.overflow, *self.writer.overflow}}
+            end[QUEUE_OVERFLOW] = json.dumps(overflow, sort_keys=True)
         try:
             counts = self.writer.close(end)
         except OSError as exc:
@@ -346,9 +360,9 @@ class Recorder(AvicNode):
             return
         behind = "" if self.feed is None else f" (written at most {self.feed.max_lag_ns / 1e6:.0f} ms after their publish)"
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages{behind}; steps missing {missing}")
-        if self.feed is not None and self.feed.overflow:
-            self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(self.feed.overflow.values())} "
-                                   f"messages not recorded {self.feed.overflow}")
+        if self.feed is not None and overflow:
+            self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(overflow.values())} "
+                                   f"messages not recorded {overflow}")
         lost = ", ".join(f"{topic} {n}" for topic, n in missing.items() if n)
         self.tell(f"recording closed: {self.path}, {sum(counts.values())} messages, "
                   + (f"steps missing: {lost}" if lost else "no step missing"))
