@@ -425,6 +425,26 @@ def test_a_feed_writes_in_order_off_the_offering_thread_and_counts_what_its_full
     assert len(writes) == 5
 
 
+def test_a_feed_counts_what_its_writer_refused_as_overflow(tmp_path):
+    """A write that returns False (PipedRunWriter with its buffer full) is a message not recorded:
+    counted per topic in `overflow` with the queue's own, the rest written in order."""
+    from avic_sim.recording.feed import MessageFeed
+    from avic_sim.recording.piped import FRAME, PipedRunWriter
+
+    data = _float64("/a", 0.0)
+    writer = PipedRunWriter(tmp_path / "refused.mcap", compression="none", limit=4096)
+    writer.add_channel("/a", "std_msgs/msg/Float64")
+    writer.add_channel("/b", "std_msgs/msg/Float64")
+    room = (4096 - len(writer._buffer)) // (FRAME.size + len(data))
+    feed = MessageFeed({"/a", "/b"}, _float64, writer.write_serialized, limit=room + 10)
+    for k in range(room + 14):    # no idle(): nothing leaves the writer's buffer while they come
+        feed.offer("/a" if k % 2 == 0 else "/b", float(k), k)
+    feed.close()                  # never started: written here
+    assert feed.overflow == {"/a": 7, "/b": 7}   # 10 refused by the writer, 4 by the queue
+    writer.close()
+    assert [m.message.data for m in iter_messages(tmp_path / "refused.mcap")] == [float(k) for k in range(room)]
+
+
 def test_a_feed_with_hold_at_keeps_its_publisher_waiting_while_that_many_are_queued():
     """hold_at (a lockstep run: no deadline): offer() waits while hold_at messages are queued, so
     the queue, and what a kill would lose, never holds more; every message is written, in order."""

@@ -195,10 +195,11 @@ class Recorder(AvicNode):
 
         composed = self.composed
 
-        def on_message(data: bytes, now: int) -> None:
-            """data (CDR) on topic at now (wall clock, ns); OSError if the file cannot be written."""
+        def on_message(data: bytes, now: int) -> bool:
+            """data (CDR) on topic at now (wall clock, ns): False if the writer did not take it (the
+            step is then missing); OSError if the file cannot be written."""
             if not self.writer.write_serialized(topic, data, now):
-                return                            # not taken (counted): the step is missing
+                return False
             self.received.add(topic)
             scene = markers.offer(topic, data) if markers is not None else None
             if scene is not None:
@@ -216,6 +217,7 @@ class Recorder(AvicNode):
                     self.last_stamp[topic] = max(self.last_stamp[topic], self.run_ns(ns))
                     if self.stop_ns is not None and min(self.last_stamp.values()) >= self.stop_ns:
                         self.done_at(self.stop_ns)
+            return True
 
         return on_message
 
@@ -348,9 +350,7 @@ class Recorder(AvicNode):
         end = run_metadata_end(self.node_params, self.writer.counts(), missing, time.monotonic() - self._started,
                                self.run_failed, steps_of_run, end_ns)
         if self.feed is not None:
-            overflow = {t: self.feed.overflow.get(t, 0) + self.writer.overflow.get(t, 0)
-                        for t in {*self.feed.overflow, *self.writer.overflow}}
-            end[QUEUE_OVERFLOW] = json.dumps(overflow, sort_keys=True)
+            end[QUEUE_OVERFLOW] = json.dumps(self.feed.overflow, sort_keys=True)
         try:
             counts = self.writer.close(end)
         except OSError as exc:
@@ -360,9 +360,9 @@ class Recorder(AvicNode):
             return
         behind = "" if self.feed is None else f" (written at most {self.feed.max_lag_ns / 1e6:.0f} ms after their publish)"
         self.get_logger().info(f"wrote {self.path}: {sum(counts.values())} messages{behind}; steps missing {missing}")
-        if self.feed is not None and overflow:
-            self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(overflow.values())} "
-                                   f"messages not recorded {overflow}")
+        if self.feed is not None and self.feed.overflow:
+            self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(self.feed.overflow.values())} "
+                                   f"messages not recorded {self.feed.overflow}")
         lost = ", ".join(f"{topic} {n}" for topic, n in missing.items() if n)
         self.tell(f"recording closed: {self.path}, {sum(counts.values())} messages, "
                   + (f"steps missing: {lost}" if lost else "no step missing"))

@@ -4,7 +4,8 @@ written on a thread of their own: the recording in a composed chain's process
 
 `offer(topic, message, time_ns)` (any thread) appends to a bounded queue; with `limit`
 messages waiting, the message is not taken but counted (`overflow`, {topic: count}), so a
-writer that falls behind costs the publisher nothing and what it lost is known. With
+writer that falls behind costs the publisher nothing and what it lost is known; a message that
+`write` refuses (returns False: a writer's own full buffer) is counted there too. With
 `hold_at` (a publisher with no deadline: a lockstep run), offer() waits instead while that
 many are queued, until half of them are written (HOLD_S at most), so the queue, and what a
 kill loses, stays that short.
@@ -42,7 +43,7 @@ class MessageFeed:
     """A bounded queue of published messages and the thread that writes them (module doc)."""
 
     def __init__(self, topics: Iterable[str], encode: Callable[[str, object], bytes],
-                 write: Callable[[str, bytes, int], None], idle: Callable[[], object] = lambda: None,
+                 write: Callable[[str, bytes, int], bool | None], idle: Callable[[], object] = lambda: None,
                  on_error: Callable[[OSError], None] = lambda exc: None, limit: int = QUEUE_LIMIT,
                  drain_s: float = DRAIN_S, hold_at: int | None = None, wake_on: Iterable[str] = (),
                  on_start: Callable[[], object] = lambda: None, name: str = "recording"):
@@ -112,7 +113,8 @@ class MessageFeed:
                 self._room.set()
             topic, msg, time_ns = queue.popleft()
             try:
-                self.write(topic, self.encode(topic, msg), time_ns)
+                if self.write(topic, self.encode(topic, msg), time_ns) is False:
+                    self.overflow[topic] = self.overflow.get(topic, 0) + 1
             except OSError as exc:
                 self._fail(exc)
             due -= 1
