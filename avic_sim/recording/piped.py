@@ -41,6 +41,7 @@ import threading
 from pathlib import Path
 
 from avic_control.realtime import schedule_fifo
+from avic_sim.recording.metadata import RUN_METADATA
 from avic_sim.recording.writer import CHUNK_SIZE, FLUSH_PERIOD_NS, FLUSH_WALL_S, McapRunWriter
 
 FRAME = struct.Struct("<BHqI")   # kind, channel, log time (ns), payload length
@@ -62,8 +63,8 @@ class PipedRunWriter:
         fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
         config = {"path": str(self.path), "fd": fd, "compression": compression, "chunk_size": chunk_size,
                   "flush_period_ns": flush_period_ns, "flush_wall_s": flush_wall_s, "fifo_priority": fifo_priority}
-        try:
-            self._proc = subprocess.Popen([sys.executable, "-P", "-m", __name__, json.dumps(config)],
+        try:   # -m from this checkout's root: the writing process runs the same code as this one
+            self._proc = subprocess.Popen([sys.executable, "-m", __name__, json.dumps(config)],
                                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,),
                                           cwd=Path(__file__).resolve().parents[2], start_new_session=True)
         finally:
@@ -84,7 +85,7 @@ class PipedRunWriter:
         self.error: OSError | None = None
         self._closed = False
         if metadata:
-            self.add_metadata("avic_run", metadata)
+            self.add_metadata(RUN_METADATA, metadata)
 
     @property
     def pid(self) -> int:
@@ -131,8 +132,6 @@ class PipedRunWriter:
                 return False
             self._send()
             return True
-
-    flush = flush_if_due
 
     def _send(self) -> None:
         if self.error is not None:
