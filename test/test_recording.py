@@ -425,11 +425,14 @@ def test_a_feed_writes_in_order_off_the_offering_thread_and_counts_what_its_full
     assert len(writes) == 5
 
 
-def test_a_feed_counts_what_its_writer_refused_as_overflow(tmp_path):
+def test_a_feed_counts_what_its_writer_refused_as_overflow(tmp_path, monkeypatch):
     """A write that returns False (PipedRunWriter with its buffer full) is a message not recorded:
     counted per topic in `overflow` with the queue's own, the rest written in order."""
+    from avic_sim.recording import piped
     from avic_sim.recording.feed import MessageFeed
     from avic_sim.recording.piped import FRAME, PipedRunWriter
+
+    monkeypatch.setattr(piped, "SEND_S", 3600.0)   # the buffer handed over only by idle(): never here
 
     data = _float64("/a", 0.0)
     writer = PipedRunWriter(tmp_path / "refused.mcap", compression="none", limit=4096)

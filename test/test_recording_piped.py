@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from avic_sim import cli
+from avic_sim.recording import piped
 from avic_sim.recording.piped import FRAME, PipedRunWriter
 from avic_sim.recording.reader import is_complete, iter_raw_messages, read_metadata
 from avic_sim.recording.schemas import cdr_encoder
@@ -91,9 +92,10 @@ def test_a_piped_writer_writes_the_file_mcap_run_writer_writes(tmp_path):
     assert channels["piped"] == channels["direct"]
 
 
-def test_a_piped_writer_with_its_buffer_full_counts_what_it_refused_and_writes_the_rest(tmp_path):
+def test_a_piped_writer_with_its_buffer_full_counts_what_it_refused_and_writes_the_rest(tmp_path, monkeypatch):
     """With `limit` bytes waiting for the pipe, write_serialized takes nothing more (False),
     counted per topic: a publisher never waits for the file. What it took is in the file."""
+    monkeypatch.setattr(piped, "SEND_S", 3600.0)   # nothing handed over but by flush_if_due
     data = _float64(1.0)
     limit = 4096 + 10 * (FRAME.size + len(data))   # the channel frames and ten messages
     writer = PipedRunWriter(tmp_path / "full.mcap", compression="none", limit=limit)
@@ -108,6 +110,27 @@ def test_a_piped_writer_with_its_buffer_full_counts_what_it_refused_and_writes_t
     assert writer.write_serialized(TOPIC, _float64(-1.0), 10**9)   # room again
     assert sum(writer.close().values()) == room + 1
     assert [ns for _, _, ns in _messages(tmp_path / "full.mcap")] == [*range(room), 10**9]
+
+
+def test_a_writer_that_never_idles_hands_its_messages_over_as_they_come(tmp_path):
+    """No flush_if_due at all (a lockstep chain's recording thread, never idle): write_serialized
+    hands the buffer to the pipe every SEND_S, so the file grows during the run (a kill then
+    loses no more than in free-run), its chunks closed by the writing process."""
+    path = tmp_path / "busy.mcap"
+    writer = PipedRunWriter(path, compression="none", flush_period_ns=10_000_000)
+    writer.add_channel(TOPIC, TYPE)
+    deadline, k, on_disk = time.monotonic() + 60, 0, []
+    while len(on_disk) < 100 and time.monotonic() < deadline:
+        writer.write_serialized(TOPIC, _float64(k), k * 1_000_000)
+        k += 1
+        time.sleep(0.001)
+        if k % 100 == 0:
+            copy = tmp_path / "copy.mcap"
+            copy.write_bytes(path.read_bytes())
+            on_disk = _recovered(copy) if copy.stat().st_size > 2000 else []
+    assert len(on_disk) >= 100 and writer.message_count == k
+    assert [ns for _, _, ns in on_disk] == [j * 1_000_000 for j in range(len(on_disk))]
+    writer.close()
 
 
 def test_the_writing_process_leaves_all_it_was_handed_when_its_pipe_ends(tmp_path):

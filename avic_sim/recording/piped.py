@@ -13,8 +13,9 @@ says CLOSED and exits 0.
 `write_serialized` appends a message's frame to a buffer of at most `limit` bytes and returns
 True; with the buffer full (the process behind, the pipe full) the message is not taken but
 counted (`overflow`, {topic: count}) and it returns False. `flush_if_due()` (a step's end, a
-timer) writes the buffer to the pipe without ever blocking: what the pipe cannot take now stays
-buffered. The pipe holds PIPE_SIZE bytes where the OS allows it.
+timer), and write_serialized itself once SEND_S passed since the buffer was last handed over
+(a writer that never idles: a lockstep chain), write the buffer to the pipe without ever
+blocking: what the pipe cannot take now stays buffered. The pipe holds PIPE_SIZE bytes where the OS allows it.
 
 A write the process cannot do (a full disk) ends it: it says ERROR errno strerror and exits 1,
 leaving what reached the disk for `avic recover`; the parent's next flush_if_due (or close)
@@ -38,6 +39,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 from avic_control.realtime import schedule_fifo
@@ -50,6 +52,7 @@ CLOSED, ERROR = b"CLOSED", b"ERROR"
 BUFFER_LIMIT = 8 * 1024 * 1024   # bytes waiting for the pipe at most: ~5 s of a 1 kHz chain
 PIPE_SIZE = 1024 * 1024          # the pipe's capacity asked for (Linux F_SETPIPE_SZ)
 READ_SIZE = 256 * 1024          # the writing process reads the pipe this much at a time
+SEND_S = 0.01                    # write_serialized hands the buffer to the pipe at least this often (wall s)
 CLOSE_TIMEOUT_S = 30.0           # close(): the longest the process may take to finish the file
 
 
@@ -84,6 +87,7 @@ class PipedRunWriter:
         self.message_count = 0
         self.error: OSError | None = None
         self._closed = False
+        self._send_at = time.monotonic() + SEND_S
         if metadata:
             self.add_metadata(RUN_METADATA, metadata)
 
@@ -108,7 +112,8 @@ class PipedRunWriter:
                         .encode())
 
     def write_serialized(self, topic: str, data: bytes, log_time_ns: int) -> bool:
-        """Queue one CDR message for the file: True, or False if the buffer was full (counted)."""
+        """Queue one CDR message for the file: True, or False if the buffer was full (counted);
+        OSError if the process failed."""
         channel = self._channels[topic]
         with self._lock:
             if self._closed:
@@ -119,6 +124,8 @@ class PipedRunWriter:
             self._frame(MESSAGE, channel, log_time_ns, data)
             self._counts[topic] += 1
             self.message_count += 1
+            if time.monotonic() >= self._send_at:
+                self._send()
             return True
 
     def _frame(self, kind: int, channel: int, ns: int, payload: bytes) -> None:
@@ -136,6 +143,7 @@ class PipedRunWriter:
     def _send(self) -> None:
         if self.error is not None:
             raise self.error
+        self._send_at = time.monotonic() + SEND_S
         try:
             while self._buffer:
                 sent = os.write(self._pipe, self._buffer)
