@@ -30,8 +30,9 @@ message that the full queue or the pipe's full buffer could not take is counted,
 avic_run_end `queue_overflow`, and its steps as missing. Log time = publish time = the wall
 clock of the publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, and the
 writing process outlives a SIGKILL of the chain long enough to write all it was handed, so a
-kill loses at most what the queue held (its last DRAIN_S, under 100 ms of the run, as long as
-the thread keeps up: the closing line says how far behind the publishes it wrote); in a
+kill loses at most what the queue held and what was not yet handed to the pipe (the queue's
+last DRAIN_S and the writer's SEND_S, under 100 ms of the run, as long as the thread keeps up:
+the closing line says how far behind the publishes it wrote); in a
 lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. The
 thread encodes each step once its /joint_command is queued, in the loop's wait for the next
 step; in free-run `fifo_priority` keeps the thread and the writing process from being
