@@ -4,14 +4,12 @@ each as the CDR the graph carries with the `ros2msg` schema the recorder writes
 decimation by stamp. No ROS import: avic_sim.nodes.live_view subscribes and hands over bytes.
 
 Decimation (avic_control.timebase.Decimator) is per topic, on the stamps of stamped topics (a
-std_msgs/Header or a builtin_interfaces/Time first: `is_stamped`), on the arrival time of the
+std_msgs/Header or a builtin_interfaces/Time first: `recording.schemas.is_stamped`), on the arrival time of the
 others (Float64, String).
 """
 from __future__ import annotations
 
-import functools
 import ipaddress
-import re
 
 import foxglove
 
@@ -21,17 +19,6 @@ from avic_sim.recording.schemas import message_definition
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 DEFAULT_RATE_HZ = VIEWER_HZ
-
-
-@functools.lru_cache(maxsize=None)
-def is_stamped(type_name: str) -> bool:
-    """True if the type's first field is a std_msgs/Header or a builtin_interfaces/Time (Clock):
-    its CDR carries the stamp right after the encapsulation header (avic_ros.topics.stamp_ns)."""
-    for line in message_definition(type_name).splitlines():
-        line = line.split("#", 1)[0].strip()
-        if line:
-            return re.split(r"\s+", line)[0] in ("std_msgs/Header", "Header", "builtin_interfaces/Time")
-    return False
 
 
 def is_loopback(host: str) -> bool:

@@ -57,13 +57,10 @@ from avic_ros.topics import CDR_HEADER, CDR_STAMP, OPTIONAL_TOPICS, TOPICS, stam
 from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
 from avic_sim.recording.reader import (checked_records, is_complete, iter_raw_messages, read_metadata,
                                        stream_errors)
-from avic_sim.recording.schemas import message_definition
+from avic_sim.recording.schemas import is_stamped, schema_is_stamped
 
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
-_STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
-                "builtin_interfaces/msg/Time")
-_CONSTANT = re.compile(r"^\S+\s+\w+\s*=")
 
 
 class ReplayError(ValueError):
@@ -118,21 +115,6 @@ class Step(NamedTuple):
 def clock_cdr(ns: int) -> bytes:
     """rosgraph_msgs/msg/Clock(clock=ns) as CDR (what rclpy would serialise)."""
     return CDR_HEADER + CDR_STAMP.pack(int(ns // 1_000_000_000), int(ns % 1_000_000_000))
-
-
-def is_stamped(schema_text: str) -> bool:
-    """True if the first field of a ros2msg schema is a Header or a Time: its CDR then starts
-    with the stamp (int32 sec, uint32 nanosec at bytes 4..12)."""
-    for line in schema_text.splitlines():
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        if line.startswith("MSG:") or line.startswith("="):
-            return False
-        if _CONSTANT.match(line) or len(line.split()) < 2:
-            continue  # a constant (TYPE NAME=VALUE) is not a field
-        return line.split()[0] in _STAMP_TYPES
-    return False
 
 
 def parse_qos(metadata_yaml: str | None) -> Qos:
@@ -202,7 +184,7 @@ def read_channels(path) -> dict[str, ChannelInfo]:
         schema = schemas.get(ch.schema_id)
         name = schema.name if schema is not None else ""
         text = schema.data.decode(errors="replace") if schema is not None else ""
-        out[ch.topic] = ChannelInfo(ch.topic, name, is_stamped(text) if text else False,
+        out[ch.topic] = ChannelInfo(ch.topic, name, schema_is_stamped(text) if text else False,
                                     parse_qos(ch.metadata.get("offered_qos_profiles")),
                                     None if counts is None else counts.get(cid, 0))
     return out
@@ -245,7 +227,7 @@ def wait_for_types(topics: Iterable[str], channels: dict[str, ChannelInfo]) -> d
         if topic in channels and channels[topic].type_name:
             out[topic] = (channels[topic].type_name, channels[topic].stamped)
         elif topic in contract:
-            out[topic] = (contract[topic], is_stamped(message_definition(contract[topic])))
+            out[topic] = (contract[topic], is_stamped(contract[topic]))
         else:
             raise ReplayError(f"--wait-for {topic}: its type is unknown (neither recorded nor in docs/topics.md: "
                               f"{', '.join(sorted(contract))})")
@@ -458,5 +440,5 @@ def make_plan(path, topics: Iterable[str] | None = None, rate: float | None = No
 
 
 __all__ = ["CLOCK_TOPIC", "ChannelInfo", "Event", "Qos", "Record", "ReplayError", "ReplayPlan", "Step",
-           "clock_cdr", "describe_channels", "is_stamped", "iter_records", "lockstep_steps", "make_plan",
+           "clock_cdr", "describe_channels", "iter_records", "lockstep_steps", "make_plan",
            "parse_qos", "read_channels", "select_topics", "stamp_ns", "timed_events", "wait_for_types"]

@@ -14,7 +14,8 @@ from ros_processes import NODE_MODULES, REPO_ROOT, tcp_listening
 
 from avic_control.scenario import load_scenario
 from avic_control.scene import FORCE_SCALE_M_PER_N, Scene
-from avic_sim.live_view import is_loopback, is_stamped
+from avic_sim.live_view import is_loopback
+from avic_sim.recording.schemas import is_stamped
 from avic_control.timebase import Decimator
 
 MS = 1_000_000

@@ -18,9 +18,9 @@ from ros_processes import NODE_MODULES, REPO_ROOT
 from avic_ros.topics import stamp_ns
 from avic_sim import cli
 from avic_sim.recording.reader import TruncatedRecordingWarning
-from avic_sim.recording.schemas import message_definition
+from avic_sim.recording.schemas import message_definition, schema_is_stamped
 from avic_sim.recording.writer import McapRunWriter
-from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, is_stamped, iter_records, lockstep_steps,
+from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, iter_records, lockstep_steps,
                              make_plan, parse_qos, read_channels, select_topics, timed_events)
 
 S = 1_000_000_000
@@ -152,10 +152,10 @@ def test_bad_input_is_refused_with_what_the_file_has(small, tmp_path, capsys):
 def test_stamp_detection_and_recorded_qos():
     from avic_ros.topics import OPTIONAL_TOPICS, TOPICS
 
-    stamped = {t: is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
+    stamped = {t: schema_is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
     unstamped = {t for t, s in stamped.items() if not s}
     assert unstamped == {"/impedance_controller/mode", "/ik_resolver/manipulability"}
-    assert is_stamped("# comment\nuint8 OK=0\nstd_msgs/Header header\n") and not is_stamped("float64 data\n")
+    assert schema_is_stamped("# comment\nuint8 OK=0\nstd_msgs/Header header\n") and not schema_is_stamped("float64 data\n")
     from avic_sim.recording.schemas import qos_yaml
 
     assert parse_qos(qos_yaml()) == Qos()

@@ -26,14 +26,14 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Bool
 
 from avic_control.scene import Scene
+from avic_control.timebase import Decimator
 from avic_ros.messages import decode_topic, marker_array, message_class
 from avic_ros.node import LATCHED, AvicNode
 from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
-from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback, \
-    is_stamped
-from avic_control.timebase import Decimator
+from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
+from avic_sim.recording.schemas import is_stamped
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # what the recorder records (docs/topics.md)
 OBSERVER = QoSProfile(depth=PUBLISH_DEPTH, reliability=QoSReliabilityPolicy.BEST_EFFORT,

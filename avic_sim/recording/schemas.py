@@ -117,3 +117,30 @@ def cdr_encoder(type_name: str):
 def cdr_decoder(type_name: str, schema_text: str | None = None):
     """mcap_ros2's CDR decoder for a type: bytes -> message object."""
     return generate_dynamic(type_name, schema_text or message_definition(type_name))[type_name]
+
+
+_STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
+                "builtin_interfaces/msg/Time")
+_CONSTANT = re.compile(r"^\S+\s+\w+\s*=")
+
+
+def schema_is_stamped(schema_text: str) -> bool:
+    """True if the first field of a ros2msg schema is a Header or a Time: its CDR then starts
+    with the stamp (int32 sec, uint32 nanosec at bytes 4..12)."""
+    for line in schema_text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if line.startswith("MSG:") or line.startswith("="):
+            return False
+        if _CONSTANT.match(line) or len(line.split()) < 2:
+            continue  # a constant (TYPE NAME=VALUE) is not a field
+        return line.split()[0] in _STAMP_TYPES
+    return False
+
+
+@functools.lru_cache(maxsize=None)
+def is_stamped(type_name: str) -> bool:
+    """schema_is_stamped of a type's ros2msg schema (message_definition): its CDR carries the stamp
+    right after the encapsulation header (avic_ros.topics.stamp_ns)."""
+    return schema_is_stamped(message_definition(type_name))
