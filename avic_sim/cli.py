@@ -686,9 +686,9 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     rp.add_argument("--wait-for", nargs="+", metavar="TOPIC",
                     help="lockstep: send the next stamp's messages once each TOPIC carried a message stamped "
                     "like this step (or later; an unstamped TOPIC: any new message), e.g. /commanded_pose")
-    rp.add_argument("--timing", choices=("log", "stamp"), default="log",
-                    help="timed: offsets from the log times (the recording's wall clock, default) or from the "
-                    "header stamps (the simulated time)")
+    rp.add_argument("--timing", choices=("wall", "stamp"), default="wall",
+                    help="timed: offsets from the wall clock at which the recorder took each message (default) "
+                    "or from the header stamps (the simulated time)")
     rp.add_argument("--resend-timeout", type=float, default=0.2, metavar="S",
                     help="lockstep: resend an unanswered step after S s (default 0.2)")
     rp.add_argument("--max-resends", type=int, default=25, metavar="N",

@@ -8,8 +8,9 @@ fresh impedance_controller with other gains. This module holds the plan and is R
 Two ways to replay:
 
 - timed (default): each message at its recorded wall offset divided by `rate`. The offset is
-  the log time since the first replayed message (`timing="log"`: the wall clock of the
-  recording, as the recorder received it) or the header stamp since the first stamp
+  the receive time since the first replayed message (`timing="wall"`: the wall clock of the
+  recording, as the recorder received it: the records' publish times, recording.run_clock) or
+  the header stamp since the first stamp
   (`timing="stamp"`: the simulated time; an unstamped message takes the stamp before it).
   rate 0: as fast as possible, without flow control (a consumer's queue, depth 10 in the avic
   nodes, can overflow). With `clock`, /clock(t) is published just before the first message
@@ -25,7 +26,7 @@ Two ways to replay:
   steps: step k not before (t_k - t_0) / rate of wall time.
 
 With `out`, the replayer writes what it published and the `wait_for` answers it received
-(raw, log time = wall clock of receipt, as the recorder writes) to a new MCAP: the answers are
+(raw, on the run's clock with the wall clock of receipt as publish time, as the recorder writes) to a new MCAP: the answers are
 flow-controlled by the lockstep, so none is lost to a slow reader. That file is a recording
 `avic analyze` reads: it carries the source's run records (`avic_run`, `avic_run_end`:
 scenario, controller, ik, period, node parameters, how the run ended; `ReplayPlan.run_records`)
@@ -89,7 +90,7 @@ class Record(NamedTuple):
     """One recorded message, raw."""
 
     topic: str
-    log_time_ns: int
+    received_ns: int   # the wall clock at which the recorder took it (publish time, run_clock)
     stamp_ns: int | None
     data: bytes
 
@@ -244,7 +245,7 @@ def iter_records(path, topics: Iterable[str], channels: dict[str, ChannelInfo]) 
     for _schema, channel, msg in iter_raw_messages(path, topics, "replayed"):
         data = bytes(msg.data)
         stamp = stamp_ns(data) if stamped.get(channel.topic) and len(data) >= 12 else None
-        yield Record(channel.topic, msg.log_time, stamp, data)
+        yield Record(channel.topic, msg.publish_time, stamp, data)
 
 
 # --- the two schedules -----------------------------------------------------------------------
@@ -256,25 +257,25 @@ def _check_rate(rate: float) -> float:
     return rate
 
 
-def timed_events(records: Iterable[Record], rate: float = 1.0, timing: str = "log",
+def timed_events(records: Iterable[Record], rate: float = 1.0, timing: str = "wall",
                  clock: bool = False) -> Iterator[Event]:
     """Every record as an Event at its recorded offset / rate (see module doc), in file order.
 
-    timing "log": log time since the first record; "stamp": header stamp since the first stamp
+    timing "wall": receive time since the first record; "stamp": header stamp since the first stamp
     (unstamped records take the last stamp seen). rate 0: every offset 0. An offset earlier
     than the one before it is kept (the publisher does not wait then). clock: an Event
     /clock(t) before the first record stamped t > every earlier stamp.
     """
     rate = _check_rate(rate)
-    if timing not in ("log", "stamp"):
-        raise ReplayError(f"timing must be 'log' or 'stamp', got {timing!r}")
+    if timing not in ("wall", "stamp"):
+        raise ReplayError(f"timing must be 'wall' or 'stamp', got {timing!r}")
     t0 = None
     last_stamp = None
     clock_ns = None
     for rec in records:
         if rec.stamp_ns is not None:
             last_stamp = rec.stamp_ns
-        t = rec.log_time_ns if timing == "log" else last_stamp
+        t = rec.received_ns if timing == "wall" else last_stamp
         if t is not None and t0 is None:
             t0 = t
         offset = 0 if (rate == 0.0 or t is None) else round((t - t0) / rate)
@@ -364,7 +365,7 @@ class ReplayPlan:
     topics: list[str]
     clock: bool = False
     rate: float = 1.0
-    timing: str = "log"
+    timing: str = "wall"
     wait_for: dict[str, tuple[str, bool]] = dataclasses.field(default_factory=dict)
     resend_timeout_s: float = 0.2
     max_resends: int = 25
@@ -403,7 +404,7 @@ class ReplayPlan:
 
 
 def make_plan(path, topics: Iterable[str] | None = None, rate: float | None = None, clock: bool = False,
-              wait_for: Iterable[str] = (), timing: str = "log", resend_timeout_s: float = 0.2,
+              wait_for: Iterable[str] = (), timing: str = "wall", resend_timeout_s: float = 0.2,
               max_resends: int = 25, discovery_timeout_s: float = 10.0, settle_s: float = 0.5,
               out=None) -> ReplayPlan:
     """Validate a replay's options against the file; raises ReplayError with the reason.
@@ -424,8 +425,8 @@ def make_plan(path, topics: Iterable[str] | None = None, rate: float | None = No
     rate = _check_rate((0.0 if waits else 1.0) if rate is None else rate)
     if waits and not any(channels[t].stamped for t in chosen):
         raise ReplayError(f"--wait-for needs stamped topics to step by; {', '.join(chosen)} carry no header stamp")
-    if timing not in ("log", "stamp"):
-        raise ReplayError(f"timing must be 'log' or 'stamp', got {timing!r}")
+    if timing not in ("wall", "stamp"):
+        raise ReplayError(f"timing must be 'wall' or 'stamp', got {timing!r}")
     for name, value in (("--resend-timeout", resend_timeout_s), ("--discovery-timeout", discovery_timeout_s)):
         if not value > 0:
             raise ReplayError(f"{name} must be > 0, got {value}")

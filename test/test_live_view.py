@@ -305,8 +305,10 @@ def test_the_foxglove_layout_opened_on_a_recording_plots_on_its_header_stamps(ro
     the tree is configured; every topic a panel shows is in the recording (/diagnostics, which no
     sim node publishes, is one the recorder takes when published); every plotted path resolves
     against the recorded ros2msg schema to a number; every series of a stamped type is placed on
-    the header stamp (`timestampMethod: headerStamp`), so the stiffness switch at 3.5 s is at
-    3.5 s though the file's log times are the wall clock of a run at a fraction of real time."""
+    the header stamp (`timestampMethod: headerStamp`), the manipulability (no header) on its log
+    time, which is its step's (recording.run_clock); so the stiffness switch at 3.5 s is at 3.5 s
+    where Foxglove draws it (stamp less the file's first log time), though the run took longer on
+    the wall clock, which the publish times hold."""
     import json
 
     from mcap.reader import make_reader
@@ -355,20 +357,25 @@ def test_the_foxglove_layout_opened_on_a_recording_plots_on_its_header_stamps(ro
             assert stamped != (topic in HEADERLESS), topic
             methods[value] = series["timestampMethod"]
             assert series["timestampMethod"] == ("headerStamp" if stamped else "receiveTime"), value
-            if not stamped:   # on another time than the others: not synced with them
-                assert config[pid]["isSynced"] is False and "receive time" in config[pid]["foxglovePanelTitle"]
+            assert config[pid]["isSynced"] is True     # one time base: the run's
     assert plotted == {"/wrench", "/impedance_controller/desired_wrench", "/impedance_controller/force_error",
                        "/impedance_controller/psi", "/ik_resolver/manipulability", "/joint_states"}
     assert sum(m == "headerStamp" for m in methods.values()) == 11
 
     # the stiffness switch (10000 -> 8000 N/m at 3.5 s): f_e, held at f_d = 20 N since the contact,
-    # falls (towards 16 N) from the message stamped 3.5 s on; the log times of the same messages are
-    # the wall clock (ns since 1970), the run's 3.6 s spread over the seconds it took
+    # falls (towards 16 N) from the message stamped 3.5 s on, which Foxglove draws at its stamp (or
+    # log time) less the file's first log time: 3.5 s; the publish times are the wall clock (ns
+    # since 1970), the run's 3.6 s spread over the seconds it took
     wrench = sorted(((m.message.header.stamp.sec * 10**9 + m.message.header.stamp.nanosec, m.log_time_ns,
-                      -m.message.wrench.force.x) for m in iter_messages(mcap, ["/wrench"])))
-    stamps, logs, f_e = (np.array(c) for c in zip(*wrench))
+                      m.publish_time_ns, -m.message.wrench.force.x) for m in iter_messages(mcap, ["/wrench"])))
+    stamps, logs, wall, f_e = (np.array(c) for c in zip(*wrench))
     held = stamps >= 2 * 10**9
     k = int(np.flatnonzero(held & (f_e < 19.5))[0])
     assert stamps[k] == 3_500_000_000 and np.all(np.abs(f_e[held & (stamps < stamps[k])] - 20.0) < 0.5)
     assert f_e[k + 2] < 16.5
-    assert logs[k] > 1.6e18 and stamps[-1] == duration * 1e9
+    first_log = summary.statistics.message_start_time
+    assert stamps[k] - first_log == 3_500_000_000 and np.array_equal(logs, stamps) and stamps[-1] == duration * 1e9
+    assert wall[k] > 1.6e18 and wall[-1] - wall[0] > 0
+    manipulability = {m.log_time_ns for m in iter_messages(mcap, ["/ik_resolver/manipulability"])}
+    # each at a step's time (its own, or the next one's if the next step's first message came first)
+    assert manipulability <= set(stamps.tolist()) and len(manipulability) > 0.9 * len(set(stamps.tolist()))

@@ -35,7 +35,7 @@ def _wrench(ns: int, fx: float) -> dict:
 
 
 def _write(path, messages, **options):
-    """messages: (topic, log_time_ns, message dict); /wrench, /commanded_pose, /impedance_controller/mode."""
+    """messages: (topic, log time = publish time (ns), message dict); /wrench, /commanded_pose, /impedance_controller/mode."""
     types = {"/wrench": "geometry_msgs/msg/WrenchStamped", "/commanded_pose": "geometry_msgs/msg/PoseStamped",
              "/impedance_controller/mode": "std_msgs/msg/String"}
     with McapRunWriter(path, **options) as writer:
@@ -64,10 +64,10 @@ def small(tmp_path):
     ])
 
 
-def test_timed_offsets_are_the_log_times_divided_by_the_rate(small):
+def test_timed_offsets_are_the_receive_times_divided_by_the_rate(small):
     channels = read_channels(small)
     records = list(iter_records(small, ["/wrench"], channels))
-    assert [r.log_time_ns - 5 * S for r in records] == [0, MS, 3 * MS]
+    assert [r.received_ns - 5 * S for r in records] == [0, MS, 3 * MS]
     assert [r.stamp_ns for r in records] == [0, 10 * MS, 20 * MS]
     offsets = {rate: [e.offset_ns for e in timed_events(records, rate)] for rate in (1, 2, 0.5, 0)}
     assert offsets == {1: [0, MS, 3 * MS], 2: [0, MS // 2, 3 * MS // 2], 0.5: [0, 2 * MS, 6 * MS], 0: [0, 0, 0]}
@@ -360,7 +360,7 @@ def test_replay_into_a_controller_with_another_gamma_differs(recorded, ros_proce
 def test_timed_replay_keeps_the_recorded_order_and_its_rate(recorded, ros_processes, ros_client):
     mcap, _ = recorded
     records = list(iter_records(mcap, ["/wrench"], read_channels(mcap)))
-    span_s = (records[-1].log_time_ns - records[0].log_time_ns) / 1e9
+    span_s = (records[-1].received_ns - records[0].received_ns) / 1e9
     got, subs = _collect(ros_client, ["/wrench"])
     replay = ros_processes.start_module("replay", "avic_sim.cli", "replay", str(mcap), "--topics", "/wrench",
                                         "--rate", "4", "--json")

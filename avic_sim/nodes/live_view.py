@@ -1,6 +1,7 @@
 """live_view: the graph, live in Foxglove. Every topic of the graph (the recorder's), subscribed
 raw, is served as it came (CDR, the recorder's ros2msg schemas) over foxglove-sdk's WebSocket
-server (avic_sim.live_view.LiveServer), decimated per topic by stamp to `publish_hz`, plus
+server (avic_sim.live_view.LiveServer) at its step's time (recording.run_clock, as the recorder
+logs it), decimated per topic by stamp to `publish_hz`, plus
 /markers: the arm, the surface, x_c and the force (avic_control.scene) at each /commanded_pose
 that goes out, with that step's /joint_states and /wrench (avic_sim.markers.StepMarkers, which
 the recorder uses too).
@@ -33,6 +34,7 @@ from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
 from avic_sim.live_view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_RATE_HZ, LiveServer, check_host, is_loopback
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
+from avic_sim.recording.run_clock import RunClock
 from avic_sim.recording.schemas import is_stamped
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # what the recorder records (docs/topics.md)
@@ -63,6 +65,7 @@ class LiveView(AvicNode):
         self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate, decode_topic)
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])
         self.sent = {t: 0 for t in (*GRAPH_TOPICS, MARKERS)}
+        self.clock = RunClock(GRAPH_TOPICS)    # each message at its step's time, as the recorder's
         self.subs = {topic: self.subscription(message_class(type_name), topic, self._callback(topic, rate),
                                               OBSERVER, raw=True)
                      for topic, type_name in GRAPH_TOPICS.items()}
@@ -91,16 +94,15 @@ class LiveView(AvicNode):
         decimator = Decimator(rate if topic in TOPICS else 0.0)
         stamped = is_stamped(GRAPH_TOPICS[topic])
         markers = topic in MARKER_TOPICS
-        log = self.server.log
+        log, clock = self.server.log, self.clock
 
         def on_message(data: bytes) -> None:
-            now = time.time_ns()
             if decimator.due(stamp_ns(data) if stamped else time.monotonic_ns()):
-                log(topic, data, now)
+                log(topic, data, clock.log_time(topic, data))
                 self.sent[topic] += 1
             scene = self.markers.offer(topic, data) if markers else None
             if scene is not None:
-                log(MARKERS, serialize_message(marker_array(*scene)), now)
+                log(MARKERS, serialize_message(marker_array(*scene)), scene[0])
                 self.sent[MARKERS] += 1
 
         return on_message

@@ -1,8 +1,9 @@
 """recorder: every topic of the graph, serialized as received, into one MCAP file per run.
 
 Subscriptions are raw (no deserialisation, no re-encoding); each message is written with
-log_time = publish_time = its receive time (wall clock, ns): the EventsExecutor of this rclpy
-cannot call back with the message info that would carry the source timestamp. Via
+log_time on the run's clock (its stamp: avic_sim.recording.run_clock) and publish_time its
+receive time (wall clock, ns: the EventsExecutor of this rclpy cannot call back with the message
+info that would carry the source timestamp). Via
 avic_sim.recording.writer.McapRunWriter (profile ros2, ros2msg schemas, cdr, offered_qos_profiles,
 small chunks flushed at least every 100 ms). The `avic_run` metadata record holds the
 scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
@@ -25,17 +26,17 @@ records the chain's own messages with no DDS at all: the chain's bus hands it ea
 object its nodes publish (avic_ros.intra_process's tap), and a thread of its own encodes and
 writes them (avic_sim.recording.feed.MessageFeed: a bounded queue, so the publisher never waits;
 a message the full queue could not take is counted, per topic, as avic_run_end
-`queue_overflow`, and its steps as missing). Log time = publish time = the wall clock of the
-publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the
-chain loses at most the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as
-long as the thread keeps up (the closing line says how far behind the publishes it wrote); in a
-lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. The
-thread writes each step once its /joint_command is queued, in the loop's wait for the next step;
-in free-run `fifo_priority` keeps it from being preempted by the machine's other work while it
-holds the interpreter lock that the cycle then waits for. It is
-open before the chain's first step (nothing waits for /recorder/ready), ends with the run's
-/run_end as the chain's other nodes do, and closes the file when the chain releases its nodes,
-with every node's parameters read in the process. Messages of other processes are not in it.
+`queue_overflow`, and its steps as missing). Publish time: the wall clock of the publish. Its
+chunks close every COMPOSED_FLUSH_NS of log or wall time, so a SIGKILL of the chain loses at most
+the open chunk and the queue's last DRAIN_S, under 100 ms of the run, as long as the thread keeps
+up (the closing line says how far behind the publishes it wrote); in a lockstep run, which has no
+deadline, `lockstep_queue` makes the chain wait for it instead. The thread writes each step once
+its /joint_command is queued, in the loop's wait for the next step; in free-run `fifo_priority`
+keeps it from being preempted by the machine's other work while it holds the interpreter lock that
+the cycle then waits for. It is open before the chain's first step (nothing waits for
+/recorder/ready), ends with the run's /run_end as the chain's other nodes do, and closes the file
+when the chain releases its nodes, with every node's parameters read in the process. Messages of
+other processes are not in it.
 
 A recording that cannot go on (the output cannot be opened: exit 2 as an invalid `output`; a
 write that fails mid-run, e.g. a full disk) stops the run: /run_fault names the cause and the
@@ -73,6 +74,7 @@ from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, TOPICS, stamp_ns
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
+from avic_sim.recording.run_clock import RunClock
 from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
@@ -143,6 +145,7 @@ class Recorder(AvicNode):
             self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
             self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
         self.on_topic = {}             # topic -> its callback
+        self.clock = RunClock(GRAPH_TOPICS)
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.on_topic[topic] = self._callback(topic)
@@ -183,14 +186,16 @@ class Recorder(AvicNode):
         markers = self.markers if topic in MARKER_TOPICS else None
 
         composed = self.composed
+        clock = self.clock
 
         def on_message(data: bytes, now: int) -> None:
-            """data (CDR) on topic at now (wall clock, ns); OSError if the file cannot be written."""
-            self.writer.write_serialized(topic, data, now)
+            """data (CDR) on topic at now (wall clock, ns): logged on the run's clock, published at
+            now (RunClock); OSError if the file cannot be written."""
+            self.writer.write_serialized(topic, data, clock.log_time(topic, data), now)
             self.received.add(topic)
             scene = markers.offer(topic, data) if markers is not None else None
             if scene is not None:
-                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), now)
+                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), scene[0], now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
             if run_end and self.run_end_ns is None:

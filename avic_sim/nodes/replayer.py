@@ -42,6 +42,7 @@ from avic_ros.runtime import run
 from avic_ros.topics import PUBLISH_DEPTH, stamp_ns
 from avic_sim.recording.metadata import RUN_END_METADATA, RUN_METADATA
 from avic_sim.recording.reader import CorruptChunkError
+from avic_sim.recording.run_clock import RunClock
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.writer import McapRunWriter
 from avic_sim.replay import Qos, ReplayPlan
@@ -106,6 +107,8 @@ class Replayer(Node):
         for topic, (type_name, _) in plan.wait_for.items():
             if topic not in plan.publishers():
                 writer.add_channel(topic, type_name, qos_yaml())
+        self.clock = RunClock({**{t: ty for t, (ty, _) in plan.wait_for.items()},
+                               **{t: ty for t, (ty, _) in plan.publishers().items()}})
         writer.add_metadata(REPLAY_METADATA, {
             "source": str(plan.path), "topics": " ".join(plan.topics), "clock": str(plan.clock),
             "wait_for": " ".join(plan.wait_for), "rate": repr(plan.rate), "timing": plan.timing,
@@ -124,7 +127,7 @@ class Replayer(Node):
         def on_message(data: bytes) -> None:
             with self.cond:
                 if self.writer is not None:
-                    self.writer.write_serialized(topic, data, time.time_ns())
+                    self.writer.write_serialized(topic, data, self.clock.log_time(topic, data), time.time_ns())
                 entry = self.answers[topic]
                 entry[0] += 1
                 if stamped and len(data) >= 12:
@@ -212,7 +215,7 @@ class Replayer(Node):
     def _publish(self, topic: str, data: bytes) -> None:
         self.pubs[topic].publish(data)
         if self.writer is not None:  # written by this thread only, closed by it too
-            self.writer.write_serialized(topic, data, time.time_ns())
+            self.writer.write_serialized(topic, data, self.clock.log_time(topic, data), time.time_ns())
         self.stats["topics"][topic] += 1
         self.stats["messages"] += 1
 

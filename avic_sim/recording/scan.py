@@ -92,7 +92,7 @@ def _stamp_of(type_name: str, m) -> tuple[int, int] | None:
 
 
 class _TopicColumns:
-    """Payloads and log times of one topic, parsed into column arrays (numpy structured views
+    """Payloads and receive times of one topic, parsed into column arrays (numpy structured views
     of the fixed layout; mcap_ros2 for the rows that do not fit it and for strings)."""
 
     BATCH_BYTES = 1 << 20
@@ -110,17 +110,17 @@ class _TopicColumns:
         self._str_values: list[str] = []
         self._str_log: list[int] = []
 
-    def add_rows(self, rows: np.ndarray, log_ns: np.ndarray) -> None:
+    def add_rows(self, rows: np.ndarray, received_ns: np.ndarray) -> None:
         if self.layout is None:
-            self.add_blobs([r.tobytes() for r in rows], log_ns)
+            self.add_blobs([r.tobytes() for r in rows], received_ns)
             return
         self._rows.append(rows)
-        self._log.append(np.asarray(log_ns, dtype=np.int64))
+        self._log.append(np.asarray(received_ns, dtype=np.int64))
         self._pending += rows.nbytes
         if self._pending >= self.BATCH_BYTES:  # blocks come per scan batch: parsed at once
             self._parse()
 
-    def add_blobs(self, payloads: list, log_ns) -> None:
+    def add_blobs(self, payloads: list, received_ns) -> None:
         if not payloads:
             return
         if self.is_string:
@@ -131,21 +131,21 @@ class _TopicColumns:
                 if value is None:
                     value = cache[p] = self.decoder(p).data
                 values.append(value)
-            self._str_log.extend(np.asarray(log_ns, dtype=np.int64).tolist())
+            self._str_log.extend(np.asarray(received_ns, dtype=np.int64).tolist())
             return
         if self.layout is None:
             self.layout = _sample_layout(self.type_name, self.decoder(bytes(payloads[0])))
         size = len(self.layout.template) if self.layout is not None else -1
         if self.layout is not None and all(len(p) == size for p in payloads):
             rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
-            self.add_rows(rows, log_ns)
+            self.add_rows(rows, received_ns)
             return
         self._parse()
-        self._parts.append(self._generic(payloads, np.asarray(log_ns, dtype=np.int64)))
+        self._parts.append(self._generic(payloads, np.asarray(received_ns, dtype=np.int64)))
 
-    def _generic(self, payloads: list, log_ns: np.ndarray) -> dict:
+    def _generic(self, payloads: list, received_ns: np.ndarray) -> dict:
         """Decode with mcap_ros2 (rows that do not fit the fixed layout, and strings)."""
-        cols: dict[str, list] = {"log_ns": list(log_ns), "sec": [], "nanosec": []}
+        cols: dict[str, list] = {"received_ns": list(received_ns), "sec": [], "nanosec": []}
         for p in payloads:
             m = self.decoder(bytes(p))
             stamp = _stamp_of(self.type_name, m)
@@ -161,23 +161,23 @@ class _TopicColumns:
         if not self._rows:
             return
         rows = np.concatenate(self._rows) if len(self._rows) > 1 else self._rows[0]
-        log_ns = np.concatenate(self._log) if len(self._log) > 1 else self._log[0]
+        received_ns = np.concatenate(self._log) if len(self._log) > 1 else self._log[0]
         self._rows, self._log, self._pending = [], [], 0
         rec, ok = self.layout.decode(rows)
-        part = {"log_ns": log_ns}
+        part = {"received_ns": received_ns}
         for name in rec.dtype.names:
             part[name] = np.array(rec[name])
         part = _stamp_part(part)
         if not ok.all():  # e.g. another frame_id: decode those rows one by one
             bad = np.flatnonzero(~ok)
-            fixed = self._generic([rows[i].tobytes() for i in bad], log_ns[bad])
+            fixed = self._generic([rows[i].tobytes() for i in bad], received_ns[bad])
             for name in part:
                 if name in fixed:
                     part[name][bad] = fixed[name]
         self._parts.append(part)
 
     def _strings(self) -> dict:
-        out = {"log_ns": np.array(self._str_log, dtype=np.int64), "data": np.array(self._str_values, dtype=object)}
+        out = {"received_ns": np.array(self._str_log, dtype=np.int64), "data": np.array(self._str_values, dtype=object)}
         self._str_values, self._str_log = [], []
         return out
 
@@ -185,9 +185,9 @@ class _TopicColumns:
         if self.is_string:
             return self._strings()
         self._parse()
-        parts = [p for p in self._parts if len(p["log_ns"])]
+        parts = [p for p in self._parts if len(p["received_ns"])]
         if not parts:
-            return {"log_ns": np.zeros(0, dtype=np.int64)}
+            return {"received_ns": np.zeros(0, dtype=np.int64)}
         self._parts = []  # consumed: the columns replace the parts
         keys = [k for k in parts[0] if all(k in p for p in parts)]
         out = {}
@@ -255,7 +255,8 @@ class FastScan:
             self.metadata[name], _ = _map_at(buf, p)
 
     def _walk(self, buf, start: int, stop: int, found: list) -> None:
-        """Records in buf[start:stop] one by one; messages go to `found` as (channel, offset, log time)."""
+        """Records in buf[start:stop] one by one; messages go to `found` as (channel, offset, receive
+        time: the publish time, recording.run_clock)."""
         pos = start
         while pos + 9 <= stop:
             op = buf[pos]
@@ -264,8 +265,8 @@ class FastScan:
             if end > stop:
                 break
             if op == _OP_MESSAGE:
-                cid, _seq, log_ns, _pub = _MSG_HEAD.unpack_from(buf, pos + 9)
-                found.append((cid, pos, log_ns))
+                cid, _seq, _log, received_ns = _MSG_HEAD.unpack_from(buf, pos + 9)   # run_clock: publish time
+                found.append((cid, pos, received_ns))
             else:
                 self._record(op, buf, pos + 9, end)
             pos = end

@@ -38,17 +38,17 @@ of a wall-clock run are their stamps (steps.run_steps). Not /ft_sensor/raw: only
 sensor publishes it."""
 ERROR_LEVEL = 2
 """diagnostic_msgs/DiagnosticStatus ERROR: the level of a failed run's /run_end."""
-ROW_KEYS = ("t", "stamp_ns", "log_time_ns", "wrench", "raw_wrench", "f_d", "psi", "x_c", "q", "qd", "effort", "q_cmd",
+ROW_KEYS = ("t", "stamp_ns", "received_ns", "wrench", "raw_wrench", "f_d", "psi", "x_c", "q", "qd", "effort", "q_cmd",
             "mode")
 """The keys of series_from_mcap with one row per step."""
 
 
 def _same_rows(cols: dict, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Whether message a[i] of a topic's columns carries the same values as message b[i] (its
-    stamp and log time aside; NaN equals NaN)."""
+    stamp and receive time aside; NaN equals NaN)."""
     same = np.ones(len(a), dtype=bool)
     for key, values in cols.items():
-        if key in ("log_ns", "stamp_ns"):
+        if key in ("received_ns", "stamp_ns"):
             continue
         x, y = values[a].reshape(len(a), -1), values[b].reshape(len(b), -1)
         eq = x == y
@@ -67,7 +67,7 @@ def _steps_only(by_topic: dict, steps: np.ndarray) -> dict:
     owner = None
     for topic in sorted(by_topic, key=lambda t: t != OWNER_TOPIC):
         cols = by_topic[topic]
-        s, log = cols.get("stamp_ns"), cols["log_ns"]
+        s, log = cols.get("stamp_ns"), cols["received_ns"]
         if s is None:
             continue
         kept, extra, off = step_messages(s, log, steps, owner, own=topic == OWNER_TOPIC)
@@ -79,7 +79,7 @@ def _steps_only(by_topic: dict, steps: np.ndarray) -> dict:
         if len(kept) != len(s) or np.any(kept != np.arange(len(s))):
             by_topic[topic] = {key: values[kept] for key, values in cols.items()}
         if topic == OWNER_TOPIC:
-            owner = (by_topic[topic]["stamp_ns"], by_topic[topic]["log_ns"])
+            owner = (by_topic[topic]["stamp_ns"], by_topic[topic]["received_ns"])
     return stray
 
 
@@ -134,7 +134,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     (N, n) /joint_states; q_cmd (N, n) /joint_command; x_c (N, 2) /commanded_pose; psi (N, 2);
     all matched to the /wrench stamp (NaN where a step is missing). mode (N,) str:
     /impedance_controller/mode carries no stamp, so each step takes the first mode logged at or
-    after its /wrench message. Also stamp_ns, log_time_ns, metadata {name: {key: value}}, run
+    after its /wrench message. Also stamp_ns, received_ns, metadata {name: {key: value}}, run
     (parse_run_metadata), scenario (scenario_from_metadata; None without avic_run), counts
     (messages per topic in the file), truncated (no summary: the file was not closed) and
     corrupt (the first chunk that failed its CRC, a CorruptChunk, or None): the series stop
@@ -186,7 +186,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     n_joints = 0
     js = by_topic.get("/joint_states", {})
     if "position" in js:
-        n_joints = js["position"].reshape(len(js["log_ns"]), -1).shape[1]
+        n_joints = js["position"].reshape(len(js["received_ns"]), -1).shape[1]
     stamps, origin = None, 0
     if wall:
         none = np.zeros(0, dtype=np.int64)
@@ -197,7 +197,7 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
     out = {
         "t": ref / 1e9 if stamps is None else (ref - origin) / 1e9,  # avic_control.loop.seconds()
         "stamp_ns": ref,
-        "log_time_ns": wrench["log_ns"],
+        "received_ns": wrench["received_ns"],
         "wrench": np.asarray(wrench["w"], dtype=float),
     }
     empty = {}
@@ -209,10 +209,10 @@ def series_from_mcap(path, topics: Iterable[str] = SERIES_TOPICS) -> dict:
         out[name] = _align_stamped(ref, js, key, n_joints)
     out["q_cmd"] = _align_stamped(ref, by_topic.pop("/joint_command", empty), "position", n_joints)
     mode = by_topic.get("/impedance_controller/mode", empty)
-    if len(mode.get("log_ns", ())):
-        order = np.argsort(mode["log_ns"], kind="stable")
-        m_log, m_val = mode["log_ns"][order], mode["data"][order]
-        i = np.minimum(np.searchsorted(m_log, out["log_time_ns"], side="left"), len(m_log) - 1)
+    if len(mode.get("received_ns", ())):
+        order = np.argsort(mode["received_ns"], kind="stable")
+        m_log, m_val = mode["received_ns"][order], mode["data"][order]
+        i = np.minimum(np.searchsorted(m_log, out["received_ns"], side="left"), len(m_log) - 1)
         out["mode"] = np.asarray(m_val[i], dtype=str)
     else:
         out["mode"] = np.full(len(ref), "", dtype=str)

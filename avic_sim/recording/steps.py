@@ -98,7 +98,7 @@ RUN_END_NS = "run_end_ns"
 """avic_run_end key: the /run_end stamp (ns) of a failed run up to which the recorder counted
 steps_missing (absent: counted as for a complete run, duration / period)."""
 NO_STAMP = np.iinfo(np.int64).min
-"""When the owner reached a step it has no message of: before any log time."""
+"""When the owner reached a step it has no message of: before any receive time."""
 STRAY_LISTED = 3
 """The stamps of each topic's first stray messages a stray_note names."""
 
@@ -281,7 +281,7 @@ def stray_note(stray: dict, lead: str = STRAY_LEFT_OUT) -> str:
 
 def _owner_reached(owner_stamps: np.ndarray, owner_log: np.ndarray, stamps: np.ndarray,
                    previous: bool) -> np.ndarray:
-    """For each of `stamps`, the log time (ns) of the owner's first message of that step (previous:
+    """For each of `stamps`, the receive time (ns) of the owner's first message of that step (previous:
     of the owner's step before it); NO_STAMP where the owner has none."""
     out = np.full(len(stamps), NO_STAMP, dtype=np.int64)
     if not len(owner_stamps):
@@ -298,20 +298,21 @@ def _owner_reached(owner_stamps: np.ndarray, owner_log: np.ndarray, stamps: np.n
     return out
 
 
-def step_messages(stamps: np.ndarray, log_ns: np.ndarray, steps: np.ndarray, owner: tuple | None = None,
+def step_messages(stamps: np.ndarray, received_ns: np.ndarray, steps: np.ndarray, owner: tuple | None = None,
                   own: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which of a topic's messages (their stamps and log times, in file order) hold the run's
-    steps (`steps`, sorted): (kept, extra, off) indices.
+    """Which of a topic's messages (their stamps and receive times, the publish times of
+    recording.run_clock, in file order) hold the run's steps (`steps`, sorted): (kept, extra,
+    off) indices.
 
     kept, sorted by stamp: one message per step the topic has, the first (in file order)
     recorded once the owner was at that step, else the first: a message stamped a few steps
     ahead of the owner, recorded before the step's own, is not the step's (the loop drops it
     too, avic_ros.lockstep). The owner is at a step from its first message of it
-    (owner: the stamps and log times of the owner's kept messages; None: not known, the first
+    (owner: the stamps and receive times of the owner's kept messages; None: not known, the first
     is kept), for the owner's own messages (own) from its first message of the step before.
     extra: the other messages of a step (a resend, or a stray message with a step's stamp).
     off: the messages stamped for no step of the run."""
-    stamps, log_ns = _array(stamps), _array(log_ns)
+    stamps, received_ns = _array(stamps), _array(received_ns)
     n, none = len(stamps), np.zeros(0, dtype=np.int64)
     if n == len(steps) and np.array_equal(stamps, steps):   # every step once, in order
         return np.arange(n), none, none
@@ -319,7 +320,7 @@ def step_messages(stamps: np.ndarray, log_ns: np.ndarray, steps: np.ndarray, own
     if (n < 2 or bool(np.all(stamps[1:] > stamps[:-1]))) and in_run.all():
         return np.arange(n), none, none
     inside = np.flatnonzero(in_run)
-    s, log = stamps[inside], log_ns[inside]
+    s, log = stamps[inside], received_ns[inside]
     if own:
         owner = (s, log)
     ahead = log < _owner_reached(*owner, s, previous=own) if owner is not None else np.zeros(len(s), dtype=bool)
