@@ -253,7 +253,7 @@ def test_a_latched_f_t_or_bus_fault_ends_the_run_at_once_with_its_own_cause(ros_
     # 5 s of resends that ended it before (the F/T dropout itself takes fault_after_s, 0.5 s)
     injected = float(re.search(r"^INJECTED .*, wall clock (\d+\.\d+) s$",
                                (out / "drive_emulator.log").read_text(), re.M).group(1))
-    assert 0 < run_end.log_time_ns / 1e9 - injected < 3.0, run_end.log_time_ns / 1e9 - injected
+    assert 0 < run_end.publish_time_ns / 1e9 - injected < 3.0, run_end.publish_time_ns / 1e9 - injected   # run_clock
     # the bridge latched the cause itself (its FAULT event), then ended: the drives quick-stopped
     bridge = [s for m in iter_messages(mcap, topics=["/diagnostics"]) for s in m.message.status
               if s.hardware_id == "servo_bridge" and re.fullmatch(cause, s.message)]
