@@ -18,9 +18,9 @@ from ros_processes import NODE_MODULES, REPO_ROOT
 from avic_ros.topics import stamp_ns
 from avic_sim import cli
 from avic_sim.recording.reader import TruncatedRecordingWarning
-from avic_sim.recording.schemas import message_definition
+from avic_sim.recording.schemas import message_definition, schema_is_stamped
 from avic_sim.recording.writer import McapRunWriter
-from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, is_stamped, iter_records, lockstep_steps,
+from avic_sim.replay import (Qos, Record, ReplayError, clock_cdr, iter_records, lockstep_steps,
                              make_plan, parse_qos, read_channels, select_topics, timed_events)
 
 S = 1_000_000_000
@@ -35,7 +35,7 @@ def _wrench(ns: int, fx: float) -> dict:
 
 
 def _write(path, messages, **options):
-    """messages: (topic, log_time_ns, message dict); /wrench, /commanded_pose, /impedance_controller/mode."""
+    """messages: (topic, log time = publish time (ns), message dict); /wrench, /commanded_pose, /impedance_controller/mode."""
     types = {"/wrench": "geometry_msgs/msg/WrenchStamped", "/commanded_pose": "geometry_msgs/msg/PoseStamped",
              "/impedance_controller/mode": "std_msgs/msg/String"}
     with McapRunWriter(path, **options) as writer:
@@ -64,10 +64,10 @@ def small(tmp_path):
     ])
 
 
-def test_timed_offsets_are_the_log_times_divided_by_the_rate(small):
+def test_timed_offsets_are_the_receive_times_divided_by_the_rate(small):
     channels = read_channels(small)
     records = list(iter_records(small, ["/wrench"], channels))
-    assert [r.log_time_ns - 5 * S for r in records] == [0, MS, 3 * MS]
+    assert [r.received_ns - 5 * S for r in records] == [0, MS, 3 * MS]
     assert [r.stamp_ns for r in records] == [0, 10 * MS, 20 * MS]
     offsets = {rate: [e.offset_ns for e in timed_events(records, rate)] for rate in (1, 2, 0.5, 0)}
     assert offsets == {1: [0, MS, 3 * MS], 2: [0, MS // 2, 3 * MS // 2], 0.5: [0, 2 * MS, 6 * MS], 0: [0, 0, 0]}
@@ -152,10 +152,10 @@ def test_bad_input_is_refused_with_what_the_file_has(small, tmp_path, capsys):
 def test_stamp_detection_and_recorded_qos():
     from avic_ros.topics import OPTIONAL_TOPICS, TOPICS
 
-    stamped = {t: is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
+    stamped = {t: schema_is_stamped(message_definition(ty)) for t, ty in {**TOPICS, **OPTIONAL_TOPICS}.items()}
     unstamped = {t for t, s in stamped.items() if not s}
     assert unstamped == {"/impedance_controller/mode", "/ik_resolver/manipulability"}
-    assert is_stamped("# comment\nuint8 OK=0\nstd_msgs/Header header\n") and not is_stamped("float64 data\n")
+    assert schema_is_stamped("# comment\nuint8 OK=0\nstd_msgs/Header header\n") and not schema_is_stamped("float64 data\n")
     from avic_sim.recording.schemas import qos_yaml
 
     assert parse_qos(qos_yaml()) == Qos()
@@ -360,7 +360,7 @@ def test_replay_into_a_controller_with_another_gamma_differs(recorded, ros_proce
 def test_timed_replay_keeps_the_recorded_order_and_its_rate(recorded, ros_processes, ros_client):
     mcap, _ = recorded
     records = list(iter_records(mcap, ["/wrench"], read_channels(mcap)))
-    span_s = (records[-1].log_time_ns - records[0].log_time_ns) / 1e9
+    span_s = (records[-1].received_ns - records[0].received_ns) / 1e9
     got, subs = _collect(ros_client, ["/wrench"])
     replay = ros_processes.start_module("replay", "avic_sim.cli", "replay", str(mcap), "--topics", "/wrench",
                                         "--rate", "4", "--json")

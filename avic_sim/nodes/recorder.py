@@ -1,8 +1,9 @@
 """recorder: every topic of the graph, serialized as received, into one MCAP file per run.
 
 Subscriptions are raw (no deserialisation, no re-encoding); each message is written with
-log_time = publish_time = its receive time (wall clock, ns): the EventsExecutor of this rclpy
-cannot call back with the message info that would carry the source timestamp. Via
+log_time on the run's clock (its stamp: avic_sim.recording.run_clock) and publish_time its
+receive time (wall clock, ns: the EventsExecutor of this rclpy cannot call back with the message
+info that would carry the source timestamp). Via
 avic_sim.recording.writer.McapRunWriter (profile ros2, ros2msg schemas, cdr, offered_qos_profiles,
 small chunks flushed at least every 100 ms). The `avic_run` metadata record holds the
 scenario, package version, git commit, start time and stop_after_s (the run's end, for a file
@@ -27,8 +28,8 @@ object its nodes publish (avic_ros.intra_process's tap), a thread of its own enc
 process of its own writes the file (avic_sim.recording.piped.PipedRunWriter: the CDR bytes over a
 pipe that is never waited for, so the MCAP writing holds no lock of the chain's interpreter). A
 message that the full queue or the pipe's full buffer could not take is counted, per topic, as
-avic_run_end `queue_overflow`, and its steps as missing. Log time = publish time = the wall
-clock of the publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, and the
+avic_run_end `queue_overflow`, and its steps as missing. Publish time: the wall clock of the
+publish. Its chunks close every COMPOSED_FLUSH_NS of log or wall time, and the
 writing process outlives a SIGKILL of the chain long enough to write all it was handed, so a
 kill loses at most what the queue held and what was not yet handed to the pipe (the queue's
 last DRAIN_S and the writer's SEND_S, under 100 ms of the run, as long as the thread keeps up:
@@ -78,6 +79,7 @@ from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, TOPICS, stamp_ns
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
+from avic_sim.recording.run_clock import RunClock
 from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
 from avic_sim.recording.piped import PipedRunWriter
 from avic_sim.recording.schemas import qos_yaml
@@ -154,6 +156,7 @@ class Recorder(AvicNode):
             self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
             self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
         self.on_topic = {}             # topic -> its callback
+        self.clock = RunClock(GRAPH_TOPICS)
         for topic, type_name in GRAPH_TOPICS.items():
             self.writer.add_channel(topic, type_name, qos_yaml(depth=PUBLISH_DEPTH))
             self.on_topic[topic] = self._callback(topic)
@@ -195,16 +198,18 @@ class Recorder(AvicNode):
         markers = self.markers if topic in MARKER_TOPICS else None
 
         composed = self.composed
+        clock = self.clock
 
         def on_message(data: bytes, now: int) -> bool:
-            """data (CDR) on topic at now (wall clock, ns): False if the writer did not take it (the
-            step is then missing); OSError if the file cannot be written."""
-            if not self.writer.write_serialized(topic, data, now):
+            """data (CDR) on topic at now (wall clock, ns): logged on the run's clock, published at
+            now (RunClock); False if the writer did not take it (the step is then missing); OSError
+            if the file cannot be written."""
+            if not self.writer.write_serialized(topic, data, clock.log_time(topic, data), now):
                 return False
             self.received.add(topic)
             scene = markers.offer(topic, data) if markers is not None else None
             if scene is not None:
-                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), now)
+                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), scene[0], now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
             if run_end and self.run_end_ns is None:

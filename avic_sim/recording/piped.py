@@ -6,7 +6,7 @@ The parent opens the file (so that a file that cannot be written fails at once, 
 and starts the writing process with subprocess (fork and exec in C, no Python between them:
 safe in a process whose other threads run rclpy and DDS), the file's descriptor passed to it,
 the pipe its stdin, its stdout a pipe back for its status. Frames on the pipe: FRAME (kind,
-channel, log time ns, length) then the payload: CHANNEL and METADATA (JSON), MESSAGE (the CDR),
+channel, log time ns, publish time ns, length) then the payload: CHANNEL and METADATA (JSON), MESSAGE (the CDR),
 END (the avic_run_end record, JSON), after which the process closes the file with its summary,
 says CLOSED and exits 0.
 
@@ -46,7 +46,7 @@ from avic_control.realtime import schedule_fifo
 from avic_sim.recording.metadata import RUN_METADATA
 from avic_sim.recording.writer import CHUNK_SIZE, FLUSH_PERIOD_NS, FLUSH_WALL_S, McapRunWriter
 
-FRAME = struct.Struct("<BHqI")   # kind, channel, log time (ns), payload length
+FRAME = struct.Struct("<BHqqI")  # kind, channel, log time (ns), publish time (ns), payload length
 CHANNEL, METADATA, MESSAGE, END = 1, 2, 3, 4
 CLOSED, ERROR = b"CLOSED", b"ERROR"
 BUFFER_LIMIT = 8 * 1024 * 1024   # bytes waiting for the pipe at most: ~5 s of a 1 kHz chain
@@ -102,18 +102,18 @@ class PipedRunWriter:
             if topic not in self._channels:
                 self._channels[topic] = len(self._channels)
                 self._counts[topic] = 0
-                self._frame(CHANNEL, self._channels[topic], 0,
+                self._frame(CHANNEL, self._channels[topic], 0, 0,
                             json.dumps({"topic": topic, "type": type_name, "qos": qos}).encode())
             return self._channels[topic]
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         with self._lock:
-            self._frame(METADATA, 0, 0, json.dumps({"name": name, "data": {str(k): str(v) for k, v in data.items()}})
+            self._frame(METADATA, 0, 0, 0, json.dumps({"name": name, "data": {str(k): str(v) for k, v in data.items()}})
                         .encode())
 
-    def write_serialized(self, topic: str, data: bytes, log_time_ns: int) -> bool:
-        """Queue one CDR message for the file: True, or False if the buffer was full (counted);
-        OSError if the process failed."""
+    def write_serialized(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> bool:
+        """Queue one CDR message for the file (publish time: the log time unless given): True, or
+        False if the buffer was full (counted); OSError if the process failed."""
         channel = self._channels[topic]
         with self._lock:
             if self._closed:
@@ -121,15 +121,16 @@ class PipedRunWriter:
             if len(self._buffer) + FRAME.size + len(data) > self.limit:
                 self.overflow[topic] = self.overflow.get(topic, 0) + 1
                 return False
-            self._frame(MESSAGE, channel, log_time_ns, data)
+            self._frame(MESSAGE, channel, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns,
+                        data)
             self._counts[topic] += 1
             self.message_count += 1
             if time.monotonic() >= self._send_at:
                 self._send()
             return True
 
-    def _frame(self, kind: int, channel: int, ns: int, payload: bytes) -> None:
-        self._buffer += FRAME.pack(kind, channel, int(ns), len(payload))
+    def _frame(self, kind: int, channel: int, ns: int, publish_ns: int, payload: bytes) -> None:
+        self._buffer += FRAME.pack(kind, channel, int(ns), int(publish_ns), len(payload))
         self._buffer += payload
 
     def flush_if_due(self) -> bool:
@@ -177,7 +178,7 @@ class PipedRunWriter:
         with self._lock:
             if self._closed:
                 return self.counts()
-            self._frame(END, 0, 0, json.dumps({str(k): str(v) for k, v in (end_metadata or {}).items()}).encode())
+            self._frame(END, 0, 0, 0, json.dumps({str(k): str(v) for k, v in (end_metadata or {}).items()}).encode())
             self._closed = True
             try:
                 os.set_blocking(self._pipe, True)
@@ -238,14 +239,14 @@ def serve(fd: int, config: dict, status) -> int:
             pending += data
             at = 0
             while len(pending) - at >= FRAME.size:
-                kind, channel, ns, size = FRAME.unpack_from(pending, at)
+                kind, channel, ns, publish_ns, size = FRAME.unpack_from(pending, at)
                 end = at + FRAME.size + size
                 if end > len(pending):
                     break
                 payload = bytes(pending[at + FRAME.size:end])
                 at = end
                 if kind == MESSAGE:
-                    writer.write_serialized(channels[channel], payload, ns)
+                    writer.write_serialized(channels[channel], payload, ns, publish_ns)
                 elif kind == CHANNEL:
                     spec = json.loads(payload)
                     writer.add_channel(spec["topic"], spec["type"], spec["qos"])
