@@ -65,6 +65,12 @@ def test_run_sim_json_is_the_batch_metrics(ros_processes, tmp_path, composed, li
         assert json.loads(end["queue_overflow"]) == {}
         assert sorted(json.loads(end["nodes"])) == ["ft_sensor_driver", "ik_resolver", "impedance_controller",
                                                    "plant_sim"]
+        # on the run's clock (recording.run_clock): each /wrench logged at its stamp, the wall clock of
+        # its publish the publish time
+        from avic_sim.recording.reader import iter_messages
+        wrench = [(m.log_time_ns, m.message.header.stamp.sec * 10**9 + m.message.header.stamp.nanosec,
+                   m.publish_time_ns) for m in iter_messages(out / "run.mcap", ["/wrench"])]
+        assert wrench and all(log == stamp and wall > 1.6e18 for log, stamp, wall in wrench)
     if live:   # it served the run and ended with it, on its own
         log = (out / "live_view.log").read_text()
         assert re.search(r"serving ws://127\.0\.0\.1:\d+", log), log[-2000:]
