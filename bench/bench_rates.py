@@ -35,7 +35,10 @@ first cell and ended (by PID) after the last.
 
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
-for the floor: misses and wake-up lateness p50/p99. 250 Hz runs with sensor.cutoff_hz=100
+for the floor: misses and wake-up lateness p50/p99, at SCHED_OTHER as plant_sim runs, and with
+hw in the modes also at SCHED_FIFO CYCLE_FIFO_PRIORITY (`floor/fifo`), as servo_bridge's cycle
+thread runs (config/servo_bridge.yaml fifo_priority): beside busy loops, the floor to compare the
+hw cells with. 250 Hz runs with sensor.cutoff_hz=100
 (the 500 Hz default is above its Nyquist frequency). The floor of a rate is busy for the work
 per cycle of the hw chain when that ran (its send and its answer: cycle - feedback + command -
 feedback, p50s), else of the composed chain. Prints the table and exits 0 whatever the numbers
@@ -67,8 +70,15 @@ from ros_processes import NODE_MODULES  # noqa: E402
 
 CHAIN = ("ft_sensor_driver", "impedance_controller", "ik_resolver", "plant_sim")
 FLOOR = r"""
-import sys, time
-period, work, seconds = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+import os, sys, time
+period, work, seconds, priority = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+sched = "SCHED_OTHER"
+if priority:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        sched = f"SCHED_FIFO_{priority}"
+    except OSError:
+        sched = "SCHED_OTHER_(SCHED_FIFO_refused)"
 late, misses, n = [], 0, int(seconds / period)
 deadline = time.monotonic() + 0.1
 for _ in range(n):
@@ -82,8 +92,12 @@ for _ in range(n):
         pass
     misses += time.monotonic() > deadline + period
 late.sort()
-print(misses, n, late[n // 2], late[int(n * 0.99)])
+print(misses, n, late[n // 2], late[int(n * 0.99)], sched)
 """
+
+
+CYCLE_FIFO_PRIORITY = 50
+"""servo_bridge's fifo_priority (config/servo_bridge.yaml): the hw cycle thread's SCHED_FIFO priority."""
 
 
 def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str,
@@ -212,12 +226,13 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
             "cpu_by_process": {name: {k: v * 1e3 / steps for k, v in p.items()} for name, p in win["procs"].items()}}
 
 
-def run_floor(rate: float, work_s: float, seconds: float) -> dict:
-    done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds)],
+def run_floor(rate: float, work_s: float, seconds: float, priority: int = 0) -> dict:
+    """The floor loop (FLOOR) at `rate`, busy work_s a cycle; priority > 0: at SCHED_FIFO."""
+    done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds), str(priority)],
                           capture_output=True, text=True, timeout=seconds + 60, check=True)
-    misses, n, p50, p99 = done.stdout.split()
+    misses, n, p50, p99, sched = done.stdout.split()
     return {"misses": int(misses), "steps": int(n), "late_p50_ms": float(p50) * 1e3, "late_p99_ms": float(p99) * 1e3,
-            "work_ms": work_s * 1e3}
+            "work_ms": work_s * 1e3, "sched": sched.replace("_", " ")}
 
 
 def main() -> int:
@@ -267,6 +282,8 @@ def main() -> int:
                                   if (cells.get(m, {}).get("summary") or {}).get("cycle_p50_ms")), 0.1)
                 work = min(cycle * 1e-3, 0.9 / rate)
                 cells["floor"] = run_floor(rate, work, args.duration)
+                if "hw" in modes:   # the hw chain's cycle thread runs at SCHED_FIFO: its floor too
+                    cells["floor/fifo"] = run_floor(rate, work, args.duration, CYCLE_FIFO_PRIORITY)
                 rows.append((rate, cells))
     finally:
         for busy in load:   # this run's own loops, by PID
@@ -278,7 +295,7 @@ def main() -> int:
           f"misses = steps whose command came after the next tick (floor: cycles whose work ended after the next deadline)")
     print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others (hw: the run's end)")
     for rate, cells in rows:
-        for mode in (c for c in cells if c != "floor"):
+        for mode in (c for c in cells if not c.startswith("floor")):
             c = cells[mode]
             if "error" in c:
                 print(f"  {rate:5.0f}  {mode:9s}  failed: {c['error']}")
@@ -305,9 +322,10 @@ def main() -> int:
             print(f"  {rate:5.0f}  {mode:9s}  {s['deadline_misses'] / max(s['steps'], 1) * 100:7.2f} %   "
                   f"{s['cycle_p50_ms'] or float('nan'):7.3f} {s['cycle_p99_ms'] or float('nan'):7.3f}  | "
                   f"{c['cpu_ms']:7.3f}     | {c['others']:.2f}")
-        f = cells["floor"]
-        print(f"  {rate:5.0f}  floor      {f['misses'] / f['steps'] * 100:7.2f} %   wake-up late p50 "
-              f"{f['late_p50_ms']:.3f} p99 {f['late_p99_ms']:.3f} ms, {f['work_ms']:.3f} ms busy a cycle")
+        for name in (c for c in cells if c.startswith("floor")):
+            f = cells[name]
+            print(f"  {rate:5.0f}  {name:10s} {f['misses'] / f['steps'] * 100:7.2f} %   wake-up late p50 "
+                  f"{f['late_p50_ms']:.3f} p99 {f['late_p99_ms']:.3f} ms, {f['work_ms']:.3f} ms busy a cycle, {f['sched']}")
     return 0
 
 
