@@ -23,7 +23,8 @@ from avic_sim.recording.schemas import cdr_decoder
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x01, 0x02, 0x03, 0x04, 0x05
 _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x06, 0x07, 0x0C, 0x0F
 _U64 = struct.Struct("<Q")
-_MSG_HEAD = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
+_U16 = struct.Struct("<H")          # a message record's channel id, right after its opcode and length
+_PUBLISH_AT = 9 + 2 + 4 + 8         # a message record's publish time: after opcode, length, channel, sequence, log time
 
 
 def _str_at(buf, pos: int) -> tuple[str, int]:
@@ -255,8 +256,7 @@ class FastScan:
             self.metadata[name], _ = _map_at(buf, p)
 
     def _walk(self, buf, start: int, stop: int, found: list) -> None:
-        """Records in buf[start:stop] one by one; messages go to `found` as (channel, offset, receive
-        time: the publish time, recording.run_clock)."""
+        """Records in buf[start:stop] one by one; messages go to `found` as (channel, offset)."""
         pos = start
         while pos + 9 <= stop:
             op = buf[pos]
@@ -265,8 +265,8 @@ class FastScan:
             if end > stop:
                 break
             if op == _OP_MESSAGE:
-                cid, _seq, _log, received_ns = _MSG_HEAD.unpack_from(buf, pos + 9)   # run_clock: publish time
-                found.append((cid, pos, received_ns))
+                (cid,) = _U16.unpack_from(buf, pos + 9)
+                found.append((cid, pos))
             else:
                 self._record(op, buf, pos + 9, end)
             pos = end
@@ -343,7 +343,7 @@ class FastScan:
                 cid, nbytes = struct.unpack_from("<HI", rec, 0)
                 e = np.frombuffer(rec, dtype="<u8", count=nbytes // 8, offset=6).reshape(-1, 2).astype(np.int64)
                 e[:, 1] += bases[k]
-                per_channel.setdefault(cid, []).append(e)
+                per_channel.setdefault(cid, []).append(e[:, 1])   # offsets (the index's log times unused)
                 all_offs.append(e[:, 1])
                 chunk_ids.append(k)
                 chunk_lens.append(len(e))
@@ -387,20 +387,18 @@ class FastScan:
                     self._walk(data, a, b, found)
         if drop.any():
             for cid in list(per_channel):
-                per_channel[cid] = [e for e in per_channel[cid] if not drop[np.searchsorted(bases, e[0, 1], "right") - 1]]
+                per_channel[cid] = [e for e in per_channel[cid] if not drop[np.searchsorted(bases, e[0], "right") - 1]]
         if found:
-            f = np.array(found, dtype=np.int64).reshape(-1, 3)
+            f = np.array(found, dtype=np.int64).reshape(-1, 2)
             for cid in np.unique(f[:, 0]).tolist():
-                sel = f[:, 0] == cid
-                per_channel.setdefault(cid, []).append(np.stack([f[sel, 2], f[sel, 1]], axis=1))
+                per_channel.setdefault(cid, []).append(f[f[:, 0] == cid, 1])
         for cid, parts in per_channel.items():
             if not parts:
                 continue
-            e = np.concatenate(parts) if len(parts) > 1 else parts[0]
-            o, t = e[:, 1], e[:, 0]
+            o = np.concatenate(parts) if len(parts) > 1 else parts[0]
             if len(o) > 1 and not np.all(o[1:] > o[:-1]):  # file order
-                order = np.argsort(o, kind="stable")
-                o, t = o[order], t[order]
+                o = np.sort(o, kind="stable")
+            t = rows_at(o + _PUBLISH_AT, 8).view("<u8").ravel().astype(np.int64)   # receive times (run_clock)
             topic = self.channels.get(cid, ("?",))[0]
             self.counts[topic] = self.counts.get(topic, 0) + len(o)
             col = self._column(cid)
