@@ -975,3 +975,44 @@ def test_a_failed_lockstep_run_is_judged_by_its_owners_steps_up_to_its_end(batch
 
     record = run_metadata_end(nodes, {}, missing, 1.0, f"servo_bridge: {CAUSE}", "", 150 * MS)
     assert record["run_end_ns"] == "150000000" and "run_end_ns" not in run_metadata_end(nodes, {}, missing, 1.0, "")
+
+
+@pytest.mark.parametrize("indexed", [True, False], ids=["indexed", "walked"])
+def test_the_scan_takes_arrival_times_from_the_publish_times_not_the_log_times(tmp_path, indexed):
+    """A recording logs on the run's clock (recording.run_clock) and keeps the wall clock of each
+    message's arrival as its publish time: the analysis reads arrivals from the publish times, in a
+    chunk its message index covers (which holds only log times) and in one walked record by record."""
+    from avic_ros.messages import cdr, wrench_stamped
+    from avic_sim.recording.run_clock import RunClock
+    from avic_sim.recording.scan import FastScan
+
+    path = tmp_path / "run.mcap"
+    writer = McapRunWriter(path, flush_wall_s=None)
+    writer.add_channel("/wrench", TOPICS["/wrench"])
+    clock = RunClock({"/wrench": TOPICS["/wrench"]})
+    arrivals = [1_800_000_000_000_000_000 + 7_000_000 * k for k in range(5)]     # the wall clock, 7 ms apart
+    for k, wall in enumerate(arrivals):
+        data = cdr(wrench_stamped(k * 1_000_000, [float(k)] * 6))
+        writer.write_serialized("/wrench", data, clock.log_time("/wrench", data), wall)
+    writer.close()
+    if not indexed:   # the same file with its message indexes gone: every record walked
+        from mcap.reader import make_reader
+        from mcap.writer import Writer
+
+        stripped = tmp_path / "stripped.mcap"
+        with open(path, "rb") as f, open(stripped, "wb") as out:
+            reader = make_reader(f)
+            w = Writer(out, use_chunking=False)
+            w.start(profile="ros2")
+            ids = {}
+            for schema, channel, msg in reader.iter_messages(log_time_order=False):
+                if channel.id not in ids:
+                    sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                    ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+                w.add_message(ids[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            w.finish()
+        path = stripped
+    cols = next(iter(FastScan(["/wrench"]).scan(path).columns.values())).columns()
+    assert cols["received_ns"].tolist() == arrivals
+    assert cols["stamp_ns"].tolist() == [k * 1_000_000 for k in range(5)]
+    assert [m.log_time_ns for m in iter_messages(path, ["/wrench"])] == [k * 1_000_000 for k in range(5)]
