@@ -12,7 +12,9 @@ less. Here:
 - a datagram is the sender's tag (4 random bytes per bus) and one or more frames, each
   `arbitration id (u32 LE) | flags (u8) | dlc (u8) | data length (u8) | data`; flags: bit 0
   extended id, 1 remote, 2 error frame, 3 CAN FD, 4 bit-rate switch, 5 error state indicator;
-- a bus drops the datagrams with its own tag unread;
+- a bus's own datagrams do not reach it: a socket filter (classic BPF, Linux) drops those with
+  its tag in the kernel, so its own frames cost it no wake-up, select or recvmsg; where no
+  filter can be attached, and for a datagram queued before it was, the bus drops them unread;
 - the frames one thread sends inside `burst(bus)` go out together when the block ends, in
   order, as one datagram: the cycle's RPDOs and SYNC, the drives' TPDOs for one SYNC (the
   drive buses and the emulators mark their bursts; on any other bus `burst` does nothing);
@@ -27,8 +29,10 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
 import functools
 import os
+import socket
 import struct
 import threading
 import time
@@ -41,6 +45,24 @@ TAG_BYTES = 4
 FRAME = struct.Struct("<IBBB")
 EXTENDED, REMOTE, ERROR, FD, BRS, ESI = (1 << i for i in range(6))
 MAX_DATAGRAM = 1400          # a burst longer than this goes out in more datagrams
+SO_ATTACH_FILTER = 26        # Linux, <asm-generic/socket.h>
+UDP_HEADER_BYTES = 8         # a UDP socket's filter sees the datagram from its UDP header on
+
+
+def drop_own(sock: socket.socket, tag: bytes) -> bool:
+    """Attach to `sock` a socket filter that drops, in the kernel, every datagram whose first
+    TAG_BYTES are `tag` (classic BPF: load the payload's first word, equal: keep 0 bytes, else
+    all). False where the OS takes no such filter (not Linux): the caller then drops them."""
+    program = [(0x20, 0, 0, UDP_HEADER_BYTES),           # ld [8]: the tag, big-endian
+               (0x15, 0, 1, int.from_bytes(tag, "big")),  # jeq #tag, next, skip one
+               (0x06, 0, 0, 0),                           # ret #0: drop
+               (0x06, 0, 0, 0xFFFFFFFF)]                  # ret #-1: the whole datagram
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *op) for op in program))
+    try:      # struct sock_fprog {unsigned short len; struct sock_filter *filter;}: copied by the kernel
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HL", len(program), ctypes.addressof(code)))
+    except OSError:
+        return False
+    return True
 
 
 def encode(msg: can.Message) -> bytes:
@@ -106,6 +128,7 @@ class UdpCanBus(can.BusABC):
         self.channel_info = f"avic_udp {channel} port {port}"
         self._multicast = GeneralPurposeUdpMulticastBus(channel, port, hop_limit)
         self._tag = os.urandom(TAG_BYTES)
+        drop_own(self._multicast._socket, self._tag)
         self._can_protocol = can.CanProtocol.CAN_FD
         self._received: collections.deque = collections.deque()   # decoded, not yet returned
         self._burst = threading.local()        # .frames: this thread's open burst (burst())

@@ -1,6 +1,8 @@
 """avic_udp (avic_hw_bridge.udp_can): the emulated bus between processes, frames round-trip,
-a bus never reads its own frames, and only interface-local groups are opened."""
+a bus never reads its own frames (the kernel drops them), and only interface-local groups are opened."""
+import select
 import socket
+import sys
 import threading
 
 import can
@@ -47,7 +49,22 @@ def test_frames_arrive_whole_and_in_order_at_the_other_bus_only(pair):
         assert sent.equals(m, timestamp_delta=None, check_channel=False, check_direction=False), (sent, m)
         assert m.timestamp > 0
     assert b.recv(0.05) is None
-    assert a.recv(0.05) is None            # its own six frames were on its socket and are dropped
+    assert a.recv(0.05) is None            # its own six frames are not returned
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="a socket filter (classic BPF) is Linux's")
+def test_own_datagrams_never_reach_the_socket_and_foreign_ones_do(pair):
+    a, b = pair
+    a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    with burst(a):
+        a.send(can.Message(arbitration_id=0x201, data=bytes(6), is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    assert [m.arbitration_id for m in (b.recv(1.0) for _ in range(3))] == [0x080, 0x201, 0x080]
+    assert select.select([a.fileno()], [], [], 0.2)[0] == []      # no wake-up for its own datagrams
+    b.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+    assert select.select([a.fileno()], [], [], 1.0)[0] == [a.fileno()]
+    assert select.select([b.fileno()], [], [], 0.2)[0] == []
+    assert a.recv(1.0).arbitration_id == 0x181
 
 
 def test_a_poll_skips_own_frames_to_the_next_foreign_one(pair):
@@ -55,13 +72,13 @@ def test_a_poll_skips_own_frames_to_the_next_foreign_one(pair):
     for i in range(3):
         a.send(can.Message(arbitration_id=0x200 + i, data=b"", is_extended_id=False))
     b.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
-    got = b.recv(1.0)                       # b's own frame is queued behind a's three on b's socket
+    got = b.recv(1.0)                       # a's three are queued on b's socket, b's own is not
     assert [got.arbitration_id] == [0x200]
     assert a.recv(1.0).arbitration_id == 0x181
     for i in range(3):
         a.send(can.Message(arbitration_id=0x300 + i, data=b"", is_extended_id=False))
-    assert b.recv(1.0).arbitration_id == 0x201     # b's queue: a's 0x201 and 0x202, its own 0x181, a's 0x300..
-    assert a.recv(0.0) is None              # three own frames queued, none foreign: nothing, at once
+    assert b.recv(1.0).arbitration_id == 0x201     # b's queue: a's 0x201 and 0x202, then a's 0x300..
+    assert a.recv(0.0) is None              # three own frames sent, none foreign: nothing, at once
 
 
 def test_a_datagram_that_is_no_frame_is_an_operation_error(pair):
