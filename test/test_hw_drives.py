@@ -540,6 +540,29 @@ def test_the_emulated_epos4s_answer_a_sync_with_what_they_sampled_after_the_last
             assert second[0x181][0] == first[0x181][0] == 0x0240   # SWITCH ON DISABLED, as before
 
 
+def test_a_tpdo_of_sampled_objects_is_packed_at_once_into_the_bytes_its_objects_read_give():
+    """The cyclic TPDOs (statusword + position, velocity + torque) are encoded from a sample by
+    one struct (Pdo.pack): the same bytes as the mapped objects read one by one, over signs,
+    a torque out of range and a faulted drive's statusword."""
+    import numpy as np
+
+    with EmulatedRig("epos4", timing="lockstep", start=False) as rig:   # configured, OPERATIONAL, no cycle
+        em = rig.emulator
+        samples = [tuple(np.array(v, dtype=float) for v in sample) for sample in (
+            ([0.1, -1.2, 2.5], [0.0, 3.0, -7.5], [0.5, -2.0, 60.0]),
+            ([-3.0, 0.0, 1e-6], [-0.01, 0.02, 40.0], [-1e5, 1e5, -0.3]))]
+        for fault in (False, True):
+            if fault:
+                em.inject("emcy", joint=2)
+            for d in em.drives:
+                assert [pdo.pack is not None for pdo in d.pdos.tpdos] == [True, True]
+                for sampled in samples:
+                    for pdo in d.pdos.tpdos:
+                        one_by_one = b"".join(d.read(i, s, sampled) for i, s, _ in pdo.mapped)
+                        assert pdo.pack(sampled) == one_by_one, (d.joint, hex(pdo.cob_id), sampled)
+        assert em.drives[2].dev.state == "FAULT"
+
+
 def test_on_the_cycle_the_master_heartbeat_goes_with_the_cycles_frames():
     """Free-run cycles on the caller's thread (servo_bridge's ticks): the master's heartbeat goes
     out after the SYNC of a cycle every heartbeat_ms, from no thread of its own; stop() gives it

@@ -77,6 +77,7 @@ STATUSWORD = {  # bit 4 voltage enabled, bit 5 quick stop (1 = not active), bit 
     "FAULT REACTION ACTIVE": 0x021F, "FAULT": 0x0208,
 }
 LIVE_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077, 0x6061, 0x603F, 0x1001, 0x60F4)   # _EmulatedEpos4.on_read's
+PACKED_OBJECTS = (0x6041, 0x6064, 0x606C, 0x6077)   # a TPDO of these alone is encoded by one struct (_packer)
 ERROR_HISTORY = 0x1003        # CiA 301 pre-defined error field: sub 0 the number of entries, sub 1 the newest
 ERROR_HISTORY_LENGTH = 8
 VERSIONS = {0x1008: "EPOS4 (avic emulated)", 0x100A: "avic drive emulator"}   # CiA 301 device name, software version
@@ -188,6 +189,7 @@ class _EmulatedEpos4:
         self.node.add_write_callback(self.on_write)
         self.fe_limits = self._fe_limits()    # 0x6065 window (inc), 0x6066 time-out (s): kept by apply
         self._live = {i: od[i].encode_raw for i in LIVE_OBJECTS}     # read(): the objects on_read answers
+        self._formats = {i: od[i].STRUCT_TYPES[od[i].data_type].format.lstrip("<") for i in PACKED_OBJECTS}
 
     def _fe_limits(self, written: dict | None = None) -> tuple[int, float]:
         value = {i: (written or {}).get(i) or self.node.get_data(i, 0) for i in (0x6065, 0x6066)}
@@ -310,6 +312,8 @@ class _EmulatedEpos4:
         if self.node.nmt.state == "OPERATIONAL" and not self.operational:
             for cob_id in self.pdos.start(self.node.get_data):
                 net.subscribe(cob_id, self.on_rpdo)
+            for pdo in self.pdos.tpdos:
+                pdo.pack = self._packer(pdo)
             self.operational = True
             self.events(time.monotonic())
         elif self.node.nmt.state != "OPERATIONAL" and self.operational:
@@ -317,6 +321,17 @@ class _EmulatedEpos4:
                 net.unsubscribe(cob_id, self.on_rpdo)
             self.pdos.stop()
             self.operational = False
+
+    def _packer(self, pdo):
+        """A TPDO mapping only PACKED_OBJECTS: its data from a sample (q, qd, effort) in one
+        struct.pack of on_read's values, the bytes `read` gives object by object (None for any
+        other TPDO)."""
+        if not all(index in PACKED_OBJECTS and subindex == 0 for index, subindex, _ in pdo.mapped):
+            return None
+        layout = struct.Struct("<" + "".join(self._formats[index] for index, _, _ in pdo.mapped))
+        indices = [index for index, _, _ in pdo.mapped]
+        on_read = self.on_read
+        return lambda sampled: layout.pack(*[on_read(index, 0, None, sampled) for index in indices])
 
     def on_rpdo(self, can_id, data, timestamp) -> None:
         with self.em._lock:
@@ -335,6 +350,8 @@ class _EmulatedEpos4:
         a mapped object is writable and no PDO parameter (emulated.pdo checked the mapping),
         so the SDO checks have nothing to refuse, and their lookup would cost a SYNC its time
         (bench/RESULTS.md, "Per-frame costs of the EPOS4 master and emulator")."""
+        if not writes:
+            return
         store = self.node.data_store
         for index, subindex, data in sorted(writes, key=_controlword_last):
             store.setdefault(index, {})[subindex] = data
@@ -530,7 +547,7 @@ class Epos4Emulator:
         sampled = (p.q.copy(), p.qd.copy(), p.effort.copy())
         if self.ft is not None:
             self.ft.stage(self.arm.raw_wrench)
-        frames = [(d, d.pdos.sync_frames(functools.partial(d.read, sampled=sampled)))
+        frames = [(d, d.pdos.sync_frames(functools.partial(d.read, sampled=sampled), sampled))
                   for d in self.drives if d.operational and not d.silent]
         wire = sorted((pdo.cob_id, data) for _, due in frames for pdo, data in due)
         return _Answer(self.revision, self.arm.steps, sampled, frames, len(wire), prepared(self.network.bus, wire))

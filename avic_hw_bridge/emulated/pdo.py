@@ -25,6 +25,7 @@ CiA 301 v4.2.0, 7.2.2 (PDO services) and 7.5.2.35-7.5.2.38 (objects 1400h-1BFFh)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from canopen.sdo import SdoAbortedError
@@ -59,10 +60,13 @@ class Pdo:
     sent_t: float = -math.inf
     pending: bool = False                   # an event waits for its inhibit time / a type-0 SYNC
     waiting: bytes | None = None            # RPDO data held for the next SYNC
+    pack: Callable[[object], bytes] | None = None
+    """TPDO: the device's encoder of its data from a sample of the actual values, the same bytes
+    as its mapped objects read one by one with that sample (set by the device; None: read them)."""
+    length: int = field(init=False)         # bytes mapped
 
-    @property
-    def length(self) -> int:
-        return sum(n for _, _, n in self.mapped)
+    def __post_init__(self) -> None:
+        self.length = sum(n for _, _, n in self.mapped)
 
 
 @dataclass
@@ -72,6 +76,9 @@ class PdoSet:
     count: int                                            # PDOs of each direction in the dictionary
     tpdos: list[Pdo] = field(default_factory=list)
     rpdos: dict[int, Pdo] = field(default_factory=dict)   # by COB-ID
+    event_tpdos: list[Pdo] = field(default_factory=list)  # of tpdos, the event-driven ones
+    cyclic_tpdos: list[Pdo] = field(default_factory=list)  # of tpdos, the cyclic synchronous ones (1..240)
+    sync_rpdos: list[Pdo] = field(default_factory=list)   # of rpdos, the synchronous ones (0..240)
 
     # --- configuration (SDO) ------------------------------------------------------------
     def check_write(self, node, index: int, subindex: int, data: bytes, operational: bool) -> None:
@@ -134,10 +141,17 @@ class PdoSet:
                     pdo.event_timer_s = _u(read(comm + n, 5)) * 1e-3
                     pdo.pending = pdo.trans_type in EVENT_TYPES
                     self.tpdos.append(pdo)
+        self._sort()
         return list(self.rpdos)
+
+    def _sort(self) -> None:
+        self.event_tpdos = [pdo for pdo in self.tpdos if pdo.trans_type in EVENT_TYPES]
+        self.cyclic_tpdos = [pdo for pdo in self.tpdos if pdo.trans_type and pdo.trans_type not in EVENT_TYPES]
+        self.sync_rpdos = [pdo for pdo in self.rpdos.values() if pdo.trans_type <= 240]
 
     def stop(self) -> None:
         self.tpdos, self.rpdos = [], {}
+        self._sort()
 
     # --- reception --------------------------------------------------------------------------
     def receive(self, cob_id: int, data: bytes) -> list[tuple[int, int, bytes]] | None:
@@ -162,7 +176,7 @@ class PdoSet:
     def synchronous_writes(self) -> list[tuple[int, int, bytes]]:
         """At a SYNC, first: the writes of the synchronous RPDOs received since the last one."""
         out = []
-        for pdo in self.rpdos.values():
+        for pdo in self.sync_rpdos:
             if pdo.waiting is not None:
                 out += self._split(pdo, pdo.waiting)
                 pdo.waiting = None
@@ -170,17 +184,21 @@ class PdoSet:
 
     # --- transmission -----------------------------------------------------------------------
     def _data(self, pdo: Pdo, read) -> bytes:
-        return b"".join(read(index, subindex) for index, subindex, _ in pdo.mapped)
+        return b"".join([read(index, subindex) for index, subindex, _ in pdo.mapped])
 
-    def sync_frames(self, read) -> list[tuple[Pdo, bytes]]:
+    def sync_frames(self, read, sample=None) -> list[tuple[Pdo, bytes]]:
         """The synchronous TPDOs (types 0..240) the next SYNC sends and their data, sampled with
-        `read` now; nothing changes (on_sync sends them)."""
+        `read` now, or encoded from `sample` by a TPDO's `pack`; nothing changes (on_sync sends
+        them)."""
         out = []
         for pdo in self.tpdos:
             kind = pdo.trans_type
             if kind in EVENT_TYPES or (kind and pdo.syncs + 1 < kind):
                 continue
-            data = self._data(pdo, read)              # a cyclic one sampled only when sent
+            if sample is not None and pdo.pack is not None:    # a cyclic one sampled only when sent
+                data = pdo.pack(sample)
+            else:
+                data = self._data(pdo, read)
             if kind or data != pdo.last:
                 out.append((pdo, data))
         return out
@@ -191,18 +209,15 @@ class PdoSet:
         events the new sample raised."""
         for pdo, data in self.sync_frames(read) if frames is None else frames:
             self._send(pdo, data, now, send)
-        for pdo in self.tpdos:
-            if pdo.trans_type and pdo.trans_type not in EVENT_TYPES:
-                pdo.syncs = (pdo.syncs + 1) % pdo.trans_type
+        for pdo in self.cyclic_tpdos:
+            pdo.syncs = (pdo.syncs + 1) % pdo.trans_type
         self.events(now, read, send)
 
     def events(self, now: float, read, send) -> float | None:
         """The event-driven TPDOs due now (a changed value past its inhibit time, an event timer
         run out); returns the next instant one may fall due without a change (None: none)."""
         nxt = None
-        for pdo in self.tpdos:
-            if pdo.trans_type not in EVENT_TYPES:
-                continue
+        for pdo in self.event_tpdos:
             data = self._data(pdo, read)
             if data != pdo.last:
                 pdo.pending = True
