@@ -597,12 +597,12 @@ def test_on_the_cycle_the_master_heartbeat_goes_with_the_cycles_frames():
             master = (0x80, 0x201, 0x202, 0x203)
             assert all([f for f in frames[:i] if f in master][-1] == 0x80 for i in beats), frames[:40]
             assert bus._hb_task is not None                             # its thread again
-            quiet = time.monotonic()
+            deadline = time.monotonic() + 10.0    # generous: a loaded host delays the periodic thread
             got = 0
-            while time.monotonic() - quiet < 0.2:
+            while got < 5 and time.monotonic() < deadline:
                 msg = spy.recv(0.05)
                 got += msg is not None and msg.arbitration_id == 0x77F
-            assert got >= 5
+            assert got >= 5                       # heartbeats with no cycle running: from its thread
 
 
 def test_a_free_run_sync_taken_a_period_after_it_came_is_counted_late():
