@@ -1,6 +1,8 @@
 """Bridge + emulated drives on python-can's virtual bus (one process): enable, CSP tracking,
 watchdog, reset, and every injectable fault ending in a safe, reported state. Both profiles."""
 import math
+import subprocess
+import sys
 import time
 
 import pytest
@@ -415,6 +417,32 @@ def test_a_free_run_emulated_plant_samples_a_sync_at_its_time_since_the_first_no
     assert np.all(np.abs(late[GRID_SYNCS[1] + 1:]) < 0.05)          # rounded to whole periods: -0.4
     assert np.allclose(late[1:GRID_SYNCS[1]], -0.4, atol=0.05)
     assert arm.held_periods + arm.early_syncs <= 1
+
+
+def test_no_sync_of_a_free_run_emulated_arm_imports_a_module():
+    """Seen in a third of the 1 kHz composed free-runs: the last of GRID_SYNCS took 15-23 ms (the
+    grid's median by numpy, whose first call imports numpy.ma), 21 SYNCs unanswered, and the
+    master latched 'feedback lost (21 cycles)' on every drive 0.15 s into the run. A fresh
+    interpreter, as drive_emulator is: the SYNCs up to and past the grid's import nothing."""
+    code = """
+import sys
+from avic_control.scenario import load_scenario
+from avic_hw_bridge.emulated.arm import GRID_SYNCS, EmulatedArm
+sc = load_scenario("flat")
+arm = EmulatedArm(sc, realtime=True)
+q0 = arm.plant.q.copy()
+def sync(k):
+    arm.catch_up(100.0 + (k - 0.4 if k else 0.0) * sc.period_s)
+    arm.latch(q0, [True] * 3)
+    arm.advance()
+sync(0); sync(1)
+before = set(sys.modules)
+for k in range(2, GRID_SYNCS[1] + 5):
+    sync(k)
+print(sorted(set(sys.modules) - before), round(arm.plant.time_offset_s / sc.period_s, 3))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["[]", "-0.4"]
 
 
 @pytest.mark.parametrize("profile", PROFILES)

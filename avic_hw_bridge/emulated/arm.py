@@ -31,6 +31,8 @@ two SYNCs takes effect at the next one (a synchronous RPDO's CiA 301 timing).
 """
 from __future__ import annotations
 
+import cmath
+import statistics
 import time
 from collections import deque
 
@@ -119,9 +121,10 @@ class EmulatedArm:
         self._phases.append(phase)
         if self._syncs < last:
             return
-        phases = np.asarray(self._phases)
-        around = np.angle(np.mean(np.exp(2j * np.pi * phases))) / (2 * np.pi)
-        shift = around + float(np.median((phases - around + 0.5) % 1.0 - 0.5))
+        # the standard library, not numpy: np.median's first call imports numpy.ma (~15 ms, a
+        # SYNC unanswered for as long; 21 of them latch the master's feedback fault)
+        around = cmath.phase(sum(cmath.exp(2j * cmath.pi * p) for p in self._phases)) / (2 * cmath.pi)
+        shift = around + statistics.median((p - around + 0.5) % 1.0 - 0.5 for p in self._phases)
         self.plant.time_offset_s = ((shift + 0.5) % 1.0 - 0.5) * self.period_s
 
     def latch(self, targets, enabled) -> None:
