@@ -33,7 +33,8 @@ The tap (`attach_tap`, a `Tap`): one observer in the process itself, the chain's
 (avic_sim.nodes.recorder composed in control_chain), sees every message published on its
 `topics` as the object published, its topic and the wall-clock time of the publish (ns), on the
 publisher's thread, before any delivery; it must not block. It counts as one subscriber of each
-of its topics (subscriber_count), as a recorder in another process would.
+of its topics (subscriber_count), as a recorder in another process would. Its `pump()` runs at
+the end of each flush, on the flushing thread: the observers' slot, where the recording writes.
 
 Work for observers only (the controller's desired wrench, force error, psi and mode, the IK's
 manipulability: built and published by AvicNode.after_answer) waits in `later` until the chain's
@@ -76,6 +77,9 @@ class Tap(Protocol):
     def offer(self, topic: str, msg, time_ns: int) -> None:
         """msg (the published object, not to be modified) was published on topic at time_ns (wall
         clock, ns); called on the publisher's thread: it must not block."""
+
+    def pump(self) -> None:
+        """The observers' slot (flush): the tap's queued work, on the calling thread, briefly."""
 
 
 class LocalSubscription:
@@ -283,8 +287,10 @@ class IntraProcessBus:
                 sub._deliver()
 
     def flush(self) -> None:
-        """Send the outbox over DDS, in publish order (from any thread)."""
+        """Send the outbox over DDS, in publish order (from any thread), then pump the tap."""
         with self._flushing:
             while self.outbox:
                 pub, msg = self.outbox.popleft()
                 pub.dds.publish(msg)
+        if self.tap is not None:
+            self.tap.pump()

@@ -425,6 +425,9 @@ def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their
         def offer(self, topic, msg, time_ns):
             self.seen.append((topic, msg, time_ns, threading.get_ident(), len(delivered)))
 
+        def pump(self):
+            pass
+
     tap = Tap()
     bus.attach_tap(tap)
     _seal(bus)
@@ -443,3 +446,39 @@ def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their
     assert {ident for *_, ident, _ in tap.seen} == {threading.get_ident()}   # the publisher's thread
     assert [n for *_, n in tap.seen] == [0, 0, 0]                            # before any delivery
     _spin(executor, lambda: len(delivered) == 3)
+
+
+def test_each_flush_pumps_the_tap_on_the_flushing_thread_after_the_dds_copies(composed):
+    """The observers' slot: every flush (the flush topic delivered, in the executor; a cycle
+    thread's own flush) ends with the tap's pump() on the flushing thread, the outbox sent by then;
+    the chain's recording writes there, not on a thread of its own."""
+    import threading
+
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker, talker.create_publisher(Int32, "/flush", 10))
+    local = []
+    bus.subscription(listener, listener.create_subscription(Int32, "/flush", local.append, 10), local.append, 10)
+
+    class Tap:
+        topics = frozenset({"/flush"})
+
+        def __init__(self):
+            self.offered, self.pumps = 0, []
+
+        def offer(self, topic, msg, time_ns):
+            self.offered += 1
+
+        def pump(self):
+            self.pumps.append((threading.get_ident(), self.offered, len(bus.outbox)))
+
+    tap = Tap()
+    bus.attach_tap(tap)
+    _seal(bus)
+    for k in range(3):
+        pub.publish(Int32(data=k))
+        _spin(executor, lambda k=k: len(local) == k + 1)
+    assert tap.pumps == [(threading.get_ident(), k + 1, 0) for k in range(3)]   # the executor: this thread
+    flusher = threading.Thread(target=bus.flush)
+    flusher.start()
+    flusher.join(5)
+    assert len(tap.pumps) == 4 and tap.pumps[-1][0] not in (threading.get_ident(), None)

@@ -489,6 +489,38 @@ def test_a_feed_writes_as_soon_as_a_wake_on_message_is_queued():
     feed.close(timeout_s=30)
 
 
+def test_a_pumped_feed_writes_on_the_pumping_thread_and_on_its_own_only_once_the_pumps_stop():
+    """pump() (the chain's observers' slot): what is queued is written on the pumping thread, in
+    order; while pumps come the feed's thread writes nothing (one thread of the chain in Python at
+    a time); a pump that finds the thread writing returns at once; once no pump came for drain_s
+    the thread writes what is queued."""
+    import threading
+
+    from avic_sim.recording.feed import MessageFeed
+
+    written = []
+    feed = MessageFeed({"/a"}, lambda topic, msg: b"",
+                       lambda topic, data, ns: written.append((ns, threading.get_ident())), drain_s=2.0)
+    feed.pump()          # before the thread starts: it finds the pumps on
+    feed.start()
+    me = threading.get_ident()
+    for k in range(50):
+        feed.offer("/a", None, k)
+        feed.pump()
+    assert written == [(k, me) for k in range(50)]
+    with feed._writing:  # the thread writing: a pump leaves the queue to it
+        feed.offer("/a", None, 50)
+        feed.pump()
+        assert len(written) == 50
+    feed.offer("/a", None, 51)   # no pump from now on
+    deadline = time.monotonic() + 60
+    while len(written) < 52 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [ns for ns, _ in written] == list(range(52))
+    assert {ident for _, ident in written[50:]} == {feed._thread.ident}
+    feed.close(timeout_s=30)
+
+
 def _disk_full(room, real_write):
     """A DirectFile.write that fails with ENOSPC once `room` bytes are written (a full disk),
     having written what fits, as a disk that fills mid-write does."""
