@@ -226,3 +226,62 @@ def test_a_file_that_cannot_be_opened_fails_in_the_parent_at_once(tmp_path):
     (tmp_path / "run.mcap").mkdir()
     with pytest.raises(IsADirectoryError):
         PipedRunWriter(tmp_path / "run.mcap")
+
+
+def _step_messages(period_ns: int, steps: int):
+    """(topic, CDR, stamp ns) of /joint_states, /wrench and /commanded_pose for each step."""
+    from geometry_msgs.msg import PoseStamped, WrenchStamped
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    out = []
+    for k in range(steps):
+        ns = k * period_ns
+        sec, nanosec = divmod(ns, 1_000_000_000)
+        js, w, pose = JointState(), WrenchStamped(), PoseStamped()
+        for msg in (js, w, pose):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+        js.name, js.position = ["q1", "q2", "q3"], [0.3 + 1e-3 * k, 0.5, 0.2]
+        w.wrench.force.x = 1.0
+        pose.pose.position.x, pose.pose.position.y = 0.5, 0.1
+        out += [("/joint_states", serialize_message(js), ns), ("/wrench", serialize_message(w), ns),
+                ("/commanded_pose", serialize_message(pose), ns)]
+    return out
+
+
+def test_the_writing_process_derives_the_markers_and_counts_them_in_the_end_record(tmp_path, capfd):
+    """derive (the composed recorder's /markers): the writing process makes a MarkerArray of each
+    due step, at markers_hz of the stamps (here 50 Hz of 1 kHz steps: every 20th), logged at the
+    step's stamp, the arm at that step's joint angles; the end record's message_counts has them.
+    A factory that cannot be made says so on stderr; the file is written all the same."""
+    import json
+
+    from avic_control.scenario import load_scenario
+    from avic_ros.topics import MARKERS
+    from avic_sim.nodes.recorder import RecordedMarkers
+    from avic_sim.recording.reader import iter_messages
+
+    sc = load_scenario("flat")
+    path = tmp_path / "derived.mcap"
+    writer = PipedRunWriter(path, compression="none", derive=RecordedMarkers.spec(sc, 50.0))
+    types = {"/joint_states": "sensor_msgs/msg/JointState", "/wrench": "geometry_msgs/msg/WrenchStamped",
+             "/commanded_pose": "geometry_msgs/msg/PoseStamped"}
+    for topic, type_name in types.items():
+        writer.add_channel(topic, type_name)
+    for topic, data, ns in _step_messages(1_000_000, 100):
+        assert writer.write_serialized(topic, data, ns)
+    counts = writer.close({"message_counts": json.dumps({t: 100 for t in types})})
+    assert counts == {t: 100 for t in types}
+    markers = [m for m in iter_messages(path, [MARKERS])]
+    assert [m.log_time_ns for m in markers] == [k * 20_000_000 for k in range(5)]
+    first = markers[1].message.markers
+    assert {mk.ns for mk in first} >= {"links", "joints", "tool", "surface"}
+    assert json.loads(read_metadata(path)["avic_run_end"]["message_counts"]) == {**{t: 100 for t in types}, MARKERS: 5}
+
+    broken = PipedRunWriter(tmp_path / "plain.mcap", compression="none",
+                            derive={"factory": "avic_sim.no_such_module:Nothing", "args": {}})
+    broken.add_channel(TOPIC, TYPE)
+    assert broken.write_serialized(TOPIC, _float64(1.0), 1)
+    broken.close()
+    assert _messages(tmp_path / "plain.mcap") == [(TOPIC, _float64(1.0), 1)]
+    assert "recording process: no avic_sim.no_such_module:Nothing: ModuleNotFoundError" in capfd.readouterr().err

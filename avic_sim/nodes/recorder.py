@@ -19,12 +19,17 @@ the run (stray: off the grid, past the run's last step, on one answer topic alon
 it came, but counts as no step received; the recorder names the stray stamps in one line.
 SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
 the force, avic_sim.markers.StepMarkers as the live view draws them) are written at
-`markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording.
+`markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording
+(composed: made by the writing process from the step messages it writes, `RecordedMarkers` as
+PipedRunWriter's `derive`: a frame is ~0.5 ms of Python the chain's process does not spend).
 
 Composed in control_chain (`--node recorder`, last: run_sim.sh and run_hw.sh --composed), it
 records the chain's own messages with no DDS at all: the chain's bus hands it each message
-object its nodes publish (avic_ros.intra_process's tap), a thread of its own encodes them
-(avic_sim.recording.feed.MessageFeed: a bounded queue, so the publisher never waits) and a
+object its nodes publish (avic_ros.intra_process's tap) into a bounded queue, so the publisher
+never waits (avic_sim.recording.feed.MessageFeed); they are encoded in the chain's observers'
+slot, once the cycle's command is out (the bus's flush: MessageFeed.pump; servo_bridge in
+free-run: in the wait for the drives' answer), by the thread that is there anyway, and by a thread
+of the feed's own only when no slot comes (the start, the end, a backlog), and a
 process of its own writes the file (avic_sim.recording.piped.PipedRunWriter: the CDR bytes over a
 pipe that is never waited for, so the MCAP writing holds no lock of the chain's interpreter). A
 message that the full queue or the pipe's full buffer could not take is counted, per topic, as
@@ -34,11 +39,9 @@ writing process outlives a SIGKILL of the chain long enough to write all it was 
 kill loses at most what the queue held and what was not yet handed to the pipe (the queue's
 last DRAIN_S and the writer's SEND_S, under 100 ms of the run, as long as the thread keeps up:
 the closing line says how far behind the publishes it wrote); in a
-lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. The
-thread encodes each step once its /joint_command is queued, in the loop's wait for the next
-step; in free-run `fifo_priority` keeps the thread and the writing process from being
-preempted by the machine's other work (the thread holds the interpreter lock that the cycle
-then waits for). It is open before the chain's first step (nothing waits for /recorder/ready),
+lockstep run, which has no deadline, `lockstep_queue` makes the chain wait for it instead. In
+free-run `fifo_priority` keeps the feed's thread and the writing process from being preempted by
+the machine's other work. It is open before the chain's first step (nothing waits for /recorder/ready),
 ends with the run's /run_end as the chain's other nodes do, and closes the file when the chain
 releases its nodes, with every node's parameters read in the process. Messages of other
 processes are not in it.
@@ -80,7 +83,7 @@ from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPT
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
 from avic_sim.recording.run_clock import RunClock
-from avic_sim.recording.metadata import QUEUE_OVERFLOW, run_metadata
+from avic_sim.recording.metadata import QUEUE_OVERFLOW, metadata_json, run_metadata, scenario_from_metadata
 from avic_sim.recording.piped import PipedRunWriter
 from avic_sim.recording.schemas import qos_yaml
 from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
@@ -135,10 +138,11 @@ class Recorder(AvicNode):
                                 stop_after_s=self.params["stop_after_s"])
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            if self.composed:   # written by a process of its own, fed over a pipe
+            if self.composed:   # written by a process of its own, fed over a pipe; /markers made there
+                derive = RecordedMarkers.spec(self.scenario, self.params["markers_hz"]) if self.params["markers_hz"] > 0 else None
                 self.writer = PipedRunWriter(self.path, metadata, flush_period_ns=COMPOSED_FLUSH_NS,
                                              flush_wall_s=COMPOSED_FLUSH_NS / 1e9,
-                                             fifo_priority=self.params["fifo_priority"])
+                                             fifo_priority=self.params["fifo_priority"], derive=derive)
             else:
                 self.writer = McapRunWriter(self.path, metadata=metadata)
         except OSError as exc:
@@ -152,7 +156,7 @@ class Recorder(AvicNode):
         self.received = set()
         self._topics_ok_at = None
         self.markers = None
-        if self.params["markers_hz"] > 0:
+        if self.params["markers_hz"] > 0 and not self.composed:
             self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
             self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
         self.on_topic = {}             # topic -> its callback
@@ -398,6 +402,27 @@ class Recorder(AvicNode):
 
     def release(self) -> None:
         self.close()  # SIGINT/SIGTERM too: the file gets its summary
+
+
+class RecordedMarkers:
+    """The composed recorder's /markers, made in its writing process (PipedRunWriter's derive):
+    a MarkerArray after the message that completes a due step, logged at that step's stamp."""
+
+    channels = ((MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH)),)
+
+    def __init__(self, scenario_raw: str, scenario: str, markers_hz: float):
+        sc = scenario_from_metadata({"scenario_raw": json.loads(scenario_raw), "scenario": scenario})
+        self.markers = StepMarkers(Scene.from_scenario(sc), markers_hz, decode_topic)
+
+    @classmethod
+    def spec(cls, scenario, markers_hz: float) -> dict:
+        """The derive spec that makes them for this scenario at markers_hz."""
+        return {"factory": f"{__name__}:{cls.__name__}",
+                "args": {"scenario_raw": metadata_json(scenario.raw), "scenario": scenario.name, "markers_hz": markers_hz}}
+
+    def derive(self, topic: str, data: bytes) -> tuple[tuple[str, bytes, int], ...]:
+        scene = self.markers.offer(topic, data) if topic in MARKER_TOPICS else None
+        return () if scene is None else ((MARKERS, serialize_message(marker_array(*scene)), scene[0]),)
 
 
 def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str,

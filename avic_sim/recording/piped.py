@@ -26,11 +26,19 @@ the parent dies (SIGKILL included): at end of file without END, it writes every
 frame it got, closes its open chunk and leaves the file without its summary, as a killed writer
 would, for `avic recover`; so a kill of the parent loses only what it had not yet handed to the
 pipe. `fifo_priority` > 0: the process runs at SCHED_FIFO at that priority (when allowed).
+
+`derive` ({"factory": "module:name", "args": {...}}, JSON): in the writing process, factory(**args)
+gives what derives messages from those written (the recorder's /markers: its RecordedMarkers):
+its `channels` ((topic, type, qos), ...) are added to the file and `derive(topic, cdr)` returns
+(topic, cdr, log time ns) to write after each message, at its publish time; their counts are
+added to the end record's message_counts. A factory or derive that raises stops the deriving
+only (one line on stderr); the file goes on.
 """
 from __future__ import annotations
 
 import errno
 import fcntl
+import importlib
 import json
 import os
 import select
@@ -61,11 +69,13 @@ class PipedRunWriter:
 
     def __init__(self, path, metadata: dict[str, str] | None = None, compression: str | None = None,
                  flush_period_ns: int | None = FLUSH_PERIOD_NS, flush_wall_s: float | None = FLUSH_WALL_S,
-                 chunk_size: int = CHUNK_SIZE, fifo_priority: int = 0, limit: int = BUFFER_LIMIT):
+                 chunk_size: int = CHUNK_SIZE, fifo_priority: int = 0, limit: int = BUFFER_LIMIT,
+                 derive: dict | None = None):
         self.path = Path(path)
         fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
         config = {"path": str(self.path), "fd": fd, "compression": compression, "chunk_size": chunk_size,
-                  "flush_period_ns": flush_period_ns, "flush_wall_s": flush_wall_s, "fifo_priority": fifo_priority}
+                  "flush_period_ns": flush_period_ns, "flush_wall_s": flush_wall_s, "fifo_priority": fifo_priority,
+                  "derive": derive}
         try:   # -m from this checkout's root: the writing process runs the same code as this one
             self._proc = subprocess.Popen([sys.executable, "-m", __name__, json.dumps(config)],
                                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,),
@@ -226,6 +236,7 @@ def serve(fd: int, config: dict, status) -> int:
                                flush_period_ns=config["flush_period_ns"], flush_wall_s=config["flush_wall_s"],
                                fd=config["fd"])
         channels: dict[int, str] = {}
+        deriver, derived = _deriver(config.get("derive"), writer)
         pending = bytearray()
         while True:
             if not select.select([fd], [], [], config["flush_wall_s"] or None)[0]:
@@ -247,6 +258,8 @@ def serve(fd: int, config: dict, status) -> int:
                 at = end
                 if kind == MESSAGE:
                     writer.write_serialized(channels[channel], payload, ns, publish_ns)
+                    if deriver is not None:
+                        deriver = _derive(deriver, derived, writer, channels[channel], payload, publish_ns)
                 elif kind == CHANNEL:
                     spec = json.loads(payload)
                     writer.add_channel(spec["topic"], spec["type"], spec["qos"])
@@ -255,7 +268,7 @@ def serve(fd: int, config: dict, status) -> int:
                     spec = json.loads(payload)
                     writer.add_metadata(spec["name"], spec["data"])
                 elif kind == END:
-                    writer.close(json.loads(payload) or None)
+                    writer.close(_with_derived(json.loads(payload), derived) or None)
                     status.write(CLOSED + b"\n")
                     status.flush()
                     return 0
@@ -266,6 +279,42 @@ def serve(fd: int, config: dict, status) -> int:
         status.write(ERROR + f" {exc.errno or errno.EIO} {exc.strerror or exc}\n".encode())
         status.flush()
         return 1
+
+
+def _deriver(spec: dict | None, writer: McapRunWriter):
+    """(the derive hook of `spec`, {its topic: count}) with its channels added; (None, {}) without
+    one or when it cannot be made (said on stderr)."""
+    if not spec:
+        return None, {}
+    try:
+        module, _, name = spec["factory"].partition(":")
+        deriver = getattr(importlib.import_module(module), name)(**spec["args"])
+        for topic, type_name, qos in deriver.channels:
+            writer.add_channel(topic, type_name, qos)
+    except Exception as exc:  # noqa: BLE001 - the recording goes on without what it derives
+        print(f"recording process: no {spec.get('factory')}: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return None, {}
+    return deriver, {topic: 0 for topic, _, _ in deriver.channels}
+
+
+def _derive(deriver, derived: dict, writer: McapRunWriter, topic: str, payload: bytes, publish_ns: int):
+    """Write what deriver makes of one message; the deriver, or None once it raised (said)."""
+    try:
+        out = deriver.derive(topic, payload)
+    except Exception as exc:  # noqa: BLE001 - as in _deriver
+        print(f"recording process: deriving stopped: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return None
+    for d_topic, data, log_ns in out:
+        writer.write_serialized(d_topic, data, log_ns, publish_ns)
+        derived[d_topic] += 1
+    return deriver
+
+
+def _with_derived(end: dict, derived: dict) -> dict:
+    """The end record with the derived messages' counts in its message_counts."""
+    if derived and "message_counts" in end:
+        end["message_counts"] = json.dumps({**json.loads(end["message_counts"]), **derived}, sort_keys=True)
+    return end
 
 
 def main(argv: list[str]) -> int:
