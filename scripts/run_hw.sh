@@ -32,8 +32,8 @@
 # is), then --params-file. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node and the emulator get them).
 # --composed: ft_sensor_driver, impedance_controller, ik_resolver, servo_bridge and the recorder in one
-# process (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of
-# its own, open before the first SYNC); drive_emulator in its own. AVIC_RECORDER_PROCESS=1 (for
+# process (control_chain, in-process delivery; the recorder encodes the chain's messages after each
+# command and a process of its own writes the file, open before the first SYNC); drive_emulator in its own. AVIC_RECORDER_PROCESS=1 (for
 # bench/bench_rates.py --recorder process): the recorder in a process of its own, fed over DDS, as
 # without --composed.
 # servo_bridge and ft_sensor_driver are managed nodes started unconfigured (autostart false): the

@@ -12,7 +12,7 @@
 # The metrics come from the recording, computed by the same code as `avic sim`. --rate and --set
 # change the scenario as `avic sim --rate/--set` do (every node gets rate_hz and set). --composed:
 # ft_sensor_driver, impedance_controller, ik_resolver, plant_sim and the recorder in one process
-# (control_chain, in-process delivery; the recorder writes the chain's messages on a thread of its own). --live: live_view too, the run live in Foxglove on
+# (control_chain, in-process delivery; the recorder encodes the chain's messages after each command, a process of its own writes them). --live: live_view too, the run live in Foxglove on
 # ws://127.0.0.1:8765 (config/live_view.yaml; AVIC_LIVE_PORT another port, 0 a free one; README
 # "Live view in Foxglove"); the run's step 0 waits until the viewer has matched the graph.
 set -euo pipefail
