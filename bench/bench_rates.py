@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_rates.py [--duration 10] [--rates 1000,500,250]
         [--modes five,composed,hw] [--scenario flat] [--keep DIR]
-        [--recorder inside,process] [--rounds 1] [--load 0]
+        [--recorder inside,process] [--rounds 1] [--load 0] [--live]
 
 For each rate, each mode runs the simulated graph in free-run on the wall clock with the
 recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose command has not
@@ -10,7 +10,7 @@ arrived by the next tick is a deadline miss):
 - five:     plant_sim, ft_sensor_driver, impedance_controller, ik_resolver, recorder, one
             process each (scripts/run_sim.sh);
 - composed: the five in one control_chain process (in-process delivery; the recorder fed by
-            the chain's bus, writing on a thread of its own: run_sim.sh --composed).
+            the chain's bus, encoding after each command: run_sim.sh --composed).
 Then the floor, at the same rate: a trivial Python loop in its own process on absolute
 deadlines, sleeping to each, busy each cycle for as long as the composed chain's own work
 per cycle in this run (its cycle p50: publish of step k to its /joint_command, all on one
@@ -31,7 +31,10 @@ the composed recorder's thread) is in the CPU column, not in the floor's work.
 `process`, the recorder in a process of its own at nice 10 fed over DDS (AVIC_RECORDER_PROCESS=1),
 the layouts alternating within each round. --rounds N: the whole table N times, in one run.
 --load N: N busy Python loops (`while 1: pass`) beside every cell and floor, started before the
-first cell and ended (by PID) after the last.
+first cell and ended (by PID) after the last. --live (hw only): run_hw.sh --live too, the live
+view served on a free port, and a Foxglove client (test/foxglove_ws_client.py, a process of its
+own) subscribed to every channel it advertises, from the moment it serves to the run's end; its
+cell says how many messages the client got.
 
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
@@ -164,16 +167,57 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
             "others": win["others_s"] / max(win["wall_s"], 1e-9)}
 
 
+LIVE_CLIENT = """
+import sys, time
+sys.path.insert(0, sys.argv[2])
+from foxglove_ws_client import FoxgloveClient
+client, count = FoxgloveClient(sys.argv[1]), 0
+deadline = time.monotonic() + 1.0
+while time.monotonic() < deadline and not client.closed:
+    client.recv(0.05)                      # the advertisements
+if not client.closed:
+    client.subscribe(list(client.channels.values()))
+while not client.closed:
+    count += client.recv(1.0) is not None
+print(count)
+"""
+"""A Foxglove client of the live view (argv: its URL, test/'s path), a process of its own, as a
+viewer is: subscribed to every channel advertised within a second, it counts the messages it
+gets until the server closes, and prints the count."""
+
+
+class LiveClient:
+    """LIVE_CLIENT on `url`, started now; close() waits for its count."""
+
+    def __init__(self, url: str):
+        self.proc = subprocess.Popen([sys.executable, "-c", LIVE_CLIENT, url, str(ROOT / "test")],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def close(self) -> int | None:
+        try:
+            out, _ = self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.communicate()
+            return None
+        return int(out) if out.strip().isdigit() else None
+
+
 def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=None, on_done=None,
-           env: dict | None = None, extra: tuple[str, ...] = (), tag: str = "") -> dict:
+           env: dict | None = None, extra: tuple[str, ...] = (), tag: str = "", live: bool = False) -> dict:
     """One free-run run_hw.sh --emulate --composed: its metrics, the bridge's timing and state,
     the recorder's missing steps, and the CPU of its processes per step. on_running({name: pid})
     is called once the drives are enabled, on_done({name: pid}) once the bridge's run is done;
     env: the script's environment (default this process's); extra: more run_hw.sh arguments; tag:
-    the end of the run's directory name (hw-RATE-TAG)."""
+    the end of the run's directory name (hw-RATE-TAG); live: with the live view and a client
+    subscribed to all of it (LiveClient)."""
     run = out / f"hw-{rate:g}{tag}"
     cmd = ["bash", str(ROOT / "scripts" / "run_hw.sh"), scenario, "--emulate", "--composed", "--timing", "free-run",
            "--rate", f"{rate:g}", "--duration", f"{duration:g}", "--out", str(run), "--json", *extra]
+    if live:
+        cmd.append("--live")
+        env = {**(env or os.environ), "AVIC_LIVE_PORT": "0"}
+    client = None
     if rate == 250:
         cmd += ["--set", "sensor.cutoff_hz=100.0"]
     err = out / f"hw-{rate:g}{tag}.stderr"
@@ -189,6 +233,10 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
                 writing = re.search(r"\[recorder\]: recording .* by process (\d+)", text)   # the chain's writer
                 if writing:
                     pids["recording"] = int(writing.group(1))
+                if live and client is None and (run / "live_view.log").exists():
+                    serving = re.search(r"serving (ws://\S+),", (run / "live_view.log").read_text())
+                    if serving:
+                        client = LiveClient(serving.group(1))
                 sampler.watch(pids)
                 if t0 is None and "drives enabled" in text:
                     t0 = time.monotonic_ns()
@@ -202,6 +250,7 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
             stdout = proc.stdout.read()
     finally:
         sampler.stop()
+        viewed = client.close() if client is not None else None
     chain = (run / "control_chain.log").read_text()
     timing = re.search(r"timing of the run: (\{.*\})", chain)
     done = re.search(r"done: (\{.*\})", chain)
@@ -220,7 +269,7 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
     recording["bridge_skipped"] = (int(skipped.group(1)), int(skipped.group(2))) if skipped else None
     win = sampler.window(t0, t1)
     steps = max(recording["steps"], 1)
-    return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": bridge,
+    return {"recording": recording, "timing": json.loads(timing.group(1)), "bridge": bridge, "viewed": viewed,
             "recorder_missing": sum(ast.literal_eval(missing.group(1)).values()) if missing else None,
             "cpu_ms": sum(p["total"] for p in win["procs"].values()) * 1e3 / steps,
             "cpu_by_process": {name: {k: v * 1e3 / steps for k, v in p.items()} for name, p in win["procs"].items()}}
@@ -245,6 +294,7 @@ def main() -> int:
     ap.add_argument("--recorder", default="inside", help="hw: inside (control_chain), process (its own), or both")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--load", type=int, default=0, help="busy Python loops beside the run")
+    ap.add_argument("--live", action="store_true", help="hw: with the live view and a Foxglove client subscribed")
     args = ap.parse_args()
     layouts = [r for r in args.recorder.split(",") if r]
     if not layouts or any(r not in ("inside", "process") for r in layouts):
@@ -270,7 +320,7 @@ def main() -> int:
                         env = None if layout == "inside" else {**os.environ, "AVIC_RECORDER_PROCESS": "1"}
                         try:
                             cells[cell] = (run_hw(args.scenario, args.duration, rate, out, env=env,
-                                                  tag=f"-{layout}-{round_}") if mode == "hw"
+                                                  tag=f"-{layout}-{round_}", live=args.live) if mode == "hw"
                                            else run_graph(mode, args.scenario, args.duration, rate, out))
                         except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
                             cells[cell] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
@@ -291,7 +341,8 @@ def main() -> int:
             busy.wait()
         if tmp is not None:
             tmp.cleanup()
-    print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on, {args.load} busy loops beside; "
+    print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on, {args.load} busy loops beside"
+          f"{', hw with the live view and a client' if args.live else ''}; "
           f"misses = steps whose command came after the next tick (floor: cycles whose work ended after the next deadline)")
     print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others (hw: the run's end)")
     for rate, cells in rows:
@@ -311,7 +362,8 @@ def main() -> int:
                 else:
                     print(f"  {rate:5.0f}  {mode:9s}  {r['cycles_skipped'] / max(r['steps'] + r['cycles_skipped'], 1) * 100:7.2f} %   "
                           f"{t['command_ms_p50']:7.3f} {t['command_ms_p99']:7.3f}  | {c['cpu_ms']:7.3f}     | "
-                          f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}")
+                          f"state {b['state']}, {b['watchdog']} watchdog trips, recorder missed {c['recorder_missing']}"
+                          + (f", live client got {c['viewed']} messages" if c["viewed"] is not None else ""))
                 print("                   CPU ms/step: " + "; ".join(
                     f"{name} {kinds['total']:.2f} (" + ", ".join(f"{k} {v:.2f}" for k, v in kinds.items()
                                                              if k != "total" and v >= 0.01) + ")"
