@@ -26,7 +26,7 @@ from avic_hw_bridge.nodes.servo_bridge import ServoBridge
 from avic_ros.composition import container_help, run_composed
 from avic_ros.nodes.ik_resolver import IkResolverNode
 from avic_ros.nodes.impedance_controller import ImpedanceController
-from avic_ros.runtime import wants_help
+from avic_ros.runtime import HELP_FLAGS, program_arguments, wants_help
 from avic_sim.nodes.plant_sim import PlantSim
 from avic_sim.nodes.recorder import Recorder
 
@@ -42,7 +42,8 @@ COMPONENTS = {
 
 
 def parse(argv: list[str]) -> list[tuple[str, list[str]]]:
-    """`--node NAME args... --node NAME args...` -> [(NAME, args), ...]; ValueError on anything else."""
+    """`--node NAME args... --node NAME args...` -> [(NAME, args), ...]; ValueError on anything else
+    (a node's own argument other than --help before its --ros-args included)."""
     groups: list[tuple[str, list[str]]] = []
     for arg in argv:
         if groups and groups[-1][0] == "--node":
@@ -60,6 +61,11 @@ def parse(argv: list[str]) -> list[tuple[str, list[str]]]:
             raise ValueError(f"{arg!r} before the first --node")
     if not groups or groups[-1][0] == "--node":
         raise ValueError("usage: control_chain --node NAME [--ros-args ...] [--node NAME ...]")
+    for name, args in groups:
+        unknown = [a for a in program_arguments(args) if a not in HELP_FLAGS]
+        if unknown:
+            raise ValueError(f"--node {name}: unrecognized arguments: {' '.join(unknown)} (a node takes its "
+                             "parameters after --ros-args: -p NAME:=VALUE or --params-file FILE)")
     return groups
 
 

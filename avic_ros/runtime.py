@@ -493,11 +493,19 @@ def run(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
     delivery_timeout_s: the longest the publishers wait for acknowledgements at the end (module doc).
     Returns 0 on a requested stop, 2 on an invalid parameter at start, 1 on another failure.
     With -h/--help among the program's arguments (wants_help), prints node_help(node_factory) and
-    returns 0 before anything else (node_factory: a node class with `param_specs()` and `NAME`).
+    returns 0 before anything else (node_factory: a node class with `param_specs()` and `NAME`);
+    any other argument of the program's own (not after --ros-args; args[0] is the program) is
+    refused in one line, exit 2, before anything else too.
     """
-    if wants_help(sys.argv if args is None else args):
+    argv = sys.argv if args is None else args
+    if wants_help(argv):
         sys.stdout.write(node_help(node_factory, prog or _program_name()))
         return EXIT_OK
+    unknown = program_arguments(argv)[1:]
+    if unknown:
+        _print_error(prog or _program_name(), f"unrecognized arguments: {' '.join(unknown)} (a node takes its "
+                     "parameters after --ros-args: -p NAME:=VALUE or --params-file FILE; --help lists them)")
+        return EXIT_BAD_PARAMETER
     return spin_nodes(lambda: [node_factory()], args, prog=prog, poll_s=poll_s,
                       cleanup_timeout_s=cleanup_timeout_s, delivery_timeout_s=delivery_timeout_s)
 

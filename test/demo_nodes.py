@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cleanup = float(os.environ.get("DEMO_CLEANUP_TIMEOUT_S", CLEANUP_TIMEOUT_S))
     teardown.DDS_TEARDOWN_S = float(os.environ.get("DEMO_DDS_TEARDOWN_S", teardown.DDS_TEARDOWN_S))
-    return run(NODES[argv[1]], argv, prog=f"demo_{argv[1]}", cleanup_timeout_s=cleanup)
+    return run(NODES[argv[1]], [argv[0], *argv[2:]], prog=f"demo_{argv[1]}", cleanup_timeout_s=cleanup)
 
 
 if __name__ == "__main__":

@@ -136,3 +136,34 @@ def test_help_after_ros_args_is_rcls_and_refused_with_one_line(ros_processes):
     lines = proc.stderr().strip().splitlines()
     assert lines == ["ik_resolver: error: unknown ROS arguments after --ros-args: ['--help'] (the program's own, "
                      "e.g. --help, go before --ros-args)"], lines
+
+
+@pytest.mark.parametrize("script", sorted(s for s in SCRIPTS if node_class(SCRIPTS[s].split(":")[0]) is not None))
+def test_a_nodes_unknown_argument_is_refused_in_one_line_before_any_ros_work(tmp_path, script):
+    """`plant_sim --bogus` used to start and ignore it: a typo'd option (`-p` without
+    --ros-args) ran the node on its defaults. Now one line, exit 2, nothing touched."""
+    env = ros_environment(free_domain_id())
+    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
+    env["PYTHONPATH"] = str(ROOT)
+    harness = HARNESS.replace("sys.argv = [sys.argv[2], sys.argv[3]]", "sys.argv = sys.argv[2:]")
+    done = subprocess.run([sys.executable, "-c", harness, SCRIPTS[script], script, "-p", "scenario:=flat",
+                           "--ros-args", "-p", "scenario:=flat"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=180)
+    assert done.returncode == 2, (done.returncode, done.stderr[-3000:])
+    assert done.stderr.splitlines() == [
+        f"{script}: error: unrecognized arguments: -p scenario:=flat (a node takes its parameters after "
+        "--ros-args: -p NAME:=VALUE or --params-file FILE; --help lists them)"]
+
+
+def test_a_composed_nodes_unknown_argument_is_refused_in_one_line(tmp_path):
+    env = ros_environment(free_domain_id())
+    env["PYTHONPATH"] = str(ROOT)
+    harness = HARNESS.replace("sys.argv = [sys.argv[2], sys.argv[3]]", "sys.argv = sys.argv[2:]")
+    done = subprocess.run([sys.executable, "-c", harness, SCRIPTS["control_chain"], "control_chain",
+                           "--node", "ik_resolver", "--ros-args", "-p", "scenario:=flat", "--",
+                           "--bogus", "--node", "recorder"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=180)
+    assert done.returncode == 2, (done.returncode, done.stderr[-3000:])
+    assert done.stderr.splitlines() == [
+        "control_chain: error: --node ik_resolver: unrecognized arguments: --bogus (a node takes its parameters "
+        "after --ros-args: -p NAME:=VALUE or --params-file FILE)"]
