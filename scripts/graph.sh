@@ -5,7 +5,7 @@
 # node that failed first is named once (pid, its cause, exit status or signal, the end of its log) and
 # the others, stopped by the script, are reported as stopped. avic_traps: on SIGINT (a terminal's
 # Ctrl-C, which reaches every process of its group) or SIGTERM a script stops every node it started
-# and exits 130 (avic_interrupted).
+# and exits 130 after SIGINT, 143 after SIGTERM (128 + the signal: avic_interrupted).
 # What the nodes tell the person running the graph (AvicNode.tell: their `<name>.progress` logger,
 # e.g. `ready`, the run's progress once a second, `recording closed`) is relayed from their logs to
 # stderr as `<name>: <line>` while the script waits (avic_relay); on a terminal the progress lines
@@ -335,7 +335,8 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
 
 avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM trap (avic_traps). Every node
   # that had not ended counts as stopped (with a terminal's Ctrl-C each got the SIGINT too, and may
-  # have ended already) and is stopped by PID (avic_stop_all); then exit 130. It runs to its end:
+  # have ended already) and is stopped by PID (avic_stop_all); then exit 130 (INT) or 143 (TERM),
+  # as a shell reports a command its signal ended. It runs to its end:
   # errexit off, and SIGINT and SIGTERM ignored from here on (a second Ctrl-C changes nothing, the
   # grace is kept: the recorder gets its time to close the recording). The script's own, not its
   # nodes': each of those got the terminal's second SIGINT too, a stop request it already has.
@@ -351,6 +352,7 @@ avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM tr
        "another Ctrl-C is ignored)" >&2
   for pid in "${AVIC_PIDS[@]}"; do [ -n "${AVIC_STATUS[$pid]+x}" ] || AVIC_STOPPED[$pid]=1; done
   avic_stop_all
+  [ "$1" = TERM ] && exit 143
   exit 130
 }
 

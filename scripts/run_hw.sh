@@ -25,7 +25,7 @@
 # runs the emulator's threads at SCHED_FIFO N (default: 40 in free-run, below servo_bridge's cycle at
 # 50, as real drives answer on processors of their own; 0 in lockstep; docs/hardware.md).
 # Stops every process it started (by PID) at the end or on Ctrl-C (as run_sim.sh: SIGTERM, SIGKILL after
-# AVIC_STOP_GRACE_S, exit 130); a --params-file that cannot be read is refused first. A node that fails (e.g. servo_bridge
+# AVIC_STOP_GRACE_S, exit 130, 143 on SIGTERM); a --params-file that cannot be read is refused first. A node that fails (e.g. servo_bridge
 # on a latched drive or F/T fault) ends the run at once, exit 1, naming it and its cause. Node parameters:
 # config/<exe>.yaml, then DIR/params.yaml (written here), then --calibration FILE (servo_bridge's
 # offsets_rad and directions, as `avic hw calibrate` measures and writes them; checked as --params-file
@@ -42,7 +42,7 @@
 # --params-file; AVIC_LIVE_PORT another port, 0 a free one).
 # Exit codes: 0 a complete run with the drives RUNNING at its end; 1 a failed run or drives not
 # RUNNING at the end; 2 bad input (nothing started); 3 the recording does not hold the whole run
-# (avic analyze); 130 Ctrl-C.
+# (avic analyze); 130 Ctrl-C, 143 SIGTERM.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$here/bootstrap.sh"

@@ -5,7 +5,7 @@
 # Starts plant_sim, ft_sensor_driver, impedance_controller, ik_resolver and recorder, each as
 # its own process, in lockstep simulated time; stops them (by PID) at the end or on Ctrl-C (the
 # terminal's, to the whole group, or a SIGINT/SIGTERM to the script): SIGTERM to every node, SIGKILL
-# to what is left AVIC_STOP_GRACE_S (15 s) later, a second Ctrl-C ignored meanwhile; exit 130.
+# to what is left AVIC_STOP_GRACE_S (15 s) later, a second Ctrl-C ignored meanwhile; exit 130, 143 on SIGTERM.
 # The run fails (exit 1) as soon as a node fails, or when plant_sim has not ended by a deadline
 # from the duration (graph.sh avic_deadline); the line before the exit names the node that
 # failed first. ROS_DOMAIN_ID: the one set in the environment (refused if in use), else a free one.

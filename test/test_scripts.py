@@ -222,12 +222,15 @@ def test_a_second_ctrl_c_during_the_clean_up_does_not_cut_it_short(ros_processes
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_to_the_script_alone_stops_every_node(ros_processes, tmp_path, signum):
+    """A SIGINT or SIGTERM to the script alone (a supervisor: `timeout`, systemd, a CI runner):
+    every node stopped by PID, the recording closed; exit 128 + the signal, as a shell reports a
+    command that signal ended (SIGTERM gave 130, a Ctrl-C's, before)."""
     out = tmp_path / "run"
     process = _running(ros_processes, out, SCRIPT)
     started = _started(process)
     assert len(started) == 5 and all(map(_alive, started.values()))
     process.signal(signum)
-    assert process.wait(120) == 130, process.stderr()[-2000:]
+    assert process.wait(120) == 128 + signum, process.stderr()[-2000:]
     assert _stopped(process.stderr()) == [f"{name} (pid {pid})" for name, pid in started.items()]
     assert not [pid for pid in started.values() if _alive(pid)]
     _assert_the_recording_closed(out / "run.mcap")
