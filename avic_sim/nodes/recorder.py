@@ -157,8 +157,9 @@ class Recorder(AvicNode):
         self._topics_ok_at = None
         self.markers = None
         if self.params["markers_hz"] > 0 and not self.composed:
-            self.markers = StepMarkers(Scene.from_scenario(self.scenario), self.params["markers_hz"], decode_topic)
-            self.writer.add_channel(MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH))
+            self.markers = RecordedMarkers(self.scenario, self.params["markers_hz"])
+            for channel in RecordedMarkers.channels:
+                self.writer.add_channel(*channel)
         self.on_topic = {}             # topic -> its callback
         self.clock = RunClock(GRAPH_TOPICS)
         for topic, type_name in GRAPH_TOPICS.items():
@@ -199,7 +200,7 @@ class Recorder(AvicNode):
         stamps = self.stamps.get(topic)
         diagnostics = topic == "/diagnostics"
         run_end = topic == RUN_END
-        markers = self.markers if topic in MARKER_TOPICS else None
+        markers = self.markers
 
         composed = self.composed
         clock = self.clock
@@ -211,9 +212,8 @@ class Recorder(AvicNode):
             if not self.writer.write_serialized(topic, data, clock.log_time(topic, data), now):
                 return False
             self.received.add(topic)
-            scene = markers.offer(topic, data) if markers is not None else None
-            if scene is not None:
-                self.writer.write_serialized(MARKERS, serialize_message(marker_array(*scene)), scene[0], now)
+            for derived, frame, frame_ns in markers.derive(topic, data) if markers is not None else ():
+                self.writer.write_serialized(derived, frame, frame_ns, now)
             if diagnostics and b"servo_bridge" in data:
                 self.note_published(data)
             if run_end and self.run_end_ns is None:
@@ -405,24 +405,29 @@ class Recorder(AvicNode):
 
 
 class RecordedMarkers:
-    """The composed recorder's /markers, made in its writing process (PipedRunWriter's derive):
-    a MarkerArray after the message that completes a due step, logged at that step's stamp."""
+    """The recorder's /markers: a MarkerArray after the message that completes a due step, logged
+    at that step's stamp. Composed, made in the writing process (PipedRunWriter's derive, `spec`)."""
 
     channels = ((MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH)),)
 
-    def __init__(self, scenario_raw: str, scenario: str, markers_hz: float):
-        sc = scenario_from_metadata({"scenario_raw": json.loads(scenario_raw), "scenario": scenario})
-        self.markers = StepMarkers(Scene.from_scenario(sc), markers_hz, decode_topic)
+    def __init__(self, scenario, markers_hz: float):
+        self.markers = StepMarkers(Scene.from_scenario(scenario), markers_hz, decode_topic)
 
     @classmethod
     def spec(cls, scenario, markers_hz: float) -> dict:
-        """The derive spec that makes them for this scenario at markers_hz."""
-        return {"factory": f"{__name__}:{cls.__name__}",
+        """The derive spec that makes them for this scenario at markers_hz (`recorded_markers`)."""
+        return {"factory": f"{__name__}:recorded_markers",
                 "args": {"scenario_raw": metadata_json(scenario.raw), "scenario": scenario.name, "markers_hz": markers_hz}}
 
     def derive(self, topic: str, data: bytes) -> tuple[tuple[str, bytes, int], ...]:
         scene = self.markers.offer(topic, data) if topic in MARKER_TOPICS else None
         return () if scene is None else ((MARKERS, serialize_message(marker_array(*scene)), scene[0]),)
+
+
+def recorded_markers(scenario_raw: str, scenario: str, markers_hz: float) -> RecordedMarkers:
+    """RecordedMarkers in the writing process, the scenario rebuilt from RecordedMarkers.spec's args."""
+    sc = scenario_from_metadata({"scenario_raw": json.loads(scenario_raw), "scenario": scenario})
+    return RecordedMarkers(sc, markers_hz)
 
 
 def run_metadata_end(node_params: dict, counts: dict, missing: dict, wall_s: float, run_failed: str,

@@ -236,7 +236,7 @@ def serve(fd: int, config: dict, status) -> int:
                                flush_period_ns=config["flush_period_ns"], flush_wall_s=config["flush_wall_s"],
                                fd=config["fd"])
         channels: dict[int, str] = {}
-        deriver, derived = _deriver(config.get("derive"), writer)
+        deriver, derived = _deriver(config.get("derive"), writer)   # derived: its topics
         pending = bytearray()
         while True:
             if not select.select([fd], [], [], config["flush_wall_s"] or None)[0]:
@@ -259,7 +259,7 @@ def serve(fd: int, config: dict, status) -> int:
                 if kind == MESSAGE:
                     writer.write_serialized(channels[channel], payload, ns, publish_ns)
                     if deriver is not None:
-                        deriver = _derive(deriver, derived, writer, channels[channel], payload, publish_ns)
+                        deriver = _derive(deriver, writer, channels[channel], payload, publish_ns)
                 elif kind == CHANNEL:
                     spec = json.loads(payload)
                     writer.add_channel(spec["topic"], spec["type"], spec["qos"])
@@ -268,7 +268,7 @@ def serve(fd: int, config: dict, status) -> int:
                     spec = json.loads(payload)
                     writer.add_metadata(spec["name"], spec["data"])
                 elif kind == END:
-                    writer.close(_with_derived(json.loads(payload), derived) or None)
+                    writer.close(_with_counts(json.loads(payload), writer, derived) or None)
                     status.write(CLOSED + b"\n")
                     status.flush()
                     return 0
@@ -282,10 +282,10 @@ def serve(fd: int, config: dict, status) -> int:
 
 
 def _deriver(spec: dict | None, writer: McapRunWriter):
-    """(the derive hook of `spec`, {its topic: count}) with its channels added; (None, {}) without
-    one or when it cannot be made (said on stderr)."""
+    """(the derive hook of `spec`, its topics) with its channels added; (None, ()) without one or
+    when it cannot be made (said on stderr)."""
     if not spec:
-        return None, {}
+        return None, ()
     try:
         module, _, name = spec["factory"].partition(":")
         deriver = getattr(importlib.import_module(module), name)(**spec["args"])
@@ -293,11 +293,11 @@ def _deriver(spec: dict | None, writer: McapRunWriter):
             writer.add_channel(topic, type_name, qos)
     except Exception as exc:  # noqa: BLE001 - the recording goes on without what it derives
         print(f"recording process: no {spec.get('factory')}: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-        return None, {}
-    return deriver, {topic: 0 for topic, _, _ in deriver.channels}
+        return None, ()
+    return deriver, tuple(topic for topic, _, _ in deriver.channels)
 
 
-def _derive(deriver, derived: dict, writer: McapRunWriter, topic: str, payload: bytes, publish_ns: int):
+def _derive(deriver, writer: McapRunWriter, topic: str, payload: bytes, publish_ns: int):
     """Write what deriver makes of one message; the deriver, or None once it raised (said)."""
     try:
         out = deriver.derive(topic, payload)
@@ -306,14 +306,15 @@ def _derive(deriver, derived: dict, writer: McapRunWriter, topic: str, payload: 
         return None
     for d_topic, data, log_ns in out:
         writer.write_serialized(d_topic, data, log_ns, publish_ns)
-        derived[d_topic] += 1
     return deriver
 
 
-def _with_derived(end: dict, derived: dict) -> dict:
-    """The end record with the derived messages' counts in its message_counts."""
-    if derived and "message_counts" in end:
-        end["message_counts"] = json.dumps({**json.loads(end["message_counts"]), **derived}, sort_keys=True)
+def _with_counts(end: dict, writer: McapRunWriter, topics) -> dict:
+    """The end record with the writer's counts of the derived `topics` in its message_counts."""
+    if topics and "message_counts" in end:
+        counts = writer.counts()
+        end["message_counts"] = json.dumps({**json.loads(end["message_counts"]), **{t: counts[t] for t in topics}},
+                                           sort_keys=True)
     return end
 
 
