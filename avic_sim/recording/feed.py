@@ -165,8 +165,6 @@ class MessageFeed:
                 due = next((every for ns, every in BEHIND if lag > ns), YIELD_EVERY)
                 if until is None:
                     time.sleep(0)   # the GIL to a thread waiting for it (a control cycle)
-        if not queue and not self._room.is_set():
-            self._room.set()
         return self.error is None
 
     def _fail(self, exc: OSError) -> None:
