@@ -21,7 +21,10 @@ less. Here:
 - `prepared(bus, frames)` encodes a burst now and sends it later in one call (the emulated
   drives answer a SYNC with the TPDOs they sampled after the last one);
 - the timestamp is the kernel's arrival time (SO_TIMESTAMPNS), the same for the frames of one
-  datagram.
+  datagram;
+- `receive(bus, ...)` hands a datagram's data frames on as (id, data, timestamp), what canopen's
+  Network.notify takes, without a can.Message for each (the drive buses and the emulators read
+  so: a Message and python-can's and canopen's listener layers cost ~5 us of Python a frame).
 Group, port, socket options and hop limit are udp_multicast's (GeneralPurposeUdpMulticastBus);
 the wire is not: every end of a bus uses this interface (hardware.BusConfig `avic_udp`).
 """
@@ -31,6 +34,7 @@ import collections
 import contextlib
 import ctypes
 import functools
+import logging
 import os
 import socket
 import struct
@@ -40,6 +44,8 @@ from collections.abc import Callable
 
 import can
 from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus
+
+LOG = logging.getLogger(__name__)
 
 TAG_BYTES = 4
 FRAME = struct.Struct("<IBBB")
@@ -73,26 +79,72 @@ def encode(msg: can.Message) -> bytes:
     return FRAME.pack(msg.arbitration_id, flags, msg.dlc, len(data)) + data
 
 
-def decode(datagram: bytes, timestamp: float) -> list[can.Message]:
-    """The frames of a datagram (after its tag); can.CanOperationError if it holds anything else."""
-    frames, at = [], TAG_BYTES
+def split(datagram: bytes) -> list[tuple[int, int, int, bytes]]:
+    """The frames of a datagram (after its tag) as (arbitration id, flags, dlc, data);
+    can.CanOperationError if it holds anything else."""
+    frames, at, end = [], TAG_BYTES, len(datagram)
     try:
-        while at < len(datagram):
+        while at < end:
             arbitration_id, flags, dlc, n = FRAME.unpack_from(datagram, at)
             at += FRAME.size
-            if at + n > len(datagram):
-                raise ValueError(f"{n} data bytes announced, {len(datagram) - at} left")
-            frames.append(can.Message(
-                timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXTENDED),
-                is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR), is_fd=bool(flags & FD),
-                bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI), dlc=dlc,
-                data=datagram[at:at + n], check=True))
+            if at + n > end:
+                raise ValueError(f"{n} data bytes announced, {end - at} left")
+            frames.append((arbitration_id, flags, dlc, datagram[at:at + n]))
             at += n
-    except (struct.error, ValueError, TypeError) as exc:
-        raise can.CanOperationError(f"not an avic_udp datagram ({len(datagram)} bytes): {exc}") from exc
+    except (struct.error, ValueError) as exc:
+        raise can.CanOperationError(f"not an avic_udp datagram ({end} bytes): {exc}") from exc
     if not frames:
         raise can.CanOperationError("not an avic_udp datagram: no frame")
     return frames
+
+
+def message(frame: tuple[int, int, int, bytes], timestamp: float) -> can.Message:
+    """One frame of split() as python-can's Message (its checks: can.CanOperationError)."""
+    arbitration_id, flags, dlc, data = frame
+    try:
+        return can.Message(
+            timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXTENDED),
+            is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR), is_fd=bool(flags & FD),
+            bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI), dlc=dlc, data=data, check=True)
+    except (ValueError, TypeError) as exc:
+        raise can.CanOperationError(f"not an avic_udp datagram: {exc}") from exc
+
+
+def decode(datagram: bytes, timestamp: float) -> list[can.Message]:
+    """The frames of a datagram (after its tag); can.CanOperationError if it holds anything else."""
+    return [message(frame, timestamp) for frame in split(datagram)]
+
+
+def receive(bus: can.BusABC, timeout: float | None, on_data, on_other) -> bool:
+    """Hand on what `bus` received, waiting at most `timeout` s for it: each data frame to
+    on_data(arbitration id, data (a bytearray, as a can.Message holds it), timestamp) - what
+    canopen's MessageListener hands its Network.notify -, each other frame (error, remote) to
+    on_other(can.Message). On an avic_udp bus that is one datagram, all its frames checked
+    before any is handed on and its classic standard-id data frames never made into
+    can.Messages (UdpCanBus.receive); on any other bus one frame. A raise in on_data or
+    on_other is logged and the other frames still handed on, as canopen's MessageListener
+    does. False if nothing came."""
+    if isinstance(bus, UdpCanBus):
+        return bus.receive(timeout, on_data, on_other)
+    msg = bus.recv(timeout)
+    if msg is None:
+        return False
+    _hand_on([msg], msg.timestamp, on_data, on_other)
+    return True
+
+
+def _hand_on(frames: list, timestamp: float, on_data, on_other) -> None:
+    """frames (split()'s tuples received at `timestamp`, or can.Messages) to on_data or on_other."""
+    for frame in frames:
+        try:
+            if type(frame) is tuple:
+                on_data(frame[0], bytearray(frame[3]), timestamp)
+            elif frame.is_error_frame or frame.is_remote_frame:
+                on_other(frame)
+            else:
+                on_data(frame.arbitration_id, frame.data, frame.timestamp)
+        except Exception:  # noqa: BLE001 - a handler's error must not stop the reception
+            LOG.exception("CAN reception: a receive handler raised")
 
 
 @contextlib.contextmanager
@@ -134,18 +186,43 @@ class UdpCanBus(can.BusABC):
         self._burst = threading.local()        # .frames: this thread's open burst (burst())
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._received:
-            return self._received.popleft(), False
+        if not self._received:
+            got = self._datagram(timeout)
+            if got is None:
+                return None, False
+            self._received.extend(decode(*got))
+        return self._received.popleft(), False
+
+    def _datagram(self, timeout: float | None) -> tuple[bytes, float] | None:
+        """The next datagram of another bus and its arrival time, or None after `timeout` s."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
             got = self._multicast.recv(left)
             if not got:
-                return None, False
+                return None
             datagram, _, timestamp = got
             if datagram[:TAG_BYTES] != self._tag:
-                self._received.extend(decode(datagram, timestamp))
-                return self._received.popleft(), False
+                return datagram, timestamp
+
+    def receive(self, timeout: float | None, on_data, on_other) -> bool:
+        """udp_can.receive on this bus: what recv() decoded and has not returned, else the next
+        datagram."""
+        if self._received:
+            frames, timestamp = list(self._received), 0.0
+            self._received.clear()
+        else:
+            got = self._datagram(timeout)
+            if got is None:
+                return False
+            datagram, timestamp = got
+            frames = split(datagram)
+            for i, frame in enumerate(frames):     # classic standard-id data frames stay tuples
+                arbitration_id, flags, dlc, data = frame
+                if flags or dlc != len(data) or dlc > 8 or arbitration_id > 0x7FF:
+                    frames[i] = message(frame, timestamp)
+        _hand_on(frames, timestamp, on_data, on_other)
+        return True
 
     @contextlib.contextmanager
     def burst(self):

@@ -8,7 +8,8 @@ import threading
 import can
 import pytest
 from avic_hw_bridge.hardware import BusConfig
-from avic_hw_bridge.udp_can import FRAME, TAG_BYTES, UdpCanBus, burst, prepared
+from avic_hw_bridge.drives.base import Reception
+from avic_hw_bridge.udp_can import FRAME, TAG_BYTES, UdpCanBus, burst, prepared, receive
 
 GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:7465"
 
@@ -79,6 +80,81 @@ def test_a_poll_skips_own_frames_to_the_next_foreign_one(pair):
         a.send(can.Message(arbitration_id=0x300 + i, data=b"", is_extended_id=False))
     assert b.recv(1.0).arbitration_id == 0x201     # b's queue: a's 0x201 and 0x202, then a's 0x300..
     assert a.recv(0.0) is None              # three own frames sent, none foreign: nothing, at once
+
+
+def _routed(bus, timeout=1.0):
+    """What udp_can.receive hands on from one read of `bus`: ('data', id, data, timestamp) and
+    ('other', can.Message), in order."""
+    out = []
+    receive(bus, timeout, lambda i, d, t: out.append(("data", i, d, t)), lambda m: out.append(("other", m)))
+    return out
+
+
+def test_receive_hands_a_datagrams_data_frames_on_as_a_networks_notify_takes_them(pair):
+    a, b = pair
+    with burst(a):
+        for msg in FRAMES:
+            a.send(msg)
+    got = _routed(b)
+    assert [g[0] for g in got] == ["data", "data", "data", "other", "other", "data"]
+    data = [g for g in got if g[0] == "data"]
+    assert [(i, bytes(d)) for _, i, d, _ in data] == [(0x080, b""), (0x201, bytes([0x0F, 0, 0x10, 0x27, 0, 0])),
+                                                      (0x1ABCDE01, bytes(range(8))), (0x181, bytes(range(64)))]
+    assert all(type(d) is bytearray for _, _, d, _ in data)          # as a can.Message holds its data
+    assert len({t for _, _, _, t in data}) == 1 and data[0][3] > 0     # the datagram's arrival time
+    assert got[3][1].is_remote_frame and got[3][1].arbitration_id == 0x601
+    assert got[4][1].is_error_frame
+    assert _routed(b, 0.05) == []                                      # one datagram a read
+
+
+def test_receive_on_another_bus_hands_on_one_frame_as_canopens_listener_would():
+    bus = can.Bus(interface="virtual", channel="avic-receive", receive_own_messages=True)
+    try:
+        bus.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+        bus.send(can.Message(arbitration_id=0, is_error_frame=True, data=b"", is_extended_id=False))
+        first, second = _routed(bus), _routed(bus)
+        assert first[0][:3] == ("data", 0x181, bytearray(b"\x01\x02")) and len(first) == 1
+        assert second[0][0] == "other" and second[0][1].is_error_frame
+        assert _routed(bus, 0.0) == []
+    finally:
+        bus.shutdown()
+
+
+def test_a_handler_that_raises_is_logged_and_the_datagrams_other_frames_still_handed_on(pair, caplog):
+    a, b = pair
+    with burst(a):
+        for cob_id in (0x181, 0x182, 0x183):
+            a.send(can.Message(arbitration_id=cob_id, data=b"\x01", is_extended_id=False))
+    seen = []
+
+    def on_data(can_id, data, timestamp):
+        seen.append(can_id)
+        if can_id == 0x182:
+            raise RuntimeError("a subscriber's bug")
+
+    assert receive(b, 1.0, on_data, lambda m: None)
+    assert seen == [0x181, 0x182, 0x183]
+    assert "CAN reception: a receive handler raised" in caplog.text and "a subscriber's bug" in caplog.text
+
+
+def test_a_receive_thread_logs_a_datagram_that_is_no_frame_and_goes_on(pair, caplog):
+    a, b = pair
+
+    class Holder:
+        notifier = None
+
+    got, holder = threading.Event(), Holder()
+    reception = Reception(holder, b, [], on_data=lambda i, d, t: got.set())
+    reception.start_thread()
+    try:
+        a._multicast.send(b"\x00" * TAG_BYTES)                     # no frame
+        a.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        assert got.wait(2.0)                                          # the thread read on
+        assert holder.notifier.exception is None
+        assert "CAN reception: not an avic_udp datagram" in caplog.text
+    finally:
+        reception.stop_thread()
+    assert holder.notifier is None
 
 
 def test_a_datagram_that_is_no_frame_is_an_operation_error(pair):

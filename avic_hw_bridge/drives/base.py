@@ -18,6 +18,7 @@ The calls, in order:
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -25,6 +26,10 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import can
+
+from avic_hw_bridge.udp_can import receive
+
+LOG = logging.getLogger(__name__)
 
 
 @dataclass
@@ -42,33 +47,41 @@ class DriveFeedback:
 
 class Reception:
     """Who reads a bus's frames and hands them to `listeners` (callables of a can.Message): a
-    python-can Notifier thread (set-up, between runs), or the cycle's own thread (after
-    `stop_thread`: free-run cycling, where `poll` and `wait` read the bus). Then one thread does
-    all of a cycle's CAN I/O: a receive thread of its own would take the interpreter lock at
-    every frame, so every send and the wake-up for the feedback would wait for it
-    (bench/RESULTS.md, "CAN reception on the cycle's thread").
+    receive thread (set-up, between runs), or the cycle's own thread (after `stop_thread`:
+    free-run cycling, where `poll` and `wait` read the bus). Then one thread does all of a
+    cycle's CAN I/O: a receive thread of its own would take the interpreter lock at every
+    frame, so every send and the wake-up for the feedback would wait for it (bench/RESULTS.md,
+    "CAN reception on the cycle's thread").
     Frames that come while the cycle does other work wait in the interface's queue for the next
     poll.
 
-    holder: the object whose `notifier` attribute is the running Notifier (a canopen Network,
-    whose connect() starts one, or the drive bus itself); None there while on the cycle."""
+    With `on_data` (a canopen Network's notify), the data frames go to on_data(id, data,
+    timestamp) alone and the other frames (error, remote) to the listeners, read by
+    udp_can.receive (no can.Message for a data frame on the emulated bus); the receive thread
+    is then a ReceiveThread. Without, every frame goes to every listener and the thread is
+    python-can's Notifier.
+
+    holder: the object whose `notifier` attribute is the running receive thread (a canopen
+    Network, whose connect() starts a Notifier, or the drive bus itself); None there while on
+    the cycle."""
 
     NOTIFIER_TIMEOUT_S = 0.1
 
-    def __init__(self, holder, can_bus: can.BusABC, listeners: list):
-        self.holder, self.bus, self.listeners = holder, can_bus, listeners
+    def __init__(self, holder, can_bus: can.BusABC, listeners: list, on_data=None):
+        self.holder, self.bus, self.listeners, self.on_data = holder, can_bus, listeners, on_data
 
     @property
     def on_cycle(self) -> bool:
         return self.holder.notifier is None
 
     def start_thread(self) -> None:
-        """A Notifier thread reads the bus (again)."""
+        """A receive thread reads the bus (again)."""
         if self.holder.notifier is None:
-            self.holder.notifier = can.Notifier(self.bus, self.listeners, self.NOTIFIER_TIMEOUT_S)
+            self.holder.notifier = (can.Notifier(self.bus, self.listeners, self.NOTIFIER_TIMEOUT_S)
+                                    if self.on_data is None else ReceiveThread(self))
 
     def stop_thread(self) -> None:
-        """The Notifier stops; from here on poll() and wait() read the bus, on the caller's thread."""
+        """The receive thread stops; from here on poll() and wait() read the bus, on the caller's thread."""
         if self.holder.notifier is not None:
             self.holder.notifier.stop()
             self.holder.notifier = None
@@ -88,11 +101,53 @@ class Reception:
     def _read(self, timeout_s: float, done) -> None:
         deadline = time.monotonic() + timeout_s
         while not done():
-            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
-            if msg is None:
+            if not self.read_once(max(deadline - time.monotonic(), 0.0)):
                 return
-            for listener in self.listeners:
-                listener(msg)
+
+    def read_once(self, timeout_s: float) -> bool:
+        """Hand on what the bus received, waiting at most timeout_s for it; False if nothing came."""
+        if self.on_data is not None:
+            return receive(self.bus, timeout_s, self.on_data, self._to_listeners)
+        msg = self.bus.recv(timeout_s)
+        if msg is None:
+            return False
+        self._to_listeners(msg)
+        return True
+
+    def _to_listeners(self, msg: can.Message) -> None:
+        for listener in self.listeners:
+            listener(msg)
+
+
+class ReceiveThread:
+    """A Reception's receive thread with `on_data`, in python-can's Notifier's place: reads until
+    stop(). A datagram that is no frame (can.CanOperationError) is logged and the thread goes
+    on; any other error ends it, kept in `exception` (canopen's Network.check raises it at the
+    next send, as it does a Notifier's)."""
+
+    def __init__(self, reception: Reception):
+        self.reception = reception
+        self.exception: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"receive {reception.bus.channel_info}",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.reception.read_once(Reception.NOTIFIER_TIMEOUT_S)
+            except can.CanOperationError as exc:
+                LOG.warning("CAN reception: %s", exc)
+            except Exception as exc:  # noqa: BLE001 - kept for Network.check, as a Notifier keeps it
+                self.exception = exc
+                LOG.error("CAN reception stopped: %s: %s", type(exc).__name__, exc)
+                return
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout)
 
 
 class DriveBus(ABC):

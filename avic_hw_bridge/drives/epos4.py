@@ -311,7 +311,9 @@ class Epos4Bus(DriveBus):
                   heartbeat_ms=cfg.heartbeat_ms, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
                   following_error_window_rad=cfg.following_error_rad, tpdo2_every=cfg.tpdo2_every)
         network.connect()
-        bus.reception = Reception(network, network.bus, network.listeners)
+        bus.reception = Reception(network, network.bus, network.listeners, on_data=network.notify)
+        bus.reception.stop_thread()     # connect's Notifier: a ReceiveThread in its place
+        bus.reception.start_thread()
         return bus
 
     def __init__(self, network: canopen.Network, node_ids, scalings: list[JointScaling],

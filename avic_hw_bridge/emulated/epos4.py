@@ -38,6 +38,7 @@ import canopen
 from canopen import objectdictionary as odlib
 from canopen.sdo import SdoAbortedError
 
+from avic_hw_bridge.drives.base import Reception
 from avic_hw_bridge.drives.epos4 import CW_FAULT_RESET, build_object_dictionary
 from avic_hw_bridge.emulated.arm import EmulatedArm
 from avic_hw_bridge.emulated.netft import NetFtServer, inject_ft
@@ -470,6 +471,9 @@ class Epos4Emulator:
 
     def start(self) -> "Epos4Emulator":
         self.network.connect()
+        reception = Reception(self.network, self.network.bus, self.network.listeners, on_data=self.network.notify)
+        reception.stop_thread()          # connect's Notifier: a ReceiveThread in its place (drives.base)
+        reception.start_thread()
         for d in self.drives:
             d.node.nmt.state = "INITIALISING"      # boot-up message
             d.node.nmt.state = "PRE-OPERATIONAL"
