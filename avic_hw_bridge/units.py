@@ -17,6 +17,7 @@ increments per joint turn the resolution is 2 pi / 245760 = 2.6e-5 rad.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -60,9 +61,10 @@ class JointScaling:
         if not self.rated_torque_mNm > 0 or not 0 < self.gear_efficiency <= 1:
             raise ValueError("need rated_torque_mNm > 0 and 0 < gear_efficiency <= 1")
 
-    @property
+    @functools.cached_property
     def inc_per_rad(self) -> float:
-        """Encoder increments per joint radian (signed by `direction`)."""
+        """Encoder increments per joint radian (signed by `direction`); computed once (a drive's
+        and its emulator's every frame convert with it)."""
         return self.direction * self.gear_ratio * self.counts_per_rev / (2.0 * math.pi)
 
     # position -------------------------------------------------------------------------

@@ -44,6 +44,7 @@ periodic and stop sending the controlword.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import threading
@@ -211,8 +212,10 @@ def build_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
 
 # --- CiA 402 helpers on canopen's tables --------------------------------------------------
 
+@functools.lru_cache(maxsize=1024)
 def decode_state(statusword: int) -> str:
-    """The CiA 402 state name (State402.SW_MASK), 'UNKNOWN' if none matches."""
+    """The CiA 402 state name (State402.SW_MASK), 'UNKNOWN' if none matches (remembered: a drive
+    repeats a few statuswords, six decodes a cycle)."""
     for state, (mask, value) in State402.SW_MASK.items():
         if statusword & mask == value:
             return state
@@ -361,6 +364,7 @@ class Epos4Bus(DriveBus):
         self._heartbeat_t = [None] * self.n
         self._last_cw = [0] * self.n
         self._last_target = [0] * self.n
+        self._details = [(None, "")] * self.n   # (statusword, EMCY log's length and last), feedback's detail
         self._rpdo1: list[CyclicPdo] = []
         self._hb_task = None            # canopen's periodic heartbeat task; None while on the cycle
         self._hb_due = None             # on the cycle: when _exchange next adds the heartbeat
@@ -568,13 +572,22 @@ class Epos4Bus(DriveBus):
             state = decode_state(sw)
             hb = self._heartbeat_t[i]
             alive = hb is not None and now - hb <= self.heartbeat_timeout_s
-            last = next((e for e in reversed(self.emcy_log) if e.node_id == node.id), None)
             out.append(DriveFeedback(
                 position=sc.inc_to_rad(values.get(0x6064, 0)), velocity=sc.raw_to_velocity(values.get(0x606C, 0)),
                 effort=sc.permille_to_nm(values.get(0x6077, 0)), state=BRIDGE_STATE[state],
-                fresh=self._rx_cycle[i] == self._cycle, alive=alive,
-                detail=f"{state} sw=0x{sw:04X}" + (f", last {last.text}" if last else "")))
+                fresh=self._rx_cycle[i] == self._cycle, alive=alive, detail=self._detail(i, sw)))
         return out
+
+    def _detail(self, i: int, sw: int) -> str:
+        """Drive i's DriveFeedback.detail: its state, statusword and last EMCY, made again only
+        when the statusword or the EMCY log changed."""
+        key = (sw, len(self.emcy_log), self.emcy_log[-1] if self.emcy_log else None)
+        cached = self._details[i]
+        if cached[0] != key:
+            node_id = self.ids[i]
+            last = next((e for e in reversed(self.emcy_log) if e.node_id == node_id), None)
+            cached = self._details[i] = (key, f"{decode_state(sw)} sw=0x{sw:04X}" + (f", last {last.text}" if last else ""))
+        return cached[1]
 
     def unanswered(self, i: int) -> str:
         """As DriveBus's: drive i's frames rejected since the last send, else 'silent (...)' when
