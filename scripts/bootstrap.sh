@@ -3,6 +3,8 @@
 # Idempotent: re-running only reinstalls when a requirements file or setup.py changed, and only
 # compiles the kernels (python -m avic_control.aot, about a minute) when their build is not current.
 # While pip works, a line every 3 s says how long it has taken and what pip is at (its log: .venv/pip.log).
+# AVIC_VENV=DIR: the venv there instead of .venv; one whose avic is another checkout's is refused
+# (exit 2): each checkout runs its own code.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${AVIC_VENV:-$root/.venv}"
@@ -32,6 +34,17 @@ if [ ! -x "$venv/bin/python" ]; then
   echo "bootstrap: creating $venv" >&2
   mkdir -p "$venv"
   watched "creating the venv" "$venv/venv.log" "$python" -m venv "$venv" || exit 1
+fi
+# A venv whose avic is another checkout's (installed editable there): installing this one into it
+# would switch that checkout's scripts to this tree's code without a word, and back again later.
+other="$("$venv/bin/python" -P -c 'import importlib.util, os
+spec = importlib.util.find_spec("avic_sim")
+tree = os.path.dirname(os.path.dirname(os.path.realpath(spec.origin))) if spec and spec.origin else ""
+print(tree if os.path.isfile(os.path.join(tree, "setup.py")) else "")' 2>/dev/null || true)"
+if [ -n "$other" ] && [ "$other" != "$(cd "$root" && pwd -P)" ]; then
+  echo "bootstrap: $venv runs avic from $other, not from this checkout ($root): give this checkout" \
+       "a venv of its own (unset AVIC_VENV for $root/.venv, or point it at another directory)" >&2
+  exit 2
 fi
 stamp="$venv/.avic-requirements"
 want="$(cat "$root/requirements.txt" "$root/requirements-dev.txt" "$root/setup.py" | sha256sum | cut -d' ' -f1)"

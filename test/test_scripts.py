@@ -445,6 +445,31 @@ def test_bootstrap_says_what_pip_is_at_while_it_installs(tmp_path):
     assert re.fullmatch(r"bootstrap: installed in \d+ s", lines[-1]), lines
 
 
+def test_bootstrap_refuses_a_venv_that_runs_another_checkouts_avic(tmp_path):
+    """Observed: this checkout's scripts run with AVIC_VENV at another checkout's venv reinstalled
+    this tree, editable, into it (setup.py differed), and that checkout's own scripts then ran this
+    tree's code. A venv whose avic comes from another tree is refused in one line, exit 2, before
+    pip runs (here a stand-in python: its avic is in OTHER, and it notes any pip call)."""
+    import subprocess
+
+    other = tmp_path / "other"
+    fake = tmp_path / "python3"
+    fake.write_text("#!/bin/bash\n"
+                    f'if [ "$1" = -P ]; then echo "{other}"; exit 0; fi\n'
+                    f'echo "$*" >> "{tmp_path / "calls"}"\n')
+    fake.chmod(0o755)
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "bin" / "python").symlink_to(fake)
+    done = subprocess.run(["bash", str(REPO_ROOT / "scripts" / "bootstrap.sh")], capture_output=True, text=True,
+                          env={**os.environ, "AVIC_VENV": str(venv)}, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.splitlines() == [
+        f"bootstrap: {venv} runs avic from {other}, not from this checkout ({REPO_ROOT}): give this checkout a "
+        f"venv of its own (unset AVIC_VENV for {REPO_ROOT}/.venv, or point it at another directory)"]
+    assert not (tmp_path / "calls").exists()       # no pip, no kernels
+
+
 def _chain_running(script, out, timeout_s=180.0) -> int:
     """control_chain's pid once its plant has released step 0 (run_sim.sh --composed)."""
     log = out / "control_chain.log"
