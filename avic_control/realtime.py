@@ -10,8 +10,9 @@ before its first cycle:
   that also runs what the cycle feeds (servo_bridge's free-run ticks on the executor's
   thread): a cycle thread of its own beside the executor that runs the chain preempts the
   interpreter lock's holder only to wait for it. The threads registered with
-  `register_wakers` get the same priority: the events executor's timer thread, which wakes
-  those ticks and would otherwise wait for a core behind the observers (bench/RESULTS.md,
+  `register_wakers` get the same priority: the events executor's timer thread, which fires
+  the node's other timers (and the ticks themselves where no spin loop paces them:
+  avic_ros.pacer) and would otherwise wait for a core behind the observers (bench/RESULTS.md,
   "Cycle thread at SCHED_FIFO");
 - mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT), unless told not to: no page fault to disk in the cycle
   (ONFAULT: pages are locked as they are touched, so thread stacks are not committed whole);

@@ -3,7 +3,7 @@
 `Bridge` is the logic (no I/O, time passed in, so tests are deterministic); `BridgeLoop`
 runs it against a drive bus (a `drives.base.DriveBus`: `drives.epos4.Epos4Bus`,
 `drives.myrio.MyRioBus`), one cycle per control period, in a thread of its own or (free-run)
-from its owner's timer (`BridgeLoop.tick`: servo_bridge's executor); the servo_bridge node and
+from its owner's spin loop (`BridgeLoop.tick`: servo_bridge's, AvicNode.every); the servo_bridge node and
 bench/bench_bridge.py wrap `BridgeLoop`.
 
 Bridge states and events are data (`TRANSITIONS`, in the style of canopen's
@@ -577,11 +577,11 @@ class BridgeLoop:
             self._prepare()   # on the thread that ticks, before the first tick: its SYNC on the period grid
 
     def tick(self) -> None:
-        """One free-run cycle now, on the caller's thread: servo_bridge calls it from a steady
-        timer of its executor, so that in a composed process the cycle and the chain it feeds run
+        """One free-run cycle now, on the caller's thread: servo_bridge calls it once a period
+        from its process's spin loop (AvicNode.every), so that in a composed process the cycle and the chain it feeds run
         on one thread, with no interpreter lock passed back and forth between two. A tick more
         than 1.5 periods after the last counts as an overrun; the periods of the grid from the
-        first tick since start() that had no tick count as skipped (the timer does not make up
+        first tick since start() that had no tick count as skipped (the pacer does not make up
         the ticks it missed). An error ends the loop (`failed`)."""
         if self._stop.is_set() or self.failed is not None:
             return

@@ -17,6 +17,7 @@ from avic_ros.composition import composed, node_options
 from avic_ros.delivery import DDS
 from avic_ros.lockstep import AHEAD, CHAIN, NEW, REPEAT, STALE, StepAnswers, classify, drop_reason
 from avic_ros.messages import diagnostics, to_ns
+from avic_ros.pacer import PACER, Paced
 from avic_ros.progress import PROGRESS_S, process_age_s, run_line
 from avic_ros.rclpy_workarounds import adopt_clock_subscription, now_ns
 from avic_ros.runtime import ParameterError, ParamSpec, declare_parameters
@@ -175,6 +176,21 @@ class AvicNode(Node):
             return
         ns, wall_s = position
         self.tell(run_line(ns / 1e9, None if self.stop_ns is None else self.stop_ns / 1e9, wall_s, self.paced))
+
+    def every(self, period_s: float, callback):
+        """callback() every period_s of wall time, for a cycle: paced by the spin loop (pacer)
+        when this process spins in runtime's loop, else an rclpy timer on the wall clock.
+        destroy_timer() ends either."""
+        if PACER.driven:
+            return PACER.every(period_s, callback)
+        return self.create_timer(period_s, callback, clock=self.wall)
+
+    def destroy_timer(self, timer) -> bool:
+        """rclpy's, and a paced callback of every() cancelled."""
+        if isinstance(timer, Paced):
+            timer.cancel()
+            return True
+        return super().destroy_timer(timer)
 
     def publisher(self, msg_type, topic: str, qos_profile, **kw):
         """A publisher on `topic` (rclpy's create_publisher arguments), made by the node's delivery:

@@ -60,16 +60,32 @@ from rclpy.lifecycle import LifecycleNode
 from rclpy.task import Future
 
 from avic_control import realtime
+from avic_ros.pacer import Pacer
 
 UnknownROSArgsError = _rclpy.UnknownROSArgsError
 """What rclpy.init raises for an unknown ROS argument (`--ros-args --help`)."""
 
 
-def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: float) -> None:
+def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: float, pacer: Pacer | None = None) -> None:
     """Spin `executor` until `future` is done or go_on() is false, looking at both at least
-    every poll_s (the slices in which a signal handler runs, and the EventsExecutor fires timers)."""
-    while go_on() and not future.done():
-        executor.spin_until_future_complete(future, timeout_sec=poll_s)
+    every poll_s (the slices in which a signal handler runs, and the EventsExecutor fires timers).
+    With a `pacer`, its callbacks are called when due (pacer module doc): while one is asked for,
+    the loop waits for one event at a time, at most until the next is due."""
+    if pacer is not None:
+        pacer.driven = True
+    try:
+        while go_on() and not future.done():
+            if pacer is None or not pacer.entries:
+                executor.spin_until_future_complete(future, timeout_sec=poll_s)
+                continue
+            wait = pacer.wait_s(poll_s)
+            if wait > 0:
+                executor.spin_once(timeout_sec=wait)
+            pacer.run_due()
+    finally:
+        if pacer is not None:   # its callbacks are the spun nodes'
+            pacer.driven = False
+            pacer.entries.clear()
 
 
 class StopRequest:

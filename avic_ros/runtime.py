@@ -11,7 +11,7 @@ with SIGINT and SIGTERM handlers of its own (rclpy's are not installed): with rc
 executor neither fires timers in a spin without a timeout nor wakes for rclpy's handlers
 (rclpy_workarounds, where every rclpy and Fast DDS work-around is, with its test).
 `spin_nodes` is made of one piece per concern: the signals (rclpy_workarounds.stop_signals),
-the executor (spin_until, start_timer_thread), the watchdog (`verdict` on a node that failed or
+the executor (spin_until, start_timer_thread, with the process's paced cycles: pacer.PACER), the watchdog (`verdict` on a node that failed or
 a callback that raised, `watch_stacks` and `stack_deadline` for one that is stuck) and the end
 (`_end`, teardown.py).
 
@@ -92,6 +92,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from avic_ros import teardown
+from avic_ros.pacer import PACER
 from avic_ros.rclpy_workarounds import UnknownROSArgsError, spin_until, start_timer_thread, stop_signals
 
 EXIT_OK = 0
@@ -596,7 +597,7 @@ def _spin(executor, nodes: list[Node], bus, stop, context, poll_s: float, prog: 
     try:
         start_timer_thread(executor)
         spin_until(executor, waiter, lambda: (stop.signum is None and not is_set() and not failure.done()
-                                              and context.ok()), poll_s)
+                                              and context.ok()), poll_s, PACER)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # a callback raised

@@ -21,9 +21,10 @@ plant_sim publishes. Stamps:
   /commanded_pose, as plant_sim does).
 A /joint_command stamped ahead of the newest joint state, or older than the newest command,
 is logged and dropped (avic_ros.lockstep).
-The bridge itself never waits on ROS in free-run: a steady timer of the node's executor runs
-one cycle a period (BridgeLoop.tick: SYNC, feedback, /joint_states) and uses the newest
-command; in a composed process the chain then answers on that same thread. Lockstep cycles
+The bridge itself never waits on ROS in free-run: the spin loop of the node's process runs one
+cycle a period on the wall clock (AvicNode.every, avic_ros.pacer; BridgeLoop.tick: SYNC,
+feedback, /joint_states) and uses the newest command; in a composed process the chain then
+answers on that same thread. Lockstep cycles
 in a thread of the loop's own.
 
 A managed node (avic_ros.lifecycle; /servo_bridge/change_state, get_state):
@@ -244,7 +245,7 @@ class ServoBridge(AvicLifecycleNode):
                 self.get_logger().info(intent)
         self.loop.start(thread=self.lockstep)
         if not self.lockstep:   # the cycle on this node's executor thread, as plant_sim's tick
-            self.cycle_timers.append(self.create_timer(self.loop.period_s, self.loop.tick, clock=self.wall))
+            self.cycle_timers.append(self.every(self.loop.period_s, self.loop.tick))
         self.tell(f"running ({self.params['timing']})")
 
     # --- from the loop (its thread in lockstep, this executor in free-run) ----------------

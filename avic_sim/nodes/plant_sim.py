@@ -129,7 +129,7 @@ class PlantSim(AvicNode):
         self.publish_step()
         self.create_timer(self.params["resend_timeout_s"] / 2, self.resend, clock=self.wall)
         if not self.lockstep:
-            self.create_timer(self.scenario.period_s, self.tick, clock=self.wall)
+            self.every(self.scenario.period_s, self.tick)
 
     def tell_waiting(self, what: str) -> None:
         """Tell what the start waits for when that changes, and again every WAIT_TELL_S."""

@@ -1,0 +1,80 @@
+"""avic_ros.pacer: callbacks paced by the spin loop keep the period's grid, skip the slots they
+missed, and run only between the executor's events; rclpy_workarounds.spin_until calls them."""
+import time
+
+import pytest
+from rclpy.task import Future
+
+from avic_ros.pacer import Pacer
+from avic_ros.rclpy_workarounds import spin_until
+
+
+def test_a_paced_callback_is_due_a_period_from_now_and_keeps_its_grid_when_late(monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+    pacer, calls = Pacer(), []
+    entry = pacer.every(0.001, lambda: calls.append(clock[0]))
+    assert entry.due == pytest.approx(100.001)
+    assert pacer.wait_s(0.1) == pytest.approx(0.001)
+    clock[0] = 100.0005
+    pacer.run_due()
+    assert calls == []                                  # not yet due
+    clock[0] = 100.0012
+    pacer.run_due()
+    assert calls == [100.0012] and entry.due == pytest.approx(100.002)
+    assert pacer.wait_s(0.1) == pytest.approx(0.0008)
+    clock[0] = 100.0047                                 # slots 100.002, .003 and .004 missed
+    pacer.run_due()
+    assert calls == [100.0012, 100.0047] and entry.due == pytest.approx(100.005)   # once, on the grid
+    assert pacer.wait_s(0.0001) == pytest.approx(0.0001)                          # at most `longest`
+    clock[0] = 100.006
+    assert pacer.wait_s(0.1) == 0.0
+
+
+def test_a_cancelled_callback_is_not_called_even_by_one_that_ran_before_it_in_the_same_slot(monkeypatch):
+    clock = [0.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+    pacer, calls = Pacer(), []
+    second = None
+    pacer.every(0.01, lambda: (calls.append("first"), second.cancel()))
+    second = pacer.every(0.01, lambda: calls.append("second"))
+    clock[0] = 0.011
+    pacer.run_due()
+    assert calls == ["first"] and pacer.entries and second not in pacer.entries
+    assert pacer.wait_s(1.0) == pytest.approx(0.009)
+    with pytest.raises(ValueError, match="must be > 0"):
+        pacer.every(0.0, lambda: None)
+
+
+class _Events:
+    """An executor stand-in: what spin_until asked of it, and a future completed after `ticks` calls."""
+
+    def __init__(self, pacer, future, ticks):
+        self.asked, self.pacer, self.future, self.ticks = [], pacer, future, ticks
+
+    def spin_once(self, timeout_sec):
+        self.asked.append(("once", round(timeout_sec, 3), self.pacer.driven))
+        time.sleep(timeout_sec)
+
+    def spin_until_future_complete(self, future, timeout_sec):
+        self.asked.append(("until", timeout_sec, self.pacer.driven))
+
+
+def test_spin_until_waits_one_event_at_a_time_until_a_paced_callback_is_due_and_calls_it():
+    pacer, done = Pacer(), Future()
+    ticks = []
+    pacer.every(0.02, lambda: ticks.append(time.monotonic()) or (len(ticks) == 3 and done.set_result(None)))
+    executor = _Events(pacer, done, 3)
+    started = time.monotonic()
+    spin_until(executor, done, lambda: True, 0.1, pacer)
+    assert len(ticks) == 3 and ticks[-1] - started == pytest.approx(0.06, abs=0.015)
+    assert all(kind == "once" and 0 <= t <= 0.02 and driven for kind, t, driven in executor.asked)
+    assert not pacer.driven and pacer.entries == []     # the callbacks were the spun nodes'
+
+
+def test_spin_until_without_a_paced_callback_spins_in_slices_and_drives_the_pacer_meanwhile():
+    pacer = Pacer()
+    executor = _Events(pacer, None, 0)
+    spin_until(executor, Future(), lambda: len(executor.asked) < 2, 0.05, pacer)
+    assert executor.asked == [("until", 0.05, True), ("until", 0.05, True)]
+    assert not pacer.driven
