@@ -3,8 +3,8 @@
 `Bridge` is the logic (no I/O, time passed in, so tests are deterministic); `BridgeLoop`
 runs it against a drive bus (a `drives.base.DriveBus`: `drives.epos4.Epos4Bus`,
 `drives.myrio.MyRioBus`), one cycle per control period, in a thread of its own or (free-run)
-from its owner's spin loop (`BridgeLoop.tick`: servo_bridge's, AvicNode.every); the servo_bridge node and
-bench/bench_bridge.py wrap `BridgeLoop`.
+from its owner's spin loop (`BridgeLoop.tick`: servo_bridge's, AvicNode.every); the
+servo_bridge node and bench/bench_bridge.py wrap `BridgeLoop`.
 
 Bridge states and events are data (`TRANSITIONS`, in the style of canopen's
 State402.TRANSITIONTABLE); what the drives are told in each state is `ACTIONS`:

@@ -11,9 +11,9 @@ with SIGINT and SIGTERM handlers of its own (rclpy's are not installed): with rc
 executor neither fires timers in a spin without a timeout nor wakes for rclpy's handlers
 (rclpy_workarounds, where every rclpy and Fast DDS work-around is, with its test).
 `spin_nodes` is made of one piece per concern: the signals (rclpy_workarounds.stop_signals),
-the executor (spin_until, start_timer_thread, with the process's paced cycles: pacer.PACER), the watchdog (`verdict` on a node that failed or
-a callback that raised, `watch_stacks` and `stack_deadline` for one that is stuck) and the end
-(`_end`, teardown.py).
+the executor (spin_until, start_timer_thread; the process's paced cycles, pacer.PACER, called
+in its loop), the watchdog (`verdict` on a node that failed or a callback that raised,
+`watch_stacks` and `stack_deadline` for one that is stuck) and the end (`_end`, teardown.py).
 
 A node stops:
 - on SIGINT or SIGTERM (exit code 0);
