@@ -70,7 +70,9 @@ def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: floa
     """Spin `executor` until `future` is done or go_on() is false, looking at both at least
     every poll_s (the slices in which a signal handler runs, and the EventsExecutor fires timers).
     With a `pacer`, its callbacks are called when due (pacer module doc): while one is asked for,
-    the loop waits for one event at a time, at most until the next is due."""
+    the loop waits for one event at a time, at most until the next is due, and gives the
+    executor that turn even when one is due already (a callback that overruns every period must
+    not starve the timers and the deliveries)."""
     if pacer is not None:
         pacer.driven = True
     try:
@@ -78,9 +80,7 @@ def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: floa
             if pacer is None or not pacer.entries:
                 executor.spin_until_future_complete(future, timeout_sec=poll_s)
                 continue
-            wait = pacer.wait_s(poll_s)
-            if wait > 0:
-                executor.spin_once(timeout_sec=wait)
+            executor.spin_once(timeout_sec=pacer.wait_s(poll_s))
             pacer.run_due()
     finally:
         if pacer is not None:   # its callbacks are the spun nodes'

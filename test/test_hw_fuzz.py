@@ -3,6 +3,7 @@ import random
 
 import can
 import numpy as np
+from canopen.profiles.p402 import State402
 
 from avic_hw_bridge.bridge import Bridge, BridgeConfig
 from avic_hw_bridge.drives import myrio as mp
@@ -58,7 +59,7 @@ def test_fuzz_rdt_client_and_statusword_and_bridge():
         for k in range(N // 4):
             size = rng.choice((rdt.RECORD_SIZE, rdt.RECORD_SIZE, 0, 12, 35, 37, 64))
             client.on_datagram(bytes(rng.getrandbits(8) for _ in range(size)))
-            assert decode_state(rng.getrandbits(16)) in ("UNKNOWN", *decode_state.__globals__["State402"].SW_MASK)
+            assert decode_state(rng.getrandbits(16)) in ("UNKNOWN", *State402.SW_MASK)
             value = rng.choice((rng.uniform(-10, 10), float("nan"), float("inf"), 1e300))
             bridge.set_command([value, rng.uniform(-3, 3)], rng.choice((None, [], [value, 0.0], [1.0])), k * 1e-3)
             fb = [DriveFeedback(rng.choice((rng.uniform(-3, 3), float("nan"))), 0.0, 0.0, rng.choice(states),

@@ -78,3 +78,24 @@ def test_spin_until_without_a_paced_callback_spins_in_slices_and_drives_the_pace
     spin_until(executor, Future(), lambda: len(executor.asked) < 2, 0.05, pacer)
     assert executor.asked == [("until", 0.05, True), ("until", 0.05, True)]
     assert not pacer.driven
+
+
+def test_a_callback_that_overruns_every_period_leaves_the_executor_a_turn_each_time():
+    """Seen: servo_bridge's tick waits ~0.8 of a period for feedback that no longer comes (the
+    drives' process killed); overrunning every period it was always due, the executor got no
+    turn, and the fault's timers never ended the run."""
+    pacer, done = Pacer(), Future()
+    ticks = []
+
+    def overrun():
+        ticks.append(1)
+        time.sleep(0.003)               # three periods
+        if len(ticks) == 5:
+            done.set_result(None)
+
+    pacer.every(0.001, overrun)
+    executor = _Events(pacer, done, 0)
+    spin_until(executor, done, lambda: True, 0.1, pacer)
+    assert len(ticks) == 5
+    assert len(executor.asked) >= 5 and all(kind == "once" for kind, _, _ in executor.asked)
+    assert [t for _, t, _ in executor.asked[1:]].count(0.0) >= 4     # a turn with no wait between ticks
