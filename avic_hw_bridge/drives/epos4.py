@@ -364,7 +364,7 @@ class Epos4Bus(DriveBus):
         self._heartbeat_t = [None] * self.n
         self._last_cw = [0] * self.n
         self._last_target = [0] * self.n
-        self._details = [(None, "")] * self.n   # (statusword, EMCY log's length and last), feedback's detail
+        self._details = [(None, "")] * self.n   # ((statusword, newest EMCY), feedback's detail) per drive
         self._rpdo1: list[CyclicPdo] = []
         self._hb_task = None            # canopen's periodic heartbeat task; None while on the cycle
         self._hb_due = None             # on the cycle: when _exchange next adds the heartbeat
@@ -580,8 +580,8 @@ class Epos4Bus(DriveBus):
 
     def _detail(self, i: int, sw: int) -> str:
         """Drive i's DriveFeedback.detail: its state, statusword and last EMCY, made again only
-        when the statusword or the EMCY log changed."""
-        key = (sw, len(self.emcy_log), self.emcy_log[-1] if self.emcy_log else None)
+        when the statusword or the newest EMCY (the log only grows at its end) changed."""
+        key = (sw, self.emcy_log[-1] if self.emcy_log else None)
         cached = self._details[i]
         if cached[0] != key:
             node_id = self.ids[i]
