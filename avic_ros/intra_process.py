@@ -2,7 +2,8 @@
 and rclpy lacks (composition.run_composed gives each composed node a delivery.BusDelivery on it).
 
 A message that a composed node publishes reaches the composed subscribers of that topic as the
-very object published (no serialization, no DDS round trip; subscribers must not modify it),
+very object published (no serialization, no DDS round trip; subscribers must not modify it; one
+published as its CDR, bytes, reaches a typed subscriber decoded),
 in publish order, from one pump task in the executor's task queue (`Executor.create_task`,
 posted when the bus has a delivery pending and no pump is: one rclpy Task per burst of
 deliveries, not one per message): a subscriber's callback runs after the publisher's callback
@@ -58,11 +59,12 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from rclpy.qos import QoSReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 
 from avic_control.timebase import Decimator
 from avic_ros.messages import cdr
-from avic_ros.topics import VIEWER_HZ, VIEWER_TOPICS
+from avic_ros.topics import VIEWER_HZ, VIEWER_TOPICS, stamp_ns
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
@@ -115,7 +117,11 @@ class LocalSubscription:
             return
         msg = self.queue.popleft()
         try:
-            self.callback(cdr(msg) if self.raw else msg)
+            if self.raw:
+                msg = cdr(msg)
+            elif type(msg) is bytes:
+                msg = deserialize_message(msg, self.dds.msg_type)
+            self.callback(msg)
         except BaseException as exc:  # noqa: BLE001 - a subscriber's error ends the run, named
             self.bus.failure.set_result((self.node.get_name(), exc))
             return
@@ -152,6 +158,8 @@ class LocalPublisher:
     def for_viewers(self, msg) -> bool:
         """Whether msg is the one of its VIEWER_HZ slot (by its header stamp, or the clock)."""
         if self.stamped:
+            if type(msg) is bytes:
+                return self.thinned.due(stamp_ns(msg))
             stamp = msg.header.stamp
             return self.thinned.due(stamp.sec * 1_000_000_000 + stamp.nanosec)
         return self.thinned.due(time.monotonic_ns())

@@ -115,7 +115,9 @@ def cdr(msg) -> bytes:
     be longer, e.g. 8 bytes past a JointState whose velocity or effort is empty, which rosbags
     refuses), in a fraction of serialize_message's time for the graph's per-step types: one
     cached struct.Struct per frame_id, joint names and sequence lengths. rclpy's for any other
-    type."""
+    type; a message published as its CDR already (bytes: the *_cdr builders) is itself."""
+    if type(msg) is bytes:
+        return msg
     encode = _ENCODERS.get(type(msg))
     return serialize_message(msg) if encode is None else encode(msg)
 
@@ -140,6 +142,12 @@ def _stamped(frame_id: str, n_doubles: int) -> struct.Struct:
 def _header_fields(header) -> tuple:
     fid = _text(header.frame_id)
     return (CDR_HEADER, header.stamp.sec, header.stamp.nanosec, len(fid), fid)
+
+
+def _pack_stamped(ns: int, frame: str, n: int, values) -> bytes:
+    fid = _text(frame)
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return _stamped(frame, n).pack(CDR_HEADER, sec, nanosec, len(fid), fid, *values)
 
 
 def _wrench_stamped(msg) -> bytes:
@@ -193,16 +201,39 @@ _FLOAT64 = struct.Struct("<4sd")
 _CLOCK = struct.Struct("<4siI")
 
 
-def _string(msg) -> bytes:
-    data = _text(msg.data)
-    return CDR_HEADER + struct.pack("<I", len(data)) + data
-
-
 _ENCODERS = {
     WrenchStamped: _wrench_stamped, PoseStamped: _pose_stamped, Vector3Stamped: _vector3_stamped,
     JointState: _joint_state, Float64: lambda m: _FLOAT64.pack(CDR_HEADER, m.data),
-    Clock: lambda m: _CLOCK.pack(CDR_HEADER, m.clock.sec, m.clock.nanosec), String: _string,
+    Clock: lambda m: _CLOCK.pack(CDR_HEADER, m.clock.sec, m.clock.nanosec), String: lambda m: string_cdr(m.data),
 }
+
+
+# What only observers read (the controller's desired wrench, force error, psi and mode, the IK's
+# manipulability) is published as its CDR, built from the numbers: rclpy's Publisher.publish
+# sends bytes as they are, the recording takes them as they are, and a composed subscriber that
+# wants the message gets it decoded (intra_process); a third of the time of building the message
+# and then its CDR (bench/RESULTS.md, "Observers' messages as their CDR").
+
+def wrench_stamped_cdr(ns: int, w, frame: str = BASE_FRAME) -> bytes:
+    """cdr(wrench_stamped(ns, w, frame)), from the numbers."""
+    return _pack_stamped(ns, frame, 6, _floats(w))
+
+
+def vector3_stamped_cdr(ns: int, v) -> bytes:
+    """cdr(vector3_stamped(ns, v)): x and y of v, z 0."""
+    x, y = _floats(v)[:2]
+    return _pack_stamped(ns, BASE_FRAME, 3, (x, y, 0.0))
+
+
+def float64_cdr(value: float) -> bytes:
+    """cdr(Float64(data=value))."""
+    return _FLOAT64.pack(CDR_HEADER, float(value))
+
+
+def string_cdr(text: str) -> bytes:
+    """cdr(String(data=text))."""
+    data = _text(text)
+    return CDR_HEADER + struct.pack("<I", len(data)) + data
 
 
 def decode_topic(topic: str, data: bytes):

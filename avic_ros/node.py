@@ -62,8 +62,8 @@ class StepReply:
 
     def send(self, ns: int, messages, observed=None) -> None:
         """Answer the step stamped ns with `messages` (one per publisher, in order) and keep them;
-        observed(): the messages of the publishers left, for observers only, built and published
-        through `later`."""
+        observed(): the messages of the publishers left, for observers only (each a message or
+        its CDR, messages' *_cdr builders), built and published through `later`."""
         self.ns, self.messages = ns, tuple(messages)
         self.resend()
         if observed is not None:

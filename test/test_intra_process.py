@@ -403,6 +403,55 @@ def test_cdr_lays_each_per_step_message_out_as_dds_carries_it(index):
     assert len(data) <= len(serialize_message(msg))
 
 
+def test_the_cdr_builders_of_the_observers_messages_are_the_messages_cdr():
+    """messages' *_cdr builders, from the numbers, give the bytes cdr() gives of the message the
+    node built before (and rclpy reads them back as that message); cdr() of bytes is the bytes."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64
+
+    from avic_ros.messages import (cdr, float64_cdr, string_cdr, vector3_stamped, vector3_stamped_cdr,
+                                   wrench_stamped, wrench_stamped_cdr)
+
+    ns = 1_797_897_892_496_260_977
+    pairs = [(wrench_stamped_cdr(ns, [20.5, -1e-9, 0, 0, 0, 0]), wrench_stamped(ns, [20.5, -1e-9, 0, 0, 0, 0])),
+             (wrench_stamped_cdr(7, [1, 2, 3, 4, 5, 6], "crâne"), wrench_stamped(7, [1, 2, 3, 4, 5, 6], "crâne")),
+             (vector3_stamped_cdr(ns, [1e-3, 2.0]), vector3_stamped(ns, [1e-3, 2.0])),
+             (vector3_stamped_cdr(8, [0.25, -0.5, 9.0]), vector3_stamped(8, [0.25, -0.5, 9.0])),
+             (float64_cdr(3.25), Float64(data=3.25)), (string_cdr("contact"), String(data="contact")),
+             (string_cdr(""), String(data=""))]
+    for data, msg in pairs:
+        assert data == cdr(msg)
+        assert deserialize_message(data, type(msg)) == msg
+        assert cdr(data) is data
+    assert deserialize_message(vector3_stamped_cdr(8, [0.25, -0.5, 9.0]), type(pairs[3][1])).vector.z == 0.0
+
+
+def test_a_message_published_as_its_cdr_reaches_typed_subscribers_decoded_and_raw_ones_as_is(composed):
+    """A node may publish bytes (an observers' message as its CDR): a typed composed subscriber gets
+    the message, a raw one the bytes, the tap the bytes; the viewers' thinning reads its stamp."""
+    from geometry_msgs.msg import WrenchStamped
+
+    from avic_ros.messages import wrench_stamped_cdr
+
+    bus, (talker, listener), executor = composed
+    pub = bus.publisher(talker, talker.create_publisher(WrenchStamped, "/wrench", 10))
+    typed, raw = [], []
+    bus.subscription(listener, listener.create_subscription(WrenchStamped, "/wrench", typed.append, 10),
+                     typed.append, 10)
+    bus.subscription(listener, listener.create_subscription(WrenchStamped, "/wrench", raw.append, 10, raw=True),
+                     raw.append, 10, raw=True)
+    _seal(bus)
+    data = wrench_stamped_cdr(2_000_500_000, [1.5, 2, 3, 4, 5, 6.5], "ft_sensor")
+    pub.publish(data)
+    _spin(executor, lambda: typed and raw)
+    msg = typed[0]
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (2, 500_000, "ft_sensor")
+    assert (msg.wrench.force.x, msg.wrench.torque.z) == (1.5, 6.5)
+    assert raw == [data]
+    assert pub.for_viewers(data) and not pub.for_viewers(wrench_stamped_cdr(2_001_500_000, [0] * 6))
+    assert pub.for_viewers(wrench_stamped_cdr(2_010_500_000, [0] * 6))   # the next 10 ms slot
+
+
 def test_a_tap_sees_every_message_on_its_topics_as_published_and_counts_as_their_subscriber(composed):
     """attach_tap: the tap gets each message published on its topics (the object itself, its topic,
     the wall clock of the publish) on the publisher's thread, before any delivery, in publish order;

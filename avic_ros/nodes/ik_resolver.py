@@ -19,7 +19,7 @@ from std_msgs.msg import Float64
 
 from avic_control.build import IK_METHODS, build_ik
 from avic_control.redundancy import joint_rate
-from avic_ros.messages import joint_state, to_ns
+from avic_ros.messages import float64_cdr, joint_state, to_ns
 from avic_ros.node import AvicNode, StepReply
 from avic_ros.runtime import ParamSpec, run
 from avic_ros.topics import PUBLISH_DEPTH
@@ -100,7 +100,7 @@ class IkResolverNode(AvicNode):
                 self.report("warn", f"hold: {problem}", {"stamp_ns": ns}, ns)
             self.holding = True
         self.reply.send(ns, (joint_state(ns, q_cmd, joint_rate(q_cmd, q_prev, self.ik.xi)),),
-                        lambda: (Float64(data=self.ik.arm.manipulability(q_cmd)),))
+                        lambda: (float64_cdr(self.ik.arm.manipulability(q_cmd)),))
         self.done_at(self.run_ns(ns))
 
 

@@ -1,8 +1,9 @@
 """impedance_controller: classical PBIC or AVIC outer loop (avic_control.force_loop.ForceLoop).
 
 /wrench (force ON the tool) -> /commanded_pose x_c, stamped like the wrench it answers, plus
-the loop's state on /impedance_controller/{desired_wrench, force_error, psi, mode}. The
-desired force comes from the scenario, the `desired_force_N` parameter or /desired_wrench.
+the loop's state on /impedance_controller/{desired_wrench, force_error, psi, mode}, for
+observers only, published as their CDR (avic_ros.messages' *_cdr builders). The desired force
+comes from the scenario, the `desired_force_N` parameter or /desired_wrench.
 Gains (M, B, gamma, K) and the desired force can be changed at run time; an invalid change -
 e.g. a gamma outside the stability region of the implemented loop - is refused with the
 reason, an accepted one is applied without a jump in x_c.
@@ -22,7 +23,7 @@ from avic_control.force_loop import ForceLoop
 from avic_control.impedance import AdaptiveImpedance
 from avic_control.stability import check_gamma
 from avic_control.timebase import seconds
-from avic_ros.messages import pose_stamped, to_ns, vector3_stamped, wrench_array, wrench_stamped
+from avic_ros.messages import pose_stamped, string_cdr, to_ns, vector3_stamped_cdr, wrench_array, wrench_stamped_cdr
 from avic_ros.node import AvicNode, StepReply
 from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import PUBLISH_DEPTH
@@ -106,8 +107,8 @@ class ImpedanceController(AvicNode):
             self.report("ok", f"resumed ({out.mode})", {"stamp_ns": ns}, ns)
         self.mode = out.mode
         self.reply.send(ns, (pose_stamped(ns, out.x_c),),
-                        lambda: (wrench_stamped(ns, [*out.f_d, 0, 0, 0, 0]), vector3_stamped(ns, out.force_error),
-                                 vector3_stamped(ns, out.psi), String(data=out.mode)))
+                        lambda: (wrench_stamped_cdr(ns, [*out.f_d, 0, 0, 0, 0]), vector3_stamped_cdr(ns, out.force_error),
+                                 vector3_stamped_cdr(ns, out.psi), string_cdr(out.mode)))
         self.done_at(self.run_ns(ns))
 
     def on_desired(self, msg: WrenchStamped) -> None:
