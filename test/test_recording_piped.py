@@ -57,7 +57,7 @@ def _flushed(writer: PipedRunWriter, timeout_s: float = 60.0) -> None:
     """Hand all of writer's buffer to the pipe (the process reads it meanwhile)."""
     deadline = time.monotonic() + timeout_s
     while writer._buffer and time.monotonic() < deadline:
-        writer.flush_if_due()
+        writer.flush()
         time.sleep(0.005)
     assert not writer._buffer
 
@@ -95,7 +95,7 @@ def test_a_piped_writer_writes_the_file_mcap_run_writer_writes(tmp_path):
 def test_a_piped_writer_with_its_buffer_full_counts_what_it_refused_and_writes_the_rest(tmp_path, monkeypatch):
     """With `limit` bytes waiting for the pipe, write_serialized takes nothing more (False),
     counted per topic: a publisher never waits for the file. What it took is in the file."""
-    monkeypatch.setattr(piped, "SEND_S", 3600.0)   # nothing handed over but by flush_if_due
+    monkeypatch.setattr(piped, "SEND_S", 3600.0)   # nothing handed over but by flush()
     data = _float64(1.0)
     limit = 4096 + 10 * (FRAME.size + len(data))   # the channel frames and ten messages
     writer = PipedRunWriter(tmp_path / "full.mcap", compression="none", limit=limit)
@@ -110,6 +110,24 @@ def test_a_piped_writer_with_its_buffer_full_counts_what_it_refused_and_writes_t
     assert writer.write_serialized(TOPIC, _float64(-1.0), 10**9)   # room again
     assert sum(writer.close().values()) == room + 1
     assert [ns for _, _, ns in _messages(tmp_path / "full.mcap")] == [*range(room), 10**9]
+
+
+def test_flush_if_due_hands_the_buffer_over_once_send_s_passed_not_at_every_call(tmp_path, monkeypatch):
+    """A step's end calls flush_if_due: the buffer goes to the pipe (waking the writing process)
+    once SEND_S passed since the last hand-over, not at every call; flush() hands it over now."""
+    monkeypatch.setattr(piped, "SEND_S", 0.5)
+    writer = PipedRunWriter(tmp_path / "due.mcap", compression="none")
+    writer.add_channel(TOPIC, TYPE)
+    writer.flush()
+    assert not writer._buffer
+    writer.write_serialized(TOPIC, _float64(1.0), 1)
+    assert writer.flush_if_due() is False and writer._buffer      # SEND_S not passed: kept
+    time.sleep(0.5)
+    assert writer.flush_if_due() is True and not writer._buffer
+    writer.write_serialized(TOPIC, _float64(2.0), 2)
+    writer.flush()
+    assert not writer._buffer
+    assert writer.close() == {TOPIC: 2}
 
 
 def test_a_writer_that_never_idles_hands_its_messages_over_as_they_come(tmp_path):

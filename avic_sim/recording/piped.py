@@ -12,10 +12,12 @@ says CLOSED and exits 0.
 
 `write_serialized` appends a message's frame to a buffer of at most `limit` bytes and returns
 True; with the buffer full (the process behind, the pipe full) the message is not taken but
-counted (`overflow`, {topic: count}) and it returns False. `flush_if_due()` (a step's end, a
-timer), and write_serialized itself once SEND_S passed since the buffer was last handed over
-(a writer that never idles: a lockstep chain), write the buffer to the pipe without ever
-blocking: what the pipe cannot take now stays buffered. The pipe holds PIPE_SIZE bytes where the OS allows it.
+counted (`overflow`, {topic: count}) and it returns False. Once SEND_S passed since the buffer
+was last handed over, `flush_if_due()` (a step's end, a timer) or write_serialized itself (a
+writer that never idles: a lockstep chain) writes it to the pipe without ever blocking: what
+the pipe cannot take now stays buffered. Not at every step: a write wakes the writing process,
+and on the project's VM that wake-up costs the writer ~20 us of CPU (bench/RESULTS.md, "Fewer
+wake-ups of other processes"). The pipe holds PIPE_SIZE bytes where the OS allows it.
 
 A write the process cannot do (a full disk) ends it: it says ERROR errno strerror and exits 1,
 leaving what reached the disk for `avic recover`; the parent's next flush_if_due (or close)
@@ -143,10 +145,21 @@ class PipedRunWriter:
         self._buffer += FRAME.pack(kind, channel, int(ns), int(publish_ns), len(payload))
         self._buffer += payload
 
+    def flush(self) -> None:
+        """Hand the buffer to the pipe now, as much as it takes; OSError if the process failed."""
+        with self._lock:
+            if not self._closed:
+                self._send()
+
     def flush_if_due(self) -> bool:
-        """Hand the buffer to the pipe, as much as it takes now; OSError if the process failed."""
+        """Hand the buffer to the pipe, as much as it takes now, if SEND_S passed since the last
+        time (True then); OSError if the process failed."""
         with self._lock:
             if self._closed:
+                return False
+            if self.error is not None:
+                raise self.error
+            if time.monotonic() < self._send_at:
                 return False
             self._send()
             return True
