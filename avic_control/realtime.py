@@ -20,7 +20,17 @@ before its first cycle:
   boot option): pinning to a CPU the scheduler still shares gains nothing;
 - garbage collection out of the cycle: the heap of start-up is frozen (gc.freeze) and the
   automatic collector is off; `GcBetweenCycles.collect()` runs the generation that is due,
-  as the collector would, after a cycle's work and before the thread sleeps.
+  as the collector would, after a cycle's work and before the thread sleeps;
+- a CPU latency request when asked (cpu_latency_us >= 0, `CpuLatency`): the kernel's PM QoS
+  request of /dev/cpu_dma_latency (as cyclictest makes), which keeps every CPU out of idle
+  states slower to leave than that; at 0 an idle CPU polls instead of halting. Each wake-up of
+  the loop (its deadline, the drives' answer) and each one it causes (a frame to the drives'
+  process, a write to the recording's) then skips the idle state's exit: on the project's VM a
+  send that woke a halted CPU cost ~33 us of CPU, ~21 us with the request held, and the
+  composed chain ~15 % less CPU a step (bench/RESULTS.md, "Idle CPUs that poll"). The price:
+  the idle CPUs run while it is held (power, heat). The request ends with close() or with the
+  process (the kernel drops it when the file closes, a SIGKILL included): nothing outlives
+  the run.
 
 `intent_line()` is the line its caller logs before, saying what it is about to take and how to
 run without it; `RealtimeReport.line()` the one log line after, saying which of these took effect.
@@ -30,11 +40,13 @@ from __future__ import annotations
 import ctypes
 import gc
 import os
+import struct
 import threading
 from dataclasses import dataclass
 
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 ISOLATED_CPUS = "/sys/devices/system/cpu/isolated"
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"   # the kernel's PM QoS CPU latency request (cpu_latency_qos)
 _WAKERS: set[int] = set()   # register_wakers
 
 
@@ -44,29 +56,68 @@ class RealtimeReport:
     memory: str             # "locked (mlockall)" or why not
     affinity: str           # "CPU 3 (isolated)" or why not
     gc: str
+    cpu_idle: str = "any idle state (no CPU latency request)"   # or the request held (CpuLatency)
 
     def line(self) -> str:
         return (f"real time: scheduler {self.scheduler}; memory {self.memory}; affinity {self.affinity}; "
-                f"gc {self.gc}")
+                f"gc {self.gc}; CPU idle {self.cpu_idle}")
 
 
 def intent_line(priority: int, lock_memory: bool, *, fifo_off: str, lock_off: str = "",
-                threads: str = "the cycle's thread") -> str | None:
-    """The line to log before taking SCHED_FIFO or locking memory, naming how to run without.
+                threads: str = "the cycle's thread", cpu_latency_us: int = -1, latency_off: str = "") -> str | None:
+    """The line to log before taking SCHED_FIFO, locking memory or holding a CPU latency request,
+    naming how to run without.
 
     :param priority: the SCHED_FIFO priority about to be asked for (0 or less: none).
     :param lock_memory: whether the process's memory is about to be locked (mlockall).
     :param fifo_off: the caller's parameter or option that turns SCHED_FIFO off ("fifo_priority:=0").
     :param lock_off: the one that turns the memory lock off.
     :param threads: which threads get SCHED_FIFO.
-    :returns: the line, or None when neither is asked for.
+    :param cpu_latency_us: the CPU latency request about to be held (< 0: none), CpuLatency.
+    :param latency_off: the parameter that turns it off.
+    :returns: the line, or None when nothing is asked for.
     """
     taking = ([f"SCHED_FIFO {priority} (the OS permitting) for {threads}"] if priority > 0 else []) + \
-        (["a memory lock (mlockall) for the whole process"] if lock_memory else [])
+        (["a memory lock (mlockall) for the whole process"] if lock_memory else []) + \
+        ([f"a CPU latency request of {cpu_latency_us} us for every CPU"
+          + (" (idle CPUs poll)" if cpu_latency_us == 0 else "")] if cpu_latency_us >= 0 else [])
     if not taking:
         return None
-    off = ([fifo_off] if priority > 0 else []) + ([lock_off] if lock_memory and lock_off else [])
-    return f"real time: taking {' and '.join(taking)}; to run without: {', '.join(off)}"
+    off = ([fifo_off] if priority > 0 else []) + ([lock_off] if lock_memory and lock_off else []) + \
+        ([latency_off] if cpu_latency_us >= 0 and latency_off else [])
+    listed = taking[0] if len(taking) == 1 else f"{', '.join(taking[:-1])} and {taking[-1]}"
+    return f"real time: taking {listed}; to run without: {', '.join(off)}"
+
+
+class CpuLatency:
+    """A PM QoS CPU latency request of `us` microseconds for every CPU, held from construction to
+    close() (module doc); `status` says whether it is held, or why not (never raised): the file
+    missing (a container without it) or refused (it is root's)."""
+
+    def __init__(self, us: int, path: str = CPU_DMA_LATENCY):
+        if us < 0:
+            raise ValueError(f"a CPU latency request is >= 0 us, got {us}")
+        self.us = int(us)
+        self._fd: int | None = None
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
+            os.write(self._fd, struct.pack("=i", self.us))   # the kernel reads a native s32
+        except OSError as exc:
+            self.close()
+            self.status = f"any idle state (CPU latency request refused: {path}: {exc.strerror})"
+            return
+        self.status = f"at most {self.us} us to leave (latency request held" + (
+            ", idle CPUs poll)" if self.us == 0 else ")")
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        """End the request (once); the kernel drops it with the file."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def parse_cpu_list(text: str) -> list[int]:
@@ -170,15 +221,18 @@ class GcBetweenCycles:
         return gen
 
 
-def prepare_cycle_thread(priority: int = 0, lock_memory: bool = True) -> tuple[RealtimeReport, GcBetweenCycles]:
+def prepare_cycle_thread(priority: int = 0, lock_memory: bool = True,
+                         cpu_latency_us: int = -1) -> tuple[RealtimeReport, GcBetweenCycles, CpuLatency | None]:
     """Apply what the OS permits to the calling thread and process (module docstring): call it
     once, on the cycle's thread, before the first cycle.
 
     :param priority: the SCHED_FIFO priority of the thread and of the `register_wakers`
         threads (0: none), as for schedule_fifo.
     :param lock_memory: lock the process's memory (mlockall); False: leave it unlocked.
-    :returns: the report of what took effect (its `line()` for the log), and the collector the
-        caller runs between its cycles and closes when it ends. SCHED_FIFO or the memory lock
+    :param cpu_latency_us: hold a CPU latency request of this many us (CpuLatency); < 0: none.
+    :returns: the report of what took effect (its `line()` for the log), the collector the
+        caller runs between its cycles, and the latency request (None if not asked for): the
+        caller closes both when its cycles end. SCHED_FIFO, the memory lock or the request
         refused by the OS is in the report, not raised.
     """
     gc.freeze()     # no collection here: a full one at the loop's start held its heartbeats back
@@ -186,6 +240,9 @@ def prepare_cycle_thread(priority: int = 0, lock_memory: bool = True) -> tuple[R
     if scheduler.startswith("SCHED_FIFO"):
         scheduler += _schedule_wakers(priority)
     memory = _lock_memory() if lock_memory else "not locked (not asked for)"
+    latency = CpuLatency(cpu_latency_us) if cpu_latency_us >= 0 else None
     report = RealtimeReport(scheduler=scheduler, memory=memory, affinity=_affinity(),
                             gc="frozen heap, collector off, due generations collected between cycles")
-    return report, GcBetweenCycles()
+    if latency is not None:
+        report.cpu_idle = latency.status
+    return report, GcBetweenCycles(), latency

@@ -509,14 +509,16 @@ class BridgeLoop:
     the drives sampled it and the plant stepped on, so it cannot be asked for again, and a run
     that went on without it would leave a step no topic has.
     Free-run: the thread the cycles run on is prepared by avic_control.realtime (SCHED_FIFO at
-    fifo_priority if > 0, memory locked if lock_memory, garbage collected between cycles), which reports
-    which of these took effect through on_event.
+    fifo_priority if > 0, memory locked if lock_memory, garbage collected between cycles, a CPU
+    latency request of cpu_latency_us held while the cycles run if >= 0), which reports which of
+    these took effect through on_event.
     """
 
     def __init__(self, bridge: Bridge, bus: DriveBus, *, timing: str = "free-run",
                  feedback_timeout_s: float | None = None, on_state=None, on_event=None, on_clock=None, on_sent=None,
                  resend_timeout_s: float = 0.2, max_resends: int = 25, answers: StepAnswers | None = None,
-                 steps: int | None = None, gate=None, fifo_priority: int = 0, lock_memory: bool = True):
+                 steps: int | None = None, gate=None, fifo_priority: int = 0, lock_memory: bool = True,
+                 cpu_latency_us: int = -1):
         if timing not in ("free-run", "lockstep"):
             raise ValueError(f"timing must be free-run or lockstep, got {timing!r}")
         self.bridge = bridge
@@ -539,6 +541,7 @@ class BridgeLoop:
         self.gate = gate or (lambda: True)
         self.fifo_priority = fifo_priority
         self.lock_memory = lock_memory
+        self.cpu_latency_us = cpu_latency_us
         self.stats = LoopStats()
         self.k = 0
         self.stamp_ns = 0
@@ -556,6 +559,7 @@ class BridgeLoop:
         self._t_last = 0.0
         self._grid = None                          # free-run ticks: tick()
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
+        self._latency = None                       # free-run: avic_control.realtime.CpuLatency, if asked for
         self.realtime = None                       # free-run: what _prepare took (realtime.RealtimeReport)
         self.failed: BaseException | None = None   # set if the loop died
 
@@ -603,8 +607,18 @@ class BridgeLoop:
 
     def _prepare(self) -> None:
         """Real-time practice for the thread that runs the free-run cycles (avic_control.realtime)."""
-        self.realtime, self._collector = prepare_cycle_thread(self.fifo_priority, self.lock_memory)
+        self.realtime, self._collector, self._latency = prepare_cycle_thread(self.fifo_priority, self.lock_memory,
+                                                                              self.cpu_latency_us)
         self.on_event("ok", self.realtime.line(), {})
+
+    def _release(self) -> None:
+        """What _prepare took for the cycles: the collector back, the latency request ended."""
+        if self._collector is not None:
+            self._collector.close()
+            self._collector = None
+        if self._latency is not None:
+            self._latency.close()
+            self._latency = None
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
@@ -612,9 +626,8 @@ class BridgeLoop:
             self._cmd.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
-        if self._collector is not None and not self._thread.is_alive():
-            self._collector.close()
-            self._collector = None
+        if not self._thread.is_alive():
+            self._release()
         self.bus.receive_on_cycle(False)
 
     def disable(self, timeout_s: float = 1.0) -> tuple[bool, str]:
@@ -711,8 +724,7 @@ class BridgeLoop:
             finally:
                 raise
         finally:
-            if self._collector is not None:
-                self._collector.close()
+            self._release()
 
     def _wait_lockstep(self) -> None:
         """Wait for the command stamped like the newest joint state, resending that state; at

@@ -26,6 +26,7 @@ servo_bridge:
     timing: free-run           # lockstep only with emulated drives (scripts/run_hw.sh --emulate)
     fifo_priority: 50          # free-run: SCHED_FIFO for the executor thread the cycle runs on (0: not); docs/hardware.md "8. The first real run"
     lock_memory: true          # free-run: lock the process's memory (mlockall) before the first cycle (false: not)
+    cpu_latency_us: 0          # free-run: idle CPUs poll while the cycles run (/dev/cpu_dma_latency; -1: not); docs/hardware.md "8. The first real run"
     resend_timeout_s: 0.2      # lockstep: resend the current step after this wall time
     max_resends: 25            # lockstep: a step unanswered after this many resends (5 s) fails the run
     expected_subscribers: 2    # /joint_states subscribers before the first SYNC

@@ -307,8 +307,9 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     scheduler = "SCHED_FIFO 50" if os.geteuid() == 0 else "SCHED_OTHER (SCHED_FIFO refused"
     assert f"[servo_bridge]: real time: scheduler {scheduler}" in chain_log, chain_log[-2000:]
     # said before it is taken, with how to run without
-    intent = ("[servo_bridge]: real time: taking SCHED_FIFO 50 (the OS permitting) for the cycle's thread and a "
-              "memory lock (mlockall) for the whole process; to run without: fifo_priority:=0, lock_memory:=false "
+    intent = ("[servo_bridge]: real time: taking SCHED_FIFO 50 (the OS permitting) for the cycle's thread, a "
+              "memory lock (mlockall) for the whole process and a CPU latency request of 0 us for every CPU (idle "
+              "CPUs poll); to run without: fifo_priority:=0, lock_memory:=false, cpu_latency_us:=-1 "
               "(servo_bridge parameters; run_hw.sh: --params-file)")
     assert chain_log.index(intent) < chain_log.index("[servo_bridge]: real time: scheduler"), chain_log[-2000:]
     # the summary: the cycles its loop skipped, and a warning exactly when they are more than 1 %
@@ -316,6 +317,8 @@ def test_free_run_composed_hardware_graph_runs_on_the_wall_clock(ros_processes, 
     summary = end_summary(err)
     assert re.fullmatch(EMULATED_BUS, summary[0]), summary
     assert summary[1].startswith(f"  real time        scheduler {scheduler}"), summary
+    held = "at most 0 us to leave (latency request held, idle CPUs poll)" if os.geteuid() == 0 else "any idle state"
+    assert summary[1].endswith(f"; CPU idle {held}") or os.geteuid() != 0, summary
     assert summary[2] == "  state            RUNNING: the drives followed the commands to the end", summary
     cycles = int(re.fullmatch(r"  cycles           (\d+) at 250 Hz .*", summary[3]).group(1))
     skipped, total, share = re.fullmatch(r"  skipped cycles   (\d+) of (\d+) \((\d+\.\d\d) %\): periods in which the "

@@ -7,18 +7,28 @@ import sys
 
 import pytest
 
-from avic_control.realtime import GcBetweenCycles, intent_line, isolated_cpus, parse_cpu_list
+from avic_control.realtime import (CPU_DMA_LATENCY, CpuLatency, GcBetweenCycles, intent_line, isolated_cpus,
+                                   parse_cpu_list)
 
 PROBE = r"""
-import gc, os, threading
+import gc, glob, os, threading, time
 from avic_control.realtime import prepare_cycle_thread, register_wakers
+def polls():
+    return sum(int(open(os.path.join(os.path.dirname(name), "usage")).read())
+               for name in glob.glob("/sys/devices/system/cpu/cpu*/cpuidle/state*/name") if open(name).read().strip() == "POLL")
 out = {}
 stop = threading.Event()
 waker = threading.Thread(target=stop.wait); waker.start()
 register_wakers({waker.native_id})          # as runtime.spin_nodes registers the executor's timer thread
 def cycle_thread():
-    report, collector = prepare_cycle_thread(int(os.environ["PRIORITY"]), os.environ.get("LOCK", "1") == "1")
+    report, collector, latency = prepare_cycle_thread(int(os.environ["PRIORITY"]), os.environ.get("LOCK", "1") == "1",
+                                                      int(os.environ.get("LATENCY", "-1")))
     out["line"] = report.line()
+    out["polls"] = polls()
+    time.sleep(0.2)
+    out["polls"] = polls() - out["polls"]   # the idle POLL state entered meanwhile (cpuidle), if it has one
+    if latency is not None:
+        latency.close()
     out["policy"] = os.sched_getscheduler(threading.get_native_id())
     out["waker_policy"] = os.sched_getscheduler(waker.native_id)
     out["gc_on_in_cycle"] = gc.isenabled()
@@ -31,8 +41,9 @@ print(repr({**out, "gc_on_after": gc.isenabled(), "main_policy": os.sched_getsch
 """
 
 
-def probe(priority: int, lock_memory: bool = True) -> dict:
-    env = {**os.environ, "PRIORITY": str(priority), "LOCK": "1" if lock_memory else "0"}
+def probe(priority: int, lock_memory: bool = True, cpu_latency_us: int = -1) -> dict:
+    env = {**os.environ, "PRIORITY": str(priority), "LOCK": "1" if lock_memory else "0",
+           "LATENCY": str(cpu_latency_us)}
     done = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     return eval(done.stdout)  # noqa: S307 - our own repr of a dict
@@ -57,6 +68,36 @@ def test_memory_is_left_unlocked_when_asked():
     assert got["vmlck_kb"] == 0
 
 
+def _has_poll_state() -> bool:
+    import glob
+    return any(open(name).read().strip() == "POLL" for name in glob.glob("/sys/devices/system/cpu/cpu*/cpuidle/state*/name"))
+
+
+def test_a_cpu_latency_request_of_0_us_makes_idle_cpus_poll_while_it_is_held_and_says_so():
+    """cpu_latency_us 0 (run_hw.sh's servo_bridge): /dev/cpu_dma_latency held, the line says so,
+    and where the kernel has a cpuidle POLL state the idle CPUs enter it meanwhile (the probe
+    sleeps 0.2 s: thousands of entries on the project's VM, none without a request: it halts)."""
+    got = probe(0, lock_memory=False, cpu_latency_us=0)
+    if os.geteuid() != 0 or not os.path.exists(CPU_DMA_LATENCY):
+        assert got["line"].endswith(f"; CPU idle any idle state (CPU latency request refused: {CPU_DMA_LATENCY}: "
+                                    + ("Permission denied)" if os.path.exists(CPU_DMA_LATENCY) else
+                                       "No such file or directory)")), got["line"]
+        return
+    assert got["line"].endswith("; CPU idle at most 0 us to leave (latency request held, idle CPUs poll)"), got["line"]
+    if _has_poll_state():
+        assert got["polls"] > 100, got
+
+
+def test_a_cpu_latency_request_that_cannot_be_held_says_why_and_raises_nothing(tmp_path):
+    missing = CpuLatency(0, path=str(tmp_path / "cpu_dma_latency"))
+    assert not missing.held
+    assert missing.status == (f"any idle state (CPU latency request refused: {tmp_path / 'cpu_dma_latency'}: "
+                              "No such file or directory)")
+    missing.close()
+    with pytest.raises(ValueError, match=">= 0 us"):
+        CpuLatency(-1)
+
+
 def test_the_line_before_says_what_is_taken_and_how_to_run_without():
     """run_hw.sh took SCHED_FIFO and locked memory without saying so first."""
     assert intent_line(50, True, fifo_off="fifo_priority:=0", lock_off="lock_memory:=false") == \
@@ -68,6 +109,13 @@ def test_the_line_before_says_what_is_taken_and_how_to_run_without():
         ("real time: taking SCHED_FIFO 40 (the OS permitting) for every thread of the emulator; to run without: "
          "--fifo-priority 0")
     assert intent_line(0, False, fifo_off="--fifo-priority 0") is None
+    assert intent_line(50, True, fifo_off="fifo_priority:=0", lock_off="lock_memory:=false", cpu_latency_us=0,
+                       latency_off="cpu_latency_us:=-1") == \
+        ("real time: taking SCHED_FIFO 50 (the OS permitting) for the cycle's thread, a memory lock (mlockall) "
+         "for the whole process and a CPU latency request of 0 us for every CPU (idle CPUs poll); to run without: "
+         "fifo_priority:=0, lock_memory:=false, cpu_latency_us:=-1")
+    assert intent_line(0, False, fifo_off="", cpu_latency_us=20, latency_off="cpu_latency_us:=-1") == \
+        "real time: taking a CPU latency request of 20 us for every CPU; to run without: cpu_latency_us:=-1"
 
 
 def test_sched_fifo_for_the_cycle_thread_only_when_asked():

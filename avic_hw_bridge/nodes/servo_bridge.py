@@ -125,6 +125,9 @@ SPECS = [
               "runs on, where the OS permits it; 0: not (avic_control.realtime)", range=(0, 99), read_only=True),
     ParamSpec("lock_memory", bool, True, "free-run: lock the process's memory (mlockall) before the first "
               "cycle; false: not (avic_control.realtime)", read_only=True),
+    ParamSpec("cpu_latency_us", int, -1, "free-run: hold a CPU latency request of this many us "
+              "(/dev/cpu_dma_latency) while the cycles run, 0: idle CPUs poll, waking faster and cheaper, "
+              "at the cost of power; < 0: none (avic_control.realtime)", range=(-1, 1_000_000), read_only=True),
     ParamSpec("resend_timeout_s", float, 0.2, "lockstep: resend the current step after this wall time",
               range=(0.001, 10.0), read_only=True),
     ParamSpec("max_resends", int, 25, "lockstep: fail the run when a step is still unanswered after this "
@@ -194,7 +197,7 @@ class ServoBridge(AvicLifecycleNode):
         self.loop = self.hw.make_loop(timing=p["timing"], resend_timeout_s=p["resend_timeout_s"],
                                       max_resends=p["max_resends"], answers=self.answers, steps=self.steps,
                                       fifo_priority=p["fifo_priority"], lock_memory=p["lock_memory"],
-                                      gate=lambda: all(self.ready.values()),
+                                      cpu_latency_us=p["cpu_latency_us"], gate=lambda: all(self.ready.values()),
                                       on_state=self.on_state, on_event=self.on_event, on_sent=self.send_deferred,
                                       on_clock=self.on_clock if self.lockstep else None)
         self.tell(f"{self.drive.profile} drives configured on the {self.bus_cfg.describe()}")
@@ -362,10 +365,12 @@ class ServoBridge(AvicLifecycleNode):
         self.log_summary()
 
     def realtime_intent(self) -> str | None:
-        """What the free-run cycle is about to take (SCHED_FIFO, the memory lock) and the
-        parameters that turn each off (realtime.intent_line); None if neither is asked for."""
+        """What the free-run cycle is about to take (SCHED_FIFO, the memory lock, a CPU latency
+        request) and the parameters that turn each off (realtime.intent_line); None if nothing is
+        asked for."""
         intent = intent_line(self.params["fifo_priority"], self.params["lock_memory"],
-                             fifo_off="fifo_priority:=0", lock_off="lock_memory:=false")
+                             fifo_off="fifo_priority:=0", lock_off="lock_memory:=false",
+                             cpu_latency_us=self.params["cpu_latency_us"], latency_off="cpu_latency_us:=-1")
         return intent and f"{intent} (servo_bridge parameters; run_hw.sh: --params-file)"
 
     def log_summary(self) -> None:
@@ -378,7 +383,7 @@ class ServoBridge(AvicLifecycleNode):
         log.info(f"end: bus              {self.bus_cfg.describe()}")
         if self.loop.realtime is not None:
             rt = self.loop.realtime
-            log.info(f"end: real time        scheduler {rt.scheduler}; memory {rt.memory}")
+            log.info(f"end: real time        scheduler {rt.scheduler}; memory {rt.memory}; CPU idle {rt.cpu_idle}")
         for line in self.loop.bridge.summary(None if self.lockstep else self.loop.stats.skipped):
             if line.startswith("warning:"):   # rclpy: one severity per call site
                 log.warn(f"end: {line}")
