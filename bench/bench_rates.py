@@ -39,9 +39,9 @@ cell says how many messages the client got.
 Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
 for the floor: misses and wake-up lateness p50/p99, at SCHED_OTHER as plant_sim runs, and with
-hw in the modes also at SCHED_FIFO CYCLE_FIFO_PRIORITY (`floor/fifo`), as servo_bridge's cycle
-thread runs (config/servo_bridge.yaml fifo_priority): beside busy loops, the floor to compare the
-hw cells with. 250 Hz runs with sensor.cutoff_hz=100
+hw in the modes also at SCHED_FIFO CYCLE_FIFO_PRIORITY holding a CPU latency request of
+CYCLE_CPU_LATENCY_US (`floor/fifo`), as servo_bridge's cycle thread runs (config/servo_bridge.yaml
+fifo_priority, cpu_latency_us): beside busy loops, the floor to compare the hw cells with. 250 Hz runs with sensor.cutoff_hz=100
 (the 500 Hz default is above its Nyquist frequency). The floor of a rate is busy for the work
 per cycle of the hw chain when that ran (its send and its answer: cycle - feedback + command -
 feedback, p50s), else of the composed chain. Prints the table and exits 0 whatever the numbers
@@ -73,8 +73,9 @@ from ros_processes import NODE_MODULES  # noqa: E402
 
 CHAIN = ("ft_sensor_driver", "impedance_controller", "ik_resolver", "plant_sim")
 FLOOR = r"""
-import os, sys, time
+import os, struct, sys, time
 period, work, seconds, priority = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+latency_us = int(sys.argv[5])
 sched = "SCHED_OTHER"
 if priority:
     try:
@@ -82,6 +83,13 @@ if priority:
         sched = f"SCHED_FIFO_{priority}"
     except OSError:
         sched = "SCHED_OTHER_(SCHED_FIFO_refused)"
+if latency_us >= 0:   # as avic_control.realtime.CpuLatency: held until the process ends
+    try:
+        held = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(held, struct.pack("=i", latency_us))
+        sched += f",_CPU_latency_{latency_us}_us"
+    except OSError:
+        sched += ",_CPU_latency_refused"
 late, misses, n = [], 0, int(seconds / period)
 deadline = time.monotonic() + 0.1
 for _ in range(n):
@@ -101,6 +109,8 @@ print(misses, n, late[n // 2], late[int(n * 0.99)], sched)
 
 CYCLE_FIFO_PRIORITY = 50
 """servo_bridge's fifo_priority (config/servo_bridge.yaml): the hw cycle thread's SCHED_FIFO priority."""
+CYCLE_CPU_LATENCY_US = 0
+"""servo_bridge's cpu_latency_us (config/servo_bridge.yaml): the CPU latency request its cycle holds."""
 
 
 def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str,
@@ -275,10 +285,11 @@ def run_hw(scenario: str, duration: float, rate: float, out: Path, on_running=No
             "cpu_by_process": {name: {k: v * 1e3 / steps for k, v in p.items()} for name, p in win["procs"].items()}}
 
 
-def run_floor(rate: float, work_s: float, seconds: float, priority: int = 0) -> dict:
-    """The floor loop (FLOOR) at `rate`, busy work_s a cycle; priority > 0: at SCHED_FIFO."""
-    done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds), str(priority)],
-                          capture_output=True, text=True, timeout=seconds + 60, check=True)
+def run_floor(rate: float, work_s: float, seconds: float, priority: int = 0, cpu_latency_us: int = -1) -> dict:
+    """The floor loop (FLOOR) at `rate`, busy work_s a cycle; priority > 0: at SCHED_FIFO;
+    cpu_latency_us >= 0: holding that CPU latency request (avic_control.realtime.CpuLatency)."""
+    done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds), str(priority),
+                           str(cpu_latency_us)], capture_output=True, text=True, timeout=seconds + 60, check=True)
     misses, n, p50, p99, sched = done.stdout.split()
     return {"misses": int(misses), "steps": int(n), "late_p50_ms": float(p50) * 1e3, "late_p99_ms": float(p99) * 1e3,
             "work_ms": work_s * 1e3, "sched": sched.replace("_", " ")}
@@ -333,7 +344,8 @@ def main() -> int:
                 work = min(cycle * 1e-3, 0.9 / rate)
                 cells["floor"] = run_floor(rate, work, args.duration)
                 if "hw" in modes:   # the hw chain's cycle thread runs at SCHED_FIFO: its floor too
-                    cells["floor/fifo"] = run_floor(rate, work, args.duration, CYCLE_FIFO_PRIORITY)
+                    cells["floor/fifo"] = run_floor(rate, work, args.duration, CYCLE_FIFO_PRIORITY,
+                                                    CYCLE_CPU_LATENCY_US)
                 rows.append((rate, cells))
     finally:
         for busy in load:   # this run's own loops, by PID
