@@ -5,8 +5,9 @@
         [--recorder inside,process] [--rounds 1] [--load 0] [--live]
 
 For each rate, each mode runs the simulated graph in free-run on the wall clock with the
-recorder (plant_sim `lockstep:=false`, steps on a steady timer, a step whose command has not
-arrived by the next tick is a deadline miss):
+recorder (plant_sim `lockstep:=false`, steps on the wall clock's period grid; a miss is a
+period whose step's command had not arrived by the next tick, or a period of the grid with no
+step at all, plant_sim's deadline_misses and periods_skipped, as a share of the periods):
 - five:     plant_sim, ft_sensor_driver, impedance_controller, ik_resolver, recorder, one
             process each (scripts/run_sim.sh);
 - composed: the five in one control_chain process (in-process delivery; the recorder fed by
@@ -36,7 +37,7 @@ view served on a free port, and a Foxglove client (test/foxglove_ws_client.py, a
 own) subscribed to every channel it advertises, from the moment it serves to the run's end; its
 cell says how many messages the client got.
 
-Per cell: misses (% of steps), plant_sim's cycle p50/p99 (publish of step k -> its
+Per cell: misses (% of the periods), plant_sim's cycle p50/p99 (publish of step k -> its
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
 for the floor: misses and wake-up lateness p50/p99, at SCHED_OTHER as plant_sim runs, and with
 hw in the modes also at SCHED_FIFO CYCLE_FIFO_PRIORITY holding a CPU latency request of
@@ -355,7 +356,8 @@ def main() -> int:
             tmp.cleanup()
     print(f"free-run, {args.scenario}, {args.duration:g} s a cell, recorder on, {args.load} busy loops beside"
           f"{', hw with the live view and a client' if args.live else ''}; "
-          f"misses = steps whose command came after the next tick (floor: cycles whose work ended after the next deadline)")
+          f"misses = periods whose step's command came after the next tick or that had no step (hw: no SYNC; "
+          f"floor: cycles whose work ended after the next deadline)")
     print("  rate   mode       misses      cycle p50   p99 ms | CPU ms/step | others (hw: the run's end)")
     for rate, cells in rows:
         for mode in (c for c in cells if not c.startswith("floor")):
@@ -383,9 +385,11 @@ def main() -> int:
                     if kinds["total"] >= 0.01))
                 continue
             s = c["summary"]
-            print(f"  {rate:5.0f}  {mode:9s}  {s['deadline_misses'] / max(s['steps'], 1) * 100:7.2f} %   "
+            periods = max(s["steps"] + s["periods_skipped"], 1)
+            print(f"  {rate:5.0f}  {mode:9s}  {(s['deadline_misses'] + s['periods_skipped']) / periods * 100:7.2f} %   "
                   f"{s['cycle_p50_ms'] or float('nan'):7.3f} {s['cycle_p99_ms'] or float('nan'):7.3f}  | "
-                  f"{c['cpu_ms']:7.3f}     | {c['others']:.2f}")
+                  f"{c['cpu_ms']:7.3f}     | load {c['others']:.2f}; {s['deadline_misses']} late, "
+                  f"{s['periods_skipped']} periods without a step")
         for name in (c for c in cells if c.startswith("floor")):
             f = cells[name]
             print(f"  {rate:5.0f}  {name:10s} {f['misses'] / f['steps'] * 100:7.2f} %   wake-up late p50 "

@@ -373,6 +373,9 @@ def test_free_run_steps_on_the_wall_clock_and_counts_deadline_misses(ros_process
     # exactly the run's steps (no stepping after the last one), on the wall clock, misses counted
     assert summary["mode"] == "free-run" and summary["steps"] == 501, summary
     assert 0 <= summary["deadline_misses"] <= 500 and summary["wall_time_s"] > 0.45, summary
+    # the periods of the grid without a step: the steps after the first and those fill the run's wall time
+    period_s = 0.001
+    assert abs(500 + summary["periods_skipped"] - summary["wall_time_s"] / period_s) <= 1.5, summary
 
 
 def test_recorder_closes_the_file_with_its_summary_on_sigterm(ros_processes, tmp_path):

@@ -86,6 +86,8 @@ class PlantSim(AvicNode):
         self.command = None          # (q_cmd, qd_cmd) for step k
         self.last_command = None
         self.deadline_misses = 0
+        self.periods_skipped = 0       # free-run: periods of the grid with no step (tick)
+        self._grid = None              # free-run: (first stepping tick's time, stepping ticks since)
         self.cycle_s = []
         self.resends = Resends(self.params["resend_timeout_s"], self.params["max_resends"])
         self._t_start = time.monotonic()
@@ -212,7 +214,9 @@ class PlantSim(AvicNode):
 
     def tick(self) -> None:
         """Free-run: step on the wall clock with the newest command; a step whose own command
-        has not arrived is a deadline miss (the newest earlier one is applied)."""
+        has not arrived is a deadline miss (the newest earlier one is applied). A period of the
+        grid from the first step on in which no tick came (the process ran late past it; the
+        pacer skips what it missed) counts in periods_skipped, as servo_bridge's skipped cycles."""
         if self.finished.done() or self.held or self.complete:
             return
         if self.command_ns != self.k * self.period_ns:
@@ -220,6 +224,12 @@ class PlantSim(AvicNode):
         cmd = self.command if self.command is not None else self.last_command
         if cmd is None:
             return  # nothing to hold yet: wait for the first command
+        now = time.monotonic()
+        if self._grid is None:
+            self._grid = (now, 0)
+        t0, ticks = self._grid
+        self._grid = (t0, ticks + 1)
+        self.periods_skipped = max(self.periods_skipped, round((now - t0) / self.scenario.period_s) - ticks)
         self.advance(cmd)
 
     def advance(self, cmd) -> None:
@@ -243,7 +253,8 @@ class PlantSim(AvicNode):
         return self.steps is not None and self.k >= self.steps
 
     def summary(self) -> dict:
-        """Run statistics; cycle = wall time from publishing step k to receiving its command."""
+        """Run statistics; cycle = wall time from publishing step k to receiving its command;
+        free-run: deadline_misses (steps whose command came late) and periods_skipped (tick)."""
         cyc = np.array(self.cycle_s) * 1e3
         wall = ((self._run_end or time.monotonic()) - self._run_start) if self._run_start else 0.0
         return {"steps": self.k, "sim_time_s": seconds((self.k - 1) * self.period_ns),
@@ -251,7 +262,8 @@ class PlantSim(AvicNode):
                 "real_time_factor": round(seconds((self.k - 1) * self.period_ns) / wall, 4) if wall else None,
                 "cycle_p50_ms": round(float(np.percentile(cyc, 50)), 4) if cyc.size else None,
                 "cycle_p99_ms": round(float(np.percentile(cyc, 99)), 4) if cyc.size else None,
-                "deadline_misses": self.deadline_misses, "resends": self.resends.total,
+                "deadline_misses": self.deadline_misses, "periods_skipped": self.periods_skipped,
+                "resends": self.resends.total,
                 "mode": "lockstep" if self.lockstep else "free-run"}
 
     def on_finish(self) -> None:
