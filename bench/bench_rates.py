@@ -179,22 +179,21 @@ def run_graph(mode: str, scenario: str, duration: float, rate: float, out: Path)
 
 
 LIVE_CLIENT = """
-import sys, time
+import sys
 sys.path.insert(0, sys.argv[2])
 from foxglove_ws_client import FoxgloveClient
-client, count = FoxgloveClient(sys.argv[1]), 0
-deadline = time.monotonic() + 1.0
-while time.monotonic() < deadline and not client.closed:
-    client.recv(0.05)                      # the advertisements
-if not client.closed:
-    client.subscribe(list(client.channels.values()))
+client, count, subscribed = FoxgloveClient(sys.argv[1]), 0, set()
 while not client.closed:
-    count += client.recv(1.0) is not None
+    new = [c for cid, c in client.channels.items() if cid not in subscribed]
+    if new:
+        client.subscribe(new)
+        subscribed.update(c.id for c in new)
+    count += client.recv(0.1) is not None
 print(count)
 """
 """A Foxglove client of the live view (argv: its URL, test/'s path), a process of its own, as a
-viewer is: subscribed to every channel advertised within a second, it counts the messages it
-gets until the server closes, and prints the count."""
+viewer is: subscribed to each channel as it is advertised, it counts the messages it gets until
+the server closes, and prints the count."""
 
 
 class LiveClient:
