@@ -11,11 +11,17 @@ from avic_control.realtime import (CPU_DMA_LATENCY, CpuLatency, GcBetweenCycles,
                                    parse_cpu_list)
 
 PROBE = r"""
-import gc, glob, os, threading, time
-from avic_control.realtime import prepare_cycle_thread, register_wakers
-def polls():
-    return sum(int(open(os.path.join(os.path.dirname(name), "usage")).read())
-               for name in glob.glob("/sys/devices/system/cpu/cpu*/cpuidle/state*/name") if open(name).read().strip() == "POLL")
+import gc, os, struct, threading
+from avic_control.realtime import CPU_DMA_LATENCY, prepare_cycle_thread, register_wakers
+def latency_limit():   # the kernel's CPU latency limit now, every request taken together (us)
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return struct.unpack("=i", os.read(fd, 4))[0]
+    finally:
+        os.close(fd)
 out = {}
 stop = threading.Event()
 waker = threading.Thread(target=stop.wait); waker.start()
@@ -24,9 +30,7 @@ def cycle_thread():
     report, collector, latency = prepare_cycle_thread(int(os.environ["PRIORITY"]), os.environ.get("LOCK", "1") == "1",
                                                       int(os.environ.get("LATENCY", "-1")))
     out["line"] = report.line()
-    out["polls"] = polls()
-    time.sleep(0.2)
-    out["polls"] = polls() - out["polls"]   # the idle POLL state entered meanwhile (cpuidle), if it has one
+    out["limit"] = latency_limit()
     if latency is not None:
         latency.close()
     out["policy"] = os.sched_getscheduler(threading.get_native_id())
@@ -68,15 +72,10 @@ def test_memory_is_left_unlocked_when_asked():
     assert got["vmlck_kb"] == 0
 
 
-def _has_poll_state() -> bool:
-    import glob
-    return any(open(name).read().strip() == "POLL" for name in glob.glob("/sys/devices/system/cpu/cpu*/cpuidle/state*/name"))
-
-
-def test_a_cpu_latency_request_of_0_us_makes_idle_cpus_poll_while_it_is_held_and_says_so():
+def test_a_cpu_latency_request_of_0_us_is_in_force_while_it_is_held_and_says_so():
     """cpu_latency_us 0 (run_hw.sh's servo_bridge): /dev/cpu_dma_latency held, the line says so,
-    and where the kernel has a cpuidle POLL state the idle CPUs enter it meanwhile (the probe
-    sleeps 0.2 s: thousands of entries on the project's VM, none without a request: it halts)."""
+    and the kernel's limit (the file read back: every request taken together) is 0 meanwhile.
+    (Not the POLL idle state's count: with no CPU idle, beside other work, it stays 0.)"""
     got = probe(0, lock_memory=False, cpu_latency_us=0)
     if os.geteuid() != 0 or not os.path.exists(CPU_DMA_LATENCY):
         assert got["line"].endswith(f"; CPU idle any idle state (CPU latency request refused: {CPU_DMA_LATENCY}: "
@@ -84,8 +83,7 @@ def test_a_cpu_latency_request_of_0_us_makes_idle_cpus_poll_while_it_is_held_and
                                        "No such file or directory)")), got["line"]
         return
     assert got["line"].endswith("; CPU idle at most 0 us to leave (latency request held, idle CPUs poll)"), got["line"]
-    if _has_poll_state():
-        assert got["polls"] > 100, got
+    assert got["limit"] == 0, got
 
 
 def test_a_cpu_latency_request_that_cannot_be_held_says_why_and_raises_nothing(tmp_path):
