@@ -102,32 +102,6 @@ def test_records_leave_the_emulator_in_their_numbered_order(sensor):
     assert not back, f"records arrived out of order: {back[:5]}"
 
 
-def _wakeups(thread) -> int:
-    """The voluntary context switches of `thread` so far (Linux: its waits, /proc)."""
-    with open(f"/proc/self/task/{thread.native_id}/status") as status:
-        return next(int(line.split()[1]) for line in status if line.startswith("voluntary_ctxt_switches"))
-
-
-def test_while_updates_come_the_servers_thread_looks_every_watch_s_and_repeats_follow_when_they_stop(sensor):
-    """Fed every period, the server's thread wakes every WATCH_S (10 ms), not every 2 periods:
-    its waits in 0.5 s at 1 kHz are ~50 (~250 before). Once the updates stop, the records
-    repeat every 2 periods within WATCH_S: the client sees no dropout."""
-    from avic_hw_bridge.emulated.netft import WATCH_S
-
-    with client_for(sensor, dropout_timeout_s=0.05) as client:
-        assert wait(lambda: client.latest(0.01) is not None)
-        before, t_end = _wakeups(sensor._thread), time.monotonic() + 0.5
-        while time.monotonic() < t_end:
-            sensor.update([0, 0, 1.0, 0, 0, 0])
-            time.sleep(0.001)
-        waits = _wakeups(sensor._thread) - before
-        assert waits < 0.5 / WATCH_S * 2.5, waits
-        fed = polled(client).stats["records"]
-        time.sleep(0.2)
-        assert polled(client).stats["records"] - fed >= 0.2 / sensor.repeat_s / 3   # repeats: ~100
-        assert client.stats["dropouts"] == 0 and client.fault is None
-
-
 def test_gaps_duplicates_and_reordering_are_counted():
     """The client's accounting on a stream a real network can give it (no socket involved)."""
     client = rdt.NetFtClient("127.0.0.1", 9, dropout_timeout_s=0.02)

@@ -20,11 +20,6 @@ FT_FAULTS = {"ft_dropout": ("seconds",), "ft_status": ("status",), "ft_garbage":
 """The faults inject_ft injects and the keys each takes: silence for `seconds` (default
 DROPOUT_S), status word `status` (default STATUS_ERROR), `count` datagrams of a wrong size
 (default 1)."""
-WATCH_S = 0.01
-"""While updates come, the server's thread looks this often whether they stopped, not every 2
-periods (~500 wake-ups a second at 1 kHz, each taking the emulator's interpreter lock beside its
-SYNCs): the repeats then begin within WATCH_S + 2 periods of the last update (12 ms at 1 kHz,
-inside ft_sensor_driver's 20 ms dropout timeout)."""
 DROPOUT_S = 1.0
 """ft_dropout's default silence: twice ft_sensor_driver's default fault_after_s (0.5 s), so the
 dropout latches its fault. At 0.5 s, the driver's limit itself, it latched or not by a few ms."""
@@ -42,11 +37,11 @@ class NetFtServer:
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
     streaming client at once (the emulator calls it at each SYNC; `stage(wrench)` converts the
     next one ahead, off the SYNC's path, and `update()` sends it); while no update comes,
-    records repeat every 2 control periods (`period_ns`, integer ns), as a free-running sensor
-    streams (not every period: with SYNCs about a period apart, that repeat could fall due
-    between two and send a record twice), within WATCH_S of when they fall due. Fault
-    injection: `pause(seconds)` (silence), `status` (a non-zero status word),
-    `send_garbage(n)` (n datagrams of a wrong size).
+    records repeat every 2 control periods (`period_ns`, integer ns), as a free-running sensor streams (not every period: with
+    SYNCs about a period apart, that repeat could fall due between two and send a record twice,
+    and its thread woke, taking the interpreter lock, every period). Fault injection:
+    `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
+    datagrams of a wrong size).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
@@ -57,6 +52,7 @@ class NetFtServer:
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.repeat_s = 2 * seconds(period_ns)
+        self.sock.settimeout(self.repeat_s)
         self.address = self.sock.getsockname()
         self.clients: dict = {}          # address -> remaining samples (0: endless)
         self.status = 0
@@ -104,15 +100,15 @@ class NetFtServer:
             self.ft_sequence += 1
         self._send()
 
-    def _send(self) -> bool:
-        """One record to every streaming client (False: none, or silent). Numbering and sending
-        are one step under the lock: update() (the emulator's thread) and the repeat in _run()
-        both send, and a record numbered first but sent second would arrive out of order."""
+    def _send(self) -> None:
+        """One record to every streaming client. Numbering and sending are one step under the
+        lock: update() (the emulator's thread) and the repeat in _run() both send, and a record
+        numbered first but sent second would arrive out of order."""
         if time.monotonic() < self._silent_until:
-            return False
+            return
         with self._lock:
             if not self.clients:
-                return False
+                return
             self.rdt_sequence += 1
             data = encode_record(self.rdt_sequence, self.ft_sequence, self.status, self._counts)
             for address, remaining in list(self.clients.items()):
@@ -130,13 +126,10 @@ class NetFtServer:
                     else:
                         self.clients[address] = remaining - 1
             self._last_sent = time.monotonic()
-        return True
 
     def _run(self) -> None:
-        timeout = WATCH_S
         while not self._stop.is_set():
             try:
-                self.sock.settimeout(timeout)
                 data, address = self.sock.recvfrom(64)
             except socket.timeout:
                 data = None
@@ -155,9 +148,8 @@ class NetFtServer:
                         self.clients[address] = count
                     elif command == CMD_STOP:
                         self.clients.pop(address, None)
-            timeout = WATCH_S            # updates come (or no one streams): look again then
-            if time.monotonic() - self._last_sent >= self.repeat_s and self._send():
-                timeout = self.repeat_s      # repeating
+            if time.monotonic() - self._last_sent >= self.repeat_s:
+                self._send()
 
 
 def inject_ft(ft: NetFtServer | None, kind: str, kw: dict) -> None:
