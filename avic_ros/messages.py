@@ -5,6 +5,7 @@ float time the pure modules take.
 """
 from __future__ import annotations
 
+import array
 import functools
 import importlib
 import struct
@@ -12,11 +13,11 @@ import struct
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseStamped, Vector3Stamped, WrenchStamped
+from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3, Vector3Stamped, Wrench, WrenchStamped
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import ColorRGBA, Float64, String
+from std_msgs.msg import ColorRGBA, Float64, Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from avic_ros.topics import BASE_FRAME, CDR_HEADER, OPTIONAL_TOPICS, TOPICS, joint_names
@@ -42,13 +43,32 @@ def message_class(type_name: str):
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
-# The per-step builders below run ~9 times a control step: they fill the fields the message's
-# constructor made (no second Time, no generator) and take floats from numpy by tolist().
+# The per-step builders below run ~5 times a control step. They make each message with
+# cls.__new__ and set the private slots rosidl_generator_py's constructor would set (the field
+# checks off, as that constructor leaves them unless ROS_PYTHON_CHECK_FIELDS=1), a quarter of
+# the constructor's time: it takes every field as a keyword, imports the nested types and
+# builds each nested message and array twice (bench/RESULTS.md, "Messages without their
+# constructor"). test_messages checks that each equals the constructor's message and that it
+# sets every slot its class has.
 
-def _stamp(header, ns: int, frame: str) -> None:
-    stamp = header.stamp
-    stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
-    header.frame_id = frame
+def _bare(cls):
+    msg = cls.__new__(cls)
+    msg._check_fields = False
+    return msg
+
+
+def _header(ns: int, frame: str) -> Header:
+    stamp = _bare(Time)
+    stamp._sec, stamp._nanosec = divmod(int(ns), 1_000_000_000)
+    header = _bare(Header)
+    header._stamp, header._frame_id = stamp, frame
+    return header
+
+
+def _vector3(x: float, y: float, z: float) -> Vector3:
+    v = _bare(Vector3)
+    v._x, v._y, v._z = x, y, z
+    return v
 
 
 @functools.lru_cache(maxsize=8)
@@ -60,22 +80,26 @@ def _floats(values) -> list[float]:
     return np.asarray(values, dtype=float).tolist()
 
 
+def _doubles(values) -> array.array:
+    return array.array("d", _floats(values))
+
+
 def joint_state(ns: int, q, qd=None, effort=None) -> JointState:
-    msg = JointState()
-    _stamp(msg.header, ns, BASE_FRAME)
-    position = _floats(q)
-    msg.name = list(_names(len(position)))
-    msg.position = position
-    msg.velocity = [] if qd is None else _floats(qd)
-    msg.effort = [] if effort is None else _floats(effort)
+    msg = _bare(JointState)
+    msg._header = _header(ns, BASE_FRAME)
+    msg._position = _doubles(q)
+    msg._name = list(_names(len(msg._position)))
+    msg._velocity = array.array("d") if qd is None else _doubles(qd)
+    msg._effort = array.array("d") if effort is None else _doubles(effort)
     return msg
 
 
 def wrench_stamped(ns: int, w, frame: str = BASE_FRAME) -> WrenchStamped:
-    msg = WrenchStamped()
-    _stamp(msg.header, ns, frame)
-    f, t = msg.wrench.force, msg.wrench.torque
-    f.x, f.y, f.z, t.x, t.y, t.z = _floats(w)
+    fx, fy, fz, tx, ty, tz = _floats(w)
+    wrench = _bare(Wrench)
+    wrench._force, wrench._torque = _vector3(fx, fy, fz), _vector3(tx, ty, tz)
+    msg = _bare(WrenchStamped)
+    msg._header, msg._wrench = _header(ns, frame), wrench
     return msg
 
 
@@ -85,17 +109,22 @@ def wrench_array(msg: WrenchStamped) -> np.ndarray:
 
 
 def pose_stamped(ns: int, xy) -> PoseStamped:
-    msg = PoseStamped()
-    _stamp(msg.header, ns, BASE_FRAME)
-    msg.pose.position.x, msg.pose.position.y = _floats(xy)[:2]
-    msg.pose.orientation.w = 1.0
+    x, y = _floats(xy)[:2]
+    position = _bare(Point)
+    position._x, position._y, position._z = x, y, 0.0
+    orientation = _bare(Quaternion)
+    orientation._x, orientation._y, orientation._z, orientation._w = 0.0, 0.0, 0.0, 1.0
+    pose = _bare(Pose)
+    pose._position, pose._orientation = position, orientation
+    msg = _bare(PoseStamped)
+    msg._header, msg._pose = _header(ns, BASE_FRAME), pose
     return msg
 
 
 def vector3_stamped(ns: int, v) -> Vector3Stamped:
-    msg = Vector3Stamped()
-    _stamp(msg.header, ns, BASE_FRAME)
-    msg.vector.x, msg.vector.y = _floats(v)[:2]
+    x, y = _floats(v)[:2]
+    msg = _bare(Vector3Stamped)
+    msg._header, msg._vector = _header(ns, BASE_FRAME), _vector3(x, y, 0.0)
     return msg
 
 

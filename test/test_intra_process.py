@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import time
 
+import numpy as np
 import pytest
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from std_msgs.msg import Int32, String
@@ -401,6 +402,64 @@ def test_cdr_lays_each_per_step_message_out_as_dds_carries_it(index):
     store = get_typestore(Stores.LATEST)
     assert bytes(store.serialize_cdr(store.deserialize_cdr(data, name), name)) == data
     assert len(data) <= len(serialize_message(msg))
+
+
+def _constructed(cls, **fields):
+    """A message as rosidl's constructor and setters make it."""
+    msg = cls()
+    for name, value in fields.items():
+        setattr(msg, name, value)
+    return msg
+
+
+def _unset_slots(msg, path="msg"):
+    """The slots of msg and of its nested messages that hold nothing."""
+    missing = []
+    for slot in type(msg).__slots__:
+        if not hasattr(msg, slot):
+            missing.append(f"{path}.{slot}")
+        elif hasattr(type(getattr(msg, slot)), "_fields_and_field_types"):
+            missing += _unset_slots(getattr(msg, slot), f"{path}.{slot}")
+    return missing
+
+
+def test_the_per_step_builders_make_the_constructors_message_with_every_slot_set():
+    """joint_state, wrench_stamped, pose_stamped and vector3_stamped skip rosidl's constructor
+    and set its private slots: each equals the message the constructor and setters make, leaves
+    no slot of it or its nested messages unset (a slot rosidl adds fails here), and rclpy
+    serializes it as it does that message."""
+    from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3, Vector3Stamped, Wrench, WrenchStamped
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Header
+
+    from avic_ros.messages import joint_state, pose_stamped, to_time, vector3_stamped, wrench_stamped
+
+    ns = 1_797_897_892_496_260_977
+
+    def header(frame="base_link"):
+        return Header(stamp=to_time(ns), frame_id=frame)
+
+    pairs = [
+        (joint_state(ns, np.array([0.1, -0.2, 0.3]), [1.0, 2.0, -3.0], [0.5, 0.25, 0.125]),
+         _constructed(JointState, header=header(), name=["joint1", "joint2", "joint3"], position=[0.1, -0.2, 0.3],
+                      velocity=[1.0, 2.0, -3.0], effort=[0.5, 0.25, 0.125])),
+        (joint_state(ns, [0.1, 0.2]),
+         _constructed(JointState, header=header(), name=["joint1", "joint2"], position=[0.1, 0.2])),
+        (wrench_stamped(ns, np.arange(6), "ft_sensor"),
+         _constructed(WrenchStamped, header=header("ft_sensor"),
+                      wrench=Wrench(force=Vector3(x=0.0, y=1.0, z=2.0), torque=Vector3(x=3.0, y=4.0, z=5.0)))),
+        (pose_stamped(ns, np.array([0.25, -0.5])),
+         _constructed(PoseStamped, header=header(),
+                      pose=Pose(position=Point(x=0.25, y=-0.5), orientation=Quaternion(w=1.0)))),
+        (vector3_stamped(ns, [1e-3, 2.0, 9.0]), _constructed(Vector3Stamped, header=header(), vector=Vector3(x=1e-3, y=2.0))),
+    ]
+    for built, expected in pairs:
+        assert type(built) is type(expected)
+        assert built == expected, (built, expected)
+        assert _unset_slots(built) == []
+        assert serialize_message(built) == serialize_message(expected)
+    assert type(pairs[0][0].position[0]) is float and pairs[0][0].position.typecode == "d"
 
 
 def test_the_cdr_builders_of_the_observers_messages_are_the_messages_cdr():
