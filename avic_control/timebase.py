@@ -4,7 +4,8 @@
 compute the same t. The control period is an integer `period_ns` inside; `period_ns_of` and
 `period_ns_at` are the one derivation of it from the edges' control_period_s (s) and rate_hz (Hz).
 `Decimator` thins a stream to a rate by its stamps (the live view, the recorder's /markers, a
-composed chain's copies for viewers).
+composed chain's copies for viewers). `TickGrid` counts the periods a free-run cycle on the wall
+clock had no tick in (servo_bridge's skipped cycles, plant_sim's periods_skipped).
 """
 from __future__ import annotations
 
@@ -63,3 +64,22 @@ class Decimator:
             return False
         self._slot = slot
         return True
+
+
+class TickGrid:
+    """The grid of a period from a free-run cycle's first tick on: the slots of it in which no
+    tick came (the process ran late past them; a pacer that runs late skips what it missed)."""
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.skipped = 0
+        self._t0: float | None = None
+        self._ticks = 0
+
+    def tick(self, now: float) -> int:
+        """A tick at `now` (monotonic s): the slots skipped since the first tick, so far."""
+        if self._t0 is None:
+            self._t0 = now
+        self.skipped = max(self.skipped, round((now - self._t0) / self.period_s) - self._ticks)
+        self._ticks += 1
+        return self.skipped

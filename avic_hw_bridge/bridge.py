@@ -54,7 +54,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from avic_control.realtime import prepare_cycle_thread
-from avic_control.timebase import seconds
+from avic_control.timebase import TickGrid, seconds
 from avic_hw_bridge.drives.base import DriveBus, DriveFeedback
 from avic_hw_bridge.units import JointLimits
 from avic_ros.lockstep import Resends, StepAnswers, StepUnanswered, unanswered
@@ -557,7 +557,7 @@ class BridgeLoop:
         self._origin_ns = None                     # the stamp of the first joint state (0 in lockstep)
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
-        self._grid = None                          # free-run ticks: tick()
+        self._grid: tuple[TickGrid, int] | None = None   # free-run ticks: (their grid, skipped before it)
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
         self._latency = None                       # free-run: avic_control.realtime.CpuLatency, if asked for
         self.realtime = None                       # free-run: what _prepare took (realtime.RealtimeReport)
@@ -594,12 +594,10 @@ class BridgeLoop:
             now = time.monotonic()
             if self._t_last and now - self._t_last > 1.5 * self.period_s:
                 self.stats.overruns += 1
-            if self._grid is None:       # (first tick's time, skipped before it, ticks since)
-                self._grid = (now, self.stats.skipped, 0)
-            t0, before, ticks = self._grid
-            self._grid = (t0, before, ticks + 1)
-            slots = round((now - t0) / self.period_s) + 1
-            self.stats.skipped = max(self.stats.skipped, before + slots - (ticks + 1))
+            if self._grid is None:
+                self._grid = (TickGrid(self.period_s), self.stats.skipped)
+            grid, before = self._grid
+            self.stats.skipped = max(self.stats.skipped, before + grid.tick(now))
             self.cycle()
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc

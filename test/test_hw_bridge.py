@@ -308,6 +308,19 @@ class AnsweringBus(DriveBus):
         pass
 
 
+def test_a_tick_grid_counts_each_slot_with_no_tick_once_and_never_counts_back():
+    """TickGrid (servo_bridge's skipped cycles, plant_sim's periods_skipped): the slots of the
+    period's grid from the first tick that had no tick; a late tick's slots are counted once, an
+    early one (jitter) takes none back."""
+    from avic_control.timebase import TickGrid
+
+    grid = TickGrid(0.001)
+    assert [grid.tick(10.0 + t) for t in (0.0, 0.001, 0.002, 0.0051, 0.006, 0.0069, 0.0072)] == [0, 0, 0, 2, 2, 2, 2]
+    assert grid.tick(10.0104) == 3   # slot 10 is the 8th tick's: 10 - 7 ticks before it
+    early = TickGrid(0.001)
+    assert [early.tick(5.0 + t) for t in (0.0, 0.0004, 0.0009, 0.0031)] == [0, 0, 0, 0]
+
+
 @pytest.mark.parametrize("gaps, overruns, skipped", [
     ((0.0, 1.0, 1.0, 3.1, 1.0, 1.6, 1.0), 2, 3),   # 3.1 periods after the last: 2 skipped; 1.6: 1
     ((0.0,) + (1.4,) * 9, 0, 4),                    # late one after another: 14 slots in 12.6 periods, 10 ticks

@@ -24,7 +24,7 @@ from sensor_msgs.msg import JointState
 
 from avic_control.build import build_plant, build_sensor
 from avic_control.robot_model import tool_angle
-from avic_control.timebase import seconds
+from avic_control.timebase import TickGrid, seconds
 from avic_ros.lockstep import NEW, Resends, StepUnanswered, unanswered
 from avic_ros.messages import joint_state, to_ns, to_time, wrench_stamped
 from avic_ros.node import WAIT_READY, AvicNode
@@ -86,8 +86,7 @@ class PlantSim(AvicNode):
         self.command = None          # (q_cmd, qd_cmd) for step k
         self.last_command = None
         self.deadline_misses = 0
-        self.periods_skipped = 0       # free-run: periods of the grid with no step (tick)
-        self._grid = None              # free-run: (first stepping tick's time, stepping ticks since)
+        self.grid = TickGrid(self.scenario.period_s)   # free-run: the periods with no step (tick)
         self.cycle_s = []
         self.resends = Resends(self.params["resend_timeout_s"], self.params["max_resends"])
         self._t_start = time.monotonic()
@@ -224,12 +223,7 @@ class PlantSim(AvicNode):
         cmd = self.command if self.command is not None else self.last_command
         if cmd is None:
             return  # nothing to hold yet: wait for the first command
-        now = time.monotonic()
-        if self._grid is None:
-            self._grid = (now, 0)
-        t0, ticks = self._grid
-        self._grid = (t0, ticks + 1)
-        self.periods_skipped = max(self.periods_skipped, round((now - t0) / self.scenario.period_s) - ticks)
+        self.grid.tick(time.monotonic())
         self.advance(cmd)
 
     def advance(self, cmd) -> None:
@@ -262,7 +256,7 @@ class PlantSim(AvicNode):
                 "real_time_factor": round(seconds((self.k - 1) * self.period_ns) / wall, 4) if wall else None,
                 "cycle_p50_ms": round(float(np.percentile(cyc, 50)), 4) if cyc.size else None,
                 "cycle_p99_ms": round(float(np.percentile(cyc, 99)), 4) if cyc.size else None,
-                "deadline_misses": self.deadline_misses, "periods_skipped": self.periods_skipped,
+                "deadline_misses": self.deadline_misses, "periods_skipped": self.grid.skipped,
                 "resends": self.resends.total,
                 "mode": "lockstep" if self.lockstep else "free-run"}
 
