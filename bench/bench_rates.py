@@ -41,12 +41,13 @@ Per cell: misses (% of the periods), plant_sim's cycle p50/p99 (publish of step 
 /joint_command), CPU per step (every process of the graph, /proc, over the stepping window);
 for the floor: misses and wake-up lateness p50/p99, at SCHED_OTHER as plant_sim runs, and with
 hw in the modes also at SCHED_FIFO CYCLE_FIFO_PRIORITY holding a CPU latency request of
-CYCLE_CPU_LATENCY_US (`floor/fifo`), as servo_bridge's cycle thread runs (config/servo_bridge.yaml
-fifo_priority, cpu_latency_us): beside busy loops, the floor to compare the hw cells with. 250 Hz runs with sensor.cutoff_hz=100
-(the 500 Hz default is above its Nyquist frequency). The floor of a rate is busy for the work
-per cycle of the hw chain when that ran (its send and its answer: cycle - feedback + command -
-feedback, p50s), else of the composed chain. Prints the table and exits 0 whatever the numbers
-are (2 on bad arguments).
+CYCLE_CPU_LATENCY_US (`floor/fifo`, avic_control.realtime's schedule_fifo and CpuLatency), as
+servo_bridge's cycle thread runs (config/servo_bridge.yaml fifo_priority, cpu_latency_us):
+beside busy loops, the floor to compare the hw cells with. 250 Hz runs with
+sensor.cutoff_hz=100 (the 500 Hz default is above its Nyquist frequency). The floor of a rate
+is busy for the work per cycle of the hw chain when that ran (its send and its answer: cycle -
+feedback + command - feedback, p50s), else of the composed chain. Prints the table and exits 0
+whatever the numbers are (2 on bad arguments).
 """
 from __future__ import annotations
 
@@ -74,23 +75,14 @@ from ros_processes import NODE_MODULES  # noqa: E402
 
 CHAIN = ("ft_sensor_driver", "impedance_controller", "ik_resolver", "plant_sim")
 FLOOR = r"""
-import os, struct, sys, time
+import sys, time
+from avic_control.realtime import CpuLatency, schedule_fifo
 period, work, seconds, priority = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 latency_us = int(sys.argv[5])
-sched = "SCHED_OTHER"
-if priority:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        sched = f"SCHED_FIFO_{priority}"
-    except OSError:
-        sched = "SCHED_OTHER_(SCHED_FIFO_refused)"
-if latency_us >= 0:   # as avic_control.realtime.CpuLatency: held until the process ends
-    try:
-        held = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-        os.write(held, struct.pack("=i", latency_us))
-        sched += f",_CPU_latency_{latency_us}_us"
-    except OSError:
-        sched += ",_CPU_latency_refused"
+said = [schedule_fifo(priority) if priority > 0 else "SCHED_OTHER"]
+held = CpuLatency(latency_us) if latency_us >= 0 else None   # held until the process ends
+if held is not None:
+    said.append(f"CPU latency {latency_us} us" if held.held else "CPU latency refused")
 late, misses, n = [], 0, int(seconds / period)
 deadline = time.monotonic() + 0.1
 for _ in range(n):
@@ -104,7 +96,7 @@ for _ in range(n):
         pass
     misses += time.monotonic() > deadline + period
 late.sort()
-print(misses, n, late[n // 2], late[int(n * 0.99)], sched)
+print(misses, n, late[n // 2], late[int(n * 0.99)], ", ".join(said))
 """
 
 
@@ -289,10 +281,11 @@ def run_floor(rate: float, work_s: float, seconds: float, priority: int = 0, cpu
     """The floor loop (FLOOR) at `rate`, busy work_s a cycle; priority > 0: at SCHED_FIFO;
     cpu_latency_us >= 0: holding that CPU latency request (avic_control.realtime.CpuLatency)."""
     done = subprocess.run([sys.executable, "-c", FLOOR, repr(1 / rate), repr(work_s), repr(seconds), str(priority),
-                           str(cpu_latency_us)], capture_output=True, text=True, timeout=seconds + 60, check=True)
-    misses, n, p50, p99, sched = done.stdout.split()
+                           str(cpu_latency_us)], capture_output=True, text=True, timeout=seconds + 60, check=True,
+                          cwd=ROOT)
+    misses, n, p50, p99, sched = done.stdout.split(maxsplit=4)
     return {"misses": int(misses), "steps": int(n), "late_p50_ms": float(p50) * 1e3, "late_p99_ms": float(p99) * 1e3,
-            "work_ms": work_s * 1e3, "sched": sched.replace("_", " ")}
+            "work_ms": work_s * 1e3, "sched": sched.strip()}
 
 
 def main() -> int:
