@@ -168,15 +168,21 @@ def _stamped(frame_id: str, n_doubles: int) -> struct.Struct:
     return struct.Struct(f"<4siII{len(fid)}s{_pad(at, 8)}{n_doubles}d")
 
 
+def _header_values(sec: int, nanosec: int, frame: str) -> tuple:
+    """The CDR header and a std_msgs/Header's fields, as _stamped's and _joint_state_layout's
+    Structs take them."""
+    fid = _text(frame)
+    return CDR_HEADER, sec, nanosec, len(fid), fid
+
+
 def _header_fields(header) -> tuple:
-    fid = _text(header.frame_id)
-    return (CDR_HEADER, header.stamp.sec, header.stamp.nanosec, len(fid), fid)
+    stamp = header.stamp
+    return _header_values(stamp.sec, stamp.nanosec, header.frame_id)
 
 
 def _pack_stamped(ns: int, frame: str, n: int, values) -> bytes:
-    fid = _text(frame)
     sec, nanosec = divmod(int(ns), 1_000_000_000)
-    return _stamped(frame, n).pack(CDR_HEADER, sec, nanosec, len(fid), fid, *values)
+    return _stamped(frame, n).pack(*_header_values(sec, nanosec, frame), *values)
 
 
 def _wrench_stamped(msg) -> bytes:
