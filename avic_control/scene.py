@@ -1,5 +1,5 @@
 """The arm and its surface as drawing primitives, for a 3D view (Foxglove's 3D panel): plain
-data, no ROS import (`avic_ros.messages.marker_array` turns them into a
+data, no ROS import (`avic_ros.messages.marker_array_cdr` turns them into a
 visualization_msgs/MarkerArray; the live viewer and the recorder send and store those).
 
 Everything lies in the x-y plane of `base_link` (z = 0), in m:

@@ -14,13 +14,13 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3, Vector3Stamped, Wrench, WrenchStamped
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import ColorRGBA, Float64, Header, String
-from visualization_msgs.msg import Marker, MarkerArray
+from std_msgs.msg import Float64, Header, String
+from visualization_msgs.msg import Marker
 
-from avic_ros.topics import BASE_FRAME, CDR_HEADER, OPTIONAL_TOPICS, TOPICS, joint_names
+from avic_ros.topics import BASE_FRAME, CDR_HEADER, joint_names
 
 MARKER_TYPES = {"line_strip": Marker.LINE_STRIP, "sphere_list": Marker.SPHERE_LIST, "sphere": Marker.SPHERE,
                 "cube": Marker.CUBE, "arrow": Marker.ARROW}
@@ -271,34 +271,64 @@ def string_cdr(text: str) -> bytes:
     return CDR_HEADER + struct.pack("<I", len(data)) + data
 
 
-def decode_topic(topic: str, data: bytes):
-    """The message of a graph topic (avic_ros.topics) from its CDR, e.g. for
-    avic_sim.markers.StepMarkers."""
-    return deserialize_message(data, message_class({**TOPICS, **OPTIONAL_TOPICS}[topic]))
+def _put(buf: bytearray, align: int, fmt: str, *values) -> None:
+    """Append values packed little-endian by fmt, after the pad that aligns them on `align`
+    bytes of the body (the CDR header's 4 bytes excluded)."""
+    buf += bytes((4 - len(buf)) % align)
+    buf += struct.pack("<" + fmt, *values)
 
 
-def marker_array(ns: int, primitives) -> MarkerArray:
-    """avic_control.scene primitives as one MarkerArray stamped ns in BASE_FRAME: one Marker per
-    primitive (namespace its name, id 0, action ADD, i.e. replace; lifetime 0, forever). A sphere
-    or cube sits at its pose (its one point); lines, sphere lists and arrows take their points."""
-    out = MarkerArray()
-    stamp = to_time(ns)
+def _put_text(buf: bytearray, value: str) -> None:
+    data = _text(value)
+    _put(buf, 4, f"I{len(data)}s", len(data), data)
+
+
+def _marker_tail() -> bytes:
+    """A Marker's fields after its points, all at their defaults (visualization_msgs/Marker,
+    Jazzy): no colors, texture_resource "", an empty CompressedImage texture (header 0 "",
+    format "", no data), no uv_coordinates, text "", mesh_resource "", an empty MeshFile
+    (filename "", no data), mesh_use_embedded_materials false. Each is aligned on 4 bytes at
+    most, so from a 4-byte boundary these bytes are the same in every marker."""
+    buf = bytearray(CDR_HEADER)
+    _put(buf, 4, "I", 0)
+    _put_text(buf, "")
+    _put(buf, 4, "iI", 0, 0)
+    for _ in range(2):
+        _put_text(buf, "")
+    _put(buf, 4, "II", 0, 0)
+    for _ in range(3):
+        _put_text(buf, "")
+    _put(buf, 4, "I?", 0, False)
+    return bytes(buf[len(CDR_HEADER):])
+
+
+_MARKER_TAIL = _marker_tail()
+
+
+def marker_array_cdr(ns: int, primitives) -> bytes:
+    """avic_control.scene primitives as the CDR of one visualization_msgs/MarkerArray stamped ns
+    in BASE_FRAME (what the live view serves and the recording holds on /markers): one Marker
+    per primitive (namespace its name, id 0, action ADD, i.e. replace; lifetime 0, forever, not
+    frame-locked; orientation identity). A sphere or cube sits at its pose (its one point);
+    lines, sphere lists and arrows take their points. Packed from the numbers, a seventh of the
+    time of the messages' construction and serialize_message (bench/RESULTS.md, "Markers from
+    the numbers"); test_live_view checks it against both."""
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    buf = bytearray(CDR_HEADER)
+    _put(buf, 4, "I", len(primitives))
     for prim in primitives:
-        m = Marker()
-        m.header.stamp = stamp
-        m.header.frame_id = BASE_FRAME
-        m.ns = prim.name
-        m.id = 0
-        m.type = MARKER_TYPES[prim.kind]
-        m.action = Marker.ADD
-        m.pose.orientation.w = 1.0
-        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in prim.scale)
-        m.color = ColorRGBA(r=float(prim.color[0]), g=float(prim.color[1]), b=float(prim.color[2]),
-                            a=float(prim.color[3]))
-        if prim.kind in ("sphere", "cube"):
-            p = m.pose.position
-            p.x, p.y, p.z = (float(v) for v in prim.points[0])
-        else:
-            m.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in prim.points]
-        out.markers.append(m)
-    return out
+        _put(buf, 4, "iI", sec, nanosec)
+        _put_text(buf, BASE_FRAME)
+        _put_text(buf, prim.name)
+        _put(buf, 4, "iii", 0, MARKER_TYPES[prim.kind], Marker.ADD)
+        single = prim.kind in ("sphere", "cube")
+        position = [float(v) for v in prim.points[0]] if single else [0.0, 0.0, 0.0]
+        _put(buf, 8, "10d", *position, 0.0, 0.0, 0.0, 1.0, *(float(v) for v in prim.scale))
+        _put(buf, 4, "4fiI?", *(float(v) for v in prim.color), 0, 0, False)   # lifetime, frame_locked
+        points = [] if single else [float(v) for point in prim.points for v in point]
+        _put(buf, 4, "I", len(points) // 3)
+        if points:
+            _put(buf, 8, f"{len(points)}d", *points)
+        buf += bytes((4 - len(buf)) % 4)
+        buf += _MARKER_TAIL
+    return bytes(buf)

@@ -76,3 +76,37 @@ def stamp_ns(data: bytes) -> int:
     """The header stamp (or Clock value) of a little-endian CDR message of a stamped topic, ns."""
     sec, nsec = CDR_STAMP.unpack_from(data, 4)
     return sec * 1_000_000_000 + nsec
+
+
+_U32 = struct.Struct("<I")
+
+
+def _aligned(at: int, size: int) -> int:
+    """Offset `at` of a CDR message moved up to a multiple of size in its body (after the
+    4-byte header)."""
+    return at + (4 - at) % size
+
+
+def _after_header(data: bytes) -> int:
+    """Where a stamped message's CDR goes on after its std_msgs/Header (stamp, frame_id)."""
+    return 16 + _U32.unpack_from(data, 12)[0]
+
+
+def stamped_doubles(data: bytes, n: int) -> tuple[float, ...]:
+    """The first n float64 fields after the header in a stamped message's CDR: a
+    WrenchStamped's force (x, y, z), a PoseStamped's position."""
+    return struct.unpack_from(f"<{n}d", data, _aligned(_after_header(data), 8))
+
+
+def joint_positions(data: bytes) -> tuple[float, ...]:
+    """The position of a sensor_msgs/JointState from its CDR (after the header: the names,
+    then the position sequence)."""
+    at = _aligned(_after_header(data), 4)
+    count = _U32.unpack_from(data, at)[0]
+    at += 4
+    for _ in range(count):
+        at = _aligned(at, 4)
+        at += 4 + _U32.unpack_from(data, at)[0]
+    at = _aligned(at, 4)
+    n = _U32.unpack_from(data, at)[0]
+    return struct.unpack_from(f"<{n}d", data, _aligned(at + 4, 8) if n else at + 4)

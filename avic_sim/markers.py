@@ -1,6 +1,7 @@
 """The /markers of a run, from the graph's own messages: what the live view serves to Foxglove and
-the recorder writes into the MCAP, one implementation (no ROS import: the nodes decode the raw
-messages, and turn the primitives into a MarkerArray with avic_ros.messages.marker_array).
+the recorder writes into the MCAP, one implementation (no ROS import: the numbers it needs are read
+from the messages' CDR by avic_ros.topics, and the nodes turn the primitives into a MarkerArray's
+CDR with avic_ros.messages.marker_array_cdr).
 
 `StepMarkers` is offered every /joint_states, /wrench and /commanded_pose message as it comes; for
 each /commanded_pose that its `Decimator` lets through it gives the scene (avic_control.scene) of
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 from avic_control.scene import Scene
 from avic_control.timebase import Decimator
-from avic_ros.topics import stamp_ns
+from avic_ros.topics import joint_positions, stamp_ns, stamped_doubles
 
 MARKER_TOPICS = ("/joint_states", "/wrench", "/commanded_pose")
 """What StepMarkers is offered: the step's joint angles, force and commanded point."""
@@ -42,15 +43,13 @@ class Recent:
 
 class StepMarkers:
     """The scene of each decimated /commanded_pose step, once that step's /joint_states and /wrench
-    are in too: the three come from different writers, in any order. decode(topic, data) gives the
-    message: a JointState (position), a WrenchStamped (wrench.force), a PoseStamped (pose.position).
-    Each topic comes in order, so a step still waiting when a later one is complete lost one of its
+    are in too: the three come from different writers, in any order; it reads the joint angles, the
+    force (x, y) and the commanded point (x, y) from their CDR. Each topic comes in order, so a step still waiting when a later one is complete lost one of its
     messages: it is dropped, as is the oldest of more than `pending` waiting."""
 
-    def __init__(self, scene: Scene, rate_hz: float, decode, pending: int = 100):
+    def __init__(self, scene: Scene, rate_hz: float, pending: int = 100):
         self.scene = scene
         self.decimator = Decimator(rate_hz)
-        self.decode = decode
         self.pending = pending
         self.recent = {"/joint_states": Recent(), "/wrench": Recent()}
         self._poses: dict[int, bytes] = {}     # due /commanded_pose messages waiting for their step
@@ -73,8 +72,6 @@ class StepMarkers:
                 pose = self._poses.pop(step)
                 for older in [k for k in self._poses if k < step]:
                     del self._poses[older]
-                position = self.decode("/commanded_pose", pose).pose.position
-                force = self.decode("/wrench", wrench).wrench.force
-                return step, self.scene.primitives(self.decode("/joint_states", joints).position,
-                                                   (position.x, position.y), (force.x, force.y))
+                return step, self.scene.primitives(joint_positions(joints), stamped_doubles(pose, 2),
+                                                   stamped_doubles(wrench, 2))
         return None

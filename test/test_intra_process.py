@@ -462,6 +462,31 @@ def test_the_per_step_builders_make_the_constructors_message_with_every_slot_set
     assert type(pairs[0][0].position[0]) is float and pairs[0][0].position.typecode == "d"
 
 
+@pytest.mark.parametrize("index", range(8))
+def test_the_cdr_readers_take_the_joint_angles_force_and_point_of_a_steps_messages(index):
+    """topics.joint_positions and stamped_doubles (what StepMarkers reads, no ROS) against rclpy's
+    decoding of the same CDR, frame_ids and names of every length (each alignment) included."""
+    from geometry_msgs.msg import PoseStamped, WrenchStamped
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    from avic_ros.messages import cdr
+    from avic_ros.topics import joint_positions, stamped_doubles
+
+    msg = _per_step_messages()[index]
+    data = cdr(msg)
+    if isinstance(msg, JointState):
+        assert joint_positions(data) == tuple(deserialize_message(data, JointState).position)
+    elif isinstance(msg, WrenchStamped):
+        f = deserialize_message(data, WrenchStamped).wrench.force
+        assert stamped_doubles(data, 3) == (f.x, f.y, f.z)
+    elif isinstance(msg, PoseStamped):
+        p = deserialize_message(data, PoseStamped).pose.position
+        assert stamped_doubles(data, 2) == (p.x, p.y)
+    else:
+        pytest.skip(f"not a step's {type(msg).__name__}")
+
+
 def test_the_cdr_builders_of_the_observers_messages_are_the_messages_cdr():
     """messages' *_cdr builders, from the numbers, give the bytes cdr() gives of the message the
     node built before (and rclpy reads them back as that message); cdr() of bytes is the bytes."""

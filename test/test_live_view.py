@@ -88,18 +88,53 @@ def test_the_scene_draws_the_surface_with_its_crack_or_burr_along_the_path():
     assert min(s_drawn) < min(s_path) and max(s_drawn) > max(s_path)
 
 
-def test_marker_array_carries_the_primitives():
-    from visualization_msgs.msg import Marker
+def _marker_array(ns, prims):
+    """The MarkerArray marker_array_cdr lays out, built with rclpy's message classes."""
+    from geometry_msgs.msg import Point
+    from std_msgs.msg import ColorRGBA
+    from visualization_msgs.msg import Marker, MarkerArray
 
-    from avic_ros.messages import marker_array
+    from avic_ros.messages import MARKER_TYPES, to_time
 
-    scene = Scene.from_scenario(load_scenario("crack"))
-    prims = scene.primitives([0.3, 1.1, -0.7], x_c=(0.16, 0.05), f_tool=(-20.0, 0.0))
-    msg = marker_array(1_234_000_000, prims)
+    out = MarkerArray()
+    for prim in prims:
+        m = Marker(ns=prim.name, id=0, type=MARKER_TYPES[prim.kind], action=Marker.ADD)
+        m.header.stamp, m.header.frame_id = to_time(ns), "base_link"
+        m.pose.orientation.w = 1.0
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in prim.scale)
+        m.color = ColorRGBA(r=prim.color[0], g=prim.color[1], b=prim.color[2], a=prim.color[3])
+        if prim.kind in ("sphere", "cube"):
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in prim.points[0])
+        else:
+            m.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in prim.points]
+        out.markers.append(m)
+    return out
+
+
+@pytest.mark.parametrize("scenario, force", [("crack", (-20.0, 0.0)), ("flat", None)])
+def test_marker_array_cdr_is_the_marker_arrays_cdr_and_carries_the_primitives(scenario, force):
+    """marker_array_cdr, packed from the numbers, against rclpy (it reads it back as the array
+    the message classes make, as it reads its own serialization of that array: the same up to
+    padding, which rclpy's does not zero) and rosbags (it reads it and writes the very same
+    bytes); the markers carry the primitives."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.typesys import Stores, get_typestore
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from avic_ros.messages import marker_array_cdr
+
+    prims = Scene.from_scenario(load_scenario(scenario)).primitives([0.3, 1.1, -0.7], x_c=(0.16, 0.05), f_tool=force)
+    data = marker_array_cdr(1_234_000_000, prims)
+    expected = serialize_message(_marker_array(1_234_000_000, prims))
+    msg = deserialize_message(data, MarkerArray)
+    assert msg == deserialize_message(expected, MarkerArray) and len(data) <= len(expected)
+    store = get_typestore(Stores.LATEST)
+    assert bytes(store.serialize_cdr(store.deserialize_cdr(data, "visualization_msgs/msg/MarkerArray"),
+                                     "visualization_msgs/msg/MarkerArray")) == data
     assert [m.ns for m in msg.markers] == [p.name for p in prims]
     by_ns = {m.ns: m for m in msg.markers}
     assert by_ns["links"].type == Marker.LINE_STRIP and len(by_ns["links"].points) == 4
-    assert by_ns["tool"].type == Marker.CUBE and by_ns["force"].type == Marker.ARROW
+    assert by_ns["tool"].type == Marker.CUBE and ("force" in by_ns) == (force is not None)
     assert (by_ns["x_c"].pose.position.x, by_ns["x_c"].pose.position.y) == (0.16, 0.05)
     assert all(m.header.frame_id == "base_link" and m.header.stamp.sec == 1 and m.header.stamp.nanosec == 234_000_000
                and m.pose.orientation.w == 1.0 and m.color.a == 1.0 for m in msg.markers)

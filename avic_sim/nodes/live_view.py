@@ -23,12 +23,11 @@ import time
 
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
-from rclpy.serialization import serialize_message
 from std_msgs.msg import Bool
 
 from avic_control.scene import Scene
 from avic_control.timebase import Decimator
-from avic_ros.messages import decode_topic, marker_array, message_class
+from avic_ros.messages import marker_array_cdr, message_class
 from avic_ros.node import LATCHED, AvicNode
 from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, TOPICS, stamp_ns
@@ -62,7 +61,7 @@ class LiveView(AvicNode):
     def __init__(self):
         super().__init__()
         host, rate = self.params["host"], self.params["publish_hz"]
-        self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate, decode_topic)
+        self.markers = StepMarkers(Scene.from_scenario(self.scenario), rate)
         self.server = LiveServer({**GRAPH_TOPICS, MARKERS: MARKERS_TYPE}, host, self.params["port"])
         self.sent = {t: 0 for t in (*GRAPH_TOPICS, MARKERS)}
         self.clock = RunClock(GRAPH_TOPICS)    # each message at its step's time, as the recorder's
@@ -102,7 +101,7 @@ class LiveView(AvicNode):
                 self.sent[topic] += 1
             scene = self.markers.offer(topic, data) if markers else None
             if scene is not None:
-                log(MARKERS, serialize_message(marker_array(*scene)), scene[0])
+                log(MARKERS, marker_array_cdr(*scene), scene[0])
                 self.sent[MARKERS] += 1
 
         return on_message

@@ -71,12 +71,12 @@ from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
 
 from avic_control.realtime import schedule_fifo
 from avic_control.scene import Scene
-from avic_ros.messages import cdr, decode_topic, marker_array, message_class, to_ns
+from avic_ros.messages import cdr, marker_array_cdr, message_class, to_ns
 from avic_ros.node import LATCHED, AvicNode
 from avic_ros.runtime import ParameterError, ParamSpec, run
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, TOPICS, stamp_ns
@@ -411,7 +411,7 @@ class RecordedMarkers:
     channels = ((MARKERS, MARKERS_TYPE, qos_yaml(depth=PUBLISH_DEPTH)),)
 
     def __init__(self, scenario, markers_hz: float):
-        self.markers = StepMarkers(Scene.from_scenario(scenario), markers_hz, decode_topic)
+        self.markers = StepMarkers(Scene.from_scenario(scenario), markers_hz)
 
     @classmethod
     def spec(cls, scenario, markers_hz: float) -> dict:
@@ -421,7 +421,7 @@ class RecordedMarkers:
 
     def derive(self, topic: str, data: bytes) -> tuple[tuple[str, bytes, int], ...]:
         scene = self.markers.offer(topic, data) if topic in MARKER_TOPICS else None
-        return () if scene is None else ((MARKERS, serialize_message(marker_array(*scene)), scene[0]),)
+        return () if scene is None else ((MARKERS, marker_array_cdr(*scene), scene[0]),)
 
 
 def recorded_markers(scenario_raw: str, scenario: str, markers_hz: float) -> RecordedMarkers:
