@@ -52,8 +52,9 @@ WATCHDOG_S = 0.5
 STAGE_ORDER = ("model", "messages", "bus", "DDS out", "recording", "CAN", "F/T source", "bridge", "node", "ros kit")
 
 
-def traced_venv(venv: Path, into: Path) -> Path:
-    """A venv that is `venv` but for bin/control_chain, which runs under stage_trace.py."""
+def traced_venv(venv: Path, into: Path, wrapper: Path = ROOT / "bench" / "stage_trace.py") -> Path:
+    """A venv that is `venv` but for bin/control_chain, which runs under `wrapper` (a bench
+    helper taking MODULE args...: stage_trace.py, cycle_trace.py)."""
     (into / "bin").mkdir(parents=True)
     for item in (venv / "bin").iterdir():
         if item.name != "control_chain":
@@ -65,8 +66,7 @@ def traced_venv(venv: Path, into: Path) -> Path:
         if (venv / name).exists():
             shutil.copy(venv / name, into / name)
     chain = into / "bin" / "control_chain"
-    chain.write_text(f'#!/bin/sh\nexec "{venv}/bin/python" "{ROOT}/bench/stage_trace.py" '
-                     f'avic_bringup.control_chain "$@"\n')
+    chain.write_text(f'#!/bin/sh\nexec "{venv}/bin/python" "{wrapper}" avic_bringup.control_chain "$@"\n')
     chain.chmod(0o755)
     return into
 
