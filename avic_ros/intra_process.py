@@ -4,10 +4,11 @@ and rclpy lacks (composition.run_composed gives each composed node a delivery.Bu
 A message that a composed node publishes reaches the composed subscribers of that topic as the
 very object published (no serialization, no DDS round trip; subscribers must not modify it; one
 published as its CDR, bytes, reaches a typed subscriber decoded),
-in publish order, from one pump task in the executor's task queue (`Executor.create_task`,
-posted when the bus has a delivery pending and no pump is: one rclpy Task per burst of
-deliveries, not one per message): a subscriber's callback runs after the publisher's callback
-returned, never nested inside it. Each
+in publish order, from one pump posted when the bus has a delivery pending and no pump is (one
+per burst of deliveries, not one per message): on the spin loop's own thread while it paces
+cycles, after its turn (pacer.PACER.soon: a servo_bridge tick's joint state), else a task in
+the executor's queue (`Executor.create_task`); either way a subscriber's callback runs after
+the publisher's callback returned, never nested inside it. Each
 subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
 and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
 as nothing else can lose a message). A raw subscription gets the serialized bytes. publish()
@@ -64,6 +65,7 @@ from rclpy.task import Future
 
 from avic_control.timebase import Decimator
 from avic_ros.messages import cdr
+from avic_ros.pacer import PACER
 from avic_ros.topics import VIEWER_HZ, VIEWER_TOPICS, stamp_ns
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
@@ -268,7 +270,8 @@ class IntraProcessBus:
             if self._pumping:
                 return
             self._pumping = True
-        self.executor.create_task(self._pump)
+        if not PACER.soon(self._pump):   # posted on the spin loop's thread: after its turn
+            self.executor.create_task(self._pump)
 
     def run_later(self) -> None:
         """The deferred work, in order (what it publishes is delivered after it); a raise ends the

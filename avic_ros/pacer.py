@@ -13,11 +13,17 @@ two of the executor's events, never inside one.
 
 `PACER` is the process's: `driven` while such a loop spins, so that a node asks for a paced
 callback only where one will be called (AvicNode.every; else it takes an rclpy timer).
+`soon(callback)`: on that loop's own thread while paced callbacks run there, callback() once
+the loop's turn ends, before it waits again, in place of an executor task (the composed chain's
+deliveries after each tick: a task costs the spin loop ~15 us of CPU a period more, its Task
+object and an executor round trip; bench/RESULTS.md, "Deliveries without an executor task").
 No ROS import: the loop that calls it is the caller's.
 """
 from __future__ import annotations
 
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 
@@ -41,6 +47,17 @@ class Pacer:
     def __init__(self) -> None:
         self.entries: list[Paced] = []
         self.driven = False
+        self.thread: int | None = None     # the loop's thread (threading.get_ident) while driven
+        self.pending: deque = deque()      # soon()'s callbacks
+
+    def soon(self, callback: Callable[[], object]) -> bool:
+        """callback() at the end of the loop's turn (run_due), once: True if taken, i.e. asked on
+        the loop's thread while a paced callback runs there; else False (the caller posts it to
+        the executor)."""
+        if not (self.entries and self.driven and threading.get_ident() == self.thread):
+            return False
+        self.pending.append(callback)
+        return True
 
     def every(self, period_s: float, callback: Callable[[], object]) -> Paced:
         """callback() every period_s from now on (the first one period_s from now)."""
@@ -51,19 +68,24 @@ class Pacer:
     def wait_s(self, longest: float) -> float:
         """How long the loop may wait for events before the next callback is due: at most
         `longest`, 0 when one is due."""
+        if self.pending:
+            return 0.0
         if not self.entries:
             return longest
         return max(min(longest, min(e.due for e in self.entries) - time.monotonic()), 0.0)
 
     def run_due(self) -> None:
-        """Call every callback that is due, each once, in the order they were asked for; a raise
-        goes to the loop's caller (as a timer callback's out of spin)."""
+        """Call every callback that is due, each once, in the order they were asked for, then
+        those soon() took (theirs too); a raise goes to the loop's caller (as a timer
+        callback's out of spin)."""
         for entry in list(self.entries):
             now = time.monotonic()
             if now < entry.due or entry not in self.entries:
                 continue
             entry.due += entry.period_s * ((now - entry.due) // entry.period_s + 1)
             entry.callback()
+        while self.pending:
+            self.pending.popleft()()
 
 
 PACER = Pacer()

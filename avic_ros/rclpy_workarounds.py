@@ -53,6 +53,7 @@ Elsewhere, named here:
 from __future__ import annotations
 
 import signal
+import threading
 from collections.abc import Callable
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -69,23 +70,24 @@ UnknownROSArgsError = _rclpy.UnknownROSArgsError
 def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: float, pacer: Pacer | None = None) -> None:
     """Spin `executor` until `future` is done or go_on() is false, looking at both at least
     every poll_s (the slices in which a signal handler runs, and the EventsExecutor fires timers).
-    With a `pacer`, its callbacks are called when due (pacer module doc): while one is asked for,
-    the loop waits for one event at a time, at most until the next is due, and gives the
-    executor that turn even when one is due already (a callback that overruns every period must
-    not starve the timers and the deliveries)."""
+    With a `pacer`, its callbacks are called when due (pacer module doc), and after them what its
+    soon() took: while one is asked for, the loop waits for one event at a time, at most until
+    the next is due, and gives the executor that turn even when one is due already (a callback
+    that overruns every period must not starve the timers and the deliveries)."""
     if pacer is not None:
-        pacer.driven = True
+        pacer.driven, pacer.thread = True, threading.get_ident()
     try:
         while go_on() and not future.done():
-            if pacer is None or not pacer.entries:
+            if pacer is None or not (pacer.entries or pacer.pending):
                 executor.spin_until_future_complete(future, timeout_sec=poll_s)
                 continue
             executor.spin_once(timeout_sec=pacer.wait_s(poll_s))
             pacer.run_due()
     finally:
         if pacer is not None:   # its callbacks are the spun nodes'
-            pacer.driven = False
+            pacer.driven, pacer.thread = False, None
             pacer.entries.clear()
+            pacer.pending.clear()
 
 
 class StopRequest:

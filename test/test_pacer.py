@@ -99,3 +99,34 @@ def test_a_callback_that_overruns_every_period_leaves_the_executor_a_turn_each_t
     assert len(ticks) == 5
     assert len(executor.asked) >= 5 and all(kind == "once" for kind, _, _ in executor.asked)
     assert [t for _, t, _ in executor.asked[1:]].count(0.0) >= 4     # a turn with no wait between ticks
+
+
+def test_soon_runs_after_the_turns_paced_callbacks_on_the_loops_thread_only():
+    """Pacer.soon (the composed chain's deliveries after a tick): taken on the spin loop's
+    thread while a paced callback runs there, called once after the due callbacks of that turn
+    and before the loop waits again; refused (False: the caller posts an executor task) from
+    another thread, without a paced callback, or with no loop spinning."""
+    import threading
+
+    pacer, done = Pacer(), Future()
+    assert not pacer.soon(lambda: None)                 # no loop
+    calls, refused = [], []
+
+    def tick():
+        calls.append("tick")
+        assert pacer.soon(lambda: calls.append("soon"))
+        other = threading.Thread(target=lambda: refused.append(pacer.soon(lambda: calls.append("other"))))
+        other.start()
+        other.join()
+        if calls.count("tick") == 3:
+            done.set_result(None)
+
+    pacer.every(0.05, tick)
+    executor = _Events(pacer, done, 0)
+    spin_until(executor, done, lambda: True, 0.1, pacer)
+    assert calls == ["tick", "soon", "tick", "soon", "tick", "soon"] and refused == [False] * 3
+    waits = [t for _, t, _ in executor.asked]
+    assert all(t > 0 for t in waits[1:])                # each soon ran within its turn: no extra turn
+    assert not pacer.pending and pacer.thread is None
+    pacer.every(0.05, tick)                             # a loop that is not driven (not spinning)
+    assert not pacer.soon(lambda: None)
