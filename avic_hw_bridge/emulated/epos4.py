@@ -84,6 +84,9 @@ ERROR_HISTORY_LENGTH = 8
 VERSIONS = {0x1008: "EPOS4 (avic emulated)", 0x100A: "avic drive emulator"}   # CiA 301 device name, software version
 ABORT_NOT_IN_OD = 0x06020000  # CiA 301 SDO abort: object does not exist
 MISSING_PDO = (0x1801, 0x1A01)   # fault `pdo_mapping`: the drive has no TPDO2
+LOOK_S = 0.005               # the supervisor's look while an event-driven TPDO may fall due on a change
+WATCH_S = 0.05               # its longest wait otherwise
+HEARTBEAT_CONFIRM_S = 0.01   # the master's heartbeat overdue twice this far apart: the drive faults
 SW_FOLLOWS_COMMAND = 0x1000   # CSP: drive follows the command value
 SW_FOLLOWING_ERROR = 0x2000
 
@@ -557,35 +560,42 @@ class Epos4Emulator:
         return _Answer(self.revision, self.arm.steps, sampled, frames, len(wire), prepared(self.network.bus, wire))
 
     def _supervise(self) -> None:
-        """The master's heartbeat (0x1016) and the event-driven TPDOs' timers (inhibit time,
-        event timer), every 5 ms or at the next timer, whichever is first."""
-        wait = 0.005
+        """The master's heartbeat (0x1016) and the event-driven TPDOs (a changed value, inhibit
+        time, event timer): every LOOK_S while a drive has an event-driven TPDO (a change has to
+        be seen), else at the next instant a heartbeat may be overdue or a timer run out, WATCH_S
+        at most (each look wakes a CPU)."""
+        wait = LOOK_S
         while not self._stop.wait(wait):
             now = time.monotonic()
-            wait = 0.005
+            wait = WATCH_S
             with self._lock:
                 for d in self.drives:
-                    self._watch_master(d, now)
-                    nxt = d.events(now)
-                    if nxt is not None:
-                        wait = min(wait, max(nxt - now, 0.0005))
+                    for due in (self._watch_master(d, now), d.events(now)):
+                        if due is not None:
+                            wait = min(wait, max(due - now, 0.0005))
+                    if d.operational and not d.silent and d.pdos.event_tpdos:
+                        wait = min(wait, LOOK_S)
 
     @staticmethod
-    def _watch_master(d: _EmulatedEpos4, now: float) -> None:
+    def _watch_master(d: _EmulatedEpos4, now: float) -> float | None:
+        """Fault drive d once the master's heartbeat is overdue (seen twice, HEARTBEAT_CONFIRM_S
+        apart: a stalled process must first let its receive thread drain the heartbeats that did
+        arrive); the next instant to look again (None: nothing watched)."""
         if d.silent or d.master_hb is None or d.node.nmt.state != "OPERATIONAL":
-            return
+            return None
         if d.master_hb_t is None:
             d.master_hb_t = now
         elif now - d.master_hb_t > d.master_hb[1] and d.dev.state != "FAULT":
-            # seen twice, 10 ms apart: a stalled process must first let its receive
-            # thread drain the heartbeats that did arrive
-            if d.hb_suspect is not None and now - d.hb_suspect >= 0.01:
+            if d.hb_suspect is not None and now - d.hb_suspect >= HEARTBEAT_CONFIRM_S:
                 d.fault(0x8130, 0x10)
                 d.hb_suspect = None
-            elif d.hb_suspect is None:
+                return None
+            if d.hb_suspect is None:
                 d.hb_suspect = now
-            return
+            return d.hb_suspect + HEARTBEAT_CONFIRM_S
         d.hb_suspect = None
+        deadline = d.master_hb_t + d.master_hb[1]
+        return deadline + 0.0005 if deadline > now else None   # just past it: overdue then
 
     def move_by_hand(self, q) -> None:
         """The arm moved by hand to `q` (rad, EmulatedArm.move_by_hand), the drives disabled: the

@@ -44,6 +44,8 @@ from avic_hw_bridge.ft_sources.netft import DEFAULT_PORT
 from avic_hw_bridge.hardware import BusConfig
 
 DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"   # interface-local: never leaves the host
+INJECT_LOOK_S = 0.005   # the main thread looks this often while a --inject is still to come (its time's grain)
+IDLE_LOOK_S = 0.05      # and this often otherwise, for a stop or --duration: each look wakes a CPU
 
 
 def parse_inject(text: str, profile: str, joints: int, run_s: float) -> tuple[str, float, int, dict]:
@@ -164,7 +166,7 @@ def main(argv=None) -> int:
     started = time.monotonic()
     try:
         while not stopping:
-            time.sleep(0.005)
+            time.sleep(INJECT_LOOK_S if pending else IDLE_LOOK_S)
             if t0 is None and emulator.arm.steps > 0:
                 t0 = time.monotonic()
             while pending and t0 is not None and time.monotonic() - t0 >= pending[0][1]:
