@@ -48,8 +48,8 @@ def message_class(type_name: str):
 # checks off, as that constructor leaves them unless ROS_PYTHON_CHECK_FIELDS=1), a quarter of
 # the constructor's time: it takes every field as a keyword, imports the nested types and
 # builds each nested message and array twice (bench/RESULTS.md, "Messages without their
-# constructor"). test_messages checks that each equals the constructor's message and that it
-# sets every slot its class has.
+# constructor"). test_intra_process checks that each equals the constructor's message and that
+# it sets every slot its class has.
 
 def _bare(cls):
     msg = cls.__new__(cls)
@@ -272,10 +272,9 @@ def string_cdr(text: str) -> bytes:
 
 
 def _put(buf: bytearray, align: int, fmt: str, *values) -> None:
-    """Append values packed little-endian by fmt, after the pad that aligns them on `align`
-    bytes of the body (the CDR header's 4 bytes excluded)."""
-    buf += bytes((4 - len(buf)) % align)
-    buf += struct.pack("<" + fmt, *values)
+    """Append values packed little-endian by fmt to buf (a CDR message from its header on), after
+    the pad that aligns them on `align` bytes of the body."""
+    buf += struct.pack("<" + _pad(len(buf) - len(CDR_HEADER), align) + fmt, *values)
 
 
 def _put_text(buf: bytearray, value: str) -> None:
@@ -329,6 +328,6 @@ def marker_array_cdr(ns: int, primitives) -> bytes:
         _put(buf, 4, "I", len(points) // 3)
         if points:
             _put(buf, 8, f"{len(points)}d", *points)
-        buf += bytes((4 - len(buf)) % 4)
+        _put(buf, 4, "")   # the tail's 4-byte boundary
         buf += _MARKER_TAIL
     return bytes(buf)

@@ -44,8 +44,9 @@ class Recent:
 class StepMarkers:
     """The scene of each decimated /commanded_pose step, once that step's /joint_states and /wrench
     are in too: the three come from different writers, in any order; it reads the joint angles, the
-    force (x, y) and the commanded point (x, y) from their CDR. Each topic comes in order, so a step still waiting when a later one is complete lost one of its
-    messages: it is dropped, as is the oldest of more than `pending` waiting."""
+    force (x, y) and the commanded point (x, y) from their CDR. Each topic comes in order, so a
+    step still waiting when a later one is complete lost one of its messages: it is dropped, as
+    is the oldest of more than `pending` waiting."""
 
     def __init__(self, scene: Scene, rate_hz: float, pending: int = 100):
         self.scene = scene
