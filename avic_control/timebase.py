@@ -68,18 +68,21 @@ class Decimator:
 
 class TickGrid:
     """The grid of a period from a free-run cycle's first tick on: the slots of it in which no
-    tick came (the process ran late past them; a pacer that runs late skips what it missed)."""
+    tick came (the process ran late past them; a pacer that runs late skips what it missed),
+    counted on from `skipped` (what the cycle skipped before this grid)."""
 
-    def __init__(self, period_s: float):
+    def __init__(self, period_s: float, skipped: int = 0):
         self.period_s = period_s
-        self.skipped = 0
+        self.skipped = self._before = skipped
         self._t0: float | None = None
         self._ticks = 0
 
     def tick(self, now: float) -> int:
-        """A tick at `now` (monotonic s): the slots skipped since the first tick, so far."""
+        """A tick at `now` (monotonic s): the slots skipped so far, those before the grid
+        included."""
         if self._t0 is None:
             self._t0 = now
-        self.skipped = max(self.skipped, round((now - self._t0) / self.period_s) - self._ticks)
+        self.skipped = max(self.skipped,
+                           self._before + round((now - self._t0) / self.period_s) - self._ticks)
         self._ticks += 1
         return self.skipped

@@ -557,7 +557,7 @@ class BridgeLoop:
         self._origin_ns = None                     # the stamp of the first joint state (0 in lockstep)
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
-        self._grid: tuple[TickGrid, int] | None = None   # free-run ticks: (their grid, skipped before it)
+        self._grid: TickGrid | None = None          # free-run ticks: tick()
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
         self._latency = None                       # free-run: avic_control.realtime.CpuLatency, if asked for
         self.realtime = None                       # free-run: what _prepare took (realtime.RealtimeReport)
@@ -595,9 +595,8 @@ class BridgeLoop:
             if self._t_last and now - self._t_last > 1.5 * self.period_s:
                 self.stats.overruns += 1
             if self._grid is None:
-                self._grid = (TickGrid(self.period_s), self.stats.skipped)
-            grid, before = self._grid
-            self.stats.skipped = max(self.stats.skipped, before + grid.tick(now))
+                self._grid = TickGrid(self.period_s, self.stats.skipped)
+            self.stats.skipped = self._grid.tick(now)
             self.cycle()
         except Exception as exc:  # noqa: BLE001 - reported; the owner stops the drives (close())
             self.failed = exc

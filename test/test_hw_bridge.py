@@ -319,6 +319,8 @@ def test_a_tick_grid_counts_each_slot_with_no_tick_once_and_never_counts_back():
     assert grid.tick(10.0104) == 3   # slot 10 is the 8th tick's: 10 - 7 ticks before it
     early = TickGrid(0.001)
     assert [early.tick(5.0 + t) for t in (0.0, 0.0004, 0.0009, 0.0031)] == [0, 0, 0, 0]
+    later = TickGrid(0.001, skipped=4)   # a cycle that skipped 4 before this grid
+    assert [later.tick(7.0 + t) for t in (0.0, 0.0021, 0.003)] == [4, 5, 5]
 
 
 @pytest.mark.parametrize("gaps, overruns, skipped", [
