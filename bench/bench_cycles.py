@@ -48,20 +48,28 @@ DRIVES_LATE = 0.3   # of a period: the wait for the drives' answer
 CAUSES = ("woke late", "drives late", "work")
 
 
+def _per_tick(tick_starts: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """The time of the spans that started in each tick's period (from its start to the next's)."""
+    total = np.zeros(len(tick_starts))
+    index = np.searchsorted(tick_starts, spans[:, 0], side="right") - 1
+    inside = index >= 0
+    np.add.at(total, index[inside], (spans[:, 1] - spans[:, 0])[inside])
+    return total
+
+
+def _stats(durations: np.ndarray) -> tuple[float, float, float]:
+    """p50, p99 and max of durations (s), in ms."""
+    d = durations * 1e3 if len(durations) else np.zeros(1)
+    return float(np.percentile(d, 50)), float(np.percentile(d, 99)), float(d.max())
+
+
 def late_ticks(spans: dict, period_s: float) -> dict:
     """The cycle's spans (cycle_trace.py's) summed up, and its late ticks by cause (module doc)."""
-    tick = np.array(spans["tick"]).reshape(-1, 2)
-    feedback = np.array(spans["feedback"]).reshape(-1, 2)
-    pump = np.array(spans["pump"]).reshape(-1, 2)
+    span = {kind: np.array(v).reshape(-1, 2) for kind, v in spans.items()}
+    tick = span["tick"]
     gaps = np.diff(tick[:, 0])
-    pump_starts = pump[:, 0]
-    worked = np.zeros(len(tick))   # the chain's deliveries between tick i and tick i + 1
-    index = np.searchsorted(tick[:, 0], pump_starts, side="right") - 1
-    np.add.at(worked, index[index >= 0], (pump[:, 1] - pump[:, 0])[index >= 0])
-    waited = np.zeros(len(tick))
-    index = np.searchsorted(tick[:, 0], feedback[:, 0], side="right") - 1
-    np.add.at(waited, index[index >= 0], (feedback[:, 1] - feedback[:, 0])[index >= 0])
-    busy = (tick[:, 1] - tick[:, 0]) + worked
+    waited = _per_tick(tick[:, 0], span["feedback"])
+    busy = (tick[:, 1] - tick[:, 0]) + _per_tick(tick[:, 0], span["pump"])   # + the chain's deliveries
     causes = dict.fromkeys(CAUSES, 0)
     for i in np.flatnonzero(gaps > 1.5 * period_s):
         idle_past = gaps[i] - busy[i] - period_s
@@ -72,13 +80,8 @@ def late_ticks(spans: dict, period_s: float) -> dict:
         else:
             causes["work"] += 1
     return {"ticks": len(tick), "late": int((gaps > 1.5 * period_s).sum()), "causes": causes,
-            "spans": {kind: _stats(np.array(v).reshape(-1, 2)) for kind, v in spans.items()},
-            "busy": _stats(np.column_stack([np.zeros(len(busy)), busy])), "busy_p50_s": float(np.median(busy))}
-
-
-def _stats(span: np.ndarray) -> tuple[float, float, float]:
-    d = (span[:, 1] - span[:, 0]) * 1e3 if len(span) else np.zeros(1)
-    return float(np.percentile(d, 50)), float(np.percentile(d, 99)), float(d.max())
+            "spans": {kind: _stats(v[:, 1] - v[:, 0]) for kind, v in span.items()},
+            "busy": _stats(busy)}
 
 
 def traced_run(args, out: Path, venv: Path) -> dict:
@@ -116,7 +119,7 @@ def main(argv=None) -> int:
         for i in range(args.repeat):
             (out / f"run{i}").mkdir(parents=True, exist_ok=True)
             res = traced_run(args, out / f"run{i}", venv)
-            floor = run_floor(args.rate, res["cycles"]["busy_p50_s"], args.duration, CYCLE_FIFO_PRIORITY,
+            floor = run_floor(args.rate, res["cycles"]["busy"][0] * 1e-3, args.duration, CYCLE_FIFO_PRIORITY,
                               CYCLE_CPU_LATENCY_US)
             rows.append((res, floor))
     finally:
