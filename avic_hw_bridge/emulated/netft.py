@@ -37,11 +37,11 @@ class NetFtServer:
     `update(wrench)` sets the wrench (N, N m, sensor frame) and sends one record to every
     streaming client at once (the emulator calls it at each SYNC; `stage(wrench)` converts the
     next one ahead, off the SYNC's path, and `update()` sends it); while no update comes,
-    records repeat every 2 control periods (`period_ns`, integer ns), as a free-running sensor streams (not every period: with
-    SYNCs about a period apart, that repeat could fall due between two and send a record twice,
-    and its thread woke, taking the interpreter lock, every period). Fault injection:
-    `pause(seconds)` (silence), `status` (a non-zero status word), `send_garbage(n)` (n
-    datagrams of a wrong size).
+    records repeat every 2 control periods (`period_ns`, integer ns), as a free-running sensor
+    streams (not every period: with SYNCs about a period apart, that repeat could fall due
+    between two and send a record twice, and its thread woke, taking the interpreter lock,
+    every period). Fault injection: `pause(seconds)` (silence), `status` (a non-zero status
+    word), `send_garbage(n)` (n datagrams of a wrong size).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
