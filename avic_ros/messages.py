@@ -29,8 +29,15 @@ LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": Dia
           "stale": DiagnosticStatus.STALE}
 
 
+def _split_ns(ns: int) -> tuple[int, int]:
+    """ns as a builtin_interfaces/Time's (sec, nanosec)."""
+    return divmod(int(ns), 1_000_000_000)
+
+
 def to_time(ns: int) -> Time:
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+    stamp = _bare(Time)
+    stamp._sec, stamp._nanosec = _split_ns(ns)
+    return stamp
 
 
 def to_ns(stamp: Time) -> int:
@@ -58,10 +65,8 @@ def _bare(cls):
 
 
 def _header(ns: int, frame: str) -> Header:
-    stamp = _bare(Time)
-    stamp._sec, stamp._nanosec = divmod(int(ns), 1_000_000_000)
     header = _bare(Header)
-    header._stamp, header._frame_id = stamp, frame
+    header._stamp, header._frame_id = to_time(ns), frame
     return header
 
 
@@ -181,7 +186,7 @@ def _header_fields(header) -> tuple:
 
 
 def _pack_stamped(ns: int, frame: str, n: int, values) -> bytes:
-    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    sec, nanosec = _split_ns(ns)
     return _stamped(frame, n).pack(*_header_values(sec, nanosec, frame), *values)
 
 
@@ -312,7 +317,7 @@ def marker_array_cdr(ns: int, primitives) -> bytes:
     lines, sphere lists and arrows take their points. Packed from the numbers, a seventh of the
     time of the messages' construction and serialize_message (bench/RESULTS.md, "Markers from
     the numbers"); test_live_view checks it against both."""
-    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    sec, nanosec = _split_ns(ns)
     buf = bytearray(CDR_HEADER)
     _put(buf, 4, "I", len(primitives))
     for prim in primitives:
