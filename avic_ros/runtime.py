@@ -40,7 +40,8 @@ closed, the drives stopped, the bus closed), within `cleanup_timeout_s` - a rele
 (native code with the GIL held, deaf to SIGTERM) ends the process with exit code 1 and every
 thread's stack on stderr (faulthandler's watchdog thread needs no GIL). The exit code is then
 final: the DDS tear-down (executor, nodes, context) runs under a deadline of
-`teardown.DDS_TEARDOWN_S` that ends the process with that same code, so a run's result never
+`teardown.DDS_TEARDOWN_S` that ends the process with that same code, and so does the
+interpreter's own exit after it past `teardown.INTERPRETER_EXIT_S`: a run's result never
 depends on Fast DDS's exit.
 
 Parameters: `declare_parameters(node, specs, on_change=...)` declares typed parameters whose
@@ -638,7 +639,7 @@ def verdict(nodes: list[Node], raised: BaseException | None, failure: Future, wa
 def _end(executor, nodes: list[Node], bus, context, code: int, prog: str, cleanup_timeout_s: float,
          delivery_timeout_s: float) -> int:
     """After the spin (module doc, teardown.py): deliver, release, then the DDS tear-down under
-    the settled exit code; returns that code."""
+    the settled exit code, and the interpreter's exit bounded with it; returns that code."""
     with stack_deadline(cleanup_timeout_s + delivery_timeout_s):
         if bus is not None and context.ok():
             bus.flush()
@@ -648,6 +649,7 @@ def _end(executor, nodes: list[Node], bus, context, code: int, prog: str, cleanu
                 _deliver(node, max(deadline - time.monotonic(), 0.0))
         code = teardown.release(nodes, code, prog, EXIT_FAILURE)
     teardown.dds_teardown(executor, nodes, context, code, prog)
+    teardown.bound_interpreter_exit(code, prog)
     return code
 
 

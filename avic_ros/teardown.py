@@ -10,6 +10,8 @@ tear-down, bounded so that the code cannot depend on it (runtime.spin_nodes).
 3. `dds_teardown(...)`: the executor, the nodes and the context are torn down on one CPU
    (`pinned_to_one_cpu`) under an `ExitDeadline` with that code: if the tear-down outlives
    DDS_TEARDOWN_S, the process prints one line and ends with the code step 2 settled.
+4. `bound_interpreter_exit(code)`: the interpreter's own exit after it gets INTERPRETER_EXIT_S
+   under the same kind of deadline, with the same code.
 
 The work-arounds, each with what it works around and the test that shows it is still needed:
 - `pinned_to_one_cpu`: Fast DDS 2.14's participant deletion can livelock (see there).
@@ -17,9 +19,15 @@ The work-arounds, each with what it works around and the test that shows it is s
 - `ExitDeadline`: that livelock, and any other hang in native code with the GIL held, cannot be
   ended from Python; the deadline fires from the C library's own threads.
   test_ros_runtime's GIL-holding tear-down shows the exit code survives it.
+- `bound_interpreter_exit`: seen once in CI, an ft_sensor_driver whose run had ended well was
+  still there 15 s later and the script's SIGTERM killed it (exit 143), failing the run. The
+  run's handler takes a SIGTERM until the interpreter, past its atexit calls, puts the default
+  handlers back: so it hung after that, in the modules' tear-down or a native destructor (where,
+  not known). test_ros_runtime's probe hangs in a destructor at exit, ends with the run's code.
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import os
@@ -28,6 +36,7 @@ from collections.abc import Iterable, Iterator
 from typing import Protocol, runtime_checkable
 
 DDS_TEARDOWN_S = 5.0  # the DDS tear-down takes < 1 s even beside two busy loops; past this the process ends
+INTERPRETER_EXIT_S = 5.0  # the interpreter's exit after the run takes 0.2-0.35 s; past this the process ends
 _EXIT_AFTER_LINE_S = 0.2  # between the deadline's line and the exit
 
 
@@ -74,6 +83,26 @@ def dds_teardown(executor, nodes: Iterable, context, code: int, prog: str) -> No
             pass
 
 
+_exit_code: list[int] = []   # bound_interpreter_exit's code, while its atexit hook is registered
+
+
+def bound_interpreter_exit(code: int, prog: str) -> None:
+    """Once the interpreter exits (from this atexit hook's call on), it has INTERPRETER_EXIT_S
+    to end; past that the process prints one line and ends with `code` (module doc, step 4).
+    Called again (another run in the same process), the latest code holds; a process that goes
+    on after the run is not touched until it exits."""
+    if not _exit_code:
+        atexit.register(_arm_exit_deadline, prog)
+        _exit_code.append(code)
+    _exit_code[0] = code
+
+
+def _arm_exit_deadline(prog: str) -> None:
+    code = _exit_code[0]
+    ExitDeadline(INTERPRETER_EXIT_S, code, prog, f"the interpreter's exit outlived {INTERPRETER_EXIT_S:g} s; "
+                 f"ending with the run's exit code {code}").__enter__()   # never cancelled
+
+
 class _SigVal(ctypes.Union):
     _fields_ = [("sival_int", ctypes.c_int), ("sival_ptr", ctypes.c_void_p)]
 
@@ -109,22 +138,25 @@ class ExitDeadline:
     warnx and _exit on a thread of its own: they fire while another thread holds the GIL in
     native code, where neither Python nor faulthandler (whose exit code is always 1) could
     choose the code. A context manager: armed on entry, cancelled on exit. Linux (glibc, musl).
+    The two strings live in the C library's heap, never freed: an armed deadline outlives its
+    object when the interpreter exits (bound_interpreter_exit).
     """
 
     def __init__(self, seconds: float, code: int, prog: str, message: str):
         self.seconds, self.code = seconds, code
         self._libc = ctypes.CDLL(None, use_errno=True)
-        self._prog = ctypes.create_string_buffer(prog.encode())
-        self._message = ctypes.create_string_buffer(message.replace("%", "%%").encode())
+        self._libc.strdup.restype = ctypes.c_void_p
+        self._prog = self._libc.strdup(prog.encode())
+        self._message = self._libc.strdup(message.replace("%", "%%").encode())
         self._timers: list[ctypes.c_void_p] = []
         self._name = ctypes.c_void_p.in_dll(self._libc, "program_invocation_short_name")
         self._saved_name = self._name.value
 
     def __enter__(self) -> ExitDeadline:
-        self._name.value = ctypes.addressof(self._prog)   # warnx's prefix: the node's name, not python's
+        self._name.value = self._prog   # warnx's prefix: the node's name, not python's
         sys.stdout.flush()
         sys.stderr.flush()
-        self._arm(self._libc.warnx, _SigVal(sival_ptr=ctypes.addressof(self._message)), self.seconds)
+        self._arm(self._libc.warnx, _SigVal(sival_ptr=self._message), self.seconds)
         self._arm(self._libc._exit, _SigVal(sival_int=self.code), self.seconds + _EXIT_AFTER_LINE_S)
         return self
 

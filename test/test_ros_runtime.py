@@ -262,6 +262,48 @@ def test_a_sigterm_after_the_run_leaves_the_exit_code_as_it_is(ros_domain, code)
     assert done.returncode == code, done.stderr
 
 
+STUCK_EXIT_PROBE = """
+import builtins, ctypes, sys
+from rclpy.node import Node
+from rclpy.task import Future
+from avic_ros import teardown
+from avic_ros.runtime import run
+
+class Done(Node):
+    def __init__(self):
+        super().__init__("done")
+        self.finished = Future()
+        self.finished.set_result(int(sys.argv[1]))
+
+class Native:
+    def __del__(self):   # destroyed with the builtins, after the default signal handlers are back
+        ctypes.PyDLL(None).sleep(30)   # libc's sleep with the GIL held
+
+teardown.INTERPRETER_EXIT_S = 1.0
+code = run(Done, ["done"], prog="done")
+builtins.stuck = Native()
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("code", [0, 1])
+def test_an_interpreter_exit_stuck_in_a_destructor_ends_with_the_runs_exit_code(ros_domain, code):
+    """Seen in CI: an ft_sensor_driver whose run had ended well hung in its interpreter's exit,
+    where the default handlers are back, and the script's SIGTERM 15 s later ended it as killed
+    (teardown.bound_interpreter_exit). Here a destructor holds the GIL for 30 s: the process ends
+    INTERPRETER_EXIT_S (1 s here) later with the run's exit code and one line saying so."""
+    import subprocess
+    import sys
+
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", STUCK_EXIT_PROBE, str(code)], capture_output=True, text=True,
+                          timeout=60, env=dict(ros_env.ros_environment(ros_domain), PYTHONPATH=str(REPO_ROOT)))
+    assert done.returncode == code, done.stderr
+    assert done.stderr.splitlines()[-1] == \
+        f"done: the interpreter's exit outlived 1 s; ending with the run's exit code {code}", done.stderr
+    assert time.monotonic() - t0 < 20.0   # 30 s of sleep cut short
+
+
 EXIT_DEADLINE_PROBE = """
 import ctypes, sys, time
 from avic_ros.teardown import ExitDeadline
