@@ -36,7 +36,8 @@ Per cycle (`step`):
   again: the emulated plant stepped on the SYNC), a fault another node latched (`fault`);
 - the command watchdog: RUNNING with no valid command for `command_timeout_s` -> QUICK_STOP,
   latched as `command watchdog: no command for ...` and why, if `step` is told (`silent`:
-  BridgeLoop asks the chain's stamps which node stopped answering). It is armed by the first
+  BridgeLoop asks the chain's stamps which node stopped answering, and says so when its own
+  cycle came late: the process did not run). It is armed by the first
   command after the drives are enabled (before it, the bridge holds the position where they
   were enabled);
 - targets: a command is refused whole if it has the wrong length or a non-finite value;
@@ -557,6 +558,7 @@ class BridgeLoop:
         self._origin_ns = None                     # the stamp of the first joint state (0 in lockstep)
         self._sync_at: dict[int, float] = {}       # stamp -> when its SYNC went out (stats.command)
         self._t_last = 0.0
+        self._gap_s = 0.0                          # this cycle's start less the last one's (cycle)
         self._grid: TickGrid | None = None          # free-run ticks: tick()
         self._collector = None                     # free-run: avic_control.realtime.GcBetweenCycles
         self._latency = None                       # free-run: avic_control.realtime.CpuLatency, if asked for
@@ -749,8 +751,9 @@ class BridgeLoop:
 
     def cycle(self) -> None:
         t0 = time.monotonic()
-        if self._t_last:   # not the first cycle since start()
-            self.stats.add("period", t0 - self._t_last)
+        self._gap_s = t0 - self._t_last if self._t_last else 0.0   # not the first cycle since start()
+        if self._t_last:
+            self.stats.add("period", self._gap_s)
         self._t_last = t0
         b = self.bridge
         now = self.now()
@@ -802,10 +805,16 @@ class BridgeLoop:
 
     def _silent(self) -> str:
         """For the command watchdog: the node of the chain that stopped answering after the
-        newest command (StepAnswers.quiet_after, from the run's first stamp)."""
-        if self._cmd_stamp < 0:
-            return ""
-        return self.answers.quiet_after(self._cmd_stamp, self._origin_ns or 0)
+        newest command (StepAnswers.quiet_after, from the run's first stamp); in free-run, if
+        this cycle came half the watchdog's time or more after the one before, that this
+        process did not run meanwhile: the chain's callbacks run on the cycle's thread (or wait
+        on this process's subscriptions), so the node named answered late because of it."""
+        why = "" if self._cmd_stamp < 0 else self.answers.quiet_after(self._cmd_stamp, self._origin_ns or 0)
+        if self.timing == "free-run" and self._gap_s >= self.bridge.cfg.command_timeout_s / 2:
+            stall = (f"this cycle came {self._gap_s:.3f} s after the one before: the process did not run "
+                     "(the machine's load, or a callback that blocked)")
+            why = f"{why}; {stall}" if why else stall
+        return why
 
     def _lost(self, timeout_s: float) -> list[str]:
         """The causes of the lockstep step k whose feedback did not come: each drive that did

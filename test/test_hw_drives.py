@@ -333,6 +333,39 @@ def test_the_free_run_watchdog_names_the_node_that_stopped_answering():
                             rf"nothing on /wrench after {last:.6f} s: ft_sensor_driver went silent", cause), cause
 
 
+def test_a_free_run_watchdog_after_a_stall_of_the_cycle_says_the_process_did_not_run():
+    """Seen once in 20 of issue 25's target runs (two busy loops, the live view): a quick stop
+    "nothing on /wrench after 3.011 s: ft_sensor_driver went silent" in a run with 7 % of its
+    cycles skipped. A stall of the process between a step's joint state and its deliveries leaves
+    the next hop unanswered when the late tick comes: the cause says that the cycle came late.
+    Here the chain's callback (on the loop's thread) blocks 80 ms once, answering nothing."""
+    import re
+
+    with EmulatedRig("epos4") as rig:
+        loop = rig.loop
+        stalled = []
+        assert rig.wait_running(2.0), rig.bridge.status()
+
+        def chain(ns, q, qd, effort):   # every step answered, until one that blocks the cycle's thread
+            rig.states.append((ns, q, qd, effort))
+            if len(rig.states) == 20:
+                stalled.append(ns)
+                time.sleep(0.08)
+                return
+            for topic in ("/wrench", "/commanded_pose", "/joint_command"):
+                loop.answers.saw(topic, ns)
+            loop.set_command(ns, q, None)
+
+        loop.on_state = chain
+        assert rig.wait_state("QUICK_STOP", 2.0), rig.bridge.status()
+        cause = rig.bridge.faults[0]
+        found = re.fullmatch(r"command watchdog: no command for 0\.\d{3} s \(command_timeout_s 0\.05\): "
+                             r"nothing on /wrench after \d+\.\d{6} s: ft_sensor_driver went silent; this cycle came "
+                             r"(\d\.\d{3}) s after the one before: the process did not run \(the machine's load, or a "
+                             r"callback that blocked\)", cause)
+        assert found and float(found.group(1)) >= 0.08 and stalled, cause
+
+
 def test_a_free_run_emulated_plant_follows_the_wall_clock():
     """Real drives run on the wall clock: a SYNC 3 periods after the last finds the plant moved
     through the ramp to the latched target, then held there for the 2 periods it missed, as a
