@@ -30,7 +30,8 @@ the composed recorder's thread) is in the CPU column, not in the floor's work.
 
 --recorder (hw only): `inside`, the recorder in control_chain (as run_hw.sh --composed), and/or
 `process`, the recorder in a process of its own at nice 10 fed over DDS (AVIC_RECORDER_PROCESS=1),
-the layouts alternating within each round. --rounds N: the whole table N times, in one run.
+the layouts alternating within each round. Without --keep, a cell that fails keeps its logs in
+a directory of their own (its line names it). --rounds N: the whole table N times, in one run.
 --load N: N busy Python loops (`while 1: pass`) beside every cell and floor, started before the
 first cell and ended (by PID) after the last. --live (hw only): run_hw.sh --live too, the live
 view served on a free port, and a Foxglove client (test/foxglove_ws_client.py, a process of its
@@ -56,6 +57,7 @@ import ast
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -104,6 +106,16 @@ CYCLE_FIFO_PRIORITY = 50
 """servo_bridge's fifo_priority (config/servo_bridge.yaml): the hw cycle thread's SCHED_FIFO priority."""
 CYCLE_CPU_LATENCY_US = 0
 """servo_bridge's cpu_latency_us (config/servo_bridge.yaml): the CPU latency request its cycle holds."""
+
+
+def keep_failed(paths) -> Path:
+    """A failed cell's run directories and logs copied out of the bench's temporary directory
+    (gone at its end) into a directory of their own, which is returned: a rare failure can be
+    read afterwards without --keep."""
+    kept = Path(tempfile.mkdtemp(prefix="bench_rates-failed-"))
+    for path in paths:
+        (shutil.copytree if path.is_dir() else shutil.copy2)(path, kept / path.name)
+    return kept
 
 
 def node_args(exe: str, scenario: str, duration: float, rate: float, out: Path, tag: str,
@@ -322,12 +334,14 @@ def main() -> int:
                     for layout in (layouts if mode == "hw" else ("inside",)):
                         cell = mode if layout == "inside" else f"{mode}/proc"
                         env = None if layout == "inside" else {**os.environ, "AVIC_RECORDER_PROCESS": "1"}
+                        before = set(out.iterdir())
                         try:
                             cells[cell] = (run_hw(args.scenario, args.duration, rate, out, env=env,
                                                   tag=f"-{layout}-{round_}", live=args.live) if mode == "hw"
                                            else run_graph(mode, args.scenario, args.duration, rate, out))
                         except Exception as exc:  # noqa: BLE001 - a bench prints what it got and goes on
-                            cells[cell] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}"}
+                            kept = "" if tmp is None else f" (its logs kept in {keep_failed(set(out.iterdir()) - before)})"
+                            cells[cell] = {"error": f"{type(exc).__name__}: {str(exc)[-800:]}{kept}"}
                 hw = next((cells[c]["timing"] for c in ("hw", "hw/proc") if cells.get(c, {}).get("timing")), None)
                 if hw:   # the hardware chain's own work a cycle: its send and its answer
                     cycle = hw["cycle_ms_p50"] - 2 * hw["feedback_ms_p50"] + hw["command_ms_p50"]
