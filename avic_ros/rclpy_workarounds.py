@@ -24,6 +24,14 @@ Here:
   goes in IntraProcessBus.seal). test_rclpy_workarounds.py::test_rclpy_time_source_subscribes_to_clock_by_itself
 - `UnknownROSArgsError`: rclpy.init raises it for an unknown ROS argument, but only its C
   extension (rclpy.impl) has the class. test_rclpy_workarounds.py::test_rclpy_exports_no_unknown_ros_args_error
+- `quick_log_callers`: rclpy's logger finds each log call's caller with inspect.getframeinfo,
+  five times a call, each reading the caller's source and walking sys.modules (inspect.getmodule),
+  and os.path.realpath of each frame's file (a stat a path component): ~0.25 ms of CPU a line,
+  ~0.65 ms in control_chain (servo_bridge's progress line once a second, on the cycle's thread;
+  bench/bench_log_line.py). We give rclpy's logger module a getframeinfo that reads the frame
+  alone and a caller search that compares the frames' file names with rclpy's two logging
+  files: the same caller id (function, file, line: the once/throttle filters' key).
+  test_rclpy_workarounds.py::test_rclpy_logging_reads_the_callers_source
 - `refusal`, `answer_refusals_first`: rclpy's lifecycle node raises RCLError on a transition
   the current state lacks, where rclcpp refuses (lifecycle.AvicLifecycleNode asks first).
   test_hw_lifecycle.py::test_rclpy_still_raises_on_a_transition_the_state_lacks
@@ -52,10 +60,13 @@ Elsewhere, named here:
 """
 from __future__ import annotations
 
+import inspect
 import signal
 import threading
 from collections.abc import Callable
 
+import rclpy.logging
+from rclpy.impl import rcutils_logger
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode
 from rclpy.task import Future
@@ -121,6 +132,35 @@ def start_timer_thread(executor) -> set[int]:
     started = realtime.thread_ids() - before
     realtime.register_wakers(started)
     return started
+
+
+class _FrameOnly:
+    """The part of `inspect` that rclpy's logger uses (rcutils_logger: currentframe, getframeinfo),
+    with getframeinfo reading the frame alone: filename is its code's co_filename."""
+
+    currentframe = staticmethod(inspect.currentframe)
+
+    @staticmethod
+    def getframeinfo(frame) -> inspect.Traceback:
+        return inspect.Traceback(frame.f_code.co_filename, frame.f_lineno, frame.f_code.co_name, None, None)
+
+
+_RCLPY_LOGGING = frozenset({rcutils_logger.__file__, rclpy.logging.__file__})
+"""The files of rclpy's own logging frames, as their code objects name them."""
+
+
+def _find_caller(frame):
+    """rcutils_logger._find_caller's answer, the first frame outside rclpy's logging, by name."""
+    while frame.f_code.co_filename in _RCLPY_LOGGING:
+        frame = frame.f_back
+    return frame
+
+
+def quick_log_callers() -> None:
+    """rclpy's loggers find their callers from the frames alone, this process from now on (module
+    doc); idempotent."""
+    rcutils_logger.inspect = _FrameOnly
+    rcutils_logger._find_caller = _find_caller
 
 
 def now_ns(clock) -> int:

@@ -94,7 +94,8 @@ from rclpy.task import Future
 
 from avic_ros import teardown
 from avic_ros.pacer import PACER
-from avic_ros.rclpy_workarounds import UnknownROSArgsError, spin_until, start_timer_thread, stop_signals
+from avic_ros.rclpy_workarounds import (UnknownROSArgsError, quick_log_callers, spin_until, start_timer_thread,
+                                       stop_signals)
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -561,6 +562,7 @@ def stack_deadline(timeout_s: float) -> Iterator[None]:
 def _start(build: Callable[[], list[Node]], args, context, prog: str) -> tuple[list[Node], int]:
     """rclpy initialised and the nodes built: (nodes, EXIT_OK), or ([], the exit code) with one
     line on stderr saying why not."""
+    quick_log_callers()
     try:
         rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
     except UnknownROSArgsError as exc:   # e.g. `--ros-args --help`: rcl has no --help

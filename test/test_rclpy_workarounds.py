@@ -87,6 +87,44 @@ def test_rclpy_clock_reads_the_time_only_as_a_time(ros_client):
     assert before <= now_ns(clock) <= clock.now().nanoseconds
 
 
+CALLER_PROBE = """
+import inspect, os, sys
+import rclpy
+from rclpy.impl.rcutils_logger import CallerId
+from rclpy.node import Node
+looked_up = []
+getmodule = inspect.getmodule
+inspect.getmodule = lambda *a, **kw: looked_up.append(1) or getmodule(*a, **kw)
+if sys.argv[1] == "quick":
+    from avic_ros.rclpy_workarounds import quick_log_callers
+    quick_log_callers()
+rclpy.init(args=["probe"])
+node = Node("probe")
+def caller():
+    return CallerId()
+cid = caller()
+logged = [node.get_logger().info("once", once=True) for _ in range(2)]
+print(len(looked_up), cid.function_name, os.path.basename(cid.file_path), cid.line_number, logged)
+node.destroy_node()
+"""
+
+
+def test_rclpy_logging_reads_the_callers_source(ros_domain):
+    """Why quick_log_callers: rclpy's logger looks its caller up in the modules and their source
+    (inspect.getmodule, at every line). When it no longer does, the work-around can go. With it,
+    the caller id is the same (function, file, line) and a `once` filter still holds."""
+    env = dict(ros_env.ros_environment(ros_domain), PYTHONPATH=str(REPO_ROOT))
+    seen = {}
+    for arm in ("rclpy", "quick"):
+        done = subprocess.run([sys.executable, "-c", CALLER_PROBE, arm], capture_output=True, text=True,
+                              timeout=60, env=env)
+        assert done.returncode == 0, done.stderr
+        looked_up, *caller = done.stdout.strip().split(maxsplit=4)
+        seen[arm] = (int(looked_up), caller)
+    assert seen["rclpy"][0] > 0 and seen["quick"][0] == 0, seen
+    assert seen["rclpy"][1] == seen["quick"][1] == ["caller", "<string>", "15", "[True, False]"], seen
+
+
 def test_rclpy_exports_no_unknown_ros_args_error():
     """Why UnknownROSArgsError comes from rclpy's C extension: rclpy.exceptions lacks it."""
     import rclpy.exceptions
