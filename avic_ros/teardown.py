@@ -83,22 +83,16 @@ def dds_teardown(executor, nodes: Iterable, context, code: int, prog: str) -> No
             pass
 
 
-_exit_code: list[int] = []   # bound_interpreter_exit's code, while its atexit hook is registered
-
-
 def bound_interpreter_exit(code: int, prog: str) -> None:
     """Once the interpreter exits (from this atexit hook's call on), it has INTERPRETER_EXIT_S
     to end; past that the process prints one line and ends with `code` (module doc, step 4).
     Called again (another run in the same process), the latest code holds; a process that goes
     on after the run is not touched until it exits."""
-    if not _exit_code:
-        atexit.register(_arm_exit_deadline, prog)
-        _exit_code.append(code)
-    _exit_code[0] = code
+    atexit.unregister(_arm_exit_deadline)
+    atexit.register(_arm_exit_deadline, code, prog)
 
 
-def _arm_exit_deadline(prog: str) -> None:
-    code = _exit_code[0]
+def _arm_exit_deadline(code: int, prog: str) -> None:
     ExitDeadline(INTERPRETER_EXIT_S, code, prog, f"the interpreter's exit outlived {INTERPRETER_EXIT_S:g} s; "
                  f"ending with the run's exit code {code}").__enter__()   # never cancelled
 
