@@ -231,18 +231,21 @@ def test_a_dds_tear_down_stuck_with_the_gil_held_ends_with_the_runs_exit_code(ro
     assert not any("Timeout (" in line for line in lines), lines
 
 
-SIGNAL_AFTER_RUN_PROBE = """
-import os, signal, sys, time
+DONE_PROBE = """
+import sys
 from rclpy.node import Node
 from rclpy.task import Future
 from avic_ros.runtime import run
 
-class Done(Node):
+class Done(Node):   # a node whose run ends at once with the exit code argv[1]
     def __init__(self):
         super().__init__("done")
         self.finished = Future()
         self.finished.set_result(int(sys.argv[1]))
+"""
 
+SIGNAL_AFTER_RUN_PROBE = DONE_PROBE + """
+import os, signal, time
 code = run(Done, ["done"], prog="done")
 os.kill(os.getpid(), signal.SIGTERM)   # as a script's SIGTERM that comes while the interpreter exits
 time.sleep(0.5)
@@ -262,18 +265,9 @@ def test_a_sigterm_after_the_run_leaves_the_exit_code_as_it_is(ros_domain, code)
     assert done.returncode == code, done.stderr
 
 
-STUCK_EXIT_PROBE = """
-import builtins, ctypes, sys
-from rclpy.node import Node
-from rclpy.task import Future
+STUCK_EXIT_PROBE = DONE_PROBE + """
+import builtins, ctypes
 from avic_ros import teardown
-from avic_ros.runtime import run
-
-class Done(Node):
-    def __init__(self):
-        super().__init__("done")
-        self.finished = Future()
-        self.finished.set_result(int(sys.argv[1]))
 
 class Native:
     def __del__(self):   # destroyed with the builtins, after the default signal handlers are back
