@@ -5,15 +5,15 @@ rclpy_workarounds.quick_log_callers, side by side in one run.
 
 Each arm runs a probe file (a caller with a source, as a node is) in a process of its own with
 control_chain's modules imported (the process a composed chain logs from: ~800 modules, which
-rclpy's lookup walks), in the loopback avic DDS environment; it logs `--lines` info lines on a node's child logger (as AvicNode.tell does; the
-output to a pipe, read and dropped) and times each call's thread CPU (time.thread_time_ns).
+rclpy's lookup walks), in the loopback avic DDS environment; it logs `--lines` info lines on a
+node's child logger (as AvicNode.tell does; the output to a pipe, read and dropped) and times
+each call's thread CPU (time.thread_time_ns).
 The arms alternate round by round. Prints p50 and mean per arm and round and exits 0.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
