@@ -109,12 +109,13 @@ def _name_switches(ax, log: RunLog) -> None:
 
 
 def _y_range(ax, t0: float = -np.inf, t1: float = np.inf, margin: float = 0.15) -> tuple[float, float]:
-    """The range of ax's curves (not its axvlines and axhlines) over t0..t1, plus a margin."""
+    """The range of ax's curves (not its axvlines and axhlines) over t0..t1, plus a margin; a
+    sample a recording lacks (NaN: a run stopped before its last step's observers) is no part of it."""
     ys = []
     for line in ax.get_lines():
         t, y = np.asarray(line.get_xdata(), dtype=float), np.asarray(line.get_ydata(), dtype=float)
         if t.size > 2:
-            ys.append(y[(t >= t0) & (t <= t1)])
+            ys.append(y[(t >= t0) & (t <= t1) & np.isfinite(y)])
     ys = np.concatenate(ys)
     lo, hi = float(ys.min()), float(ys.max())
     pad = max(hi - lo, 0.1) * margin

@@ -25,6 +25,20 @@ def crack():
             for name, ctrl, ik in (("classical", "classical", "dls"), ("dls", "avic", "dls"), ("dls_sa", "avic", "dls-sa"))}
 
 
+def test_a_run_whose_last_step_went_unanswered_still_gets_its_figure(crack):
+    """Seen: SIGINT to run_sim.sh's nodes left the recording's last step without the chain's
+    answer (x_c, f_d, psi, q_cmd NaN in its RunLog row), and `avic analyze` failed drawing
+    ("Axis limits cannot be NaN or Inf")."""
+    import dataclasses
+
+    log = crack["dls"]
+    unanswered = {name: np.array(getattr(log, name), dtype=float) for name in ("x_c", "f_d", "psi", "q_cmd")}
+    for values in unanswered.values():
+        values[-1] = np.nan
+    fig = pf.run_figure(dataclasses.replace(log, **unanswered), "partial")
+    assert all(np.isfinite(ax.get_ylim()).all() for ax in fig.axes), [ax.get_ylim() for ax in fig.axes]
+
+
 def _lines(ax) -> dict:
     return {line.get_label(): np.column_stack([line.get_xdata(), line.get_ydata()]) for line in ax.get_lines()}
 
