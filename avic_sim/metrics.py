@@ -12,6 +12,11 @@ f_n - |f_d|.
 - position.rms_error_m: RMS of the tangential tracking error (x - x_e(t)) . t_hat, the motion
   task along the surface (the normal position is set by the force loop).
 - contact_lost_fraction: fraction of samples with f_n below the contact threshold, t >= skip_s.
+
+A row whose f_n or f_d is not finite (a recorded step the chain left unanswered, or one missing
+from /wrench: RunLog rows of a recording are NaN there) counts in no force metric, one whose x
+or manipulability is not (no joint state) in no position or manipulability metric; a metric
+with no finite row is NaN.
 """
 from __future__ import annotations
 
@@ -43,6 +48,7 @@ def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> d
     f_n = -np.asarray(f_tool)[:, :2] @ n
     f_d_n = np.asarray(f_d)[:, :2] @ n
     err = f_n - f_d_n
+    known = np.isfinite(err)
     end = t[-1] if t.size else 0.0
 
     overshoot, steady = [], []
@@ -52,29 +58,33 @@ def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> d
             break
         ramp = ctx.transition_times[i] if i < len(ctx.transition_times) else 0.0
         stop = min(ts + ramp + ctx.overshoot_window_s, bounds[i + 1])
-        win = (t >= ts) & (t < stop)
+        win = (t >= ts) & (t < stop) & known
         overshoot.append(float(np.max(np.abs(err[win]))) if win.any() else float("nan"))
     for ts in [s for s in ctx.switch_times if s <= end] + [bounds[-1]]:
-        win = (t >= ts - ctx.settle_window_s) & (t < ts)
+        win = (t >= ts - ctx.settle_window_s) & (t < ts) & known
         steady.append(float(np.mean(err[win])) if win.any() else float("nan"))
 
     late = t >= ctx.skip_s
+    late_known = late & known
     ref = np.asarray(ctx.path_start) + np.outer(t, ctx.path_velocity)
     pos_err = (np.asarray(x) - ref) @ tangent
+    placed = late & np.isfinite(pos_err)
     w = np.asarray(manipulability, dtype=float)
+    w = w[np.isfinite(w)]
     return {
         "force": {
-            "desired_N": float(np.median(f_d_n)) if t.size else float("nan"),
+            "desired_N": float(np.median(f_d_n[known])) if known.any() else float("nan"),
             "overshoot_N": overshoot,
             "steady_state_error_N": steady,
-            "rms_error_N": float(np.sqrt(np.mean(err[late] ** 2))) if late.any() else float("nan"),
-            "max_N": float(np.max(f_n)) if t.size else float("nan"),
+            "rms_error_N": float(np.sqrt(np.mean(err[late_known] ** 2))) if late_known.any() else float("nan"),
+            "max_N": float(np.max(f_n[known])) if known.any() else float("nan"),
         },
         "manipulability": {
-            "mean": float(np.mean(w)),
-            "min": float(np.min(w)),
+            "mean": float(np.mean(w)) if w.size else float("nan"),
+            "min": float(np.min(w)) if w.size else float("nan"),
             "unit": "m^2",
         },
-        "position": {"rms_error_m": float(np.sqrt(np.mean(pos_err[late] ** 2))) if late.any() else float("nan")},
-        "contact_lost_fraction": float(np.mean(f_n[late] < ctx.contact_threshold)) if late.any() else float("nan"),
+        "position": {"rms_error_m": float(np.sqrt(np.mean(pos_err[placed] ** 2))) if placed.any() else float("nan")},
+        "contact_lost_fraction": (float(np.mean(f_n[late_known] < ctx.contact_threshold)) if late_known.any()
+                                  else float("nan")),
     }
