@@ -5,11 +5,11 @@ A message that a composed node publishes reaches the composed subscribers of tha
 very object published (no serialization, no DDS round trip; subscribers must not modify it; one
 published as its CDR, bytes, reaches a typed subscriber decoded),
 in publish order, from one pump posted when the bus has a delivery pending and no pump is (one
-per burst of deliveries, not one per message): on the spin loop's own thread while it paces
-cycles, after its turn (pacer.PACER.soon: a servo_bridge tick's joint state), else a task in
-the executor's queue (`Executor.create_task`); either way a subscriber's callback runs after
-the publisher's callback returned, never nested inside it. Each
-subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
+per burst of deliveries, not one per message; a burst ends with the cycle's answer, the
+delivery on flush_after): on the spin loop's own thread while it paces cycles, after its
+turn (pacer.PACER.soon: a servo_bridge tick's joint state), else a task in the executor's
+queue (`Executor.create_task`); either way a subscriber's callback runs after the publisher's
+callback returned, never nested inside it. Each subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
 and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
 as nothing else can lose a message). A raw subscription gets the serialized bytes. publish()
 may be called from any thread (servo_bridge's cycle thread): the executor's task queue takes
@@ -191,6 +191,7 @@ class IntraProcessBus:
         self.subscriptions: dict[str, list[LocalSubscription]] = {}
         self.outbox: deque = deque()
         self.failure = Future()
+        self.stop_requested: Callable[[], bool] = lambda: False   # the container's: a SIGINT, SIGTERM came
         self._recount_at = 0.0           # monotonic time of the next recount
         self._turns: deque = deque()     # one entry per offered message, in publish order
         self._later: deque = deque()     # (node, work) for observers, in order (defer)
@@ -285,7 +286,12 @@ class IntraProcessBus:
 
     def _pump(self) -> None:
         """Deliver every turn, those the deliveries add included, in order, then any work still
-        deferred (and what it publishes); stop at a failure."""
+        deferred (and what it publishes); stop at a failure. Once a cycle's answer is delivered
+        (flush_after), what is left goes to the next pump, posted as `_post` does, or, once
+        stop_requested(), nowhere: a lockstep chain, whose answer starts the next step, would
+        else run its whole run in one pump, with no turn for the executor's timers, and no end
+        on a stop request (an EventsExecutor spin does not end at its timeout while events keep
+        coming: rclpy_workarounds.spin_until)."""
         while True:
             with self._lock:
                 if self.failure.done() or not (self._turns or self._later):
@@ -294,8 +300,16 @@ class IntraProcessBus:
                 sub = self._turns.popleft() if self._turns else None
             if sub is None:
                 self.run_later()
-            else:
-                sub._deliver()
+                continue
+            sub._deliver()
+            if sub.topic_name == self.flush_after:
+                if self.stop_requested():    # the run ends here: no next step's turns
+                    with self._lock:
+                        self._pumping = False
+                    return
+                if not PACER.soon(self._pump):
+                    self.executor.create_task(self._pump)
+                return
 
     def flush(self) -> None:
         """Send the outbox over DDS, in publish order (from any thread), then pump the tap."""

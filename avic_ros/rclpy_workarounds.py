@@ -8,6 +8,10 @@ Here:
 - `spin_until`: EventsExecutor.spin_until_future_complete() without a timeout never fires a
   timer and keeps a core busy; we spin in slices with a timeout.
   test_rclpy_workarounds.py::test_events_executor_without_a_timeout_neither_fires_timers_nor_stops
+  A slice does not end at its timeout while events keep coming (a task that posts the next: a
+  composed lockstep chain's deliveries), so the composed bus ends its pump at a stop request
+  itself (intra_process.IntraProcessBus.stop_requested).
+  test_rclpy_workarounds.py::test_events_executor_spins_past_its_timeout_while_events_keep_coming
 - `stop_signals`: rclpy's SIGINT/SIGTERM handlers shut the context down but do not wake the
   EventsExecutor: a node with no pending work spins on. We install Python handlers of our own
   (rclpy's not at all, SignalHandlerOptions.NO) that `spin_until`'s slices see.

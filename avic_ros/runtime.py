@@ -592,6 +592,7 @@ def _spin(executor, nodes: list[Node], bus, stop, context, poll_s: float, prog: 
         executor.add_node(node)
     if bus is not None:
         bus.executor = executor
+        bus.stop_requested = lambda: stop.signum is not None
         for dds_subscription, node in bus.seal():
             node.destroy_subscription(dds_subscription)
     waiter, is_set = _all_finished(nodes)

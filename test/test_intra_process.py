@@ -151,6 +151,34 @@ def test_work_deferred_for_observers_runs_after_the_answer_is_delivered_and_befo
     assert node == "talker" and isinstance(exc, ZeroDivisionError)
 
 
+def test_a_lockstep_chain_gives_the_executor_a_turn_after_each_answer(composed):
+    """Seen: Ctrl-C to `run_sim.sh --composed` did not stop the run, and plant_sim's progress line
+    came only at 100 %: in lockstep the answer (/flush here, /joint_command there) starts the next
+    step, so one pump ran the whole run and the spin loop's stop request and the timers had no
+    turn. Each answer ends a pump: a task queued meanwhile runs after the step it came in."""
+    bus, (talker, listener), executor = composed
+    step, answer = (bus.publisher(talker, talker.create_publisher(Int32, t, 10)) for t in ("/step", "/flush"))
+    steps, seen_at = [], []
+
+    def on_step(m):
+        steps.append(m.data)
+        if m.data == 2:
+            executor.create_task(lambda: seen_at.append(len(steps)))   # e.g. a timer's event
+        answer.publish(Int32(data=m.data))
+
+    def on_answer(m):
+        if m.data < 200:
+            step.publish(Int32(data=m.data + 1))
+
+    for topic, cb in (("/step", on_step), ("/flush", on_answer)):
+        bus.subscription(listener, listener.create_subscription(Int32, topic, cb, 10), cb, 10)
+    _seal(bus)
+    executor.create_task(lambda: step.publish(Int32(data=0)))
+    _spin(executor, lambda: len(steps) == 201)
+    assert steps == list(range(201))
+    assert seen_at and seen_at[0] <= 5, seen_at   # before: not until the run had ended
+
+
 def test_a_thread_publishing_while_the_executor_delivers_strands_nothing(composed):
     """servo_bridge's cycle thread publishes while the pump runs in the executor: every message
     arrives in order or is counted as dropped by depth, and the last one always arrives (the turns

@@ -49,6 +49,37 @@ def test_events_executor_without_a_timeout_neither_fires_timers_nor_stops(ros_do
     assert probe.stdout.read() == ""
 
 
+BUSY_SPIN_PROBE = """
+import rclpy, time
+from rclpy.experimental import EventsExecutor
+from rclpy.task import Future
+rclpy.init()
+executor = EventsExecutor()
+executor.add_node(rclpy.create_node("probe"))
+ran = [0]
+def task():                      # each posts the next: events keep coming, as a lockstep chain's
+    ran[0] += 1
+    if ran[0] < 200_000:
+        executor.create_task(task)
+executor.create_task(task)
+start = time.monotonic()
+executor.spin_until_future_complete(Future(), timeout_sec=0.05)
+print(ran[0], round(time.monotonic() - start, 3), flush=True)
+"""
+
+
+def test_events_executor_spins_past_its_timeout_while_events_keep_coming(ros_domain):
+    """Why the composed bus ends its pump at a stop request itself (intra_process
+    IntraProcessBus.stop_requested): a 50 ms slice of spin_until_future_complete runs until the
+    events stop, here 200,000 tasks that each post the next (a lockstep chain's deliveries),
+    so spin_until sees no stop request between its slices."""
+    probe = subprocess.run([sys.executable, "-c", BUSY_SPIN_PROBE], capture_output=True, text=True, timeout=120,
+                           env=dict(ros_env.ros_environment(ros_domain), PYTHONPATH=str(REPO_ROOT)))
+    assert probe.returncode == 0, probe.stderr[-2000:]
+    ran, took_s = probe.stdout.split()
+    assert int(ran) == 200_000, f"returned after {took_s} s with {ran} tasks run: the timeout holds now"
+
+
 def test_events_executor_starts_one_thread_in_its_first_spin(ros_client):
     """Why start_timer_thread looks at the thread ids: the timer thread starts in the first spin
     and rclpy names it nowhere; when it does, register that thread instead."""
