@@ -106,14 +106,16 @@ def spin_until(executor, future: Future, go_on: Callable[[], bool], poll_s: floa
 
 
 class StopRequest:
-    """Set by the handlers of `stop_signals`. A handler only records the signal: it runs in the
-    main thread between two bytecodes, possibly inside a callback, so it takes no lock."""
+    """Set by the handlers of `stop_signals`. A handler only records the signal, the first one (a
+    Ctrl-C's SIGINT, not the script's SIGTERM after it): it runs in the main thread between two
+    bytecodes, possibly inside a callback, so it takes no lock."""
 
     def __init__(self) -> None:
         self.signum: int | None = None
 
     def handler(self, signum, frame) -> None:  # noqa: ARG002 - signal handler signature
-        self.signum = signum
+        if self.signum is None:
+            self.signum = signum
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)

@@ -16,7 +16,7 @@ in its loop), the watchdog (`verdict` on a node that failed or a callback that r
 `watch_stacks` and `stack_deadline` for one that is stuck) and the end (`_end`, teardown.py).
 
 A node stops:
-- on SIGINT or SIGTERM (exit code 0);
+- on SIGINT or SIGTERM (exit code 0; `stop_signal()` names it, e.g. for the recorder's end record);
 - on KeyboardInterrupt or ExternalShutdownException (another thread or a handler called
   rclpy.shutdown) (exit code 0);
 - when it asks to: it may have an attribute `finished`, an `rclpy.task.Future` (result None or
@@ -125,6 +125,7 @@ _TYPE_WORDS = {
     Parameter.Type.DOUBLE_ARRAY: "a list of doubles",
     Parameter.Type.STRING_ARRAY: "a list of strings",
 }
+_stop = None   # the StopRequest of the process's current run (spin_nodes), for stop_signal
 _REL_TOL = 1e-6  # rclpy's Node.PARAM_REL_TOL: range edges within it are accepted
 HELP_FLAGS = ("-h", "--help")
 UNDECLARED_ALLOWED = ("qos_overrides.",)
@@ -528,7 +529,8 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     """
     prog = prog or _program_name()
     watch_stacks()
-    stop = stop_signals()
+    global _stop
+    stop = _stop = stop_signals()
     context = rclpy.get_default_context()
     nodes: list[Node] = []
     executor = None
@@ -541,6 +543,13 @@ def spin_nodes(build: Callable[[], list[Node]], args: Sequence[str] | None = Non
     finally:
         code = _end(executor, nodes, bus, context, code, prog, cleanup_timeout_s, delivery_timeout_s)
     return code
+
+
+def stop_signal() -> str | None:
+    """The signal that asked this process's run to stop ("SIGINT", "SIGTERM"), None if none has
+    since the run started (spin_nodes); read by a node's release, e.g. the recorder's."""
+    signum = None if _stop is None else _stop.signum
+    return None if signum is None else signal.Signals(signum).name
 
 
 def watch_stacks() -> None:

@@ -335,7 +335,8 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
 
 avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM trap (avic_traps). Every node
   # that had not ended counts as stopped (with a terminal's Ctrl-C each got the SIGINT too, and may
-  # have ended already) and is stopped by PID (avic_stop_all); then exit 130 (INT) or 143 (TERM),
+  # have ended already) and is stopped by PID (avic_stop_all); the run's recording, if there is one
+  # (AVIC_RUN_DIR/run.mcap), is named with the command that analyses it; then exit 130 (INT) or 143 (TERM),
   # as a shell reports a command its signal ended. It runs to its end:
   # errexit off, and SIGINT and SIGTERM ignored from here on (a second Ctrl-C changes nothing, the
   # grace is kept: the recorder gets its time to close the recording). The script's own, not its
@@ -352,6 +353,10 @@ avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM tr
        "another Ctrl-C is ignored)" >&2
   for pid in "${AVIC_PIDS[@]}"; do [ -n "${AVIC_STATUS[$pid]+x}" ] || AVIC_STOPPED[$pid]=1; done
   avic_stop_all
+  if [ -n "${AVIC_RUN_DIR:-}" ] && [ -s "$AVIC_RUN_DIR/run.mcap" ]; then
+    echo "${0##*/}: the run up to the stop is in $AVIC_RUN_DIR/run.mcap; its metrics and figures:" \
+         "$AVIC_VENV/bin/avic analyze $AVIC_RUN_DIR/run.mcap --plot $AVIC_RUN_DIR" >&2
+  fi
   [ "$1" = TERM ] && exit 143
   exit 130
 }

@@ -178,18 +178,21 @@ def test_rclpy_subscriptions_cannot_ignore_local_publications():
 
 # --- the pieces of spin_nodes ------------------------------------------------------------
 
-def test_stop_signals_records_sigint_and_sigterm_and_stays_installed():
+def test_stop_signals_records_the_first_of_sigint_and_sigterm_and_stays_installed():
+    """The first: a terminal's Ctrl-C reaches every node, the script's SIGTERM after it (the
+    recorder names the stop by it, runtime.stop_signal)."""
     from avic_ros.rclpy_workarounds import stop_signals
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stop = stop_signals()
-        assert stop.signum is None
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert stop.signum == signal.SIGTERM
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop.signum == signal.SIGINT
-        assert all(signal.getsignal(sig) == stop.handler for sig in previous)
+        for first, then in ((signal.SIGTERM, signal.SIGINT), (signal.SIGINT, signal.SIGTERM)):
+            stop = stop_signals()
+            assert stop.signum is None
+            os.kill(os.getpid(), first)
+            assert stop.signum == first
+            os.kill(os.getpid(), then)
+            assert stop.signum == first
+            assert all(signal.getsignal(sig) == stop.handler for sig in previous)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

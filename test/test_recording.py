@@ -853,6 +853,21 @@ def test_analyze_says_when_a_run_ended_early(batch, tmp_path, capnotes):
     assert f"(**incomplete**: {note}, " in (plots / "report.md").read_text()
 
 
+def test_a_run_stopped_by_a_signal_says_so_in_place_of_ended_early():
+    """avic_run_end run_stopped (the recorder's, closing on a SIGINT before the run's end): the
+    note names the stop; the recorder's count, made up to the stop, is taken as it is."""
+    from avic_sim.recording.series import recording_status
+
+    sc = load_scenario("flat")
+    run = {"nodes": {"plant_sim": {"stop_after_s": 0.6}}, "run_stopped": "SIGINT", "steps_missing": '{"/wrench": 0}'}
+    status = recording_status(np.arange(151) * 1e-3, run, sc, False, None)
+    assert status["notes"] == ["the run was stopped (SIGINT): its last step is at 0.150 s of 0.600 s "
+                               "(151 of 601 steps)"]
+    assert not status["complete"] and status["recorder_steps_missing"] == {}
+    del run["run_stopped"]
+    assert recording_status(np.arange(151) * 1e-3, run, sc, False, None)["notes"][0].startswith("the run ended early")
+
+
 def test_analyze_says_when_the_recorder_missed_steps(batch, tmp_path, capnotes):
     log = batch[0]
     path = tmp_path / "missed.mcap"

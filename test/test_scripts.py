@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from ros_processes import REPO_ROOT
 
@@ -190,6 +191,47 @@ def test_a_terminals_ctrl_c_stops_every_node_by_pid_and_closes_the_recording(ros
     assert _stopped(err) == [f"{name} (pid {pid})" for name, pid in started.items() if name != "avic_lifecycle"]
     assert f"{Path(script[0]).name}: SIGINT: stopping" in err
     _assert_the_recording_closed(out / "run.mcap")
+    assert f"{Path(script[0]).name}: the run up to the stop is in {out}/run.mcap; its metrics and figures: " in err
+    assert re.search(r"^recorder: recording closed: .*, the run stopped at \d+\.\d{3} s of 10\.000 s \(SIGINT\): ", err,
+                     re.M), err[-3000:]
+    assert _stopped_run_notes(out / "run.mcap")[0].startswith("the run was stopped (SIGINT): its last step is at ")
+
+
+def _stopped_run_notes(mcap) -> list[str]:
+    """recording_status notes of a run stopped before its end (run_log_from_mcap, as avic analyze)."""
+    from avic_sim.recording.series import run_log_from_mcap
+
+    log = run_log_from_mcap(mcap)
+    status = log.extra["recording"]
+    assert not status["complete"] and np.isfinite(log.f_d[:, 0]).all(), status   # the rows of answered steps
+    return status["notes"]
+
+
+def test_a_ctrl_c_stops_a_composed_lockstep_run_where_it_is(ros_processes, tmp_path):
+    """Seen: Ctrl-C to `run_sim.sh --composed` ran the simulation on to its end, its progress line
+    only at 100 %: in lockstep one pump of the chain's bus delivered the whole run, and the
+    executor's spin did not end at its timeout while the deliveries kept coming
+    (rclpy_workarounds). Now the run stops at the step it is at, its recording says so, and no
+    step before it is missing."""
+    out = tmp_path / "run"
+    process = ros_processes.start("run_sim", ["bash", SCRIPT, "flat", "--composed", "--duration", "14",
+                                              "--out", str(out)])
+    deadline = time.monotonic() + 180
+    while "[plant_sim.progress]: simulated" not in ((out / "control_chain.log").read_text()
+                                                    if (out / "control_chain.log").exists() else ""):
+        assert time.monotonic() < deadline and process.running(), process.stderr()[-3000:]
+        time.sleep(0.05)
+    os.killpg(os.getpgid(process.pid), signal.SIGINT)
+    assert process.wait(120) == 130, process.stderr()[-3000:]
+    err = process.stderr()
+    closed = re.search(r"^recorder: recording closed: .*, the run stopped at (\d+\.\d{3}) s of 14\.000 s \(SIGINT\): "
+                       r"no step missing up to there$", err, re.M)
+    assert closed and float(closed.group(1)) < 13.5, err[-3000:]
+    notes = _stopped_run_notes(out / "run.mcap")     # no "the recorder missed steps"
+    assert len(notes) == 1, notes
+    last = re.fullmatch(r"the run was stopped \(SIGINT\): its last step is at (\d+\.\d{3}) s of 14\.000 s "
+                        r"\(\d+ of 14001 steps\)", notes[0])
+    assert last and abs(float(last.group(1)) - float(closed.group(1))) <= 0.001, notes   # its last /wrench
 
 
 def test_a_second_ctrl_c_during_the_clean_up_does_not_cut_it_short(ros_processes, tmp_path):
@@ -216,7 +258,7 @@ def test_a_second_ctrl_c_during_the_clean_up_does_not_cut_it_short(ros_processes
            "is ignored)" in err
     assert _stopped(err) == [f"{name} (pid {pid})" for name, pid in started.items()]
     assert f"graph: ik_resolver (pid {started['ik_resolver']}) still running 15 s after SIGTERM: SIGKILL" in err
-    assert err.count("SIGINT") == 1   # the second one was not acted on
+    assert err.count("SIGINT: stopping") == 1   # the second one was not acted on
     _assert_the_recording_closed(out / "run.mcap")
 
 

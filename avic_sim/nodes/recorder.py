@@ -14,9 +14,11 @@ time, the run's steps (duration / period) minus those received; on the wall cloc
 published that the topic lacks, /joint_states also against the `published` counter of
 servo_bridge's last /diagnostics (steps_of_run "published"). A failed run (its owner's /run_end
 at level error) counts up to the stamp of that /run_end only (run_end_ns), the answer topics up to
-the last step the chain answered (avic_sim.recording.steps.failed_end). A stamp that is no step of
-the run (stray: off the grid, past the run's last step, on one answer topic alone) is recorded, as
-it came, but counts as no step received; the recorder names the stray stamps in one line.
+the last step the chain answered (avic_sim.recording.steps.failed_end); so does a run stopped
+before its end (SIGINT, SIGTERM: `run_stopped` names the signal), up to the last step every
+stamped topic holds. A stamp that is no step of the run (stray: off the grid, past the run's
+last step, on one answer topic alone) is recorded, as it came, but counts as no step received;
+the recorder names the stray stamps in one line.
 SIGINT/SIGTERM close the file cleanly with its summary. /markers (the arm, the surface, x_c and
 the force, avic_sim.markers.StepMarkers as the live view draws them) are written at
 `markers_hz` of the steps' stamps, so that Foxglove's 3D panel shows the arm of a recording
@@ -78,15 +80,16 @@ from avic_control.realtime import schedule_fifo
 from avic_control.scene import Scene
 from avic_ros.messages import cdr, marker_array_cdr, message_class, to_ns
 from avic_ros.node import LATCHED, AvicNode
-from avic_ros.runtime import ParameterError, ParamSpec, run
+from avic_ros.runtime import ParameterError, ParamSpec, run, stop_signal
 from avic_ros.topics import MARKERS, MARKERS_TYPE, OPTIONAL_TOPICS, PUBLISH_DEPTH, RUN_END, TOPICS, stamp_ns
 from avic_sim.markers import MARKER_TOPICS, StepMarkers
 from avic_sim.recording.feed import MessageFeed
 from avic_sim.recording.run_clock import RunClock
-from avic_sim.recording.metadata import QUEUE_OVERFLOW, metadata_json, run_metadata, scenario_from_metadata
+from avic_sim.recording.metadata import QUEUE_OVERFLOW, RUN_STOPPED, metadata_json, run_metadata, scenario_from_metadata
 from avic_sim.recording.piped import PipedRunWriter
 from avic_sim.recording.schemas import qos_yaml
-from avic_sim.recording.steps import RECORDED_STRAY, RUN_END_NS, recorded_steps_missing, recorded_stray, stray_note
+from avic_sim.recording.steps import (RECORDED_STRAY, RUN_END_NS, SIM_OWNER_TOPICS, recorded_steps_missing,
+                                     recorded_stray, stray_note)
 from avic_sim.recording.writer import FLUSH_PERIOD_NS, McapRunWriter
 
 GRAPH_TOPICS = {**TOPICS, **OPTIONAL_TOPICS}  # docs/topics.md
@@ -353,12 +356,17 @@ class Recorder(AvicNode):
             return
         if self.composed and self.executor is not None:
             self.node_params = self.composed_parameters()
-        end_ns = self.run_end_ns if self.run_failed else None   # a failed run counts up to its end
+        stopped, last_ns = self.stopped_before_end()
+        end_ns = self.run_end_ns if self.run_failed else last_ns   # a failed or stopped run counts up to its end
         missing, steps_of_run = recorded_steps_missing(self.stamps, self.node_params, self.scenario.period_ns,
                                                        self.steps, self.stop_ns, self.published, end_ns)
         stray = recorded_stray(self.stamps, self.node_params, self.scenario.period_ns, self.steps, end_ns)
+        if stopped and last_ns is None:     # no step was due
+            missing = dict.fromkeys(missing, 0)
         end = run_metadata_end(self.node_params, self.writer.counts(), missing, time.monotonic() - self._started,
                                self.run_failed, steps_of_run, end_ns)
+        if stopped:
+            end[RUN_STOPPED] = stopped
         if self.feed is not None:
             end[QUEUE_OVERFLOW] = json.dumps(self.feed.overflow, sort_keys=True)
         try:
@@ -374,13 +382,38 @@ class Recorder(AvicNode):
             self.get_logger().warn(f"{self.path}: the recording's queue was full: {sum(self.feed.overflow.values())} "
                                    f"messages not recorded {self.feed.overflow}")
         lost = ", ".join(f"{topic} {n}" for topic, n in missing.items() if n)
-        self.tell(f"recording closed: {self.path}, {sum(counts.values())} messages, "
-                  + (f"steps missing: {lost}" if lost else "no step missing"))
+        said = f"steps missing: {lost}" if lost else "no step missing"
+        if stopped and last_ns is None:
+            said = f"the run stopped before its first step ({stopped})"
+        elif stopped:
+            of = "" if self.stop_ns is None else f" of {self.stop_ns / 1e9:.3f} s"
+            at = (last_ns - min(min(s) for s in self._owned())) / 1e9
+            said = f"the run stopped at {at:.3f} s{of} ({stopped}): {said} up to there"
+        self.tell(f"recording closed: {self.path}, {sum(counts.values())} messages, {said}")
         if stray:
             self.get_logger().warn(f"{self.path}: {stray_note(stray, RECORDED_STRAY)}")
         self.missing, self.total = missing, sum(counts.values())
         self.stray = {topic: len(s) for topic, s in stray.items()}
         self.writer = None
+
+    def _owned(self) -> list[set]:
+        """The stamps received on the owner's topics (steps.SIM_OWNER_TOPICS), those that have any."""
+        return [s for topic, s in self.stamps.items() if topic in SIM_OWNER_TOPICS and s]
+
+    def stopped_before_end(self) -> tuple[str, int | None]:
+        """Whether the file closes before the run's end with no failure said (runtime.stop_signal:
+        a Ctrl-C, a SIGTERM), and the run's last step then: ("SIGINT", the stamp of the last step
+        every stamped topic has received, the steps after it cut short in the chain; None before
+        the first step), or ("", None) for a run that ended, failed or was not stopped."""
+        signal_name = stop_signal()
+        if signal_name is None or self.finished.done() or self.run_failed or self.write_failed:
+            return "", None
+        owned = self._owned()
+        if not owned:
+            return signal_name, None
+        if self.stop_ns is not None and max(max(s) for s in owned) - min(min(s) for s in owned) >= self.stop_ns:
+            return "", None       # stopped in its linger: the run had its last step
+        return signal_name, min(max(s) for s in self.stamps.values() if s)
 
     def on_run_complete(self) -> None:
         """In a process of its own the recorder ends once it holds every topic's last step (done_at)

@@ -25,6 +25,10 @@ METADATA_FORMAT = "avic_run/1"
 QUEUE_OVERFLOW = "queue_overflow"
 """avic_run_end key of a recorder composed in the chain's process (avic_sim.recording.feed):
 JSON {topic: messages its full queue could not take}; absent or {} when it took every one."""
+RUN_STOPPED = "run_stopped"
+"""avic_run_end key of a run the recorder closed before its end with no failure said: a stop
+request (SIGINT, Ctrl-C, or SIGTERM), named as "SIGINT"; steps_missing then counts up to the
+last step every stamped topic holds (RUN_END_NS). Absent when the run reached its end or failed."""
 
 
 @functools.lru_cache(maxsize=1)

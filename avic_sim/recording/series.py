@@ -20,7 +20,7 @@ import numpy as np
 from avic_control.scenario import build_arm
 from avic_control.timebase import period_ns_of
 from avic_ros.topics import RUN_END
-from avic_sim.recording.metadata import QUEUE_OVERFLOW, parse_run_metadata, scenario_from_metadata
+from avic_sim.recording.metadata import QUEUE_OVERFLOW, RUN_STOPPED, parse_run_metadata, scenario_from_metadata
 from avic_sim.recording.reader import CorruptChunk
 from avic_sim.recording.scan import FastScan
 from avic_sim.recording.steps import (CLOCK_TOPIC, OWNER_TOPIC, PUBLISHED, RUN_END_NS, RunEnd, cycles_skipped,
@@ -241,8 +241,8 @@ def expected_end_s(run: dict, scenario) -> float | None:
 def _end_notes(run: dict, corrupt: CorruptChunk | None, truncated: bool, end_s: float, expected: float | None,
                early: str | None) -> list[str]:
     """The notes on how the run and its file ended (recording_status, wall_clock_status): the
-    run failed; a corrupt chunk, else not closed, else ended early (`early`: its step count, or
-    None when it did not)."""
+    run failed; a corrupt chunk, else not closed, else stopped (metadata.RUN_STOPPED), else ended
+    early (`early`: its step count, or None when it did not)."""
     of = "" if expected is None else f" of {expected:.3f} s"
     notes = [f"the run failed: {run['run_failed']}"] if run.get("run_failed") else []
     if corrupt is not None:
@@ -251,6 +251,9 @@ def _end_notes(run: dict, corrupt: CorruptChunk | None, truncated: bool, end_s: 
     elif truncated:
         notes.append(f"not closed (truncated): analysed up to its last complete chunk ({end_s:.3f} s{of}); "
                      "`avic recover` makes it a complete file")
+    elif run.get(RUN_STOPPED):
+        notes.append(f"the run was stopped ({run[RUN_STOPPED]}): its last step is at {end_s:.3f} s{of}"
+                     + (f" {early}" if early else ""))
     elif early is not None:
         notes.append(f"the run ended early: its last step is at {end_s:.3f} s{of} {early}")
     overflow = queue_overflow(run)
@@ -276,7 +279,7 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
-    the file was closed, no chunk is corrupt, its last /wrench step is the run's last
+    nor a signal before its end (run_stopped), the file was closed, no chunk is corrupt, its last /wrench step is the run's last
     (expected_end_s), no step is missing from /wrench up to it, the recorder (avic_run_end
     steps_missing) missed no step on any topic and a composed recorder's queue took every
     message (avic_run_end queue_overflow, reported as queue_overflow {topic: count}).

@@ -96,7 +96,8 @@ SIM_OWNER_TOPICS = (OWNER_TOPIC, CLOCK_TOPIC)
 (plant_sim, servo_bridge in lockstep); every other stamped topic is an answer of the chain's."""
 RUN_END_NS = "run_end_ns"
 """avic_run_end key: the /run_end stamp (ns) of a failed run up to which the recorder counted
-steps_missing (absent: counted as for a complete run, duration / period)."""
+steps_missing, or of a stopped run's (metadata.RUN_STOPPED) last step every topic held (absent:
+counted as for a complete run, duration / period)."""
 NO_STAMP = np.iinfo(np.int64).min
 """When the owner reached a step it has no message of: before any receive time."""
 STRAY_LISTED = 3
@@ -394,7 +395,8 @@ def recorded_steps_missing(stamps: dict, nodes: dict | None, period_ns: int, ste
     stop_ns) it lacks, /joint_states also at least the owner's unreceived messages (published:
     servo_bridge's last (`published` counter, stamp) in /diagnostics, if any); steps_of_run
     PUBLISHED.
-    A failed run (run_end_ns: the stamp of the owner's /run_end) counts up to its end only
+    A failed run (run_end_ns: the stamp of the owner's /run_end; of a stopped run, the last step
+    every topic has) counts up to its end only
     (failed_end): on sim time per topic the grid steps up to RunEnd.last_ns (the owner's topics,
     SIM_OWNER_TOPICS) or RunEnd.answered_ns (the answer topics; none without an answer) minus
     those received; on the wall clock the steps up to the end, the answer topics' up to
