@@ -3,17 +3,18 @@ and rclpy lacks (composition.run_composed gives each composed node a delivery.Bu
 
 A message that a composed node publishes reaches the composed subscribers of that topic as the
 very object published (no serialization, no DDS round trip; subscribers must not modify it; one
-published as its CDR, bytes, reaches a typed subscriber decoded),
-in publish order, from one pump posted when the bus has a delivery pending and no pump is (one
-per burst of deliveries, not one per message; a burst ends with the cycle's answer, the
-delivery on flush_after): on the spin loop's own thread while it paces cycles, after its
-turn (pacer.PACER.soon: a servo_bridge tick's joint state), else a task in the executor's
-queue (`Executor.create_task`); either way a subscriber's callback runs after the publisher's
-callback returned, never nested inside it. Each subscription holds at most its QoS depth of undelivered messages; past that the oldest goes
-and is counted in `dropped` (keep last, as DDS does; reliable and best effort are alike here,
-as nothing else can lose a message). A raw subscription gets the serialized bytes. publish()
-may be called from any thread (servo_bridge's cycle thread): the executor's task queue takes
-posts from any thread, and the deliveries run in the executor.
+published as its CDR, bytes, reaches a typed subscriber decoded), in publish order, from one
+pump posted when the bus has a delivery pending and no pump is (one per burst of deliveries,
+not one per message; a burst ends at a cycle's answer, the delivery on flush_after, once it has
+taken PUMP_SLICE_S): on the spin loop's own thread while it paces cycles, after its turn
+(pacer.PACER.soon: a servo_bridge tick's joint state), else a task in the executor's queue
+(`Executor.create_task`); either way a subscriber's callback runs after the publisher's
+callback returned, never nested inside it. Each subscription holds at most its QoS depth of
+undelivered messages; past that the oldest goes and is counted in `dropped` (keep last, as DDS
+does; reliable and best effort are alike here, as nothing else can lose a message). A raw
+subscription gets the serialized bytes. publish() may be called from any thread (servo_bridge's
+cycle thread): the executor's task queue takes posts from any thread, and the deliveries run in
+the executor.
 
 The same message still goes out over DDS to the subscribers in other processes (a recorder
 of its own, viewers), later: the bus keeps those publications in an outbox and sends them once it has
@@ -70,6 +71,7 @@ from avic_ros.topics import VIEWER_HZ, VIEWER_TOPICS, stamp_ns
 
 OUTBOX_LIMIT = 10_000  # publications held for DDS at most; a full outbox is sent at once
 RECOUNT_S = 0.05       # the DDS subscriber counts the bus decides by are at most this old
+PUMP_SLICE_S = 0.01    # a pump's time at most before it posts the next at a cycle's answer (_pump)
 
 
 class Tap(Protocol):
@@ -192,6 +194,7 @@ class IntraProcessBus:
         self.outbox: deque = deque()
         self.failure = Future()
         self.stop_requested: Callable[[], bool] = lambda: False   # the container's: a SIGINT, SIGTERM came
+        self.pump_slice_s = PUMP_SLICE_S
         self._recount_at = 0.0           # monotonic time of the next recount
         self._turns: deque = deque()     # one entry per offered message, in publish order
         self._later: deque = deque()     # (node, work) for observers, in order (defer)
@@ -287,11 +290,12 @@ class IntraProcessBus:
     def _pump(self) -> None:
         """Deliver every turn, those the deliveries add included, in order, then any work still
         deferred (and what it publishes); stop at a failure. Once a cycle's answer is delivered
-        (flush_after), what is left goes to the next pump, posted as `_post` does, or, once
-        stop_requested(), nowhere: a lockstep chain, whose answer starts the next step, would
-        else run its whole run in one pump, with no turn for the executor's timers, and no end
-        on a stop request (an EventsExecutor spin does not end at its timeout while events keep
-        coming: rclpy_workarounds.spin_until)."""
+        (flush_after), what is left goes nowhere once stop_requested(), and to the next pump,
+        posted as `_post` does, once this one has run `pump_slice_s`: a lockstep chain, whose
+        answer starts the next step, would else run its whole run in one pump, with no turn for
+        the executor's timers, and no end on a stop request (an EventsExecutor spin does not end
+        at its timeout while events keep coming: rclpy_workarounds.spin_until)."""
+        until = time.monotonic() + self.pump_slice_s
         while True:
             with self._lock:
                 if self.failure.done() or not (self._turns or self._later):
@@ -307,9 +311,10 @@ class IntraProcessBus:
                     with self._lock:
                         self._pumping = False
                     return
-                if not PACER.soon(self._pump):
-                    self.executor.create_task(self._pump)
-                return
+                if time.monotonic() >= until:
+                    if not PACER.soon(self._pump):
+                        self.executor.create_task(self._pump)
+                    return
 
     def flush(self) -> None:
         """Send the outbox over DDS, in publish order (from any thread), then pump the tap."""

@@ -155,8 +155,10 @@ def test_a_lockstep_chain_gives_the_executor_a_turn_after_each_answer(composed):
     """Seen: Ctrl-C to `run_sim.sh --composed` did not stop the run, and plant_sim's progress line
     came only at 100 %: in lockstep the answer (/flush here, /joint_command there) starts the next
     step, so one pump ran the whole run and the spin loop's stop request and the timers had no
-    turn. Each answer ends a pump: a task queued meanwhile runs after the step it came in."""
+    turn. An answer ends a pump once it has run pump_slice_s (here 0: each answer): a task
+    queued meanwhile runs after the step it came in."""
     bus, (talker, listener), executor = composed
+    bus.pump_slice_s = 0.0
     step, answer = (bus.publisher(talker, talker.create_publisher(Int32, t, 10)) for t in ("/step", "/flush"))
     steps, seen_at = [], []
 
