@@ -55,9 +55,10 @@ def write_figures(series: dict, out_dir: Path, title: str, switch_times=()) -> l
     t = series["t"]
     written = []
 
-    def mark(ax):
+    def mark(ax):   # the switches within the run (one stopped early has none after its end)
         for ts in switch_times:
-            ax.axvline(ts, color="0.6", lw=0.8, ls=":")
+            if len(t) and ts <= t[-1]:
+                ax.axvline(ts, color="0.6", lw=0.8, ls=":")
 
     def save(fig, name):
         fig.suptitle(title, fontsize=10)

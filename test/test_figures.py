@@ -94,3 +94,24 @@ def test_the_stability_map_names_b_and_gamma_with_units():
     assert ax.get_title() == "flat: measured outcome of each run"
     assert [t.get_text() for t in ax.get_legend().get_texts()] == [
         "settled", "ringing", "contact lost", "paper, eq. 51", "implemented loop, linear limit"]
+
+
+def test_a_run_stopped_before_a_switch_draws_no_switch_after_its_end(tmp_path, monkeypatch):
+    """Seen: the figures of a run stopped at 2.1 s (Ctrl-C) drew flat's switches at 3.5 and 7 s,
+    and their axes ran to 7.3 s, two thirds of each figure empty."""
+    drawn = {}
+
+    def keep(plt, fig, path):
+        drawn[path.name] = [line.get_xdata()[0] for ax in fig.axes for line in ax.get_lines()
+                            if line.get_linestyle() == ":"]
+        plt.close(fig)
+        return path
+
+    monkeypatch.setattr(figures, "save_figure", keep)
+    t = np.arange(0, 2.13, 0.001)
+    n = len(t)
+    series = {"t": t, "x": np.zeros((n, 2)), "x_ref": np.zeros((n, 2)), "f_n": np.full(n, 20.0),
+              "f_d_n": np.full(n, 20.0), "f_err": np.zeros(n), "manipulability": np.full(n, 0.05),
+              "psi": np.zeros((n, 2))}
+    figures.write_figures(series, tmp_path, "stopped", switch_times=(1.0, 3.5, 7.0))
+    assert drawn["force.png"] == [1.0] and all(set(xs) <= {1.0} for xs in drawn.values()), drawn
