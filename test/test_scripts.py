@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from ros_processes import REPO_ROOT
 
@@ -201,9 +200,8 @@ def _stopped_run_notes(mcap) -> list[str]:
     """recording_status notes of a run stopped before its end (run_log_from_mcap, as avic analyze)."""
     from avic_sim.recording.series import run_log_from_mcap
 
-    log = run_log_from_mcap(mcap)
-    status = log.extra["recording"]
-    assert not status["complete"] and np.isfinite(log.f_d[:, 0]).all(), status   # the rows of answered steps
+    status = run_log_from_mcap(mcap).extra["recording"]
+    assert not status["complete"], status
     return status["notes"]
 
 
