@@ -40,6 +40,15 @@ class MetricsContext:
     settle_window_s: float = 0.2
 
 
+def _of(reduce, values: np.ndarray) -> float:
+    """reduce(values) as a float; NaN for no values (a metric with no finite row)."""
+    return float(reduce(values)) if values.size else float("nan")
+
+
+def _rms(values: np.ndarray) -> float:
+    return np.sqrt(np.mean(values ** 2))
+
+
 def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> dict:
     """Metrics of one run from its time series (arrays with one row per control step)."""
     t = np.asarray(t, dtype=float)
@@ -59,10 +68,10 @@ def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> d
         ramp = ctx.transition_times[i] if i < len(ctx.transition_times) else 0.0
         stop = min(ts + ramp + ctx.overshoot_window_s, bounds[i + 1])
         win = (t >= ts) & (t < stop) & known
-        overshoot.append(float(np.max(np.abs(err[win]))) if win.any() else float("nan"))
+        overshoot.append(_of(np.max, np.abs(err[win])))
     for ts in [s for s in ctx.switch_times if s <= end] + [bounds[-1]]:
         win = (t >= ts - ctx.settle_window_s) & (t < ts) & known
-        steady.append(float(np.mean(err[win])) if win.any() else float("nan"))
+        steady.append(_of(np.mean, err[win]))
 
     late = t >= ctx.skip_s
     late_known = late & known
@@ -73,18 +82,17 @@ def compute_metrics(t, f_tool, f_d, x, manipulability, ctx: MetricsContext) -> d
     w = w[np.isfinite(w)]
     return {
         "force": {
-            "desired_N": float(np.median(f_d_n[known])) if known.any() else float("nan"),
+            "desired_N": _of(np.median, f_d_n[known]),
             "overshoot_N": overshoot,
             "steady_state_error_N": steady,
-            "rms_error_N": float(np.sqrt(np.mean(err[late_known] ** 2))) if late_known.any() else float("nan"),
-            "max_N": float(np.max(f_n[known])) if known.any() else float("nan"),
+            "rms_error_N": _of(_rms, err[late_known]),
+            "max_N": _of(np.max, f_n[known]),
         },
         "manipulability": {
-            "mean": float(np.mean(w)) if w.size else float("nan"),
-            "min": float(np.min(w)) if w.size else float("nan"),
+            "mean": _of(np.mean, w),
+            "min": _of(np.min, w),
             "unit": "m^2",
         },
-        "position": {"rms_error_m": float(np.sqrt(np.mean(pos_err[placed] ** 2))) if placed.any() else float("nan")},
-        "contact_lost_fraction": (float(np.mean(f_n[late_known] < ctx.contact_threshold)) if late_known.any()
-                                  else float("nan")),
+        "position": {"rms_error_m": _of(_rms, pos_err[placed])},
+        "contact_lost_fraction": _of(np.mean, f_n[late_known] < ctx.contact_threshold),
     }
