@@ -32,9 +32,9 @@ Here:
   five times a call, each reading the caller's source and walking sys.modules (inspect.getmodule),
   and os.path.realpath of each frame's file (a stat a path component): 0.22-0.36 ms of CPU a
   line beside control_chain's modules (bench/bench_log_line.py); servo_bridge's progress line,
-  once a second on the cycle's thread, took 0.65 ms. We give rclpy's logger module a getframeinfo that reads the frame
-  alone and a caller search that compares the frames' file names with rclpy's two logging
-  files: the same caller id (function, file, line: the once/throttle filters' key).
+  once a second on the cycle's thread, took 0.65 ms. We give rclpy's logger module a
+  getframeinfo that reads the frame alone and a caller search that compares the frames' file
+  names with rclpy's two logging files: the same caller id (function, file, line: the once/throttle filters' key).
   test_rclpy_workarounds.py::test_rclpy_logging_reads_the_callers_source
 - `refusal`, `answer_refusals_first`: rclpy's lifecycle node raises RCLError on a transition
   the current state lacks, where rclcpp refuses (lifecycle.AvicLifecycleNode asks first).

@@ -335,9 +335,9 @@ avic_stop_all() {  # stop every node that has not ended: SIGTERM to each one sti
 
 avic_interrupted() {  # avic_interrupted SIGNAME: the scripts' SIGINT/SIGTERM trap (avic_traps). Every node
   # that had not ended counts as stopped (with a terminal's Ctrl-C each got the SIGINT too, and may
-  # have ended already) and is stopped by PID (avic_stop_all); the run's recording, if there is one
-  # (AVIC_RUN_DIR/run.mcap), is named with the command that analyses it; then exit 130 (INT) or 143 (TERM),
-  # as a shell reports a command its signal ended. It runs to its end:
+  # have ended already) and is stopped by PID (avic_stop_all); the run's recording, if there is
+  # one (AVIC_RUN_DIR/run.mcap), is named with the command that analyses it; then exit 130 (INT)
+  # or 143 (TERM), as a shell reports a command its signal ended. It runs to its end:
   # errexit off, and SIGINT and SIGTERM ignored from here on (a second Ctrl-C changes nothing, the
   # grace is kept: the recorder gets its time to close the recording). The script's own, not its
   # nodes': each of those got the terminal's second SIGINT too, a stop request it already has.

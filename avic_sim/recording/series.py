@@ -279,8 +279,8 @@ def recording_status(t, run: dict, scenario, truncated: bool, corrupt: CorruptCh
     """Whether a recording holds its whole run, and if not why (`notes`, one sentence each).
 
     complete: the run's owner did not end it as failed (avic_run_end run_failed, from /run_end),
-    nor a signal before its end (run_stopped), the file was closed, no chunk is corrupt, its last /wrench step is the run's last
-    (expected_end_s), no step is missing from /wrench up to it, the recorder (avic_run_end
+    nor a signal before its end (run_stopped), the file was closed, no chunk is corrupt, its
+    last /wrench step is the run's last (expected_end_s), no step is missing from /wrench up to it, the recorder (avic_run_end
     steps_missing) missed no step on any topic and a composed recorder's queue took every
     message (avic_run_end queue_overflow, reported as queue_overflow {topic: count}).
 
